@@ -1,0 +1,535 @@
+//! Scan insertion (SPEC §3): the exact voxel walk, with exact early termination.
+//!
+//! A scan is applied in three steps, as OctoMap does: mark the free voxels of every ray and
+//! the occupied end voxels, drop the free marks that are also occupied, then update each
+//! marked voxel once. Marks are bits in the bricks' scratch words, so no hash set is built.
+//!
+//! Early termination (the paper's Algorithm 2, made exact): a miss into a voxel at clamp
+//! min changes nothing, so it is not marked, and a ray that enters a pruned leaf at clamp
+//! min jumps to where it leaves that leaf. (Hits are always marked, because a hit must
+//! cancel the same voxel's misses; a hit that changes nothing costs no summary update.) The jump evolves
+//! the walk's state exactly as the voxel-by-voxel loop would (same keys, same `tMax`
+//! sums), so the rest of the ray is unchanged.
+
+use super::key::{half_span, in_tree, Key, MAX_DEPTH};
+use super::tree::{brick_coord, local_index, Found, BRICK_VOXELS};
+use super::{MapError, OccupancyMap};
+
+/// How to insert a scan.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum InsertMode {
+    /// Skip saturated voxels and jump across saturated pruned leaves (same result).
+    #[default]
+    EarlyTermination,
+    /// Mark and update every voxel of every ray: the plain reference path.
+    PerVoxel,
+}
+
+/// What one scan insertion did.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct InsertStats {
+    /// Points whose ray was walked.
+    pub points_used: usize,
+    /// Points with a NaN or infinite coordinate, skipped.
+    pub points_nonfinite: usize,
+    /// Points beyond the largest map Canopy can hold, skipped.
+    pub points_out_of_bounds: usize,
+    /// Points beyond `max_range`: their ray was cut there, with no occupied update.
+    pub rays_truncated: usize,
+    /// Voxels updated (free and occupied); saturated ones are not counted.
+    pub voxels_updated: usize,
+    /// Levels the root grew by to hold this scan.
+    pub levels_grown: u32,
+    /// Times a ray jumped across a saturated-free pruned leaf.
+    pub saturated_leaves_crossed: usize,
+}
+
+/// Buffers reused from scan to scan.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct Scratch {
+    /// End point of each usable ray, and whether it is a hit.
+    ends: Vec<([f32; 3], bool)>,
+    /// Per brick: 8 free-mark words then 8 occupied-mark words.
+    marks: Vec<[u64; 16]>,
+    touched: Vec<u32>,
+    /// Touched bricks where some value changed.
+    changed: Vec<u32>,
+    jumps: usize,
+}
+
+/// One axis-aligned cube of keys, inclusive.
+#[derive(Debug, Clone, Copy)]
+struct Cube {
+    lo: Key,
+    hi: Key,
+}
+
+impl Cube {
+    #[inline]
+    fn contains(&self, k: Key) -> bool {
+        (0..3).all(|i| k[i] >= self.lo[i] && k[i] <= self.hi[i])
+    }
+}
+
+/// Where the walk currently is.
+#[derive(Debug, Clone, Copy)]
+enum Region {
+    /// Inside a brick: mark voxels there.
+    Dense { brick: u32, coord: Key },
+    /// Inside a saturated-free pruned leaf: nothing to mark, may jump.
+    Saturated(Cube),
+}
+
+/// The DDA state of one ray (SPEC §3, `ray_keys`).
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Walk {
+    pub k: Key,
+    pub end: Key,
+    pub step: [i32; 3],
+    pub t_max: [f64; 3],
+    pub t_delta: [f64; 3],
+    pub len: f64,
+}
+
+impl Walk {
+    /// Sets up the walk from `o` to `e` exactly as OctoMap's `computeRayKeys`.
+    pub fn new(res: f64, o: [f32; 3], e: [f32; 3], ko: Key, ke: Key) -> Walk {
+        let mut dir = [e[0] - o[0], e[1] - o[1], e[2] - o[2]];
+        let len = (f64::from(dir[0] * dir[0] + dir[1] * dir[1] + dir[2] * dir[2])).sqrt() as f32;
+        for d in dir.iter_mut() {
+            *d /= len;
+        }
+        let mut step = [0i32; 3];
+        let mut t_max = [f64::MAX; 3];
+        let mut t_delta = [f64::MAX; 3];
+        for i in 0..3 {
+            step[i] = if dir[i] > 0.0 {
+                1
+            } else if dir[i] < 0.0 {
+                -1
+            } else {
+                0
+            };
+            if step[i] != 0 {
+                let border = (f64::from(ko[i]) + 0.5) * res
+                    + f64::from((f64::from(step[i]) * res * 0.5) as f32);
+                t_max[i] = (border - f64::from(o[i])) / f64::from(dir[i]);
+                t_delta[i] = res / f64::from(dir[i]).abs();
+            }
+        }
+        Walk {
+            k: ko,
+            end: ke,
+            step,
+            t_max,
+            t_delta,
+            len: f64::from(len),
+        }
+    }
+
+    /// One step. Returns false when the ray is over (end key reached, or past its length).
+    #[inline]
+    pub fn advance(&mut self) -> bool {
+        let t = &self.t_max;
+        let dim = if t[0] < t[1] {
+            if t[0] < t[2] {
+                0
+            } else {
+                2
+            }
+        } else if t[1] < t[2] {
+            1
+        } else {
+            2
+        };
+        self.k[dim] += self.step[dim];
+        self.t_max[dim] += self.t_delta[dim];
+        self.proceed()
+    }
+
+    #[inline]
+    fn proceed(&self) -> bool {
+        if self.k == self.end {
+            return false;
+        }
+        let t = &self.t_max;
+        t[0].min(t[1]).min(t[2]) <= self.len
+    }
+
+    /// Leaves `cube` (which holds the current key but not the end key) in one go: the state
+    /// afterwards is the one the step-by-step loop has right after its first step out of the
+    /// cube. Returns false when the ray is over by then.
+    ///
+    /// Each axis's `tMax` runs through its own sequence of repeated additions, and the loop
+    /// takes steps in order of (tMax, higher axis first on ties). So the step that leaves
+    /// the cube is the earliest of the per-axis exit steps, and every other axis has taken
+    /// exactly its steps ordered before that one.
+    fn jump(&mut self, cube: &Cube) -> bool {
+        let mut exit_t = [f64::INFINITY; 3];
+        let mut exit_n = [0i32; 3];
+        let mut ax = usize::MAX;
+        let mut best = f64::INFINITY;
+        for i in 0..3 {
+            let s = self.step[i];
+            if s == 0 {
+                continue;
+            }
+            let n = if s > 0 {
+                cube.hi[i] - self.k[i] + 1
+            } else {
+                self.k[i] - cube.lo[i] + 1
+            };
+            let mut t = self.t_max[i];
+            let mut cut = false;
+            for _ in 1..n {
+                if t > self.len {
+                    cut = true;
+                    break;
+                }
+                t += self.t_delta[i];
+            }
+            if !cut {
+                exit_t[i] = t;
+                exit_n[i] = n;
+                // Iterating 0, 1, 2 with `<=` lets the higher axis win a tie.
+                if t <= best {
+                    best = t;
+                    ax = i;
+                }
+            }
+        }
+        if ax == usize::MAX || best > self.len {
+            // The ray ends inside the cube, or with its step out of it.
+            return false;
+        }
+        for j in 0..3 {
+            if j == ax || self.step[j] == 0 {
+                continue;
+            }
+            while self.t_max[j] < best || (self.t_max[j] == best && j > ax) {
+                self.k[j] += self.step[j];
+                self.t_max[j] += self.t_delta[j];
+            }
+        }
+        self.k[ax] += self.step[ax] * exit_n[ax];
+        self.t_max[ax] = exit_t[ax] + self.t_delta[ax];
+        self.proceed()
+    }
+}
+
+impl OccupancyMap {
+    /// Inserts one scan of world-frame points seen from `origin_world`, exactly as OctoMap's
+    /// `insertPointCloud(scan, origin, max_range, lazy=false, discretize=false)`.
+    ///
+    /// - `max_range_m`: `None` for unlimited; rays longer than it are cut there and give no
+    ///   occupied update.
+    /// - Points with a NaN or infinite coordinate are skipped and counted.
+    /// - The root grows to hold every point (up to ±2^29 voxels; farther points are skipped
+    ///   and counted).
+    ///
+    /// Errors: a non-finite origin or one outside the largest map, or a `max_range_m` that
+    /// is not > 0.
+    pub fn insert_scan(
+        &mut self,
+        points_world: &[[f32; 3]],
+        origin_world: [f32; 3],
+        max_range_m: Option<f64>,
+    ) -> Result<InsertStats, MapError> {
+        self.insert_scan_with(
+            points_world,
+            origin_world,
+            max_range_m,
+            InsertMode::EarlyTermination,
+        )
+    }
+
+    /// Inserts sensor-frame points given the sensor-to-world pose (translation in metres,
+    /// unit quaternion w, x, y, z). The transform is done in f32 as OctoMap does.
+    pub fn insert_scan_sensor(
+        &mut self,
+        points_sensor: &[[f32; 3]],
+        translation_m: [f32; 3],
+        rotation_wxyz: [f32; 4],
+        max_range_m: Option<f64>,
+    ) -> Result<InsertStats, MapError> {
+        let world: Vec<[f32; 3]> = points_sensor
+            .iter()
+            .map(|&p| transform(rotation_wxyz, translation_m, p))
+            .collect();
+        self.insert_scan(&world, translation_m, max_range_m)
+    }
+
+    /// [`Self::insert_scan`] with a chosen [`InsertMode`]; both modes give the same map.
+    pub fn insert_scan_with(
+        &mut self,
+        points_world: &[[f32; 3]],
+        origin_world: [f32; 3],
+        max_range_m: Option<f64>,
+        mode: InsertMode,
+    ) -> Result<InsertStats, MapError> {
+        for (axis, &c) in origin_world.iter().enumerate() {
+            if !c.is_finite() {
+                return Err(MapError::NonFinite {
+                    field: ["origin.x", "origin.y", "origin.z"][axis],
+                    value: f64::from(c),
+                });
+            }
+        }
+        if let Some(r) = max_range_m {
+            if r.is_nan() || r <= 0.0 {
+                return Err(MapError::InvalidMaxRange(r));
+            }
+        }
+        let limit_m = self.grid.resolution_m() * half_span(MAX_DEPTH) as f64;
+        let ko = self.grid.key(origin_world).ok_or(MapError::OutOfBounds {
+            field: "origin",
+            limit_m,
+        })?;
+        let mut stats = InsertStats::default();
+        let mut scratch = std::mem::take(&mut self.scratch);
+        scratch.ends.clear();
+        if scratch.marks.len() < self.store.bricks.len() {
+            scratch.marks.resize(self.store.bricks.len(), [0; 16]);
+        }
+
+        // Pass 1: end points, and how far the root must grow.
+        let mut lo = ko;
+        let mut hi = ko;
+        for p in points_world {
+            if !p.iter().all(|c| c.is_finite()) {
+                stats.points_nonfinite += 1;
+                continue;
+            }
+            let d = [p[0] - origin_world[0], p[1] - origin_world[1], p[2] - origin_world[2]];
+            let dist = f64::from(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+            let (end, hit) = match max_range_m {
+                Some(r) if dist > r => {
+                    // OctoMap: (p - o).normalized() divides by (float) norm, then
+                    // o + dir * (float) max_range, all in f32.
+                    let len = dist as f32;
+                    let rf = r as f32;
+                    let e = [
+                        origin_world[0] + d[0] / len * rf,
+                        origin_world[1] + d[1] / len * rf,
+                        origin_world[2] + d[2] / len * rf,
+                    ];
+                    (e, false)
+                }
+                _ => (*p, true),
+            };
+            let Some(ke) = self.grid.key(end) else {
+                stats.points_out_of_bounds += 1;
+                continue;
+            };
+            if !hit {
+                stats.rays_truncated += 1;
+            }
+            for i in 0..3 {
+                lo[i] = lo[i].min(ke[i]);
+                hi[i] = hi[i].max(ke[i]);
+            }
+            scratch.ends.push((end, hit));
+        }
+        while !(in_tree(lo, self.store.depth) && in_tree(hi, self.store.depth)) {
+            self.store.grow();
+            stats.levels_grown += 1;
+        }
+        stats.points_used = scratch.ends.len();
+
+        // Pass 2: mark.
+        let early = mode == InsertMode::EarlyTermination;
+        let ends = std::mem::take(&mut scratch.ends);
+        for &(end, hit) in &ends {
+            let Some(ke) = self.grid.key(end) else {
+                continue;
+            };
+            if ke != ko {
+                self.walk_free(&mut scratch, origin_world, end, ko, ke, early);
+            }
+            if hit {
+                self.mark_hit(&mut scratch, ke);
+            }
+        }
+        scratch.ends = ends;
+
+        // Pass 3: apply, once per voxel; hits win over misses. Only bricks where a value
+        // changed need their summaries (and their ancestors') recomputed.
+        let model = self.model;
+        let mut changed = std::mem::take(&mut scratch.changed);
+        for &b in &scratch.touched {
+            let m = &mut scratch.marks[b as usize];
+            let brick = self.store.brick_mut(b);
+            let mut any = false;
+            for z in 0..8 {
+                let occ = m[8 + z];
+                let free = m[z] & !occ;
+                let known = brick.known[z];
+                for (mut bits, delta) in [(free, model.miss), (occ, model.hit)] {
+                    while bits != 0 {
+                        let bit = bits.trailing_zeros() as usize;
+                        bits &= bits - 1;
+                        let i = z * 64 + bit;
+                        let v = if known >> bit & 1 == 1 {
+                            brick.values[i]
+                        } else {
+                            0.0
+                        };
+                        let w = model.update(v, delta);
+                        if w != v || known >> bit & 1 == 0 {
+                            stats.voxels_updated += 1;
+                            any = true;
+                        }
+                        brick.values[i] = w;
+                    }
+                }
+                brick.known[z] = known | free | occ;
+            }
+            *m = [0; 16];
+            // A brick expanded from a pruned leaf and left unchanged is still uniform: it
+            // (and the nodes expanded above it) must be pruned again.
+            let s = brick.summary;
+            if any || (s.full && s.min == s.max) {
+                changed.push(b);
+            }
+        }
+        scratch.touched.clear();
+        self.store.finish_update(&changed, &model);
+        changed.clear();
+        scratch.changed = changed;
+        stats.saturated_leaves_crossed = std::mem::take(&mut scratch.jumps);
+        self.scratch = scratch;
+        Ok(stats)
+    }
+
+    /// Where the walk stands at key `k`: in a brick (created if needed) or, with early
+    /// termination, inside a saturated-free pruned leaf.
+    #[inline]
+    fn region_at(&mut self, scratch: &mut Scratch, k: Key, early: bool) -> Region {
+        match self.store.find(k) {
+            Found::Brick(b) => Region::Dense {
+                brick: b,
+                coord: brick_coord(k),
+            },
+            Found::Leaf { value, depth } if early && value <= self.model.clamp_min => {
+                Region::Saturated(self.cube_of(k, depth))
+            }
+            _ => {
+                let b = self.store.materialize(k, &self.model);
+                if scratch.marks.len() <= b as usize {
+                    scratch.marks.resize(b as usize + 1, [0; 16]);
+                }
+                Region::Dense {
+                    brick: b,
+                    coord: brick_coord(k),
+                }
+            }
+        }
+    }
+
+    /// The key cube of the node at depth `t` holding `k`.
+    fn cube_of(&self, k: Key, t: u32) -> Cube {
+        let h = half_span(self.store.depth);
+        let shift = self.store.depth - t;
+        let mut lo = [0; 3];
+        let mut hi = [0; 3];
+        for i in 0..3 {
+            let base = ((i64::from(k[i]) + h) >> shift << shift) - h;
+            lo[i] = base as i32;
+            hi[i] = (base + (1i64 << shift) - 1) as i32;
+        }
+        Cube { lo, hi }
+    }
+
+    #[inline]
+    fn mark_free(&self, scratch: &mut Scratch, brick: u32, k: Key, early: bool) {
+        let i = local_index(k);
+        let (w, bit) = (i >> 6, i & 63);
+        if early && self.store.brick(brick).sat_free[w] >> bit & 1 == 1 {
+            return;
+        }
+        let m = &mut scratch.marks[brick as usize];
+        if *m == [0; 16] {
+            scratch.touched.push(brick);
+        }
+        m[w] |= 1 << bit;
+    }
+
+    fn walk_free(
+        &mut self,
+        scratch: &mut Scratch,
+        o: [f32; 3],
+        e: [f32; 3],
+        ko: Key,
+        ke: Key,
+        early: bool,
+    ) {
+        let mut walk = Walk::new(self.grid.resolution_m(), o, e, ko, ke);
+        let mut region = self.region_at(scratch, ko, early);
+        loop {
+            match region {
+                Region::Dense { brick, .. } => self.mark_free(scratch, brick, walk.k, early),
+                Region::Saturated(cube) => {
+                    if !cube.contains(ke) {
+                        scratch.jumps += 1;
+                        if !walk.jump(&cube) {
+                            return;
+                        }
+                        region = self.region_at(scratch, walk.k, early);
+                        continue;
+                    }
+                }
+            }
+            if !walk.advance() {
+                return;
+            }
+            let inside = match region {
+                Region::Dense { coord, .. } => brick_coord(walk.k) == coord,
+                Region::Saturated(cube) => cube.contains(walk.k),
+            };
+            if !inside {
+                region = self.region_at(scratch, walk.k, early);
+            }
+        }
+    }
+
+    /// Marks the end voxel of a ray. A hit is marked even where it cannot change the voxel
+    /// (at clamp max): it must still cancel the same voxel's miss from other rays.
+    fn mark_hit(&mut self, scratch: &mut Scratch, k: Key) {
+        let brick = match self.store.find(k) {
+            Found::Brick(b) => b,
+            _ => {
+                // Even a leaf at clamp max is expanded: a later ray's miss may land
+                // in this voxel and must be cancelled by the hit mark.
+                let b = self.store.materialize(k, &self.model);
+                if scratch.marks.len() <= b as usize {
+                    scratch.marks.resize(b as usize + 1, [0; 16]);
+                }
+                b
+            }
+        };
+        let i = local_index(k);
+        let m = &mut scratch.marks[brick as usize];
+        if *m == [0; 16] {
+            scratch.touched.push(brick);
+        }
+        m[8 + (i >> 6)] |= 1 << (i & 63);
+    }
+}
+
+/// Sensor-to-world transform in f32, as OctoMap's `pose6d::transform`:
+/// `q * (0, p) * q^-1 + t` with the quaternion product expanded.
+pub(crate) fn transform(q: [f32; 4], t: [f32; 3], p: [f32; 3]) -> [f32; 3] {
+    let mul = |a: [f32; 4], b: [f32; 4]| -> [f32; 4] {
+        [
+            a[0] * b[0] - a[1] * b[1] - a[2] * b[2] - a[3] * b[3],
+            a[2] * b[3] - b[2] * a[3] + a[0] * b[1] + b[0] * a[1],
+            a[3] * b[1] - b[3] * a[1] + a[0] * b[2] + b[0] * a[2],
+            a[1] * b[2] - b[1] * a[2] + a[0] * b[3] + b[0] * a[3],
+        ]
+    };
+    let inv = [q[0], -q[1], -q[2], -q[3]];
+    let r = mul(mul(q, [0.0, p[0], p[1], p[2]]), inv);
+    [r[1] + t[0], r[2] + t[1], r[3] + t[2]]
+}
+
+const _: () = assert!(BRICK_VOXELS == 512);

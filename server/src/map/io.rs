@@ -1,0 +1,541 @@
+//! OctoMap's `.ot` (full log-odds) and `.bt` (max-likelihood) files, byte for byte
+//! (SPEC §5). Readers take `impl Read`, writers `impl Write`.
+//!
+//! `.ot` body: pre-order over every node, each as its f32 little-endian log-odds and a
+//! one-byte child mask (bit i: child i exists). `.bt` body: pre-order over the nodes that
+//! have children, each as two bytes holding two bits per child (00 absent, 01 free leaf,
+//! 10 occupied leaf, 11 has children; child i in bits 2(i mod 4) and 2(i mod 4)+1 of byte
+//! i/4).
+
+use std::io::{self, BufRead, BufReader, Read, Write};
+
+use super::key::{half_span, Key, OCTOMAP_DEPTH};
+use super::query::{child_offset, NodeRef};
+use super::tree::{Slot, Store, Summary};
+use super::{OccupancyMap, SensorModel};
+
+const OT_MAGIC: &str = "# Octomap OcTree file";
+const BT_MAGIC: &str = "# Octomap OcTree binary file";
+const COMMENT: &str = "# (feel free to add / change comments, but leave the first line as it is!)";
+/// The longest header Canopy reads before calling the file corrupt.
+const MAX_HEADER_BYTES: u64 = 64 * 1024;
+
+/// A file that could not be read or written. Offsets count bytes from the start of the
+/// stream.
+#[non_exhaustive]
+#[derive(Debug, thiserror::Error)]
+pub enum FileError {
+    #[error("I/O error at byte {offset}: {source}")]
+    Io {
+        offset: u64,
+        #[source]
+        source: io::Error,
+    },
+    #[error("not an OctoMap {expected} file: the first line must start with {magic:?}")]
+    BadMagic {
+        expected: &'static str,
+        magic: &'static str,
+    },
+    #[error("bad header at byte {offset}: {reason}")]
+    BadHeader { offset: u64, reason: String },
+    #[error("tree type {0:?} is not supported (only OcTree)")]
+    UnsupportedId(String),
+    #[error("file truncated at byte {offset} while reading {what}")]
+    Truncated { offset: u64, what: &'static str },
+    #[error("corrupt node at byte {offset}: {reason}")]
+    Corrupt { offset: u64, reason: String },
+    #[error("header says {header} nodes but the data holds {read}")]
+    SizeMismatch { header: u64, read: u64 },
+    #[error(
+        "the map is {depth} levels deep (it grew past OctoMap's 16-level cube); \
+         .bt/.ot files hold only 16 levels"
+    )]
+    TooDeep { depth: u32 },
+}
+
+/// A reader that counts the bytes it has handed out.
+struct Counted<R> {
+    inner: R,
+    offset: u64,
+}
+
+impl<R: BufRead> Counted<R> {
+    fn exact(&mut self, buf: &mut [u8], what: &'static str) -> Result<(), FileError> {
+        match self.inner.read_exact(buf) {
+            Ok(()) => {
+                self.offset += buf.len() as u64;
+                Ok(())
+            }
+            Err(e) if e.kind() == io::ErrorKind::UnexpectedEof => Err(FileError::Truncated {
+                offset: self.offset,
+                what,
+            }),
+            Err(source) => Err(FileError::Io {
+                offset: self.offset,
+                source,
+            }),
+        }
+    }
+
+    /// One header line, without its end of line; `None` at end of stream.
+    fn line(&mut self) -> Result<Option<String>, FileError> {
+        let mut buf = Vec::new();
+        let limit = MAX_HEADER_BYTES.saturating_sub(self.offset);
+        let n = (&mut self.inner)
+            .take(limit)
+            .read_until(b'\n', &mut buf)
+            .map_err(|source| FileError::Io {
+                offset: self.offset,
+                source,
+            })?;
+        if n == 0 {
+            if limit == 0 {
+                return Err(FileError::BadHeader {
+                    offset: self.offset,
+                    reason: format!("no `data` line within {MAX_HEADER_BYTES} bytes"),
+                });
+            }
+            return Ok(None);
+        }
+        self.offset += n as u64;
+        while buf.last().is_some_and(|&c| c == b'\n' || c == b'\r') {
+            buf.pop();
+        }
+        Ok(Some(String::from_utf8_lossy(&buf).into_owned()))
+    }
+}
+
+/// What a file header says.
+#[derive(Debug)]
+struct Header {
+    resolution_m: f64,
+    size: u64,
+}
+
+fn read_header<R: BufRead>(
+    r: &mut Counted<R>,
+    magic: &'static str,
+    expected: &'static str,
+) -> Result<Header, FileError> {
+    let first = r.line()?.unwrap_or_default();
+    if !first.starts_with(magic) {
+        return Err(FileError::BadMagic { expected, magic });
+    }
+    let mut id = None;
+    let mut size = None;
+    let mut res = None;
+    loop {
+        let at = r.offset;
+        let Some(line) = r.line()? else {
+            return Err(FileError::Truncated {
+                offset: r.offset,
+                what: "the header (no `data` line)",
+            });
+        };
+        let line = line.trim();
+        if line.starts_with('#') || line.is_empty() {
+            continue;
+        }
+        let mut words = line.split_whitespace();
+        let keyword = words.next().unwrap_or_default();
+        let value = words.next();
+        let bad = |reason: String| FileError::BadHeader { offset: at, reason };
+        match keyword {
+            "data" => break,
+            "id" => id = value.map(str::to_owned),
+            "size" => {
+                size = Some(
+                    value
+                        .and_then(|v| v.parse::<u64>().ok())
+                        .ok_or_else(|| bad(format!("bad size {value:?}")))?,
+                )
+            }
+            "res" => {
+                let v = value
+                    .and_then(|v| v.parse::<f64>().ok())
+                    .filter(|v| v.is_finite() && *v > 0.0)
+                    .ok_or_else(|| bad(format!("bad res {value:?}")))?;
+                res = Some(v);
+            }
+            other => return Err(bad(format!("unknown header keyword {other:?}"))),
+        }
+    }
+    if let Some(id) = id {
+        if id != "OcTree" {
+            return Err(FileError::UnsupportedId(id));
+        }
+    } else if magic == OT_MAGIC {
+        return Err(FileError::BadHeader {
+            offset: r.offset,
+            reason: "missing `id` line".into(),
+        });
+    }
+    let resolution_m = res.ok_or_else(|| FileError::BadHeader {
+        offset: r.offset,
+        reason: "missing `res` line".into(),
+    })?;
+    let size = size.ok_or_else(|| FileError::BadHeader {
+        offset: r.offset,
+        reason: "missing `size` line".into(),
+    })?;
+    Ok(Header { resolution_m, size })
+}
+
+/// Formats like a C++ `ostream` at its default precision (`%g`, 6 significant digits).
+fn format_g6(x: f64) -> String {
+    if x == 0.0 {
+        return "0".into();
+    }
+    let sci = format!("{x:.5e}");
+    let (mantissa, exp) = sci.split_once('e').unwrap_or((&sci, "0"));
+    let exp: i32 = exp.parse().unwrap_or(0);
+    let trim = |s: &str| -> String {
+        if s.contains('.') {
+            s.trim_end_matches('0').trim_end_matches('.').to_owned()
+        } else {
+            s.to_owned()
+        }
+    };
+    if !(-4..6).contains(&exp) {
+        let sign = if exp < 0 { '-' } else { '+' };
+        format!("{}e{}{:02}", trim(mantissa), sign, exp.abs())
+    } else {
+        trim(&format!("{:.*}", (5 - exp) as usize, x))
+    }
+}
+
+fn header_text(magic: &str, size: u64, res: f64) -> String {
+    format!(
+        "{magic}\n{COMMENT}\n#\nid OcTree\nsize {size}\nres {}\ndata\n",
+        format_g6(res)
+    )
+}
+
+fn io_err(source: io::Error) -> FileError {
+    FileError::Io { offset: 0, source }
+}
+
+impl OccupancyMap {
+    fn check_writable(&self) -> Result<(), FileError> {
+        if self.store.depth != OCTOMAP_DEPTH {
+            return Err(FileError::TooDeep {
+                depth: self.store.depth,
+            });
+        }
+        Ok(())
+    }
+
+    /// Writes the map as an OctoMap `.ot` file (lossless).
+    ///
+    /// Errors: a map grown past 16 levels ([`FileError::TooDeep`]), or the writer's.
+    pub fn write_ot(&self, mut w: impl Write) -> Result<(), FileError> {
+        self.check_writable()?;
+        let mut body = Vec::new();
+        let mut count = 0u64;
+        if self.store.root != Slot::Empty {
+            write_ot_node(&self.store, NodeRef::Slot(self.store.root), &mut body, &mut count);
+        }
+        w.write_all(header_text(OT_MAGIC, count, self.resolution_m()).as_bytes())
+            .and_then(|()| w.write_all(&body))
+            .and_then(|()| w.flush())
+            .map_err(io_err)
+    }
+
+    /// Writes the map as an OctoMap `.bt` file: every leaf reduced to free or occupied,
+    /// then pruned the way OctoMap's `writeBinary` prunes (see [`ml_cutoff`]).
+    pub fn write_bt(&self, mut w: impl Write) -> Result<(), FileError> {
+        self.check_writable()?;
+        let mut body = Vec::new();
+        let mut count = 0u64;
+        if self.store.root != Slot::Empty {
+            let cutoff = ml_cutoff(&self.store, &self.model);
+            let ctx = BtWriter {
+                store: &self.store,
+                model: &self.model,
+                cutoff,
+            };
+            count = 1;
+            ctx.node(NodeRef::Slot(self.store.root), 0, &mut body, &mut count);
+        }
+        w.write_all(header_text(BT_MAGIC, count, self.resolution_m()).as_bytes())
+            .and_then(|()| w.write_all(&body))
+            .and_then(|()| w.flush())
+            .map_err(io_err)
+    }
+
+    /// Reads an OctoMap `.ot` file (an `OcTree`) into a map with the default sensor model.
+    pub fn read_ot(r: impl Read) -> Result<OccupancyMap, FileError> {
+        Self::read_ot_with_model(r, SensorModel::default())
+    }
+
+    /// Reads an OctoMap `.ot` file into a map with the given sensor model.
+    pub fn read_ot_with_model(r: impl Read, model: SensorModel) -> Result<OccupancyMap, FileError> {
+        let mut r = Counted {
+            inner: BufReader::with_capacity(1 << 16, r),
+            offset: 0,
+        };
+        let header = read_header(&mut r, OT_MAGIC, ".ot")?;
+        let mut map = new_map(&header, model, r.offset)?;
+        let mut read = 0u64;
+        if header.size > 0 {
+            let h = half_span(OCTOMAP_DEPTH) as i32;
+            read_ot_node(&mut r, &mut map.store, &model, 0, [-h; 3], &mut read, header.size)?;
+        }
+        if read != header.size {
+            return Err(FileError::SizeMismatch {
+                header: header.size,
+                read,
+            });
+        }
+        map.store.rebuild_summaries(&model);
+        Ok(map)
+    }
+
+    /// Reads an OctoMap `.bt` file: free leaves get clamp min, occupied ones clamp max.
+    pub fn read_bt(r: impl Read) -> Result<OccupancyMap, FileError> {
+        Self::read_bt_with_model(r, SensorModel::default())
+    }
+
+    /// Reads an OctoMap `.bt` file into a map with the given sensor model.
+    pub fn read_bt_with_model(r: impl Read, model: SensorModel) -> Result<OccupancyMap, FileError> {
+        let mut r = Counted {
+            inner: BufReader::with_capacity(1 << 16, r),
+            offset: 0,
+        };
+        let header = read_header(&mut r, BT_MAGIC, ".bt")?;
+        let mut map = new_map(&header, model, r.offset)?;
+        let mut read = 0u64;
+        if header.size > 0 {
+            let h = half_span(OCTOMAP_DEPTH) as i32;
+            read = 1;
+            read_bt_node(&mut r, &mut map.store, &model, 0, [-h; 3], &mut read, header.size)?;
+        }
+        if read != header.size {
+            return Err(FileError::SizeMismatch {
+                header: header.size,
+                read,
+            });
+        }
+        map.store.rebuild_summaries(&model);
+        Ok(map)
+    }
+}
+
+fn new_map(header: &Header, model: SensorModel, offset: u64) -> Result<OccupancyMap, FileError> {
+    OccupancyMap::with_model(header.resolution_m, model).map_err(|e| FileError::BadHeader {
+        offset,
+        reason: e.to_string(),
+    })
+}
+
+fn write_ot_node(store: &Store, node: NodeRef, out: &mut Vec<u8>, count: &mut u64) {
+    *count += 1;
+    let value = store.node_summary(node).max;
+    out.extend_from_slice(&value.to_le_bytes());
+    match store.node_children(node) {
+        None => out.push(0),
+        Some(children) => {
+            let mut mask = 0u8;
+            for (i, c) in children.iter().enumerate() {
+                mask |= u8::from(c.is_some()) << i;
+            }
+            out.push(mask);
+            for c in children.iter().flatten() {
+                write_ot_node(store, *c, out, count);
+            }
+        }
+    }
+}
+
+/// Max-likelihood reduction of a subtree: `Some(occupied)` when all of it is known and on
+/// one side of the threshold.
+fn ml_uniform(s: Summary, model: &SensorModel) -> Option<bool> {
+    if !s.full {
+        None
+    } else if s.min >= model.occupancy_threshold {
+        Some(true)
+    } else if s.max < model.occupancy_threshold {
+        Some(false)
+    } else {
+        None
+    }
+}
+
+/// The shallowest depth at which OctoMap's `writeBinary` prunes after `toMaxLikelihood`.
+///
+/// OctoMap's `prune()` works from depth 15 up to depth 1, one level per pass, and stops at
+/// the first level where the pass pruned nothing. A pass at depth t prunes exactly the
+/// non-leaf nodes at t whose whole subtree reduces to one side of the threshold (when all
+/// deeper passes ran). So such nodes are pruned only at depths from the returned cutoff down.
+pub(crate) fn ml_cutoff(store: &Store, model: &SensorModel) -> u32 {
+    let d = store.depth;
+    let mut has = vec![false; d as usize + 1];
+    let mut stack = vec![(NodeRef::Slot(store.root), 0u32)];
+    while let Some((node, t)) = stack.pop() {
+        let Some(children) = store.node_children(node) else {
+            continue;
+        };
+        if t >= 1 && !has[t as usize] && ml_uniform(store.node_summary(node), model).is_some() {
+            has[t as usize] = true;
+        }
+        for c in children.iter().flatten() {
+            stack.push((*c, t + 1));
+        }
+    }
+    for t in (1..d).rev() {
+        if !has[t as usize] {
+            return t;
+        }
+    }
+    1
+}
+
+struct BtWriter<'a> {
+    store: &'a Store,
+    model: &'a SensorModel,
+    cutoff: u32,
+}
+
+impl BtWriter<'_> {
+    /// Writes the child bytes of `node` (which has children in the ML tree), then recurses.
+    fn node(&self, node: NodeRef, t: u32, out: &mut Vec<u8>, count: &mut u64) {
+        let children = self.store.node_children(node).unwrap_or([None; 8]);
+        let mut bytes = [0u8; 2];
+        let mut inner = [None; 8];
+        for (i, c) in children.iter().enumerate() {
+            let Some(c) = *c else { continue };
+            *count += 1;
+            let s = self.store.node_summary(c);
+            let grand = self.store.node_children(c);
+            let leaf_state = match grand {
+                None => Some(self.model.is_occupied(s.max)),
+                Some(_) if t + 1 >= self.cutoff => ml_uniform(s, self.model),
+                Some(_) => None,
+            };
+            let bits = match leaf_state {
+                Some(false) => 0b01,
+                Some(true) => 0b10,
+                None => {
+                    inner[i] = Some(c);
+                    0b11
+                }
+            };
+            bytes[i / 4] |= bits << (2 * (i % 4));
+        }
+        out.extend_from_slice(&bytes);
+        for c in inner.iter().flatten() {
+            self.node(*c, t + 1, out, count);
+        }
+    }
+}
+
+fn child_key(lo: Key, t: u32, i: usize) -> Key {
+    let half = 1i64 << (OCTOMAP_DEPTH - t - 1);
+    let off = child_offset(i);
+    [0, 1, 2].map(|a| (i64::from(lo[a]) + off[a] * half) as i32)
+}
+
+fn read_ot_node<R: BufRead>(
+    r: &mut Counted<R>,
+    store: &mut Store,
+    model: &SensorModel,
+    t: u32,
+    lo: Key,
+    read: &mut u64,
+    size: u64,
+) -> Result<(), FileError> {
+    let at = r.offset;
+    *read += 1;
+    if *read > size {
+        return Err(FileError::Corrupt {
+            offset: at,
+            reason: format!("more nodes than the header's size {size}"),
+        });
+    }
+    let mut buf = [0u8; 5];
+    r.exact(&mut buf, "a node")?;
+    let value = f32::from_le_bytes([buf[0], buf[1], buf[2], buf[3]]);
+    if !value.is_finite() {
+        return Err(FileError::Corrupt {
+            offset: at,
+            reason: format!("log-odds {value} is not finite"),
+        });
+    }
+    let mask = buf[4];
+    if mask == 0 {
+        store.set_region(lo, t, value, model);
+        return Ok(());
+    }
+    if t == OCTOMAP_DEPTH {
+        return Err(FileError::Corrupt {
+            offset: at + 4,
+            reason: "a voxel-level node has children".into(),
+        });
+    }
+    for i in 0..8 {
+        if mask >> i & 1 == 1 {
+            read_ot_node(r, store, model, t + 1, child_key(lo, t, i), read, size)?;
+        }
+    }
+    Ok(())
+}
+
+fn read_bt_node<R: BufRead>(
+    r: &mut Counted<R>,
+    store: &mut Store,
+    model: &SensorModel,
+    t: u32,
+    lo: Key,
+    read: &mut u64,
+    size: u64,
+) -> Result<(), FileError> {
+    let at = r.offset;
+    let mut buf = [0u8; 2];
+    r.exact(&mut buf, "a node's child bits")?;
+    if t == OCTOMAP_DEPTH {
+        return Err(FileError::Corrupt {
+            offset: at,
+            reason: "a voxel-level node has children".into(),
+        });
+    }
+    let mut inner = Vec::new();
+    for i in 0..8 {
+        let bits = buf[i / 4] >> (2 * (i % 4)) & 0b11;
+        if bits == 0 {
+            continue;
+        }
+        *read += 1;
+        if *read > size {
+            return Err(FileError::Corrupt {
+                offset: at,
+                reason: format!("more nodes than the header's size {size}"),
+            });
+        }
+        let k = child_key(lo, t, i);
+        match bits {
+            0b01 => store.set_region(k, t + 1, model.clamp_min, model),
+            0b10 => store.set_region(k, t + 1, model.clamp_max, model),
+            _ => inner.push(k),
+        }
+    }
+    for k in inner {
+        read_bt_node(r, store, model, t + 1, k, read, size)?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn resolution_prints_like_cpp() {
+        assert_eq!(format_g6(0.1), "0.1");
+        assert_eq!(format_g6(0.05), "0.05");
+        assert_eq!(format_g6(0.2), "0.2");
+        assert_eq!(format_g6(1.0), "1");
+        assert_eq!(format_g6(0.123456789), "0.123457");
+        assert_eq!(format_g6(0.00001), "1e-05");
+        assert_eq!(format_g6(1234567.0), "1.23457e+06");
+    }
+}

@@ -1,0 +1,617 @@
+//! Queries (SPEC §4): box state by divide and conquer, node lookup at any depth, ray casts,
+//! leaf iteration and statistics.
+//!
+//! Boxes are given by their min and max corners in world metres. A voxel takes part when its
+//! cube overlaps the box's interior (touching a face is not enough); on an axis where
+//! `min == max` the box selects the voxels containing that coordinate.
+
+use super::insert::Walk;
+use super::key::{half_span, in_tree, Key};
+use super::tree::{Slot, Store, Summary};
+use super::{MapError, OccupancyMap};
+
+/// The answer of a box query.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum BoxState {
+    /// Some voxel in the box is occupied.
+    Occupied,
+    /// No voxel is occupied, and some is unknown.
+    Unknown,
+    /// Every voxel in the box is known and free.
+    Free,
+}
+
+/// One node of the canonical (OctoMap) tree.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NodeInfo {
+    /// Depth: 0 is the root, [`OccupancyMap::depth`] a single voxel.
+    pub depth: u32,
+    /// Lowest voxel key inside the node.
+    pub key_min: Key,
+    /// Edge length in voxels (`2^(tree depth - depth)`).
+    pub edge_voxels: u64,
+    /// Log-odds: a leaf's own value, an inner node's max over its children.
+    pub logodds: f32,
+    /// Whether the node has no children (a voxel or a pruned block).
+    pub is_leaf: bool,
+}
+
+/// A leaf reported by [`OccupancyMap::visit_leaves`].
+pub type LeafInfo = NodeInfo;
+
+/// What a ray cast found.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum RayHit {
+    /// The first occupied voxel on the ray; `distance_m` to its centre from the origin.
+    Occupied { key: Key, centre_m: [f64; 3], distance_m: f64 },
+    /// An unknown voxel came first (only when unknown space is not ignored).
+    Unknown { key: Key, centre_m: [f64; 3], distance_m: f64 },
+    /// Nothing occupied within the range.
+    Clear,
+}
+
+/// Size and shape of a map.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MapStats {
+    pub resolution_m: f64,
+    /// Tree levels (16 = OctoMap's).
+    pub depth: u32,
+    /// Nodes of the canonical OctoMap tree (as OctoMap's `size()`).
+    pub nodes: u64,
+    /// Leaves of the canonical tree (as OctoMap's `getNumLeafNodes()`).
+    pub leaves: u64,
+    /// Leaves that are occupied.
+    pub occupied_leaves: u64,
+    /// Bytes Canopy holds for the map.
+    pub memory_bytes: u64,
+    /// Inner nodes above brick level, and bricks, actually stored.
+    pub stored_inner_nodes: u64,
+    pub stored_bricks: u64,
+    /// Bounds of the known space, metres (`None` for an empty map).
+    pub bounds_m: Option<([f64; 3], [f64; 3])>,
+}
+
+/// A node of the canonical tree, as stored: a slot, or a sub-cube of a brick.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) enum NodeRef {
+    Slot(Slot),
+    /// `edge` voxels wide (4, 2 or 1) at local offset `lo` of brick `brick`.
+    Sub { brick: u32, lo: [u8; 3], edge: u8 },
+}
+
+/// Child offset of index `i` (x in bit 0, y in bit 1, z in bit 2).
+#[inline]
+pub(crate) fn child_offset(i: usize) -> [i64; 3] {
+    [(i & 1) as i64, (i >> 1 & 1) as i64, (i >> 2 & 1) as i64]
+}
+
+impl Store {
+    /// Summary of a brick sub-cube.
+    pub(crate) fn sub_summary(&self, brick: u32, lo: [u8; 3], edge: u8) -> Summary {
+        let b = self.brick(brick);
+        if edge == 8 {
+            return b.summary;
+        }
+        let mut s = Summary {
+            full: true,
+            ..Summary::NONE
+        };
+        let (e, lo) = (edge as usize, lo.map(usize::from));
+        for z in lo[2]..lo[2] + e {
+            for y in lo[1]..lo[1] + e {
+                for x in lo[0]..lo[0] + e {
+                    let i = x | y << 3 | z << 6;
+                    if b.is_known(i) {
+                        let v = b.values[i];
+                        s.min = s.min.min(v);
+                        s.max = s.max.max(v);
+                    } else {
+                        s.full = false;
+                    }
+                }
+            }
+        }
+        s
+    }
+
+    /// Summary of a canonical node (`min > max` when nothing is known).
+    pub(crate) fn node_summary(&self, n: NodeRef) -> Summary {
+        match n {
+            NodeRef::Slot(s) => self.slot_summary(s),
+            NodeRef::Sub { brick, lo, edge } => self.sub_summary(brick, lo, edge),
+        }
+    }
+
+    /// Children of a canonical node, `None` where absent. A leaf has none.
+    pub(crate) fn node_children(&self, n: NodeRef) -> Option<[Option<NodeRef>; 8]> {
+        let sub = |brick: u32, lo: [u8; 3], edge: u8| -> Option<[Option<NodeRef>; 8]> {
+            let half = edge / 2;
+            let mut out = [None; 8];
+            for (i, o) in out.iter_mut().enumerate() {
+                let off = child_offset(i);
+                let clo = [
+                    lo[0] + off[0] as u8 * half,
+                    lo[1] + off[1] as u8 * half,
+                    lo[2] + off[2] as u8 * half,
+                ];
+                let s = self.sub_summary(brick, clo, half);
+                if s.min <= s.max {
+                    *o = Some(NodeRef::Sub {
+                        brick,
+                        lo: clo,
+                        edge: half,
+                    });
+                }
+            }
+            Some(out)
+        };
+        match n {
+            NodeRef::Slot(Slot::Empty | Slot::Leaf(_)) => None,
+            NodeRef::Slot(Slot::Inner(i)) => {
+                let c = self.nodes[i as usize].children;
+                Some(c.map(|s| (s != Slot::Empty).then_some(NodeRef::Slot(s))))
+            }
+            // Stored bricks are never uniform (those are pruned into leaves).
+            NodeRef::Slot(Slot::Brick(b)) => sub(b, [0; 3], 8),
+            NodeRef::Sub { edge: 1, .. } => None,
+            NodeRef::Sub { brick, lo, edge } => {
+                let s = self.sub_summary(brick, lo, edge);
+                if s.full && s.min == s.max {
+                    None
+                } else {
+                    sub(brick, lo, edge)
+                }
+            }
+        }
+    }
+}
+
+fn check_box(min: [f64; 3], max: [f64; 3]) -> Result<(), MapError> {
+    const MIN: [&str; 3] = ["min.x", "min.y", "min.z"];
+    const MAX: [&str; 3] = ["max.x", "max.y", "max.z"];
+    for i in 0..3 {
+        if !min[i].is_finite() {
+            return Err(MapError::NonFinite {
+                field: MIN[i],
+                value: min[i],
+            });
+        }
+        if !max[i].is_finite() {
+            return Err(MapError::NonFinite {
+                field: MAX[i],
+                value: max[i],
+            });
+        }
+        if min[i] > max[i] {
+            return Err(MapError::InvertedBox {
+                axis: ['x', 'y', 'z'][i],
+                min: min[i],
+                max: max[i],
+            });
+        }
+    }
+    Ok(())
+}
+
+impl OccupancyMap {
+    /// Inclusive key range of the voxels a metric box selects (see the module docs).
+    ///
+    /// Errors: a non-finite coordinate or an inverted box.
+    pub fn box_keys(
+        &self,
+        min: [f64; 3],
+        max: [f64; 3],
+    ) -> Result<([i64; 3], [i64; 3]), MapError> {
+        check_box(min, max)?;
+        let mut lo = [0i64; 3];
+        let mut hi = [0i64; 3];
+        for i in 0..3 {
+            lo[i] = self.grid.box_lo(min[i]);
+            hi[i] = if min[i] == max[i] {
+                lo[i]
+            } else {
+                self.grid.box_hi(max[i]).max(lo[i])
+            };
+        }
+        Ok((lo, hi))
+    }
+
+    /// State of the box `[min, max]` (world metres): occupied if any voxel overlapping its
+    /// interior is occupied, else unknown if any is unknown, else free.
+    ///
+    /// Errors: a non-finite coordinate or an inverted box (`min > max` on an axis).
+    pub fn query_box(&self, min: [f64; 3], max: [f64; 3]) -> Result<BoxState, MapError> {
+        let (lo, hi) = self.box_keys(min, max)?;
+        Ok(self.query_keys(lo, hi))
+    }
+
+    /// [`Self::query_box`] over an inclusive key range.
+    pub fn query_keys(&self, lo: [i64; 3], hi: [i64; 3]) -> BoxState {
+        let h = half_span(self.store.depth);
+        let mut outside = false;
+        let mut clo = lo;
+        let mut chi = hi;
+        for i in 0..3 {
+            if hi[i] < -h || lo[i] >= h {
+                return BoxState::Unknown;
+            }
+            outside |= lo[i] < -h || hi[i] >= h;
+            clo[i] = lo[i].max(-h);
+            chi[i] = hi[i].min(h - 1);
+        }
+        let r = self.query_slot(self.store.root, 0, [-h; 3], clo, chi);
+        if outside && r == BoxState::Free {
+            BoxState::Unknown
+        } else {
+            r
+        }
+    }
+
+    fn query_slot(
+        &self,
+        slot: Slot,
+        t: u32,
+        node_lo: [i64; 3],
+        lo: [i64; 3],
+        hi: [i64; 3],
+    ) -> BoxState {
+        let thr = self.model.occupancy_threshold;
+        match slot {
+            Slot::Empty => BoxState::Unknown,
+            Slot::Leaf(v) => {
+                if v >= thr {
+                    BoxState::Occupied
+                } else {
+                    BoxState::Free
+                }
+            }
+            Slot::Brick(b) => self.query_brick(b, node_lo, lo, hi),
+            Slot::Inner(n) => {
+                let node = &self.store.nodes[n as usize];
+                let s = node.summary;
+                if s.full {
+                    if s.max < thr {
+                        return BoxState::Free;
+                    }
+                    if s.min >= thr {
+                        return BoxState::Occupied;
+                    }
+                }
+                let edge = 1i64 << (self.store.depth - t);
+                let inside = (0..3).all(|i| lo[i] <= node_lo[i] && node_lo[i] + edge - 1 <= hi[i]);
+                if inside {
+                    return if s.max >= thr {
+                        BoxState::Occupied
+                    } else if !s.full {
+                        BoxState::Unknown
+                    } else {
+                        BoxState::Free
+                    };
+                }
+                let half = edge / 2;
+                let mut result = BoxState::Free;
+                for (c, &child) in node.children.iter().enumerate() {
+                    let off = child_offset(c);
+                    let clo = [
+                        node_lo[0] + off[0] * half,
+                        node_lo[1] + off[1] * half,
+                        node_lo[2] + off[2] * half,
+                    ];
+                    let overlaps = (0..3).all(|i| clo[i] <= hi[i] && clo[i] + half - 1 >= lo[i]);
+                    if !overlaps {
+                        continue;
+                    }
+                    match self.query_slot(child, t + 1, clo, lo, hi) {
+                        BoxState::Occupied => return BoxState::Occupied,
+                        BoxState::Unknown => result = BoxState::Unknown,
+                        BoxState::Free => {}
+                    }
+                }
+                result
+            }
+        }
+    }
+
+    /// A brick against a key range, with one mask per z-slice.
+    fn query_brick(&self, b: u32, node_lo: [i64; 3], lo: [i64; 3], hi: [i64; 3]) -> BoxState {
+        let brick = self.store.brick(b);
+        let thr = self.model.occupancy_threshold;
+        let s = brick.summary;
+        if s.full && s.max < thr {
+            return BoxState::Free;
+        }
+        let l = |i: usize| (lo[i] - node_lo[i]).clamp(0, 7) as u32;
+        let u = |i: usize| (hi[i] - node_lo[i]).clamp(0, 7) as u32;
+        let (x0, x1, y0, y1, z0, z1) = (l(0), u(0), l(1), u(1), l(2), u(2));
+        let row = ((1u64 << (x1 + 1)) - 1) & !((1u64 << x0) - 1);
+        let rows = if y1 == 7 {
+            u64::MAX
+        } else {
+            (1u64 << (8 * (y1 + 1))) - 1
+        } & !((1u64 << (8 * y0)) - 1);
+        let mask = row.wrapping_mul(0x0101_0101_0101_0101) & rows;
+        let mut unknown = false;
+        for z in z0 as usize..=z1 as usize {
+            if brick.occ[z] & mask != 0 {
+                return BoxState::Occupied;
+            }
+            unknown |= !brick.known[z] & mask != 0;
+        }
+        if unknown {
+            BoxState::Unknown
+        } else {
+            BoxState::Free
+        }
+    }
+
+    /// The node at `depth` holding the point (OctoMap `search`): a pruned leaf above that
+    /// depth answers for it; `None` where nothing is known. `depth` 0 means voxel level.
+    pub fn search(&self, point_m: [f64; 3], depth: u32) -> Result<Option<NodeInfo>, MapError> {
+        let d = self.store.depth;
+        if depth > d {
+            return Err(MapError::InvalidDepth {
+                depth,
+                tree_depth: d,
+            });
+        }
+        let depth = if depth == 0 { d } else { depth };
+        for (i, &c) in point_m.iter().enumerate() {
+            if !c.is_finite() {
+                return Err(MapError::NonFinite {
+                    field: ["point.x", "point.y", "point.z"][i],
+                    value: c,
+                });
+            }
+        }
+        let Some(k) = (|| {
+            Some([
+                self.grid.key_axis(point_m[0])?,
+                self.grid.key_axis(point_m[1])?,
+                self.grid.key_axis(point_m[2])?,
+            ])
+        })() else {
+            return Ok(None);
+        };
+        if !in_tree(k, d) {
+            return Ok(None);
+        }
+        Ok(self.search_key(k, depth))
+    }
+
+    /// [`Self::search`] by key (inside the tree).
+    pub fn search_key(&self, k: Key, depth: u32) -> Option<NodeInfo> {
+        let d = self.store.depth;
+        let mut node = NodeRef::Slot(self.store.root);
+        let h = half_span(d);
+        let mut t = 0;
+        loop {
+            let s = self.store.node_summary(node);
+            if s.min > s.max {
+                return None;
+            }
+            let children = self.store.node_children(node);
+            let edge = 1u64 << (d - t);
+            if t == depth || children.is_none() {
+                let key_min = k.map(|c| {
+                    (((i64::from(c) + h) as u64 / edge * edge) as i64 - h) as i32
+                });
+                return Some(NodeInfo {
+                    depth: t,
+                    key_min,
+                    edge_voxels: edge,
+                    logodds: s.max,
+                    is_leaf: children.is_none(),
+                });
+            }
+            let idx = self.store.child_index(k, t);
+            node = children.and_then(|c| c[idx])?;
+            t += 1;
+        }
+    }
+
+    /// Log-odds of the voxel holding the point, `None` if unknown or outside the map.
+    pub fn logodds_at(&self, point_m: [f64; 3]) -> Result<Option<f32>, MapError> {
+        Ok(self.search(point_m, 0)?.map(|n| n.logodds))
+    }
+
+    /// Casts a ray from `origin_m` along `direction` and reports the first occupied voxel
+    /// within `max_range_m` (OctoMap `castRay`). Unknown voxels stop the ray unless
+    /// `ignore_unknown`. The origin's own voxel is checked first.
+    pub fn cast_ray(
+        &self,
+        origin_m: [f32; 3],
+        direction: [f32; 3],
+        max_range_m: f64,
+        ignore_unknown: bool,
+    ) -> Result<RayHit, MapError> {
+        for i in 0..3 {
+            for (field, v) in [
+                (["origin.x", "origin.y", "origin.z"][i], origin_m[i]),
+                (["direction.x", "direction.y", "direction.z"][i], direction[i]),
+            ] {
+                if !v.is_finite() {
+                    return Err(MapError::NonFinite {
+                        field,
+                        value: f64::from(v),
+                    });
+                }
+            }
+        }
+        if !(max_range_m > 0.0 && max_range_m.is_finite()) {
+            return Err(MapError::InvalidMaxRange(max_range_m));
+        }
+        let n = f64::from(direction[0]).hypot(f64::from(direction[1])).hypot(f64::from(direction[2]));
+        if n == 0.0 {
+            return Err(MapError::ZeroDirection);
+        }
+        let end = [0, 1, 2].map(|i| {
+            (f64::from(origin_m[i]) + f64::from(direction[i]) / n * max_range_m) as f32
+        });
+        let d = self.store.depth;
+        let limit_m = self.resolution_m() * half_span(super::key::MAX_DEPTH) as f64;
+        let ko = self.grid.key(origin_m).ok_or(MapError::OutOfBounds {
+            field: "origin",
+            limit_m,
+        })?;
+        let ke = self.grid.key(end).unwrap_or(ko);
+        let origin64 = origin_m.map(f64::from);
+        let report = |k: Key| -> Option<RayHit> {
+            let centre_m = self.grid.centre(k);
+            let distance_m = ((centre_m[0] - origin64[0]).powi(2)
+                + (centre_m[1] - origin64[1]).powi(2)
+                + (centre_m[2] - origin64[2]).powi(2))
+            .sqrt();
+            let known = if in_tree(k, d) { self.search_key(k, d) } else { None };
+            match known {
+                Some(n) if self.model.is_occupied(n.logodds) => Some(RayHit::Occupied {
+                    key: k,
+                    centre_m,
+                    distance_m,
+                }),
+                None if !ignore_unknown => Some(RayHit::Unknown {
+                    key: k,
+                    centre_m,
+                    distance_m,
+                }),
+                _ => None,
+            }
+        };
+        if let Some(hit) = report(ko) {
+            return Ok(hit);
+        }
+        if ko == ke {
+            return Ok(RayHit::Clear);
+        }
+        let mut walk = Walk::new(self.resolution_m(), origin_m, end, ko, ke);
+        loop {
+            let more = walk.advance();
+            if walk.k == ke || more {
+                if let Some(hit) = report(walk.k) {
+                    return Ok(hit);
+                }
+            }
+            if !more || !in_tree(walk.k, d) {
+                return Ok(RayHit::Clear);
+            }
+        }
+    }
+
+    /// Calls `f` for every leaf overlapping the box (see the module docs), in depth-first
+    /// child order. Nodes at `max_depth` (if given) are reported as leaves, with the max of
+    /// their children as value.
+    pub fn visit_leaves(
+        &self,
+        min: [f64; 3],
+        max: [f64; 3],
+        max_depth: Option<u32>,
+        mut f: impl FnMut(&LeafInfo),
+    ) -> Result<(), MapError> {
+        let (lo, hi) = self.box_keys(min, max)?;
+        let d = self.store.depth;
+        let max_depth = max_depth.unwrap_or(d).min(d);
+        let h = half_span(d);
+        self.visit_node(NodeRef::Slot(self.store.root), 0, [-h; 3], lo, hi, max_depth, &mut f);
+        Ok(())
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn visit_node(
+        &self,
+        node: NodeRef,
+        t: u32,
+        node_lo: [i64; 3],
+        lo: [i64; 3],
+        hi: [i64; 3],
+        max_depth: u32,
+        f: &mut impl FnMut(&LeafInfo),
+    ) {
+        let edge = 1i64 << (self.store.depth - t);
+        if !(0..3).all(|i| node_lo[i] <= hi[i] && node_lo[i] + edge - 1 >= lo[i]) {
+            return;
+        }
+        let s = self.store.node_summary(node);
+        if s.min > s.max {
+            return;
+        }
+        let children = if t < max_depth {
+            self.store.node_children(node)
+        } else {
+            None
+        };
+        match children {
+            None => f(&LeafInfo {
+                depth: t,
+                key_min: node_lo.map(|c| c as i32),
+                edge_voxels: edge as u64,
+                logodds: s.max,
+                is_leaf: true,
+            }),
+            Some(children) => {
+                let half = edge / 2;
+                for (i, c) in children.iter().enumerate() {
+                    if let Some(c) = c {
+                        let off = child_offset(i);
+                        let clo = [0, 1, 2].map(|a| node_lo[a] + off[a] * half);
+                        self.visit_node(*c, t + 1, clo, lo, hi, max_depth, f);
+                    }
+                }
+            }
+        }
+    }
+
+    /// Node and leaf counts of the canonical tree, memory and bounds. Walks the whole tree.
+    pub fn stats(&self) -> MapStats {
+        let mut nodes = 0u64;
+        let mut leaves = 0u64;
+        let mut occupied = 0u64;
+        let mut bmin = [i64::MAX; 3];
+        let mut bmax = [i64::MIN; 3];
+        let d = self.store.depth;
+        let h = half_span(d);
+        let mut stack = vec![(NodeRef::Slot(self.store.root), 0u32, [-h; 3])];
+        while let Some((node, t, lo)) = stack.pop() {
+            if node == NodeRef::Slot(Slot::Empty) {
+                continue;
+            }
+            nodes += 1;
+            let edge = 1i64 << (d - t);
+            match self.store.node_children(node) {
+                None => {
+                    leaves += 1;
+                    let v = self.store.node_summary(node).max;
+                    occupied += u64::from(self.model.is_occupied(v));
+                    for i in 0..3 {
+                        bmin[i] = bmin[i].min(lo[i]);
+                        bmax[i] = bmax[i].max(lo[i] + edge);
+                    }
+                }
+                Some(children) => {
+                    let half = edge / 2;
+                    for (i, c) in children.iter().enumerate() {
+                        if let Some(c) = c {
+                            let off = child_offset(i);
+                            stack.push((*c, t + 1, [0, 1, 2].map(|a| lo[a] + off[a] * half)));
+                        }
+                    }
+                }
+            }
+        }
+        let res = self.resolution_m();
+        MapStats {
+            resolution_m: res,
+            depth: d,
+            nodes,
+            leaves,
+            occupied_leaves: occupied,
+            memory_bytes: (self.store.memory_bytes() + std::mem::size_of::<Self>()) as u64,
+            stored_inner_nodes: self.store.live_nodes() as u64,
+            stored_bricks: self.store.live_bricks() as u64,
+            bounds_m: (leaves > 0).then(|| {
+                (
+                    bmin.map(|k| k as f64 * res),
+                    bmax.map(|k| k as f64 * res),
+                )
+            }),
+        }
+    }
+}

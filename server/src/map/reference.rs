@@ -1,0 +1,145 @@
+//! A plain reference model, for tests and benchmarks only: voxel values in a hash map,
+//! filled by a direct transcription of SPEC §3 (ray keys into sets, then one update per
+//! voxel) and queried by brute force. It shares no code with the engine's fast paths
+//! except the key grid and the sensor model.
+
+use std::collections::{HashMap, HashSet};
+
+use super::key::{Grid, Key};
+use super::model::SensorModel;
+use super::query::BoxState;
+
+/// Voxel log-odds in a hash map; see the module docs.
+#[derive(Debug, Clone)]
+pub struct ReferenceMap {
+    pub grid: Grid,
+    pub model: SensorModel,
+    pub voxels: HashMap<Key, f32>,
+}
+
+/// The voxels of the ray from `o` to `e` (SPEC §3 `ray_keys`): key(o) first, key(e)
+/// never; empty when both share a voxel.
+pub fn ray_keys(grid: &Grid, o: [f32; 3], e: [f32; 3]) -> Vec<Key> {
+    let (Some(ko), Some(ke)) = (grid.key(o), grid.key(e)) else {
+        return Vec::new();
+    };
+    if ko == ke {
+        return Vec::new();
+    }
+    let res = grid.resolution_m();
+    let mut out = vec![ko];
+    let mut dir = [e[0] - o[0], e[1] - o[1], e[2] - o[2]];
+    let len = (f64::from(dir[0] * dir[0] + dir[1] * dir[1] + dir[2] * dir[2])).sqrt() as f32;
+    for d in dir.iter_mut() {
+        *d /= len;
+    }
+    let mut step = [0i32; 3];
+    let mut t_max = [f64::MAX; 3];
+    let mut t_delta = [f64::MAX; 3];
+    for i in 0..3 {
+        step[i] = if dir[i] > 0.0 {
+            1
+        } else if dir[i] < 0.0 {
+            -1
+        } else {
+            0
+        };
+        if step[i] != 0 {
+            let mut border = grid.centre_axis(ko[i]);
+            border += f64::from((f64::from(step[i]) * res * 0.5) as f32);
+            t_max[i] = (border - f64::from(o[i])) / f64::from(dir[i]);
+            t_delta[i] = res / f64::from(dir[i]).abs();
+        }
+    }
+    let mut k = ko;
+    loop {
+        let dim = if t_max[0] < t_max[1] {
+            if t_max[0] < t_max[2] {
+                0
+            } else {
+                2
+            }
+        } else if t_max[1] < t_max[2] {
+            1
+        } else {
+            2
+        };
+        k[dim] += step[dim];
+        t_max[dim] += t_delta[dim];
+        if k == ke {
+            break;
+        }
+        let dist = t_max[0].min(t_max[1]).min(t_max[2]);
+        if dist > f64::from(len) {
+            break;
+        }
+        out.push(k);
+    }
+    out
+}
+
+impl ReferenceMap {
+    /// An empty map with the default sensor model.
+    pub fn new(resolution_m: f64) -> Option<Self> {
+        Some(Self {
+            grid: Grid::new(resolution_m)?,
+            model: SensorModel::default(),
+            voxels: HashMap::new(),
+        })
+    }
+
+    /// SPEC §3, step by step. Non-finite points are skipped.
+    pub fn insert_scan(&mut self, points: &[[f32; 3]], origin: [f32; 3], max_range: Option<f64>) {
+        let mut free: HashSet<Key> = HashSet::new();
+        let mut occ: HashSet<Key> = HashSet::new();
+        for p in points {
+            if !p.iter().all(|c| c.is_finite()) {
+                continue;
+            }
+            let d = [p[0] - origin[0], p[1] - origin[1], p[2] - origin[2]];
+            let dist = f64::from(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+            match max_range {
+                Some(r) if dist > r => {
+                    let l = dist as f32;
+                    let e = [0, 1, 2].map(|i| origin[i] + d[i] / l * r as f32);
+                    free.extend(ray_keys(&self.grid, origin, e));
+                }
+                _ => {
+                    free.extend(ray_keys(&self.grid, origin, *p));
+                    if let Some(k) = self.grid.key(*p) {
+                        occ.insert(k);
+                    }
+                }
+            }
+        }
+        for k in free.difference(&occ) {
+            let v = self.voxels.get(k).copied().unwrap_or(0.0);
+            self.voxels.insert(*k, self.model.update(v, self.model.miss));
+        }
+        for k in &occ {
+            let v = self.voxels.get(k).copied().unwrap_or(0.0);
+            self.voxels.insert(*k, self.model.update(v, self.model.hit));
+        }
+    }
+
+    /// Brute force over every voxel of an inclusive key range.
+    pub fn query_keys(&self, lo: [i64; 3], hi: [i64; 3]) -> BoxState {
+        let mut unknown = false;
+        for x in lo[0]..=hi[0] {
+            for y in lo[1]..=hi[1] {
+                for z in lo[2]..=hi[2] {
+                    match self.voxels.get(&[x as i32, y as i32, z as i32]) {
+                        Some(&v) if self.model.is_occupied(v) => return BoxState::Occupied,
+                        Some(_) => {}
+                        None => unknown = true,
+                    }
+                }
+            }
+        }
+        if unknown {
+            BoxState::Unknown
+        } else {
+            BoxState::Free
+        }
+    }
+}

@@ -1,0 +1,611 @@
+//! Storage: a pointer-free octree over dense 8×8×8 bricks.
+//!
+//! The canonical OctoMap tree (SPEC §3.5–3.6) is a function of the voxel values alone: a
+//! node exists iff a voxel below it is known, it is a leaf iff every voxel below it is known
+//! with the same value, and an inner node holds the max of its children. Canonical storage
+//! therefore need not copy OctoMap's layout. Canopy keeps:
+//! - inner nodes in an arena (`Vec<Inner>`, u32 indices), down to depth `D - 3`;
+//! - at depth `D - 3`, a child is a *brick*: 512 voxels, values plus bit masks, one u64 per
+//!   z-slice (bit `x + 8y` of word `z`);
+//! - a pruned node above brick level is a [`Slot::Leaf`] with its value; a uniform brick is
+//!   pruned into one too;
+//! - a hash index from brick coordinate (`key >> 3`) to brick, for the ray walk.
+//!
+//! Every node carries a [`Summary`] (min and max log-odds of its known voxels, and whether
+//! all of them are known: the paper's Table I) that the box query reads.
+
+use rustc_hash::FxHashMap;
+
+use super::key::{half_span, Key};
+use super::model::SensorModel;
+
+/// log2 of a brick's edge in voxels.
+pub(crate) const BRICK_SHIFT: u32 = 3;
+/// Voxels per brick.
+pub(crate) const BRICK_VOXELS: usize = 512;
+/// "No parent": the slot is the root.
+pub(crate) const ROOT: u32 = u32::MAX;
+
+/// One child position of a node.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) enum Slot {
+    /// Nothing known below.
+    Empty,
+    /// A pruned node: every voxel below is known and holds this value.
+    Leaf(f32),
+    /// An inner node above brick level (index into the node arena).
+    Inner(u32),
+    /// A brick (only at depth `D - 3`).
+    Brick(u32),
+}
+
+/// What a subtree holds (over its known voxels).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) struct Summary {
+    pub min: f32,
+    pub max: f32,
+    /// Every voxel below is known.
+    pub full: bool,
+}
+
+impl Summary {
+    pub const NONE: Summary = Summary {
+        min: f32::INFINITY,
+        max: f32::NEG_INFINITY,
+        full: false,
+    };
+
+    fn leaf(v: f32) -> Summary {
+        Summary {
+            min: v,
+            max: v,
+            full: true,
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+pub(crate) struct Inner {
+    pub children: [Slot; 8],
+    pub summary: Summary,
+    pub parent: u32,
+    pub pos: u8,
+    pub depth: u8,
+    pub dirty: bool,
+}
+
+/// 8×8×8 voxels. Index `x | y << 3 | z << 6` (local coordinates).
+#[derive(Debug, Clone)]
+pub(crate) struct Brick {
+    pub values: [f32; BRICK_VOXELS],
+    pub known: [u64; 8],
+    /// Known and at clamp min: a miss changes nothing.
+    pub sat_free: [u64; 8],
+    /// Known and occupied.
+    pub occ: [u64; 8],
+    pub summary: Summary,
+    /// Brick coordinate: voxel key >> 3.
+    pub coord: Key,
+    pub parent: u32,
+    pub pos: u8,
+}
+
+impl Brick {
+    fn new(coord: Key, parent: u32, pos: u8) -> Brick {
+        Brick {
+            values: [0.0; BRICK_VOXELS],
+            known: [0; 8],
+            sat_free: [0; 8],
+            occ: [0; 8],
+            summary: Summary::NONE,
+            coord,
+            parent,
+            pos,
+        }
+    }
+
+    /// Recomputes the masks and the summary from values and `known`.
+    pub fn refresh(&mut self, model: &SensorModel) {
+        let mut min = f32::INFINITY;
+        let mut max = f32::NEG_INFINITY;
+        let mut full = true;
+        for z in 0..8 {
+            let known = self.known[z];
+            full &= known == u64::MAX;
+            let mut sat = 0u64;
+            let mut occ = 0u64;
+            let mut bits = known;
+            while bits != 0 {
+                let b = bits.trailing_zeros();
+                bits &= bits - 1;
+                let v = self.values[z * 64 + b as usize];
+                min = min.min(v);
+                max = max.max(v);
+                sat |= u64::from(v <= model.clamp_min) << b;
+                occ |= u64::from(model.is_occupied(v)) << b;
+            }
+            self.sat_free[z] = sat;
+            self.occ[z] = occ;
+        }
+        self.summary = Summary { min, max, full };
+    }
+
+    #[inline]
+    pub fn is_known(&self, i: usize) -> bool {
+        self.known[i >> 6] >> (i & 63) & 1 == 1
+    }
+}
+
+/// Local index of a voxel key inside its brick.
+#[inline]
+pub(crate) fn local_index(k: Key) -> usize {
+    ((k[0] & 7) | (k[1] & 7) << 3 | (k[2] & 7) << 6) as usize
+}
+
+/// Brick coordinate of a voxel key.
+#[inline]
+pub(crate) fn brick_coord(k: Key) -> Key {
+    [
+        k[0] >> BRICK_SHIFT,
+        k[1] >> BRICK_SHIFT,
+        k[2] >> BRICK_SHIFT,
+    ]
+}
+
+/// Where a voxel key leads.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) enum Found {
+    Brick(u32),
+    /// A pruned node at this depth.
+    Leaf {
+        value: f32,
+        depth: u32,
+    },
+    /// Nothing known: the deepest existing ancestor's child at this depth is absent.
+    Empty {
+        depth: u32,
+    },
+}
+
+/// The octree store. See the module docs.
+#[derive(Debug, Clone)]
+pub(crate) struct Store {
+    /// Number of levels: keys lie in `[-2^(depth-1), 2^(depth-1))`; voxels at `depth`.
+    pub depth: u32,
+    pub root: Slot,
+    pub nodes: Vec<Inner>,
+    free_nodes: Vec<u32>,
+    pub bricks: Vec<Option<Box<Brick>>>,
+    free_bricks: Vec<u32>,
+    pub index: FxHashMap<Key, u32>,
+    live_nodes: usize,
+    live_bricks: usize,
+}
+
+impl Store {
+    pub fn new(depth: u32) -> Store {
+        Store {
+            depth,
+            root: Slot::Empty,
+            nodes: Vec::new(),
+            free_nodes: Vec::new(),
+            bricks: Vec::new(),
+            free_bricks: Vec::new(),
+            index: FxHashMap::default(),
+            live_nodes: 0,
+            live_bricks: 0,
+        }
+    }
+
+    /// Depth of the brick level.
+    #[inline]
+    pub fn brick_depth(&self) -> u32 {
+        self.depth - BRICK_SHIFT
+    }
+
+    #[inline]
+    pub fn brick(&self, b: u32) -> &Brick {
+        self.bricks[b as usize].as_deref().expect("live brick")
+    }
+
+    #[inline]
+    pub fn brick_mut(&mut self, b: u32) -> &mut Brick {
+        self.bricks[b as usize]
+            .as_deref_mut()
+            .expect("live brick")
+    }
+
+    pub fn live_bricks(&self) -> usize {
+        self.live_bricks
+    }
+
+    pub fn live_nodes(&self) -> usize {
+        self.live_nodes
+    }
+
+    /// Bytes held by the store (arena capacities, bricks, index).
+    pub fn memory_bytes(&self) -> usize {
+        use std::mem::size_of;
+        self.nodes.capacity() * size_of::<Inner>()
+            + self.free_nodes.capacity() * 4
+            + self.bricks.capacity() * size_of::<Option<Box<Brick>>>()
+            + self.live_bricks * size_of::<Brick>()
+            + self.free_bricks.capacity() * 4
+            + self.index.capacity() * (size_of::<Key>() + 4 + 1)
+    }
+
+    /// Child index of key `k` below a node at depth `t` (SPEC §1, on the offset key).
+    #[inline]
+    pub fn child_index(&self, k: Key, t: u32) -> usize {
+        let h = half_span(self.depth);
+        let bit = self.depth - 1 - t;
+        let mut idx = 0;
+        for (axis, &c) in k.iter().enumerate() {
+            let u = (i64::from(c) + h) as u64;
+            idx |= ((u >> bit) & 1) << axis;
+        }
+        idx as usize
+    }
+
+    pub fn slot(&self, parent: u32, pos: u8) -> Slot {
+        if parent == ROOT {
+            self.root
+        } else {
+            self.nodes[parent as usize].children[pos as usize]
+        }
+    }
+
+    fn set_slot(&mut self, parent: u32, pos: u8, slot: Slot) {
+        if parent == ROOT {
+            self.root = slot;
+        } else {
+            self.nodes[parent as usize].children[pos as usize] = slot;
+        }
+        match slot {
+            Slot::Inner(n) => {
+                let node = &mut self.nodes[n as usize];
+                node.parent = parent;
+                node.pos = pos;
+            }
+            Slot::Brick(b) => {
+                let brick = self.brick_mut(b);
+                brick.parent = parent;
+                brick.pos = pos;
+            }
+            Slot::Empty | Slot::Leaf(_) => {}
+        }
+    }
+
+    fn alloc_node(&mut self, children: [Slot; 8], summary: Summary, depth: u32) -> u32 {
+        let node = Inner {
+            children,
+            summary,
+            parent: ROOT,
+            pos: 0,
+            depth: depth as u8,
+            dirty: false,
+        };
+        self.live_nodes += 1;
+        if let Some(n) = self.free_nodes.pop() {
+            self.nodes[n as usize] = node;
+            n
+        } else {
+            self.nodes.push(node);
+            (self.nodes.len() - 1) as u32
+        }
+    }
+
+    fn free_node(&mut self, n: u32) {
+        self.live_nodes -= 1;
+        self.nodes[n as usize].children = [Slot::Empty; 8];
+        self.free_nodes.push(n);
+    }
+
+    fn alloc_brick(&mut self, brick: Brick) -> u32 {
+        self.live_bricks += 1;
+        let coord = brick.coord;
+        let b = if let Some(b) = self.free_bricks.pop() {
+            self.bricks[b as usize] = Some(Box::new(brick));
+            b
+        } else {
+            self.bricks.push(Some(Box::new(brick)));
+            (self.bricks.len() - 1) as u32
+        };
+        self.index.insert(coord, b);
+        b
+    }
+
+    fn free_brick(&mut self, b: u32) {
+        if let Some(brick) = self.bricks[b as usize].take() {
+            self.index.remove(&brick.coord);
+            self.live_bricks -= 1;
+            self.free_bricks.push(b);
+        }
+    }
+
+    /// Finds what holds voxel `k` (which must lie inside the tree).
+    #[inline]
+    pub fn find(&self, k: Key) -> Found {
+        if let Some(&b) = self.index.get(&brick_coord(k)) {
+            return Found::Brick(b);
+        }
+        self.descend(k)
+    }
+
+    /// Like [`Self::find`], walking from the root without the hash index.
+    pub fn descend(&self, k: Key) -> Found {
+        let mut slot = self.root;
+        let mut t = 0;
+        loop {
+            match slot {
+                Slot::Empty => return Found::Empty { depth: t },
+                Slot::Leaf(value) => return Found::Leaf { value, depth: t },
+                Slot::Brick(b) => return Found::Brick(b),
+                Slot::Inner(n) => {
+                    slot = self.nodes[n as usize].children[self.child_index(k, t)];
+                    t += 1;
+                }
+            }
+        }
+    }
+
+    /// Returns the brick holding voxel `k`, creating it (and the inner nodes above it) when
+    /// absent. A pruned leaf on the way is expanded: its other children keep its value.
+    pub fn materialize(&mut self, k: Key, model: &SensorModel) -> u32 {
+        if let Some(&b) = self.index.get(&brick_coord(k)) {
+            return b;
+        }
+        let bd = self.brick_depth();
+        let mut parent = ROOT;
+        let mut pos = 0u8;
+        let mut t = 0;
+        loop {
+            let slot = self.slot(parent, pos);
+            if t == bd {
+                let mut brick = Brick::new(brick_coord(k), parent, pos);
+                if let Slot::Leaf(v) = slot {
+                    brick.values = [v; BRICK_VOXELS];
+                    brick.known = [u64::MAX; 8];
+                    brick.refresh(model);
+                }
+                let b = self.alloc_brick(brick);
+                self.set_slot(parent, pos, Slot::Brick(b));
+                return b;
+            }
+            let n = match slot {
+                Slot::Inner(n) => n,
+                Slot::Empty => {
+                    let n = self.alloc_node([Slot::Empty; 8], Summary::NONE, t);
+                    self.set_slot(parent, pos, Slot::Inner(n));
+                    n
+                }
+                Slot::Leaf(v) => {
+                    let n = self.alloc_node([Slot::Leaf(v); 8], Summary::leaf(v), t);
+                    self.set_slot(parent, pos, Slot::Inner(n));
+                    n
+                }
+                Slot::Brick(b) => return b,
+            };
+            pos = self.child_index(k, t) as u8;
+            parent = n;
+            t += 1;
+        }
+    }
+
+    /// Summary of a child slot.
+    #[inline]
+    pub fn slot_summary(&self, slot: Slot) -> Summary {
+        match slot {
+            Slot::Empty => Summary::NONE,
+            Slot::Leaf(v) => Summary::leaf(v),
+            Slot::Inner(n) => self.nodes[n as usize].summary,
+            Slot::Brick(b) => self.brick(b).summary,
+        }
+    }
+
+    /// After the voxels of `bricks` changed: refreshes them, prunes uniform ones and
+    /// recomputes summaries and pruning on every ancestor, deepest first.
+    pub fn finish_update(&mut self, bricks: &[u32], model: &SensorModel) {
+        let mut dirty: Vec<Vec<u32>> = vec![Vec::new(); self.depth as usize];
+        for &b in bricks {
+            let brick = self.brick_mut(b);
+            brick.refresh(model);
+            let (parent, pos, s) = (brick.parent, brick.pos, brick.summary);
+            if s.full && s.min == s.max {
+                self.free_brick(b);
+                self.set_slot(parent, pos, Slot::Leaf(s.min));
+            }
+            self.mark_dirty(parent, &mut dirty);
+        }
+        for t in (0..dirty.len()).rev() {
+            let level = std::mem::take(&mut dirty[t]);
+            for n in level {
+                self.nodes[n as usize].dirty = false;
+                let (parent, pos) = {
+                    let node = &self.nodes[n as usize];
+                    (node.parent, node.pos)
+                };
+                if let Some(v) = self.refresh_inner(n) {
+                    self.free_node(n);
+                    self.set_slot(parent, pos, Slot::Leaf(v));
+                }
+                self.mark_dirty(parent, &mut dirty);
+            }
+        }
+    }
+
+    fn mark_dirty(&mut self, parent: u32, dirty: &mut [Vec<u32>]) {
+        if parent == ROOT {
+            return;
+        }
+        let node = &mut self.nodes[parent as usize];
+        if !node.dirty {
+            node.dirty = true;
+            dirty[node.depth as usize].push(parent);
+        }
+    }
+
+    /// Recomputes an inner node's summary; returns the value when it must be pruned.
+    fn refresh_inner(&mut self, n: u32) -> Option<f32> {
+        let children = self.nodes[n as usize].children;
+        let mut s = Summary {
+            full: true,
+            ..Summary::NONE
+        };
+        let mut uniform = match children[0] {
+            Slot::Leaf(v) => Some(v),
+            _ => None,
+        };
+        for c in children {
+            let cs = self.slot_summary(c);
+            s.min = s.min.min(cs.min);
+            s.max = s.max.max(cs.max);
+            s.full &= cs.full;
+            match (c, uniform) {
+                (Slot::Leaf(v), Some(u)) if v == u => {}
+                _ => uniform = None,
+            }
+        }
+        self.nodes[n as usize].summary = s;
+        uniform
+    }
+
+    /// Adds one level above the root (the paper's automatic boundary expansion): the old
+    /// root's children move one level down, into the inner corner of new depth-1 nodes, so
+    /// every key keeps its voxel.
+    pub fn grow(&mut self) {
+        let old = self.root;
+        for node in self.nodes.iter_mut() {
+            node.depth += 1;
+        }
+        let children: [Slot; 8] = match old {
+            Slot::Empty => {
+                self.depth += 1;
+                return;
+            }
+            Slot::Leaf(v) => [Slot::Leaf(v); 8],
+            Slot::Inner(n) => self.nodes[n as usize].children,
+            Slot::Brick(_) => unreachable!("a tree is at least 16 levels deep"),
+        };
+        if let Slot::Inner(n) = old {
+            self.free_node(n);
+        }
+        self.depth += 1;
+        let root = self.alloc_node([Slot::Empty; 8], Summary::NONE, 0);
+        self.root = Slot::Inner(root);
+        for (c, child) in children.into_iter().enumerate() {
+            if child == Slot::Empty {
+                continue;
+            }
+            let mid = self.alloc_node([Slot::Empty; 8], Summary::NONE, 1);
+            self.set_slot(root, c as u8, Slot::Inner(mid));
+            self.set_slot(mid, (c ^ 7) as u8, child);
+            self.refresh_inner(mid);
+        }
+        self.refresh_inner(root);
+    }
+
+    /// Sets every voxel of the node at depth `t` containing `k` to `value`, known (used by
+    /// the file readers). Summaries are left stale: call [`Self::rebuild_summaries`] after.
+    pub fn set_region(&mut self, k: Key, t: u32, value: f32, model: &SensorModel) {
+        let bd = self.brick_depth();
+        if t >= bd {
+            let b = self.materialize(k, model);
+            let edge = 1i32 << (self.depth - t);
+            let lo = [k[0] & 7 & !(edge - 1), k[1] & 7 & !(edge - 1), k[2] & 7 & !(edge - 1)];
+            let brick = self.brick_mut(b);
+            for z in lo[2]..lo[2] + edge {
+                for y in lo[1]..lo[1] + edge {
+                    for x in lo[0]..lo[0] + edge {
+                        let i = (x | y << 3 | z << 6) as usize;
+                        brick.values[i] = value;
+                        brick.known[i >> 6] |= 1 << (i & 63);
+                    }
+                }
+            }
+            return;
+        }
+        // Walk down to depth t, creating inner nodes, then place the leaf.
+        let mut parent = ROOT;
+        let mut pos = 0u8;
+        for d in 0..t {
+            let n = match self.slot(parent, pos) {
+                Slot::Inner(n) => n,
+                Slot::Empty => {
+                    let n = self.alloc_node([Slot::Empty; 8], Summary::NONE, d);
+                    self.set_slot(parent, pos, Slot::Inner(n));
+                    n
+                }
+                Slot::Leaf(v) => {
+                    let n = self.alloc_node([Slot::Leaf(v); 8], Summary::leaf(v), d);
+                    self.set_slot(parent, pos, Slot::Inner(n));
+                    n
+                }
+                Slot::Brick(_) => unreachable!("bricks only at brick depth"),
+            };
+            parent = n;
+            pos = self.child_index(k, d) as u8;
+        }
+        self.drop_subtree(self.slot(parent, pos));
+        self.set_slot(parent, pos, Slot::Leaf(value));
+    }
+
+    fn drop_subtree(&mut self, slot: Slot) {
+        match slot {
+            Slot::Inner(n) => {
+                let children = self.nodes[n as usize].children;
+                for c in children {
+                    self.drop_subtree(c);
+                }
+                self.free_node(n);
+            }
+            Slot::Brick(b) => self.free_brick(b),
+            Slot::Empty | Slot::Leaf(_) => {}
+        }
+    }
+
+    /// Recomputes every summary and prunes everything prunable (after bulk loading).
+    pub fn rebuild_summaries(&mut self, model: &SensorModel) {
+        let root = self.rebuild(self.root, model);
+        self.set_slot(ROOT, 0, root);
+    }
+
+    /// Post-order rebuild of one subtree; returns what should stand in its slot.
+    fn rebuild(&mut self, slot: Slot, model: &SensorModel) -> Slot {
+        match slot {
+            Slot::Empty | Slot::Leaf(_) => slot,
+            Slot::Brick(b) => {
+                let brick = self.brick_mut(b);
+                brick.refresh(model);
+                let s = brick.summary;
+                if brick.known == [0; 8] {
+                    self.free_brick(b);
+                    Slot::Empty
+                } else if s.full && s.min == s.max {
+                    self.free_brick(b);
+                    Slot::Leaf(s.min)
+                } else {
+                    slot
+                }
+            }
+            Slot::Inner(n) => {
+                for pos in 0..8u8 {
+                    let c = self.nodes[n as usize].children[pos as usize];
+                    let c2 = self.rebuild(c, model);
+                    self.set_slot(n, pos, c2);
+                }
+                if self.nodes[n as usize].children == [Slot::Empty; 8] {
+                    self.free_node(n);
+                    return Slot::Empty;
+                }
+                match self.refresh_inner(n) {
+                    Some(v) => {
+                        self.free_node(n);
+                        Slot::Leaf(v)
+                    }
+                    None => slot,
+                }
+            }
+        }
+    }
+}

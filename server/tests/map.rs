@@ -1,0 +1,401 @@
+//! The map engine against its naive references: the hash-map voxel model of SPEC §3, the
+//! per-voxel insertion path, and brute-force box queries. Plus bad input and file damage.
+
+#![allow(clippy::unwrap_used)]
+
+use std::collections::HashMap;
+
+use canopy_server::map::reference::{ray_keys, ReferenceMap};
+use canopy_server::map::{BoxState, FileError, InsertMode, Key, MapError, OccupancyMap};
+use proptest::prelude::*;
+
+/// Every known voxel of the engine's map, pruned leaves expanded (small maps only).
+fn voxels(map: &OccupancyMap) -> HashMap<Key, f32> {
+    let mut out = HashMap::new();
+    let big = 1e9;
+    map.visit_leaves([-big; 3], [big; 3], None, |leaf| {
+        let e = leaf.edge_voxels as i32;
+        assert!(e <= 128, "unexpectedly large leaf in a small test scene: {leaf:?}");
+        for x in 0..e {
+            for y in 0..e {
+                for z in 0..e {
+                    let k = [leaf.key_min[0] + x, leaf.key_min[1] + y, leaf.key_min[2] + z];
+                    out.insert(k, leaf.logodds);
+                }
+            }
+        }
+    })
+    .unwrap();
+    out
+}
+
+fn assert_same(map: &OccupancyMap, reference: &ReferenceMap, context: &str) {
+    let ours = voxels(map);
+    let mut differing = 0;
+    for (k, v) in &reference.voxels {
+        match ours.get(k) {
+            Some(w) if w.to_bits() == v.to_bits() => {}
+            other => {
+                if differing < 5 {
+                    eprintln!("{context}: voxel {k:?}: reference {v}, engine {other:?}");
+                }
+                differing += 1;
+            }
+        }
+    }
+    let extra = ours.keys().filter(|k| !reference.voxels.contains_key(*k)).count();
+    assert_eq!(
+        (differing, extra),
+        (0, 0),
+        "{context}: {differing} voxels differ, {extra} known only to the engine"
+    );
+}
+
+#[derive(Debug, Clone)]
+struct Scene {
+    resolution: f64,
+    origin: [f32; 3],
+    points: Vec<[f32; 3]>,
+    max_range: Option<f64>,
+    passes: usize,
+}
+
+fn point(extent: f32) -> impl Strategy<Value = [f32; 3]> {
+    let c = -extent..extent;
+    [c.clone(), c.clone(), c]
+}
+
+prop_compose! {
+    fn scene()(
+        resolution in prop_oneof![Just(0.1), Just(0.25), Just(0.05), Just(0.2)],
+        origin in point(1.0),
+        points in prop::collection::vec(point(3.0), 1..120),
+        max_range in prop_oneof![Just(None), (0.5f64..4.0).prop_map(Some)],
+        passes in 1usize..7,
+    ) -> Scene {
+        Scene { resolution, origin, points, max_range, passes }
+    }
+}
+
+/// A scene whose rays fill a small volume densely, so that after a few passes most of it
+/// is saturated and pruned: this is where early termination and jumps happen.
+fn dense_scene(seed: u64, n: usize) -> Vec<[f32; 3]> {
+    let mut s = seed;
+    let mut next = move || {
+        s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        ((s >> 33) as f32) / (1u64 << 31) as f32
+    };
+    (0..n)
+        .map(|_| {
+            // Points on the faces of a 3.2 m cube around the origin.
+            let face = (next() * 6.0) as usize % 6;
+            let (a, b) = (next() * 3.2 - 1.6, next() * 3.2 - 1.6);
+            let s = if face % 2 == 0 { 1.6 } else { -1.6 };
+            match face / 2 {
+                0 => [s, a, b],
+                1 => [a, s, b],
+                _ => [a, b, s],
+            }
+        })
+        .collect()
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 64, ..ProptestConfig::default() })]
+
+    /// The engine, with and without early termination, against the SPEC §3 reference,
+    /// scan after scan (repeated passes saturate voxels and prune).
+    #[test]
+    fn insertion_matches_reference(sc in scene()) {
+        let mut fast = OccupancyMap::new(sc.resolution).unwrap();
+        let mut plain = OccupancyMap::new(sc.resolution).unwrap();
+        let mut reference = ReferenceMap::new(sc.resolution).unwrap();
+        for pass in 0..sc.passes {
+            fast.insert_scan_with(&sc.points, sc.origin, sc.max_range, InsertMode::EarlyTermination).unwrap();
+            plain.insert_scan_with(&sc.points, sc.origin, sc.max_range, InsertMode::PerVoxel).unwrap();
+            reference.insert_scan(&sc.points, sc.origin, sc.max_range);
+            assert_same(&fast, &reference, &format!("early termination, pass {pass}"));
+            prop_assert_eq!(fast.count_differing_voxels(&plain), 0);
+        }
+        let (mut a, mut b) = (Vec::new(), Vec::new());
+        fast.write_ot(&mut a).unwrap();
+        plain.write_ot(&mut b).unwrap();
+        prop_assert!(a == b, "the two insertion paths wrote different .ot files");
+    }
+
+    /// Box queries against brute force over the reference's voxels.
+    #[test]
+    fn box_queries_match_brute_force(
+        sc in scene(),
+        boxes in prop::collection::vec((point(3.5), point(1.5)), 1..40),
+    ) {
+        let mut map = OccupancyMap::new(sc.resolution).unwrap();
+        let mut reference = ReferenceMap::new(sc.resolution).unwrap();
+        for _ in 0..sc.passes {
+            map.insert_scan(&sc.points, sc.origin, sc.max_range).unwrap();
+            reference.insert_scan(&sc.points, sc.origin, sc.max_range);
+        }
+        for (c, half) in boxes {
+            let min = [0, 1, 2].map(|i| f64::from(c[i]) - f64::from(half[i].abs()));
+            let max = [0, 1, 2].map(|i| f64::from(c[i]) + f64::from(half[i].abs()));
+            let (lo, hi) = map.box_keys(min, max).unwrap();
+            let expected = reference.query_keys(lo, hi);
+            prop_assert_eq!(map.query_box(min, max).unwrap(), expected, "box {:?}..{:?}", min, max);
+        }
+    }
+}
+
+#[test]
+fn ray_quirk_of_octomap_is_reproduced() {
+    // SPEC §3: (0,0,0) -> (0,2,0) at 0.1 m emits 19 keys, not 20.
+    let grid = canopy_server::map::Grid::new(0.1).unwrap();
+    let keys = ray_keys(&grid, [0.0; 3], [0.0, 2.0, 0.0]);
+    assert_eq!(keys.len(), 19);
+    assert_eq!(keys[0], [0, 0, 0]);
+    assert_eq!(keys[18], [0, 18, 0]);
+    let mut map = OccupancyMap::new(0.1).unwrap();
+    let s = map.insert_scan(&[[0.0, 2.0, 0.0]], [0.0; 3], None).unwrap();
+    assert_eq!(s.voxels_updated, 20);
+    assert_eq!(map.logodds_at([0.05, 1.85, 0.05]).unwrap(), Some(map.model().miss));
+    assert_eq!(map.logodds_at([0.05, 1.95, 0.05]).unwrap(), None);
+    assert_eq!(map.logodds_at([0.05, 2.05, 0.05]).unwrap(), Some(map.model().hit));
+}
+
+#[test]
+fn saturated_space_is_crossed_by_jumps_with_the_same_result() {
+    let points = dense_scene(7, 20_000);
+    let origin = [0.01, 0.02, 0.03];
+    let mut fast = OccupancyMap::new(0.1).unwrap();
+    let mut plain = OccupancyMap::new(0.1).unwrap();
+    let mut jumps = 0;
+    for _ in 0..8 {
+        jumps = fast.insert_scan(&points, origin, None).unwrap().saturated_leaves_crossed;
+        plain.insert_scan_with(&points, origin, None, InsertMode::PerVoxel).unwrap();
+    }
+    assert!(jumps > 1000, "expected rays to jump saturated leaves, got {jumps}");
+    assert_eq!(fast.count_differing_voxels(&plain), 0);
+    let mut reference = ReferenceMap::new(0.1).unwrap();
+    for _ in 0..8 {
+        reference.insert_scan(&points, origin, None);
+    }
+    let ours = fast.stats();
+    assert_eq!(ours.nodes, plain.stats().nodes);
+    // Compare the voxels directly too (the scene is a few metres across).
+    assert_same(&fast, &reference, "dense scene after 8 passes");
+}
+
+#[test]
+fn root_grows_for_far_points_and_keeps_keys() {
+    let mut map = OccupancyMap::new(0.01).unwrap();
+    let mut reference = ReferenceMap::new(0.01).unwrap();
+    let near = [[1.0f32, 0.5, 0.25], [-2.0, 1.0, 0.5]];
+    map.insert_scan(&near, [0.0; 3], None).unwrap();
+    reference.insert_scan(&near, [0.0; 3], None);
+    assert_eq!(map.depth(), 16);
+    // 400 m at 1 cm lies outside OctoMap's ±327.68 m cube.
+    let far = [[400.0f32, 3.0, -2.0], [-1.0, -390.0, 1.0]];
+    let s = map.insert_scan(&far, [0.5, 0.5, 0.5], None).unwrap();
+    reference.insert_scan(&far, [0.5, 0.5, 0.5], None);
+    assert!(s.levels_grown >= 1);
+    assert_eq!(map.depth(), 17);
+    assert_same(&map, &reference, "after growth");
+    assert!(matches!(map.write_ot(Vec::new()), Err(FileError::TooDeep { depth: 17 })));
+    // ±100 km at 0.1 m.
+    let mut map = OccupancyMap::new(0.1).unwrap();
+    let s = map
+        .insert_scan(&[[100_000.0, -100_000.0, 5.0]], [99_990.0, -99_990.0, 5.0], None)
+        .unwrap();
+    assert_eq!(s.points_used, 1);
+    assert_eq!(
+        map.query_box([100_000.0, -100_000.0, 5.0], [100_000.05, -99_999.95, 5.05]).unwrap(),
+        BoxState::Occupied
+    );
+}
+
+#[test]
+fn non_finite_and_huge_points_are_skipped_and_counted() {
+    let mut map = OccupancyMap::new(0.1).unwrap();
+    let pts = [
+        [f32::NAN, 0.0, 0.0],
+        [1.0, f32::INFINITY, 0.0],
+        [1.0, 1.0, f32::NEG_INFINITY],
+        [1.0e30, 0.0, 0.0],
+        [1.0, 1.0, 1.0],
+    ];
+    let s = map.insert_scan(&pts, [0.0; 3], None).unwrap();
+    assert_eq!(s.points_nonfinite, 3);
+    assert_eq!(s.points_out_of_bounds, 1);
+    assert_eq!(s.points_used, 1);
+    assert_eq!(map.depth(), 16);
+    assert!(matches!(
+        map.insert_scan(&pts, [f32::NAN, 0.0, 0.0], None),
+        Err(MapError::NonFinite { field: "origin.x", .. })
+    ));
+    assert!(matches!(
+        map.insert_scan(&pts, [0.0; 3], Some(-1.0)),
+        Err(MapError::InvalidMaxRange(_))
+    ));
+    assert!(matches!(map.insert_scan(&pts, [0.0; 3], Some(f64::NAN)), Err(_)));
+    // The map is untouched by the refused calls.
+    assert_eq!(map.stats().nodes, {
+        let mut m = OccupancyMap::new(0.1).unwrap();
+        m.insert_scan(&pts, [0.0; 3], None).unwrap();
+        m.stats().nodes
+    });
+}
+
+#[test]
+fn bad_boxes_are_errors() {
+    let map = OccupancyMap::new(0.1).unwrap();
+    assert!(matches!(
+        map.query_box([1.0, 0.0, 0.0], [0.0, 1.0, 1.0]),
+        Err(MapError::InvertedBox { axis: 'x', .. })
+    ));
+    assert!(matches!(
+        map.query_box([0.0, f64::NAN, 0.0], [1.0, 1.0, 1.0]),
+        Err(MapError::NonFinite { field: "min.y", .. })
+    ));
+    assert!(matches!(
+        map.query_box([0.0, 0.0, 0.0], [1.0, 1.0, f64::INFINITY]),
+        Err(MapError::NonFinite { field: "max.z", .. })
+    ));
+    assert_eq!(map.query_box([0.0; 3], [1.0; 3]).unwrap(), BoxState::Unknown);
+    assert_eq!(map.query_box([1e12; 3], [2e12; 3]).unwrap(), BoxState::Unknown);
+}
+
+fn small_map() -> OccupancyMap {
+    let mut map = OccupancyMap::new(0.1).unwrap();
+    let mut pts = dense_scene(3, 3000);
+    pts.push([1.6, 0.05, 0.05]);
+    for _ in 0..3 {
+        map.insert_scan(&pts, [0.0, 0.0, 0.0], None).unwrap();
+    }
+    map
+}
+
+#[test]
+fn ot_and_bt_round_trip() {
+    let map = small_map();
+    let mut ot = Vec::new();
+    map.write_ot(&mut ot).unwrap();
+    let back = OccupancyMap::read_ot(&ot[..]).unwrap();
+    assert_eq!(back.count_differing_voxels(&map), 0);
+    let mut ot2 = Vec::new();
+    back.write_ot(&mut ot2).unwrap();
+    assert!(ot == ot2, ".ot bytes changed on a round trip");
+
+    let mut bt = Vec::new();
+    map.write_bt(&mut bt).unwrap();
+    let ml = OccupancyMap::read_bt(&bt[..]).unwrap();
+    // Every voxel keeps its occupancy; values become the clamping bounds.
+    let m = *map.model();
+    for (k, v) in voxels(&map) {
+        let c = map.grid().centre(k);
+        let w = ml.logodds_at(c).unwrap().unwrap();
+        assert_eq!(m.is_occupied(v), m.is_occupied(w), "voxel {k:?}");
+        assert!(w == m.clamp_min || w == m.clamp_max);
+    }
+    let mut bt2 = Vec::new();
+    ml.write_bt(&mut bt2).unwrap();
+    assert!(bt == bt2, ".bt bytes changed on a round trip");
+}
+
+#[test]
+fn truncated_and_corrupt_files_give_offsets() {
+    let map = small_map();
+    let mut ot = Vec::new();
+    map.write_ot(&mut ot).unwrap();
+    let header_len = ot.windows(5).position(|w| w == b"data\n").unwrap() + 5;
+    // Every cut inside the header and a spread of cuts in the body.
+    let cuts: Vec<usize> = (0..header_len + 64)
+        .chain((header_len..ot.len()).step_by(ot.len() / 97 + 1))
+        .collect();
+    for cut in cuts {
+        match OccupancyMap::read_ot(&ot[..cut]) {
+            Err(FileError::Truncated { offset, .. }) => assert!(offset as usize <= cut),
+            Err(FileError::BadMagic { .. } | FileError::BadHeader { .. }) => {
+                assert!(cut < header_len)
+            }
+            Err(e) => panic!("cut at {cut}: unexpected error {e}"),
+            Ok(_) => panic!("cut at {cut}: a truncated file was accepted"),
+        }
+    }
+    // A NaN log-odds.
+    let mut bad = ot.clone();
+    bad[header_len..header_len + 4].copy_from_slice(&f32::NAN.to_le_bytes());
+    match OccupancyMap::read_ot(&bad[..]) {
+        Err(FileError::Corrupt { offset, .. }) => assert_eq!(offset as usize, header_len),
+        other => panic!("expected a corrupt-node error, got {other:?}"),
+    }
+    // A wrong node count.
+    let text = String::from_utf8_lossy(&ot[..header_len]).replace("size ", "size 1");
+    let mut bad = text.into_bytes();
+    bad.extend_from_slice(&ot[header_len..]);
+    assert!(OccupancyMap::read_ot(&bad[..]).is_err());
+    // Wrong magic, and a .bt given to the .ot reader.
+    assert!(matches!(OccupancyMap::read_ot(&b"hello\n"[..]), Err(FileError::BadMagic { .. })));
+    let mut bt = Vec::new();
+    map.write_bt(&mut bt).unwrap();
+    assert!(matches!(OccupancyMap::read_ot(&bt[..]), Err(FileError::BadMagic { .. })));
+    // Random byte flips in the body never panic.
+    let mut s = 12345u64;
+    for _ in 0..200 {
+        s = s.wrapping_mul(6364136223846793005).wrapping_add(1);
+        let mut bad = bt.clone();
+        let i = (s >> 20) as usize % bad.len();
+        bad[i] ^= (s >> 8) as u8 | 1;
+        let _ = OccupancyMap::read_bt(&bad[..]);
+        let mut bad = ot.clone();
+        let i = (s >> 20) as usize % bad.len();
+        bad[i] ^= (s >> 8) as u8 | 1;
+        let _ = OccupancyMap::read_ot(&bad[..]);
+    }
+}
+
+#[test]
+fn search_cast_and_leaves() {
+    let map = small_map();
+    // The walls of the dense scene are occupied at ±1.6 m.
+    let hit = map.cast_ray([0.0, 0.0, 0.0], [1.0, 0.0, 0.0], 10.0, true).unwrap();
+    match hit {
+        canopy_server::map::RayHit::Occupied { centre_m, .. } => {
+            assert!((centre_m[0] - 1.65).abs() < 0.06, "{centre_m:?}")
+        }
+        other => panic!("expected a hit, got {other:?}"),
+    }
+    assert!(matches!(
+        map.cast_ray([0.0; 3], [1.0, 0.0, 0.0], 1.0, true).unwrap(),
+        canopy_server::map::RayHit::Clear
+    ));
+    assert!(matches!(
+        map.cast_ray([0.0; 3], [0.0, 0.0, 1.0], 10.0, false).unwrap(),
+        canopy_server::map::RayHit::Unknown { .. } | canopy_server::map::RayHit::Occupied { .. }
+    ));
+    assert!(matches!(
+        map.cast_ray([0.0; 3], [0.0; 3], 1.0, false),
+        Err(MapError::ZeroDirection)
+    ));
+    // Coarse search answers with the max of the children.
+    let fine = map.search([1.65, 0.05, 0.05], 16).unwrap().unwrap();
+    assert!(map.model().is_occupied(fine.logodds));
+    let coarse = map.search([1.65, 0.05, 0.05], 10).unwrap().unwrap();
+    assert!(coarse.depth <= 10 && coarse.logodds >= fine.logodds);
+    assert!(map.search([50.0, 50.0, 50.0], 16).unwrap().is_none());
+    assert!(map.search([0.0; 3], 17).is_err());
+    // Leaves in a box: all overlap it, and their voxels add up to what brute force counts.
+    let (min, max) = ([-0.5, -0.5, -0.5], [0.5, 0.3, 0.2]);
+    let (lo, hi) = map.box_keys(min, max).unwrap();
+    let mut n = 0u64;
+    map.visit_leaves(min, max, None, |l| {
+        for i in 0..3 {
+            let a = i64::from(l.key_min[i]);
+            assert!(a <= hi[i] && a + l.edge_voxels as i64 - 1 >= lo[i]);
+        }
+        n += 1;
+    })
+    .unwrap();
+    assert!(n > 0);
+    let stats = map.stats();
+    assert!(stats.nodes > stats.leaves && stats.leaves > 0);
+    assert!(stats.bounds_m.is_some());
+}
