@@ -1,0 +1,39 @@
+//! Canopy's client library.
+//!
+//! For now it holds the [`recording`] readers, which stream recorded LiDAR scans as
+//! [`recording::Frame`]s (sensor pose plus points in the sensor frame) from three layouts:
+//!
+//! - OctoMap scan graphs (`*.graph`), bit-compatible with OctoMap's `ScanGraph::readBinary`;
+//! - KITTI odometry folders (`velodyne/NNNNNN.bin` + `poses.txt`);
+//! - folders of PCD files (`*.pcd` + `poses.txt`; ascii, binary and binary_compressed).
+//!
+//! [`recording::open`] detects the layout. Frames are read one at a time, every error names
+//! the file and the byte offset or line at fault, and no input makes a reader panic.
+//!
+//! # Example
+//!
+//! Write a one-scan graph to memory and read it back; `recording::open(path)` works the same
+//! on a file or folder.
+//!
+//! ```
+//! use canopy_client::recording::{write_graph, Frame, GraphReader, Pose};
+//!
+//! let scan = Frame {
+//!     seq: 0,
+//!     pose: Pose { translation_m: [1.0, 2.0, 0.5], rotation_wxyz: [1.0, 0.0, 0.0, 0.0] },
+//!     points_sensor: vec![[10.0, 0.0, 0.0], [0.0, -3.5, 1.25]],
+//! };
+//! let mut bytes = Vec::new();
+//! write_graph(&mut bytes, std::slice::from_ref(&scan))?;
+//!
+//! let mut reader = GraphReader::new(bytes.as_slice())?;
+//! assert_eq!(reader.len_hint(), Some(1));
+//! let frame = reader.next().expect("one frame")?;
+//! assert_eq!(frame, scan);
+//! assert_eq!(frame.origin_world(), [1.0, 2.0, 0.5]);
+//! assert_eq!(frame.points_world(), vec![[11.0, 2.0, 0.5], [1.0, -1.5, 1.75]]);
+//! assert!(reader.next().is_none());
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
+
+pub mod recording;
