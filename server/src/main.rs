@@ -99,12 +99,14 @@ fn build_map(
     );
     let st = map.stats();
     println!(
-        "map: {} nodes ({} leaves, {} occupied), depth {}, {:.1} MB in memory",
+        "map: {} nodes ({} leaves, {} occupied), depth {}, {:.1} MB in memory ({} bricks, {} inner nodes stored)",
         st.nodes,
         st.leaves,
         st.occupied_leaves,
         st.depth,
-        st.memory_bytes as f64 / 1e6
+        st.memory_bytes as f64 / 1e6,
+        st.stored_bricks,
+        st.stored_inner_nodes
     );
     if let Some((lo, hi)) = st.bounds_m {
         println!(

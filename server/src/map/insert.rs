@@ -12,7 +12,7 @@
 //! sums), so the rest of the ray is unchanged.
 
 use super::key::{half_span, in_tree, Key, MAX_DEPTH};
-use super::tree::{brick_coord, local_index, Found, BRICK_VOXELS};
+use super::tree::{brick_coord, local_index, Found, BRICK_VOXELS, NO_BRICK};
 use super::{MapError, OccupancyMap};
 
 /// How to insert a scan.
@@ -49,8 +49,6 @@ pub struct InsertStats {
 pub(crate) struct Scratch {
     /// End point of each usable ray, and whether it is a hit.
     ends: Vec<([f32; 3], bool)>,
-    /// Per brick: 8 free-mark words then 8 occupied-mark words.
-    marks: Vec<[u64; 16]>,
     touched: Vec<u32>,
     /// Touched bricks where some value changed.
     changed: Vec<u32>,
@@ -130,30 +128,42 @@ impl Walk {
     /// One step. Returns false when the ray is over (end key reached, or past its length).
     #[inline]
     pub fn advance(&mut self) -> bool {
-        let t = &self.t_max;
-        let dim = if t[0] < t[1] {
-            if t[0] < t[2] {
-                0
-            } else {
-                2
-            }
-        } else if t[1] < t[2] {
-            1
-        } else {
-            2
-        };
-        self.k[dim] += self.step[dim];
-        self.t_max[dim] += self.t_delta[dim];
+        self.step_dim();
         self.proceed()
     }
 
-    #[inline]
-    fn proceed(&self) -> bool {
-        if self.k == self.end {
-            return false;
+    /// Takes one step (ties go to z, then y) and returns its axis. Constant indices keep
+    /// the state in registers.
+    #[inline(always)]
+    fn step_dim(&mut self) -> usize {
+        let [t0, t1, t2] = self.t_max;
+        if t0 < t1 {
+            if t0 < t2 {
+                self.k[0] += self.step[0];
+                self.t_max[0] = t0 + self.t_delta[0];
+                0
+            } else {
+                self.k[2] += self.step[2];
+                self.t_max[2] = t2 + self.t_delta[2];
+                2
+            }
+        } else if t1 < t2 {
+            self.k[1] += self.step[1];
+            self.t_max[1] = t1 + self.t_delta[1];
+            1
+        } else {
+            self.k[2] += self.step[2];
+            self.t_max[2] = t2 + self.t_delta[2];
+            2
         }
-        let t = &self.t_max;
-        t[0].min(t[1]).min(t[2]) <= self.len
+    }
+
+    /// Whether the ray goes on after the step just taken: not at the end key, and
+    /// `min(tMax) <= len`.
+    #[inline(always)]
+    fn proceed(&self) -> bool {
+        let [t0, t1, t2] = self.t_max;
+        self.k != self.end && !(t0 > self.len && t1 > self.len && t2 > self.len)
     }
 
     /// Leaves `cube` (which holds the current key but not the end key) in one go: the state
@@ -288,9 +298,6 @@ impl OccupancyMap {
         let mut stats = InsertStats::default();
         let mut scratch = std::mem::take(&mut self.scratch);
         scratch.ends.clear();
-        if scratch.marks.len() < self.store.bricks.len() {
-            scratch.marks.resize(self.store.bricks.len(), [0; 16]);
-        }
 
         // Pass 1: end points, and how far the root must grow.
         let mut lo = ko;
@@ -344,7 +351,11 @@ impl OccupancyMap {
                 continue;
             };
             if ke != ko {
-                self.walk_free(&mut scratch, origin_world, end, ko, ke, early);
+                if early {
+                    self.walk_free::<true>(&mut scratch, origin_world, end, ko, ke);
+                } else {
+                    self.walk_free::<false>(&mut scratch, origin_world, end, ko, ke);
+                }
             }
             if hit {
                 self.mark_hit(&mut scratch, ke);
@@ -357,12 +368,15 @@ impl OccupancyMap {
         let model = self.model;
         let mut changed = std::mem::take(&mut scratch.changed);
         for &b in &scratch.touched {
-            let m = &mut scratch.marks[b as usize];
-            let brick = self.store.brick_mut(b);
+            let hot = &mut self.store.hot[b as usize];
+            let marks = &mut self.store.marks[b as usize];
+            let brick = self.store.bricks[b as usize]
+                .as_deref_mut()
+                .expect("touched bricks are live");
             let mut any = false;
             for z in 0..8 {
-                let occ = m[8 + z];
-                let free = m[z] & !occ;
+                let occ = marks.occ[z];
+                let free = hot.words[z][1] & !occ;
                 let known = brick.known[z];
                 for (mut bits, delta) in [(free, model.miss), (occ, model.hit)] {
                     while bits != 0 {
@@ -383,8 +397,13 @@ impl OccupancyMap {
                     }
                 }
                 brick.known[z] = known | free | occ;
+                hot.words[z][1] = 0;
             }
-            *m = [0; 16];
+            *marks = Default::default();
+            if any {
+                // While the values are still in cache.
+                brick.refresh(&model, hot);
+            }
             // A brick expanded from a pruned leaf and left unchanged is still uniform: it
             // (and the nodes expanded above it) must be pruned again.
             let s = brick.summary;
@@ -393,7 +412,7 @@ impl OccupancyMap {
             }
         }
         scratch.touched.clear();
-        self.store.finish_update(&changed, &model);
+        self.store.finish_update(&changed);
         changed.clear();
         scratch.changed = changed;
         stats.saturated_leaves_crossed = std::mem::take(&mut scratch.jumps);
@@ -404,7 +423,7 @@ impl OccupancyMap {
     /// Where the walk stands at key `k`: in a brick (created if needed) or, with early
     /// termination, inside a saturated-free pruned leaf.
     #[inline]
-    fn region_at(&mut self, scratch: &mut Scratch, k: Key, early: bool) -> Region {
+    fn region_at(&mut self, k: Key, early: bool) -> Region {
         match self.store.find(k) {
             Found::Brick(b) => Region::Dense {
                 brick: b,
@@ -415,9 +434,6 @@ impl OccupancyMap {
             }
             _ => {
                 let b = self.store.materialize(k, &self.model);
-                if scratch.marks.len() <= b as usize {
-                    scratch.marks.resize(b as usize + 1, [0; 16]);
-                }
                 Region::Dense {
                     brick: b,
                     coord: brick_coord(k),
@@ -440,55 +456,112 @@ impl OccupancyMap {
         Cube { lo, hi }
     }
 
-    #[inline]
-    fn mark_free(&self, scratch: &mut Scratch, brick: u32, k: Key, early: bool) {
-        let i = local_index(k);
-        let (w, bit) = (i >> 6, i & 63);
-        if early && self.store.brick(brick).sat_free[w] >> bit & 1 == 1 {
-            return;
-        }
-        let m = &mut scratch.marks[brick as usize];
-        if *m == [0; 16] {
-            scratch.touched.push(brick);
-        }
-        m[w] |= 1 << bit;
-    }
-
-    fn walk_free(
+    fn walk_free<const EARLY: bool>(
         &mut self,
         scratch: &mut Scratch,
         o: [f32; 3],
         e: [f32; 3],
         ko: Key,
         ke: Key,
-        early: bool,
     ) {
         let mut walk = Walk::new(self.grid.resolution_m(), o, e, ko, ke);
-        let mut region = self.region_at(scratch, ko, early);
+        let mut region = self.region_at(ko, EARLY);
         loop {
             match region {
-                Region::Dense { brick, .. } => self.mark_free(scratch, brick, walk.k, early),
+                Region::Dense { brick, coord } => {
+                    // Walk inside this brick until the ray ends or leaves it, with the DDA
+                    // state in scalars (SPEC §3 loop, ties to z then y).
+                    let hot = &mut self.store.hot[brick as usize];
+                    let [mut kx, mut ky, mut kz] = walk.k;
+                    let [mut tx, mut ty, mut tz] = walk.t_max;
+                    let [dx, dy, dz] = walk.t_delta;
+                    let [sx, sy, sz] = walk.step;
+                    let [ex, ey, ez] = walk.end;
+                    let len = walk.len;
+                    let mut lx = kx - (coord[0] << 3);
+                    let mut ly = ky - (coord[1] << 3);
+                    let mut lz = kz - (coord[2] << 3);
+                    let mut marked = false;
+                    macro_rules! step {
+                        ($k:ident, $t:ident, $d:ident, $s:ident, $l:ident, $face:expr) => {{
+                            $k += $s;
+                            $t += $d;
+                            $l += $s;
+                            if (kx == ex && ky == ey && kz == ez)
+                                || (tx > len && ty > len && tz > len)
+                            {
+                                break None;
+                            }
+                            if $l as u32 >= 8 {
+                                break Some($face + usize::from($s > 0));
+                            }
+                        }};
+                    }
+                    let exit = loop {
+                        let w = &mut hot.words[lz as usize];
+                        let bit = 1u64 << (lx | ly << 3);
+                        if !EARLY || w[0] & bit == 0 {
+                            w[1] |= bit;
+                            marked = true;
+                        }
+                        if tx < ty {
+                            if tx < tz {
+                                step!(kx, tx, dx, sx, lx, 0)
+                            } else {
+                                step!(kz, tz, dz, sz, lz, 4)
+                            }
+                        } else if ty < tz {
+                            step!(ky, ty, dy, sy, ly, 2)
+                        } else {
+                            step!(kz, tz, dz, sz, lz, 4)
+                        }
+                    };
+                    walk.k = [kx, ky, kz];
+                    walk.t_max = [tx, ty, tz];
+                    let marks = &mut self.store.marks[brick as usize];
+                    if marked && !marks.touched {
+                        marks.touched = true;
+                        scratch.touched.push(brick);
+                    }
+                    let Some(face) = exit else {
+                        return;
+                    };
+                    // Next brick: through the face link when known, else look it up.
+                    let n = self.store.nbr[brick as usize][face];
+                    let next = brick_coord(walk.k);
+                    if n != NO_BRICK {
+                        region = Region::Dense {
+                            brick: n,
+                            coord: next,
+                        };
+                        continue;
+                    }
+                    region = self.region_at(walk.k, EARLY);
+                    if let Region::Dense { brick: n, .. } = region {
+                        self.store.link(brick, face, n);
+                    }
+                    continue;
+                }
                 Region::Saturated(cube) => {
                     if !cube.contains(ke) {
                         scratch.jumps += 1;
                         if !walk.jump(&cube) {
                             return;
                         }
-                        region = self.region_at(scratch, walk.k, early);
-                        continue;
+                    } else {
+                        // The ray ends in here: step through, marking nothing.
+                        loop {
+                            if !walk.advance() {
+                                return;
+                            }
+                            if !cube.contains(walk.k) {
+                                break;
+                            }
+                        }
                     }
                 }
             }
-            if !walk.advance() {
-                return;
-            }
-            let inside = match region {
-                Region::Dense { coord, .. } => brick_coord(walk.k) == coord,
-                Region::Saturated(cube) => cube.contains(walk.k),
-            };
-            if !inside {
-                region = self.region_at(scratch, walk.k, early);
-            }
+            region = self.region_at(walk.k, EARLY);
         }
     }
 
@@ -500,19 +573,16 @@ impl OccupancyMap {
             _ => {
                 // Even a leaf at clamp max is expanded: a later ray's miss may land
                 // in this voxel and must be cancelled by the hit mark.
-                let b = self.store.materialize(k, &self.model);
-                if scratch.marks.len() <= b as usize {
-                    scratch.marks.resize(b as usize + 1, [0; 16]);
-                }
-                b
+                self.store.materialize(k, &self.model)
             }
         };
         let i = local_index(k);
-        let m = &mut scratch.marks[brick as usize];
-        if *m == [0; 16] {
+        let marks = &mut self.store.marks[brick as usize];
+        if !marks.touched {
+            marks.touched = true;
             scratch.touched.push(brick);
         }
-        m[8 + (i >> 6)] |= 1 << (i & 63);
+        marks.occ[i >> 6] |= 1 << (i & 63);
     }
 }
 

@@ -7,9 +7,9 @@
 /// A voxel key: signed voxel index per axis.
 pub type Key = [i32; 3];
 
-/// The deepest tree Canopy builds: keys then lie in `[-2^29, 2^29)`, about ±53,000 km at
-/// 0.1 m.
-pub const MAX_DEPTH: u32 = 30;
+/// The deepest tree Canopy builds: keys then lie in `[-2^23, 2^23)`, about ±838 km at
+/// 0.1 m (brick coordinates then pack into 21 bits per axis).
+pub const MAX_DEPTH: u32 = 24;
 
 /// OctoMap's tree depth; maps of this depth are byte-compatible with OctoMap's files.
 pub const OCTOMAP_DEPTH: u32 = 16;

@@ -79,8 +79,6 @@ pub(crate) struct Inner {
 pub(crate) struct Brick {
     pub values: [f32; BRICK_VOXELS],
     pub known: [u64; 8],
-    /// Known and at clamp min: a miss changes nothing.
-    pub sat_free: [u64; 8],
     /// Known and occupied.
     pub occ: [u64; 8],
     pub summary: Summary,
@@ -95,7 +93,6 @@ impl Brick {
         Brick {
             values: [0.0; BRICK_VOXELS],
             known: [0; 8],
-            sat_free: [0; 8],
             occ: [0; 8],
             summary: Summary::NONE,
             coord,
@@ -104,8 +101,9 @@ impl Brick {
         }
     }
 
-    /// Recomputes the masks and the summary from values and `known`.
-    pub fn refresh(&mut self, model: &SensorModel) {
+    /// Recomputes the masks and the summary from values and `known`; writes the
+    /// saturated-free mask (known and at clamp min: a miss changes nothing) into `hot`.
+    pub fn refresh(&mut self, model: &SensorModel, hot: &mut Hot) {
         let mut min = f32::INFINITY;
         let mut max = f32::NEG_INFINITY;
         let mut full = true;
@@ -124,7 +122,7 @@ impl Brick {
                 sat |= u64::from(v <= model.clamp_min) << b;
                 occ |= u64::from(model.is_occupied(v)) << b;
             }
-            self.sat_free[z] = sat;
+            hot.words[z][0] = sat;
             self.occ[z] = occ;
         }
         self.summary = Summary { min, max, full };
@@ -134,6 +132,34 @@ impl Brick {
     pub fn is_known(&self, i: usize) -> bool {
         self.known[i >> 6] >> (i & 63) & 1 == 1
     }
+}
+
+/// What the ray walk touches of a brick, kept apart from its values so that it is dense
+/// in memory (two cache lines): per z-slice the saturated-free mask and the scan's free
+/// marks side by side.
+#[derive(Debug, Clone, Copy, Default)]
+#[repr(align(64))]
+pub(crate) struct Hot {
+    /// `[z][0]`: known and at clamp min; `[z][1]`: marked free in this scan.
+    pub words: [[u64; 2]; 8],
+}
+
+/// Per brick: the scan's occupied marks and whether it is on the touched list.
+#[derive(Debug, Clone, Copy, Default)]
+pub(crate) struct Marks {
+    pub occ: [u64; 8],
+    pub touched: bool,
+}
+
+/// "No neighbour known" in [`Store::nbr`].
+pub(crate) const NO_BRICK: u32 = u32::MAX;
+
+/// A brick coordinate packed into a u64 for the hash index (21 bits per axis, which holds
+/// every brick of a [`super::key::MAX_DEPTH`]-level tree).
+#[inline]
+pub(crate) fn pack(c: Key) -> u64 {
+    const M: u64 = (1 << 21) - 1;
+    (c[0] as u64 & M) | (c[1] as u64 & M) << 21 | (c[2] as u64 & M) << 42
 }
 
 /// Local index of a voxel key inside its brick.
@@ -177,7 +203,13 @@ pub(crate) struct Store {
     free_nodes: Vec<u32>,
     pub bricks: Vec<Option<Box<Brick>>>,
     free_bricks: Vec<u32>,
-    pub index: FxHashMap<Key, u32>,
+    pub index: FxHashMap<u64, u32>,
+    /// Per brick id (live or not): the walk's masks and marks.
+    pub hot: Vec<Hot>,
+    pub marks: Vec<Marks>,
+    /// Per brick id: the face neighbours found so far (face `2 * axis + (step > 0)`),
+    /// kept symmetric so that freeing a brick can unlink it.
+    pub nbr: Vec<[u32; 6]>,
     live_nodes: usize,
     live_bricks: usize,
 }
@@ -192,6 +224,9 @@ impl Store {
             bricks: Vec::new(),
             free_bricks: Vec::new(),
             index: FxHashMap::default(),
+            hot: Vec::new(),
+            marks: Vec::new(),
+            nbr: Vec::new(),
             live_nodes: 0,
             live_bricks: 0,
         }
@@ -231,7 +266,10 @@ impl Store {
             + self.bricks.capacity() * size_of::<Option<Box<Brick>>>()
             + self.live_bricks * size_of::<Brick>()
             + self.free_bricks.capacity() * 4
-            + self.index.capacity() * (size_of::<Key>() + 4 + 1)
+            + self.index.capacity() * (8 + 4 + 1)
+            + self.hot.capacity() * size_of::<Hot>()
+            + self.marks.capacity() * size_of::<Marks>()
+            + self.nbr.capacity() * size_of::<[u32; 6]>()
     }
 
     /// Child index of key `k` below a node at depth `t` (SPEC §1, on the offset key).
@@ -311,13 +349,40 @@ impl Store {
             self.bricks.push(Some(Box::new(brick)));
             (self.bricks.len() - 1) as u32
         };
-        self.index.insert(coord, b);
+        self.index.insert(pack(coord), b);
+        if self.hot.len() <= b as usize {
+            self.hot.resize(b as usize + 1, Hot::default());
+            self.marks.resize(b as usize + 1, Marks::default());
+            self.nbr.resize(b as usize + 1, [NO_BRICK; 6]);
+        }
+        self.hot[b as usize] = Hot::default();
+        self.marks[b as usize] = Marks::default();
+        self.nbr[b as usize] = [NO_BRICK; 6];
         b
+    }
+
+    /// Records that `b` and `n` share face `face` of `b`.
+    #[inline]
+    pub fn link(&mut self, b: u32, face: usize, n: u32) {
+        self.nbr[b as usize][face] = n;
+        self.nbr[n as usize][face ^ 1] = b;
+    }
+
+    /// Refreshes a brick's masks and summary (see [`Brick::refresh`]).
+    pub fn refresh_brick(&mut self, b: u32, model: &SensorModel) {
+        let brick = self.bricks[b as usize].as_deref_mut().expect("live brick");
+        brick.refresh(model, &mut self.hot[b as usize]);
     }
 
     fn free_brick(&mut self, b: u32) {
         if let Some(brick) = self.bricks[b as usize].take() {
-            self.index.remove(&brick.coord);
+            for (face, n) in self.nbr[b as usize].into_iter().enumerate() {
+                if n != NO_BRICK {
+                    self.nbr[n as usize][face ^ 1] = NO_BRICK;
+                }
+            }
+            self.nbr[b as usize] = [NO_BRICK; 6];
+            self.index.remove(&pack(brick.coord));
             self.live_bricks -= 1;
             self.free_bricks.push(b);
         }
@@ -326,7 +391,7 @@ impl Store {
     /// Finds what holds voxel `k` (which must lie inside the tree).
     #[inline]
     pub fn find(&self, k: Key) -> Found {
-        if let Some(&b) = self.index.get(&brick_coord(k)) {
+        if let Some(&b) = self.index.get(&pack(brick_coord(k))) {
             return Found::Brick(b);
         }
         self.descend(k)
@@ -352,7 +417,7 @@ impl Store {
     /// Returns the brick holding voxel `k`, creating it (and the inner nodes above it) when
     /// absent. A pruned leaf on the way is expanded: its other children keep its value.
     pub fn materialize(&mut self, k: Key, model: &SensorModel) -> u32 {
-        if let Some(&b) = self.index.get(&brick_coord(k)) {
+        if let Some(&b) = self.index.get(&pack(brick_coord(k))) {
             return b;
         }
         let bd = self.brick_depth();
@@ -363,12 +428,15 @@ impl Store {
             let slot = self.slot(parent, pos);
             if t == bd {
                 let mut brick = Brick::new(brick_coord(k), parent, pos);
+                let leaf = matches!(slot, Slot::Leaf(_));
                 if let Slot::Leaf(v) = slot {
                     brick.values = [v; BRICK_VOXELS];
                     brick.known = [u64::MAX; 8];
-                    brick.refresh(model);
                 }
                 let b = self.alloc_brick(brick);
+                if leaf {
+                    self.refresh_brick(b, model);
+                }
                 self.set_slot(parent, pos, Slot::Brick(b));
                 return b;
             }
@@ -403,13 +471,13 @@ impl Store {
         }
     }
 
-    /// After the voxels of `bricks` changed: refreshes them, prunes uniform ones and
-    /// recomputes summaries and pruning on every ancestor, deepest first.
-    pub fn finish_update(&mut self, bricks: &[u32], model: &SensorModel) {
+    /// After the voxels of `bricks` changed and each was refreshed
+    /// ([`Self::refresh_brick`]): prunes uniform ones and recomputes summaries and pruning
+    /// on every ancestor, deepest first.
+    pub fn finish_update(&mut self, bricks: &[u32]) {
         let mut dirty: Vec<Vec<u32>> = vec![Vec::new(); self.depth as usize];
         for &b in bricks {
-            let brick = self.brick_mut(b);
-            brick.refresh(model);
+            let brick = self.brick(b);
             let (parent, pos, s) = (brick.parent, brick.pos, brick.summary);
             if s.full && s.min == s.max {
                 self.free_brick(b);
@@ -575,8 +643,8 @@ impl Store {
         match slot {
             Slot::Empty | Slot::Leaf(_) => slot,
             Slot::Brick(b) => {
-                let brick = self.brick_mut(b);
-                brick.refresh(model);
+                self.refresh_brick(b, model);
+                let brick = self.brick(b);
                 let s = brick.summary;
                 if brick.known == [0; 8] {
                     self.free_brick(b);
