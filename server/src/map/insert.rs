@@ -12,7 +12,7 @@
 //! sums), so the rest of the ray is unchanged.
 
 use super::key::{half_span, in_tree, Key, MAX_DEPTH};
-use super::tree::{brick_coord, local_index, Found, BRICK_VOXELS, NO_BRICK};
+use super::tree::{brick_coord, local_index, BrickUpdate, Found, BRICK_VOXELS, NO_BRICK};
 use super::{MapError, OccupancyMap};
 
 /// How to insert a scan.
@@ -52,6 +52,8 @@ pub(crate) struct Scratch {
     touched: Vec<u32>,
     /// Touched bricks where some value changed.
     changed: Vec<u32>,
+    /// A brick's new values while it is rewritten.
+    values: Vec<f32>,
     jumps: usize,
 }
 
@@ -367,50 +369,37 @@ impl OccupancyMap {
         // changed need their summaries (and their ancestors') recomputed.
         let model = self.model;
         let mut changed = std::mem::take(&mut scratch.changed);
+        let mut values = std::mem::take(&mut scratch.values);
         for &b in &scratch.touched {
             let hot = &mut self.store.hot[b as usize];
             let marks = &mut self.store.marks[b as usize];
             let brick = self.store.bricks[b as usize]
                 .as_deref_mut()
                 .expect("touched bricks are live");
-            let mut any = false;
-            for z in 0..8 {
-                let occ = marks.occ[z];
-                let free = hot.words[z][1] & !occ;
-                let known = brick.known[z];
-                for (mut bits, delta) in [(free, model.miss), (occ, model.hit)] {
-                    while bits != 0 {
-                        let bit = bits.trailing_zeros() as usize;
-                        bits &= bits - 1;
-                        let i = z * 64 + bit;
-                        let v = if known >> bit & 1 == 1 {
-                            brick.values[i]
-                        } else {
-                            0.0
-                        };
-                        let w = model.update(v, delta);
-                        if w != v || known >> bit & 1 == 0 {
-                            stats.voxels_updated += 1;
-                            any = true;
-                        }
-                        brick.values[i] = w;
-                    }
-                }
-                brick.known[z] = known | free | occ;
-                hot.words[z][1] = 0;
+            let occ = marks.occ;
+            let free: [u64; 8] = std::array::from_fn(|z| hot.words[z][1] & !occ[z]);
+            for w in hot.words.iter_mut() {
+                w[1] = 0;
             }
             *marks = Default::default();
-            if any {
-                // While the values are still in cache.
-                brick.refresh(&model, hot);
-            }
+            let n = brick.apply(
+                BrickUpdate {
+                    free: &free,
+                    occ: &occ,
+                },
+                &model,
+                hot,
+                &mut values,
+            );
+            stats.voxels_updated += n;
             // A brick expanded from a pruned leaf and left unchanged is still uniform: it
             // (and the nodes expanded above it) must be pruned again.
             let s = brick.summary;
-            if any || (s.full && s.min == s.max) {
+            if n > 0 || (s.full && s.min == s.max) {
                 changed.push(b);
             }
         }
+        scratch.values = values;
         scratch.touched.clear();
         self.store.finish_update(&changed);
         changed.clear();

@@ -101,12 +101,12 @@ impl Store {
             for y in lo[1]..lo[1] + e {
                 for x in lo[0]..lo[0] + e {
                     let i = x | y << 3 | z << 6;
-                    if b.is_known(i) {
-                        let v = b.values[i];
-                        s.min = s.min.min(v);
-                        s.max = s.max.max(v);
-                    } else {
-                        s.full = false;
+                    match b.value(i) {
+                        Some(v) => {
+                            s.min = s.min.min(v);
+                            s.max = s.max.max(v);
+                        }
+                        None => s.full = false,
                     }
                 }
             }

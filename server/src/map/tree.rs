@@ -74,10 +74,12 @@ pub(crate) struct Inner {
     pub dirty: bool,
 }
 
-/// 8×8×8 voxels. Index `x | y << 3 | z << 6` (local coordinates).
+/// 8×8×8 voxels. Index `x | y << 3 | z << 6` (local coordinates). Only known voxels
+/// hold a value: voxel `i` is at `values[rank(i)]`, so a sparsely seen brick stays small.
 #[derive(Debug, Clone)]
 pub(crate) struct Brick {
-    pub values: [f32; BRICK_VOXELS],
+    /// Log-odds of the known voxels, in index order.
+    pub values: Vec<f32>,
     pub known: [u64; 8],
     /// Known and occupied.
     pub occ: [u64; 8],
@@ -88,10 +90,18 @@ pub(crate) struct Brick {
     pub pos: u8,
 }
 
+/// What one scan does to a brick's voxels.
+pub(crate) struct BrickUpdate<'a> {
+    /// Voxels to miss (already without the hits).
+    pub free: &'a [u64; 8],
+    /// Voxels to hit.
+    pub occ: &'a [u64; 8],
+}
+
 impl Brick {
     fn new(coord: Key, parent: u32, pos: u8) -> Brick {
         Brick {
-            values: [0.0; BRICK_VOXELS],
+            values: Vec::new(),
             known: [0; 8],
             occ: [0; 8],
             summary: Summary::NONE,
@@ -101,31 +111,109 @@ impl Brick {
         }
     }
 
+    /// Position of voxel `i` in `values` (whether or not it is known).
+    #[inline]
+    pub fn rank(&self, i: usize) -> usize {
+        let w = i >> 6;
+        let below = self.known[..w]
+            .iter()
+            .map(|k| k.count_ones() as usize)
+            .sum::<usize>();
+        below + (self.known[w] & ((1u64 << (i & 63)) - 1)).count_ones() as usize
+    }
+
+    /// Log-odds of voxel `i`, if known.
+    #[inline]
+    pub fn value(&self, i: usize) -> Option<f32> {
+        self.is_known(i).then(|| self.values[self.rank(i)])
+    }
+
+    /// Sets voxel `i` (known from now on).
+    pub fn set(&mut self, i: usize, v: f32) {
+        let r = self.rank(i);
+        if self.is_known(i) {
+            self.values[r] = v;
+        } else {
+            self.values.insert(r, v);
+            self.known[i >> 6] |= 1 << (i & 63);
+        }
+    }
+
     /// Recomputes the masks and the summary from values and `known`; writes the
     /// saturated-free mask (known and at clamp min: a miss changes nothing) into `hot`.
     pub fn refresh(&mut self, model: &SensorModel, hot: &mut Hot) {
+        self.apply(
+            BrickUpdate {
+                free: &[0; 8],
+                occ: &[0; 8],
+            },
+            model,
+            hot,
+            &mut Vec::new(),
+        );
+    }
+
+    /// Applies one scan's misses and hits (each voxel at most once, SPEC §3.3) and
+    /// recomputes masks and summary in the same pass. Returns how many voxels changed
+    /// value or became known.
+    pub fn apply(
+        &mut self,
+        up: BrickUpdate<'_>,
+        model: &SensorModel,
+        hot: &mut Hot,
+        out: &mut Vec<f32>,
+    ) -> usize {
+        out.clear();
+        let mut j = 0;
+        let mut changed = 0;
         let mut min = f32::INFINITY;
         let mut max = f32::NEG_INFINITY;
         let mut full = true;
         for z in 0..8 {
-            let known = self.known[z];
+            let old = self.known[z];
+            let (free, occ) = (up.free[z], up.occ[z]);
+            let known = old | free | occ;
             full &= known == u64::MAX;
             let mut sat = 0u64;
-            let mut occ = 0u64;
+            let mut occupied = 0u64;
             let mut bits = known;
             while bits != 0 {
                 let b = bits.trailing_zeros();
                 bits &= bits - 1;
-                let v = self.values[z * 64 + b as usize];
-                min = min.min(v);
-                max = max.max(v);
-                sat |= u64::from(v <= model.clamp_min) << b;
-                occ |= u64::from(model.is_occupied(v)) << b;
+                let m = 1u64 << b;
+                let v = if old & m != 0 {
+                    j += 1;
+                    self.values[j - 1]
+                } else {
+                    0.0
+                };
+                let w = if occ & m != 0 {
+                    model.update(v, model.hit)
+                } else if free & m != 0 {
+                    model.update(v, model.miss)
+                } else {
+                    v
+                };
+                changed += usize::from(w != v || old & m == 0);
+                out.push(w);
+                min = min.min(w);
+                max = max.max(w);
+                sat |= u64::from(w <= model.clamp_min) << b;
+                occupied |= u64::from(model.is_occupied(w)) << b;
             }
+            self.known[z] = known;
             hot.words[z][0] = sat;
-            self.occ[z] = occ;
+            self.occ[z] = occupied;
+        }
+        if out.len() == self.values.len() {
+            self.values.copy_from_slice(out);
+        } else {
+            self.values.clear();
+            self.values.reserve_exact(out.len());
+            self.values.extend_from_slice(out);
         }
         self.summary = Summary { min, max, full };
+        changed
     }
 
     #[inline]
@@ -265,6 +353,12 @@ impl Store {
             + self.free_nodes.capacity() * 4
             + self.bricks.capacity() * size_of::<Option<Box<Brick>>>()
             + self.live_bricks * size_of::<Brick>()
+            + self
+                .bricks
+                .iter()
+                .flatten()
+                .map(|b| b.values.capacity() * 4)
+                .sum::<usize>()
             + self.free_bricks.capacity() * 4
             + self.index.capacity() * (8 + 4 + 1)
             + self.hot.capacity() * size_of::<Hot>()
@@ -430,7 +524,7 @@ impl Store {
                 let mut brick = Brick::new(brick_coord(k), parent, pos);
                 let leaf = matches!(slot, Slot::Leaf(_));
                 if let Slot::Leaf(v) = slot {
-                    brick.values = [v; BRICK_VOXELS];
+                    brick.values = vec![v; BRICK_VOXELS];
                     brick.known = [u64::MAX; 8];
                 }
                 let b = self.alloc_brick(brick);
@@ -585,9 +679,7 @@ impl Store {
             for z in lo[2]..lo[2] + edge {
                 for y in lo[1]..lo[1] + edge {
                     for x in lo[0]..lo[0] + edge {
-                        let i = (x | y << 3 | z << 6) as usize;
-                        brick.values[i] = value;
-                        brick.known[i >> 6] |= 1 << (i & 63);
+                        brick.set((x | y << 3 | z << 6) as usize, value);
                     }
                 }
             }
