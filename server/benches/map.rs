@@ -1,15 +1,18 @@
 //! The map engine's benchmark, side by side with OctoMap on the same recordings.
 //!
-//! `cargo bench -p canopy-server --bench map` (add `-- --quick` for fewer repetitions,
-//! `-- --no-octomap` to skip OctoMap, `-- --only insert|saturate|query|memory`).
+//! `cargo bench -p canopy-server --bench map` runs everything (a few minutes on 2 cores).
+//! Options after `--`: `--quick` (fewer repetitions), `--no-octomap`, `--only
+//! insert|saturate|cores|query|memory`; `CANOPY_BENCH_RECORDING=name` limits the recordings.
 //!
 //! OctoMap's figures come from `octomap_bench.cpp` beside this file, compiled against
-//! Debian's `liboctomap-dev` and run in the same process tree, on the same data, in the
-//! same run. Every figure is a median over repetitions; ratios compare medians. Results are
-//! printed as a markdown table and kept under `benches/results/`.
+//! Debian's `liboctomap-dev` and run in the same bench run, on the same data. Every figure
+//! is a median over repetitions and ratios compare medians. The report is printed as
+//! markdown and kept, with a note on the machine, in `benches/results/latest.md`.
 
+mod octomap;
+
+use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
-use std::process::Command;
 use std::time::Instant;
 
 use canopy_client::recording::{self, Frame};
@@ -41,13 +44,14 @@ fn data_dir() -> PathBuf {
 /// A recording loaded into memory: (origin, world points) per frame.
 struct Scans {
     name: &'static str,
+    graph: PathBuf,
     frames: Vec<([f32; 3], Vec<[f32; 3]>)>,
     points: usize,
 }
 
 fn load(name: &'static str) -> Scans {
-    let path = data_dir().join(name).join("scans.graph");
-    let frames: Vec<Frame> = recording::open(&path)
+    let graph = data_dir().join(name).join("scans.graph");
+    let frames: Vec<Frame> = recording::open(&graph)
         .expect("open recording")
         .collect::<Result<_, _>>()
         .expect("read recording");
@@ -58,15 +62,19 @@ fn load(name: &'static str) -> Scans {
     let points = frames.iter().map(|f| f.1.len()).sum();
     Scans {
         name,
+        graph,
         frames,
         points,
     }
 }
 
-fn median(v: &mut [f64]) -> f64 {
+fn median(v: &[f64]) -> f64 {
+    let mut v = v.to_vec();
     v.sort_by(|a, b| a.total_cmp(b));
     let n = v.len();
-    if n % 2 == 1 {
+    if n == 0 {
+        f64::NAN
+    } else if n % 2 == 1 {
         v[n / 2]
     } else {
         (v[n / 2 - 1] + v[n / 2]) / 2.0
@@ -79,20 +87,26 @@ fn insert_all(map: &mut OccupancyMap, scans: &Scans) {
     }
 }
 
-/// Median seconds to build the map of a recording from empty.
-fn time_insert(scans: &Scans, reps: usize) -> f64 {
-    let mut t = Vec::new();
-    for _ in 0..reps {
-        let mut map = OccupancyMap::new(0.1).expect("map");
-        let s = Instant::now();
-        insert_all(&mut map, scans);
-        t.push(s.elapsed().as_secs_f64());
-    }
-    median(&mut t)
+fn build(scans: &Scans) -> OccupancyMap {
+    let mut map = OccupancyMap::new(0.1).expect("map");
+    insert_all(&mut map, scans);
+    map
 }
 
-/// Median (first pass, sixth pass) seconds inserting the same scans six times over.
-fn time_saturate(scans: &Scans, reps: usize) -> (f64, f64) {
+/// Seconds to build the map of a recording from empty, one figure per repetition.
+fn time_insert(scans: &Scans, reps: usize) -> Vec<f64> {
+    (0..reps)
+        .map(|_| {
+            let mut map = OccupancyMap::new(0.1).expect("map");
+            let s = Instant::now();
+            insert_all(&mut map, scans);
+            s.elapsed().as_secs_f64()
+        })
+        .collect()
+}
+
+/// (first pass, sixth pass) seconds inserting the same scans six times over.
+fn time_saturate(scans: &Scans, reps: usize) -> (Vec<f64>, Vec<f64>) {
     let (mut first, mut sixth) = (Vec::new(), Vec::new());
     for _ in 0..reps {
         let mut map = OccupancyMap::new(0.1).expect("map");
@@ -100,63 +114,389 @@ fn time_saturate(scans: &Scans, reps: usize) -> (f64, f64) {
             let s = Instant::now();
             insert_all(&mut map, scans);
             let e = s.elapsed().as_secs_f64();
-            if pass == 0 {
-                first.push(e);
-            }
-            if pass == 5 {
-                sixth.push(e);
+            match pass {
+                0 => first.push(e),
+                5 => sixth.push(e),
+                _ => {}
             }
         }
     }
-    (median(&mut first), median(&mut sixth))
+    (first, sixth)
+}
+
+fn ms(s: f64) -> String {
+    if s < 0.01 {
+        format!("{:.2} ms", s * 1e3)
+    } else {
+        format!("{:.1} ms", s * 1e3)
+    }
+}
+
+fn ns(v: f64) -> String {
+    if v < 10_000.0 {
+        format!("{v:.0} ns")
+    } else {
+        format!("{:.1} µs", v / 1e3)
+    }
+}
+
+/// Deterministic pseudo-random numbers (SplitMix64).
+struct Rng(u64);
+impl Rng {
+    fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+}
+
+/// Box state by checking every finest voxel with a point lookup (the naive reference).
+fn query_by_points(map: &OccupancyMap, min: [f64; 3], max: [f64; 3]) -> BoxState {
+    let (lo, hi) = map.box_keys(min, max).expect("box");
+    let d = map.depth();
+    let mut unknown = false;
+    for x in lo[0]..=hi[0] {
+        for y in lo[1]..=hi[1] {
+            for z in lo[2]..=hi[2] {
+                match map.search_key([x as i32, y as i32, z as i32], d) {
+                    Some(n) if map.model().is_occupied(n.logodds) => return BoxState::Occupied,
+                    Some(_) => {}
+                    None => unknown = true,
+                }
+            }
+        }
+    }
+    if unknown {
+        BoxState::Unknown
+    } else {
+        BoxState::Free
+    }
+}
+
+/// Box state by iterating the leaves that overlap the box.
+fn query_by_leaves(map: &OccupancyMap, min: [f64; 3], max: [f64; 3]) -> BoxState {
+    let (lo, hi) = map.box_keys(min, max).expect("box");
+    let want: u64 = (0..3).map(|i| (hi[i] - lo[i] + 1) as u64).product();
+    let mut occupied = false;
+    let mut covered = 0u64;
+    map.visit_leaves(min, max, None, |l| {
+        occupied |= map.model().is_occupied(l.logodds);
+        let mut vol = 1u64;
+        for i in 0..3 {
+            let a = i64::from(l.key_min[i]).max(lo[i]);
+            let b = (i64::from(l.key_min[i]) + l.edge_voxels as i64 - 1).min(hi[i]);
+            vol *= (b - a + 1).max(0) as u64;
+        }
+        covered += vol;
+    })
+    .expect("box");
+    if occupied {
+        BoxState::Occupied
+    } else if covered < want {
+        BoxState::Unknown
+    } else {
+        BoxState::Free
+    }
+}
+
+/// Median nanoseconds of `f` over `reps` calls, with its answer.
+fn time_ns(reps: usize, mut f: impl FnMut() -> BoxState) -> (f64, BoxState) {
+    let mut t = Vec::with_capacity(reps);
+    let mut answer = BoxState::Free;
+    for _ in 0..reps {
+        let s = Instant::now();
+        answer = std::hint::black_box(f());
+        t.push(s.elapsed().as_nanos() as f64);
+    }
+    (median(&t), answer)
+}
+
+fn machine_note() -> String {
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split(':').nth(1))
+                .map(|m| m.trim().to_owned())
+        })
+        .unwrap_or_else(|| "unknown CPU".into());
+    let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
+    format!("{cores} cores ({cpu}); Canopy built with cargo's bench profile; OctoMap 1.9 from Debian (liboctomap-dev), compiled -O2")
 }
 
 fn main() {
     let args = args();
     let want = |what: &str| args.only.as_deref().is_none_or(|o| o == what);
     let reps = if args.quick { 3 } else { 7 };
-    let names = ["velodyne_vlp16", "octomap_scan", "ouster_os1_128"];
     let rec = std::env::var("CANOPY_BENCH_RECORDING").ok();
+    let names = ["velodyne_vlp16", "octomap_scan", "ouster_os1_128"];
     let all: Vec<Scans> = names
         .iter()
         .filter(|n| rec.as_deref().is_none_or(|r| r == **n))
         .map(|n| load(n))
         .collect();
+    let bin = if args.octomap {
+        match octomap::build() {
+            Ok(b) => Some(b),
+            Err(e) => {
+                eprintln!("OctoMap comparison skipped: {e}");
+                None
+            }
+        }
+    } else {
+        None
+    };
     let mut report = String::new();
-    let mut line = |s: String| {
+    let mut out = |s: String| {
         println!("{s}");
         report.push_str(&s);
         report.push('\n');
     };
+    out(format!("Machine: {}.\n", machine_note()));
+    let bonxai = |name: &str| match name {
+        "velodyne_vlp16" => Some(0.093),
+        "octomap_scan" => Some(0.066),
+        "ouster_os1_128" => Some(1.53),
+        _ => None,
+    };
+    let mut octo_memory: Vec<(&str, u64, u64)> = Vec::new();
 
     if want("insert") {
-        line("| recording | points | Canopy insert (median) | points/s |".into());
-        line("|---|---|---|---|".into());
+        out("### Insertion at 0.1 m, single-threaded, map built from empty\n".into());
+        out("| recording | points | Canopy | OctoMap | OctoMap / Canopy | Bonxai (data README) | Bonxai / Canopy |".into());
+        out("|---|---|---|---|---|---|---|".into());
         for scans in &all {
-            let r = if scans.name == "ouster_os1_128" {
-                reps.min(3)
-            } else {
-                reps
-            };
-            let t = time_insert(scans, r);
-            line(format!(
-                "| {} | {} | {:.1} ms | {:.2} M |",
+            let big = scans.name == "ouster_os1_128";
+            let r = if big { reps.min(3) } else { reps };
+            let ours = median(&time_insert(scans, r));
+            let octo = bin.as_ref().and_then(|b| {
+                let r = if big { 1 } else { reps.min(5) };
+                match octomap::insert(b, &scans.graph, 0.1, 1, r) {
+                    Ok(res) => {
+                        octo_memory.push((scans.name, res.memory_bytes, res.nodes));
+                        let firsts: Vec<f64> = res.pass_seconds.iter().map(|p| p[0]).collect();
+                        Some(median(&firsts))
+                    }
+                    Err(e) => {
+                        eprintln!("OctoMap insert failed: {e}");
+                        None
+                    }
+                }
+            });
+            let b = bonxai(scans.name);
+            out(format!(
+                "| {} | {} | {} | {} | {} | {} | {} |",
                 scans.name,
                 scans.points,
-                t * 1e3,
-                scans.points as f64 / t / 1e6
+                ms(ours),
+                octo.map_or("-".into(), ms),
+                octo.map_or("-".into(), |o| format!("{:.1}x", o / ours)),
+                b.map_or("-".into(), ms),
+                b.map_or("-".into(), |b| format!("{:.2}x", b / ours)),
             ));
         }
+        out(String::new());
     }
+
     if want("saturate") {
-        let (a, b) = time_saturate(&all[0], reps.min(5));
-        line(format!(
-            "saturation, {}: first pass {:.1} ms, sixth pass {:.1} ms, ratio {:.1}x",
-            all[0].name,
-            a * 1e3,
-            b * 1e3,
-            a / b
+        if let Some(scans) = all.iter().find(|s| s.name == "velodyne_vlp16") {
+            out("### Re-inserting saturated space (VLP-16 rotation, six passes into one map)\n".into());
+            let (first, sixth) = time_saturate(scans, reps.min(5));
+            let (a, b) = (median(&first), median(&sixth));
+            out("| | first pass | sixth pass | first / sixth |".into());
+            out("|---|---|---|---|".into());
+            out(format!("| Canopy | {} | {} | {:.2}x |", ms(a), ms(b), a / b));
+            if let Some(bin) = &bin {
+                match octomap::insert(bin, &scans.graph, 0.1, 6, reps.min(3)) {
+                    Ok(res) => {
+                        let f: Vec<f64> = res.pass_seconds.iter().map(|p| p[0]).collect();
+                        let s: Vec<f64> = res.pass_seconds.iter().map(|p| p[5]).collect();
+                        let (fa, sb) = (median(&f), median(&s));
+                        out(format!("| OctoMap | {} | {} | {:.2}x |", ms(fa), ms(sb), fa / sb));
+                        out(format!(
+                            "\nSixth pass, OctoMap / Canopy: {:.1}x.",
+                            sb / b
+                        ));
+                    }
+                    Err(e) => eprintln!("OctoMap saturation run failed: {e}"),
+                }
+            }
+            out(String::new());
+        }
+    }
+
+    if want("cores") {
+        out("### Both cores: two maps built at once, one per thread\n".into());
+        out("| recording | one map, one thread | two maps, two threads (wall) | throughput gain |".into());
+        out("|---|---|---|---|".into());
+        for scans in &all {
+            let r = if scans.name == "ouster_os1_128" { 1 } else { reps.min(5) };
+            let one = median(&time_insert(scans, r));
+            let two: Vec<f64> = (0..r)
+                .map(|_| {
+                    let s = Instant::now();
+                    std::thread::scope(|sc| {
+                        for _ in 0..2 {
+                            sc.spawn(|| {
+                                std::hint::black_box(build(scans));
+                            });
+                        }
+                    });
+                    s.elapsed().as_secs_f64()
+                })
+                .collect();
+            let two = median(&two);
+            out(format!(
+                "| {} | {} | {} | {:.2}x |",
+                scans.name,
+                ms(one),
+                ms(two),
+                2.0 * one / two
+            ));
+        }
+        out(String::new());
+    }
+
+    if want("memory") {
+        out("### Memory of the built map\n".into());
+        out("| recording | nodes | Canopy bytes | bytes / node | OctoMap bytes (memoryUsage) | Canopy / OctoMap |".into());
+        out("|---|---|---|---|---|---|".into());
+        for scans in &all {
+            let map = build(scans);
+            let st = map.stats();
+            let octo = octo_memory.iter().find(|m| m.0 == scans.name).copied().or_else(|| {
+                let b = bin.as_ref()?;
+                let r = octomap::insert(b, &scans.graph, 0.1, 1, 1).ok()?;
+                Some((scans.name, r.memory_bytes, r.nodes))
+            });
+            if let Some((_, _, nodes)) = octo {
+                assert_eq!(nodes, st.nodes, "{}: node counts differ from OctoMap", scans.name);
+            }
+            out(format!(
+                "| {} | {} | {:.1} MB | {:.1} | {} | {} |",
+                scans.name,
+                st.nodes,
+                st.memory_bytes as f64 / 1e6,
+                st.memory_bytes as f64 / st.nodes as f64,
+                octo.map_or("-".into(), |o| format!("{:.1} MB", o.1 as f64 / 1e6)),
+                octo.map_or("-".into(), |o| format!("{:.2}", st.memory_bytes as f64 / o.1 as f64)),
+            ));
+        }
+        out(String::new());
+    }
+
+    if want("query") {
+        if let Some(scans) = all.iter().find(|s| s.name == "ouster_os1_128") {
+            query_bench(scans, &bin, args.quick, &mut out);
+        }
+    }
+
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("benches/results");
+    if args.only.is_none() && rec.is_none() && std::fs::create_dir_all(&dir).is_ok() {
+        let path = dir.join("latest.md");
+        let mut text = String::from("# Canopy map engine benchmark (raw output)\n\n");
+        let _ = writeln!(text, "`cargo bench -p canopy-server --bench map{}`\n", if args.quick { " -- --quick" } else { "" });
+        text.push_str(&report);
+        if std::fs::write(&path, text).is_ok() {
+            println!("(kept in {})", path.display());
+        }
+    }
+}
+
+fn query_bench(scans: &Scans, bin: &Option<PathBuf>, quick: bool, out: &mut impl FnMut(String)) {
+    let map = build(scans);
+    // Box centres: random known leaves of the map, so the boxes sit in observed space.
+    let mut centres = Vec::new();
+    map.visit_leaves([-1e4; 3], [1e4; 3], None, |l| {
+        if l.edge_voxels == 1 {
+            centres.push(map.grid().centre(l.key_min));
+        }
+    })
+    .expect("leaves");
+    let mut rng = Rng(42);
+    let n = if quick { 60 } else { 200 };
+    let picks: Vec<[f64; 3]> = (0..n)
+        .map(|_| centres[(rng.next() % centres.len() as u64) as usize])
+        .collect();
+    let ot = std::env::temp_dir().join(format!("canopy-bench-{}.ot", std::process::id()));
+    let wrote = std::fs::File::create(&ot)
+        .ok()
+        .and_then(|f| map.write_ot(std::io::BufWriter::new(f)).ok())
+        .is_some();
+
+    out("### Box queries on the Ouster map (median per box)\n".into());
+    out(format!(
+        "{n} boxes per size, centred on random known voxels. Point lookups and leaf iteration are the naive methods on Canopy's own map; OctoMap's columns run the same two methods in OctoMap on the same map (read from the .ot Canopy wrote, which is byte-identical to OctoMap's).\n"
+    ));
+    out("| cube | Canopy query_box | every voxel by point lookup | ratio | leaves in the box | ratio | OctoMap per-voxel search | ratio | OctoMap leaf iterator | ratio | answers occ/unk/free |".into());
+    out("|---|---|---|---|---|---|---|---|---|---|---|".into());
+    for edge in [0.5f64, 2.0, 8.0] {
+        let boxes: Vec<([f64; 3], [f64; 3])> = picks
+            .iter()
+            .map(|c| (c.map(|v| v - edge / 2.0), c.map(|v| v + edge / 2.0)))
+            .collect();
+        let (mut fast, mut points, mut leaves) = (Vec::new(), Vec::new(), Vec::new());
+        let mut counts = [0usize; 3];
+        let slow_reps = if edge > 4.0 { 1 } else { 3 };
+        for (min, max) in &boxes {
+            let (t, a) = time_ns(101, || map.query_box(*min, *max).expect("box"));
+            let (tp, ap) = time_ns(slow_reps, || query_by_points(&map, *min, *max));
+            let (tl, al) = time_ns(slow_reps.max(3), || query_by_leaves(&map, *min, *max));
+            assert_eq!(a, ap, "box {min:?}..{max:?}: query_box vs point lookups");
+            assert_eq!(a, al, "box {min:?}..{max:?}: query_box vs leaves");
+            counts[match a {
+                BoxState::Occupied => 0,
+                BoxState::Unknown => 1,
+                BoxState::Free => 2,
+            }] += 1;
+            fast.push(t);
+            points.push(tp);
+            leaves.push(tl);
+        }
+        let (f, p, l) = (median(&fast), median(&points), median(&leaves));
+        let octo = if wrote {
+            bin.as_ref().and_then(|b| match octomap::query(b, &ot, &boxes, 3) {
+                Ok(r) => Some(r),
+                Err(e) => {
+                    eprintln!("OctoMap query failed: {e}");
+                    None
+                }
+            })
+        } else {
+            None
+        };
+        if let Some(r) = &octo {
+            for (i, (min, max)) in boxes.iter().enumerate() {
+                let a = map.query_box(*min, *max).expect("box");
+                let code = match a {
+                    BoxState::Free => 0,
+                    BoxState::Unknown => 1,
+                    BoxState::Occupied => 2,
+                };
+                assert_eq!(r.answers[i], code, "OctoMap disagrees on box {min:?}..{max:?}");
+            }
+        }
+        let om = octo.as_ref().map(|r| median(&r.ns_median));
+        let ol = octo.as_ref().map(|r| median(&r.leaf_ns_median));
+        out(format!(
+            "| {edge} m | {} | {} | {:.0}x | {} | {:.0}x | {} | {} | {} | {} | {}/{}/{} |",
+            ns(f),
+            ns(p),
+            p / f,
+            ns(l),
+            l / f,
+            om.map_or("-".into(), ns),
+            om.map_or("-".into(), |o| format!("{:.0}x", o / f)),
+            ol.map_or("-".into(), ns),
+            ol.map_or("-".into(), |o| format!("{:.0}x", o / f)),
+            counts[0],
+            counts[1],
+            counts[2],
         ));
     }
-    let _ = (args.octomap, BoxState::Free, Command::new("true"));
+    let _ = std::fs::remove_file(&ot);
+    out(String::new());
 }

@@ -422,7 +422,7 @@ impl OccupancyMap {
                 Region::Saturated(self.cube_of(k, depth))
             }
             _ => {
-                let b = self.store.materialize(k, &self.model);
+                let b = self.store.materialize_absent(k, &self.model);
                 Region::Dense {
                     brick: b,
                     coord: brick_coord(k),
@@ -562,7 +562,7 @@ impl OccupancyMap {
             _ => {
                 // Even a leaf at clamp max is expanded: a later ray's miss may land
                 // in this voxel and must be cancelled by the hit mark.
-                self.store.materialize(k, &self.model)
+                self.store.materialize_absent(k, &self.model)
             }
         };
         let i = local_index(k);

@@ -169,11 +169,44 @@ impl Brick {
         let mut min = f32::INFINITY;
         let mut max = f32::NEG_INFINITY;
         let mut full = true;
+        // A voxel seen for the first time starts at 0.0 (SPEC §3.4), so its new value is
+        // one of two constants.
+        let fresh_hit = model.update(0.0, model.hit);
+        let fresh_miss = model.update(0.0, model.miss);
         for z in 0..8 {
             let old = self.known[z];
             let (free, occ) = (up.free[z], up.occ[z]);
             let known = old | free | occ;
             full &= known == u64::MAX;
+            if old == 0 {
+                // Fast path: every voxel of this slice is new.
+                let mut bits = known;
+                while bits != 0 {
+                    let b = bits.trailing_zeros();
+                    bits &= bits - 1;
+                    out.push(if occ >> b & 1 == 1 { fresh_hit } else { fresh_miss });
+                }
+                changed += known.count_ones() as usize;
+                let (h, m) = (occ, known & !occ);
+                let mut sat = 0;
+                let mut occupied = 0;
+                for (mask, v) in [(h, fresh_hit), (m, fresh_miss)] {
+                    if mask != 0 {
+                        min = min.min(v);
+                        max = max.max(v);
+                        if v <= model.clamp_min {
+                            sat |= mask;
+                        }
+                        if model.is_occupied(v) {
+                            occupied |= mask;
+                        }
+                    }
+                }
+                self.known[z] = known;
+                hot.words[z][0] = sat;
+                self.occ[z] = occupied;
+                continue;
+            }
             let mut sat = 0u64;
             let mut occupied = 0u64;
             let mut bits = known;
@@ -514,6 +547,11 @@ impl Store {
         if let Some(&b) = self.index.get(&pack(brick_coord(k))) {
             return b;
         }
+        self.materialize_absent(k, model)
+    }
+
+    /// [`Self::materialize`] when the brick is known not to exist.
+    pub fn materialize_absent(&mut self, k: Key, model: &SensorModel) -> u32 {
         let bd = self.brick_depth();
         let mut parent = ROOT;
         let mut pos = 0u8;
