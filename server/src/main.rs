@@ -3,6 +3,7 @@
 use std::fs::File;
 use std::io::BufWriter;
 use std::path::PathBuf;
+use std::process::ExitCode;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
@@ -28,16 +29,26 @@ enum Command {
         #[arg(long)]
         output: PathBuf,
         /// Voxel edge in metres.
-        #[arg(long, default_value_t = 0.1)]
+        #[arg(long, default_value_t = 0.1, allow_negative_numbers = true)]
         resolution: f64,
         /// Cut rays at this range in metres (default: unlimited).
-        #[arg(long)]
+        #[arg(long, allow_negative_numbers = true)]
         max_range: Option<f64>,
     },
 }
 
-fn main() -> Result<()> {
-    match Cli::parse().command {
+fn main() -> ExitCode {
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
         Command::BuildMap {
             input,
             output,
@@ -69,7 +80,12 @@ fn build_map(
 ) -> Result<()> {
     let format = format_of(output)?;
     let mut map = OccupancyMap::new(resolution).context("--resolution")?;
-    let frames = recording::open(input).with_context(|| format!("opening {}", input.display()))?;
+    if let Some(r) = max_range {
+        if r.is_nan() || r <= 0.0 {
+            bail!("--max-range: max_range must be > 0, got {r}");
+        }
+    }
+    let frames = recording::open(input).with_context(|| format!("--input {}", input.display()))?;
     let mut total = InsertStats::default();
     let mut insert_s = 0.0;
     let mut count = 0usize;

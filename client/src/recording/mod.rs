@@ -210,7 +210,7 @@ impl Frame {
 #[derive(Debug, thiserror::Error)]
 pub enum RecordingError {
     /// The operating system failed to open, list or read a file.
-    #[error("{}: I/O error: {source}", path.display())]
+    #[error("{}: I/O error", path.display())]
     Io {
         /// The file or directory.
         path: PathBuf,

@@ -399,3 +399,5 @@ fn search_cast_and_leaves() {
     assert!(stats.nodes > stats.leaves && stats.leaves > 0);
     assert!(stats.bounds_m.is_some());
 }
+
+mod cli;
