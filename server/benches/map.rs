@@ -303,23 +303,33 @@ fn main() {
 
     if want("saturate") {
         if let Some(scans) = all.iter().find(|s| s.name == "velodyne_vlp16") {
-            out("### Re-inserting saturated space (VLP-16 rotation, six passes into one map)\n".into());
+            out(
+                "### Re-inserting saturated space (VLP-16 rotation, six passes into one map)\n"
+                    .into(),
+            );
             let (first, sixth) = time_saturate(scans, reps.min(5));
             let (a, b) = (median(&first), median(&sixth));
             out("| | first pass | sixth pass | first / sixth |".into());
             out("|---|---|---|---|".into());
-            out(format!("| Canopy | {} | {} | {:.2}x |", ms(a), ms(b), a / b));
+            out(format!(
+                "| Canopy | {} | {} | {:.2}x |",
+                ms(a),
+                ms(b),
+                a / b
+            ));
             if let Some(bin) = &bin {
                 match octomap::insert(bin, &scans.graph, 0.1, 6, reps.min(3)) {
                     Ok(res) => {
                         let f: Vec<f64> = res.pass_seconds.iter().map(|p| p[0]).collect();
                         let s: Vec<f64> = res.pass_seconds.iter().map(|p| p[5]).collect();
                         let (fa, sb) = (median(&f), median(&s));
-                        out(format!("| OctoMap | {} | {} | {:.2}x |", ms(fa), ms(sb), fa / sb));
                         out(format!(
-                            "\nSixth pass, OctoMap / Canopy: {:.1}x.",
-                            sb / b
+                            "| OctoMap | {} | {} | {:.2}x |",
+                            ms(fa),
+                            ms(sb),
+                            fa / sb
                         ));
+                        out(format!("\nSixth pass, OctoMap / Canopy: {:.1}x.", sb / b));
                     }
                     Err(e) => eprintln!("OctoMap saturation run failed: {e}"),
                 }
@@ -330,10 +340,17 @@ fn main() {
 
     if want("cores") {
         out("### Both cores: two maps built at once, one per thread\n".into());
-        out("| recording | one map, one thread | two maps, two threads (wall) | throughput gain |".into());
+        out(
+            "| recording | one map, one thread | two maps, two threads (wall) | throughput gain |"
+                .into(),
+        );
         out("|---|---|---|---|".into());
         for scans in &all {
-            let r = if scans.name == "ouster_os1_128" { 1 } else { reps.min(5) };
+            let r = if scans.name == "ouster_os1_128" {
+                1
+            } else {
+                reps.min(5)
+            };
             let one = median(&time_insert(scans, r));
             let two: Vec<f64> = (0..r)
                 .map(|_| {
@@ -367,13 +384,21 @@ fn main() {
         for scans in &all {
             let map = build(scans);
             let st = map.stats();
-            let octo = octo_memory.iter().find(|m| m.0 == scans.name).copied().or_else(|| {
-                let b = bin.as_ref()?;
-                let r = octomap::insert(b, &scans.graph, 0.1, 1, 1).ok()?;
-                Some((scans.name, r.memory_bytes, r.nodes))
-            });
+            let octo = octo_memory
+                .iter()
+                .find(|m| m.0 == scans.name)
+                .copied()
+                .or_else(|| {
+                    let b = bin.as_ref()?;
+                    let r = octomap::insert(b, &scans.graph, 0.1, 1, 1).ok()?;
+                    Some((scans.name, r.memory_bytes, r.nodes))
+                });
             if let Some((_, _, nodes)) = octo {
-                assert_eq!(nodes, st.nodes, "{}: node counts differ from OctoMap", scans.name);
+                assert_eq!(
+                    nodes, st.nodes,
+                    "{}: node counts differ from OctoMap",
+                    scans.name
+                );
             }
             out(format!(
                 "| {} | {} | {:.1} MB | {:.1} | {} | {} |",
@@ -382,7 +407,10 @@ fn main() {
                 st.memory_bytes as f64 / 1e6,
                 st.memory_bytes as f64 / st.nodes as f64,
                 octo.map_or("-".into(), |o| format!("{:.1} MB", o.1 as f64 / 1e6)),
-                octo.map_or("-".into(), |o| format!("{:.2}", st.memory_bytes as f64 / o.1 as f64)),
+                octo.map_or("-".into(), |o| format!(
+                    "{:.2}",
+                    st.memory_bytes as f64 / o.1 as f64
+                )),
             ));
         }
         out(String::new());
@@ -398,7 +426,11 @@ fn main() {
     if args.only.is_none() && rec.is_none() && std::fs::create_dir_all(&dir).is_ok() {
         let path = dir.join("latest.md");
         let mut text = String::from("# Canopy map engine benchmark (raw output)\n\n");
-        let _ = writeln!(text, "`cargo bench -p canopy-server --bench map{}`\n", if args.quick { " -- --quick" } else { "" });
+        let _ = writeln!(
+            text,
+            "`cargo bench -p canopy-server --bench map{}`\n",
+            if args.quick { " -- --quick" } else { "" }
+        );
         text.push_str(&report);
         if std::fs::write(&path, text).is_ok() {
             println!("(kept in {})", path.display());
@@ -458,13 +490,14 @@ fn query_bench(scans: &Scans, bin: &Option<PathBuf>, quick: bool, out: &mut impl
         }
         let (f, p, l) = (median(&fast), median(&points), median(&leaves));
         let octo = if wrote {
-            bin.as_ref().and_then(|b| match octomap::query(b, &ot, &boxes, 3) {
-                Ok(r) => Some(r),
-                Err(e) => {
-                    eprintln!("OctoMap query failed: {e}");
-                    None
-                }
-            })
+            bin.as_ref()
+                .and_then(|b| match octomap::query(b, &ot, &boxes, 3) {
+                    Ok(r) => Some(r),
+                    Err(e) => {
+                        eprintln!("OctoMap query failed: {e}");
+                        None
+                    }
+                })
         } else {
             None
         };
@@ -476,7 +509,10 @@ fn query_bench(scans: &Scans, bin: &Option<PathBuf>, quick: bool, out: &mut impl
                     BoxState::Unknown => 1,
                     BoxState::Occupied => 2,
                 };
-                assert_eq!(r.answers[i], code, "OctoMap disagrees on box {min:?}..{max:?}");
+                assert_eq!(
+                    r.answers[i], code,
+                    "OctoMap disagrees on box {min:?}..{max:?}"
+                );
             }
         }
         let om = octo.as_ref().map(|r| median(&r.ns_median));

@@ -127,7 +127,12 @@ fn build_map(
     if let Some((lo, hi)) = st.bounds_m {
         println!(
             "bounds: [{:.1}, {:.1}, {:.1}] .. [{:.1}, {:.1}, {:.1}] m ({:.1} x {:.1} x {:.1} m^3)",
-            lo[0], lo[1], lo[2], hi[0], hi[1], hi[2],
+            lo[0],
+            lo[1],
+            lo[2],
+            hi[0],
+            hi[1],
+            hi[2],
             hi[0] - lo[0],
             hi[1] - lo[1],
             hi[2] - lo[2]

@@ -309,7 +309,11 @@ impl OccupancyMap {
                 stats.points_nonfinite += 1;
                 continue;
             }
-            let d = [p[0] - origin_world[0], p[1] - origin_world[1], p[2] - origin_world[2]];
+            let d = [
+                p[0] - origin_world[0],
+                p[1] - origin_world[1],
+                p[2] - origin_world[2],
+            ];
             let dist = f64::from(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
             let (end, hit) = match max_range_m {
                 Some(r) if dist > r => {

@@ -233,7 +233,12 @@ impl OccupancyMap {
         let mut body = Vec::new();
         let mut count = 0u64;
         if self.store.root != Slot::Empty {
-            write_ot_node(&self.store, NodeRef::Slot(self.store.root), &mut body, &mut count);
+            write_ot_node(
+                &self.store,
+                NodeRef::Slot(self.store.root),
+                &mut body,
+                &mut count,
+            );
         }
         w.write_all(header_text(OT_MAGIC, count, self.resolution_m()).as_bytes())
             .and_then(|()| w.write_all(&body))
@@ -279,7 +284,15 @@ impl OccupancyMap {
         let mut read = 0u64;
         if header.size > 0 {
             let h = half_span(OCTOMAP_DEPTH) as i32;
-            read_ot_node(&mut r, &mut map.store, &model, 0, [-h; 3], &mut read, header.size)?;
+            read_ot_node(
+                &mut r,
+                &mut map.store,
+                &model,
+                0,
+                [-h; 3],
+                &mut read,
+                header.size,
+            )?;
         }
         if read != header.size {
             return Err(FileError::SizeMismatch {
@@ -308,7 +321,15 @@ impl OccupancyMap {
         if header.size > 0 {
             let h = half_span(OCTOMAP_DEPTH) as i32;
             read = 1;
-            read_bt_node(&mut r, &mut map.store, &model, 0, [-h; 3], &mut read, header.size)?;
+            read_bt_node(
+                &mut r,
+                &mut map.store,
+                &model,
+                0,
+                [-h; 3],
+                &mut read,
+                header.size,
+            )?;
         }
         if read != header.size {
             return Err(FileError::SizeMismatch {

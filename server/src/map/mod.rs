@@ -19,11 +19,11 @@
 //! assert_eq!(map.query_box([0.0, 1.0, 0.0], [1.0, 2.0, 1.0]).unwrap(), BoxState::Unknown);
 //! ```
 
+mod compare;
 mod insert;
 mod io;
 mod key;
 mod model;
-mod compare;
 mod query;
 pub mod reference;
 mod tree;

@@ -43,9 +43,17 @@ pub type LeafInfo = NodeInfo;
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum RayHit {
     /// The first occupied voxel on the ray; `distance_m` to its centre from the origin.
-    Occupied { key: Key, centre_m: [f64; 3], distance_m: f64 },
+    Occupied {
+        key: Key,
+        centre_m: [f64; 3],
+        distance_m: f64,
+    },
     /// An unknown voxel came first (only when unknown space is not ignored).
-    Unknown { key: Key, centre_m: [f64; 3], distance_m: f64 },
+    Unknown {
+        key: Key,
+        centre_m: [f64; 3],
+        distance_m: f64,
+    },
     /// Nothing occupied within the range.
     Clear,
 }
@@ -76,7 +84,11 @@ pub struct MapStats {
 pub(crate) enum NodeRef {
     Slot(Slot),
     /// `edge` voxels wide (4, 2 or 1) at local offset `lo` of brick `brick`.
-    Sub { brick: u32, lo: [u8; 3], edge: u8 },
+    Sub {
+        brick: u32,
+        lo: [u8; 3],
+        edge: u8,
+    },
 }
 
 /// Child offset of index `i` (x in bit 0, y in bit 1, z in bit 2).
@@ -197,11 +209,7 @@ impl OccupancyMap {
     /// Inclusive key range of the voxels a metric box selects (see the module docs).
     ///
     /// Errors: a non-finite coordinate or an inverted box.
-    pub fn box_keys(
-        &self,
-        min: [f64; 3],
-        max: [f64; 3],
-    ) -> Result<([i64; 3], [i64; 3]), MapError> {
+    pub fn box_keys(&self, min: [f64; 3], max: [f64; 3]) -> Result<([i64; 3], [i64; 3]), MapError> {
         check_box(min, max)?;
         let mut lo = [0i64; 3];
         let mut hi = [0i64; 3];
@@ -297,7 +305,7 @@ impl OccupancyMap {
                         node_lo[1] + off[1] * half,
                         node_lo[2] + off[2] * half,
                     ];
-                    let overlaps = (0..3).all(|i| clo[i] <= hi[i] && clo[i] + half - 1 >= lo[i]);
+                    let overlaps = (0..3).all(|i| clo[i] <= hi[i] && clo[i] + half > lo[i]);
                     if !overlaps {
                         continue;
                     }
@@ -392,9 +400,8 @@ impl OccupancyMap {
             let children = self.store.node_children(node);
             let edge = 1u64 << (d - t);
             if t == depth || children.is_none() {
-                let key_min = k.map(|c| {
-                    (((i64::from(c) + h) as u64 / edge * edge) as i64 - h) as i32
-                });
+                let key_min =
+                    k.map(|c| (((i64::from(c) + h) as u64 / edge * edge) as i64 - h) as i32);
                 return Some(NodeInfo {
                     depth: t,
                     key_min,
@@ -427,7 +434,10 @@ impl OccupancyMap {
         for i in 0..3 {
             for (field, v) in [
                 (["origin.x", "origin.y", "origin.z"][i], origin_m[i]),
-                (["direction.x", "direction.y", "direction.z"][i], direction[i]),
+                (
+                    ["direction.x", "direction.y", "direction.z"][i],
+                    direction[i],
+                ),
             ] {
                 if !v.is_finite() {
                     return Err(MapError::NonFinite {
@@ -440,13 +450,14 @@ impl OccupancyMap {
         if !(max_range_m > 0.0 && max_range_m.is_finite()) {
             return Err(MapError::InvalidMaxRange(max_range_m));
         }
-        let n = f64::from(direction[0]).hypot(f64::from(direction[1])).hypot(f64::from(direction[2]));
+        let n = f64::from(direction[0])
+            .hypot(f64::from(direction[1]))
+            .hypot(f64::from(direction[2]));
         if n == 0.0 {
             return Err(MapError::ZeroDirection);
         }
-        let end = [0, 1, 2].map(|i| {
-            (f64::from(origin_m[i]) + f64::from(direction[i]) / n * max_range_m) as f32
-        });
+        let end = [0, 1, 2]
+            .map(|i| (f64::from(origin_m[i]) + f64::from(direction[i]) / n * max_range_m) as f32);
         let d = self.store.depth;
         let limit_m = self.resolution_m() * half_span(super::key::MAX_DEPTH) as f64;
         let ko = self.grid.key(origin_m).ok_or(MapError::OutOfBounds {
@@ -461,7 +472,11 @@ impl OccupancyMap {
                 + (centre_m[1] - origin64[1]).powi(2)
                 + (centre_m[2] - origin64[2]).powi(2))
             .sqrt();
-            let known = if in_tree(k, d) { self.search_key(k, d) } else { None };
+            let known = if in_tree(k, d) {
+                self.search_key(k, d)
+            } else {
+                None
+            };
             match known {
                 Some(n) if self.model.is_occupied(n.logodds) => Some(RayHit::Occupied {
                     key: k,
@@ -510,7 +525,15 @@ impl OccupancyMap {
         let d = self.store.depth;
         let max_depth = max_depth.unwrap_or(d).min(d);
         let h = half_span(d);
-        self.visit_node(NodeRef::Slot(self.store.root), 0, [-h; 3], lo, hi, max_depth, &mut f);
+        self.visit_node(
+            NodeRef::Slot(self.store.root),
+            0,
+            [-h; 3],
+            lo,
+            hi,
+            max_depth,
+            &mut f,
+        );
         Ok(())
     }
 
@@ -526,7 +549,7 @@ impl OccupancyMap {
         f: &mut impl FnMut(&LeafInfo),
     ) {
         let edge = 1i64 << (self.store.depth - t);
-        if !(0..3).all(|i| node_lo[i] <= hi[i] && node_lo[i] + edge - 1 >= lo[i]) {
+        if !(0..3).all(|i| node_lo[i] <= hi[i] && node_lo[i] + edge > lo[i]) {
             return;
         }
         let s = self.store.node_summary(node);
@@ -606,12 +629,8 @@ impl OccupancyMap {
             memory_bytes: (self.store.memory_bytes() + std::mem::size_of::<Self>()) as u64,
             stored_inner_nodes: self.store.live_nodes() as u64,
             stored_bricks: self.store.live_bricks() as u64,
-            bounds_m: (leaves > 0).then(|| {
-                (
-                    bmin.map(|k| k as f64 * res),
-                    bmax.map(|k| k as f64 * res),
-                )
-            }),
+            bounds_m: (leaves > 0)
+                .then(|| (bmin.map(|k| k as f64 * res), bmax.map(|k| k as f64 * res))),
         }
     }
 }

@@ -114,7 +114,8 @@ impl ReferenceMap {
         }
         for k in free.difference(&occ) {
             let v = self.voxels.get(k).copied().unwrap_or(0.0);
-            self.voxels.insert(*k, self.model.update(v, self.model.miss));
+            self.voxels
+                .insert(*k, self.model.update(v, self.model.miss));
         }
         for k in &occ {
             let v = self.voxels.get(k).copied().unwrap_or(0.0);

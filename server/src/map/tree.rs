@@ -184,7 +184,11 @@ impl Brick {
                 while bits != 0 {
                     let b = bits.trailing_zeros();
                     bits &= bits - 1;
-                    out.push(if occ >> b & 1 == 1 { fresh_hit } else { fresh_miss });
+                    out.push(if occ >> b & 1 == 1 {
+                        fresh_hit
+                    } else {
+                        fresh_miss
+                    });
                 }
                 changed += known.count_ones() as usize;
                 let (h, m) = (occ, known & !occ);
@@ -366,9 +370,7 @@ impl Store {
 
     #[inline]
     pub fn brick_mut(&mut self, b: u32) -> &mut Brick {
-        self.bricks[b as usize]
-            .as_deref_mut()
-            .expect("live brick")
+        self.bricks[b as usize].as_deref_mut().expect("live brick")
     }
 
     pub fn live_bricks(&self) -> usize {
@@ -712,7 +714,11 @@ impl Store {
         if t >= bd {
             let b = self.materialize(k, model);
             let edge = 1i32 << (self.depth - t);
-            let lo = [k[0] & 7 & !(edge - 1), k[1] & 7 & !(edge - 1), k[2] & 7 & !(edge - 1)];
+            let lo = [
+                k[0] & 7 & !(edge - 1),
+                k[1] & 7 & !(edge - 1),
+                k[2] & 7 & !(edge - 1),
+            ];
             let brick = self.brick_mut(b);
             for z in lo[2]..lo[2] + edge {
                 for y in lo[1]..lo[1] + edge {

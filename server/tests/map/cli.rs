@@ -41,7 +41,11 @@ fn build_map_writes_octomaps_files_byte_for_byte() {
             out.to_str().unwrap(),
         ]);
         let stdout = String::from_utf8_lossy(&run.stdout);
-        assert!(run.status.success(), "build-map failed: {stdout} {}", String::from_utf8_lossy(&run.stderr));
+        assert!(
+            run.status.success(),
+            "build-map failed: {stdout} {}",
+            String::from_utf8_lossy(&run.stderr)
+        );
         assert!(stdout.contains("88206 points"), "{stdout}");
         assert!(stdout.contains("407411 nodes"), "{stdout}");
         let a = std::fs::read(&out).unwrap();
@@ -70,7 +74,12 @@ fn build_map_refuses_bad_arguments_clearly() {
 
     let missing = dir.path().join("nothing.graph");
     let out = dir.path().join("m.ot");
-    let run = build_map(&["--input", missing.to_str().unwrap(), "--output", out.to_str().unwrap()]);
+    let run = build_map(&[
+        "--input",
+        missing.to_str().unwrap(),
+        "--output",
+        out.to_str().unwrap(),
+    ]);
     assert!(!run.status.success());
     assert!(String::from_utf8_lossy(&run.stderr).contains("nothing.graph"));
 
@@ -78,7 +87,12 @@ fn build_map_refuses_bad_arguments_clearly() {
     let bytes = std::fs::read(&graph).unwrap();
     let cut = dir.path().join("cut.graph");
     std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
-    let run = build_map(&["--input", cut.to_str().unwrap(), "--output", out.to_str().unwrap()]);
+    let run = build_map(&[
+        "--input",
+        cut.to_str().unwrap(),
+        "--output",
+        out.to_str().unwrap(),
+    ]);
     assert!(!run.status.success());
     let err = String::from_utf8_lossy(&run.stderr);
     assert!(err.contains("offset") || err.contains("byte"), "{err}");

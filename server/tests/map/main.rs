@@ -15,11 +15,18 @@ fn voxels(map: &OccupancyMap) -> HashMap<Key, f32> {
     let big = 1e9;
     map.visit_leaves([-big; 3], [big; 3], None, |leaf| {
         let e = leaf.edge_voxels as i32;
-        assert!(e <= 128, "unexpectedly large leaf in a small test scene: {leaf:?}");
+        assert!(
+            e <= 128,
+            "unexpectedly large leaf in a small test scene: {leaf:?}"
+        );
         for x in 0..e {
             for y in 0..e {
                 for z in 0..e {
-                    let k = [leaf.key_min[0] + x, leaf.key_min[1] + y, leaf.key_min[2] + z];
+                    let k = [
+                        leaf.key_min[0] + x,
+                        leaf.key_min[1] + y,
+                        leaf.key_min[2] + z,
+                    ];
                     out.insert(k, leaf.logodds);
                 }
             }
@@ -43,7 +50,10 @@ fn assert_same(map: &OccupancyMap, reference: &ReferenceMap, context: &str) {
             }
         }
     }
-    let extra = ours.keys().filter(|k| !reference.voxels.contains_key(*k)).count();
+    let extra = ours
+        .keys()
+        .filter(|k| !reference.voxels.contains_key(*k))
+        .count();
     assert_eq!(
         (differing, extra),
         (0, 0),
@@ -82,7 +92,9 @@ prop_compose! {
 fn dense_scene(seed: u64, n: usize) -> Vec<[f32; 3]> {
     let mut s = seed;
     let mut next = move || {
-        s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        s = s
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         ((s >> 33) as f32) / (1u64 << 31) as f32
     };
     (0..n)
@@ -90,7 +102,7 @@ fn dense_scene(seed: u64, n: usize) -> Vec<[f32; 3]> {
             // Points on the faces of a 3.2 m cube around the origin.
             let face = (next() * 6.0) as usize % 6;
             let (a, b) = (next() * 3.2 - 1.6, next() * 3.2 - 1.6);
-            let s = if face % 2 == 0 { 1.6 } else { -1.6 };
+            let s = if face.is_multiple_of(2) { 1.6 } else { -1.6 };
             match face / 2 {
                 0 => [s, a, b],
                 1 => [a, s, b],
@@ -156,9 +168,15 @@ fn ray_quirk_of_octomap_is_reproduced() {
     let mut map = OccupancyMap::new(0.1).unwrap();
     let s = map.insert_scan(&[[0.0, 2.0, 0.0]], [0.0; 3], None).unwrap();
     assert_eq!(s.voxels_updated, 20);
-    assert_eq!(map.logodds_at([0.05, 1.85, 0.05]).unwrap(), Some(map.model().miss));
+    assert_eq!(
+        map.logodds_at([0.05, 1.85, 0.05]).unwrap(),
+        Some(map.model().miss)
+    );
     assert_eq!(map.logodds_at([0.05, 1.95, 0.05]).unwrap(), None);
-    assert_eq!(map.logodds_at([0.05, 2.05, 0.05]).unwrap(), Some(map.model().hit));
+    assert_eq!(
+        map.logodds_at([0.05, 2.05, 0.05]).unwrap(),
+        Some(map.model().hit)
+    );
 }
 
 #[test]
@@ -169,10 +187,18 @@ fn saturated_space_is_crossed_by_jumps_with_the_same_result() {
     let mut plain = OccupancyMap::new(0.1).unwrap();
     let mut jumps = 0;
     for _ in 0..8 {
-        jumps = fast.insert_scan(&points, origin, None).unwrap().saturated_leaves_crossed;
-        plain.insert_scan_with(&points, origin, None, InsertMode::PerVoxel).unwrap();
+        jumps = fast
+            .insert_scan(&points, origin, None)
+            .unwrap()
+            .saturated_leaves_crossed;
+        plain
+            .insert_scan_with(&points, origin, None, InsertMode::PerVoxel)
+            .unwrap();
     }
-    assert!(jumps > 1000, "expected rays to jump saturated leaves, got {jumps}");
+    assert!(
+        jumps > 1000,
+        "expected rays to jump saturated leaves, got {jumps}"
+    );
     assert_eq!(fast.count_differing_voxels(&plain), 0);
     let mut reference = ReferenceMap::new(0.1).unwrap();
     for _ in 0..8 {
@@ -199,15 +225,23 @@ fn root_grows_for_far_points_and_keeps_keys() {
     assert!(s.levels_grown >= 1);
     assert_eq!(map.depth(), 17);
     assert_same(&map, &reference, "after growth");
-    assert!(matches!(map.write_ot(Vec::new()), Err(FileError::TooDeep { depth: 17 })));
+    assert!(matches!(
+        map.write_ot(Vec::new()),
+        Err(FileError::TooDeep { depth: 17 })
+    ));
     // ±100 km at 0.1 m.
     let mut map = OccupancyMap::new(0.1).unwrap();
     let s = map
-        .insert_scan(&[[100_000.0, -100_000.0, 5.0]], [99_990.0, -99_990.0, 5.0], None)
+        .insert_scan(
+            &[[100_000.0, -100_000.0, 5.0]],
+            [99_990.0, -99_990.0, 5.0],
+            None,
+        )
         .unwrap();
     assert_eq!(s.points_used, 1);
     assert_eq!(
-        map.query_box([100_000.0, -100_000.0, 5.0], [100_000.05, -99_999.95, 5.05]).unwrap(),
+        map.query_box([100_000.0, -100_000.0, 5.0], [100_000.05, -99_999.95, 5.05])
+            .unwrap(),
         BoxState::Occupied
     );
 }
@@ -229,13 +263,16 @@ fn non_finite_and_huge_points_are_skipped_and_counted() {
     assert_eq!(map.depth(), 16);
     assert!(matches!(
         map.insert_scan(&pts, [f32::NAN, 0.0, 0.0], None),
-        Err(MapError::NonFinite { field: "origin.x", .. })
+        Err(MapError::NonFinite {
+            field: "origin.x",
+            ..
+        })
     ));
     assert!(matches!(
         map.insert_scan(&pts, [0.0; 3], Some(-1.0)),
         Err(MapError::InvalidMaxRange(_))
     ));
-    assert!(matches!(map.insert_scan(&pts, [0.0; 3], Some(f64::NAN)), Err(_)));
+    assert!(map.insert_scan(&pts, [0.0; 3], Some(f64::NAN)).is_err());
     // The map is untouched by the refused calls.
     assert_eq!(map.stats().nodes, {
         let mut m = OccupancyMap::new(0.1).unwrap();
@@ -259,8 +296,14 @@ fn bad_boxes_are_errors() {
         map.query_box([0.0, 0.0, 0.0], [1.0, 1.0, f64::INFINITY]),
         Err(MapError::NonFinite { field: "max.z", .. })
     ));
-    assert_eq!(map.query_box([0.0; 3], [1.0; 3]).unwrap(), BoxState::Unknown);
-    assert_eq!(map.query_box([1e12; 3], [2e12; 3]).unwrap(), BoxState::Unknown);
+    assert_eq!(
+        map.query_box([0.0; 3], [1.0; 3]).unwrap(),
+        BoxState::Unknown
+    );
+    assert_eq!(
+        map.query_box([1e12; 3], [2e12; 3]).unwrap(),
+        BoxState::Unknown
+    );
 }
 
 fn small_map() -> OccupancyMap {
@@ -333,10 +376,16 @@ fn truncated_and_corrupt_files_give_offsets() {
     bad.extend_from_slice(&ot[header_len..]);
     assert!(OccupancyMap::read_ot(&bad[..]).is_err());
     // Wrong magic, and a .bt given to the .ot reader.
-    assert!(matches!(OccupancyMap::read_ot(&b"hello\n"[..]), Err(FileError::BadMagic { .. })));
+    assert!(matches!(
+        OccupancyMap::read_ot(&b"hello\n"[..]),
+        Err(FileError::BadMagic { .. })
+    ));
     let mut bt = Vec::new();
     map.write_bt(&mut bt).unwrap();
-    assert!(matches!(OccupancyMap::read_ot(&bt[..]), Err(FileError::BadMagic { .. })));
+    assert!(matches!(
+        OccupancyMap::read_ot(&bt[..]),
+        Err(FileError::BadMagic { .. })
+    ));
     // Random byte flips in the body never panic.
     let mut s = 12345u64;
     for _ in 0..200 {
@@ -356,7 +405,9 @@ fn truncated_and_corrupt_files_give_offsets() {
 fn search_cast_and_leaves() {
     let map = small_map();
     // The walls of the dense scene are occupied at ±1.6 m.
-    let hit = map.cast_ray([0.0, 0.0, 0.0], [1.0, 0.0, 0.0], 10.0, true).unwrap();
+    let hit = map
+        .cast_ray([0.0, 0.0, 0.0], [1.0, 0.0, 0.0], 10.0, true)
+        .unwrap();
     match hit {
         canopy_server::map::RayHit::Occupied { centre_m, .. } => {
             assert!((centre_m[0] - 1.65).abs() < 0.06, "{centre_m:?}")
@@ -368,7 +419,8 @@ fn search_cast_and_leaves() {
         canopy_server::map::RayHit::Clear
     ));
     assert!(matches!(
-        map.cast_ray([0.0; 3], [0.0, 0.0, 1.0], 10.0, false).unwrap(),
+        map.cast_ray([0.0; 3], [0.0, 0.0, 1.0], 10.0, false)
+            .unwrap(),
         canopy_server::map::RayHit::Unknown { .. } | canopy_server::map::RayHit::Occupied { .. }
     ));
     assert!(matches!(
@@ -389,7 +441,7 @@ fn search_cast_and_leaves() {
     map.visit_leaves(min, max, None, |l| {
         for i in 0..3 {
             let a = i64::from(l.key_min[i]);
-            assert!(a <= hi[i] && a + l.edge_voxels as i64 - 1 >= lo[i]);
+            assert!(a <= hi[i] && a + l.edge_voxels as i64 > lo[i]);
         }
         n += 1;
     })

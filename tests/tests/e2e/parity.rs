@@ -39,10 +39,16 @@ fn parity(name: &str) {
     // Byte for byte: Canopy's .ot and .bt against graph2tree's files.
     let mut ot = Vec::new();
     ours.write_ot(&mut ot).unwrap();
-    assert!(ot == std::fs::read(&ref_ot).unwrap(), "{name}: .ot bytes differ");
+    assert!(
+        ot == std::fs::read(&ref_ot).unwrap(),
+        "{name}: .ot bytes differ"
+    );
     let mut bt = Vec::new();
     ours.write_bt(&mut bt).unwrap();
-    assert!(bt == std::fs::read(&ref_bt).unwrap(), "{name}: .bt bytes differ");
+    assert!(
+        bt == std::fs::read(&ref_bt).unwrap(),
+        "{name}: .bt bytes differ"
+    );
 
     // OctoMap's .bt read back: the same occupancy everywhere (values become the clamps).
     let ml = OccupancyMap::read_bt(BufReader::new(File::open(&ref_bt).unwrap())).unwrap();
@@ -80,7 +86,10 @@ fn kitti_layout_gives_the_graphs_map() {
         let known = from_graph.stats().leaves;
         println!("{name}: {differing} voxels differ between the graph and KITTI layouts");
         if name != "octomap_scan" {
-            assert!(differing * 10_000 < known, "{name}: {differing} differing voxels");
+            assert!(
+                differing * 10_000 < known,
+                "{name}: {differing} differing voxels"
+            );
         } else {
             assert_eq!(differing, 0, "{name}");
         }
