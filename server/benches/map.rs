@@ -155,13 +155,12 @@ impl Rng {
 /// Box state by checking every finest voxel with a point lookup (the naive reference).
 fn query_by_points(map: &OccupancyMap, min: [f64; 3], max: [f64; 3]) -> BoxState {
     let (lo, hi) = map.box_keys(min, max).expect("box");
-    let d = map.depth();
     let mut unknown = false;
     for x in lo[0]..=hi[0] {
         for y in lo[1]..=hi[1] {
             for z in lo[2]..=hi[2] {
-                match map.search_key([x as i32, y as i32, z as i32], d) {
-                    Some(n) if map.model().is_occupied(n.logodds) => return BoxState::Occupied,
+                match map.voxel_logodds([x as i32, y as i32, z as i32]) {
+                    Some(v) if map.model().is_occupied(v) => return BoxState::Occupied,
                     Some(_) => {}
                     None => unknown = true,
                 }

@@ -418,7 +418,32 @@ impl OccupancyMap {
 
     /// Log-odds of the voxel holding the point, `None` if unknown or outside the map.
     pub fn logodds_at(&self, point_m: [f64; 3]) -> Result<Option<f32>, MapError> {
-        Ok(self.search(point_m, 0)?.map(|n| n.logodds))
+        for (i, &c) in point_m.iter().enumerate() {
+            if !c.is_finite() {
+                return Err(MapError::NonFinite {
+                    field: ["point.x", "point.y", "point.z"][i],
+                    value: c,
+                });
+            }
+        }
+        let k = [0, 1, 2].map(|i| self.grid.key_axis(point_m[i]));
+        Ok(match k {
+            [Some(x), Some(y), Some(z)] => self.voxel_logodds([x, y, z]),
+            _ => None,
+        })
+    }
+
+    /// Log-odds of one voxel by key, `None` if unknown or outside the tree. The fast point
+    /// lookup: one walk down the stored nodes, no canonical-tree bookkeeping.
+    pub fn voxel_logodds(&self, k: Key) -> Option<f32> {
+        if !in_tree(k, self.store.depth) {
+            return None;
+        }
+        match self.store.find(k) {
+            super::tree::Found::Brick(b) => self.store.brick(b).value(super::tree::local_index(k)),
+            super::tree::Found::Leaf { value, .. } => Some(value),
+            super::tree::Found::Empty { .. } => None,
+        }
     }
 
     /// Casts a ray from `origin_m` along `direction` and reports the first occupied voxel

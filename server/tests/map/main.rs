@@ -135,6 +135,26 @@ proptest! {
         prop_assert!(a == b, "the two insertion paths wrote different .ot files");
     }
 
+    /// Root growth: points beyond OctoMap's 16-level cube (±327.68 m at 1 cm) grow the
+    /// tree, and the map still matches the reference, keys unchanged.
+    #[test]
+    fn growth_matches_reference(
+        near in prop::collection::vec(point(2.0), 1..20),
+        far in prop::collection::vec([-700.0f32..700.0, -700.0f32..700.0, -3.0f32..3.0], 1..3),
+        origin in point(1.0),
+    ) {
+        let mut map = OccupancyMap::new(0.01).unwrap();
+        let mut reference = ReferenceMap::new(0.01).unwrap();
+        for scan in [&near, &far, &near] {
+            let s = map.insert_scan(scan, origin, None).unwrap();
+            reference.insert_scan(scan, origin, None);
+            prop_assert_eq!(s.points_used, scan.len());
+        }
+        let grew = far.iter().any(|p| p.iter().any(|c| c.abs() >= 327.0));
+        prop_assert!(!grew || map.depth() > 16);
+        assert_same(&map, &reference, "after growth");
+    }
+
     /// Box queries against brute force over the reference's voxels.
     #[test]
     fn box_queries_match_brute_force(
