@@ -247,7 +247,7 @@ impl OccupancyMap {
             clo[i] = lo[i].max(-h);
             chi[i] = hi[i].min(h - 1);
         }
-        let r = self.query_slot(self.store.root, 0, [-h; 3], clo, chi);
+        let r = self.query_slot(self.store.root, 0, [-h; 3], clo, chi, !outside);
         if outside && r == BoxState::Free {
             BoxState::Unknown
         } else {
@@ -255,6 +255,9 @@ impl OccupancyMap {
         }
     }
 
+    /// `need_unknown`: whether finding an unknown voxel still matters (it stops mattering
+    /// once one was found: then only an occupied voxel can change the answer, so subtrees
+    /// whose max is below the threshold are skipped without a look).
     fn query_slot(
         &self,
         slot: Slot,
@@ -262,6 +265,7 @@ impl OccupancyMap {
         node_lo: [i64; 3],
         lo: [i64; 3],
         hi: [i64; 3],
+        need_unknown: bool,
     ) -> BoxState {
         let thr = self.model.occupancy_threshold;
         match slot {
@@ -273,19 +277,24 @@ impl OccupancyMap {
                     BoxState::Free
                 }
             }
-            Slot::Brick(b) => self.query_brick(b, node_lo, lo, hi),
+            Slot::Brick(b) => {
+                let s = self.store.brick(b).summary;
+                if !need_unknown && s.max < thr {
+                    return BoxState::Free;
+                }
+                self.query_brick(b, node_lo, lo, hi)
+            }
             Slot::Inner(n) => {
                 let node = &self.store.nodes[n as usize];
                 let s = node.summary;
-                if s.full {
-                    if s.max < thr {
-                        return BoxState::Free;
-                    }
-                    if s.min >= thr {
-                        return BoxState::Occupied;
-                    }
+                if s.max < thr && (s.full || !need_unknown) {
+                    return BoxState::Free;
                 }
-                let edge = 1i64 << (self.store.depth - t);
+                if s.full && s.min >= thr {
+                    return BoxState::Occupied;
+                }
+                let shift = self.store.depth - t;
+                let edge = 1i64 << shift;
                 let inside = (0..3).all(|i| lo[i] <= node_lo[i] && node_lo[i] + edge - 1 <= hi[i]);
                 if inside {
                     return if s.max >= thr {
@@ -296,23 +305,31 @@ impl OccupancyMap {
                         BoxState::Free
                     };
                 }
+                // Only the children the box reaches: per axis, the halves from the one
+                // holding the box's low end to the one holding its high end.
                 let half = edge / 2;
+                let range = |i: usize| -> (usize, usize) {
+                    let mid = node_lo[i] + half;
+                    (usize::from(lo[i] >= mid), usize::from(hi[i] >= mid))
+                };
+                let (rx, ry, rz) = (range(0), range(1), range(2));
                 let mut result = BoxState::Free;
-                for (c, &child) in node.children.iter().enumerate() {
-                    let off = child_offset(c);
-                    let clo = [
-                        node_lo[0] + off[0] * half,
-                        node_lo[1] + off[1] * half,
-                        node_lo[2] + off[2] * half,
-                    ];
-                    let overlaps = (0..3).all(|i| clo[i] <= hi[i] && clo[i] + half > lo[i]);
-                    if !overlaps {
-                        continue;
-                    }
-                    match self.query_slot(child, t + 1, clo, lo, hi) {
-                        BoxState::Occupied => return BoxState::Occupied,
-                        BoxState::Unknown => result = BoxState::Unknown,
-                        BoxState::Free => {}
+                for z in rz.0..=rz.1 {
+                    for y in ry.0..=ry.1 {
+                        for x in rx.0..=rx.1 {
+                            let c = x | y << 1 | z << 2;
+                            let clo = [
+                                node_lo[0] + x as i64 * half,
+                                node_lo[1] + y as i64 * half,
+                                node_lo[2] + z as i64 * half,
+                            ];
+                            let need = need_unknown && result == BoxState::Free;
+                            match self.query_slot(node.children[c], t + 1, clo, lo, hi, need) {
+                                BoxState::Occupied => return BoxState::Occupied,
+                                BoxState::Unknown => result = BoxState::Unknown,
+                                BoxState::Free => {}
+                            }
+                        }
                     }
                 }
                 result
