@@ -98,30 +98,48 @@ pub(crate) fn child_offset(i: usize) -> [i64; 3] {
 }
 
 impl Store {
-    /// Summary of a brick sub-cube.
+    /// Summary of a brick sub-cube, from the masks: per z-slice, the sub-cube's bits, and
+    /// each known voxel's value found by its rank.
     pub(crate) fn sub_summary(&self, brick: u32, lo: [u8; 3], edge: u8) -> Summary {
         let b = self.brick(brick);
         if edge == 8 {
             return b.summary;
         }
+        if edge == 1 {
+            let i = usize::from(lo[0]) | usize::from(lo[1]) << 3 | usize::from(lo[2]) << 6;
+            return match b.value(i) {
+                Some(v) => Summary {
+                    min: v,
+                    max: v,
+                    full: true,
+                },
+                None => Summary::NONE,
+            };
+        }
+        let e = u32::from(edge);
+        let row = ((1u64 << e) - 1) << lo[0];
+        let mut mask = 0u64;
+        for y in u32::from(lo[1])..u32::from(lo[1]) + e {
+            mask |= row << (8 * y);
+        }
         let mut s = Summary {
             full: true,
             ..Summary::NONE
         };
-        let (e, lo) = (edge as usize, lo.map(usize::from));
-        for z in lo[2]..lo[2] + e {
-            for y in lo[1]..lo[1] + e {
-                for x in lo[0]..lo[0] + e {
-                    let i = x | y << 3 | z << 6;
-                    match b.value(i) {
-                        Some(v) => {
-                            s.min = s.min.min(v);
-                            s.max = s.max.max(v);
-                        }
-                        None => s.full = false,
-                    }
-                }
+        let z0 = usize::from(lo[2]);
+        let mut base: usize = b.known[..z0].iter().map(|k| k.count_ones() as usize).sum();
+        for z in z0..z0 + usize::from(edge) {
+            let known = b.known[z];
+            let mut bits = known & mask;
+            s.full &= bits == mask;
+            while bits != 0 {
+                let bit = bits.trailing_zeros();
+                bits &= bits - 1;
+                let v = b.values[base + (known & ((1u64 << bit) - 1)).count_ones() as usize];
+                s.min = s.min.min(v);
+                s.max = s.max.max(v);
             }
+            base += known.count_ones() as usize;
         }
         s
     }

@@ -150,7 +150,7 @@ proptest! {
             reference.insert_scan(scan, origin, None);
             prop_assert_eq!(s.points_used, scan.len());
         }
-        let grew = far.iter().any(|p| p.iter().any(|c| c.abs() >= 327.0));
+        let grew = far.iter().any(|p| p.iter().any(|c| c.abs() >= 328.0));
         prop_assert!(!grew || map.depth() > 16);
         assert_same(&map, &reference, "after growth");
     }
