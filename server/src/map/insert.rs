@@ -12,7 +12,7 @@
 //! sums), so the rest of the ray is unchanged.
 
 use super::key::{half_span, in_tree, Key, MAX_DEPTH};
-use super::tree::{brick_coord, local_index, BrickUpdate, Found, BRICK_VOXELS, NO_BRICK};
+use super::tree::{brick_coord, local_index, BrickUpdate, Found, Hot, BRICK_VOXELS, NO_BRICK};
 use super::{MapError, OccupancyMap};
 
 /// How to insert a scan.
@@ -462,55 +462,13 @@ impl OccupancyMap {
         loop {
             match region {
                 Region::Dense { brick, coord } => {
-                    // Walk inside this brick until the ray ends or leaves it, with the DDA
-                    // state in scalars (SPEC §3 loop, ties to z then y).
                     let hot = &mut self.store.hot[brick as usize];
-                    let [mut kx, mut ky, mut kz] = walk.k;
-                    let [mut tx, mut ty, mut tz] = walk.t_max;
-                    let [dx, dy, dz] = walk.t_delta;
-                    let [sx, sy, sz] = walk.step;
-                    let [ex, ey, ez] = walk.end;
-                    let len = walk.len;
-                    let mut lx = kx - (coord[0] << 3);
-                    let mut ly = ky - (coord[1] << 3);
-                    let mut lz = kz - (coord[2] << 3);
-                    let mut marked = false;
-                    macro_rules! step {
-                        ($k:ident, $t:ident, $d:ident, $s:ident, $l:ident, $face:expr) => {{
-                            $k += $s;
-                            $t += $d;
-                            $l += $s;
-                            if (kx == ex && ky == ey && kz == ez)
-                                || (tx > len && ty > len && tz > len)
-                            {
-                                break None;
-                            }
-                            if $l as u32 >= 8 {
-                                break Some($face + usize::from($s > 0));
-                            }
-                        }};
-                    }
-                    let exit = loop {
-                        let w = &mut hot.words[lz as usize];
-                        let bit = 1u64 << (lx | ly << 3);
-                        if !EARLY || w[0] & bit == 0 {
-                            w[1] |= bit;
-                            marked = true;
-                        }
-                        if tx < ty {
-                            if tx < tz {
-                                step!(kx, tx, dx, sx, lx, 0)
-                            } else {
-                                step!(kz, tz, dz, sz, lz, 4)
-                            }
-                        } else if ty < tz {
-                            step!(ky, ty, dy, sy, ly, 2)
-                        } else {
-                            step!(kz, tz, dz, sz, lz, 4)
-                        }
+                    // Without saturated voxels in the brick the check can be left out.
+                    let (exit, marked) = if EARLY && hot.words.iter().any(|w| w[0] != 0) {
+                        walk_in_brick::<true>(&mut walk, hot, coord)
+                    } else {
+                        walk_in_brick::<false>(&mut walk, hot, coord)
                     };
-                    walk.k = [kx, ky, kz];
-                    walk.t_max = [tx, ty, tz];
                     let marks = &mut self.store.marks[brick as usize];
                     if marked && !marks.touched {
                         marks.touched = true;
@@ -577,6 +535,67 @@ impl OccupancyMap {
         }
         marks.occ[i >> 6] |= 1 << (i & 63);
     }
+}
+
+/// Walks the ray inside one brick until it ends or leaves the brick, marking the voxels it
+/// passes (with `SKIP_SATURATED`, not those at clamp min), with the DDA state in scalars
+/// (SPEC §3 loop, ties to z then y). Returns the face it leaves by (`None`: the ray ended)
+/// and whether it marked anything. `walk.k` must lie in the brick at `coord`.
+#[inline(always)]
+fn walk_in_brick<const SKIP_SATURATED: bool>(
+    walk: &mut Walk,
+    hot: &mut Hot,
+    coord: Key,
+) -> (Option<usize>, bool) {
+    // Walk inside this brick until the ray ends or leaves it, with the DDA
+    // state in scalars (SPEC §3 loop, ties to z then y).
+    let [mut kx, mut ky, mut kz] = walk.k;
+    let [mut tx, mut ty, mut tz] = walk.t_max;
+    let [dx, dy, dz] = walk.t_delta;
+    let [sx, sy, sz] = walk.step;
+    let [ex, ey, ez] = walk.end;
+    let len = walk.len;
+    let mut lx = kx - (coord[0] << 3);
+    let mut ly = ky - (coord[1] << 3);
+    let mut lz = kz - (coord[2] << 3);
+    let mut marked = false;
+    macro_rules! step {
+        ($k:ident, $t:ident, $d:ident, $s:ident, $l:ident, $face:expr) => {{
+            $k += $s;
+            $t += $d;
+            $l += $s;
+            if (kx == ex && ky == ey && kz == ez)
+                || (tx > len && ty > len && tz > len)
+            {
+                break None;
+            }
+            if $l as u32 >= 8 {
+                break Some($face + usize::from($s > 0));
+            }
+        }};
+    }
+    let exit = loop {
+        let w = &mut hot.words[lz as usize];
+        let bit = 1u64 << (lx | ly << 3);
+        if !SKIP_SATURATED || w[0] & bit == 0 {
+            w[1] |= bit;
+            marked = true;
+        }
+        if tx < ty {
+            if tx < tz {
+                step!(kx, tx, dx, sx, lx, 0)
+            } else {
+                step!(kz, tz, dz, sz, lz, 4)
+            }
+        } else if ty < tz {
+            step!(ky, ty, dy, sy, ly, 2)
+        } else {
+            step!(kz, tz, dz, sz, lz, 4)
+        }
+    };
+    walk.k = [kx, ky, kz];
+    walk.t_max = [tx, ty, tz];
+    (exit, marked)
 }
 
 /// Sensor-to-world transform in f32, as OctoMap's `pose6d::transform`:
