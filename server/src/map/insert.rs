@@ -463,11 +463,16 @@ impl OccupancyMap {
             match region {
                 Region::Dense { brick, coord } => {
                     let hot = &mut self.store.hot[brick as usize];
-                    // Without saturated voxels in the brick the check can be left out.
-                    let (exit, marked) = if EARLY && hot.words.iter().any(|w| w[0] != 0) {
-                        walk_in_brick::<true>(&mut walk, hot, coord)
-                    } else {
-                        walk_in_brick::<false>(&mut walk, hot, coord)
+                    // Without saturated voxels in the brick the check can be left out; and
+                    // the ray can only end near its end voxel (see `walk_in_brick`).
+                    let sat = EARLY && hot.words.iter().any(|w| w[0] != 0);
+                    let eb = brick_coord(walk.end);
+                    let near = (0..3).all(|i| (eb[i] - coord[i]).abs() <= 1);
+                    let (exit, marked) = match (sat, near) {
+                        (true, true) => walk_in_brick::<true, true>(&mut walk, hot, coord),
+                        (true, false) => walk_in_brick::<true, false>(&mut walk, hot, coord),
+                        (false, true) => walk_in_brick::<false, true>(&mut walk, hot, coord),
+                        (false, false) => walk_in_brick::<false, false>(&mut walk, hot, coord),
                     };
                     let marks = &mut self.store.marks[brick as usize];
                     if marked && !marks.touched {
@@ -541,8 +546,13 @@ impl OccupancyMap {
 /// passes (with `SKIP_SATURATED`, not those at clamp min), with the DDA state in scalars
 /// (SPEC §3 loop, ties to z then y). Returns the face it leaves by (`None`: the ray ended)
 /// and whether it marked anything. `walk.k` must lie in the brick at `coord`.
+///
+/// `NEAR`: whether the brick is the end voxel's brick or one of its 26 neighbours. Elsewhere the two
+/// ways a ray ends cannot happen and are not tested: the end key is not in the brick, and
+/// `min(tMax) > len` means the voxel just entered holds the point at distance `len`, the
+/// end point up to f32 rounding (micrometres), so it lies in or next to the end voxel.
 #[inline(always)]
-fn walk_in_brick<const SKIP_SATURATED: bool>(
+fn walk_in_brick<const SKIP_SATURATED: bool, const NEAR: bool>(
     walk: &mut Walk,
     hot: &mut Hot,
     coord: Key,
@@ -564,9 +574,7 @@ fn walk_in_brick<const SKIP_SATURATED: bool>(
             $k += $s;
             $t += $d;
             $l += $s;
-            if (kx == ex && ky == ey && kz == ez)
-                || (tx > len && ty > len && tz > len)
-            {
+            if NEAR && ((kx == ex && ky == ey && kz == ez) || (tx > len && ty > len && tz > len)) {
                 break None;
             }
             if $l as u32 >= 8 {
