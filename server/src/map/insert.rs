@@ -47,8 +47,8 @@ pub struct InsertStats {
 /// Buffers reused from scan to scan.
 #[derive(Debug, Clone, Default)]
 pub(crate) struct Scratch {
-    /// End point of each usable ray, and whether it is a hit.
-    ends: Vec<([f32; 3], bool)>,
+    /// End point of each usable ray, its key, and whether it is a hit.
+    ends: Vec<([f32; 3], Key, bool)>,
     touched: Vec<u32>,
     /// Touched bricks where some value changed.
     changed: Vec<u32>,
@@ -341,7 +341,7 @@ impl OccupancyMap {
                 lo[i] = lo[i].min(ke[i]);
                 hi[i] = hi[i].max(ke[i]);
             }
-            scratch.ends.push((end, hit));
+            scratch.ends.push((end, ke, hit));
         }
         while !(in_tree(lo, self.store.depth) && in_tree(hi, self.store.depth)) {
             self.store.grow();
@@ -352,10 +352,7 @@ impl OccupancyMap {
         // Pass 2: mark.
         let early = mode == InsertMode::EarlyTermination;
         let ends = std::mem::take(&mut scratch.ends);
-        for &(end, hit) in &ends {
-            let Some(ke) = self.grid.key(end) else {
-                continue;
-            };
+        for &(end, ke, hit) in &ends {
             if ke != ko {
                 if early {
                     self.walk_free::<true>(&mut scratch, origin_world, end, ko, ke);
