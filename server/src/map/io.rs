@@ -275,33 +275,7 @@ impl OccupancyMap {
 
     /// Reads an OctoMap `.ot` file into a map with the given sensor model.
     pub fn read_ot_with_model(r: impl Read, model: SensorModel) -> Result<OccupancyMap, FileError> {
-        let mut r = Counted {
-            inner: BufReader::with_capacity(1 << 16, r),
-            offset: 0,
-        };
-        let header = read_header(&mut r, OT_MAGIC, ".ot")?;
-        let mut map = new_map(&header, model, r.offset)?;
-        let mut read = 0u64;
-        if header.size > 0 {
-            let h = half_span(OCTOMAP_DEPTH) as i32;
-            read_ot_node(
-                &mut r,
-                &mut map.store,
-                &model,
-                0,
-                [-h; 3],
-                &mut read,
-                header.size,
-            )?;
-        }
-        if read != header.size {
-            return Err(FileError::SizeMismatch {
-                header: header.size,
-                read,
-            });
-        }
-        map.store.rebuild_summaries(&model);
-        Ok(map)
+        read_file(r, model, OT_MAGIC, ".ot", 0, read_ot_node)
     }
 
     /// Reads an OctoMap `.bt` file: free leaves get clamp min, occupied ones clamp max.
@@ -311,35 +285,59 @@ impl OccupancyMap {
 
     /// Reads an OctoMap `.bt` file into a map with the given sensor model.
     pub fn read_bt_with_model(r: impl Read, model: SensorModel) -> Result<OccupancyMap, FileError> {
-        let mut r = Counted {
-            inner: BufReader::with_capacity(1 << 16, r),
-            offset: 0,
-        };
-        let header = read_header(&mut r, BT_MAGIC, ".bt")?;
-        let mut map = new_map(&header, model, r.offset)?;
-        let mut read = 0u64;
-        if header.size > 0 {
-            let h = half_span(OCTOMAP_DEPTH) as i32;
-            read = 1;
-            read_bt_node(
-                &mut r,
-                &mut map.store,
-                &model,
-                0,
-                [-h; 3],
-                &mut read,
-                header.size,
-            )?;
-        }
-        if read != header.size {
-            return Err(FileError::SizeMismatch {
-                header: header.size,
-                read,
-            });
-        }
-        map.store.rebuild_summaries(&model);
-        Ok(map)
+        // The root is not written as a node of its own in .bt: count it here.
+        read_file(r, model, BT_MAGIC, ".bt", 1, read_bt_node)
     }
+}
+
+/// The reader of one node (and its subtree) of a file body.
+type NodeReader<R> = fn(
+    &mut Counted<BufReader<R>>,
+    &mut Store,
+    &SensorModel,
+    u32,
+    Key,
+    &mut u64,
+    u64,
+) -> Result<(), FileError>;
+
+/// Header, body from the root, node count check, then summaries and pruning.
+fn read_file<R: Read>(
+    r: R,
+    model: SensorModel,
+    magic: &'static str,
+    kind: &'static str,
+    root_count: u64,
+    read_node: NodeReader<R>,
+) -> Result<OccupancyMap, FileError> {
+    let mut r = Counted {
+        inner: BufReader::with_capacity(1 << 16, r),
+        offset: 0,
+    };
+    let header = read_header(&mut r, magic, kind)?;
+    let mut map = new_map(&header, model, r.offset)?;
+    let mut read = 0u64;
+    if header.size > 0 {
+        let h = half_span(OCTOMAP_DEPTH) as i32;
+        read = root_count;
+        read_node(
+            &mut r,
+            &mut map.store,
+            &model,
+            0,
+            [-h; 3],
+            &mut read,
+            header.size,
+        )?;
+    }
+    if read != header.size {
+        return Err(FileError::SizeMismatch {
+            header: header.size,
+            read,
+        });
+    }
+    map.store.rebuild_summaries(&model);
+    Ok(map)
 }
 
 fn new_map(header: &Header, model: SensorModel, offset: u64) -> Result<OccupancyMap, FileError> {
