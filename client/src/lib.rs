@@ -1,7 +1,22 @@
-//! Canopy's client library.
+//! Canopy's client library: [`MapClient`], a typed async client for the `canopy.v1` mapping
+//! service, and the [`recording`] readers that feed it. It links no map engine.
 //!
-//! For now it holds the [`recording`] readers, which stream recorded LiDAR scans as
-//! [`recording::Frame`]s (sensor pose plus points in the sensor frame) from three layouts:
+//! ```no_run
+//! use canopy_client::{recording, IngestOptions, MapClient, Occupancy};
+//!
+//! # async fn demo() -> Result<(), Box<dyn std::error::Error>> {
+//! let client = MapClient::connect("http://127.0.0.1:50051").await?;
+//! let frames = recording::open("scans.graph".as_ref())?;
+//! let summary = client.ingest(frames, &IngestOptions::default(), |_ack| {}).await?;
+//! println!("{} frames, {:.0} points/s", summary.frames, summary.points_per_s());
+//! let state = client.query_box([0.0, 0.0, 0.0], [1.0, 1.0, 1.0]).await?;
+//! assert!(matches!(state, Occupancy::Free | Occupancy::Occupied | Occupancy::Unknown));
+//! # Ok(())
+//! # }
+//! ```
+//!
+//! The [`recording`] readers stream recorded LiDAR scans as [`recording::Frame`]s (sensor
+//! pose plus points in the sensor frame) from three layouts:
 //!
 //! - OctoMap scan graphs (`*.graph`), bit-compatible with OctoMap's `ScanGraph::readBinary`;
 //! - KITTI odometry folders (`velodyne/NNNNNN.bin` + `poses.txt`);
@@ -36,4 +51,10 @@
 //! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```
 
+pub mod map_client;
 pub mod recording;
+
+pub use map_client::{
+    Ack, ClientError, IngestOptions, IngestSummary, Leaf, LeafFilter, MapClient, MapFormat,
+    MapInfo, Occupancy, Ray, RayResult, Versioned, VoxelState,
+};

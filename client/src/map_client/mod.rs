@@ -1,0 +1,615 @@
+//! [`MapClient`]: a typed async client for Canopy's `canopy.v1.MapService`.
+//!
+//! Coordinates are world-frame metres as `[f64; 3]`; a box is `(min_world_m, max_world_m)`
+//! and covers the voxels that overlap its interior. Each call takes `&self` and may run
+//! concurrently with others on the same (cloned) client: they share one HTTP/2 connection.
+//!
+//! Arguments go to the server as given: it validates them (a NaN coordinate, an inverted box)
+//! and its `InvalidArgument` message, naming the field, comes back as [`ClientError::Rpc`].
+//! Answers are checked against the API's contract (counts, enum values, required fields) and
+//! a violation is a [`ClientError::BadResponse`].
+
+mod convert;
+mod error;
+mod ingest;
+
+use std::time::Duration;
+
+use canopy_proto::v1 as pb;
+use canopy_proto::v1::map_service_client::MapServiceClient;
+use tokio_stream::StreamExt as _;
+use tonic::transport::{Channel, Endpoint};
+
+pub use convert::{
+    box_from_proto, box_to_proto, frame_from_proto, frame_to_proto, pack_points, pose_from_proto,
+    pose_to_proto, unpack_points, vec3_from_proto, vec3_to_proto, ConvertError, MapFormat,
+    Occupancy, BYTES_PER_POINT,
+};
+pub use error::{ClientError, Result};
+pub use ingest::{
+    quantile_sorted, Ack, IngestOptions, IngestSummary, DEFAULT_SENSOR_ID, DEFAULT_WINDOW,
+};
+
+/// The server URL used when none is given.
+pub const DEFAULT_SERVER_URL: &str = "http://127.0.0.1:50051";
+
+/// Largest message sent or accepted, bytes (64 MiB). tonic's default of 4 MiB is smaller
+/// than one 300,000-point frame (3.6 MB of points alone, plus a margin).
+pub const MAX_MESSAGE_BYTES: usize = 64 * 1024 * 1024;
+
+/// Size of the chunks [`MapClient::import`] sends, bytes (1 MiB).
+pub const IMPORT_CHUNK_BYTES: usize = 1024 * 1024;
+
+/// How long [`MapClient::connect`] waits for the TCP connection.
+pub const CONNECT_TIMEOUT: Duration = Duration::from_secs(10);
+
+/// A value together with the map version it was read at.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Versioned<T> {
+    /// The answer.
+    pub value: T,
+    /// The map version the whole answer was read at (one consistent snapshot).
+    pub map_version: u64,
+}
+
+/// The state and log-odds of one voxel ([`MapClient::query_points`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct VoxelState {
+    /// Free, occupied or unknown.
+    pub state: Occupancy,
+    /// The voxel's log-odds (0 when unknown).
+    pub logodds: f32,
+}
+
+/// One ray for [`MapClient::cast_rays`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Ray {
+    /// Start of the ray, world frame, metres.
+    pub origin_world_m: [f64; 3],
+    /// Direction, world frame; any non-zero length.
+    pub direction_world: [f64; 3],
+    /// How far to look, metres; must be positive and finite.
+    pub max_range_m: f64,
+    /// Walk through unknown voxels instead of stopping at the first one.
+    pub ignore_unknown: bool,
+}
+
+/// What a ray found ([`MapClient::cast_rays`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum RayResult {
+    /// Nothing occupied (and, unless ignored, nothing unknown) within range.
+    Clear,
+    /// The first occupied voxel on the ray.
+    Occupied {
+        /// Centre of the voxel, world frame, metres.
+        voxel_centre_world_m: [f64; 3],
+        /// Distance from the origin to the centre, metres.
+        distance_m: f64,
+    },
+    /// An unknown voxel came first.
+    Unknown {
+        /// Centre of the voxel, world frame, metres.
+        voxel_centre_world_m: [f64; 3],
+        /// Distance from the origin to the centre, metres.
+        distance_m: f64,
+    },
+}
+
+/// The map's description ([`MapClient::info`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MapInfo {
+    /// Voxel edge length, metres.
+    pub resolution_m: f64,
+    /// Depth of the octree (16 for an OctoMap-sized tree).
+    pub tree_depth: u32,
+    /// `(min, max)` corners of the known space, world frame, metres; `None` when empty.
+    pub bounds_world_m: Option<([f64; 3], [f64; 3])>,
+    /// Nodes in the tree.
+    pub nodes: u64,
+    /// Leaves in the tree.
+    pub leaves: u64,
+    /// Occupied leaves.
+    pub occupied_leaves: u64,
+    /// Memory the map uses, bytes.
+    pub memory_bytes: u64,
+    /// Frames applied since the map was created, imported or reset.
+    pub frames_ingested: u64,
+    /// The map version.
+    pub map_version: u64,
+}
+
+impl TryFrom<pb::MapInfo> for MapInfo {
+    type Error = ConvertError;
+
+    fn try_from(info: pb::MapInfo) -> Result<Self, ConvertError> {
+        let pb::MapInfo {
+            resolution_m,
+            tree_depth,
+            bounds_world,
+            nodes,
+            leaves,
+            occupied_leaves,
+            memory_bytes,
+            frames_ingested,
+            map_version,
+        } = info;
+        Ok(MapInfo {
+            resolution_m,
+            tree_depth,
+            bounds_world_m: bounds_world.as_ref().map(box_from_proto).transpose()?,
+            nodes,
+            leaves,
+            occupied_leaves,
+            memory_bytes,
+            frames_ingested,
+            map_version,
+        })
+    }
+}
+
+/// Which leaves [`MapClient::stream_leaves`] returns.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct LeafFilter {
+    /// Return free leaves (default `false`).
+    pub include_free: bool,
+    /// Return occupied leaves (default `true`).
+    pub include_occupied: bool,
+    /// Report nodes at this depth as leaves (coarser output, fewer leaves); `None` (the
+    /// default): voxel level.
+    pub coarsest_depth: Option<u32>,
+}
+
+impl Default for LeafFilter {
+    fn default() -> Self {
+        LeafFilter {
+            include_free: false,
+            include_occupied: true,
+            coarsest_depth: None,
+        }
+    }
+}
+
+/// One leaf (a voxel or a pruned or coarsened cube) from [`MapClient::stream_leaves`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Leaf {
+    /// Minimum corner, world frame, metres.
+    pub min_world_m: [f64; 3],
+    /// Edge length, metres.
+    pub size_m: f64,
+    /// Depth in the tree (the tree depth at voxel level).
+    pub depth: u32,
+    /// Log-odds.
+    pub logodds: f32,
+    /// Occupied (else free).
+    pub occupied: bool,
+}
+
+/// A typed client for one Canopy server. Cheap to clone; clones share the connection.
+#[derive(Debug, Clone)]
+pub struct MapClient {
+    inner: MapServiceClient<Channel>,
+    url: String,
+}
+
+impl MapClient {
+    /// Connects to the server at `url` (`http://host:port`; a URL without a scheme gets
+    /// `http://`), with [`MAX_MESSAGE_BYTES`] limits both ways and a [`CONNECT_TIMEOUT`].
+    ///
+    /// # Errors
+    /// [`ClientError::InvalidUrl`] if `url` is not a URI; [`ClientError::Connect`] if no
+    /// connection can be made (the message carries the cause, e.g. connection refused).
+    pub async fn connect(url: &str) -> Result<Self> {
+        let url = if url.contains("://") {
+            url.to_owned()
+        } else {
+            format!("http://{url}")
+        };
+        let endpoint = Endpoint::from_shared(url.clone())
+            .map_err(|e| ClientError::InvalidUrl {
+                url: url.clone(),
+                reason: error::error_chain(&e),
+            })?
+            .connect_timeout(CONNECT_TIMEOUT);
+        let channel = endpoint.connect().await.map_err(|e| ClientError::Connect {
+            url: url.clone(),
+            reason: error::error_chain(&e),
+            transport: e,
+        })?;
+        Ok(Self::from_channel(channel, url))
+    }
+
+    /// A client on an existing channel (for example a lazily connecting one); `url` is used
+    /// only in [`MapClient::url`]. Sets the [`MAX_MESSAGE_BYTES`] limits.
+    #[must_use]
+    pub fn from_channel(channel: Channel, url: impl Into<String>) -> Self {
+        MapClient {
+            inner: MapServiceClient::new(channel)
+                .max_decoding_message_size(MAX_MESSAGE_BYTES)
+                .max_encoding_message_size(MAX_MESSAGE_BYTES),
+            url: url.into(),
+        }
+    }
+
+    /// The server's URL.
+    #[must_use]
+    pub fn url(&self) -> &str {
+        &self.url
+    }
+
+    /// The generated tonic client on the same connection, for calls with hand-made
+    /// messages (e.g. deliberately invalid ones).
+    #[must_use]
+    pub fn raw(&self) -> MapServiceClient<Channel> {
+        self.inner.clone()
+    }
+
+    /// The state of each box `(min_world_m, max_world_m)`, in order.
+    ///
+    /// # Errors
+    /// [`ClientError::Rpc`] (e.g. `InvalidArgument` for an inverted or non-finite box);
+    /// [`ClientError::BadResponse`] if the answer does not have one known state per box.
+    pub async fn query_boxes(&self, boxes: &[([f64; 3], [f64; 3])]) -> Result<Vec<Occupancy>> {
+        Ok(self.query_boxes_versioned(boxes).await?.value)
+    }
+
+    /// [`MapClient::query_boxes`], with the map version the answer was read at.
+    ///
+    /// # Errors
+    /// As [`MapClient::query_boxes`].
+    pub async fn query_boxes_versioned(
+        &self,
+        boxes: &[([f64; 3], [f64; 3])],
+    ) -> Result<Versioned<Vec<Occupancy>>> {
+        const RPC: &str = "QueryBoxes";
+        let request = pb::QueryBoxesRequest {
+            boxes: boxes.iter().map(|&(lo, hi)| box_to_proto(lo, hi)).collect(),
+        };
+        let response = self
+            .raw()
+            .query_boxes(request)
+            .await
+            .map_err(ClientError::rpc(RPC))?
+            .into_inner();
+        check_count(RPC, "states", response.states.len(), boxes.len())?;
+        let value = response
+            .states
+            .iter()
+            .map(|&s| Occupancy::from_proto(s, "states"))
+            .collect::<Result<_, _>>()
+            .map_err(|e| bad(RPC, &e))?;
+        Ok(Versioned {
+            value,
+            map_version: response.map_version,
+        })
+    }
+
+    /// The state of one box `[min_world_m, max_world_m]`.
+    ///
+    /// # Errors
+    /// As [`MapClient::query_boxes`].
+    pub async fn query_box(
+        &self,
+        min_world_m: [f64; 3],
+        max_world_m: [f64; 3],
+    ) -> Result<Occupancy> {
+        let states = self.query_boxes(&[(min_world_m, max_world_m)]).await?;
+        first(states, "QueryBoxes")
+    }
+
+    /// The state and log-odds of the voxel holding each point (world frame, metres).
+    ///
+    /// # Errors
+    /// [`ClientError::Rpc`]; [`ClientError::BadResponse`] if the answer does not have one
+    /// known state per point.
+    pub async fn query_points(&self, points_world_m: &[[f64; 3]]) -> Result<Vec<VoxelState>> {
+        Ok(self.query_points_versioned(points_world_m).await?.value)
+    }
+
+    /// [`MapClient::query_points`], with the map version the answer was read at.
+    ///
+    /// # Errors
+    /// As [`MapClient::query_points`].
+    pub async fn query_points_versioned(
+        &self,
+        points_world_m: &[[f64; 3]],
+    ) -> Result<Versioned<Vec<VoxelState>>> {
+        const RPC: &str = "QueryPoints";
+        let request = pb::QueryPointsRequest {
+            points_world_m: points_world_m.iter().copied().map(vec3_to_proto).collect(),
+        };
+        let response = self
+            .raw()
+            .query_points(request)
+            .await
+            .map_err(ClientError::rpc(RPC))?
+            .into_inner();
+        check_count(RPC, "points", response.points.len(), points_world_m.len())?;
+        let value = response
+            .points
+            .iter()
+            .map(|p| {
+                Ok(VoxelState {
+                    state: Occupancy::from_proto(p.state, "points.state")?,
+                    logodds: p.logodds,
+                })
+            })
+            .collect::<Result<_, ConvertError>>()
+            .map_err(|e| bad(RPC, &e))?;
+        Ok(Versioned {
+            value,
+            map_version: response.map_version,
+        })
+    }
+
+    /// The state and log-odds of the voxel holding one point.
+    ///
+    /// # Errors
+    /// As [`MapClient::query_points`].
+    pub async fn query_point(&self, point_world_m: [f64; 3]) -> Result<VoxelState> {
+        let states = self.query_points(&[point_world_m]).await?;
+        first(states, "QueryPoints")
+    }
+
+    /// What each ray finds, in order.
+    ///
+    /// # Errors
+    /// [`ClientError::Rpc`] (e.g. `InvalidArgument` for a zero direction or a
+    /// non-positive range); [`ClientError::BadResponse`] if the answer does not have one
+    /// result per ray, or a hit without its voxel.
+    pub async fn cast_rays(&self, rays: &[Ray]) -> Result<Vec<RayResult>> {
+        const RPC: &str = "CastRays";
+        let request = pb::CastRaysRequest {
+            rays: rays
+                .iter()
+                .map(|r| pb::Ray {
+                    origin_world_m: Some(vec3_to_proto(r.origin_world_m)),
+                    direction_world: Some(vec3_to_proto(r.direction_world)),
+                    max_range_m: r.max_range_m,
+                    ignore_unknown: r.ignore_unknown,
+                })
+                .collect(),
+        };
+        let response = self
+            .raw()
+            .cast_rays(request)
+            .await
+            .map_err(ClientError::rpc(RPC))?
+            .into_inner();
+        check_count(RPC, "results", response.results.len(), rays.len())?;
+        response
+            .results
+            .iter()
+            .map(ray_result_from_proto)
+            .collect::<Result<_, _>>()
+            .map_err(|e| bad(RPC, &e))
+    }
+
+    /// The map's resolution, bounds, sizes, frames ingested and version.
+    ///
+    /// # Errors
+    /// [`ClientError::Rpc`]; [`ClientError::BadResponse`] for bounds without a corner.
+    pub async fn info(&self) -> Result<MapInfo> {
+        const RPC: &str = "GetMapInfo";
+        let response = self
+            .raw()
+            .get_map_info(pb::GetMapInfoRequest {})
+            .await
+            .map_err(ClientError::rpc(RPC))?
+            .into_inner();
+        MapInfo::try_from(response).map_err(|e| bad(RPC, &e))
+    }
+
+    /// The whole map as an OctoMap file in `format` (the bytes of a `.bt` or `.ot` file).
+    ///
+    /// # Errors
+    /// [`ClientError::Rpc`] (e.g. `FailedPrecondition` for a map grown past OctoMap's
+    /// bounds).
+    pub async fn export(&self, format: MapFormat) -> Result<Vec<u8>> {
+        const RPC: &str = "ExportMap";
+        let request = pb::ExportMapRequest {
+            format: format.to_proto().into(),
+        };
+        let mut chunks = self
+            .raw()
+            .export_map(request)
+            .await
+            .map_err(ClientError::rpc(RPC))?
+            .into_inner();
+        let mut out = Vec::new();
+        while let Some(chunk) = chunks.next().await {
+            out.extend_from_slice(&chunk.map_err(ClientError::rpc(RPC))?.data);
+        }
+        Ok(out)
+    }
+
+    /// Replaces the map with the OctoMap file `bytes` (`.bt` or `.ot` per `format`), sent
+    /// in [`IMPORT_CHUNK_BYTES`] chunks. Returns the new map's description.
+    ///
+    /// # Errors
+    /// [`ClientError::Rpc`] (e.g. `InvalidArgument` for a corrupt file, naming the byte
+    /// offset); [`ClientError::BadResponse`] as for [`MapClient::info`].
+    pub async fn import(&self, format: MapFormat, bytes: &[u8]) -> Result<MapInfo> {
+        const RPC: &str = "ImportMap";
+        let mut chunks: Vec<pb::FileChunk> = bytes
+            .chunks(IMPORT_CHUNK_BYTES)
+            .map(|data| pb::FileChunk {
+                format: pb::MapFormat::Unspecified.into(),
+                data: data.to_vec(),
+            })
+            .collect();
+        match chunks.first_mut() {
+            Some(chunk) => chunk.format = format.to_proto().into(),
+            // An empty file still says its format (the server rejects it as truncated).
+            None => chunks.push(pb::FileChunk {
+                format: format.to_proto().into(),
+                data: Vec::new(),
+            }),
+        }
+        let response = self
+            .raw()
+            .import_map(tokio_stream::iter(chunks))
+            .await
+            .map_err(ClientError::rpc(RPC))?
+            .into_inner();
+        MapInfo::try_from(response).map_err(|e| bad(RPC, &e))
+    }
+
+    /// Empties the map, at a new resolution (metres) if given, else at the current one.
+    /// Returns the new map's description.
+    ///
+    /// # Errors
+    /// [`ClientError::InvalidArgument`] for a resolution that is not positive and finite
+    /// (nothing is sent); [`ClientError::Rpc`]; [`ClientError::BadResponse`] as for
+    /// [`MapClient::info`].
+    pub async fn reset(&self, resolution_m: Option<f64>) -> Result<MapInfo> {
+        const RPC: &str = "ResetMap";
+        if let Some(r) = resolution_m {
+            if !(r.is_finite() && r > 0.0) {
+                return Err(ClientError::InvalidArgument {
+                    field: "resolution_m",
+                    reason: format!("{r} is not a positive finite resolution"),
+                });
+            }
+        }
+        // 0 on the wire means "keep the current resolution".
+        let request = pb::ResetMapRequest {
+            resolution_m: resolution_m.unwrap_or(0.0),
+        };
+        let response = self
+            .raw()
+            .reset_map(request)
+            .await
+            .map_err(ClientError::rpc(RPC))?
+            .into_inner();
+        MapInfo::try_from(response).map_err(|e| bad(RPC, &e))
+    }
+
+    /// The leaves overlapping the box `(min_world_m, max_world_m)` that pass `filter`, in the
+    /// server's order, collected from all batches.
+    ///
+    /// # Errors
+    /// As [`MapClient::stream_leaves_each`].
+    pub async fn stream_leaves(
+        &self,
+        box_world_m: ([f64; 3], [f64; 3]),
+        filter: LeafFilter,
+    ) -> Result<Vec<Leaf>> {
+        let mut out = Vec::new();
+        self.stream_leaves_each(box_world_m, filter, |batch| out.extend(batch))
+            .await?;
+        Ok(out)
+    }
+
+    /// [`MapClient::stream_leaves`], handing each batch to `on_batch` as it arrives (for maps
+    /// too large to hold as one list). Returns the number of leaves.
+    ///
+    /// # Errors
+    /// [`ClientError::Rpc`] (e.g. `InvalidArgument` for an inverted box or a depth beyond
+    /// the tree's); [`ClientError::BadResponse`] for a leaf without its corner.
+    pub async fn stream_leaves_each(
+        &self,
+        box_world_m: ([f64; 3], [f64; 3]),
+        filter: LeafFilter,
+        mut on_batch: impl FnMut(Vec<Leaf>),
+    ) -> Result<u64> {
+        const RPC: &str = "StreamLeaves";
+        let LeafFilter {
+            include_free,
+            include_occupied,
+            coarsest_depth,
+        } = filter;
+        let request = pb::StreamLeavesRequest {
+            r#box: Some(box_to_proto(box_world_m.0, box_world_m.1)),
+            include_free,
+            include_occupied,
+            // 0 on the wire means voxel level.
+            max_depth: coarsest_depth.unwrap_or(0),
+            batch_size: 0,
+        };
+        let mut batches = self
+            .raw()
+            .stream_leaves(request)
+            .await
+            .map_err(ClientError::rpc(RPC))?
+            .into_inner();
+        let mut count = 0u64;
+        while let Some(batch) = batches.next().await {
+            let batch = batch.map_err(ClientError::rpc(RPC))?;
+            let leaves = batch
+                .leaves
+                .iter()
+                .map(|l| {
+                    let min = l.min_world_m.as_ref().ok_or_else(|| {
+                        ClientError::bad_response(RPC, "leaves.min_world_m: missing")
+                    })?;
+                    Ok(Leaf {
+                        min_world_m: vec3_from_proto(min),
+                        size_m: l.size_m,
+                        depth: l.depth,
+                        logodds: l.logodds,
+                        occupied: l.occupied,
+                    })
+                })
+                .collect::<Result<Vec<_>>>()?;
+            count += leaves.len() as u64;
+            on_batch(leaves);
+        }
+        Ok(count)
+    }
+}
+
+fn bad(rpc: &'static str, e: &ConvertError) -> ClientError {
+    ClientError::bad_response(rpc, e.to_string())
+}
+
+fn check_count(rpc: &'static str, field: &str, got: usize, want: usize) -> Result<()> {
+    if got == want {
+        Ok(())
+    } else {
+        Err(ClientError::bad_response(
+            rpc,
+            format!("{field}: {got} entries for {want} requested"),
+        ))
+    }
+}
+
+fn first<T>(values: Vec<T>, rpc: &'static str) -> Result<T> {
+    values
+        .into_iter()
+        .next()
+        .ok_or_else(|| ClientError::bad_response(rpc, "empty answer"))
+}
+
+fn ray_result_from_proto(r: &pb::RayResult) -> Result<RayResult, ConvertError> {
+    use pb::ray_result::Kind;
+    let hit = || -> Result<([f64; 3], f64), ConvertError> {
+        let centre = r
+            .voxel_centre_world_m
+            .as_ref()
+            .ok_or(ConvertError::Missing {
+                field: "results.voxel_centre_world_m",
+            })?;
+        Ok((vec3_from_proto(centre), r.distance_m))
+    };
+    match Kind::try_from(r.kind) {
+        Ok(Kind::Clear) => Ok(RayResult::Clear),
+        Ok(Kind::Occupied) => {
+            let (voxel_centre_world_m, distance_m) = hit()?;
+            Ok(RayResult::Occupied {
+                voxel_centre_world_m,
+                distance_m,
+            })
+        }
+        Ok(Kind::Unknown) => {
+            let (voxel_centre_world_m, distance_m) = hit()?;
+            Ok(RayResult::Unknown {
+                voxel_centre_world_m,
+                distance_m,
+            })
+        }
+        Ok(Kind::Unspecified) | Err(_) => Err(ConvertError::UnknownEnum {
+            field: "results.kind",
+            value: r.kind,
+        }),
+    }
+}

@@ -1,0 +1,4 @@
+//! canopy-client's integration tests, one module per concern.
+
+mod map_client;
+mod recording;

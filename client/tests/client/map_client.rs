@@ -1,0 +1,693 @@
+//! MapClient against an in-process mock `MapService` on 127.0.0.1:0: the ingest window,
+//! pacing, error paths, and the typed query helpers. (Against the real server: `tests/`.)
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::pin::Pin;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use canopy_client::map_client::{frame_from_proto, frame_to_proto, MAX_MESSAGE_BYTES};
+use canopy_client::recording::{Frame, Pose, RecordingError};
+use canopy_client::{
+    ClientError, IngestOptions, LeafFilter, MapClient, MapFormat, Occupancy, Ray, RayResult,
+};
+use canopy_proto::v1 as pb;
+use canopy_proto::v1::map_service_server::{MapService, MapServiceServer};
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::{ReceiverStream, TcpListenerStream};
+use tokio_stream::{Stream, StreamExt as _};
+use tonic::{Request, Response, Status, Streaming};
+
+type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
+
+/// What the mock saw and how it behaves.
+#[derive(Debug, Default)]
+struct State {
+    /// Delay before each acknowledgement.
+    ack_delay: Duration,
+    /// Reject the frame with this sequence number (InvalidArgument).
+    reject_sequence: Option<u64>,
+    /// Stop acknowledging (end the stream) after this many frames.
+    ack_at_most: Option<u64>,
+    received: AtomicU64,
+    acked: AtomicU64,
+    max_in_flight: AtomicU64,
+    frames: Mutex<Vec<pb::Frame>>,
+    imported: Mutex<Option<(i32, Vec<u8>, usize)>>,
+}
+
+#[derive(Debug, Clone)]
+struct Mock(Arc<State>);
+
+fn info(version: u64) -> pb::MapInfo {
+    pb::MapInfo {
+        resolution_m: 0.1,
+        tree_depth: 16,
+        bounds_world: Some(pb::Box {
+            min_m: Some(pb::Vec3 {
+                x: -1.0,
+                y: -2.0,
+                z: -3.0,
+            }),
+            max_m: Some(pb::Vec3 {
+                x: 1.0,
+                y: 2.0,
+                z: 3.0,
+            }),
+        }),
+        nodes: 10,
+        leaves: 8,
+        occupied_leaves: 2,
+        memory_bytes: 1234,
+        frames_ingested: 7,
+        map_version: version,
+    }
+}
+
+#[tonic::async_trait]
+impl MapService for Mock {
+    type IngestScansStream = BoxStream<pb::FrameAck>;
+    type StreamLeavesStream = BoxStream<pb::LeafBatch>;
+    type ExportMapStream = BoxStream<pb::FileChunk>;
+
+    async fn ingest_scans(
+        &self,
+        request: Request<Streaming<pb::Frame>>,
+    ) -> Result<Response<Self::IngestScansStream>, Status> {
+        let mut frames = request.into_inner();
+        let state = self.0.clone();
+        // Read ahead eagerly (unbounded) so that the only limit on frames in flight is the
+        // client's window; acknowledge slowly.
+        let (queue_tx, mut queue_rx) = mpsc::unbounded_channel::<pb::Frame>();
+        let reader_state = state.clone();
+        tokio::spawn(async move {
+            while let Some(Ok(frame)) = frames.next().await {
+                let received = reader_state.received.fetch_add(1, Ordering::SeqCst) + 1;
+                let in_flight = received - reader_state.acked.load(Ordering::SeqCst);
+                reader_state
+                    .max_in_flight
+                    .fetch_max(in_flight, Ordering::SeqCst);
+                reader_state.frames.lock().unwrap().push(frame.clone());
+                if queue_tx.send(frame).is_err() {
+                    break;
+                }
+            }
+        });
+        let (ack_tx, ack_rx) = mpsc::channel(16);
+        tokio::spawn(async move {
+            while let Some(frame) = queue_rx.recv().await {
+                if state.ack_at_most == Some(state.acked.load(Ordering::SeqCst)) {
+                    return;
+                }
+                tokio::time::sleep(state.ack_delay).await;
+                if state.reject_sequence == Some(frame.sequence) {
+                    let _ = ack_tx
+                        .send(Err(Status::invalid_argument(format!(
+                            "frame {}: points_xyz_f32: NaN",
+                            frame.sequence
+                        ))))
+                        .await;
+                    return;
+                }
+                let points = (frame.points_xyz_f32.len() / 12) as u64;
+                let version = state.acked.fetch_add(1, Ordering::SeqCst) + 1;
+                let ack = pb::FrameAck {
+                    sensor_id: frame.sensor_id,
+                    sequence: frame.sequence,
+                    points_used: points.saturating_sub(1),
+                    points_skipped: points.min(1),
+                    apply_time_s: 0.001,
+                    map_version: version,
+                };
+                if ack_tx.send(Ok(ack)).await.is_err() {
+                    return;
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(ack_rx))))
+    }
+
+    async fn query_boxes(
+        &self,
+        request: Request<pb::QueryBoxesRequest>,
+    ) -> Result<Response<pb::QueryBoxesResponse>, Status> {
+        let boxes = request.into_inner().boxes;
+        // x of the min corner picks the answer; 99 makes a bad (unspecified) answer.
+        let states = boxes
+            .iter()
+            .map(|b| match b.min_m.as_ref().map_or(0.0, |v| v.x) {
+                99.0 => pb::Occupancy::Unspecified as i32,
+                x if x < 0.0 => pb::Occupancy::Occupied as i32,
+                x if x < 10.0 => pb::Occupancy::Free as i32,
+                _ => pb::Occupancy::Unknown as i32,
+            })
+            .collect();
+        Ok(Response::new(pb::QueryBoxesResponse {
+            states,
+            map_version: 42,
+        }))
+    }
+
+    async fn query_points(
+        &self,
+        request: Request<pb::QueryPointsRequest>,
+    ) -> Result<Response<pb::QueryPointsResponse>, Status> {
+        let mut points: Vec<pb::PointState> = request
+            .into_inner()
+            .points_world_m
+            .iter()
+            .map(|p| pb::PointState {
+                state: if p.z > 0.0 {
+                    pb::Occupancy::Occupied as i32
+                } else {
+                    pb::Occupancy::Unknown as i32
+                },
+                logodds: p.z as f32,
+            })
+            .collect();
+        // Three points: answer only two (a contract violation).
+        if points.len() == 3 {
+            points.pop();
+        }
+        Ok(Response::new(pb::QueryPointsResponse {
+            points,
+            map_version: 43,
+        }))
+    }
+
+    async fn cast_rays(
+        &self,
+        request: Request<pb::CastRaysRequest>,
+    ) -> Result<Response<pb::CastRaysResponse>, Status> {
+        let results = request
+            .into_inner()
+            .rays
+            .iter()
+            .map(|r| {
+                if r.max_range_m <= 0.0 {
+                    return Err(Status::invalid_argument(
+                        "rays[0].max_range_m: not positive",
+                    ));
+                }
+                Ok(if r.ignore_unknown {
+                    pb::RayResult {
+                        kind: pb::ray_result::Kind::Clear as i32,
+                        voxel_centre_world_m: None,
+                        distance_m: 0.0,
+                    }
+                } else {
+                    pb::RayResult {
+                        kind: pb::ray_result::Kind::Occupied as i32,
+                        voxel_centre_world_m: Some(pb::Vec3 {
+                            x: 1.05,
+                            y: 0.05,
+                            z: 0.05,
+                        }),
+                        distance_m: 1.05,
+                    }
+                })
+            })
+            .collect::<Result<_, _>>()?;
+        Ok(Response::new(pb::CastRaysResponse {
+            results,
+            map_version: 44,
+        }))
+    }
+
+    async fn get_map_info(
+        &self,
+        _request: Request<pb::GetMapInfoRequest>,
+    ) -> Result<Response<pb::MapInfo>, Status> {
+        Ok(Response::new(info(45)))
+    }
+
+    async fn stream_leaves(
+        &self,
+        request: Request<pb::StreamLeavesRequest>,
+    ) -> Result<Response<Self::StreamLeavesStream>, Status> {
+        let req = request.into_inner();
+        let leaf = |i: u32| pb::Leaf {
+            min_world_m: Some(pb::Vec3 {
+                x: f64::from(i) * 0.1,
+                y: 0.0,
+                z: 0.0,
+            }),
+            size_m: 0.1,
+            depth: if req.max_depth == 0 {
+                16
+            } else {
+                req.max_depth
+            },
+            logodds: 2.0,
+            occupied: req.include_occupied,
+        };
+        let batches = vec![
+            Ok(pb::LeafBatch {
+                leaves: (0..3).map(leaf).collect(),
+            }),
+            Ok(pb::LeafBatch {
+                leaves: (3..5).map(leaf).collect(),
+            }),
+        ];
+        Ok(Response::new(Box::pin(tokio_stream::iter(batches))))
+    }
+
+    async fn export_map(
+        &self,
+        request: Request<pb::ExportMapRequest>,
+    ) -> Result<Response<Self::ExportMapStream>, Status> {
+        let format = request.into_inner().format;
+        if format != pb::MapFormat::Bt as i32 {
+            return Err(Status::invalid_argument("format: only bt in this mock"));
+        }
+        let chunks = (0u8..3).map(|i| {
+            Ok(pb::FileChunk {
+                format: 0,
+                data: vec![i; 5],
+            })
+        });
+        Ok(Response::new(Box::pin(tokio_stream::iter(chunks))))
+    }
+
+    async fn import_map(
+        &self,
+        request: Request<Streaming<pb::FileChunk>>,
+    ) -> Result<Response<pb::MapInfo>, Status> {
+        let mut chunks = request.into_inner();
+        let mut format = None;
+        let mut data = Vec::new();
+        let mut count = 0;
+        while let Some(chunk) = chunks.next().await {
+            let chunk = chunk?;
+            format.get_or_insert(chunk.format);
+            data.extend_from_slice(&chunk.data);
+            count += 1;
+        }
+        *self.0.imported.lock().unwrap() = Some((format.unwrap_or(0), data, count));
+        Ok(Response::new(info(46)))
+    }
+
+    async fn reset_map(
+        &self,
+        request: Request<pb::ResetMapRequest>,
+    ) -> Result<Response<pb::MapInfo>, Status> {
+        let r = request.into_inner().resolution_m;
+        Ok(Response::new(pb::MapInfo {
+            resolution_m: if r == 0.0 { 0.1 } else { r },
+            tree_depth: 16,
+            bounds_world: None,
+            map_version: 0,
+            ..pb::MapInfo::default()
+        }))
+    }
+}
+
+/// Starts the mock on 127.0.0.1:0 and connects a client to it.
+async fn start(state: State) -> (MapClient, Arc<State>) {
+    let state = Arc::new(state);
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let service = MapServiceServer::new(Mock(state.clone()))
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    tokio::spawn(
+        tonic::transport::Server::builder()
+            .add_service(service)
+            .serve_with_incoming(TcpListenerStream::new(listener)),
+    );
+    let client = MapClient::connect(&format!("http://{addr}")).await.unwrap();
+    (client, state)
+}
+
+fn frames(n: u64, points: usize) -> Vec<Frame> {
+    (0..n)
+        .map(|seq| Frame {
+            seq,
+            pose: Pose {
+                translation_m: [seq as f32, -1.0, 0.5],
+                rotation_wxyz: [1.0, 0.0, 0.0, 0.0],
+            },
+            points_sensor: (0..points)
+                .map(|i| [i as f32 * 0.01, -(seq as f32), 1.5])
+                .collect(),
+        })
+        .collect()
+}
+
+fn ok_frames(frames: Vec<Frame>) -> impl Iterator<Item = Result<Frame, RecordingError>> {
+    frames.into_iter().map(Ok)
+}
+
+#[tokio::test]
+async fn ingest_respects_the_window_and_matches_acks() {
+    for window in [1usize, 4] {
+        let (client, state) = start(State {
+            ack_delay: Duration::from_millis(5),
+            ..State::default()
+        })
+        .await;
+        let sent = frames(20, 7);
+        let options = IngestOptions {
+            window,
+            sensor_id: "lidar".into(),
+            max_range_m: Some(25.0),
+            ..IngestOptions::default()
+        };
+        let mut seen = Vec::new();
+        let summary = client
+            .ingest(ok_frames(sent.clone()), &options, |ack| {
+                seen.push(ack.sequence)
+            })
+            .await
+            .unwrap();
+        assert_eq!(summary.frames, 20);
+        assert_eq!(summary.points, 140);
+        assert_eq!(summary.points_used, 120);
+        assert_eq!(summary.points_skipped, 20);
+        assert_eq!(seen, (0..20).collect::<Vec<_>>());
+        assert_eq!(summary.acks.last().unwrap().map_version, 20);
+        assert!(summary.acks.iter().all(|a| a.sensor_id == "lidar"));
+        assert!(summary.latency_quantile(0.5).unwrap() >= Duration::from_millis(5));
+        let max = state.max_in_flight.load(Ordering::SeqCst);
+        assert_eq!(
+            max, window as u64,
+            "window {window}: {max} frames in flight at most"
+        );
+        // The server got exactly the frames, packed and posed as sent.
+        let got = state.frames.lock().unwrap().clone();
+        assert_eq!(got.len(), 20);
+        for (msg, frame) in got.iter().zip(&sent) {
+            assert_eq!(frame_from_proto(msg).unwrap(), *frame);
+            assert_eq!(msg.sensor_id, "lidar");
+            assert_eq!(msg.max_range_m, Some(25.0));
+            assert!(msg.timestamp_s > 1.6e9, "timestamp {}", msg.timestamp_s);
+        }
+    }
+}
+
+#[tokio::test]
+async fn ingest_paces_to_the_rate() {
+    let (client, _state) = start(State::default()).await;
+    let options = IngestOptions {
+        rate_hz: Some(50.0),
+        ..IngestOptions::default()
+    };
+    let start = Instant::now();
+    let summary = client
+        .ingest(ok_frames(frames(11, 3)), &options, |_| {})
+        .await
+        .unwrap();
+    // Frame 10 is due 200 ms after the start.
+    assert!(
+        start.elapsed() >= Duration::from_millis(200),
+        "{:?}",
+        start.elapsed()
+    );
+    assert!(start.elapsed() < Duration::from_secs(5));
+    assert_eq!(summary.frames, 11);
+}
+
+#[tokio::test]
+async fn a_frame_of_400k_points_fits_the_message_limit() {
+    let (client, state) = start(State::default()).await;
+    let summary = client
+        .ingest(
+            ok_frames(frames(1, 400_000)),
+            &IngestOptions::default(),
+            |_| {},
+        )
+        .await
+        .unwrap();
+    assert_eq!(summary.points, 400_000);
+    assert_eq!(
+        state.frames.lock().unwrap()[0].points_xyz_f32.len(),
+        4_800_000
+    );
+}
+
+#[tokio::test]
+async fn recording_errors_come_after_the_frames_before_them() {
+    let (client, state) = start(State::default()).await;
+    let source =
+        ok_frames(frames(3, 2)).chain(std::iter::once(Err(RecordingError::NotARecording {
+            path: "bad.graph".into(),
+            reason: "test".into(),
+        })));
+    let err = client
+        .ingest(source, &IngestOptions::default(), |_| {})
+        .await
+        .unwrap_err();
+    assert!(
+        matches!(err, ClientError::Recording { frames_sent: 3, .. }),
+        "{err:?}"
+    );
+    assert!(err.to_string().contains("bad.graph"), "{err}");
+    assert_eq!(state.acked.load(Ordering::SeqCst), 3);
+}
+
+#[tokio::test]
+async fn a_rejected_frame_fails_the_ingest_with_the_status() {
+    let (client, _state) = start(State {
+        reject_sequence: Some(5),
+        ..State::default()
+    })
+    .await;
+    let err = client
+        .ingest(ok_frames(frames(50, 2)), &IngestOptions::default(), |_| {})
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Some(tonic::Code::InvalidArgument), "{err:?}");
+    let text = err.to_string();
+    assert!(
+        text.starts_with("IngestScans: InvalidArgument: frame 5: points_xyz_f32"),
+        "{text}"
+    );
+}
+
+#[tokio::test]
+async fn an_ack_stream_ending_early_is_a_bad_response() {
+    let (client, _state) = start(State {
+        ack_at_most: Some(3),
+        ..State::default()
+    })
+    .await;
+    let result = tokio::time::timeout(
+        Duration::from_secs(10),
+        client.ingest(ok_frames(frames(20, 2)), &IngestOptions::default(), |_| {}),
+    )
+    .await
+    .expect("no hang");
+    let err = result.unwrap_err();
+    assert!(matches!(err, ClientError::BadResponse { .. }), "{err:?}");
+    assert!(err.to_string().contains("after 3 frames"), "{err}");
+}
+
+#[tokio::test]
+async fn invalid_ingest_options_send_nothing() {
+    let (client, state) = start(State::default()).await;
+    let options = IngestOptions {
+        window: 0,
+        ..IngestOptions::default()
+    };
+    let err = client
+        .ingest(ok_frames(frames(2, 2)), &options, |_| {})
+        .await
+        .unwrap_err();
+    assert!(
+        matches!(
+            err,
+            ClientError::InvalidArgument {
+                field: "window",
+                ..
+            }
+        ),
+        "{err:?}"
+    );
+    assert_eq!(state.received.load(Ordering::SeqCst), 0);
+}
+
+#[tokio::test]
+async fn queries_convert_both_ways() {
+    let (client, _state) = start(State::default()).await;
+    let states = client
+        .query_boxes(&[
+            ([-1.0, 0.0, 0.0], [0.0, 1.0, 1.0]),
+            ([0.0; 3], [1.0; 3]),
+            ([20.0, 0.0, 0.0], [21.0, 1.0, 1.0]),
+        ])
+        .await
+        .unwrap();
+    assert_eq!(
+        states,
+        [Occupancy::Occupied, Occupancy::Free, Occupancy::Unknown]
+    );
+    let versioned = client
+        .query_boxes_versioned(&[([0.0; 3], [1.0; 3])])
+        .await
+        .unwrap();
+    assert_eq!(versioned.map_version, 42);
+    assert_eq!(client.query_boxes(&[]).await.unwrap(), []);
+    assert_eq!(
+        client.query_box([-5.0, 0.0, 0.0], [1.0; 3]).await.unwrap(),
+        Occupancy::Occupied
+    );
+    let err = client
+        .query_box([99.0, 0.0, 0.0], [100.0; 3])
+        .await
+        .unwrap_err();
+    assert!(matches!(err, ClientError::BadResponse { .. }), "{err:?}");
+    assert!(err.to_string().contains("unknown enum value 0"), "{err}");
+
+    let voxel = client.query_point([0.0, 0.0, 0.75]).await.unwrap();
+    assert_eq!(voxel.state, Occupancy::Occupied);
+    assert_eq!(voxel.logodds, 0.75);
+    let err = client
+        .query_points(&[[0.0; 3], [0.0; 3], [0.0; 3]])
+        .await
+        .unwrap_err();
+    assert!(
+        err.to_string().contains("2 entries for 3 requested"),
+        "{err}"
+    );
+
+    let ray = Ray {
+        origin_world_m: [0.0; 3],
+        direction_world: [1.0, 0.0, 0.0],
+        max_range_m: 10.0,
+        ignore_unknown: false,
+    };
+    let hits = client
+        .cast_rays(&[
+            ray,
+            Ray {
+                ignore_unknown: true,
+                ..ray
+            },
+        ])
+        .await
+        .unwrap();
+    assert_eq!(
+        hits,
+        [
+            RayResult::Occupied {
+                voxel_centre_world_m: [1.05, 0.05, 0.05],
+                distance_m: 1.05
+            },
+            RayResult::Clear
+        ]
+    );
+    let err = client
+        .cast_rays(&[Ray {
+            max_range_m: -1.0,
+            ..ray
+        }])
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Some(tonic::Code::InvalidArgument));
+    assert!(err.to_string().contains("max_range_m"), "{err}");
+
+    let info = client.info().await.unwrap();
+    assert_eq!(info.resolution_m, 0.1);
+    assert_eq!(
+        info.bounds_world_m,
+        Some(([-1.0, -2.0, -3.0], [1.0, 2.0, 3.0]))
+    );
+    assert_eq!(info.map_version, 45);
+}
+
+#[tokio::test]
+async fn leaves_export_import_reset() {
+    let (client, state) = start(State::default()).await;
+    let leaves = client
+        .stream_leaves(([0.0; 3], [1.0; 3]), LeafFilter::default())
+        .await
+        .unwrap();
+    assert_eq!(leaves.len(), 5);
+    assert!(leaves.iter().all(|l| l.occupied && l.depth == 16));
+    assert!((leaves[4].min_world_m[0] - 0.4).abs() < 1e-12);
+    let coarse = client
+        .stream_leaves(
+            ([0.0; 3], [1.0; 3]),
+            LeafFilter {
+                coarsest_depth: Some(12),
+                ..LeafFilter::default()
+            },
+        )
+        .await
+        .unwrap();
+    assert!(coarse.iter().all(|l| l.depth == 12));
+
+    let bytes = client.export(MapFormat::Bt).await.unwrap();
+    assert_eq!(bytes, [0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 2, 2, 2, 2, 2]);
+    let err = client.export(MapFormat::Ot).await.unwrap_err();
+    assert_eq!(err.code(), Some(tonic::Code::InvalidArgument));
+
+    let file: Vec<u8> = (0..(2 * 1024 * 1024 + 17))
+        .map(|i| (i % 251) as u8)
+        .collect();
+    let info = client.import(MapFormat::Ot, &file).await.unwrap();
+    assert_eq!(info.map_version, 46);
+    let (format, data, chunks) = state.imported.lock().unwrap().clone().unwrap();
+    assert_eq!(format, pb::MapFormat::Ot as i32);
+    assert_eq!(data, file);
+    assert_eq!(chunks, 3);
+    client.import(MapFormat::Bt, &[]).await.unwrap();
+    let (format, data, chunks) = state.imported.lock().unwrap().clone().unwrap();
+    assert_eq!(
+        (format, data.len(), chunks),
+        (pb::MapFormat::Bt as i32, 0, 1)
+    );
+
+    assert_eq!(client.reset(None).await.unwrap().resolution_m, 0.1);
+    assert_eq!(client.reset(Some(0.05)).await.unwrap().resolution_m, 0.05);
+    assert_eq!(client.reset(None).await.unwrap().bounds_world_m, None);
+    for bad in [0.0, -1.0, f64::NAN, f64::INFINITY] {
+        let err = client.reset(Some(bad)).await.unwrap_err();
+        assert!(
+            matches!(
+                err,
+                ClientError::InvalidArgument {
+                    field: "resolution_m",
+                    ..
+                }
+            ),
+            "{err:?}"
+        );
+    }
+}
+
+#[tokio::test]
+async fn connection_errors_say_where_and_why() {
+    // A port nothing listens on: bind one, then close it.
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = listener.local_addr().unwrap();
+    drop(listener);
+    let err = MapClient::connect(&addr.to_string()).await.unwrap_err();
+    assert!(matches!(err, ClientError::Connect { .. }), "{err:?}");
+    let text = err.to_string();
+    assert!(text.contains(&format!("http://{addr}")), "{text}");
+    assert!(text.to_lowercase().contains("refused"), "{text}");
+
+    let err = MapClient::connect("http://bad host:1").await.unwrap_err();
+    assert!(matches!(err, ClientError::InvalidUrl { .. }), "{err:?}");
+}
+
+#[test]
+fn frame_to_proto_is_what_ingest_sends() {
+    let frame = &frames(1, 2)[0];
+    let msg = frame_to_proto(frame, "s", None);
+    assert_eq!(frame_from_proto(&msg).unwrap(), *frame);
+}
+
+#[tokio::test]
+async fn ingest_can_be_spawned() {
+    let (client, _state) = start(State::default()).await;
+    // Load generators run many ingests as tasks: the future must be Send + 'static.
+    let task = tokio::spawn(async move {
+        client
+            .ingest(ok_frames(frames(3, 2)), &IngestOptions::default(), |_| {})
+            .await
+    });
+    assert_eq!(task.await.unwrap().unwrap().frames, 3);
+}
