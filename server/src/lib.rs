@@ -1,7 +1,8 @@
-//! Canopy's server crate: the OctoMap-exact map engine ([`map`]) and the `canopy-server`
-//! binary.
+//! Canopy's server crate: the OctoMap-exact map engine ([`map`]), its gRPC service
+//! ([`service`]) and the `canopy-server` binary.
 //!
 //! The engine is a library with no runtime, no sockets and no file paths: scans come in as
-//! slices, files go through `impl Read` / `impl Write`.
+//! slices, files go through `impl Read` / `impl Write`. The service wraps it in tonic.
 
 pub mod map;
+pub mod service;

@@ -1,14 +1,16 @@
-//! `canopy-server`: build maps offline (and, later, serve them).
+//! `canopy-server`: build maps offline, or serve one map over gRPC.
 
 use std::fs::File;
-use std::io::BufWriter;
+use std::io::{BufReader, BufWriter};
+use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use canopy_client::recording;
-use canopy_server::map::{InsertStats, OccupancyMap};
+use canopy_server::map::{InsertStats, OccupancyMap, SensorModel};
+use canopy_server::service::{self, ServiceConfig};
 use clap::{Parser, Subcommand};
 
 #[derive(Parser, Debug)]
@@ -35,6 +37,42 @@ enum Command {
         #[arg(long, allow_negative_numbers = true)]
         max_range: Option<f64>,
     },
+    /// Serve one shared map over gRPC (canopy.v1.MapService, health, reflection).
+    Serve {
+        /// Address to listen on.
+        #[arg(long, default_value = "127.0.0.1:50051")]
+        listen: SocketAddr,
+        /// Voxel edge in metres of the initial map (unused with --load).
+        #[arg(long, default_value_t = 0.1, allow_negative_numbers = true)]
+        resolution: f64,
+        /// Cut rays at this range in metres for frames that give none (default: unlimited).
+        #[arg(long, allow_negative_numbers = true)]
+        max_range: Option<f64>,
+        /// Start from this map (.ot or .bt).
+        #[arg(long)]
+        load: Option<PathBuf>,
+        /// Refuse frames with more points than this.
+        #[arg(long, default_value_t = 1_000_000)]
+        max_points_per_frame: usize,
+        /// Sensor model: hit probability.
+        #[arg(long, default_value_t = 0.7)]
+        prob_hit: f64,
+        /// Sensor model: miss probability.
+        #[arg(long, default_value_t = 0.4)]
+        prob_miss: f64,
+        /// Sensor model: lower clamping probability.
+        #[arg(long, default_value_t = 0.1192)]
+        clamp_min: f64,
+        /// Sensor model: upper clamping probability.
+        #[arg(long, default_value_t = 0.971)]
+        clamp_max: f64,
+        /// Sensor model: occupancy threshold probability.
+        #[arg(long, default_value_t = 0.5)]
+        occupancy_threshold: f64,
+        /// After SIGINT/SIGTERM, wait at most this long (seconds) for open streams to end.
+        #[arg(long, default_value_t = 10.0)]
+        grace: f64,
+    },
 }
 
 fn main() -> ExitCode {
@@ -55,6 +93,114 @@ fn run(cli: Cli) -> Result<()> {
             resolution,
             max_range,
         } => build_map(&input, &output, resolution, max_range),
+        Command::Serve {
+            listen,
+            resolution,
+            max_range,
+            load,
+            max_points_per_frame,
+            prob_hit,
+            prob_miss,
+            clamp_min,
+            clamp_max,
+            occupancy_threshold,
+            grace,
+        } => {
+            let model = SensorModel::from_probabilities(
+                prob_hit,
+                prob_miss,
+                clamp_min,
+                clamp_max,
+                occupancy_threshold,
+            )
+            .context("sensor model (--prob-hit, --prob-miss, --clamp-min, --clamp-max, --occupancy-threshold)")?;
+            let initial_map = load.map(|path| load_map(&path, model)).transpose()?;
+            if !(grace.is_finite() && grace >= 0.0) {
+                bail!("--grace: must be a finite number of seconds >= 0, got {grace}");
+            }
+            let config = ServiceConfig {
+                resolution_m: resolution,
+                model,
+                default_max_range_m: max_range,
+                max_points_per_frame,
+                initial_map,
+                ..ServiceConfig::default()
+            };
+            serve(listen, config, Duration::from_secs_f64(grace))
+        }
+    }
+}
+
+/// Reads a `.ot` or `.bt` map.
+fn load_map(path: &std::path::Path, model: SensorModel) -> Result<OccupancyMap> {
+    let format = format_of(path)
+        .map_err(|_| anyhow::anyhow!("--load {}: extension must be .ot or .bt", path.display()))?;
+    let r = BufReader::new(File::open(path).with_context(|| format!("--load {}", path.display()))?);
+    match format {
+        Format::Ot => OccupancyMap::read_ot_with_model(r, model),
+        Format::Bt => OccupancyMap::read_bt_with_model(r, model),
+    }
+    .with_context(|| format!("--load {}", path.display()))
+}
+
+/// Runs the service until SIGINT or SIGTERM, then lets open streams finish for up to
+/// `grace` (a second signal stops at once).
+fn serve(listen: SocketAddr, config: ServiceConfig, grace: Duration) -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .init();
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("starting the async runtime")?;
+    runtime.block_on(async move {
+        let listener = tokio::net::TcpListener::bind(listen)
+            .await
+            .with_context(|| format!("--listen {listen}"))?;
+        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+        let mut server = tokio::spawn(service::serve(listener, config, async {
+            // A dropped sender also means stop.
+            let _ = stop_rx.await;
+        }));
+        tokio::select! {
+            r = &mut server => return Ok(r.context("server task")??),
+            s = stop_signal() => tracing::info!(signal = s?, "stopping: finishing frames in flight"),
+        }
+        let _ = stop_tx.send(());
+        tokio::select! {
+            r = &mut server => Ok(r.context("server task")??),
+            s = stop_signal() => {
+                tracing::warn!(signal = s?, "stopping now");
+                Ok(())
+            }
+            () = tokio::time::sleep(grace) => {
+                tracing::warn!(grace_s = grace.as_secs_f64(), "open streams did not end in time; stopping");
+                Ok(())
+            }
+        }
+    })
+}
+
+/// Waits for SIGINT or SIGTERM and names it.
+async fn stop_signal() -> Result<&'static str> {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{signal, SignalKind};
+        let mut term = signal(SignalKind::terminate()).context("installing the SIGTERM handler")?;
+        tokio::select! {
+            r = tokio::signal::ctrl_c() => r.map(|()| "SIGINT").context("waiting for SIGINT"),
+            _ = term.recv() => Ok("SIGTERM"),
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        tokio::signal::ctrl_c()
+            .await
+            .context("waiting for Ctrl-C")?;
+        Ok("Ctrl-C")
     }
 }
 

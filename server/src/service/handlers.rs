@@ -1,0 +1,483 @@
+//! The `MapService` handlers: validate and convert ([`super::convert`]), run the engine
+//! under the map's lock on the blocking pool, convert back.
+
+use std::pin::Pin;
+use std::sync::{Arc, RwLock, RwLockReadGuard, RwLockWriteGuard};
+use std::time::Instant;
+
+use canopy_proto::v1 as pb;
+use pb::map_service_server::MapService;
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tokio_stream::Stream;
+use tonic::{Request, Response, Status, Streaming};
+use tracing::Instrument;
+
+use super::convert::{self, Format, ScanFrame};
+use super::status;
+use crate::map::{OccupancyMap, SensorModel};
+
+/// Bytes per `ExportMap` chunk.
+const EXPORT_CHUNK_BYTES: usize = 1 << 20;
+/// Acknowledgements queued per ingest stream before the server stops reading its frames.
+const ACK_QUEUE: usize = 16;
+/// Leaf batches queued per `StreamLeaves` call.
+const LEAF_QUEUE: usize = 4;
+
+/// The map and its counters, under one lock so that every answer sees them together.
+#[derive(Debug)]
+struct Shared {
+    map: OccupancyMap,
+    /// Frames applied to this map since it was created, loaded, imported or reset.
+    frames_ingested: u64,
+    /// Incremented by every change (an applied frame, an import, a reset); never goes back.
+    version: u64,
+}
+
+/// What the handlers need from the configuration.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Limits {
+    pub model: SensorModel,
+    pub default_max_range_m: Option<f64>,
+    pub max_points_per_frame: usize,
+    pub max_import_bytes: usize,
+}
+
+/// The service: one shared map.
+#[derive(Debug, Clone)]
+pub(crate) struct MapServer {
+    shared: Arc<RwLock<Shared>>,
+    limits: Limits,
+}
+
+/// Runs CPU work on the blocking pool, never on the reactor.
+async fn blocking<T: Send + 'static>(
+    f: impl FnOnce() -> Result<T, Status> + Send + 'static,
+) -> Result<T, Status> {
+    tokio::task::spawn_blocking(f)
+        .await
+        .map_err(|e| Status::internal(format!("map worker failed: {e}")))?
+}
+
+impl MapServer {
+    pub(crate) fn new(map: OccupancyMap, limits: Limits) -> Self {
+        Self {
+            shared: Arc::new(RwLock::new(Shared {
+                map,
+                frames_ingested: 0,
+                version: 0,
+            })),
+            limits,
+        }
+    }
+
+    // A poisoned lock means a map operation panicked part-way: the map may be half
+    // updated, so refuse to serve it rather than recover it.
+    fn read(&self) -> Result<RwLockReadGuard<'_, Shared>, Status> {
+        self.shared
+            .read()
+            .map_err(|_| Status::internal("the map is unusable after an internal panic"))
+    }
+
+    fn write(&self) -> Result<RwLockWriteGuard<'_, Shared>, Status> {
+        self.shared
+            .write()
+            .map_err(|_| Status::internal("the map is unusable after an internal panic"))
+    }
+
+    /// Validates one frame and applies it. Blocking.
+    fn apply_frame(&self, frame: pb::Frame) -> Result<pb::FrameAck, Status> {
+        let scan = convert::scan(frame, self.limits.max_points_per_frame)?;
+        let max_range_m = scan.max_range_m.or(self.limits.default_max_range_m);
+        // The whole insertion runs under the write lock, so readers see a frame all or
+        // nothing. Walking the rays and building the update sets outside the lock, and
+        // holding it only to apply them, is future work (it needs an engine split).
+        let mut shared = self.write()?;
+        let start = Instant::now();
+        let stats = match scan.frame {
+            ScanFrame::Sensor {
+                translation_m,
+                rotation_wxyz,
+            } => shared.map.insert_scan_sensor(
+                &scan.points,
+                translation_m,
+                rotation_wxyz,
+                max_range_m,
+            ),
+            ScanFrame::World { origin_m } => {
+                shared.map.insert_scan(&scan.points, origin_m, max_range_m)
+            }
+        }
+        .map_err(|e| status::engine("frame", e))?;
+        let apply_time_s = start.elapsed().as_secs_f64();
+        shared.version += 1;
+        shared.frames_ingested += 1;
+        Ok(pb::FrameAck {
+            sensor_id: scan.sensor_id,
+            sequence: scan.sequence,
+            points_used: stats.points_used as u64,
+            points_skipped: (stats.points_nonfinite + stats.points_out_of_bounds) as u64,
+            apply_time_s,
+            map_version: shared.version,
+        })
+    }
+
+    fn info(&self) -> Result<pb::MapInfo, Status> {
+        let shared = self.read()?;
+        Ok(convert::map_info(
+            &shared.map.stats(),
+            shared.frames_ingested,
+            shared.version,
+        ))
+    }
+
+    /// Replaces the map (import, reset); statistics are computed before taking the lock.
+    fn replace(&self, map: OccupancyMap) -> Result<pb::MapInfo, Status> {
+        let stats = map.stats();
+        let mut shared = self.write()?;
+        shared.map = map;
+        shared.frames_ingested = 0;
+        shared.version += 1;
+        Ok(convert::map_info(&stats, 0, shared.version))
+    }
+}
+
+type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl MapService for MapServer {
+    type IngestScansStream = ReceiverStream<Result<pb::FrameAck, Status>>;
+
+    /// Applies a stream's frames in order, one acknowledgement each. A bad frame ends the
+    /// stream with its status; the frames before it stay applied.
+    #[tracing::instrument(skip_all, fields(peer = ?request.remote_addr()))]
+    async fn ingest_scans(
+        &self,
+        request: Request<Streaming<pb::Frame>>,
+    ) -> Result<Response<Self::IngestScansStream>, Status> {
+        let mut frames = request.into_inner();
+        let (tx, rx) = mpsc::channel(ACK_QUEUE);
+        let server = self.clone();
+        let task = async move {
+            loop {
+                let frame = match frames.message().await {
+                    Ok(Some(frame)) => frame,
+                    Ok(None) => break,
+                    Err(e) => {
+                        // A frame that could not be decoded (e.g. over the message size
+                        // limit), or a client that went away: end the stream with it.
+                        tracing::info!(error = %e, "ingest stream broke off");
+                        let e = if e.code() == tonic::Code::OutOfRange {
+                            Status::resource_exhausted(format!("frame: {}", e.message()))
+                        } else {
+                            e
+                        };
+                        let _ = tx.send(Err(e)).await;
+                        break;
+                    }
+                };
+                let (sensor, seq) = (frame.sensor_id.clone(), frame.sequence);
+                let s = server.clone();
+                let result = blocking(move || s.apply_frame(frame)).await;
+                let failed = match &result {
+                    Ok(ack) => {
+                        tracing::debug!(
+                            sensor,
+                            seq,
+                            points = ack.points_used,
+                            apply_s = ack.apply_time_s,
+                            version = ack.map_version,
+                            "frame applied"
+                        );
+                        false
+                    }
+                    Err(e) => {
+                        tracing::info!(sensor, seq, error = %e.message(), "frame rejected");
+                        true
+                    }
+                };
+                let result = result.map_err(|e| {
+                    Status::new(
+                        e.code(),
+                        format!("{} (frame sequence {seq}, sensor {sensor:?})", e.message()),
+                    )
+                });
+                // The client has gone: stop reading its frames.
+                if tx.send(result).await.is_err() || failed {
+                    break;
+                }
+            }
+        };
+        tokio::spawn(task.instrument(tracing::Span::current()));
+        Ok(Response::new(ReceiverStream::new(rx)))
+    }
+
+    #[tracing::instrument(skip_all, fields(boxes = request.get_ref().boxes.len()))]
+    async fn query_boxes(
+        &self,
+        request: Request<pb::QueryBoxesRequest>,
+    ) -> Result<Response<pb::QueryBoxesResponse>, Status> {
+        let pb::QueryBoxesRequest { boxes } = request.into_inner();
+        let server = self.clone();
+        blocking(move || {
+            let boxes = boxes
+                .into_iter()
+                .enumerate()
+                .map(|(i, b)| convert::box_m(Some(b), &format!("boxes[{i}]")))
+                .collect::<Result<Vec<_>, _>>()?;
+            let shared = server.read()?;
+            let states = boxes
+                .iter()
+                .enumerate()
+                .map(|(i, &(lo, hi))| {
+                    let s = shared
+                        .map
+                        .query_box(lo, hi)
+                        .map_err(|e| status::engine(&format!("boxes[{i}]"), e))?;
+                    Ok(convert::occupancy(s).into())
+                })
+                .collect::<Result<_, Status>>()?;
+            Ok(Response::new(pb::QueryBoxesResponse {
+                states,
+                map_version: shared.version,
+            }))
+        })
+        .await
+    }
+
+    #[tracing::instrument(skip_all, fields(points = request.get_ref().points_world_m.len()))]
+    async fn query_points(
+        &self,
+        request: Request<pb::QueryPointsRequest>,
+    ) -> Result<Response<pb::QueryPointsResponse>, Status> {
+        let pb::QueryPointsRequest { points_world_m } = request.into_inner();
+        let server = self.clone();
+        blocking(move || {
+            let points = points_world_m
+                .into_iter()
+                .enumerate()
+                .map(|(i, p)| convert::vec3(Some(p), &format!("points_world_m[{i}]")))
+                .collect::<Result<Vec<_>, _>>()?;
+            let shared = server.read()?;
+            let model = *shared.map.model();
+            let points = points
+                .iter()
+                .enumerate()
+                .map(|(i, &p)| {
+                    let l = shared
+                        .map
+                        .logodds_at(p)
+                        .map_err(|e| status::engine(&format!("points_world_m[{i}]"), e))?;
+                    Ok(convert::point_state(l, &model))
+                })
+                .collect::<Result<_, Status>>()?;
+            Ok(Response::new(pb::QueryPointsResponse {
+                points,
+                map_version: shared.version,
+            }))
+        })
+        .await
+    }
+
+    #[tracing::instrument(skip_all, fields(rays = request.get_ref().rays.len()))]
+    async fn cast_rays(
+        &self,
+        request: Request<pb::CastRaysRequest>,
+    ) -> Result<Response<pb::CastRaysResponse>, Status> {
+        let pb::CastRaysRequest { rays } = request.into_inner();
+        let server = self.clone();
+        blocking(move || {
+            let rays = rays
+                .into_iter()
+                .enumerate()
+                .map(|(i, r)| convert::ray(r, &format!("rays[{i}]")))
+                .collect::<Result<Vec<_>, _>>()?;
+            let shared = server.read()?;
+            let results = rays
+                .iter()
+                .enumerate()
+                .map(|(i, r)| {
+                    let hit = shared
+                        .map
+                        .cast_ray(r.origin_m, r.direction, r.max_range_m, r.ignore_unknown)
+                        .map_err(|e| status::engine(&format!("rays[{i}]"), e))?;
+                    Ok(convert::ray_result(hit))
+                })
+                .collect::<Result<_, Status>>()?;
+            Ok(Response::new(pb::CastRaysResponse {
+                results,
+                map_version: shared.version,
+            }))
+        })
+        .await
+    }
+
+    #[tracing::instrument(skip_all)]
+    async fn get_map_info(
+        &self,
+        request: Request<pb::GetMapInfoRequest>,
+    ) -> Result<Response<pb::MapInfo>, Status> {
+        let pb::GetMapInfoRequest {} = request.into_inner();
+        let server = self.clone();
+        blocking(move || server.info().map(Response::new)).await
+    }
+
+    type StreamLeavesStream = ReceiverStream<Result<pb::LeafBatch, Status>>;
+
+    /// Collects the matching leaves under the read lock, then streams them after releasing
+    /// it, so a slow client never holds writers up.
+    #[tracing::instrument(skip_all, fields(max_depth = request.get_ref().max_depth))]
+    async fn stream_leaves(
+        &self,
+        request: Request<pb::StreamLeavesRequest>,
+    ) -> Result<Response<Self::StreamLeavesStream>, Status> {
+        let q = convert::leaves_query(request.into_inner())?;
+        let server = self.clone();
+        let (leaves, grid, model) = blocking(move || {
+            let shared = server.read()?;
+            let map = &shared.map;
+            if let Some(depth) = q.max_depth {
+                if depth > map.depth() {
+                    return Err(Status::invalid_argument(format!(
+                        "max_depth: {depth} exceeds the tree depth {}",
+                        map.depth()
+                    )));
+                }
+            }
+            let model = *map.model();
+            let mut leaves = Vec::new();
+            map.visit_leaves(q.min_m, q.max_m, q.max_depth, |l| {
+                let occupied = model.is_occupied(l.logodds);
+                if (occupied && q.include_occupied) || (!occupied && q.include_free) {
+                    leaves.push(*l);
+                }
+            })
+            .map_err(|e| status::engine("box", e))?;
+            Ok((leaves, *map.grid(), model))
+        })
+        .await?;
+        tracing::debug!(leaves = leaves.len(), "streaming leaves");
+        let (tx, rx) = mpsc::channel(LEAF_QUEUE);
+        tokio::task::spawn_blocking(move || {
+            for chunk in leaves.chunks(q.batch) {
+                let batch = pb::LeafBatch {
+                    leaves: chunk
+                        .iter()
+                        .map(|l| convert::leaf(l, &grid, &model))
+                        .collect(),
+                };
+                if tx.blocking_send(Ok(batch)).is_err() {
+                    break;
+                }
+            }
+        });
+        Ok(Response::new(ReceiverStream::new(rx)))
+    }
+
+    type ExportMapStream = BoxStream<pb::FileChunk>;
+
+    #[tracing::instrument(skip_all, fields(format = request.get_ref().format))]
+    async fn export_map(
+        &self,
+        request: Request<pb::ExportMapRequest>,
+    ) -> Result<Response<Self::ExportMapStream>, Status> {
+        let pb::ExportMapRequest { format } = request.into_inner();
+        let format = convert::format(format, "format")?;
+        let server = self.clone();
+        let bytes = blocking(move || {
+            let shared = server.read()?;
+            let mut bytes = Vec::new();
+            match format {
+                Format::Bt => shared.map.write_bt(&mut bytes),
+                Format::Ot => shared.map.write_ot(&mut bytes),
+            }
+            .map_err(|e| status::engine("map", e))?;
+            Ok(bytes)
+        })
+        .await?;
+        tracing::debug!(bytes = bytes.len(), "exporting");
+        let n = bytes.len().div_ceil(EXPORT_CHUNK_BYTES);
+        let chunks = (0..n).map(move |i| {
+            let end = (i + 1) * EXPORT_CHUNK_BYTES;
+            Ok(pb::FileChunk {
+                format: if i == 0 {
+                    pb::MapFormat::from(format).into()
+                } else {
+                    pb::MapFormat::Unspecified.into()
+                },
+                data: bytes[i * EXPORT_CHUNK_BYTES..end.min(bytes.len())].to_vec(),
+            })
+        });
+        Ok(Response::new(Box::pin(tokio_stream::iter(chunks))))
+    }
+
+    /// Reads the whole file (up to the import cap), parses it outside the lock, and swaps
+    /// it in; on any error the current map is kept.
+    #[tracing::instrument(skip_all, fields(peer = ?request.remote_addr()))]
+    async fn import_map(
+        &self,
+        request: Request<Streaming<pb::FileChunk>>,
+    ) -> Result<Response<pb::MapInfo>, Status> {
+        let mut chunks = request.into_inner();
+        let mut format = None;
+        let mut bytes = Vec::new();
+        let mut index = 0usize;
+        while let Some(pb::FileChunk { format: f, data }) = chunks.message().await? {
+            match format {
+                None => format = Some(convert::format(f, "chunks[0].format")?),
+                Some(first) => {
+                    if f != pb::MapFormat::Unspecified as i32
+                        && f != pb::MapFormat::from(first) as i32
+                    {
+                        return Err(Status::invalid_argument(format!(
+                            "chunks[{index}].format: {f} differs from the first chunk's"
+                        )));
+                    }
+                }
+            }
+            if bytes.len() + data.len() > self.limits.max_import_bytes {
+                return Err(Status::resource_exhausted(format!(
+                    "chunks[{index}].data: the file exceeds the import limit of {} bytes",
+                    self.limits.max_import_bytes
+                )));
+            }
+            bytes.extend_from_slice(&data);
+            index += 1;
+        }
+        let Some(format) = format else {
+            return Err(Status::invalid_argument("chunks: no chunks sent"));
+        };
+        tracing::debug!(bytes = bytes.len(), chunks = index, "importing");
+        let server = self.clone();
+        let model = self.limits.model;
+        blocking(move || {
+            let map = match format {
+                Format::Bt => OccupancyMap::read_bt_with_model(bytes.as_slice(), model),
+                Format::Ot => OccupancyMap::read_ot_with_model(bytes.as_slice(), model),
+            }
+            .map_err(|e| status::engine("chunks.data", e))?;
+            server.replace(map).map(Response::new)
+        })
+        .await
+    }
+
+    #[tracing::instrument(skip_all, fields(resolution_m = request.get_ref().resolution_m))]
+    async fn reset_map(
+        &self,
+        request: Request<pb::ResetMapRequest>,
+    ) -> Result<Response<pb::MapInfo>, Status> {
+        let resolution = convert::reset_resolution(request.into_inner())?;
+        let server = self.clone();
+        let model = self.limits.model;
+        blocking(move || {
+            let resolution_m = match resolution {
+                Some(r) => r,
+                None => server.read()?.map.resolution_m(),
+            };
+            let map = OccupancyMap::with_model(resolution_m, model)
+                .map_err(|e| status::engine("resolution_m", e))?;
+            server.replace(map).map(Response::new)
+        })
+        .await
+    }
+}

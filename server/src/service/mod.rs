@@ -1,0 +1,165 @@
+//! The gRPC service (`canopy.v1.MapService`): one shared map for many clients, plus gRPC
+//! health and server reflection.
+//!
+//! Handlers are thin: they validate and convert proto messages at the edge (`convert`),
+//! run the engine on tokio's blocking pool under the map's reader-writer lock, and map
+//! engine errors to statuses in one place (`status`). Readers never see a partly applied
+//! frame: a frame is applied under the write lock, and every answer carries the
+//! `map_version` it saw.
+//!
+//! ```no_run
+//! # async fn run() -> Result<(), Box<dyn std::error::Error>> {
+//! use canopy_server::service::{serve, ServiceConfig};
+//! let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+//! println!("serving on {}", listener.local_addr()?);
+//! serve(listener, ServiceConfig::default(), std::future::pending()).await?;
+//! # Ok(()) }
+//! ```
+
+mod convert;
+mod handlers;
+mod status;
+
+use std::future::Future;
+
+use canopy_proto::v1::map_service_server::MapServiceServer;
+use tonic::transport::server::TcpIncoming;
+use tonic::transport::Server;
+
+use crate::map::{MapError, OccupancyMap, SensorModel};
+
+/// The service's settings. [`Default`] gives a 0.1 m map with OctoMap's sensor model.
+#[derive(Debug, Clone)]
+pub struct ServiceConfig {
+    /// Voxel edge of the initial (and each reset) map, metres; unused when `initial_map`
+    /// is given. Default 0.1.
+    pub resolution_m: f64,
+    /// The sensor model of new, reset and imported maps. Default: OctoMap's.
+    pub model: SensorModel,
+    /// Ray cut for frames that give no max range, metres; `None` (the default): unlimited.
+    pub default_max_range_m: Option<f64>,
+    /// A frame with more points is refused with `ResourceExhausted`. Default 1,000,000.
+    pub max_points_per_frame: usize,
+    /// An import larger than this is refused with `ResourceExhausted`. Default 1 GiB.
+    pub max_import_bytes: usize,
+    /// Largest gRPC message decoded or encoded, bytes. Default 64 MiB (a 300,000-point
+    /// frame is 3.6 MB).
+    pub max_message_bytes: usize,
+    /// The map to serve at start (e.g. loaded from a file); `None`: an empty map.
+    pub initial_map: Option<OccupancyMap>,
+}
+
+impl Default for ServiceConfig {
+    fn default() -> Self {
+        Self {
+            resolution_m: 0.1,
+            model: SensorModel::default(),
+            default_max_range_m: None,
+            max_points_per_frame: 1_000_000,
+            max_import_bytes: 1 << 30,
+            max_message_bytes: 64 << 20,
+            initial_map: None,
+        }
+    }
+}
+
+/// Why [`serve`] stopped.
+#[non_exhaustive]
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    /// The configuration is unusable (resolution, model or default max range).
+    #[error("invalid service configuration: {0}")]
+    Config(MapError),
+    /// The compiled-in descriptor sets could not be read for reflection (a build defect).
+    #[error("server reflection: {0}")]
+    Reflection(tonic_reflection::server::Error),
+    /// The gRPC server failed.
+    #[error(transparent)]
+    Transport(#[from] tonic::transport::Error),
+}
+
+// Not `#[from]`: the message already holds the cause, so it is not also a `source`.
+impl From<MapError> for ServeError {
+    fn from(e: MapError) -> Self {
+        ServeError::Config(e)
+    }
+}
+
+impl From<tonic_reflection::server::Error> for ServeError {
+    fn from(e: tonic_reflection::server::Error) -> Self {
+        ServeError::Reflection(e)
+    }
+}
+
+/// Serves `MapService`, gRPC health (`MapService` reported `SERVING`) and reflection (v1)
+/// on `listener` until `shutdown` completes; then stops accepting connections and returns
+/// once the open ones have finished (frames in flight are applied and acknowledged).
+///
+/// Errors: an invalid `config` (before serving) or a transport failure.
+pub async fn serve(
+    listener: tokio::net::TcpListener,
+    config: ServiceConfig,
+    shutdown: impl Future<Output = ()>,
+) -> Result<(), ServeError> {
+    let ServiceConfig {
+        resolution_m,
+        model,
+        default_max_range_m,
+        max_points_per_frame,
+        max_import_bytes,
+        max_message_bytes,
+        initial_map,
+    } = config;
+    if let Some(r) = default_max_range_m {
+        if !(r.is_finite() && r > 0.0) {
+            return Err(MapError::InvalidMaxRange(r).into());
+        }
+    }
+    let map = match initial_map {
+        Some(map) => map,
+        None => OccupancyMap::with_model(resolution_m, model)?,
+    };
+    let limits = handlers::Limits {
+        model,
+        default_max_range_m,
+        max_points_per_frame,
+        max_import_bytes,
+    };
+    let service = MapServiceServer::new(handlers::MapServer::new(map, limits))
+        .max_decoding_message_size(max_message_bytes)
+        .max_encoding_message_size(max_message_bytes);
+
+    let (health_reporter, health) = tonic_health::server::health_reporter();
+    health_reporter
+        .set_serving::<MapServiceServer<handlers::MapServer>>()
+        .await;
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(canopy_proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()?;
+
+    let local = listener.local_addr().ok();
+    // Nagle's algorithm would hold small acknowledgements back for a delayed ACK.
+    let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
+    tracing::info!(addr = ?local, "serving canopy.v1.MapService");
+    let mut builder = Server::builder()
+        // Large frames: windows well above h2's 64 KiB default keep a 3.6 MB frame flowing.
+        .initial_stream_window_size(8 << 20)
+        .initial_connection_window_size(16 << 20);
+    let router = builder
+        .add_service(health)
+        .add_service(reflection)
+        .add_service(service);
+    let shutdown = async move {
+        shutdown.await;
+        tracing::info!("shutting down: no new connections; open streams finish");
+        health_reporter
+            .set_not_serving::<MapServiceServer<handlers::MapServer>>()
+            .await;
+    };
+    router
+        .serve_with_incoming_shutdown(incoming, shutdown)
+        .await?;
+    tracing::info!("stopped");
+    Ok(())
+}
