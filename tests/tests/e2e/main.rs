@@ -1,5 +1,6 @@
-//! Canopy end to end: real recordings, OctoMap's own tools.
+//! Canopy end to end: real recordings, OctoMap's own tools, the gRPC service over loopback.
 
 #![allow(clippy::unwrap_used)]
 
 mod parity;
+mod service;
