@@ -51,8 +51,10 @@
 //! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```
 
+pub mod load;
 pub mod map_client;
 pub mod recording;
+pub mod render;
 
 pub use map_client::{
     Ack, ClientError, IngestOptions, IngestSummary, Leaf, LeafFilter, MapClient, MapFormat,

@@ -37,6 +37,19 @@ enum Command {
         #[arg(long, allow_negative_numbers = true)]
         max_range: Option<f64>,
     },
+    /// The demo: serve in-process on 127.0.0.1:0, stream a recording into it over gRPC, run
+    /// a few queries with timings, and write map.bt and map.png.
+    Demo {
+        /// The recording to stream (default: the bundled VLP-16 rotation).
+        #[arg(long, default_value = canopy_server::demo::BUNDLED_RECORDING)]
+        input: PathBuf,
+        /// Folder for map.bt and map.png.
+        #[arg(long, default_value = ".")]
+        out_dir: PathBuf,
+        /// Voxel edge in metres.
+        #[arg(long, default_value_t = 0.1)]
+        resolution: f64,
+    },
     /// Serve one shared map over gRPC (canopy.v1.MapService, health, reflection).
     Serve {
         /// Address to listen on.
@@ -93,6 +106,18 @@ fn run(cli: Cli) -> Result<()> {
             resolution,
             max_range,
         } => build_map(&input, &output, resolution, max_range),
+        Command::Demo {
+            input,
+            out_dir,
+            resolution,
+        } => {
+            let options = canopy_server::demo::DemoOptions {
+                input,
+                out_dir,
+                resolution_m: resolution,
+            };
+            canopy_server::demo::run(&options, &mut std::io::stdout().lock()).map(|_| ())
+        }
         Command::Serve {
             listen,
             resolution,

@@ -8,6 +8,7 @@
 //! canopy [--server URL] export --out map.bt|map.ot
 //! canopy [--server URL] import map.bt|map.ot
 //! canopy [--server URL] reset [--resolution R]
+//! canopy [--server URL] render --out map.png [--slice-z Z] [--pixel M] [--free] [--max-px N]
 //! ```
 //!
 //! Errors are printed as `error: ...` on stderr, with exit code 1 (2 for bad arguments).
@@ -18,7 +19,9 @@ use std::process::ExitCode;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context as _};
+use canopy_client::load::{self, LoadOptions};
 use canopy_client::map_client::{DEFAULT_SENSOR_ID, DEFAULT_SERVER_URL, DEFAULT_WINDOW};
+use canopy_client::render::{self, RenderOptions};
 use canopy_client::{recording, Ack, IngestOptions, IngestSummary, MapClient, MapFormat, MapInfo};
 use clap::{Parser, Subcommand};
 
@@ -55,12 +58,39 @@ enum Command {
         #[arg(value_name = "PATH")]
         path: PathBuf,
     },
+    /// Draw the map from above as a PNG: occupied voxels coloured by height, or a slice.
+    Render(RenderArgs),
+    /// Load test: writers replay a recording while readers send box-query batches; prints
+    /// throughput, ack and query latencies, and whether the server kept up.
+    Load(LoadArgs),
     /// Empty the map.
     Reset {
         /// New voxel size, metres (default: keep the current one).
         #[arg(long, value_name = "R", value_parser = positive_f64)]
         resolution: Option<f64>,
     },
+}
+
+#[derive(Debug, clap::Args)]
+struct LoadArgs {
+    /// The recording the writers replay (cycled).
+    #[arg(value_name = "RECORDING")]
+    recording: PathBuf,
+    /// Concurrent writers, each its own sensor and stream.
+    #[arg(long, value_name = "N", default_value_t = 1)]
+    writers: usize,
+    /// Frames per second each writer offers.
+    #[arg(long, value_name = "HZ", default_value_t = 10.0, value_parser = positive_f64)]
+    rate: f64,
+    /// Concurrent readers sending box-query batches back to back.
+    #[arg(long, value_name = "M", default_value_t = 1)]
+    readers: usize,
+    /// How long to offer load, seconds.
+    #[arg(long, value_name = "S", default_value_t = 10.0, value_parser = positive_f64)]
+    duration: f64,
+    /// Boxes per query batch.
+    #[arg(long, value_name = "N", default_value_t = 100)]
+    boxes: usize,
 }
 
 #[derive(Debug, clap::Args)]
@@ -81,6 +111,27 @@ struct IngestArgs {
     /// Frames in flight (sent, not yet acknowledged), at least 1.
     #[arg(long, value_name = "N", default_value_t = DEFAULT_WINDOW as u64, value_parser = clap::value_parser!(u64).range(1..=1024))]
     window: u64,
+}
+
+#[derive(Debug, clap::Args)]
+#[command(allow_negative_numbers = true)]
+struct RenderArgs {
+    /// Where to write the picture (PNG).
+    #[arg(long, value_name = "PATH")]
+    out: PathBuf,
+    /// Draw a horizontal slice at this height (metres) instead of the top view: occupied
+    /// dark, free light grey (free space is always fetched for a slice).
+    #[arg(long, value_name = "Z", value_parser = finite_f64, allow_hyphen_values = true)]
+    slice_z: Option<f64>,
+    /// Pixel edge, metres (default: the map resolution, enlarged to fit --max-px).
+    #[arg(long, value_name = "M", value_parser = positive_f64)]
+    pixel: Option<f64>,
+    /// Draw free space in light grey (top view).
+    #[arg(long)]
+    free: bool,
+    /// Longest side of the picture, pixels.
+    #[arg(long, value_name = "N", default_value_t = render::DEFAULT_MAX_PX, value_parser = clap::value_parser!(u32).range(1..=32768))]
+    max_px: u32,
 }
 
 // Coordinates take `allow_hyphen_values` as well as the command's `allow_negative_numbers`:
@@ -178,6 +229,17 @@ fn main() -> ExitCode {
 }
 
 async fn run(cli: Cli) -> anyhow::Result<()> {
+    if let Command::Load(args) = &cli.command {
+        let mut options = LoadOptions::new(&args.recording);
+        options.writers = args.writers;
+        options.rate_hz = args.rate;
+        options.readers = args.readers;
+        options.duration = Duration::from_secs_f64(args.duration);
+        options.boxes_per_batch = args.boxes;
+        let report = load::run(&cli.server, &options).await?;
+        println!("{report}");
+        return Ok(());
+    }
     // Check what can be checked before connecting.
     match &cli.command {
         Command::Export { out } => {
@@ -191,6 +253,8 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
     let client = MapClient::connect(&cli.server).await?;
     let mut stdout = std::io::stdout().lock();
     match cli.command {
+        // Run above: a load test opens its own connections.
+        Command::Load(_) => {}
         Command::Ingest(args) => {
             let summary = ingest(&client, &args).await?;
             print_summary(&mut stdout, &summary)?;
@@ -238,6 +302,40 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
                 bytes.len()
             )?;
             print_info(&mut stdout, client.url(), &info)?;
+        }
+        Command::Render(args) => {
+            let options = RenderOptions {
+                pixel_m: args.pixel,
+                slice_z_m: args.slice_z,
+                include_free: args.free || args.slice_z.is_some(),
+                max_px: args.max_px,
+            };
+            let start = Instant::now();
+            let rendered = render::render_map(&client, &options).await?;
+            let mut png = Vec::new();
+            render::encode_png(&rendered.image, &mut png).context("encoding the PNG")?;
+            std::fs::write(&args.out, &png)
+                .with_context(|| format!("{}: cannot write the picture", args.out.display()))?;
+            let image = &rendered.image;
+            writeln!(
+                stdout,
+                "wrote {} ({} x {} px at {:.3} m/px, {} bytes) from {} leaves in {:.0} ms",
+                args.out.display(),
+                image.width,
+                image.height,
+                image.pixel_m,
+                png.len(),
+                rendered.leaves,
+                ms(start.elapsed())
+            )?;
+            match (args.slice_z, image.z_range_m) {
+                (Some(z), _) => writeln!(stdout, "slice at z = {z} m")?,
+                (None, Some((lo, hi))) => writeln!(
+                    stdout,
+                    "colour: height {lo:.2} m (purple) .. {hi:.2} m (yellow)"
+                )?,
+                (None, None) => writeln!(stdout, "no occupied voxels")?,
+            }
         }
         Command::Reset { resolution } => {
             let info = client.reset(resolution).await?;
@@ -546,6 +644,30 @@ mod tests {
         let cli = parse(&["reset", "--resolution", "0.05"]).expect("parses");
         assert!(matches!(cli.command, Command::Reset { resolution: Some(r) } if r == 0.05));
         assert!(parse(&["reset", "--resolution", "0"]).is_err());
+    }
+
+    #[test]
+    fn render_takes_its_options() {
+        let cli = parse(&[
+            "render",
+            "--out",
+            "m.png",
+            "--slice-z",
+            "-1.5",
+            "--pixel",
+            "0.2",
+        ])
+        .expect("parses");
+        let Command::Render(args) = cli.command else {
+            panic!("not render");
+        };
+        assert_eq!(args.out, PathBuf::from("m.png"));
+        assert_eq!(args.slice_z, Some(-1.5));
+        assert_eq!(args.pixel, Some(0.2));
+        assert!(!args.free);
+        assert_eq!(args.max_px, render::DEFAULT_MAX_PX);
+        assert!(parse(&["render", "--out", "m.png", "--pixel", "0"]).is_err());
+        assert!(parse(&["render"]).is_err());
     }
 
     #[test]

@@ -189,7 +189,7 @@ pub fn pack_points(points: &[[f32; 3]]) -> Vec<u8> {
 /// # Errors
 /// [`ConvertError::PointsLength`] if `bytes.len()` is not a multiple of 12.
 pub fn unpack_points(bytes: &[u8]) -> Result<Vec<[f32; 3]>, ConvertError> {
-    if bytes.len() % BYTES_PER_POINT != 0 {
+    if !bytes.len().is_multiple_of(BYTES_PER_POINT) {
         return Err(ConvertError::PointsLength { len: bytes.len() });
     }
     Ok(bytes

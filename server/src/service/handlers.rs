@@ -2,8 +2,10 @@
 //! under the map's lock on the blocking pool, convert back.
 
 use std::pin::Pin;
-use std::sync::{Arc, RwLock, RwLockReadGuard, RwLockWriteGuard};
+use std::sync::Arc;
+
 use std::time::Instant;
+use tokio::sync::{RwLock, RwLockReadGuard, RwLockWriteGuard};
 
 use canopy_proto::v1 as pb;
 use pb::map_service_server::MapService;
@@ -71,18 +73,16 @@ impl MapServer {
         }
     }
 
-    // A poisoned lock means a map operation panicked part-way: the map may be half
-    // updated, so refuse to serve it rather than recover it.
+    // The lock is tokio's, which is fair (first come, first served): a reader that comes
+    // after a waiting writer waits for that one apply step, not for every writer behind
+    // it, as it would with a writer-preferring lock under a steady ingest load. Both are
+    // called only on the blocking pool.
     fn read(&self) -> Result<RwLockReadGuard<'_, Shared>, Status> {
-        self.shared
-            .read()
-            .map_err(|_| Status::internal("the map is unusable after an internal panic"))
+        Ok(self.shared.blocking_read())
     }
 
     fn write(&self) -> Result<RwLockWriteGuard<'_, Shared>, Status> {
-        self.shared
-            .write()
-            .map_err(|_| Status::internal("the map is unusable after an internal panic"))
+        Ok(self.shared.blocking_write())
     }
 
     /// Validates one frame and applies it. Blocking.
