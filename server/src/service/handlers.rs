@@ -17,7 +17,7 @@ use tracing::Instrument;
 
 use super::convert::{self, Format, ScanFrame};
 use super::status;
-use crate::map::{OccupancyMap, SensorModel};
+use crate::map::{MapStats, OccupancyMap, SensorModel};
 
 /// Bytes per `ExportMap` chunk.
 const EXPORT_CHUNK_BYTES: usize = 1 << 20;
@@ -34,6 +34,9 @@ struct Shared {
     frames_ingested: u64,
     /// Incremented by every change (an applied frame, an import, a reset); never goes back.
     version: u64,
+    /// The map's statistics at a version: `stats()` walks the whole tree, so repeated
+    /// `GetMapInfo` calls on an unchanged map reuse them.
+    stats_cache: std::sync::Mutex<Option<(u64, MapStats)>>,
 }
 
 /// What the handlers need from the configuration.
@@ -68,6 +71,7 @@ impl MapServer {
                 map,
                 frames_ingested: 0,
                 version: 0,
+                stats_cache: std::sync::Mutex::new(None),
             })),
             limits,
         }
@@ -124,8 +128,20 @@ impl MapServer {
 
     fn info(&self) -> Result<pb::MapInfo, Status> {
         let shared = self.read()?;
+        let mut cache = shared
+            .stats_cache
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        let stats = match *cache {
+            Some((version, stats)) if version == shared.version => stats,
+            _ => {
+                let stats = shared.map.stats();
+                *cache = Some((shared.version, stats));
+                stats
+            }
+        };
         Ok(convert::map_info(
-            &shared.map.stats(),
+            &stats,
             shared.frames_ingested,
             shared.version,
         ))
@@ -138,6 +154,10 @@ impl MapServer {
         shared.map = map;
         shared.frames_ingested = 0;
         shared.version += 1;
+        *shared
+            .stats_cache
+            .get_mut()
+            .unwrap_or_else(std::sync::PoisonError::into_inner) = Some((shared.version, stats));
         Ok(convert::map_info(&stats, 0, shared.version))
     }
 }
