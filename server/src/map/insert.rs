@@ -11,7 +11,7 @@
 //! the walk's state exactly as the voxel-by-voxel loop would (same keys, same `tMax`
 //! sums), so the rest of the ray is unchanged.
 
-use super::key::{half_span, in_tree, Key, MAX_DEPTH};
+use super::key::{half_span, in_tree, Grid, Key, MAX_DEPTH};
 use super::tree::{brick_coord, local_index, BrickUpdate, Found, Hot, BRICK_VOXELS, NO_BRICK};
 use super::{MapError, OccupancyMap};
 
@@ -49,7 +49,7 @@ pub struct InsertStats {
 pub(crate) struct Scratch {
     /// End point of each usable ray, its key, and whether it is a hit.
     ends: Vec<([f32; 3], Key, bool)>,
-    touched: Vec<u32>,
+    pub(crate) touched: Vec<u32>,
     /// Touched bricks where some value changed.
     changed: Vec<u32>,
     /// A brick's new values while it is rewritten.
@@ -279,75 +279,26 @@ impl OccupancyMap {
         max_range_m: Option<f64>,
         mode: InsertMode,
     ) -> Result<InsertStats, MapError> {
-        for (axis, &c) in origin_world.iter().enumerate() {
-            if !c.is_finite() {
-                return Err(MapError::NonFinite {
-                    field: ["origin.x", "origin.y", "origin.z"][axis],
-                    value: f64::from(c),
-                });
-            }
-        }
-        if let Some(r) = max_range_m {
-            if r.is_nan() || r <= 0.0 {
-                return Err(MapError::InvalidMaxRange(r));
-            }
-        }
-        let limit_m = self.grid.resolution_m() * half_span(MAX_DEPTH) as f64;
-        let ko = self.grid.key(origin_world).ok_or(MapError::OutOfBounds {
-            field: "origin",
-            limit_m,
-        })?;
         let mut stats = InsertStats::default();
         let mut scratch = std::mem::take(&mut self.scratch);
-        scratch.ends.clear();
-
-        // Pass 1: end points, and how far the root must grow.
-        let mut lo = ko;
-        let mut hi = ko;
-        for p in points_world {
-            if !p.iter().all(|c| c.is_finite()) {
-                stats.points_nonfinite += 1;
-                continue;
+        let (ko, lo, hi) = match scan_ends(
+            &self.grid,
+            points_world,
+            origin_world,
+            max_range_m,
+            &mut scratch.ends,
+            &mut stats,
+        ) {
+            Ok(r) => r,
+            Err(e) => {
+                self.scratch = scratch;
+                return Err(e);
             }
-            let d = [
-                p[0] - origin_world[0],
-                p[1] - origin_world[1],
-                p[2] - origin_world[2],
-            ];
-            let dist = f64::from(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-            let (end, hit) = match max_range_m {
-                Some(r) if dist > r => {
-                    // OctoMap: (p - o).normalized() divides by (float) norm, then
-                    // o + dir * (float) max_range, all in f32.
-                    let len = dist as f32;
-                    let rf = r as f32;
-                    let e = [
-                        origin_world[0] + d[0] / len * rf,
-                        origin_world[1] + d[1] / len * rf,
-                        origin_world[2] + d[2] / len * rf,
-                    ];
-                    (e, false)
-                }
-                _ => (*p, true),
-            };
-            let Some(ke) = self.grid.key(end) else {
-                stats.points_out_of_bounds += 1;
-                continue;
-            };
-            if !hit {
-                stats.rays_truncated += 1;
-            }
-            for i in 0..3 {
-                lo[i] = lo[i].min(ke[i]);
-                hi[i] = hi[i].max(ke[i]);
-            }
-            scratch.ends.push((end, ke, hit));
-        }
+        };
         while !(in_tree(lo, self.store.depth) && in_tree(hi, self.store.depth)) {
             self.store.grow();
             stats.levels_grown += 1;
         }
-        stats.points_used = scratch.ends.len();
 
         // Pass 2: mark.
         let early = mode == InsertMode::EarlyTermination;
@@ -366,6 +317,15 @@ impl OccupancyMap {
         }
         scratch.ends = ends;
 
+        self.apply_marks(&mut scratch, &mut stats);
+        stats.saturated_leaves_crossed = std::mem::take(&mut scratch.jumps);
+        self.scratch = scratch;
+        Ok(stats)
+    }
+
+    /// Pass 3 of a scan: applies the marks of every touched brick, once per voxel, hits
+    /// winning over misses (SPEC §3.2–3.4), then refreshes summaries and pruning.
+    pub(crate) fn apply_marks(&mut self, scratch: &mut Scratch, stats: &mut InsertStats) {
         // Pass 3: apply, once per voxel; hits win over misses. Only bricks where a value
         // changed need their summaries (and their ancestors') recomputed.
         let model = self.model;
@@ -405,9 +365,6 @@ impl OccupancyMap {
         self.store.finish_update(&changed);
         changed.clear();
         scratch.changed = changed;
-        stats.saturated_leaves_crossed = std::mem::take(&mut scratch.jumps);
-        self.scratch = scratch;
-        Ok(stats)
     }
 
     /// Where the walk stands at key `k`: in a brick (created if needed) or, with early
@@ -539,6 +496,82 @@ impl OccupancyMap {
     }
 }
 
+/// Pass 1 of a scan (SPEC §3.1): checks the origin and the range, computes each usable
+/// ray's end point (cut at `max_range_m`), its key and whether it is a hit, counts the
+/// points skipped, and returns the origin's key with the key bounds the tree must hold.
+pub(crate) fn scan_ends(
+    grid: &Grid,
+    points_world: &[[f32; 3]],
+    origin_world: [f32; 3],
+    max_range_m: Option<f64>,
+    ends: &mut Vec<([f32; 3], Key, bool)>,
+    stats: &mut InsertStats,
+) -> Result<(Key, Key, Key), MapError> {
+    for (axis, &c) in origin_world.iter().enumerate() {
+        if !c.is_finite() {
+            return Err(MapError::NonFinite {
+                field: ["origin.x", "origin.y", "origin.z"][axis],
+                value: f64::from(c),
+            });
+        }
+    }
+    if let Some(r) = max_range_m {
+        if r.is_nan() || r <= 0.0 {
+            return Err(MapError::InvalidMaxRange(r));
+        }
+    }
+    let limit_m = grid.resolution_m() * half_span(MAX_DEPTH) as f64;
+    let ko = grid.key(origin_world).ok_or(MapError::OutOfBounds {
+        field: "origin",
+        limit_m,
+    })?;
+    ends.clear();
+
+    let mut lo = ko;
+    let mut hi = ko;
+    for p in points_world {
+        if !p.iter().all(|c| c.is_finite()) {
+            stats.points_nonfinite += 1;
+            continue;
+        }
+        let d = [
+            p[0] - origin_world[0],
+            p[1] - origin_world[1],
+            p[2] - origin_world[2],
+        ];
+        let dist = f64::from(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+        let (end, hit) = match max_range_m {
+            Some(r) if dist > r => {
+                // OctoMap: (p - o).normalized() divides by (float) norm, then
+                // o + dir * (float) max_range, all in f32.
+                let len = dist as f32;
+                let rf = r as f32;
+                let e = [
+                    origin_world[0] + d[0] / len * rf,
+                    origin_world[1] + d[1] / len * rf,
+                    origin_world[2] + d[2] / len * rf,
+                ];
+                (e, false)
+            }
+            _ => (*p, true),
+        };
+        let Some(ke) = grid.key(end) else {
+            stats.points_out_of_bounds += 1;
+            continue;
+        };
+        if !hit {
+            stats.rays_truncated += 1;
+        }
+        for i in 0..3 {
+            lo[i] = lo[i].min(ke[i]);
+            hi[i] = hi[i].max(ke[i]);
+        }
+        ends.push((end, ke, hit));
+    }
+    stats.points_used = ends.len();
+    Ok((ko, lo, hi))
+}
+
 /// Walks the ray inside one brick until it ends or leaves the brick, marking the voxels it
 /// passes (with `SKIP_SATURATED`, not those at clamp min), with the DDA state in scalars
 /// (SPEC §3 loop, ties to z then y). Returns the face it leaves by (`None`: the ray ended)
@@ -549,7 +582,7 @@ impl OccupancyMap {
 /// `min(tMax) > len` means the voxel just entered holds the point at distance `len`, the
 /// end point up to f32 rounding (micrometres), so it lies in or next to the end voxel.
 #[inline(always)]
-fn walk_in_brick<const SKIP_SATURATED: bool, const NEAR: bool>(
+pub(crate) fn walk_in_brick<const SKIP_SATURATED: bool, const NEAR: bool>(
     walk: &mut Walk,
     hot: &mut Hot,
     coord: Key,

@@ -27,12 +27,14 @@ mod model;
 mod query;
 pub mod reference;
 mod tree;
+mod update;
 
 pub use insert::{InsertMode, InsertStats};
 pub use io::FileError;
 pub use key::{Grid, Key, MAX_DEPTH, OCTOMAP_DEPTH};
 pub use model::{logodds, probability, SensorModel};
 pub use query::{BoxState, LeafInfo, MapStats, NodeInfo, RayHit};
+pub use update::ScanUpdate;
 
 use tree::Store;
 
@@ -64,6 +66,9 @@ pub enum MapError {
     /// A ray-cast direction of zero length.
     #[error("direction must be non-zero")]
     ZeroDirection,
+    /// An update computed for a map of another resolution.
+    #[error("update computed at {update_m} m cannot be applied to a map at {map_m} m")]
+    GridMismatch { update_m: f64, map_m: f64 },
     /// A depth beyond the tree's.
     #[error("depth {depth} exceeds the tree depth {tree_depth}")]
     InvalidDepth { depth: u32, tree_depth: u32 },

@@ -17,7 +17,7 @@ use tracing::Instrument;
 
 use super::convert::{self, Format, ScanFrame};
 use super::status;
-use crate::map::{MapStats, OccupancyMap, SensorModel};
+use crate::map::{MapError, MapStats, OccupancyMap, ScanUpdate, SensorModel};
 
 /// Bytes per `ExportMap` chunk.
 const EXPORT_CHUNK_BYTES: usize = 1 << 20;
@@ -93,24 +93,38 @@ impl MapServer {
     fn apply_frame(&self, frame: pb::Frame) -> Result<pb::FrameAck, Status> {
         let scan = convert::scan(frame, self.limits.max_points_per_frame)?;
         let max_range_m = scan.max_range_m.or(self.limits.default_max_range_m);
-        // The whole insertion runs under the write lock, so readers see a frame all or
-        // nothing. Walking the rays and building the update sets outside the lock, and
-        // holding it only to apply them, is future work (it needs an engine split).
+        // Rays are walked and the update built without any lock (it does not depend on
+        // the map's contents); only applying it holds the write lock, so readers see a
+        // frame all or nothing and wait at most one apply step.
+        let compute = |grid: &crate::map::Grid| {
+            match &scan.frame {
+                ScanFrame::Sensor {
+                    translation_m,
+                    rotation_wxyz,
+                } => ScanUpdate::compute_sensor(
+                    grid,
+                    &scan.points,
+                    *translation_m,
+                    *rotation_wxyz,
+                    max_range_m,
+                ),
+                ScanFrame::World { origin_m } => {
+                    ScanUpdate::compute(grid, &scan.points, *origin_m, max_range_m)
+                }
+            }
+            .map_err(|e| status::engine("frame", e))
+        };
+        let grid = *self.read()?.map.grid();
+        let update = compute(&grid)?;
         let mut shared = self.write()?;
         let start = Instant::now();
-        let stats = match scan.frame {
-            ScanFrame::Sensor {
-                translation_m,
-                rotation_wxyz,
-            } => shared.map.insert_scan_sensor(
-                &scan.points,
-                translation_m,
-                rotation_wxyz,
-                max_range_m,
-            ),
-            ScanFrame::World { origin_m } => {
-                shared.map.insert_scan(&scan.points, origin_m, max_range_m)
+        let stats = match shared.map.apply_update(&update) {
+            // The map was reset or imported at another resolution meanwhile: walk again.
+            Err(MapError::GridMismatch { .. }) => {
+                let grid = *shared.map.grid();
+                shared.map.apply_update(&compute(&grid)?)
             }
+            other => other,
         }
         .map_err(|e| status::engine("frame", e))?;
         let apply_time_s = start.elapsed().as_secs_f64();

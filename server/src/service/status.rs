@@ -37,7 +37,8 @@ fn code(e: &EngineError) -> Code {
             | FileError::Corrupt { .. }
             | FileError::SizeMismatch { .. },
         ) => Code::InvalidArgument,
-        EngineError::File(FileError::TooDeep { .. }) => Code::FailedPrecondition,
+        EngineError::File(FileError::TooDeep { .. })
+        | EngineError::Map(MapError::GridMismatch { .. }) => Code::FailedPrecondition,
         EngineError::File(FileError::Io { .. }) => Code::Internal,
     }
 }

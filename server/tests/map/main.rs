@@ -6,7 +6,9 @@
 use std::collections::HashMap;
 
 use canopy_server::map::reference::{ray_keys, ReferenceMap};
-use canopy_server::map::{BoxState, FileError, InsertMode, Key, MapError, OccupancyMap};
+use canopy_server::map::{
+    BoxState, FileError, InsertMode, Key, MapError, OccupancyMap, ScanUpdate,
+};
 use proptest::prelude::*;
 
 /// Every known voxel of the engine's map, pruned leaves expanded (small maps only).
@@ -153,6 +155,33 @@ proptest! {
         let grew = far.iter().any(|p| p.iter().any(|c| c.abs() >= 328.0));
         prop_assert!(!grew || map.depth() > 16);
         assert_same(&map, &reference, "after growth");
+    }
+
+    /// Updates computed apart from the map, all before any is applied, then applied in
+    /// order, give the map of the same scans inserted one by one.
+    #[test]
+    fn computed_updates_match_insertion(sc in scene(), second in prop::collection::vec(point(3.0), 1..60)) {
+        let mut inserted = OccupancyMap::new(sc.resolution).unwrap();
+        let mut applied = OccupancyMap::new(sc.resolution).unwrap();
+        let mut scans = vec![sc.points.clone(); sc.passes];
+        scans.push(second);
+        let updates: Vec<ScanUpdate> = scans
+            .iter()
+            .map(|s| ScanUpdate::compute(inserted.grid(), s, sc.origin, sc.max_range).unwrap())
+            .collect();
+        for (scan, update) in scans.iter().zip(&updates) {
+            let a = inserted.insert_scan(scan, sc.origin, sc.max_range).unwrap();
+            let b = applied.apply_update(update).unwrap();
+            prop_assert_eq!(a.points_used, b.points_used);
+            prop_assert_eq!(inserted.count_differing_voxels(&applied), 0);
+        }
+        let (mut x, mut y) = (Vec::new(), Vec::new());
+        inserted.write_ot(&mut x).unwrap();
+        applied.write_ot(&mut y).unwrap();
+        prop_assert!(x == y, "computed updates wrote a different .ot");
+        let other = OccupancyMap::new(sc.resolution * 2.0).unwrap();
+        let mut other = other;
+        prop_assert!(other.apply_update(&updates[0]).is_err());
     }
 
     /// Box queries against brute force over the reference's voxels.

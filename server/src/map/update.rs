@@ -1,0 +1,159 @@
+//! A scan's update computed apart from the map, for applying under a short write lock.
+//!
+//! [`ScanUpdate::compute`] walks the rays of a scan against nothing but the key grid and
+//! records, brick by brick, the voxels SPEC §3 marks free and occupied. It does not look
+//! at the map, so it needs no lock, and it stays valid whatever happens to the map before
+//! it is applied: [`OccupancyMap::apply_update`] then gives exactly the map that
+//! [`OccupancyMap::insert_scan`] of the same scan would give at that point. (The price:
+//! without the map there is no early termination, so every voxel of every ray is marked;
+//! applying leaves saturated voxels unchanged.)
+
+use rustc_hash::FxHashMap;
+
+use super::insert::{scan_ends, transform, walk_in_brick, InsertStats, Walk};
+use super::key::{in_tree, Grid, Key};
+use super::tree::{brick_coord, local_index, pack, Hot};
+use super::{MapError, OccupancyMap};
+
+/// The voxels one scan marks, grouped by brick (see the module docs).
+#[derive(Debug, Clone)]
+pub struct ScanUpdate {
+    resolution_m: f64,
+    /// Key bounds of everything marked, so that the tree can grow first.
+    lo: Key,
+    hi: Key,
+    /// Brick coordinate, free marks (`words[z][1]`), occupied marks per z-slice.
+    bricks: Vec<(Key, Hot, [u64; 8])>,
+    stats: InsertStats,
+}
+
+impl ScanUpdate {
+    /// Computes the update of one scan of world-frame points seen from `origin_world`
+    /// (the same arguments and errors as [`OccupancyMap::insert_scan`]).
+    pub fn compute(
+        grid: &Grid,
+        points_world: &[[f32; 3]],
+        origin_world: [f32; 3],
+        max_range_m: Option<f64>,
+    ) -> Result<ScanUpdate, MapError> {
+        let mut stats = InsertStats::default();
+        let mut ends = Vec::with_capacity(points_world.len());
+        let (ko, lo, hi) = scan_ends(
+            grid,
+            points_world,
+            origin_world,
+            max_range_m,
+            &mut ends,
+            &mut stats,
+        )?;
+        let mut index: FxHashMap<u64, u32> = FxHashMap::default();
+        let mut bricks: Vec<(Key, Hot, [u64; 8])> = Vec::new();
+        let res = grid.resolution_m();
+        for &(end, ke, hit) in &ends {
+            if ke != ko {
+                let mut walk = Walk::new(res, origin_world, end, ko, ke);
+                let eb = brick_coord(ke);
+                loop {
+                    let coord = brick_coord(walk.k);
+                    let b = slot(&mut index, &mut bricks, coord);
+                    let near = (0..3).all(|i| (eb[i] - coord[i]).abs() <= 1);
+                    let hot = &mut bricks[b].1;
+                    let (exit, _) = if near {
+                        walk_in_brick::<false, true>(&mut walk, hot, coord)
+                    } else {
+                        walk_in_brick::<false, false>(&mut walk, hot, coord)
+                    };
+                    if exit.is_none() {
+                        break;
+                    }
+                }
+            }
+            if hit {
+                let b = slot(&mut index, &mut bricks, brick_coord(ke));
+                let i = local_index(ke);
+                bricks[b].2[i >> 6] |= 1 << (i & 63);
+            }
+        }
+        Ok(ScanUpdate {
+            resolution_m: res,
+            lo,
+            hi,
+            bricks,
+            stats,
+        })
+    }
+
+    /// [`Self::compute`] for sensor-frame points and the sensor-to-world pose (translation
+    /// in metres, unit quaternion w, x, y, z), transformed in f32 as OctoMap does.
+    pub fn compute_sensor(
+        grid: &Grid,
+        points_sensor: &[[f32; 3]],
+        translation_m: [f32; 3],
+        rotation_wxyz: [f32; 4],
+        max_range_m: Option<f64>,
+    ) -> Result<ScanUpdate, MapError> {
+        let world: Vec<[f32; 3]> = points_sensor
+            .iter()
+            .map(|&p| transform(rotation_wxyz, translation_m, p))
+            .collect();
+        Self::compute(grid, &world, translation_m, max_range_m)
+    }
+
+    /// Bricks the update touches.
+    pub fn bricks(&self) -> usize {
+        self.bricks.len()
+    }
+}
+
+/// The update's entry for a brick, created when new.
+fn slot(
+    index: &mut FxHashMap<u64, u32>,
+    bricks: &mut Vec<(Key, Hot, [u64; 8])>,
+    coord: Key,
+) -> usize {
+    *index.entry(pack(coord)).or_insert_with(|| {
+        bricks.push((coord, Hot::default(), [0; 8]));
+        (bricks.len() - 1) as u32
+    }) as usize
+}
+
+impl OccupancyMap {
+    /// Applies an update computed by [`ScanUpdate::compute`]: the map becomes what
+    /// `insert_scan` of that scan would make of it now.
+    ///
+    /// Errors: an update computed for another resolution ([`MapError::GridMismatch`]).
+    pub fn apply_update(&mut self, update: &ScanUpdate) -> Result<InsertStats, MapError> {
+        if update.resolution_m != self.resolution_m() {
+            return Err(MapError::GridMismatch {
+                update_m: update.resolution_m,
+                map_m: self.resolution_m(),
+            });
+        }
+        let mut stats = update.stats;
+        while !(in_tree(update.lo, self.store.depth) && in_tree(update.hi, self.store.depth)) {
+            self.store.grow();
+            stats.levels_grown += 1;
+        }
+        let mut scratch = std::mem::take(&mut self.scratch);
+        for (coord, hot, occ) in &update.bricks {
+            let k = coord.map(|c| c << 3);
+            let b = self.store.materialize(k, &self.model);
+            let m = &mut self.store.marks[b as usize];
+            if !m.touched {
+                m.touched = true;
+                scratch.touched.push(b);
+            }
+            let h = &mut self.store.hot[b as usize];
+            for (w, new) in h.words.iter_mut().zip(&hot.words) {
+                w[1] |= new[1];
+            }
+            let m = &mut self.store.marks[b as usize];
+            for (w, new) in m.occ.iter_mut().zip(occ) {
+                *w |= new;
+            }
+        }
+        self.apply_marks(&mut scratch, &mut stats);
+        self.scratch = scratch;
+        Ok(stats)
+    }
+}
