@@ -48,14 +48,16 @@ impl ScanUpdate {
         )?;
         let mut index: FxHashMap<u64, u32> = FxHashMap::default();
         let mut bricks: Vec<(Key, Hot, [u64; 8])> = Vec::new();
+        // Face neighbours found so far, as in the map's own walk.
+        let mut links: Vec<[u32; 6]> = Vec::new();
         let res = grid.resolution_m();
         for &(end, ke, hit) in &ends {
             if ke != ko {
                 let mut walk = Walk::new(res, origin_world, end, ko, ke);
                 let eb = brick_coord(ke);
+                let mut b = slot(&mut index, &mut bricks, &mut links, brick_coord(ko));
                 loop {
                     let coord = brick_coord(walk.k);
-                    let b = slot(&mut index, &mut bricks, coord);
                     let near = (0..3).all(|i| (eb[i] - coord[i]).abs() <= 1);
                     let hot = &mut bricks[b].1;
                     let (exit, _) = if near {
@@ -63,13 +65,23 @@ impl ScanUpdate {
                     } else {
                         walk_in_brick::<false, false>(&mut walk, hot, coord)
                     };
-                    if exit.is_none() {
+                    let Some(face) = exit else {
                         break;
-                    }
+                    };
+                    // The next brick through the face link, else by its coordinate.
+                    let n = links[b][face];
+                    b = if n != u32::MAX {
+                        n as usize
+                    } else {
+                        let n = slot(&mut index, &mut bricks, &mut links, brick_coord(walk.k));
+                        links[b][face] = n as u32;
+                        links[n][face ^ 1] = b as u32;
+                        n
+                    };
                 }
             }
             if hit {
-                let b = slot(&mut index, &mut bricks, brick_coord(ke));
+                let b = slot(&mut index, &mut bricks, &mut links, brick_coord(ke));
                 let i = local_index(ke);
                 bricks[b].2[i >> 6] |= 1 << (i & 63);
             }
@@ -109,10 +121,12 @@ impl ScanUpdate {
 fn slot(
     index: &mut FxHashMap<u64, u32>,
     bricks: &mut Vec<(Key, Hot, [u64; 8])>,
+    links: &mut Vec<[u32; 6]>,
     coord: Key,
 ) -> usize {
     *index.entry(pack(coord)).or_insert_with(|| {
         bricks.push((coord, Hot::default(), [0; 8]));
+        links.push([u32::MAX; 6]);
         (bricks.len() - 1) as u32
     }) as usize
 }
