@@ -9,8 +9,11 @@
 //! is a median over repetitions and ratios compare medians. The report is printed as
 //! markdown and kept, with a note on the machine, in `benches/results/latest.md`.
 
+mod common;
+
 mod octomap;
 
+use common::median;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -65,19 +68,6 @@ fn load(name: &'static str) -> Scans {
         graph,
         frames,
         points,
-    }
-}
-
-fn median(v: &[f64]) -> f64 {
-    let mut v = v.to_vec();
-    v.sort_by(|a, b| a.total_cmp(b));
-    let n = v.len();
-    if n == 0 {
-        f64::NAN
-    } else if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        (v[n / 2 - 1] + v[n / 2]) / 2.0
     }
 }
 
@@ -213,17 +203,10 @@ fn time_ns(reps: usize, mut f: impl FnMut() -> BoxState) -> (f64, BoxState) {
 }
 
 fn machine_note() -> String {
-    let cpu = std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("model name"))
-                .and_then(|l| l.split(':').nth(1))
-                .map(|m| m.trim().to_owned())
-        })
-        .unwrap_or_else(|| "unknown CPU".into());
-    let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
-    format!("{cores} cores ({cpu}); Canopy built with cargo's bench profile; OctoMap 1.9 from Debian (liboctomap-dev), compiled -O2")
+    format!(
+        "{}; Canopy built with cargo's bench profile; OctoMap 1.9 from Debian (liboctomap-dev), compiled -O2",
+        common::machine()
+    )
 }
 
 fn main() {

@@ -17,6 +17,9 @@
 //! on another, both in this process and on the same cores. Tables are printed as markdown
 //! and kept, with a note on the machine, in `benches/results/service.md`.
 
+mod common;
+
+use common::median;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -63,19 +66,6 @@ fn args() -> Args {
 
 fn recording_path() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/velodyne_vlp16/scans.graph")
-}
-
-fn median(v: &[f64]) -> f64 {
-    let mut v = v.to_vec();
-    v.sort_by(f64::total_cmp);
-    let n = v.len();
-    if n == 0 {
-        f64::NAN
-    } else if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        (v[n / 2 - 1] + v[n / 2]) / 2.0
-    }
 }
 
 fn ms(d: Duration) -> f64 {
@@ -227,19 +217,10 @@ fn bench_load(rt: &tokio::runtime::Runtime, args: &Args, duration: Duration) -> 
 }
 
 fn machine_note() -> String {
-    let cpu = std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("model name"))
-                .and_then(|l| l.split(':').nth(1))
-                .map(|m| m.trim().to_owned())
-        })
-        .unwrap_or_else(|| "unknown CPU".into());
-    let cores = std::thread::available_parallelism().map_or(0, std::num::NonZero::get);
     format!(
-        "{cores} cores ({cpu}); server and load clients in one process on the same cores, \
-         loopback TCP; cargo's bench profile"
+        "{}; server and load clients in one process on the same cores, loopback TCP; \
+         cargo's bench profile",
+        common::machine()
     )
 }
 
