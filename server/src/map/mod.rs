@@ -20,6 +20,7 @@
 //! ```
 
 mod compare;
+mod edit;
 mod insert;
 mod io;
 mod key;

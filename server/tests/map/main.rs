@@ -502,3 +502,4 @@ fn search_cast_and_leaves() {
 }
 
 mod cli;
+mod edit;
