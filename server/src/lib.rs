@@ -6,4 +6,5 @@
 
 pub mod demo;
 pub mod map;
+pub mod plan;
 pub mod service;

@@ -1,5 +1,6 @@
-//! The map engine against its naive references: the hash-map voxel model of SPEC §3, the
-//! per-voxel insertion path, and brute-force box queries. Plus bad input and file damage.
+//! The engine against its naive references: the hash-map voxel model of SPEC §3, the
+//! per-voxel insertion path and brute-force box queries for the map; brute-force voxel
+//! checks of every trajectory for the planner. Plus bad input and file damage.
 
 #![allow(clippy::unwrap_used)]
 
@@ -503,3 +504,4 @@ fn search_cast_and_leaves() {
 
 mod cli;
 mod edit;
+mod plan;

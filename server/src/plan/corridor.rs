@@ -1,0 +1,169 @@
+//! Corridor inflation (SPEC §7.2): each kept path cell grows, face by face, into the
+//! largest free axis-aligned box within a size limit, by binary search over the face
+//! offset with box queries.
+//!
+//! Corridor boxes are free space: the robot, an axis-aligned cube of half edge `r`, may be
+//! anywhere inside one, so its centre may be anywhere in the box shrunk by `r`. A new box
+//! is seeded with the block of the previous path cell and the new one (free, since A* only
+//! makes moves whose block is free), so the centre regions of consecutive boxes share at
+//! least a whole cell.
+
+use std::time::Instant;
+
+use super::astar::{Cell, CellGrid};
+use super::probe::Probe;
+use super::types::Aabb;
+
+/// Limits of the inflation.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct CorridorLimits {
+    /// Largest edge of a box, metres.
+    pub max_box_m: f64,
+    /// Boxes stay inside this box.
+    pub bounds: Aabb,
+    /// Binary searches stop at this resolution, metres (the map's voxel edge).
+    pub step_m: f64,
+    pub deadline: Option<Instant>,
+}
+
+/// The deadline passed during inflation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct DeadlinePassed;
+
+/// Grows the corridor along a cell path (see the module docs). Boxes contained in a
+/// neighbour are dropped.
+pub(crate) fn inflate(
+    grid: &CellGrid,
+    cells: &[Cell],
+    robot_radius_m: f64,
+    limits: &CorridorLimits,
+    probe: &mut Probe<'_>,
+) -> Result<Vec<Aabb>, DeadlinePassed> {
+    let r = robot_radius_m;
+    let mut boxes: Vec<Aabb> = Vec::new();
+    let mut prev: Option<Cell> = None;
+    for &c in cells {
+        if let Some(last) = boxes.last() {
+            if last.inflated(-r).contains(&grid.cell_box(c)) {
+                prev = Some(c);
+                continue;
+            }
+        }
+        if limits.deadline.is_some_and(|d| Instant::now() >= d) {
+            return Err(DeadlinePassed);
+        }
+        let seed = match prev {
+            Some(p) => grid.hull(p, c),
+            None => grid.cell_box(c),
+        }
+        .inflated(r);
+        boxes.push(grow(seed, limits, probe));
+        prev = Some(c);
+    }
+    drop_contained(&mut boxes);
+    Ok(boxes)
+}
+
+/// Removes boxes that lie inside the box before or after them. Overlaps of what remains
+/// still chain: a box inside its successor passes its overlap with its predecessor on.
+fn drop_contained(boxes: &mut Vec<Aabb>) {
+    let mut i = 0;
+    while i < boxes.len() {
+        let inside_prev = i > 0 && boxes[i - 1].contains(&boxes[i]);
+        let inside_next = i + 1 < boxes.len() && boxes[i + 1].contains(&boxes[i]);
+        if boxes.len() > 1 && (inside_prev || inside_next) {
+            boxes.remove(i);
+            i = i.saturating_sub(1);
+        } else {
+            i += 1;
+        }
+    }
+}
+
+/// Grows a free box face by face: two rounds over the six faces; in the first round a
+/// face may take only half of the room left on its axis, so that the opposite face gets
+/// its share.
+fn grow(seed: Aabb, limits: &CorridorLimits, probe: &mut Probe<'_>) -> Aabb {
+    let mut b = seed;
+    for round in 0..2 {
+        for face in 0..6 {
+            let axis = face / 2;
+            let upper = face % 2 == 1;
+            let edge = b.max_m[axis] - b.min_m[axis];
+            let mut room = (limits.max_box_m - edge).max(0.0);
+            if round == 0 && !upper {
+                room *= 0.5;
+            }
+            let to_bound = if upper {
+                limits.bounds.max_m[axis] - b.max_m[axis]
+            } else {
+                b.min_m[axis] - limits.bounds.min_m[axis]
+            };
+            room = room.min(to_bound);
+            if room < limits.step_m {
+                continue;
+            }
+            let extended = |d: f64| {
+                let mut e = b;
+                if upper {
+                    e.max_m[axis] += d;
+                } else {
+                    e.min_m[axis] -= d;
+                }
+                e
+            };
+            // Only the slab the face sweeps needs asking: the box itself is free.
+            let slab = |d: f64| {
+                let mut s = extended(d);
+                if upper {
+                    s.min_m[axis] = b.max_m[axis];
+                } else {
+                    s.max_m[axis] = b.min_m[axis];
+                }
+                s
+            };
+            let d = if probe.is_free(&slab(room)) {
+                room
+            } else {
+                let (mut lo, mut hi) = (0.0, room);
+                while hi - lo > limits.step_m {
+                    let mid = 0.5 * (lo + hi);
+                    if probe.is_free(&slab(mid)) {
+                        lo = mid;
+                    } else {
+                        hi = mid;
+                    }
+                }
+                lo
+            };
+            if d > 0.0 {
+                b = extended(d);
+            }
+        }
+    }
+    b
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cube(lo: f64, hi: f64) -> Aabb {
+        Aabb::new([lo; 3], [hi; 3])
+    }
+
+    #[test]
+    fn contained_boxes_are_dropped_and_the_rest_kept_in_order() {
+        let mut boxes = vec![
+            cube(0.0, 4.0),
+            cube(1.0, 2.0),
+            cube(3.0, 6.0),
+            cube(5.0, 9.0),
+        ];
+        drop_contained(&mut boxes);
+        assert_eq!(boxes, vec![cube(0.0, 4.0), cube(3.0, 6.0), cube(5.0, 9.0)]);
+        let mut one = vec![cube(0.0, 1.0), cube(0.0, 1.0)];
+        drop_contained(&mut one);
+        assert_eq!(one.len(), 1);
+    }
+}

@@ -1,0 +1,524 @@
+//! The whole pipeline: validate, A*, corridor, QP, check.
+
+use std::time::{Duration, Instant};
+
+use crate::map::{BoxState, OccupancyMap};
+
+use super::astar::{self, CellGrid, SearchFailure, SearchLimits};
+use super::check::{self, CheckSpec};
+use super::corridor::{self, CorridorLimits};
+use super::probe::Probe;
+use super::traj::{self, TrajectoryError, TrajectoryRequest};
+use super::types::{Aabb, Objective, Sample, State, Trajectory};
+
+/// What to plan. [`PlanRequest::new`] fills in the documented defaults.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlanRequest {
+    /// Where the robot is, and how it moves now (world frame).
+    pub start: State,
+    /// Where it must arrive, and how it must move there.
+    pub goal: State,
+    /// The robot is an axis-aligned cube of this half edge, metres. Default 0.3.
+    pub robot_radius_m: f64,
+    /// Limit on the speed (Euclidean norm), m/s. Default 2.
+    pub v_max_mps: f64,
+    /// Limit on the acceleration (Euclidean norm), m/s². Default 2.
+    pub a_max_mps2: f64,
+    /// A* cell edge, metres; `None`: two voxels, with a first pass on cells three times
+    /// as large (the fine grid is searched only where the coarse one finds no way).
+    pub cell_size_m: Option<f64>,
+    /// Whether unknown space counts as free. Default false (unknown blocks).
+    pub allow_unknown: bool,
+    /// Region the search, the corridor and the trajectory stay in; `None`: the box around
+    /// start and goal grown by half their distance (at least 5 m) on every side.
+    pub bounds: Option<Aabb>,
+    /// Most A* cells expanded. Default 500,000.
+    pub node_budget: usize,
+    /// Time allowed for the whole plan; `None`: no limit.
+    pub deadline: Option<Duration>,
+    /// Bézier degree of each segment, 5..=7. Default 5.
+    pub degree: usize,
+    /// Default minimum jerk.
+    pub objective: Objective,
+    /// Largest corridor box edge, metres. Default 6.
+    pub max_box_m: f64,
+    /// Time between the samples returned with the plan, seconds. Default 0.05.
+    pub sample_interval_s: f64,
+    /// Duration stretches (x1.3) tried when the QP is infeasible. Default 8.
+    pub max_qp_attempts: u32,
+}
+
+impl PlanRequest {
+    /// From rest at `start` to rest at `goal`, with the defaults.
+    pub fn new(start_m: [f64; 3], goal_m: [f64; 3]) -> PlanRequest {
+        PlanRequest {
+            start: State::at_rest(start_m),
+            goal: State::at_rest(goal_m),
+            robot_radius_m: 0.3,
+            v_max_mps: 2.0,
+            a_max_mps2: 2.0,
+            cell_size_m: None,
+            allow_unknown: false,
+            bounds: None,
+            node_budget: 500_000,
+            deadline: None,
+            degree: 5,
+            objective: Objective::MinimumJerk,
+            max_box_m: 6.0,
+            sample_interval_s: 0.05,
+            max_qp_attempts: 8,
+        }
+    }
+}
+
+/// Counts and times of one planning call (also filled, as far as it got, on failure).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct PlanStats {
+    /// Box queries made by A* (one per distinct cell asked).
+    pub path_queries: u64,
+    /// Time inside those queries.
+    pub path_query_time: Duration,
+    pub cells_expanded: u64,
+    /// Edge of the A* cells that found the path (or were searched last), metres.
+    pub path_cell_m: f64,
+    pub corridor_queries: u64,
+    pub corridor_query_time: Duration,
+    pub check_queries: u64,
+    pub qp_solves: u32,
+    /// Factor the initial durations were stretched by.
+    pub time_scale: f64,
+    pub path_time: Duration,
+    pub corridor_time: Duration,
+    pub qp_time: Duration,
+    pub check_time: Duration,
+    pub total_time: Duration,
+}
+
+/// A checked plan.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Plan {
+    /// The A* cells, start's first.
+    pub path_cells: Vec<Aabb>,
+    /// The corridor: free boxes, one per trajectory segment (a box may repeat when an
+    /// extra start segment was needed).
+    pub corridor: Vec<Aabb>,
+    pub trajectory: Trajectory,
+    /// States every `sample_interval_s`, both ends included.
+    pub samples: Vec<Sample>,
+    /// Length of the sampled trajectory, metres.
+    pub length_m: f64,
+    pub duration_s: f64,
+    pub stats: PlanStats,
+}
+
+/// Why no plan came back.
+#[non_exhaustive]
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum PlanError {
+    #[error("{field} {reason}")]
+    InvalidRequest { field: &'static str, reason: String },
+    /// The robot's box at the start is occupied or unknown, or so is the start's cell.
+    #[error("start is blocked: {0}")]
+    StartBlocked(String),
+    #[error("goal is blocked: {0}")]
+    GoalBlocked(String),
+    /// A* expanded every reachable cell inside the bounds.
+    #[error("no path inside the search bounds ({expanded} cells expanded)")]
+    NoPath { expanded: u64 },
+    #[error("no path within the node budget of {budget} cells")]
+    BudgetExhausted { budget: u64 },
+    #[error("deadline exceeded during {phase}")]
+    DeadlineExceeded { phase: &'static str },
+    #[error("no trajectory fits the corridor: {0}")]
+    TrajectoryInfeasible(String),
+    /// The final check rejected the trajectory (a bug guard: the QP's constraints imply
+    /// the check).
+    #[error("trajectory failed the check at t = {t_s:.3} s: {what}")]
+    CheckFailed { t_s: f64, what: String },
+}
+
+/// A failure with the statistics gathered until then.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{error}")]
+pub struct PlanFailure {
+    pub error: PlanError,
+    pub stats: Box<PlanStats>,
+}
+
+fn finite3(field: &'static str, v: [f64; 3]) -> Result<(), PlanError> {
+    if v.iter().all(|c| c.is_finite()) {
+        Ok(())
+    } else {
+        Err(PlanError::InvalidRequest {
+            field,
+            reason: format!("must be finite, got {v:?}"),
+        })
+    }
+}
+
+fn positive(field: &'static str, v: f64) -> Result<(), PlanError> {
+    if v.is_finite() && v > 0.0 {
+        Ok(())
+    } else {
+        Err(PlanError::InvalidRequest {
+            field,
+            reason: format!("must be finite and > 0, got {v}"),
+        })
+    }
+}
+
+/// Checks the request; returns the cell size and the bounds it resolves to.
+fn validate(map: &OccupancyMap, req: &PlanRequest) -> Result<(f64, Aabb), PlanError> {
+    for (name, s) in [("start", &req.start), ("goal", &req.goal)] {
+        let field = |f: &'static str| -> &'static str {
+            match (name, f) {
+                ("start", "p") => "start.position_m",
+                ("start", "v") => "start.velocity_mps",
+                ("start", _) => "start.acceleration_mps2",
+                (_, "p") => "goal.position_m",
+                (_, "v") => "goal.velocity_mps",
+                _ => "goal.acceleration_mps2",
+            }
+        };
+        finite3(field("p"), s.position_m)?;
+        finite3(field("v"), s.velocity_mps)?;
+        finite3(field("a"), s.acceleration_mps2)?;
+    }
+    if !(req.robot_radius_m.is_finite() && req.robot_radius_m >= 0.0) {
+        return Err(PlanError::InvalidRequest {
+            field: "robot_radius_m",
+            reason: format!("must be finite and >= 0, got {}", req.robot_radius_m),
+        });
+    }
+    positive("v_max_mps", req.v_max_mps)?;
+    positive("a_max_mps2", req.a_max_mps2)?;
+    positive("sample_interval_s", req.sample_interval_s)?;
+    let res = map.resolution_m();
+    let cell = req.cell_size_m.unwrap_or(2.0 * res);
+    positive("cell_size_m", cell)?;
+    if cell < 0.5 * res {
+        return Err(PlanError::InvalidRequest {
+            field: "cell_size_m",
+            reason: format!(
+                "must be at least half a voxel ({} m), got {cell}",
+                0.5 * res
+            ),
+        });
+    }
+    positive("max_box_m", req.max_box_m)?;
+    if req.max_box_m < cell + 2.0 * req.robot_radius_m {
+        return Err(PlanError::InvalidRequest {
+            field: "max_box_m",
+            reason: format!(
+                "must hold a cell grown by the robot radius ({} m), got {}",
+                cell + 2.0 * req.robot_radius_m,
+                req.max_box_m
+            ),
+        });
+    }
+    if !(5..=7).contains(&req.degree) {
+        return Err(PlanError::InvalidRequest {
+            field: "degree",
+            reason: format!("must be 5, 6 or 7, got {}", req.degree),
+        });
+    }
+    if req.node_budget == 0 {
+        return Err(PlanError::InvalidRequest {
+            field: "node_budget",
+            reason: "must be > 0".into(),
+        });
+    }
+    let (s, g) = (req.start.position_m, req.goal.position_m);
+    let bounds = match req.bounds {
+        Some(b) => {
+            if !b.is_valid() {
+                return Err(PlanError::InvalidRequest {
+                    field: "bounds",
+                    reason: format!("must be finite with min <= max, got {b:?}"),
+                });
+            }
+            b
+        }
+        None => {
+            let d = (0..3).map(|i| (s[i] - g[i]).powi(2)).sum::<f64>().sqrt();
+            Aabb::new(
+                std::array::from_fn(|i| s[i].min(g[i])),
+                std::array::from_fn(|i| s[i].max(g[i])),
+            )
+            .inflated((0.5 * d).max(5.0))
+        }
+    };
+    for (field, p) in [("start.position_m", s), ("goal.position_m", g)] {
+        if !bounds.contains_point(p, 0.0) {
+            return Err(PlanError::InvalidRequest {
+                field,
+                reason: format!("{p:?} lies outside the search bounds {bounds:?}"),
+            });
+        }
+    }
+    Ok((cell, bounds))
+}
+
+fn blocked_reason(state: BoxState, what: &str) -> String {
+    match state {
+        BoxState::Occupied => format!("{what} overlaps an obstacle"),
+        BoxState::Unknown => format!("{what} reaches into unknown space (or outside the map)"),
+        BoxState::Free => format!("{what} is free"),
+    }
+}
+
+/// One A* pass on cells of edge `cell_m`: the start's and goal's cells must be free, then
+/// the search. Errors carry the cells expanded.
+fn search_cells(
+    req: &PlanRequest,
+    cell_m: f64,
+    bounds: Aabb,
+    budget: usize,
+    deadline: Option<Instant>,
+    probe: &mut Probe<'_>,
+) -> Result<(CellGrid, astar::CellPath), (PlanError, usize)> {
+    let r = req.robot_radius_m;
+    let grid = CellGrid::centred_on(req.start.position_m, cell_m);
+    let mut cells = [[0; 3]; 2];
+    for (k, (is_start, p)) in [(true, req.start.position_m), (false, req.goal.position_m)]
+        .into_iter()
+        .enumerate()
+    {
+        let what = if is_start { "start" } else { "goal" };
+        let field = if is_start {
+            "start.position_m"
+        } else {
+            "goal.position_m"
+        };
+        let c = grid.cell_of(p).ok_or_else(|| {
+            let reason = "is too far from the start for the cell grid".to_owned();
+            (PlanError::InvalidRequest { field, reason }, 0)
+        })?;
+        let cs = probe.state(&grid.cell_box(c).inflated(r));
+        if !(cs == BoxState::Free || (cs == BoxState::Unknown && req.allow_unknown)) {
+            let m = blocked_reason(
+                cs,
+                &format!("the {what}'s {cell_m} m search cell grown by the robot radius"),
+            ) + " (try a smaller cell_size_m)";
+            let e = if is_start {
+                PlanError::StartBlocked(m)
+            } else {
+                PlanError::GoalBlocked(m)
+            };
+            return Err((e, 0));
+        }
+        cells[k] = c;
+    }
+    let limits = SearchLimits {
+        bounds,
+        node_budget: budget,
+        deadline,
+    };
+    match astar::search(&grid, cells[0], cells[1], &limits, r, probe) {
+        Ok(p) => Ok((grid, p)),
+        Err(SearchFailure::Exhausted { expanded }) => Err((
+            PlanError::NoPath {
+                expanded: expanded as u64,
+            },
+            expanded,
+        )),
+        Err(SearchFailure::Budget { expanded }) => Err((
+            PlanError::BudgetExhausted {
+                budget: budget as u64,
+            },
+            expanded,
+        )),
+        Err(SearchFailure::Deadline { expanded }) => {
+            Err((PlanError::DeadlineExceeded { phase: "path" }, expanded))
+        }
+    }
+}
+
+/// Plans a trajectory from `req.start` to `req.goal` through the free space of `map`
+/// (SPEC §7; see the module docs). Only a plan that passed the final check is returned.
+pub fn plan(map: &OccupancyMap, req: &PlanRequest) -> Result<Plan, PlanFailure> {
+    let t_start = Instant::now();
+    let mut stats = PlanStats::default();
+    let fail = |error: PlanError, mut stats: PlanStats| {
+        stats.total_time = t_start.elapsed();
+        PlanFailure {
+            error,
+            stats: Box::new(stats),
+        }
+    };
+    let (cell_m, bounds) = validate(map, req).map_err(|e| fail(e, stats))?;
+    let deadline = req.deadline.map(|d| t_start + d);
+    let r = req.robot_radius_m;
+    let mut probe = Probe::new(map, req.allow_unknown);
+
+    // Start and goal: the robot's own box must be free.
+    for (is_start, p) in [(true, req.start.position_m), (false, req.goal.position_m)] {
+        let what = if is_start { "start" } else { "goal" };
+        let robot = probe.state(&Aabb::around(p, r));
+        if !(robot == BoxState::Free || (robot == BoxState::Unknown && req.allow_unknown)) {
+            let m = blocked_reason(robot, &format!("the robot's box at the {what}"));
+            let e = if is_start {
+                PlanError::StartBlocked(m)
+            } else {
+                PlanError::GoalBlocked(m)
+            };
+            return Err(fail(e, stats));
+        }
+    }
+
+    // 1. Path. With the default cell size, a coarse grid (three cells' edge) is searched
+    // first: in open space it has ~27 times fewer cells. Where it has no way (a door
+    // narrower than a coarse cell and the robot), the fine grid is searched.
+    let t = Instant::now();
+    let passes: &[f64] = if req.cell_size_m.is_none() {
+        &[3.0 * cell_m, cell_m]
+    } else {
+        &[cell_m]
+    };
+    let mut budget = req.node_budget;
+    let mut found = None;
+    for (k, &c) in passes.iter().enumerate() {
+        let last = k + 1 == passes.len();
+        stats.path_cell_m = c;
+        match search_cells(req, c, bounds, budget, deadline, &mut probe) {
+            Ok(x) => {
+                stats.cells_expanded += x.1.expanded as u64;
+                found = Some(x);
+                break;
+            }
+            Err((e, expanded)) => {
+                stats.cells_expanded += expanded as u64;
+                budget = budget.saturating_sub(expanded);
+                let retry = matches!(
+                    e,
+                    PlanError::NoPath { .. }
+                        | PlanError::StartBlocked(_)
+                        | PlanError::GoalBlocked(_)
+                );
+                if last || !retry || budget == 0 {
+                    (stats.path_queries, stats.path_query_time) = probe.take();
+                    stats.path_time = t.elapsed();
+                    let e = match e {
+                        PlanError::NoPath { .. } => PlanError::NoPath {
+                            expanded: stats.cells_expanded,
+                        },
+                        PlanError::BudgetExhausted { .. } => PlanError::BudgetExhausted {
+                            budget: req.node_budget as u64,
+                        },
+                        other => other,
+                    };
+                    return Err(fail(e, stats));
+                }
+            }
+        }
+    }
+    (stats.path_queries, stats.path_query_time) = probe.take();
+    stats.path_time = t.elapsed();
+    let Some((grid, path)) = found else {
+        return Err(fail(
+            PlanError::NoPath {
+                expanded: stats.cells_expanded,
+            },
+            stats,
+        ));
+    };
+
+    // 2. Corridor.
+    let t = Instant::now();
+    let climits = CorridorLimits {
+        max_box_m: req.max_box_m,
+        bounds: bounds.inflated(r),
+        step_m: map.resolution_m(),
+        deadline,
+    };
+    let grown = corridor::inflate(&grid, &path.cells, r, &climits, &mut probe);
+    (stats.corridor_queries, stats.corridor_query_time) = probe.take();
+    stats.corridor_time = t.elapsed();
+    let boxes =
+        grown.map_err(|_| fail(PlanError::DeadlineExceeded { phase: "corridor" }, stats))?;
+
+    // 3. Trajectory. The QP keeps the centre a hair inside each shrunk box, so that the
+    // solver's tolerance cannot push the robot's box onto an occupied voxel.
+    let t = Instant::now();
+    let regions: Vec<Aabb> = boxes.iter().map(|b| b.inflated(-r)).collect();
+    let fitted = traj::fit(&TrajectoryRequest {
+        boxes: &regions,
+        start: req.start,
+        goal: req.goal,
+        v_max_mps: req.v_max_mps,
+        a_max_mps2: req.a_max_mps2,
+        degree: req.degree,
+        objective: req.objective,
+        max_attempts: req.max_qp_attempts,
+        deadline,
+    });
+    stats.qp_time = t.elapsed();
+    let (trajectory, tstats) = match fitted {
+        Ok(x) => x,
+        Err(e) => {
+            let pe = match e {
+                TrajectoryError::DeadlineExceeded => PlanError::DeadlineExceeded { phase: "qp" },
+                other => PlanError::TrajectoryInfeasible(other.to_string()),
+            };
+            return Err(fail(pe, stats));
+        }
+    };
+    stats.qp_solves = tstats.qp_solves;
+    stats.time_scale = tstats.time_scale;
+    // The trajectory may have an extra first segment in the first box (a start velocity
+    // towards a wall) and an extra last one in the last box (likewise at the goal).
+    let mut seg_boxes = boxes.clone();
+    if tstats.added_start_segment {
+        seg_boxes.insert(0, boxes[0]);
+    }
+    if tstats.added_goal_segment {
+        seg_boxes.push(boxes[boxes.len() - 1]);
+    }
+    let seg_regions: Vec<Aabb> = seg_boxes.iter().map(|b| b.inflated(-r)).collect();
+
+    // 4. Check.
+    let t = Instant::now();
+    let dt = (0.5 * map.resolution_m() / req.v_max_mps).min(0.02);
+    let checked = check::check(
+        &trajectory,
+        &CheckSpec {
+            regions: &seg_regions,
+            robot_radius_m: r,
+            v_max_mps: req.v_max_mps,
+            a_max_mps2: req.a_max_mps2,
+            dt_s: dt,
+        },
+        &mut probe,
+    );
+    stats.check_queries = probe.take().0;
+    stats.check_time = t.elapsed();
+    if let Err(v) = checked {
+        return Err(fail(
+            PlanError::CheckFailed {
+                t_s: v.t_s,
+                what: v.what,
+            },
+            stats,
+        ));
+    }
+    let samples = trajectory.samples(req.sample_interval_s);
+    let length_m = samples
+        .windows(2)
+        .map(|w| {
+            (0..3)
+                .map(|i| (w[1].position_m[i] - w[0].position_m[i]).powi(2))
+                .sum::<f64>()
+                .sqrt()
+        })
+        .sum();
+    stats.total_time = t_start.elapsed();
+    Ok(Plan {
+        path_cells: path.cells.iter().map(|&c| grid.cell_box(c)).collect(),
+        corridor: seg_boxes,
+        duration_s: trajectory.duration_s(),
+        trajectory,
+        samples,
+        length_m,
+        stats,
+    })
+}
