@@ -1,13 +1,13 @@
-//! Generates the canopy.v1 messages and services from `canopy/v1/*.proto` with protox (a
-//! pure-Rust protobuf compiler, so no system `protoc` is needed), and keeps the encoded
-//! descriptor set for gRPC server reflection.
+//! Generates the canopy.v1 messages and services from `canopy/v1/*.proto` (`map.proto`,
+//! `planner.proto`) with protox (a pure-Rust protobuf compiler, so no system `protoc` is
+//! needed), and keeps the encoded descriptor set of both files for gRPC server reflection.
 
 use std::path::PathBuf;
 
 use prost::Message;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let protos = ["canopy/v1/map.proto"];
+    let protos = ["canopy/v1/map.proto", "canopy/v1/planner.proto"];
     for p in protos {
         println!("cargo:rerun-if-changed={p}");
     }

@@ -1,5 +1,6 @@
-//! Canopy's gRPC API, version 1 (`proto/canopy/v1/map.proto`): the messages, the
-//! `MapService` client and server, and the encoded descriptor set for server reflection.
+//! Canopy's gRPC API, version 1 (`proto/canopy/v1/map.proto`, `planner.proto`): the
+//! messages, the `MapService` and `PlannerService` clients and servers, and the encoded
+//! descriptor set for server reflection.
 
 /// The `canopy.v1` package.
 pub mod v1 {

@@ -50,7 +50,8 @@ enum Command {
         #[arg(long, default_value_t = 0.1)]
         resolution: f64,
     },
-    /// Serve one shared map over gRPC (canopy.v1.MapService, health, reflection).
+    /// Serve one shared map over gRPC (canopy.v1.MapService, canopy.v1.PlannerService, health,
+    /// reflection).
     Serve {
         /// Address to listen on.
         #[arg(long, default_value = "127.0.0.1:50051")]

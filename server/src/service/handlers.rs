@@ -28,12 +28,12 @@ const LEAF_QUEUE: usize = 4;
 
 /// The map and its counters, under one lock so that every answer sees them together.
 #[derive(Debug)]
-struct Shared {
-    map: OccupancyMap,
+pub(super) struct Shared {
+    pub(super) map: OccupancyMap,
     /// Frames applied to this map since it was created, loaded, imported or reset.
     frames_ingested: u64,
     /// Incremented by every change (an applied frame, an import, a reset); never goes back.
-    version: u64,
+    pub(super) version: u64,
     /// The map's statistics at a version: `stats()` walks the whole tree, so repeated
     /// `GetMapInfo` calls on an unchanged map reuse them.
     stats_cache: std::sync::Mutex<Option<(u64, MapStats)>>,
@@ -48,7 +48,7 @@ pub(crate) struct Limits {
     pub max_import_bytes: usize,
 }
 
-/// The service: one shared map.
+/// The service: one shared map (also read by [`super::planner::PlannerServer`]).
 #[derive(Debug, Clone)]
 pub(crate) struct MapServer {
     shared: Arc<RwLock<Shared>>,
@@ -56,7 +56,7 @@ pub(crate) struct MapServer {
 }
 
 /// Runs CPU work on the blocking pool, never on the reactor.
-async fn blocking<T: Send + 'static>(
+pub(super) async fn blocking<T: Send + 'static>(
     f: impl FnOnce() -> Result<T, Status> + Send + 'static,
 ) -> Result<T, Status> {
     tokio::task::spawn_blocking(f)
@@ -81,7 +81,7 @@ impl MapServer {
     // after a waiting writer waits for that one apply step, not for every writer behind
     // it, as it would with a writer-preferring lock under a steady ingest load. Both are
     // called only on the blocking pool.
-    fn read(&self) -> Result<RwLockReadGuard<'_, Shared>, Status> {
+    pub(super) fn read(&self) -> Result<RwLockReadGuard<'_, Shared>, Status> {
         Ok(self.shared.blocking_read())
     }
 

@@ -1,11 +1,11 @@
-//! The gRPC service (`canopy.v1.MapService`): one shared map for many clients, plus gRPC
-//! health and server reflection.
+//! The gRPC services (`canopy.v1.MapService` and `canopy.v1.PlannerService`): one shared map
+//! for many clients, a planner over that map, plus gRPC health and server reflection.
 //!
 //! Handlers are thin: they validate and convert proto messages at the edge (`convert`),
 //! run the engine on tokio's blocking pool under the map's reader-writer lock, and map
 //! engine errors to statuses in one place (`status`). Readers never see a partly applied
 //! frame: a frame is applied under the write lock, and every answer carries the
-//! `map_version` it saw.
+//! `map_version` it saw. Plans are made under the read lock, alongside other readers.
 //!
 //! ```no_run
 //! # async fn run() -> Result<(), Box<dyn std::error::Error>> {
@@ -18,11 +18,13 @@
 
 mod convert;
 mod handlers;
+mod planner;
 mod status;
 
 use std::future::Future;
 
 use canopy_proto::v1::map_service_server::MapServiceServer;
+use canopy_proto::v1::planner_service_server::PlannerServiceServer;
 use tonic::transport::server::TcpIncoming;
 use tonic::transport::Server;
 
@@ -91,8 +93,8 @@ impl From<tonic_reflection::server::Error> for ServeError {
     }
 }
 
-/// Serves `MapService`, gRPC health (`MapService` reported `SERVING`) and reflection (v1)
-/// on `listener` until `shutdown` completes; then stops accepting connections and returns
+/// Serves `MapService`, `PlannerService` (planning over the same map), gRPC health (both
+/// reported `SERVING`) and reflection (v1) on `listener` until `shutdown` completes; then stops accepting connections and returns
 /// once the open ones have finished (frames in flight are applied and acknowledged).
 ///
 /// Errors: an invalid `config` (before serving) or a transport failure.
@@ -125,13 +127,20 @@ pub async fn serve(
         max_points_per_frame,
         max_import_bytes,
     };
-    let service = MapServiceServer::new(handlers::MapServer::new(map, limits))
+    let map_server = handlers::MapServer::new(map, limits);
+    let planner = PlannerServiceServer::new(planner::PlannerServer::new(map_server.clone()))
+        .max_decoding_message_size(max_message_bytes)
+        .max_encoding_message_size(max_message_bytes);
+    let service = MapServiceServer::new(map_server)
         .max_decoding_message_size(max_message_bytes)
         .max_encoding_message_size(max_message_bytes);
 
     let (health_reporter, health) = tonic_health::server::health_reporter();
     health_reporter
         .set_serving::<MapServiceServer<handlers::MapServer>>()
+        .await;
+    health_reporter
+        .set_serving::<PlannerServiceServer<planner::PlannerServer>>()
         .await;
     let reflection = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(canopy_proto::FILE_DESCRIPTOR_SET)
@@ -141,7 +150,7 @@ pub async fn serve(
     let local = listener.local_addr().ok();
     // Nagle's algorithm would hold small acknowledgements back for a delayed ACK.
     let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
-    tracing::info!(addr = ?local, "serving canopy.v1.MapService");
+    tracing::info!(addr = ?local, "serving canopy.v1.MapService and canopy.v1.PlannerService");
     let mut builder = Server::builder()
         // Large frames: windows well above h2's 64 KiB default keep a 3.6 MB frame flowing.
         .initial_stream_window_size(8 << 20)
@@ -149,12 +158,16 @@ pub async fn serve(
     let router = builder
         .add_service(health)
         .add_service(reflection)
-        .add_service(service);
+        .add_service(service)
+        .add_service(planner);
     let shutdown = async move {
         shutdown.await;
         tracing::info!("shutting down: no new connections; open streams finish");
         health_reporter
             .set_not_serving::<MapServiceServer<handlers::MapServer>>()
+            .await;
+        health_reporter
+            .set_not_serving::<PlannerServiceServer<planner::PlannerServer>>()
             .await;
     };
     router

@@ -1,8 +1,11 @@
-//! Engine errors to gRPC statuses, in one exhaustive `match`.
+//! Engine errors to gRPC statuses, in one exhaustive `match` each: map and file errors to
+//! codes, planning errors to `PlanStatus` values.
 
+use canopy_proto::v1 as pb;
 use tonic::{Code, Status};
 
 use crate::map::{FileError, MapError};
+use crate::plan::PlanError;
 
 /// An error of the engine: a map operation or a map file.
 #[derive(Debug, thiserror::Error)]
@@ -48,4 +51,28 @@ fn code(e: &EngineError) -> Code {
 pub(crate) fn engine(context: &str, e: impl Into<EngineError>) -> Status {
     let e = e.into();
     Status::new(code(&e), format!("{context}: {e}"))
+}
+
+/// The `PlanStatus` of a planning failure. A failure to plan is an answer, not an RPC
+/// error; only a request the engine found invalid (e.g. a start outside the search bounds,
+/// a cell smaller than half a voxel) is `InvalidArgument`, its message starting with the
+/// field as the API names it.
+pub(crate) fn plan_status(e: &PlanError) -> Result<pb::PlanStatus, Status> {
+    match e {
+        PlanError::InvalidRequest { field, reason } => {
+            // The engine's names are the API's, but for the bounds box.
+            let field = match *field {
+                "bounds" => "bounds_world",
+                other => other,
+            };
+            Err(Status::invalid_argument(format!("{field}: {reason}")))
+        }
+        PlanError::StartBlocked(_) => Ok(pb::PlanStatus::StartBlocked),
+        PlanError::GoalBlocked(_) => Ok(pb::PlanStatus::GoalBlocked),
+        PlanError::NoPath { .. } => Ok(pb::PlanStatus::NoPath),
+        PlanError::BudgetExhausted { .. } => Ok(pb::PlanStatus::BudgetExhausted),
+        PlanError::DeadlineExceeded { .. } => Ok(pb::PlanStatus::DeadlineExceeded),
+        PlanError::TrajectoryInfeasible(_) => Ok(pb::PlanStatus::TrajectoryInfeasible),
+        PlanError::CheckFailed { .. } => Ok(pb::PlanStatus::CheckFailed),
+    }
 }
