@@ -1,5 +1,6 @@
 //! Canopy's client library: [`MapClient`], a typed async client for the `canopy.v1` mapping
-//! service, and the [`recording`] readers that feed it. It links no map engine.
+//! and planning services, the [`recording`] readers that feed it, and [`render`]ed pictures
+//! of maps and plans. It links no map engine.
 //!
 //! ```no_run
 //! use canopy_client::{recording, IngestOptions, MapClient, Occupancy};
@@ -57,6 +58,7 @@ pub mod recording;
 pub mod render;
 
 pub use map_client::{
-    Ack, ClientError, IngestOptions, IngestSummary, Leaf, LeafFilter, MapClient, MapFormat,
-    MapInfo, Occupancy, Ray, RayResult, Versioned, VoxelState,
+    Ack, BezierSegment, ClientError, IngestOptions, IngestSummary, KinematicState, Leaf,
+    LeafFilter, MapClient, MapFormat, MapInfo, Objective, Occupancy, PlanReply, PlanRequest,
+    PlanStatistics, PlanStatus, Ray, RayResult, TrajectorySample, Versioned, VoxelState,
 };

@@ -8,7 +8,9 @@
 //! - **Slice** ([`RenderOptions::slice_z_m`]): only the leaves whose z-extent holds the
 //!   slice height; occupied dark, free light grey, unknown white.
 //!
-//! North (+y) is up and east (+x) is right. [`encode_png`] writes the picture as a PNG
+//! North (+y) is up and east (+x) is right. [`render_side_view`] draws the same leaves seen
+//! from the side (x or y to the right, z up), and [`plan`] draws a planned corridor and
+//! trajectory over both views. [`encode_png`] writes the picture as a PNG
 //! with its own small encoder (8-bit palette image, zlib stream with fixed-Huffman deflate
 //! and run-length matches), so the client needs no image library.
 //!
@@ -25,6 +27,8 @@
 //! # Ok::<(), std::io::Error>(())
 //! ```
 
+pub mod plan;
+
 use std::io::{self, Write};
 
 use crate::map_client::Result;
@@ -39,6 +43,14 @@ pub const UNKNOWN_RGB: [u8; 3] = [255, 255, 255];
 pub const FREE_RGB: [u8; 3] = [215, 215, 215];
 /// Near black: occupied space in a slice.
 pub const SLICE_OCCUPIED_RGB: [u8; 3] = [30, 30, 30];
+/// Orange: corridor box outlines ([`plan`]).
+pub const CORRIDOR_RGB: [u8; 3] = [255, 127, 0];
+/// Red: the trajectory ([`plan`]).
+pub const TRAJECTORY_RGB: [u8; 3] = [220, 0, 0];
+/// Blue: the start marker ([`plan`]).
+pub const START_RGB: [u8; 3] = [0, 0, 255];
+/// Magenta: the goal marker ([`plan`]).
+pub const GOAL_RGB: [u8; 3] = [255, 0, 255];
 
 /// Palette index of [`UNKNOWN_RGB`].
 const UNKNOWN: u8 = 0;
@@ -46,9 +58,17 @@ const UNKNOWN: u8 = 0;
 const FREE: u8 = 1;
 /// Palette index of [`SLICE_OCCUPIED_RGB`].
 const SLICE_OCCUPIED: u8 = 2;
+/// Palette index of [`CORRIDOR_RGB`].
+const CORRIDOR: u8 = 3;
+/// Palette index of [`TRAJECTORY_RGB`].
+const TRAJECTORY: u8 = 4;
+/// Palette index of [`START_RGB`].
+const START: u8 = 5;
+/// Palette index of [`GOAL_RGB`].
+const GOAL: u8 = 6;
 /// First palette index of the height ramp.
-const RAMP_FIRST: u8 = 3;
-/// Number of ramp entries (indices `RAMP_FIRST..=255`).
+const RAMP_FIRST: u8 = 7;
+/// Number of ramp entries (indices `RAMP_FIRST..=255`; odd, so that the ramp has a middle).
 const RAMP_LEN: usize = 256 - RAMP_FIRST as usize;
 
 /// Quantile of the occupied leaves' heights at the low (purple) end of the colour ramp.
@@ -83,8 +103,9 @@ impl Default for RenderOptions {
     }
 }
 
-/// An 8-bit palette image: `pixels[row * width + column]` indexes `palette`; row 0 is the
-/// northern (max y) edge, column 0 the western (min x) edge.
+/// An 8-bit palette image: `pixels[row * width + column]` indexes `palette`. In a top view
+/// row 0 is the northern (max y) edge and column 0 the western (min x) edge; in general,
+/// columns run along world axis `axes[0]` and rows, bottom up, along `axes[1]`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Image {
     /// Width, pixels (at least 1).
@@ -97,10 +118,14 @@ pub struct Image {
     pub palette: Vec<[u8; 3]>,
     /// Pixel edge used, metres.
     pub pixel_m: f64,
-    /// World x and y (metres) of the image's south-west corner (bottom-left).
+    /// World coordinates (metres) along `axes` of the image's bottom-left corner (the
+    /// south-west corner in a top view).
     pub origin_world_m: [f64; 2],
+    /// The world axes (0 x, 1 y, 2 z) of the columns and of the rows: `[0, 1]` in a top
+    /// view, `[0, 2]` or `[1, 2]` in a side view.
+    pub axes: [usize; 2],
     /// Heights (metres) mapped to the two ends of the colour ramp ([`RAMP_LOW_QUANTILE`] and
-    /// [`RAMP_HIGH_QUANTILE`] of the occupied leaf centres), in a top view with
+    /// [`RAMP_HIGH_QUANTILE`] of the occupied leaf centres), in a top or side view with
     /// occupied leaves; `None` otherwise.
     pub z_range_m: Option<(f64, f64)>,
 }
@@ -115,6 +140,124 @@ impl Image {
         let i = row as usize * self.width as usize + column as usize;
         let index = *self.pixels.get(i)?;
         self.palette.get(usize::from(index)).copied()
+    }
+
+    /// The pixel (column, row) holding the world point `p_m` (its coordinates along
+    /// [`Image::axes`]), or `None` outside the image or for a non-finite point.
+    #[must_use]
+    pub fn pixel_of(&self, p_m: [f64; 3]) -> Option<(u32, u32)> {
+        let (c, r) = self.pixel_coords(p_m)?;
+        let inside =
+            (0..i64::from(self.width)).contains(&c) && (0..i64::from(self.height)).contains(&r);
+        #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+        inside.then_some((c as u32, r as u32))
+    }
+
+    /// Like [`Image::pixel_of`], but unclipped: pixels outside the image have columns or
+    /// rows below 0 or beyond the size. `None` for a non-finite point or one absurdly far
+    /// (over 2^20 pixels) away, so that no line drawn is longer than a few million pixels.
+    fn pixel_coords(&self, p_m: [f64; 3]) -> Option<(i64, i64)> {
+        let [a, b] = self.axes;
+        let (pa, pb) = (*p_m.get(a)?, *p_m.get(b)?);
+        let column = ((pa - self.origin_world_m[0]) / self.pixel_m).floor();
+        let south = ((pb - self.origin_world_m[1]) / self.pixel_m).floor();
+        const FAR: f64 = (1u64 << 20) as f64;
+        if !(column.abs() < FAR && south.abs() < FAR) {
+            return None;
+        }
+        #[allow(clippy::cast_possible_truncation)]
+        Some((column as i64, i64::from(self.height) - 1 - south as i64))
+    }
+
+    /// Sets pixel (`column`, `row`) to palette index `index`; pixels outside are ignored.
+    fn set(&mut self, column: i64, row: i64, index: u8) {
+        if (0..i64::from(self.width)).contains(&column)
+            && (0..i64::from(self.height)).contains(&row)
+        {
+            #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+            let i = row as usize * self.width as usize + column as usize;
+            if let Some(p) = self.pixels.get_mut(i) {
+                *p = index;
+            }
+        }
+    }
+
+    /// Draws the outline of the box `(min, max)` (world metres, projected onto
+    /// [`Image::axes`]) one pixel wide, clipped to the image.
+    fn draw_box_outline(&mut self, b: ([f64; 3], [f64; 3]), index: u8) {
+        // A box that ends on a pixel boundary ends in the pixel before it.
+        let last = b.1.map(|v| v - 1e-9 * self.pixel_m);
+        let (Some((c0, r0)), Some((c1, r1))) = (self.pixel_coords(b.0), self.pixel_coords(last))
+        else {
+            return;
+        };
+        let (c0, c1) = (c0.min(c1), c0.max(c1));
+        let (r0, r1) = (r0.min(r1), r0.max(r1));
+        let w = i64::from(self.width);
+        let h = i64::from(self.height);
+        for c in c0.max(-1)..=c1.min(w) {
+            self.set(c, r0, index);
+            self.set(c, r1, index);
+        }
+        for r in r0.max(-1)..=r1.min(h) {
+            self.set(c0, r, index);
+            self.set(c1, r, index);
+        }
+    }
+
+    /// Draws straight lines through `points_m` (world metres, projected onto
+    /// [`Image::axes`]), clipped to the image; non-finite points break the line.
+    fn draw_polyline(&mut self, points_m: &[[f64; 3]], index: u8) {
+        for w in points_m.windows(2) {
+            if let (Some(a), Some(b)) = (self.pixel_coords(w[0]), self.pixel_coords(w[1])) {
+                self.draw_line(a, b, index);
+            }
+        }
+        if let [p] = points_m {
+            if let Some((c, r)) = self.pixel_coords(*p) {
+                self.set(c, r, index);
+            }
+        }
+    }
+
+    /// Bresenham's line from pixel `a` to pixel `b`, both ends included; only the part
+    /// inside the image is walked.
+    fn draw_line(&mut self, a: (i64, i64), b: (i64, i64), index: u8) {
+        let (mut c, mut r) = a;
+        let (dc, dr) = ((b.0 - a.0).abs(), -(b.1 - a.1).abs());
+        let (sc, sr) = ((b.0 - a.0).signum(), (b.1 - a.1).signum());
+        let mut err = dc + dr;
+        let (w, h) = (i64::from(self.width), i64::from(self.height));
+        // A line that never enters the image is skipped whole.
+        if (a.0.max(b.0) < 0 || a.0.min(b.0) >= w) || (a.1.max(b.1) < 0 || a.1.min(b.1) >= h) {
+            return;
+        }
+        loop {
+            self.set(c, r, index);
+            if (c, r) == b {
+                break;
+            }
+            let e2 = 2 * err;
+            if e2 >= dr {
+                err += dr;
+                c += sc;
+            }
+            if e2 <= dc {
+                err += dc;
+                r += sr;
+            }
+        }
+    }
+
+    /// A filled square of `2 * half_px + 1` pixels centred on the world point `p_m`.
+    fn draw_marker(&mut self, p_m: [f64; 3], half_px: i64, index: u8) {
+        if let Some((c, r)) = self.pixel_coords(p_m) {
+            for dr in -half_px..=half_px {
+                for dc in -half_px..=half_px {
+                    self.set(c + dc, r + dr, index);
+                }
+            }
+        }
     }
 
     /// The image as packed RGB bytes, row by row.
@@ -168,9 +311,18 @@ pub fn ramp_colour(t: f64) -> [u8; 3] {
     out
 }
 
-/// The 256-entry palette: unknown, free, slice-occupied, then the height ramp.
+/// The 256-entry palette: unknown, free, slice-occupied, the plan overlays, then the
+/// height ramp.
 fn palette() -> Vec<[u8; 3]> {
-    let mut p = vec![UNKNOWN_RGB, FREE_RGB, SLICE_OCCUPIED_RGB];
+    let mut p = vec![
+        UNKNOWN_RGB,
+        FREE_RGB,
+        SLICE_OCCUPIED_RGB,
+        CORRIDOR_RGB,
+        TRAJECTORY_RGB,
+        START_RGB,
+        GOAL_RGB,
+    ];
     p.extend((0..RAMP_LEN).map(|i| ramp_colour(i as f64 / (RAMP_LEN - 1) as f64)));
     p
 }
@@ -188,12 +340,14 @@ fn ramp_index(z: f64, z_lo: f64, z_hi: f64) -> u8 {
     RAMP_FIRST + i
 }
 
-/// The pixel grid of an image being drawn.
+/// The pixel grid of an image being drawn: columns along world axis `axes[0]`, rows
+/// (counted from the bottom) along `axes[1]`.
 struct Grid {
     origin: [f64; 2],
     pixel_m: f64,
     width: u32,
     height: u32,
+    axes: [usize; 2],
 }
 
 impl Grid {
@@ -211,15 +365,16 @@ impl Grid {
         Some((first.max(0.0) as u32, last.min(n - 1.0) as u32))
     }
 
-    /// Calls `f` with the index of every pixel the leaf's footprint overlaps.
+    /// Calls `f` with the index of every pixel the leaf's projection overlaps.
     fn each_pixel(&self, leaf: &Leaf, mut f: impl FnMut(usize)) {
+        let [a, b] = self.axes;
         let Some((c0, c1)) =
-            self.span(leaf.min_world_m[0], leaf.size_m, self.origin[0], self.width)
+            self.span(leaf.min_world_m[a], leaf.size_m, self.origin[0], self.width)
         else {
             return;
         };
         let Some((s0, s1)) = self.span(
-            leaf.min_world_m[1],
+            leaf.min_world_m[b],
             leaf.size_m,
             self.origin[1],
             self.height,
@@ -250,10 +405,42 @@ pub fn render_top_view(
     bounds: ([f64; 3], [f64; 3]),
     options: &RenderOptions,
 ) -> Image {
+    render_view(leaves, bounds, options, [0, 1])
+}
+
+/// Draws `leaves` seen from the side over `bounds`: world axis `horizontal_axis` (0 for x,
+/// 1 for y; anything else is taken as x) to the right, z up. Each pixel shows the highest
+/// occupied leaf projected onto it, coloured by height as in [`render_top_view`] (so the
+/// two views share one colour scale); free leaves, if asked for, are light grey where no
+/// occupied leaf is. [`RenderOptions::slice_z_m`] is ignored.
+#[must_use]
+pub fn render_side_view(
+    leaves: &[Leaf],
+    bounds: ([f64; 3], [f64; 3]),
+    horizontal_axis: usize,
+    options: &RenderOptions,
+) -> Image {
+    let options = RenderOptions {
+        slice_z_m: None,
+        ..*options
+    };
+    let axis = if horizontal_axis == 1 { 1 } else { 0 };
+    render_view(leaves, bounds, &options, [axis, 2])
+}
+
+/// [`render_top_view`] along any two world axes: columns along `axes[0]`, rows (bottom up)
+/// along `axes[1]`; both must be below 3.
+fn render_view(
+    leaves: &[Leaf],
+    bounds: ([f64; 3], [f64; 3]),
+    options: &RenderOptions,
+    axes: [usize; 2],
+) -> Image {
     let (lo, hi) = bounds;
+    let [a, b] = axes;
     let finite = lo.iter().chain(hi.iter()).all(|v| v.is_finite());
     let (extent_x, extent_y) = if finite {
-        ((hi[0] - lo[0]).max(0.0), (hi[1] - lo[1]).max(0.0))
+        ((hi[a] - lo[a]).max(0.0), (hi[b] - lo[b]).max(0.0))
     } else {
         (0.0, 0.0)
     };
@@ -275,7 +462,7 @@ pub fn render_top_view(
     #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
     let side = |extent: f64| ((extent / pixel_m - 1e-9).ceil().clamp(1.0, max_px)) as u32;
     let (width, height) = (side(extent_x), side(extent_y));
-    let origin = if finite { [lo[0], lo[1]] } else { [0.0, 0.0] };
+    let origin = if finite { [lo[a], lo[b]] } else { [0.0, 0.0] };
     let mut image = Image {
         width,
         height,
@@ -283,6 +470,7 @@ pub fn render_top_view(
         palette: palette(),
         pixel_m,
         origin_world_m: origin,
+        axes,
         z_range_m: None,
     };
     if !finite {
@@ -294,6 +482,7 @@ pub fn render_top_view(
         pixel_m,
         width,
         height,
+        axes,
     };
 
     let wanted = |l: &&Leaf| finite_leaf(l) && (l.occupied || options.include_free);
@@ -317,7 +506,8 @@ pub fn render_top_view(
         return image;
     }
 
-    // Top view: the highest occupied leaf centre per pixel, then colours.
+    // The highest occupied leaf centre per pixel (above it in a top view, projected onto
+    // it in a side view), then colours.
     let centre_z = |l: &Leaf| l.min_world_m[2] + 0.5 * l.size_m;
     let mut heights: Vec<f64> = leaves
         .iter()
@@ -430,19 +620,14 @@ pub async fn render_map(client: &MapClient, options: &RenderOptions) -> Result<R
         });
     };
     let pixel_m = pixel_size(bounds, info.resolution_m, options);
-    let coarsest_depth = coarsest_depth_for(pixel_m, info.resolution_m, info.tree_depth);
     let (mut lo, mut hi) = bounds;
     if let Some(z) = options.slice_z_m {
         let half = 0.25 * info.resolution_m;
         lo[2] = z - half;
         hi[2] = z + half;
     }
-    let filter = LeafFilter {
-        include_free: options.include_free,
-        include_occupied: true,
-        coarsest_depth,
-    };
-    let leaves = client.stream_leaves((lo, hi), filter).await?;
+    let (leaves, coarsest_depth) =
+        fetch_leaves(client, &info, (lo, hi), pixel_m, options.include_free).await?;
     let options = RenderOptions {
         pixel_m: Some(pixel_m),
         ..*options
@@ -454,6 +639,26 @@ pub async fn render_map(client: &MapClient, options: &RenderOptions) -> Result<R
         leaves: leaves.len(),
         coarsest_depth,
     })
+}
+
+/// The occupied (and, if `include_free`, free) leaves overlapping `area`, streamed at the
+/// depth [`coarsest_depth_for`] gives for `pixel_m` pictures of the map `info` describes;
+/// and that depth.
+async fn fetch_leaves(
+    client: &MapClient,
+    info: &MapInfo,
+    area: ([f64; 3], [f64; 3]),
+    pixel_m: f64,
+    include_free: bool,
+) -> Result<(Vec<Leaf>, Option<u32>)> {
+    let coarsest_depth = coarsest_depth_for(pixel_m, info.resolution_m, info.tree_depth);
+    let filter = LeafFilter {
+        include_free,
+        include_occupied: true,
+        coarsest_depth,
+    };
+    let leaves = client.stream_leaves(area, filter).await?;
+    Ok((leaves, coarsest_depth))
 }
 
 /// Writes `image` as a PNG (8-bit palette colour, no interlace) to `out`.

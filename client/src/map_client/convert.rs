@@ -51,6 +51,14 @@ pub enum ConvertError {
         /// The raw value.
         value: i32,
     },
+    /// Fields disagree with each other (e.g. a count with another's).
+    #[error("{field}: {reason}")]
+    Inconsistent {
+        /// The field at fault.
+        field: &'static str,
+        /// How it disagrees.
+        reason: String,
+    },
 }
 
 /// The state of a box or voxel in the map.

@@ -1,4 +1,5 @@
-//! [`MapClient`]: a typed async client for Canopy's `canopy.v1.MapService`.
+//! [`MapClient`]: a typed async client for Canopy's `canopy.v1.MapService` and
+//! `canopy.v1.PlannerService` (one connection for both).
 //!
 //! Coordinates are world-frame metres as `[f64; 3]`; a box is `(min_world_m, max_world_m)`
 //! and covers the voxels that overlap its interior. Each call takes `&self` and may run
@@ -12,11 +13,13 @@
 mod convert;
 mod error;
 mod ingest;
+mod plan;
 
 use std::time::Duration;
 
 use canopy_proto::v1 as pb;
 use canopy_proto::v1::map_service_client::MapServiceClient;
+use canopy_proto::v1::planner_service_client::PlannerServiceClient;
 use tokio_stream::StreamExt as _;
 use tonic::transport::{Channel, Endpoint};
 
@@ -28,6 +31,10 @@ pub use convert::{
 pub use error::{ClientError, Result};
 pub use ingest::{
     quantile_sorted, Ack, IngestOptions, IngestSummary, DEFAULT_SENSOR_ID, DEFAULT_WINDOW,
+};
+pub use plan::{
+    BezierSegment, BoxM, KinematicState, Objective, PlanReply, PlanRequest, PlanStatistics,
+    PlanStatus, TrajectorySample,
 };
 
 /// The server URL used when none is given.
@@ -184,10 +191,12 @@ pub struct Leaf {
     pub occupied: bool,
 }
 
-/// A typed client for one Canopy server. Cheap to clone; clones share the connection.
+/// A typed client for one Canopy server: its map and its planner. Cheap to clone; clones
+/// share the connection.
 #[derive(Debug, Clone)]
 pub struct MapClient {
     inner: MapServiceClient<Channel>,
+    planner: PlannerServiceClient<Channel>,
     url: String,
 }
 
@@ -223,7 +232,10 @@ impl MapClient {
     #[must_use]
     pub fn from_channel(channel: Channel, url: impl Into<String>) -> Self {
         MapClient {
-            inner: MapServiceClient::new(channel)
+            inner: MapServiceClient::new(channel.clone())
+                .max_decoding_message_size(MAX_MESSAGE_BYTES)
+                .max_encoding_message_size(MAX_MESSAGE_BYTES),
+            planner: PlannerServiceClient::new(channel)
                 .max_decoding_message_size(MAX_MESSAGE_BYTES)
                 .max_encoding_message_size(MAX_MESSAGE_BYTES),
             url: url.into(),
@@ -241,6 +253,34 @@ impl MapClient {
     #[must_use]
     pub fn raw(&self) -> MapServiceClient<Channel> {
         self.inner.clone()
+    }
+
+    /// The generated `PlannerService` client on the same connection.
+    #[must_use]
+    pub fn raw_planner(&self) -> PlannerServiceClient<Channel> {
+        self.planner.clone()
+    }
+
+    /// Plans a trajectory through the map's free space. A planning failure (start or goal
+    /// blocked, no path, budget or deadline spent, no feasible trajectory) is an `Ok`
+    /// reply whose [`PlanReply::status`] and message say why.
+    ///
+    /// # Errors
+    /// [`ClientError::InvalidArgument`] for a request the wire cannot carry (see
+    /// [`PlanRequest::to_proto`]; nothing is sent); [`ClientError::Rpc`] with
+    /// `InvalidArgument` naming the field for a malformed request (a NaN coordinate, a
+    /// negative radius, inverted bounds, a degree outside 5 to 7, a start outside the
+    /// bounds); [`ClientError::BadResponse`] for an answer that breaks the API's contract.
+    pub async fn plan(&self, request: &PlanRequest) -> Result<PlanReply> {
+        const RPC: &str = "Plan";
+        let message = request.to_proto()?;
+        let response = self
+            .raw_planner()
+            .plan(message)
+            .await
+            .map_err(ClientError::rpc(RPC))?
+            .into_inner();
+        PlanReply::try_from(response).map_err(|e| bad(RPC, &e))
     }
 
     /// The state of each box `(min_world_m, max_world_m)`, in order.

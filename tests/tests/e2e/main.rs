@@ -1,6 +1,9 @@
-//! Canopy end to end: real recordings, OctoMap's own tools, the gRPC service over loopback.
+//! Canopy end to end: real recordings, OctoMap's own tools, the gRPC services (map and
+//! planner) over loopback.
 
 #![allow(clippy::unwrap_used)]
 
+mod cli;
 mod parity;
+mod planner;
 mod service;

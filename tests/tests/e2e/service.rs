@@ -23,21 +23,21 @@ use tonic::{Code, Status};
 const TEST_LIMIT: Duration = Duration::from_secs(300);
 const MESSAGE_LIMIT: usize = 64 << 20;
 
-async fn bounded<T>(f: impl Future<Output = T>) -> T {
+pub(crate) async fn bounded<T>(f: impl Future<Output = T>) -> T {
     tokio::time::timeout(TEST_LIMIT, f)
         .await
         .expect("test exceeded its time limit")
 }
 
 /// An in-process server on an ephemeral port.
-struct Server {
-    addr: SocketAddr,
+pub(crate) struct Server {
+    pub(crate) addr: SocketAddr,
     stop: Option<oneshot::Sender<()>>,
     task: JoinHandle<Result<(), ServeError>>,
 }
 
 impl Server {
-    async fn start(config: ServiceConfig) -> Server {
+    pub(crate) async fn start(config: ServiceConfig) -> Server {
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
         let addr = listener.local_addr().unwrap();
         let (stop, stopped) = oneshot::channel();
@@ -51,7 +51,7 @@ impl Server {
         }
     }
 
-    async fn channel(&self) -> Channel {
+    pub(crate) async fn channel(&self) -> Channel {
         tonic::transport::Endpoint::from_shared(format!("http://{}", self.addr))
             .unwrap()
             .connect()
@@ -59,14 +59,14 @@ impl Server {
             .unwrap()
     }
 
-    async fn client(&self) -> MapServiceClient<Channel> {
+    pub(crate) async fn client(&self) -> MapServiceClient<Channel> {
         MapServiceClient::new(self.channel().await)
             .max_decoding_message_size(MESSAGE_LIMIT)
             .max_encoding_message_size(MESSAGE_LIMIT)
     }
 
     /// Asks the server to stop and waits until it has.
-    async fn stop(mut self) {
+    pub(crate) async fn stop(mut self) {
         if let Some(stop) = self.stop.take() {
             let _ = stop.send(());
         }
@@ -150,7 +150,7 @@ fn apply(map: &mut OccupancyMap, f: &pb::Frame) {
 
 /// The recording's frames, each cut into `parts` frames of consecutive points; the parts
 /// alternate between sensor-frame points with a pose and world-frame points with an origin.
-fn recording_frames(name: &str, sensor: &str, parts: usize) -> Vec<pb::Frame> {
+pub(crate) fn recording_frames(name: &str, sensor: &str, parts: usize) -> Vec<pb::Frame> {
     let path = data_dir().join(name).join("scans.graph");
     let mut out = Vec::new();
     for frame in recording::open(&path).unwrap() {
@@ -175,7 +175,7 @@ fn recording_frames(name: &str, sensor: &str, parts: usize) -> Vec<pb::Frame> {
 
 /// Streams the frames on one call; the acknowledgements, then the status that ended the
 /// stream if it was not OK.
-async fn ingest(
+pub(crate) async fn ingest(
     client: &mut MapServiceClient<Channel>,
     frames: Vec<pb::Frame>,
 ) -> (Vec<pb::FrameAck>, Option<Status>) {
@@ -971,20 +971,23 @@ async fn health_serves_and_reflection_lists_the_services() {
     bounded(async {
         let server = Server::start(ServiceConfig::default()).await;
         let mut health = HealthClient::new(server.channel().await);
-        let status = health
-            .check(HealthCheckRequest {
-                service: "canopy.v1.MapService".into(),
-            })
-            .await
-            .unwrap()
-            .into_inner()
-            .status;
-        assert_eq!(status, ServingStatus::Serving as i32);
+        for service in ["canopy.v1.MapService", "canopy.v1.PlannerService"] {
+            let status = health
+                .check(HealthCheckRequest {
+                    service: service.into(),
+                })
+                .await
+                .unwrap()
+                .into_inner()
+                .status;
+            assert_eq!(status, ServingStatus::Serving as i32, "{service}");
+        }
 
         let mut reflection = ServerReflectionClient::new(server.channel().await);
         let requests = [
             MessageRequest::ListServices(String::new()),
             MessageRequest::FileContainingSymbol("canopy.v1.MapService".into()),
+            MessageRequest::FileContainingSymbol("canopy.v1.PlannerService".into()),
         ]
         .map(|m| ServerReflectionRequest {
             host: String::new(),
@@ -1000,6 +1003,7 @@ async fn health_serves_and_reflection_lists_the_services() {
                 let names: BTreeSet<&str> = l.service.iter().map(|s| s.name.as_str()).collect();
                 for want in [
                     "canopy.v1.MapService",
+                    "canopy.v1.PlannerService",
                     "grpc.health.v1.Health",
                     "grpc.reflection.v1.ServerReflection",
                 ] {
@@ -1008,11 +1012,13 @@ async fn health_serves_and_reflection_lists_the_services() {
             }
             other => panic!("expected a service list, got {other:?}"),
         }
-        match answers.message().await.unwrap().unwrap().message_response {
-            Some(MessageResponse::FileDescriptorResponse(f)) => {
-                assert!(!f.file_descriptor_proto.is_empty());
+        for _ in 0..2 {
+            match answers.message().await.unwrap().unwrap().message_response {
+                Some(MessageResponse::FileDescriptorResponse(f)) => {
+                    assert!(!f.file_descriptor_proto.is_empty());
+                }
+                other => panic!("expected a file descriptor, got {other:?}"),
             }
-            other => panic!("expected a file descriptor, got {other:?}"),
         }
         server.stop().await;
     })
