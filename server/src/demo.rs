@@ -3,16 +3,19 @@
 //! It starts the service in-process on `127.0.0.1:0`, drives it through the client library
 //! ([`canopy_client::MapClient`]) over real gRPC, streams a recording (by default the
 //! bundled VLP-16 rotation) as fast as the server acknowledges, runs a few box, point and
-//! ray queries, and writes `map.bt` (OctoMap's format, from `ExportMap`) and `map.png`
-//! (a top view drawn from `StreamLeaves`), printing what it did with timings. Then it stops
-//! the server gracefully.
+//! ray queries, plans a trajectory through the map (`PlannerService.Plan`), and writes
+//! `map.bt` (OctoMap's format, from `ExportMap`), `map.png` (a top view drawn from
+//! `StreamLeaves`) and `plan.png` (the corridor and trajectory from above and from the
+//! side), printing what it did with timings. Then it stops the server gracefully.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context as _, Result};
+use canopy_client::render::plan::{render_plan, PlanOverlay};
 use canopy_client::render::{self, RenderOptions};
+use canopy_client::PlanRequest;
 use canopy_client::{recording, IngestOptions, MapClient, MapFormat, Ray, RayResult};
 
 use crate::service::{self, ServiceConfig};
@@ -66,6 +69,10 @@ pub struct DemoReport {
     pub png_path: PathBuf,
     /// Its size, bytes.
     pub png_bytes: usize,
+    /// The planned trajectory's length, metres (`None`: no plan succeeded).
+    pub plan_length_m: Option<f64>,
+    /// The plan picture (`<out_dir>/plan.png`), when a plan succeeded.
+    pub plan_png_path: Option<PathBuf>,
 }
 
 /// Runs the demo on a fresh two-thread tokio runtime, printing its progress to `out`.
@@ -399,6 +406,8 @@ async fn drive(
         ms(t.elapsed())
     )?;
 
+    let (plan_length_m, plan_png_path) = plan(&client, options, origin, targets, out).await?;
+
     Ok(DemoReport {
         frames: summary.frames,
         points: summary.points,
@@ -406,7 +415,109 @@ async fn drive(
         bt_bytes: bt.len(),
         png_path,
         png_bytes: png.len(),
+        plan_length_m,
+        plan_png_path,
     })
+}
+
+/// Plans from the sensor towards measured points, at the sensor's height and at most
+/// 8 m away, first through known free space only, then (one rotation leaves unknown gaps
+/// between its rings) letting the robot use unknown space. Draws the first success.
+async fn plan(
+    client: &MapClient,
+    options: &DemoOptions,
+    origin: [f64; 3],
+    targets: &[[f64; 3]],
+    out: &mut impl Write,
+) -> Result<(Option<f64>, Option<PathBuf>)> {
+    let goals: Vec<[f64; 3]> = targets
+        .iter()
+        .filter_map(|p| {
+            let d = [p[0] - origin[0], p[1] - origin[1]];
+            let range = d[0].hypot(d[1]);
+            let s = (8.0f64).min(0.6 * range) / range;
+            (range > 3.0).then(|| [origin[0] + d[0] * s, origin[1] + d[1] * s, origin[2]])
+        })
+        .collect();
+    for allow_unknown in [false, true] {
+        for goal in &goals {
+            let req = PlanRequest {
+                allow_unknown,
+                deadline: Some(Duration::from_secs(2)),
+                ..PlanRequest::new(origin, *goal)
+            };
+            let t = Instant::now();
+            let reply = client.plan(&req).await?;
+            let rpc_ms = ms(t.elapsed());
+            let space = if allow_unknown {
+                "known and unknown space"
+            } else {
+                "known free space"
+            };
+            if !reply.is_success() {
+                if goal != &goals[0] {
+                    continue;
+                }
+                writeln!(
+                    out,
+                    "plan       {} -> {} through {space}: {} ({rpc_ms:.1} ms)",
+                    v3(origin),
+                    v3(*goal),
+                    reply.message
+                )?;
+                continue;
+            }
+            let s = &reply.stats;
+            writeln!(
+                out,
+                "plan       {} -> {} through {space}: {:.2} m in {:.2} s, {} corridor boxes, {} segments",
+                v3(origin),
+                v3(*goal),
+                reply.length_m,
+                reply.duration_s,
+                reply.corridor.len(),
+                reply.segments.len()
+            )?;
+            writeln!(
+                out,
+                "plan       {:.1} ms (A* {:.1}, corridor {:.1}, QP {:.1}, check {:.1}; RPC {rpc_ms:.1}), {} box queries (A* {}, corridor {}, check {})",
+                s.total_time_s * 1e3,
+                s.path_time_s * 1e3,
+                s.corridor_time_s * 1e3,
+                s.qp_time_s * 1e3,
+                s.check_time_s * 1e3,
+                s.range_queries(),
+                s.path_queries,
+                s.corridor_queries,
+                s.check_queries
+            )?;
+            let t = Instant::now();
+            let rendered = render_plan(
+                client,
+                &PlanOverlay::new(&req, &reply),
+                &RenderOptions::default(),
+            )
+            .await?;
+            let image = rendered.picture.side_by_side();
+            let mut png = Vec::new();
+            render::encode_png(&image, &mut png).context("encoding plan.png")?;
+            let path = options.out_dir.join("plan.png");
+            write_file(&path, &png)?;
+            writeln!(
+                out,
+                "render     {} ({} bytes, top and side views, {:.1} ms)",
+                path.display(),
+                png.len(),
+                ms(t.elapsed())
+            )?;
+            return Ok((Some(reply.length_m), Some(path)));
+        }
+    }
+    writeln!(
+        out,
+        "plan       no trajectory found towards the measured points"
+    )?;
+    Ok((None, None))
 }
 
 fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
@@ -435,6 +546,10 @@ mod tests {
         let png = std::fs::read(&report.png_path).unwrap();
         assert_eq!(png.len(), report.png_bytes);
         assert!(png.starts_with(b"\x89PNG\r\n\x1a\n"), "{log}");
+        let length = report.plan_length_m.expect("the demo plans a trajectory");
+        assert!(length > 2.0, "{log}");
+        let plan_png = std::fs::read(report.plan_png_path.unwrap()).unwrap();
+        assert!(plan_png.starts_with(b"\x89PNG\r\n\x1a\n"), "{log}");
         assert!(log.contains("stopped gracefully"), "{log}");
     }
 

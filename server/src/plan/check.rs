@@ -1,6 +1,7 @@
 //! The final check (SPEC §7.5): the trajectory, sampled densely, against its corridor,
 //! the map and the limits. Nothing that fails here is returned as a plan.
 
+use super::bezier::derivative_control_points;
 use super::probe::Probe;
 use super::types::{Aabb, Trajectory};
 
@@ -12,8 +13,10 @@ pub(crate) struct CheckSpec<'a> {
     pub robot_radius_m: f64,
     pub v_max_mps: f64,
     pub a_max_mps2: f64,
-    /// Largest time between two samples.
-    pub dt_s: f64,
+    /// Largest distance between two consecutive samples, metres.
+    pub spacing_m: f64,
+    /// Largest time between two samples, seconds.
+    pub max_dt_s: f64,
 }
 
 /// The first violation found.
@@ -32,7 +35,8 @@ fn norm(v: [f64; 3]) -> f64 {
     (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
 }
 
-/// Samples every segment at most `dt_s` apart (both ends included) and checks each sample:
+/// Samples every segment (both ends included) at most `spacing_m` apart in space and
+/// `max_dt_s` in time, and checks each sample:
 /// inside its segment's region, the robot's box free in the map, speed and acceleration
 /// within the limits. Returns the number of samples checked.
 pub(crate) fn check(
@@ -53,7 +57,15 @@ pub(crate) fn check(
     let mut t0 = 0.0;
     let mut count = 0;
     for (seg, region) in traj.segments.iter().zip(spec.regions) {
-        let n = ((seg.duration_s / spec.dt_s).ceil() as usize).max(1);
+        // The largest speed on the segment is at most the largest velocity control point
+        // (convex hull), so this many samples are at most `spacing_m` apart.
+        let v_bound = derivative_control_points(&seg.control_points_m, seg.duration_s, 1)
+            .iter()
+            .map(|v| norm(*v))
+            .fold(0.0, f64::max);
+        let by_space = (v_bound * seg.duration_s / spec.spacing_m).ceil();
+        let by_time = (seg.duration_s / spec.max_dt_s).ceil();
+        let n = by_space.max(by_time).clamp(1.0, 1e6) as usize;
         for j in 0..=n {
             let t = t0 + seg.duration_s * j as f64 / n as f64;
             let s = traj.eval(t);

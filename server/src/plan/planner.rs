@@ -478,7 +478,6 @@ pub fn plan(map: &OccupancyMap, req: &PlanRequest) -> Result<Plan, PlanFailure> 
 
     // 4. Check.
     let t = Instant::now();
-    let dt = (0.5 * map.resolution_m() / req.v_max_mps).min(0.02);
     let checked = check::check(
         &trajectory,
         &CheckSpec {
@@ -486,7 +485,8 @@ pub fn plan(map: &OccupancyMap, req: &PlanRequest) -> Result<Plan, PlanFailure> 
             robot_radius_m: r,
             v_max_mps: req.v_max_mps,
             a_max_mps2: req.a_max_mps2,
-            dt_s: dt,
+            spacing_m: 0.5 * map.resolution_m(),
+            max_dt_s: 0.05,
         },
         &mut probe,
     );

@@ -1,0 +1,217 @@
+//! The planner's benchmark (SPEC §7): seeded random forests and the map built from a real
+//! recording.
+//!
+//! `cargo bench -p canopy-server --bench plan` (about a minute on 2 cores). Options after
+//! `--`: `--worlds N` (forests, default 100), `--pairs N` (start/goal pairs on the real
+//! map, default 40), `--repeat K` (plan each K times and keep the median run, default 1),
+//! `--verbose` (each plan's statistics on stderr).
+//!
+//! 1. **Random forests.** Worlds of 120 cylinders and 40 blocks in 40 m × 40 m × 5 m at
+//!    0.1 m (`plan::worlds::forest`), start and goal near opposite corners, about 50 m
+//!    apart. Seeds are taken in order, keeping those a naive breadth-first search over robot
+//!    positions calls solvable, until N are kept. Each is planned with the defaults (robot
+//!    half edge 0.3 m, v_max 2 m/s, a_max 2 m/s², 0.2 m cells, degree 5, minimum jerk).
+//! 2. **The real map.** The Ouster OS1-128 recording (`../shared/data/ouster_os1_128`, 3
+//!    scans) built at 0.1 m; seeded pairs of free robot positions 10–30 m apart within 2 m
+//!    of the sensor's height are planned with the same defaults.
+//!
+//! Reported: success, median and p95 of the total and of each phase, the mean cost of a
+//! box query inside A* and inside inflation, query counts, trajectory lengths and
+//! durations. Raw results with a note on the machine go to `benches/results/plan.md`.
+
+mod common;
+
+use std::fmt::Write as _;
+use std::path::Path;
+use std::time::Duration;
+
+use canopy_client::recording::{self, Frame};
+use canopy_server::map::OccupancyMap;
+use canopy_server::plan::worlds::{forest, forest_is_solvable, free_points};
+use canopy_server::plan::{plan, Aabb, PlanRequest, PlanStats};
+use common::{machine, median};
+
+fn p95(v: &[f64]) -> f64 {
+    let mut v = v.to_vec();
+    v.sort_by(f64::total_cmp);
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v[((v.len() as f64 * 0.95).ceil() as usize).clamp(1, v.len()) - 1]
+}
+
+fn ms(d: Duration) -> f64 {
+    d.as_secs_f64() * 1e3
+}
+
+#[derive(Default)]
+struct Tally {
+    attempts: usize,
+    failures: Vec<String>,
+    stats: Vec<PlanStats>,
+    lengths: Vec<f64>,
+    durations: Vec<f64>,
+    straight: Vec<f64>,
+}
+
+impl Tally {
+    fn run(&mut self, map: &OccupancyMap, req: &PlanRequest) {
+        self.attempts += 1;
+        // Repeated runs (`--repeat K`) are identical but for time: keep the median one.
+        let mut runs: Vec<_> = (0..arg("--repeat", 1).max(1))
+            .map(|_| plan(map, req))
+            .collect();
+        runs.sort_by_key(|r| match r {
+            Ok(p) => p.stats.total_time,
+            Err(f) => f.stats.total_time,
+        });
+        let r = runs.swap_remove(runs.len() / 2);
+        if std::env::args().any(|a| a == "--verbose") {
+            match &r {
+                Ok(p) => eprintln!("{:?}", p.stats),
+                Err(f) => eprintln!("{}: {:?}", f.error, f.stats),
+            }
+        }
+        match r {
+            Ok(p) => {
+                self.stats.push(p.stats);
+                self.lengths.push(p.length_m);
+                self.durations.push(p.duration_s);
+                let (s, g) = (req.start.position_m, req.goal.position_m);
+                self.straight
+                    .push((0..3).map(|i| (s[i] - g[i]).powi(2)).sum::<f64>().sqrt());
+            }
+            Err(f) => self.failures.push(f.error.to_string()),
+        }
+    }
+
+    fn table(&self, title: &str, out: &mut String) {
+        let ok = self.stats.len();
+        let _ = writeln!(
+            out,
+            "\n### {title}\n\nplanned {ok} of {} ({:.1} %)\n",
+            self.attempts,
+            100.0 * ok as f64 / self.attempts.max(1) as f64
+        );
+        let _ = writeln!(out, "| figure | median | p95 |\n|---|---:|---:|");
+        let col =
+            |f: &dyn Fn(&PlanStats) -> f64| -> Vec<f64> { self.stats.iter().map(f).collect() };
+        let rows: Vec<(&str, Vec<f64>)> = vec![
+            ("total, ms", col(&|s| ms(s.total_time))),
+            ("path (A*), ms", col(&|s| ms(s.path_time))),
+            ("corridor, ms", col(&|s| ms(s.corridor_time))),
+            ("QP, ms", col(&|s| ms(s.qp_time))),
+            ("check, ms", col(&|s| ms(s.check_time))),
+            ("A* box queries", col(&|s| s.path_queries as f64)),
+            ("A* cells expanded", col(&|s| s.cells_expanded as f64)),
+            ("corridor box queries", col(&|s| s.corridor_queries as f64)),
+            ("check box queries", col(&|s| s.check_queries as f64)),
+            ("QP solves", col(&|s| f64::from(s.qp_solves))),
+            ("trajectory length, m", self.lengths.clone()),
+            ("straight-line distance, m", self.straight.clone()),
+            ("trajectory duration, s", self.durations.clone()),
+        ];
+        for (name, v) in rows {
+            let _ = writeln!(out, "| {name} | {:.2} | {:.2} |", median(&v), p95(&v));
+        }
+        let mean_cost = |q: &dyn Fn(&PlanStats) -> (u64, Duration)| {
+            let (n, t) = self
+                .stats
+                .iter()
+                .map(q)
+                .fold((0u64, Duration::ZERO), |a, b| (a.0 + b.0, a.1 + b.1));
+            t.as_secs_f64() * 1e9 / n.max(1) as f64
+        };
+        let _ = writeln!(
+            out,
+            "\nmean box-query cost: inside A* {:.0} ns, inside inflation {:.0} ns",
+            mean_cost(&|s| (s.path_queries, s.path_query_time)),
+            mean_cost(&|s| (s.corridor_queries, s.corridor_query_time)),
+        );
+        if !self.failures.is_empty() {
+            let _ = writeln!(out, "\nfailures:");
+            for f in &self.failures {
+                let _ = writeln!(out, "- {f}");
+            }
+        }
+    }
+}
+
+fn arg(name: &str, default: usize) -> usize {
+    let args: Vec<String> = std::env::args().collect();
+    args.iter()
+        .position(|a| a == name)
+        .and_then(|i| args.get(i + 1))
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
+}
+
+fn main() {
+    let worlds = arg("--worlds", 100);
+    let pairs = arg("--pairs", 40);
+    let mut out = String::new();
+    let _ = writeln!(out, "## Planner benchmark\n\nmachine: {}", machine());
+
+    // 1. Forests.
+    let mut forests = Tally::default();
+    let mut seed = 0u64;
+    let mut skipped = 0;
+    while forests.attempts < worlds {
+        let w = forest(seed, 0.1, 120, 40).expect("world");
+        seed += 1;
+        let req = PlanRequest::new(w.start_m, w.goal_m);
+        if !forest_is_solvable(&w, req.robot_radius_m, 0.1) {
+            skipped += 1;
+            continue;
+        }
+        forests.run(&w.map, &req);
+    }
+    forests.table(
+        &format!(
+            "Random forests: {worlds} solvable worlds (seeds 0..{seed}, {skipped} unsolvable skipped)"
+        ),
+        &mut out,
+    );
+
+    // 2. The real map.
+    let graph =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/ouster_os1_128/scans.graph");
+    let frames: Vec<Frame> = recording::open(&graph)
+        .expect("open recording")
+        .collect::<Result<_, _>>()
+        .expect("read recording");
+    let mut map = OccupancyMap::new(0.1).expect("map");
+    for f in &frames {
+        map.insert_scan(&f.points_world(), f.origin_world(), None)
+            .expect("insert");
+    }
+    let o = frames[0].origin_world().map(f64::from);
+    let region = Aabb::new(
+        [o[0] - 30.0, o[1] - 30.0, o[2] - 2.0],
+        [o[0] + 30.0, o[1] + 30.0, o[2] + 2.0],
+    );
+    let points = free_points(&map, &region, 0.3, 8 * pairs, 7);
+    let mut real = Tally::default();
+    let mut i = 0;
+    while real.attempts < pairs && i + 1 < points.len() {
+        let (s, g) = (points[i], points[i + 1]);
+        i += 2;
+        let d = (0..3).map(|k| (s[k] - g[k]).powi(2)).sum::<f64>().sqrt();
+        if !(10.0..=30.0).contains(&d) {
+            continue;
+        }
+        real.run(&map, &PlanRequest::new(s, g));
+    }
+    real.table(
+        &format!(
+            "Real map: ouster_os1_128 at 0.1 m, {} seeded free start/goal pairs 10–30 m apart",
+            real.attempts
+        ),
+        &mut out,
+    );
+    print!("{out}");
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("benches/results/plan.md");
+    if let Err(e) = std::fs::write(&path, &out) {
+        eprintln!("could not write {}: {e}", path.display());
+    }
+}
