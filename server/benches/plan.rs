@@ -12,8 +12,10 @@
 //!    positions calls solvable, until N are kept. Each is planned with the defaults (robot
 //!    half edge 0.3 m, v_max 2 m/s, a_max 2 m/s², 0.2 m cells, degree 5, minimum jerk).
 //! 2. **The real map.** The Ouster OS1-128 recording (`../shared/data/ouster_os1_128`, 3
-//!    scans) built at 0.1 m; seeded pairs of free robot positions 10–30 m apart within 2 m
-//!    of the sensor's height are planned with the same defaults.
+//!    scans) built at 0.1 m; seeded pairs of positions 10–30 m apart within 2 m of the
+//!    sensor's height, each with 0.4 m of known free space around it on every axis (the
+//!    robot's 0.3 m plus half a 0.2 m search cell, what the planner needs at its ends), are
+//!    planned with the same defaults.
 //!
 //! Reported: success, median and p95 of the total and of each phase, the mean cost of a
 //! box query inside A* and inside inflation, query counts, trajectory lengths and
@@ -51,6 +53,7 @@ struct Tally {
     stats: Vec<PlanStats>,
     lengths: Vec<f64>,
     durations: Vec<f64>,
+    boxes: Vec<f64>,
     straight: Vec<f64>,
 }
 
@@ -77,6 +80,7 @@ impl Tally {
                 self.stats.push(p.stats);
                 self.lengths.push(p.length_m);
                 self.durations.push(p.duration_s);
+                self.boxes.push(p.corridor.len() as f64);
                 let (s, g) = (req.start.position_m, req.goal.position_m);
                 self.straight
                     .push((0..3).map(|i| (s[i] - g[i]).powi(2)).sum::<f64>().sqrt());
@@ -106,7 +110,11 @@ impl Tally {
             ("A* cells expanded", col(&|s| s.cells_expanded as f64)),
             ("corridor box queries", col(&|s| s.corridor_queries as f64)),
             ("check box queries", col(&|s| s.check_queries as f64)),
-            ("QP solves", col(&|s| f64::from(s.qp_solves))),
+            ("corridor boxes (QP segments)", self.boxes.clone()),
+            (
+                "QP solves (3 per attempt: one per axis)",
+                col(&|s| f64::from(s.qp_solves)),
+            ),
             ("trajectory length, m", self.lengths.clone()),
             ("straight-line distance, m", self.straight.clone()),
             ("trajectory duration, s", self.durations.clone()),
@@ -190,7 +198,9 @@ fn main() {
         [o[0] - 30.0, o[1] - 30.0, o[2] - 2.0],
         [o[0] + 30.0, o[1] + 30.0, o[2] + 2.0],
     );
-    let points = free_points(&map, &region, 0.3, 8 * pairs, 7);
+    // Free for the robot's cube grown by half a fine search cell: the clearance the
+    // planner needs at its ends (`PlanRequest::start`).
+    let points = free_points(&map, &region, 0.4, 8 * pairs, 7);
     let mut real = Tally::default();
     let mut i = 0;
     while real.attempts < pairs && i + 1 < points.len() {

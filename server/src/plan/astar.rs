@@ -105,11 +105,29 @@ pub(crate) struct CellPath {
     pub expanded: usize,
 }
 
+/// An open-list entry. `f` and `g` are the bits of non-negative finite costs, whose
+/// unsigned order is their numeric order (and `f64::total_cmp`'s), so the heap compares
+/// integers; `id` is the cell's slot in [`Nodes`]. Packed to 20 bytes (from 32 with
+/// f64 costs and the cell): the heap's sifting moves entries around and the heap
+/// dominates the search's own time. Fields are only ever read by value. Comparisons
+/// agree exactly with comparing the f64 costs, so the heap (and the search) pops the
+/// same entries in the same order, ties included.
 #[derive(Debug, Clone, Copy)]
+#[repr(C, packed(4))]
 struct Open {
-    f: f64,
-    g: f64,
-    cell: Cell,
+    f: u64,
+    g: u64,
+    id: u32,
+}
+
+impl Open {
+    fn new(f: f64, g: f64, id: u32) -> Open {
+        Open {
+            f: f.to_bits(),
+            g: g.to_bits(),
+            id,
+        }
+    }
 }
 
 impl PartialEq for Open {
@@ -127,7 +145,8 @@ impl Ord for Open {
     // BinaryHeap is a max-heap: the smallest f comes first; among equal f the larger g
     // (the node nearer the goal), which keeps open-space searches close to the line.
     fn cmp(&self, o: &Self) -> Ordering {
-        o.f.total_cmp(&self.f).then(self.g.total_cmp(&o.g))
+        let (f, g, of, og) = (self.f, self.g, o.f, o.g);
+        of.cmp(&f).then(g.cmp(&og))
     }
 }
 
@@ -139,7 +158,7 @@ struct Node {
     g: f64,
     /// `UNASKED`, `PASSABLE` or `BLOCKED`.
     passable: u8,
-    /// Index (see [`nb`]) of the step that reached this cell from its parent.
+    /// Index (see [`OFFSET`]) of the step that reached this cell from its parent.
     step: u8,
     closed: bool,
 }
@@ -147,7 +166,7 @@ struct Node {
 const UNASKED: u8 = 0;
 const PASSABLE: u8 = 1;
 const BLOCKED: u8 = 2;
-/// `nb([0, 0, 0])`: no step (the start).
+/// The index of `[0, 0, 0]` in [`OFFSET`]: no step (the start).
 const NO_STEP: u8 = 13;
 
 const UNSEEN: Node = Node {
@@ -157,56 +176,165 @@ const UNSEEN: Node = Node {
     closed: false,
 };
 
-/// Cells in pages of 8×8×8 found through a hash map, with the last page remembered:
-/// a search touches cells near each other, so most lookups skip the hash.
-#[derive(Debug, Default)]
+/// log2 of a page's edge in cells.
+const PAGE_SHIFT: i32 = 3;
+/// The mask of a cell's coordinate within its page (the page's edge, less one).
+const PAGE_MASK: i32 = (1 << PAGE_SHIFT) - 1;
+/// Cells in a page.
+const PAGE_CELLS: usize = 1 << (3 * PAGE_SHIFT);
+/// A neighbour page not looked up yet.
+const NO_PAGE: u32 = u32::MAX;
+
+/// Cells in pages of 8×8×8, stored one after another in one array, so a cell is named by
+/// its slot there (page × 512 + place in the page). Pages are found through a hash map by
+/// their page coordinates, but each page also remembers its 26 neighbour pages once
+/// looked up: gathering a cell's 3×3×3 neighbourhood, which spans up to 8 pages, then
+/// costs array reads only, with no hashing in the search's inner loop.
+#[derive(Debug)]
 struct Nodes {
+    /// Page coordinates (cell coordinates `>> PAGE_SHIFT`, packed) to page number.
     index: FxHashMap<u64, u32>,
-    pages: Vec<Box<[Node; 512]>>,
-    last: Option<(u64, u32)>,
+    /// Page number to page coordinates.
+    corner: Vec<Cell>,
+    /// Page number to its neighbour pages, by [`OFFSET`] of the page offset (13: itself).
+    adj: Vec<[u32; 27]>,
+    /// Page `p`'s cells at `p * PAGE_CELLS..`, x fastest.
+    slots: Vec<Node>,
 }
 
 impl Nodes {
-    #[inline]
-    fn get(&mut self, c: Cell) -> &mut Node {
+    /// An empty store with room for `pages` pages before it must grow (and copy).
+    fn with_capacity(pages: usize) -> Nodes {
+        Nodes {
+            index: FxHashMap::default(),
+            corner: Vec::with_capacity(pages),
+            adj: Vec::with_capacity(pages),
+            slots: Vec::with_capacity(pages * PAGE_CELLS),
+        }
+    }
+
+    /// The number of the page at page coordinates `pc`, made (all `UNSEEN`) if new.
+    fn page(&mut self, pc: Cell) -> u32 {
         const M: u64 = (1 << 21) - 1;
-        let key = ((c[0] >> 3) as u64 & M)
-            | ((c[1] >> 3) as u64 & M) << 21
-            | ((c[2] >> 3) as u64 & M) << 42;
-        let page = match self.last {
-            Some((k, p)) if k == key => p,
-            _ => {
-                let next = self.pages.len() as u32;
-                let p = *self.index.entry(key).or_insert(next);
-                if p == next {
-                    self.pages.push(Box::new([UNSEEN; 512]));
-                }
-                self.last = Some((key, p));
-                p
+        let key = (pc[0] as u64 & M) | (pc[1] as u64 & M) << 21 | (pc[2] as u64 & M) << 42;
+        let next = self.corner.len() as u32;
+        let p = *self.index.entry(key).or_insert(next);
+        if p == next {
+            // Slots are u32; 2^23 pages would be 64 GiB of nodes, past any node budget.
+            assert!(next < 1 << (32 - 3 * PAGE_SHIFT), "A* node store is full");
+            let next = next as usize;
+            self.corner.push(pc);
+            self.adj.push([NO_PAGE; 27]);
+            self.adj[next][13] = p;
+            self.slots.extend(std::iter::repeat_n(UNSEEN, PAGE_CELLS));
+        }
+        p
+    }
+
+    /// The slot of cell `c`, its page made if new.
+    fn id(&mut self, c: Cell) -> u32 {
+        let p = self.page(c.map(|v| v >> PAGE_SHIFT));
+        let local = c[0] & PAGE_MASK
+            | (c[1] & PAGE_MASK) << PAGE_SHIFT
+            | (c[2] & PAGE_MASK) << (2 * PAGE_SHIFT);
+        p << (3 * PAGE_SHIFT) | local as u32
+    }
+
+    /// The cell in slot `id`.
+    fn cell(&self, id: u32) -> Cell {
+        let pc = self.corner[(id >> (3 * PAGE_SHIFT)) as usize];
+        let l = id as i32 & (PAGE_CELLS as i32 - 1);
+        std::array::from_fn(|i| pc[i] << PAGE_SHIFT | (l >> (i as i32 * PAGE_SHIFT)) & PAGE_MASK)
+    }
+
+    /// The slots of the 3×3×3 cells around the cell in slot `id`, by [`OFFSET`] of the offset;
+    /// pages are made as needed.
+    fn neighbourhood(&mut self, id: u32, out: &mut [u32; 27]) {
+        let p = id >> (3 * PAGE_SHIFT);
+        let l = id as i32 & (PAGE_CELLS as i32 - 1);
+        // Per axis and offset -1, 0, 1: the page offset (0..=2, i.e. -1..=1 shifted) and
+        // the coordinate within that page.
+        let mut page_off = [[0u32; 3]; 3];
+        let mut within = [[0u32; 3]; 3];
+        for (i, (po, w)) in page_off.iter_mut().zip(&mut within).enumerate() {
+            let c = (l >> (i as i32 * PAGE_SHIFT)) & PAGE_MASK;
+            for d in 0..3 {
+                let v = c + d as i32 - 1;
+                po[d] = ((v >> PAGE_SHIFT) + 1) as u32;
+                w[d] = ((v & PAGE_MASK) << (i as i32 * PAGE_SHIFT)) as u32;
             }
-        };
-        let local = (c[0] & 7 | (c[1] & 7) << 3 | (c[2] & 7) << 6) as usize;
-        &mut self.pages[page as usize][local]
+        }
+        let mut k = 0;
+        for dz in 0..3 {
+            for dy in 0..3 {
+                for dx in 0..3 {
+                    let pk = (page_off[0][dx] + 3 * page_off[1][dy] + 9 * page_off[2][dz]) as usize;
+                    let mut q = self.adj[p as usize][pk];
+                    if q == NO_PAGE {
+                        q = self.neighbour_page(p, pk);
+                    }
+                    out[k] = q << (3 * PAGE_SHIFT) | within[0][dx] | within[1][dy] | within[2][dz];
+                    k += 1;
+                }
+            }
+        }
+    }
+
+    /// Page `p`'s neighbour `pk` (see [`OFFSET`]), looked up (or made) and remembered on both.
+    #[cold]
+    fn neighbour_page(&mut self, p: u32, pk: usize) -> u32 {
+        let d = OFFSET[pk];
+        let pc = self.corner[p as usize];
+        let q = self.page(std::array::from_fn(|i| pc[i] + d[i]));
+        self.adj[p as usize][pk] = q;
+        self.adj[q as usize][26 - pk] = p;
+        q
     }
 }
 
 /// Octile distance in cells between two cells (exact shortest 26-connected path length
 /// with Euclidean step costs when nothing is in the way).
 pub(crate) fn octile(a: Cell, b: Cell) -> f64 {
-    let mut d = [0i64; 3];
-    for i in 0..3 {
-        d[i] = (i64::from(a[i]) - i64::from(b[i])).abs();
-    }
-    d.sort_unstable();
-    let (d3, d2, d1) = (d[0] as f64, d[1] as f64, d[2] as f64);
+    let d: [i64; 3] = std::array::from_fn(|i| (i64::from(a[i]) - i64::from(b[i])).abs());
+    // Sorted without a sort: smallest, middle, largest.
+    let lo = d[0].min(d[1]).min(d[2]);
+    let hi = d[0].max(d[1]).max(d[2]);
+    let mid = d[0] + d[1] + d[2] - lo - hi;
+    let (d3, d2, d1) = (lo as f64, mid as f64, hi as f64);
     3f64.sqrt() * d3 + 2f64.sqrt() * (d2 - d3) + (d1 - d2)
 }
 
-/// Index of offset `d` (each -1..=1) in a 3×3×3 neighbourhood.
-#[inline]
-fn nb(d: [i32; 3]) -> usize {
-    ((d[0] + 1) + 3 * (d[1] + 1) + 9 * (d[2] + 1)) as usize
-}
+/// The offsets of a 3×3×3 neighbourhood, x fastest: offset `d` (each -1..=1) is at
+/// `(d[0] + 1) + 3 * (d[1] + 1) + 9 * (d[2] + 1)`, so 13 is `[0, 0, 0]` and `26 - k` is
+/// the opposite of `k`. Moves, neighbour pages and neighbourhoods are indexed so.
+const OFFSET: [Cell; 27] = {
+    let mut o = [[0; 3]; 27];
+    let mut k = 0;
+    while k < 27 {
+        o[k] = [k as i32 % 3 - 1, k as i32 / 3 % 3 - 1, k as i32 / 9 - 1];
+        k += 1;
+    }
+    o
+};
+
+/// For each move (by [`OFFSET`]), the bits (by [`OFFSET`]) of the cells of the block it cuts
+/// through, itself included: the move is allowed iff all of them are traversable.
+const BLOCK: [u32; 27] = {
+    let mut m = [0u32; 27];
+    let mut k = 0;
+    while k < 27 {
+        let d = OFFSET[k];
+        let mut b = 0;
+        while b < 8 {
+            // Corner `b` of the block: each axis either 0 or the move's offset.
+            let c = [d[0] * (b & 1), d[1] * (b >> 1 & 1), d[2] * (b >> 2 & 1)];
+            m[k] |= 1 << ((c[0] + 1) + 3 * (c[1] + 1) + 9 * (c[2] + 1));
+            b += 1;
+        }
+        k += 1;
+    }
+    m
+};
 
 /// The A* search (see the module docs). Each cell's traversability (the cell grown by
 /// the robot radius is free, and its centre is inside the bounds) is asked at most once.
@@ -218,44 +346,41 @@ pub(crate) fn search(
     robot_radius_m: f64,
     probe: &mut Probe<'_>,
 ) -> Result<CellPath, SearchFailure> {
-    let mut nodes = Nodes::default();
-    let passable = |nodes: &mut Nodes, c: Cell, probe: &mut Probe<'_>| {
-        if nodes.get(c).passable == UNASKED {
-            let ok = limits.bounds.contains_point(grid.centre(c), 0.0)
-                && probe.is_free(&grid.cell_box(c).inflated(robot_radius_m));
-            nodes.get(c).passable = if ok { PASSABLE } else { BLOCKED };
-        }
-        nodes.get(c).passable == PASSABLE
-    };
-    let mut open = BinaryHeap::new();
-    *nodes.get(start) = Node {
+    let step_cost: [f64; 27] = std::array::from_fn(|k| {
+        let d = OFFSET[k];
+        f64::from(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt()
+    });
+    // Room for a typical search (~100 pages, 800 kB) up front: growing copies all pages.
+    let mut nodes = Nodes::with_capacity(128);
+    let start_id = nodes.id(start);
+    nodes.slots[start_id as usize] = Node {
         g: 0.0,
         passable: PASSABLE,
         step: NO_STEP,
         closed: false,
     };
-    open.push(Open {
-        f: octile(start, goal),
-        g: 0.0,
-        cell: start,
-    });
+    let mut open = BinaryHeap::new();
+    open.push(Open::new(octile(start, goal), 0.0, start_id));
     let mut expanded = 0usize;
-    let mut around = [false; 27];
-    while let Some(Open { g, cell, .. }) = open.pop() {
-        let node = nodes.get(cell);
+    let mut around = [0u32; 27];
+    while let Some(Open { g, id, .. }) = open.pop() {
+        let g = f64::from_bits(g);
+        let node = &mut nodes.slots[id as usize];
         if node.closed || g > node.g {
             continue;
         }
         node.closed = true;
+        let cell = nodes.cell(id);
         if cell == goal {
             let mut cells = vec![goal];
             let mut c = goal;
             while c != start {
-                let d = i32::from(nodes.get(c).step);
-                if d == i32::from(NO_STEP) {
+                let id = nodes.id(c);
+                let d = nodes.slots[id as usize].step;
+                if d == NO_STEP {
                     break;
                 }
-                let d = [d % 3 - 1, d / 3 % 3 - 1, d / 9 - 1];
+                let d = OFFSET[usize::from(d)];
                 c = std::array::from_fn(|i| c[i] - d[i]);
                 cells.push(c);
             }
@@ -273,44 +398,35 @@ pub(crate) fn search(
                 }
             }
         }
-        // Traversability of the whole neighbourhood, once.
-        for dz in -1..=1 {
-            for dy in -1..=1 {
-                for dx in -1..=1 {
-                    let d = [dx, dy, dz];
-                    around[nb(d)] = d == [0, 0, 0]
-                        || passable(&mut nodes, std::array::from_fn(|i| cell[i] + d[i]), probe);
-                }
+        // Traversability of the whole neighbourhood, once, as bits by `OFFSET` index.
+        nodes.neighbourhood(id, &mut around);
+        let mut free = 1u32 << NO_STEP;
+        for (k, &slot) in around.iter().enumerate() {
+            let n = &mut nodes.slots[slot as usize];
+            if n.passable == UNASKED {
+                let d = OFFSET[k];
+                let c: Cell = std::array::from_fn(|i| cell[i] + d[i]);
+                let ok = limits.bounds.contains_point(grid.centre(c), 0.0)
+                    && probe.is_free(&grid.cell_box(c).inflated(robot_radius_m));
+                n.passable = if ok { PASSABLE } else { BLOCKED };
+            }
+            if n.passable == PASSABLE {
+                free |= 1 << k;
             }
         }
-        for dz in -1..=1i32 {
-            for dy in -1..=1i32 {
-                for dx in -1..=1i32 {
-                    if (dx, dy, dz) == (0, 0, 0) || !around[nb([dx, dy, dz])] {
-                        continue;
-                    }
-                    // Every cell of the block between `cell` and the neighbour.
-                    let block_free = (0..=dz.abs()).all(|bz| {
-                        (0..=dy.abs()).all(|by| {
-                            (0..=dx.abs()).all(|bx| around[nb([bx * dx, by * dy, bz * dz])])
-                        })
-                    });
-                    if !block_free {
-                        continue;
-                    }
-                    let n: Cell = [cell[0] + dx, cell[1] + dy, cell[2] + dz];
-                    let ng = g + f64::from(dx * dx + dy * dy + dz * dz).sqrt();
-                    let rec = nodes.get(n);
-                    if !rec.closed && ng < rec.g {
-                        rec.g = ng;
-                        rec.step = nb([dx, dy, dz]) as u8;
-                        open.push(Open {
-                            f: ng + octile(n, goal),
-                            g: ng,
-                            cell: n,
-                        });
-                    }
-                }
+        // The moves in `OFFSET` order (the order they are pushed in decides ties in the heap).
+        for (k, &slot) in around.iter().enumerate() {
+            if BLOCK[k] & !free != 0 || k == usize::from(NO_STEP) {
+                continue;
+            }
+            let rec = &mut nodes.slots[slot as usize];
+            let ng = g + step_cost[k];
+            if !rec.closed && ng < rec.g {
+                rec.g = ng;
+                rec.step = k as u8;
+                let d = OFFSET[k];
+                let n: Cell = std::array::from_fn(|i| cell[i] + d[i]);
+                open.push(Open::new(ng + octile(n, goal), ng, slot));
             }
         }
     }

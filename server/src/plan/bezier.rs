@@ -266,18 +266,13 @@ impl Trajectory {
 mod tests {
     use super::*;
 
-    /// A tiny deterministic PRNG (SplitMix64) so tests need no extra dependencies.
-    struct Rng(u64);
+    use crate::plan::worlds::SplitMix64;
+
+    /// The worlds' seeded generator, with the draws these tests need.
+    struct Rng(SplitMix64);
     impl Rng {
-        fn next_u64(&mut self) -> u64 {
-            self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = self.0;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            z ^ (z >> 31)
-        }
         fn uniform(&mut self, lo: f64, hi: f64) -> f64 {
-            lo + (hi - lo) * ((self.next_u64() >> 11) as f64 / (1u64 << 53) as f64)
+            self.0.uniform(lo, hi)
         }
         fn points(&mut self, count: usize) -> Vec<[f64; 3]> {
             (0..count)
@@ -304,7 +299,7 @@ mod tests {
 
     #[test]
     fn evaluation_matches_de_casteljau() {
-        let mut rng = Rng(1);
+        let mut rng = Rng(SplitMix64::new(1));
         for case in 0..300 {
             let n = 1 + case % 9;
             let cp = rng.points(n + 1);
@@ -318,7 +313,7 @@ mod tests {
 
     #[test]
     fn derivatives_match_numeric_differentiation() {
-        let mut rng = Rng(2);
+        let mut rng = Rng(SplitMix64::new(2));
         for case in 0..200 {
             let n = 2 + case % 6;
             let cp = rng.points(n + 1);
@@ -391,7 +386,7 @@ mod tests {
 
     #[test]
     fn hessian_matches_quadrature_of_squared_derivative() {
-        let mut rng = Rng(3);
+        let mut rng = Rng(SplitMix64::new(3));
         for case in 0..120 {
             let n = 5 + case % 3;
             let k = 3 + (case / 3) % 2;

@@ -14,7 +14,9 @@ use super::types::{Aabb, Objective, Sample, State, Trajectory};
 /// What to plan. [`PlanRequest::new`] fills in the documented defaults.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PlanRequest {
-    /// Where the robot is, and how it moves now (world frame).
+    /// Where the robot is, and how it moves now (world frame). The search cell around it
+    /// must be free too: the start and the goal need known free space of the robot radius
+    /// plus half a cell (0.4 m with the defaults at 0.1 m) on every side.
     pub start: State,
     /// Where it must arrive, and how it must move there.
     pub goal: State,

@@ -1049,18 +1049,16 @@ fn verify(req: &TrajectoryRequest<'_>, layout: &Layout, traj: &Trajectory) -> Re
 mod tests {
     use super::*;
 
-    /// A tiny deterministic PRNG (SplitMix64) so tests need no extra dependencies.
-    struct Rng(u64);
+    use crate::plan::worlds::SplitMix64;
+
+    /// The worlds' seeded generator, with the draws these tests need.
+    struct Rng(SplitMix64);
     impl Rng {
         fn next_u64(&mut self) -> u64 {
-            self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = self.0;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            z ^ (z >> 31)
+            self.0.next_u64()
         }
         fn uniform(&mut self, lo: f64, hi: f64) -> f64 {
-            lo + (hi - lo) * ((self.next_u64() >> 11) as f64 / (1u64 << 53) as f64)
+            self.0.uniform(lo, hi)
         }
         fn below(&mut self, n: usize) -> usize {
             (self.next_u64() % n as u64) as usize
@@ -1298,7 +1296,7 @@ mod tests {
 
     #[test]
     fn random_corridors_rest_to_rest() {
-        let mut rng = Rng(7);
+        let mut rng = Rng(SplitMix64::new(7));
         for case in 0..72 {
             let count = 2 + rng.below(29);
             let boxes = random_chain(&mut rng, count);
@@ -1326,7 +1324,7 @@ mod tests {
 
     #[test]
     fn random_corridors_with_moving_start_and_goal() {
-        let mut rng = Rng(11);
+        let mut rng = Rng(SplitMix64::new(11));
         let mut added = 0;
         for case in 0..72 {
             let count = 2 + rng.below(29);
@@ -1593,7 +1591,7 @@ mod tests {
     #[test]
     #[ignore = "timing report, not a check"]
     fn timing_30_box_chain() {
-        let mut rng = Rng(99);
+        let mut rng = Rng(SplitMix64::new(99));
         let mut times = Vec::new();
         for case in 0..40 {
             let boxes = random_chain(&mut rng, 30);

@@ -341,7 +341,8 @@ fn plans_on_a_map_built_from_a_real_recording() {
         [o[0] - 30.0, o[1] - 30.0, o[2] - 2.0],
         [o[0] + 30.0, o[1] + 30.0, o[2] + 2.0],
     );
-    let points = free_points(&map, &region, 0.3, 200, 7);
+    // Clearance of the robot plus half a search cell, as the planner needs at its ends.
+    let points = free_points(&map, &region, 0.4, 200, 7);
     let (mut planned, mut tried) = (0, 0);
     for pair in points.chunks_exact(2) {
         let d = dist(pair[0], pair[1]);
