@@ -1,5 +1,5 @@
 //! Canopy's server crate: the OctoMap-exact map engine ([`map`]), its gRPC service
-//! ([`service`]) and the `canopy-server` binary.
+//! ([`service`]), its durability ([`store`]) and the `canopy-server` binary.
 //!
 //! The engine is a library with no runtime, no sockets and no file paths: scans come in as
 //! slices, files go through `impl Read` / `impl Write`. The service wraps it in tonic.
@@ -8,3 +8,4 @@ pub mod demo;
 pub mod map;
 pub mod plan;
 pub mod service;
+pub mod store;

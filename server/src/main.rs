@@ -11,6 +11,7 @@ use anyhow::{bail, Context, Result};
 use canopy_client::recording;
 use canopy_server::map::{InsertStats, OccupancyMap, SensorModel};
 use canopy_server::service::{self, ServiceConfig};
+use canopy_server::store::{Durability, StoreConfig};
 use clap::{Parser, Subcommand};
 
 #[derive(Parser, Debug)]
@@ -86,6 +87,21 @@ enum Command {
         /// After SIGINT/SIGTERM, wait at most this long (seconds) for open streams to end.
         #[arg(long, default_value_t = 10.0)]
         grace: f64,
+        /// Keep the map in this directory (snapshots and the write-ahead log) and recover it
+        /// from there at start.
+        #[arg(long)]
+        data_dir: Option<PathBuf>,
+        /// none: keep nothing; snapshot: periodic snapshots only; wal: log every frame and
+        /// acknowledge it once synced (default with --data-dir).
+        #[arg(long)]
+        durability: Option<Durability>,
+        /// Snapshot after this many frames since the last snapshot (0: not by count).
+        #[arg(long, default_value_t = 1000)]
+        snapshot_every_frames: u64,
+        /// Snapshot when a frame arrives this many seconds after the last snapshot (0: not
+        /// by time).
+        #[arg(long, default_value_t = 300.0)]
+        snapshot_every_s: f64,
     },
 }
 
@@ -131,6 +147,10 @@ fn run(cli: Cli) -> Result<()> {
             clamp_max,
             occupancy_threshold,
             grace,
+            data_dir,
+            durability,
+            snapshot_every_frames,
+            snapshot_every_s,
         } => {
             let model = SensorModel::from_probabilities(
                 prob_hit,
@@ -144,12 +164,35 @@ fn run(cli: Cli) -> Result<()> {
             if !(grace.is_finite() && grace >= 0.0) {
                 bail!("--grace: must be a finite number of seconds >= 0, got {grace}");
             }
+            if !(snapshot_every_s.is_finite() && snapshot_every_s >= 0.0) {
+                bail!("--snapshot-every-s: must be a finite number of seconds >= 0, got {snapshot_every_s}");
+            }
+            let store = match (data_dir, durability) {
+                (None, None | Some(Durability::None)) => None,
+                (None, Some(d)) => bail!("--durability {d:?} needs --data-dir"),
+                (Some(dir), Some(Durability::None)) => {
+                    eprintln!(
+                        "warning: --durability none: {} is neither read nor written",
+                        dir.display()
+                    );
+                    None
+                }
+                (Some(dir), d) => Some(StoreConfig {
+                    dir,
+                    durability: d.unwrap_or_default(),
+                    snapshot_every_frames: (snapshot_every_frames > 0)
+                        .then_some(snapshot_every_frames),
+                    snapshot_every: (snapshot_every_s > 0.0)
+                        .then(|| Duration::from_secs_f64(snapshot_every_s)),
+                }),
+            };
             let config = ServiceConfig {
                 resolution_m: resolution,
                 model,
                 default_max_range_m: max_range,
                 max_points_per_frame,
                 initial_map,
+                store,
                 ..ServiceConfig::default()
             };
             serve(listen, config, Duration::from_secs_f64(grace))
@@ -173,6 +216,8 @@ fn load_map(path: &std::path::Path, model: SensorModel) -> Result<OccupancyMap> 
 /// `grace` (a second signal stops at once).
 fn serve(listen: SocketAddr, config: ServiceConfig, grace: Duration) -> Result<()> {
     tracing_subscriber::fmt()
+        // Colour only on a terminal: logs read by programs stay plain `key=value`.
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stdout()))
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
                 .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
@@ -186,6 +231,14 @@ fn serve(listen: SocketAddr, config: ServiceConfig, grace: Duration) -> Result<(
         let listener = tokio::net::TcpListener::bind(listen)
             .await
             .with_context(|| format!("--listen {listen}"))?;
+        // For scripts and tests that listen on port 0: the address actually bound.
+        let bound = listener.local_addr().context("the bound address")?;
+        {
+            use std::io::Write as _;
+            let mut out = std::io::stdout().lock();
+            let _ = writeln!(out, "listening on {bound}");
+            let _ = out.flush();
+        }
         let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
         let mut server = tokio::spawn(service::serve(listener, config, async {
             // A dropped sender also means stop.

@@ -17,7 +17,8 @@ use tracing::Instrument;
 
 use super::convert::{self, Format, ScanFrame};
 use super::status;
-use crate::map::{MapError, MapStats, OccupancyMap, ScanUpdate, SensorModel};
+use crate::map::{MapError, MapStats, OccupancyMap, SensorModel};
+use crate::store::{FramePose, FrameRecord, Store, StoreError, Ticket};
 
 /// Bytes per `ExportMap` chunk.
 const EXPORT_CHUNK_BYTES: usize = 1 << 20;
@@ -53,6 +54,14 @@ pub(crate) struct Limits {
 pub(crate) struct MapServer {
     shared: Arc<RwLock<Shared>>,
     limits: Limits,
+    /// The data directory; `None`: nothing is kept.
+    store: Option<Arc<Store>>,
+}
+
+/// A store failure as a status: the frame or change was not made durable, so it is not
+/// acknowledged; the client may retry later.
+fn unavailable(e: &StoreError) -> Status {
+    Status::unavailable(format!("durability: {e}"))
 }
 
 /// Runs CPU work on the blocking pool, never on the reactor.
@@ -65,15 +74,90 @@ pub(super) async fn blocking<T: Send + 'static>(
 }
 
 impl MapServer {
-    pub(crate) fn new(map: OccupancyMap, limits: Limits) -> Self {
+    /// `frames` and `version`: where the recovered map's numbering continues.
+    pub(crate) fn new(
+        map: OccupancyMap,
+        frames: u64,
+        version: u64,
+        limits: Limits,
+        store: Option<Arc<Store>>,
+    ) -> Self {
         Self {
             shared: Arc::new(RwLock::new(Shared {
                 map,
-                frames_ingested: 0,
-                version: 0,
+                frames_ingested: frames,
+                version,
                 stats_cache: std::sync::Mutex::new(None),
             })),
             limits,
+            store,
+        }
+    }
+
+    /// Makes everything applied durable before the process exits: syncs the log (`wal`),
+    /// or writes a last snapshot (`snapshot`). Blocking.
+    pub(crate) fn close_store(&self) -> Result<(), StoreError> {
+        let Some(store) = &self.store else {
+            return Ok(());
+        };
+        if store.logs_frames() && store.broken().is_none() {
+            return store.flush();
+        }
+        let shared = self.shared.blocking_read();
+        store.rotate(shared.version)?;
+        store
+            .write_snapshot(&shared.map, shared.version, shared.frames_ingested)
+            .map(|_| ())
+    }
+
+    /// After a failed write or sync of the log: snapshots the map as it is (frames applied
+    /// but not logged included) and starts a new segment. Called under the write lock.
+    fn heal(store: &Store, shared: &Shared) -> Result<(), Status> {
+        tracing::info!("write-ahead log failed earlier: taking a snapshot to recover");
+        let tmp = store
+            .prepare_snapshot(&shared.map)
+            .map_err(|e| unavailable(&e))?;
+        store
+            .install_snapshot(tmp, shared.version, shared.frames_ingested)
+            .map_err(|e| unavailable(&e))?;
+        match store.broken() {
+            Some(why) => Err(unavailable(&StoreError::Broken(why))),
+            None => Ok(()),
+        }
+    }
+
+    /// Takes a periodic snapshot if one is due: the map is cloned and the log rotated
+    /// under the read lock, and the `.ot` written from the clone after releasing it.
+    fn snapshot_if_due(&self, version: u64) {
+        let Some(store) = &self.store else {
+            return;
+        };
+        if !store.snapshot_due(version) {
+            return;
+        }
+        let store = Arc::clone(store);
+        let shared = Arc::clone(&self.shared);
+        tokio::task::spawn_blocking(move || {
+            let taken = {
+                let shared = shared.blocking_read();
+                store
+                    .rotate(shared.version)
+                    .map(|()| (shared.map.clone(), shared.version, shared.frames_ingested))
+            };
+            let result = taken
+                .and_then(|(map, version, frames)| store.write_snapshot(&map, version, frames));
+            if let Err(e) = result {
+                tracing::error!(error = %e, "periodic snapshot failed");
+            }
+            store.snapshot_done();
+        });
+    }
+
+    /// Waits until the frame of `ticket` is on disk. Blocking.
+    fn sync(&self, ticket: Option<Ticket>) -> Result<(), Status> {
+        match (&self.store, ticket) {
+            (Some(store), Some(t)) => store.sync(t).map_err(|e| unavailable(&e)),
+            _ => Ok(()),
         }
     }
 
@@ -89,34 +173,43 @@ impl MapServer {
         Ok(self.shared.blocking_write())
     }
 
-    /// Validates one frame and applies it. Blocking.
-    fn apply_frame(&self, frame: pb::Frame) -> Result<pb::FrameAck, Status> {
+    /// Validates one frame, applies it and appends its record to the log (under the same
+    /// write-lock hold, so the log order is the apply order). The acknowledgement may be
+    /// sent only after [`MapServer::sync`] of the returned ticket. Blocking.
+    fn apply_frame(&self, frame: pb::Frame) -> Result<(pb::FrameAck, Option<Ticket>), Status> {
         let scan = convert::scan(frame, self.limits.max_points_per_frame)?;
-        let max_range_m = scan.max_range_m.or(self.limits.default_max_range_m);
-        // Rays are walked and the update built without any lock (it does not depend on
-        // the map's contents); only applying it holds the write lock, so readers see a
-        // frame all or nothing and wait at most one apply step.
-        let compute = |grid: &crate::map::Grid| {
-            match &scan.frame {
+        let record = FrameRecord {
+            sensor_id: scan.sensor_id,
+            sequence: scan.sequence,
+            pose: match scan.frame {
                 ScanFrame::Sensor {
                     translation_m,
                     rotation_wxyz,
-                } => ScanUpdate::compute_sensor(
-                    grid,
-                    &scan.points,
-                    *translation_m,
-                    *rotation_wxyz,
-                    max_range_m,
-                ),
-                ScanFrame::World { origin_m } => {
-                    ScanUpdate::compute(grid, &scan.points, *origin_m, max_range_m)
-                }
-            }
-            .map_err(|e| status::engine("frame", e))
+                } => FramePose::Sensor {
+                    translation_m,
+                    rotation_wxyz,
+                },
+                ScanFrame::World { origin_m } => FramePose::World { origin_m },
+            },
+            points: scan.points,
+            max_range_m: scan.max_range_m.or(self.limits.default_max_range_m),
         };
+        // Rays are walked and the update built without any lock (it does not depend on
+        // the map's contents); only applying it holds the write lock, so readers see a
+        // frame all or nothing and wait at most one apply step. The record is encoded
+        // here too; under the lock it only gets the map version and its checksum.
+        let compute =
+            |grid: &crate::map::Grid| record.compute(grid).map_err(|e| status::engine("frame", e));
+        let logged = self.store.as_ref().filter(|s| s.logs_frames());
+        let encoded = logged.map(|_| record.encode());
         let grid = *self.read()?.map.grid();
         let update = compute(&grid)?;
         let mut shared = self.write()?;
+        if let Some(store) = logged {
+            if store.broken().is_some() {
+                Self::heal(store, &shared)?;
+            }
+        }
         let start = Instant::now();
         let stats = match shared.map.apply_update(&update) {
             // The map was reset or imported at another resolution meanwhile: walk again.
@@ -130,14 +223,24 @@ impl MapServer {
         let apply_time_s = start.elapsed().as_secs_f64();
         shared.version += 1;
         shared.frames_ingested += 1;
-        Ok(pb::FrameAck {
-            sensor_id: scan.sensor_id,
-            sequence: scan.sequence,
+        let version = shared.version;
+        let ticket = match (logged, encoded) {
+            (Some(store), Some(bytes)) => {
+                store.append(bytes, version).map_err(|e| unavailable(&e))?
+            }
+            _ => None,
+        };
+        drop(shared);
+        self.snapshot_if_due(version);
+        let ack = pb::FrameAck {
+            sensor_id: record.sensor_id,
+            sequence: record.sequence,
             points_used: stats.points_used as u64,
             points_skipped: (stats.points_nonfinite + stats.points_out_of_bounds) as u64,
             apply_time_s,
-            map_version: shared.version,
-        })
+            map_version: version,
+        };
+        Ok((ack, ticket))
     }
 
     fn info(&self) -> Result<pb::MapInfo, Status> {
@@ -161,10 +264,21 @@ impl MapServer {
         ))
     }
 
-    /// Replaces the map (import, reset); statistics are computed before taking the lock.
+    /// Replaces the map (import, reset); statistics are computed, and the snapshot that
+    /// makes the replacement durable is written, before taking the lock. On a store error
+    /// the current map is kept.
     fn replace(&self, map: OccupancyMap) -> Result<pb::MapInfo, Status> {
         let stats = map.stats();
+        let tmp = match &self.store {
+            Some(store) => Some(store.prepare_snapshot(&map).map_err(|e| unavailable(&e))?),
+            None => None,
+        };
         let mut shared = self.write()?;
+        if let (Some(store), Some(tmp)) = (&self.store, tmp) {
+            store
+                .install_snapshot(tmp, shared.version + 1, 0)
+                .map_err(|e| unavailable(&e))?;
+        }
         shared.map = map;
         shared.frames_ingested = 0;
         shared.version += 1;
@@ -182,8 +296,13 @@ type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
 impl MapService for MapServer {
     type IngestScansStream = ReceiverStream<Result<pb::FrameAck, Status>>;
 
-    /// Applies a stream's frames in order, one acknowledgement each. A bad frame ends the
-    /// stream with its status; the frames before it stay applied.
+    /// Applies a stream's frames in order, one acknowledgement each, sent once the frame's
+    /// log record is synced (with durability `wal`). A bad frame, or a log that cannot be
+    /// written, ends the stream with its status; the frames before it stay applied.
+    ///
+    /// Two stages: this one applies frames and appends their records; the next syncs and
+    /// acknowledges them in order, so frame n+1 is applied while frame n is synced, and
+    /// one sync covers every record appended before it.
     #[tracing::instrument(skip_all, fields(peer = ?request.remote_addr()))]
     async fn ingest_scans(
         &self,
@@ -191,7 +310,39 @@ impl MapService for MapServer {
     ) -> Result<Response<Self::IngestScansStream>, Status> {
         let mut frames = request.into_inner();
         let (tx, rx) = mpsc::channel(ACK_QUEUE);
+        let (applied_tx, mut applied_rx) =
+            mpsc::channel::<Result<(pb::FrameAck, Option<Ticket>), Status>>(ACK_QUEUE);
         let server = self.clone();
+        let syncer = server.clone();
+        let sync_task = async move {
+            while let Some(item) = applied_rx.recv().await {
+                let result = match item {
+                    Ok((ack, None)) => Ok(ack),
+                    Ok((ack, ticket)) => {
+                        let s = syncer.clone();
+                        let seq = ack.sequence;
+                        blocking(move || s.sync(ticket))
+                            .await
+                            .map(|()| ack)
+                            .map_err(|e| {
+                                tracing::warn!(seq, error = %e.message(), "frame not acknowledged");
+                                Status::new(
+                                    e.code(),
+                                    format!("{} (frame sequence {seq})", e.message()),
+                                )
+                            })
+                    }
+                    Err(e) => Err(e),
+                };
+                let failed = result.is_err();
+                // The client has gone, or the stream ends with an error.
+                if tx.send(result).await.is_err() || failed {
+                    break;
+                }
+            }
+        };
+        tokio::spawn(sync_task.instrument(tracing::Span::current()));
+        let tx = applied_tx;
         let task = async move {
             loop {
                 let frame = match frames.message().await {
@@ -214,7 +365,7 @@ impl MapService for MapServer {
                 let s = server.clone();
                 let result = blocking(move || s.apply_frame(frame)).await;
                 let failed = match &result {
-                    Ok(ack) => {
+                    Ok((ack, _)) => {
                         tracing::debug!(
                             sensor,
                             seq,

@@ -29,6 +29,7 @@ use tonic::transport::server::TcpIncoming;
 use tonic::transport::Server;
 
 use crate::map::{MapError, OccupancyMap, SensorModel};
+use crate::store::{Store, StoreConfig, StoreError};
 
 /// The service's settings. [`Default`] gives a 0.1 m map with OctoMap's sensor model.
 #[derive(Debug, Clone)]
@@ -47,8 +48,12 @@ pub struct ServiceConfig {
     /// Largest gRPC message decoded or encoded, bytes. Default 64 MiB (a 300,000-point
     /// frame is 3.6 MB).
     pub max_message_bytes: usize,
-    /// The map to serve at start (e.g. loaded from a file); `None`: an empty map.
+    /// The map to serve at start (e.g. loaded from a file); `None`: an empty map. With a
+    /// `store` whose directory already holds a map, that map is served instead.
     pub initial_map: Option<OccupancyMap>,
+    /// The data directory and what is kept there ([`crate::store`]); `None` (the default):
+    /// nothing is kept, a restart starts from `initial_map`.
+    pub store: Option<StoreConfig>,
 }
 
 impl Default for ServiceConfig {
@@ -61,6 +66,7 @@ impl Default for ServiceConfig {
             max_import_bytes: 1 << 30,
             max_message_bytes: 64 << 20,
             initial_map: None,
+            store: None,
         }
     }
 }
@@ -75,6 +81,13 @@ pub enum ServeError {
     /// The compiled-in descriptor sets could not be read for reflection (a build defect).
     #[error("server reflection: {0}")]
     Reflection(tonic_reflection::server::Error),
+    /// The data directory could not be opened or recovered, or the map could not be made
+    /// durable at shutdown.
+    #[error("data directory: {0}")]
+    Store(#[from] StoreError),
+    /// The blocking task that opens or closes the data directory failed (a defect).
+    #[error("data directory worker failed: {0}")]
+    Worker(String),
     /// The gRPC server failed.
     #[error(transparent)]
     Transport(#[from] tonic::transport::Error),
@@ -111,15 +124,34 @@ pub async fn serve(
         max_import_bytes,
         max_message_bytes,
         initial_map,
+        store,
     } = config;
     if let Some(r) = default_max_range_m {
         if !(r.is_finite() && r > 0.0) {
             return Err(MapError::InvalidMaxRange(r).into());
         }
     }
-    let map = match initial_map {
-        Some(map) => map,
-        None => OccupancyMap::with_model(resolution_m, model)?,
+    let initial = move || match initial_map {
+        Some(map) => Ok(map),
+        None => OccupancyMap::with_model(resolution_m, model),
+    };
+    let (map, frames, version, store) = match store {
+        None => (initial()?, 0, 0, None),
+        Some(config) => {
+            let opened = tokio::task::spawn_blocking(move || Store::open(config, model, initial))
+                .await
+                .map_err(|e| ServeError::Worker(e.to_string()))?;
+            let (store, r) = opened?;
+            tracing::info!(
+                dir = %store.dir().display(),
+                frames = r.frames,
+                version = r.version,
+                replayed = r.replayed,
+                existed = r.existed,
+                "data directory opened"
+            );
+            (r.map, r.frames, r.version, Some(std::sync::Arc::new(store)))
+        }
     };
     let limits = handlers::Limits {
         model,
@@ -127,7 +159,8 @@ pub async fn serve(
         max_points_per_frame,
         max_import_bytes,
     };
-    let map_server = handlers::MapServer::new(map, limits);
+    let map_server = handlers::MapServer::new(map, frames, version, limits, store);
+    let closer = map_server.clone();
     let planner = PlannerServiceServer::new(planner::PlannerServer::new(map_server.clone()))
         .max_decoding_message_size(max_message_bytes)
         .max_encoding_message_size(max_message_bytes);
@@ -173,6 +206,10 @@ pub async fn serve(
     router
         .serve_with_incoming_shutdown(incoming, shutdown)
         .await?;
+    // Every stream has ended: make what was applied durable.
+    tokio::task::spawn_blocking(move || closer.close_store())
+        .await
+        .map_err(|e| ServeError::Worker(e.to_string()))??;
     tracing::info!("stopped");
     Ok(())
 }

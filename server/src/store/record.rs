@@ -1,0 +1,367 @@
+//! The write-ahead log's on-disk format: segment headers and frame records.
+//!
+//! A segment file `wal-<V>.log` (V: the map version it starts after, 20 digits) is a
+//! 16-byte header followed by records, all little-endian:
+//!
+//! ```text
+//! header   0  [u8; 8]  magic "CNPYWAL1" (the 1 is the segment format version)
+//!          8  u64      V: the map version before the first record
+//! record   0  u32      payload length n (bytes)
+//!          4  u32      CRC-32 (IEEE) of the payload
+//!          8  [u8; n]  payload
+//! payload  0  u8       payload format version (1)
+//!          1  u8       pose kind: 1 world-frame points + origin, 2 sensor-frame points + pose
+//!          2  u8       1 if a max range is given, else 0
+//!          3  u8       0 (reserved)
+//!          4  u64      the map version after applying this frame
+//!         12  u64      the frame's sequence number
+//!         20  f64      max range, metres (0 when none)
+//!         28  u32      sensor id length s (bytes, UTF-8)
+//!         32  u32      point count m
+//!         36  [f32; 3] origin (kind 1), or [f32; 3] translation + [f32; 4] rotation w, x, y, z
+//!                      (kind 2)
+//!          .  [u8; s]  sensor id
+//!          .  [f32; 3 * m] points, metres, in the frame the kind names
+//! ```
+//!
+//! A record holds exactly what the service applied (the effective max range included), so
+//! replaying it gives a bit-identical map.
+
+use crate::map::{Grid, MapError, ScanUpdate};
+
+/// Segment magic; the trailing digit is the segment format version.
+pub const SEGMENT_MAGIC: &[u8; 8] = b"CNPYWAL1";
+/// Bytes of a segment header.
+pub const SEGMENT_HEADER_BYTES: usize = 16;
+/// Bytes before a record's payload (length, CRC).
+pub const RECORD_HEADER_BYTES: usize = 8;
+/// The payload format written.
+pub const PAYLOAD_VERSION: u8 = 1;
+/// Offset of the map version inside a record (record header + payload offset 4).
+const VERSION_AT: usize = RECORD_HEADER_BYTES + 4;
+/// Payload bytes before the pose.
+const FIXED_BYTES: usize = 36;
+
+const KIND_WORLD: u8 = 1;
+const KIND_SENSOR: u8 = 2;
+
+/// Where a frame's points are and how the sensor saw them.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum FramePose {
+    /// Points in the world frame, seen from this origin (metres).
+    World { origin_m: [f32; 3] },
+    /// Points in the sensor frame; the sensor-to-world pose (metres; unit quaternion w, x,
+    /// y, z).
+    Sensor {
+        translation_m: [f32; 3],
+        rotation_wxyz: [f32; 4],
+    },
+}
+
+/// One accepted frame, as logged: enough to apply it again exactly.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameRecord {
+    pub sensor_id: String,
+    pub sequence: u64,
+    pub pose: FramePose,
+    /// Metres, in the frame [`FrameRecord::pose`] names.
+    pub points: Vec<[f32; 3]>,
+    /// The max range the frame was applied with (the server's default filled in), metres.
+    pub max_range_m: Option<f64>,
+}
+
+impl FrameRecord {
+    /// The frame's update, computed as the service computes it.
+    pub fn compute(&self, grid: &Grid) -> Result<ScanUpdate, MapError> {
+        match self.pose {
+            FramePose::World { origin_m } => {
+                ScanUpdate::compute(grid, &self.points, origin_m, self.max_range_m)
+            }
+            FramePose::Sensor {
+                translation_m,
+                rotation_wxyz,
+            } => ScanUpdate::compute_sensor(
+                grid,
+                &self.points,
+                translation_m,
+                rotation_wxyz,
+                self.max_range_m,
+            ),
+        }
+    }
+
+    /// The whole record (header and payload) with map version 0 and no checksum yet: the
+    /// expensive part, done before taking any lock. [`seal`] fills both in.
+    pub fn encode(&self) -> Vec<u8> {
+        let pose_len = pose_bytes(self.pose_kind());
+        let n = FIXED_BYTES + pose_len + self.sensor_id.len() + 12 * self.points.len();
+        let mut b = Vec::with_capacity(RECORD_HEADER_BYTES + n);
+        b.extend_from_slice(&(n as u32).to_le_bytes());
+        b.extend_from_slice(&0u32.to_le_bytes());
+        b.push(PAYLOAD_VERSION);
+        b.push(self.pose_kind());
+        b.push(u8::from(self.max_range_m.is_some()));
+        b.push(0);
+        b.extend_from_slice(&0u64.to_le_bytes());
+        b.extend_from_slice(&self.sequence.to_le_bytes());
+        b.extend_from_slice(&self.max_range_m.unwrap_or(0.0).to_le_bytes());
+        b.extend_from_slice(&(self.sensor_id.len() as u32).to_le_bytes());
+        b.extend_from_slice(&(self.points.len() as u32).to_le_bytes());
+        let pose: Vec<f32> = match self.pose {
+            FramePose::World { origin_m } => origin_m.to_vec(),
+            FramePose::Sensor {
+                translation_m,
+                rotation_wxyz,
+            } => translation_m
+                .iter()
+                .chain(&rotation_wxyz)
+                .copied()
+                .collect(),
+        };
+        for v in pose {
+            b.extend_from_slice(&v.to_le_bytes());
+        }
+        b.extend_from_slice(self.sensor_id.as_bytes());
+        for p in &self.points {
+            for c in p {
+                b.extend_from_slice(&c.to_le_bytes());
+            }
+        }
+        debug_assert_eq!(b.len(), RECORD_HEADER_BYTES + n);
+        b
+    }
+
+    fn pose_kind(&self) -> u8 {
+        match self.pose {
+            FramePose::World { .. } => KIND_WORLD,
+            FramePose::Sensor { .. } => KIND_SENSOR,
+        }
+    }
+}
+
+/// Writes the map version into a record from [`FrameRecord::encode`] and checksums it.
+pub fn seal(record: &mut [u8], map_version: u64) {
+    record[VERSION_AT..VERSION_AT + 8].copy_from_slice(&map_version.to_le_bytes());
+    let crc = crc32fast::hash(&record[RECORD_HEADER_BYTES..]);
+    record[4..8].copy_from_slice(&crc.to_le_bytes());
+}
+
+/// A segment header for a segment starting after `start_version`.
+pub fn segment_header(start_version: u64) -> [u8; SEGMENT_HEADER_BYTES] {
+    let mut h = [0u8; SEGMENT_HEADER_BYTES];
+    h[..8].copy_from_slice(SEGMENT_MAGIC);
+    h[8..].copy_from_slice(&start_version.to_le_bytes());
+    h
+}
+
+/// The start version of a segment's header, or why the header is not one.
+pub fn parse_segment_header(bytes: &[u8]) -> Result<u64, String> {
+    if bytes.len() < SEGMENT_HEADER_BYTES {
+        return Err(format!(
+            "{} bytes, shorter than the {SEGMENT_HEADER_BYTES}-byte header",
+            bytes.len()
+        ));
+    }
+    if &bytes[..8] != SEGMENT_MAGIC {
+        return Err(format!(
+            "bad magic {:?}",
+            String::from_utf8_lossy(&bytes[..8])
+        ));
+    }
+    Ok(u64_at(bytes, 8))
+}
+
+fn pose_bytes(kind: u8) -> usize {
+    if kind == KIND_WORLD {
+        12
+    } else {
+        28
+    }
+}
+
+fn u32_at(b: &[u8], at: usize) -> u32 {
+    let mut a = [0u8; 4];
+    a.copy_from_slice(&b[at..at + 4]);
+    u32::from_le_bytes(a)
+}
+
+fn u64_at(b: &[u8], at: usize) -> u64 {
+    let mut a = [0u8; 8];
+    a.copy_from_slice(&b[at..at + 8]);
+    u64::from_le_bytes(a)
+}
+
+fn f32_at(b: &[u8], at: usize) -> f32 {
+    f32::from_bits(u32_at(b, at))
+}
+
+/// A decoded record: the frame, the map version after it, its total length in bytes.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Decoded {
+    pub frame: FrameRecord,
+    pub map_version: u64,
+    pub len: usize,
+}
+
+/// Decodes the record at the start of `bytes`; `Err` says why it is not a whole, valid
+/// record (too short, a bad checksum, a malformed payload).
+pub fn decode(bytes: &[u8]) -> Result<Decoded, String> {
+    if bytes.len() < RECORD_HEADER_BYTES {
+        return Err(format!(
+            "{} bytes left, shorter than a record header",
+            bytes.len()
+        ));
+    }
+    let n = u32_at(bytes, 0) as usize;
+    let Some(payload) = bytes.get(RECORD_HEADER_BYTES..RECORD_HEADER_BYTES + n) else {
+        return Err(format!(
+            "the record claims {n} payload bytes but only {} are left",
+            bytes.len() - RECORD_HEADER_BYTES
+        ));
+    };
+    // Cheap structural checks first, so that scanning for a valid record past a bad one
+    // rarely computes a checksum.
+    let p = shape(payload)?;
+    let crc = u32_at(bytes, 4);
+    let actual = crc32fast::hash(payload);
+    if crc != actual {
+        return Err(format!(
+            "checksum mismatch (stored {crc:#010x}, computed {actual:#010x})"
+        ));
+    }
+    let (kind, has_range, s, m) = p;
+    let pose_at = FIXED_BYTES;
+    let f = |i: usize| f32_at(payload, pose_at + 4 * i);
+    let pose = if kind == KIND_WORLD {
+        FramePose::World {
+            origin_m: [f(0), f(1), f(2)],
+        }
+    } else {
+        FramePose::Sensor {
+            translation_m: [f(0), f(1), f(2)],
+            rotation_wxyz: [f(3), f(4), f(5), f(6)],
+        }
+    };
+    let id_at = pose_at + pose_bytes(kind);
+    let sensor_id = std::str::from_utf8(&payload[id_at..id_at + s])
+        .map_err(|e| format!("sensor id is not UTF-8: {e}"))?
+        .to_owned();
+    let points_at = id_at + s;
+    let points = (0..m)
+        .map(|i| {
+            let at = points_at + 12 * i;
+            [
+                f32_at(payload, at),
+                f32_at(payload, at + 4),
+                f32_at(payload, at + 8),
+            ]
+        })
+        .collect();
+    let range = f64::from_bits(u64_at(payload, 20));
+    Ok(Decoded {
+        frame: FrameRecord {
+            sensor_id,
+            sequence: u64_at(payload, 12),
+            pose,
+            points,
+            max_range_m: has_range.then_some(range),
+        },
+        map_version: u64_at(payload, 4),
+        len: RECORD_HEADER_BYTES + n,
+    })
+}
+
+/// The payload's kind, max-range flag, sensor id length and point count, if its fixed
+/// fields are consistent with its length.
+fn shape(payload: &[u8]) -> Result<(u8, bool, usize, usize), String> {
+    if payload.len() < FIXED_BYTES {
+        return Err(format!("payload of {} bytes is too short", payload.len()));
+    }
+    if payload[0] != PAYLOAD_VERSION {
+        return Err(format!("unknown payload version {}", payload[0]));
+    }
+    let kind = payload[1];
+    if kind != KIND_WORLD && kind != KIND_SENSOR {
+        return Err(format!("unknown pose kind {kind}"));
+    }
+    if payload[2] > 1 || payload[3] != 0 {
+        return Err("bad flag bytes".into());
+    }
+    let s = u32_at(payload, 28) as usize;
+    let m = u32_at(payload, 32) as usize;
+    let expected = (FIXED_BYTES + pose_bytes(kind) + s) as u64 + 12 * m as u64;
+    if expected != payload.len() as u64 {
+        return Err(format!(
+            "payload of {} bytes, but its fields describe {expected}",
+            payload.len()
+        ));
+    }
+    Ok((kind, payload[2] == 1, s, m))
+}
+
+/// Whether any valid record starts in `bytes` at an offset after 0 (used to tell a torn
+/// tail, after which nothing valid follows, from corruption in the middle of a log).
+pub fn valid_record_after(bytes: &[u8]) -> Option<usize> {
+    (1..bytes.len()).find(|&at| decode(&bytes[at..]).is_ok())
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+
+    use super::*;
+
+    pub(crate) fn sample(i: u64) -> FrameRecord {
+        FrameRecord {
+            sensor_id: format!("lidar-{i}"),
+            sequence: 100 + i,
+            pose: if i.is_multiple_of(2) {
+                FramePose::World {
+                    origin_m: [0.5, -1.0, 0.25 * i as f32],
+                }
+            } else {
+                FramePose::Sensor {
+                    translation_m: [1.0, 2.0, 3.0],
+                    rotation_wxyz: [0.5, 0.5, 0.5, 0.5],
+                }
+            },
+            points: (0..(5 + i))
+                .map(|k| [k as f32 * 0.3, 2.0 - k as f32, 1.5])
+                .collect(),
+            max_range_m: (i.is_multiple_of(3)).then_some(12.5),
+        }
+    }
+
+    #[test]
+    fn a_record_round_trips() {
+        for i in 0..6 {
+            let f = sample(i);
+            let mut b = f.encode();
+            seal(&mut b, 40 + i);
+            let d = decode(&b).unwrap();
+            assert_eq!(d.frame, f);
+            assert_eq!(d.map_version, 40 + i);
+            assert_eq!(d.len, b.len());
+        }
+    }
+
+    #[test]
+    fn every_bit_flip_is_detected() {
+        let mut b = sample(3).encode();
+        seal(&mut b, 7);
+        for bit in 0..b.len() * 8 {
+            let mut c = b.clone();
+            c[bit / 8] ^= 1 << (bit % 8);
+            assert!(decode(&c).is_err(), "flip of bit {bit} went unnoticed");
+        }
+    }
+
+    #[test]
+    fn every_truncation_is_detected() {
+        let mut b = sample(1).encode();
+        seal(&mut b, 1);
+        for n in 0..b.len() {
+            assert!(decode(&b[..n]).is_err(), "prefix of {n} bytes accepted");
+        }
+    }
+}

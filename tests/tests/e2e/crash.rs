@@ -1,0 +1,354 @@
+//! Durability: the real `canopy-server serve --durability wal` process is killed with
+//! SIGKILL at a random point of an ingest stream, restarted on the same data directory, and
+//! its map compared with the engine fed exactly the frames it recovered, which must include
+//! every frame acknowledged before the kill.
+//!
+//! Cargo gives a test only its own crate's binaries, so `canopy-server` is found next to
+//! this test's executable: `cargo test --workspace` builds it (for the server crate's own
+//! tests) before any test runs.
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use canopy_client::recording::{self, Frame, Pose, RecordingError};
+use canopy_client::{IngestOptions, MapClient, MapFormat};
+use canopy_server::map::{OccupancyMap, ScanUpdate};
+use canopy_tests::data_dir;
+
+use crate::service::bounded;
+
+/// Kill-and-recover cycles.
+const CYCLES: u64 = 20;
+/// Points per frame: the VLP-16 rotation is cut into parts of about this many.
+const POINTS_PER_FRAME: usize = 2500;
+
+fn server_binary() -> PathBuf {
+    let exe = std::env::current_exe().expect("test executable");
+    // target/<profile>/deps/e2e-<hash> -> target/<profile>/canopy-server
+    let dir = exe
+        .parent()
+        .and_then(Path::parent)
+        .expect("target directory");
+    let bin = dir.join(format!("canopy-server{}", std::env::consts::EXE_SUFFIX));
+    assert!(
+        bin.exists(),
+        "{} is missing: run the tests with `cargo test --workspace` (or build it with \
+         `cargo build -p canopy-server --bin canopy-server` in the same profile)",
+        bin.display()
+    );
+    bin
+}
+
+/// A running `canopy-server serve` and everything it printed so far.
+struct Process {
+    child: Child,
+    url: String,
+    output: Arc<Mutex<Vec<String>>>,
+}
+
+impl Process {
+    /// Starts `serve --listen 127.0.0.1:0 --data-dir <dir> --durability wal <extra>` and
+    /// waits for its `listening on ADDR` line.
+    fn start(dir: &Path, extra: &[&str]) -> Process {
+        let mut child = Command::new(server_binary())
+            .args(["serve", "--listen", "127.0.0.1:0", "--data-dir"])
+            .arg(dir)
+            .args(["--durability", "wal"])
+            .args(extra)
+            .env("RUST_LOG", "info")
+            .env("NO_COLOR", "1")
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("start canopy-server");
+        let output = Arc::new(Mutex::new(Vec::new()));
+        let (addr_tx, addr_rx) = std::sync::mpsc::channel();
+        let stdout = child.stdout.take().unwrap();
+        let stderr = child.stderr.take().unwrap();
+        for (pipe, tx) in [
+            (
+                Box::new(stdout) as Box<dyn std::io::Read + Send>,
+                Some(addr_tx),
+            ),
+            (Box::new(stderr), None),
+        ] {
+            let output = Arc::clone(&output);
+            std::thread::spawn(move || {
+                for line in BufReader::new(pipe).lines() {
+                    let Ok(line) = line else { break };
+                    if let (Some(tx), Some(addr)) = (&tx, line.strip_prefix("listening on ")) {
+                        let _ = tx.send(addr.trim().to_owned());
+                    }
+                    output.lock().unwrap().push(line);
+                }
+            });
+        }
+        let addr = match addr_rx.recv_timeout(Duration::from_secs(30)) {
+            Ok(addr) => addr,
+            Err(_) => {
+                let _ = child.kill();
+                let status = child.wait();
+                panic!(
+                    "canopy-server printed no `listening on` line ({status:?}); output:\n{}",
+                    output.lock().unwrap().join("\n")
+                );
+            }
+        };
+        Process {
+            child,
+            url: format!("http://{addr}"),
+            output,
+        }
+    }
+
+    /// SIGKILL (`Child::kill`), then reap.
+    fn kill(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+
+    fn output(&self) -> String {
+        self.output.lock().unwrap().join("\n")
+    }
+}
+
+impl Drop for Process {
+    fn drop(&mut self) {
+        self.kill();
+    }
+}
+
+/// SplitMix64: a seeded stream of random numbers.
+struct Rng(u64);
+
+impl Rng {
+    fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+
+    fn below(&mut self, n: u64) -> u64 {
+        self.next() % n
+    }
+}
+
+/// The VLP-16 rotation cut into parts of about [`POINTS_PER_FRAME`] points.
+fn parts() -> Vec<Frame> {
+    let path = data_dir().join("velodyne_vlp16/scans.graph");
+    let mut out = Vec::new();
+    for frame in recording::open(&path).unwrap() {
+        let frame = frame.unwrap();
+        for (i, chunk) in frame.points_sensor.chunks(POINTS_PER_FRAME).enumerate() {
+            out.push(Frame {
+                seq: i as u64,
+                pose: frame.pose,
+                points_sensor: chunk.to_vec(),
+            });
+        }
+    }
+    out
+}
+
+/// Frame `j` of a stream: part `j` (cyclically), its pose shifted so that frames differ.
+fn stream_frame(parts: &[Frame], j: u64) -> Frame {
+    let p = &parts[(j as usize) % parts.len()];
+    let [x, y, z] = p.pose.translation_m;
+    let s = j as f32;
+    Frame {
+        seq: j,
+        pose: Pose {
+            translation_m: [x + 0.37 * s, y - 0.21 * s, z + 0.05 * (s % 3.0)],
+            rotation_wxyz: p.pose.rotation_wxyz,
+        },
+        points_sensor: p.points_sensor.clone(),
+    }
+}
+
+/// The engine fed frames `0..k` the way the service inserts them, as `.ot` bytes.
+fn engine_ot(parts: &[Frame], k: u64) -> Vec<u8> {
+    let mut map = OccupancyMap::new(0.1).unwrap();
+    for j in 0..k {
+        let f = stream_frame(parts, j);
+        let u = ScanUpdate::compute_sensor(
+            map.grid(),
+            &f.points_sensor,
+            f.pose.translation_m,
+            f.pose.rotation_wxyz,
+            None,
+        )
+        .unwrap();
+        map.apply_update(&u).unwrap();
+    }
+    let mut ot = Vec::new();
+    map.write_ot(&mut ot).unwrap();
+    ot
+}
+
+/// Connects, retrying while the fresh process starts serving.
+async fn connect(url: &str) -> MapClient {
+    let deadline = Instant::now() + Duration::from_secs(20);
+    loop {
+        match MapClient::connect(url).await {
+            Ok(c) => return c,
+            Err(e) if Instant::now() < deadline => {
+                let _ = e;
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+            Err(e) => panic!("connect {url}: {e}"),
+        }
+    }
+}
+
+/// The recovered frame count and map of a restarted server on `dir`.
+async fn recovered(dir: &Path, extra: &[&str]) -> (u64, Vec<u8>, Process) {
+    let p = Process::start(dir, extra);
+    let client = connect(&p.url).await;
+    let info = client.info().await.unwrap();
+    let ot = client.export(MapFormat::Ot).await.unwrap();
+    (info.frames_ingested, ot, p)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn acknowledged_frames_survive_sigkill_at_random_points() {
+    bounded(async {
+        let parts = Arc::new(parts());
+        let start = Instant::now();
+        let (mut total_acked, mut total_recovered, mut lost) = (0u64, 0u64, 0u64);
+        for cycle in 0..CYCLES {
+            let mut rng = Rng(0xC0FFEE ^ (cycle * 0x1234_5678_9ABC));
+            let n = 6 + rng.below(25);
+            // Some cycles kill while the client waits for the first acknowledgement.
+            let kill_after = rng.below(n);
+            // Some cycles snapshot (and rotate the log) while frames stream.
+            let every = [0, 3, 5, 1000][rng.below(4) as usize].to_string();
+            let window = 1 + rng.below(6) as usize;
+            let dir = tempfile::tempdir().unwrap();
+            let extra = ["--snapshot-every-frames", every.as_str()];
+            let process = Arc::new(Mutex::new(Process::start(dir.path(), &extra)));
+            let url = process.lock().unwrap().url.clone();
+            let client = connect(&url).await;
+            let acked = Arc::new(AtomicU64::new(0));
+            let frames: Vec<Result<Frame, RecordingError>> =
+                (0..n).map(|j| Ok(stream_frame(&parts, j))).collect();
+            let options = IngestOptions {
+                window,
+                ..IngestOptions::default()
+            };
+            let (a, p) = (Arc::clone(&acked), Arc::clone(&process));
+            // Kill when the `kill_after`-th acknowledgement arrives (from the ack callback,
+            // so more frames are in flight), or after a random delay when it is 0.
+            let delay = Duration::from_millis(rng.below(40));
+            let killer = (kill_after == 0).then(|| {
+                let p = Arc::clone(&process);
+                tokio::spawn(async move {
+                    tokio::time::sleep(delay).await;
+                    p.lock().unwrap().kill();
+                })
+            });
+            let result = client
+                .ingest(frames, &options, move |_ack| {
+                    let count = a.fetch_add(1, Ordering::SeqCst) + 1;
+                    if count == kill_after {
+                        p.lock().unwrap().kill();
+                    }
+                })
+                .await;
+            if let Some(k) = killer {
+                k.await.unwrap();
+            }
+            // The stream was cut by the kill (or ended first when the kill came late).
+            process.lock().unwrap().kill();
+            let acked = acked.load(Ordering::SeqCst);
+            if result.is_ok() {
+                assert_eq!(acked, n);
+            }
+            let (k, ot, mut p) = recovered(dir.path(), &extra).await;
+            assert!(
+                k >= acked,
+                "cycle {cycle}: {acked} frames acknowledged, {k} recovered (n {n}, kill after \
+                 {kill_after} acks, window {window}, snapshot every {every}); output:\n{}",
+                p.output()
+            );
+            assert!(k <= n, "cycle {cycle}: {k} frames recovered of {n} sent");
+            assert!(
+                ot == engine_ot(&parts, k),
+                "cycle {cycle}: the recovered map differs from the engine fed {k} frames"
+            );
+            lost += acked.saturating_sub(k);
+            total_acked += acked;
+            total_recovered += k;
+            p.kill();
+        }
+        println!(
+            "{CYCLES} cycles, {total_acked} acknowledged frames, {total_recovered} recovered, \
+             {lost} lost ({:.1} s)",
+            start.elapsed().as_secs_f64()
+        );
+        assert_eq!(lost, 0);
+    })
+    .await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_torn_log_tail_is_reported_and_cut_off() {
+    bounded(async {
+        let parts = parts();
+        let dir = tempfile::tempdir().unwrap();
+        let no_snapshots = ["--snapshot-every-frames", "0", "--snapshot-every-s", "0"];
+        let n = 5;
+        {
+            let p = Process::start(dir.path(), &no_snapshots);
+            let client = connect(&p.url).await;
+            let frames: Vec<Result<Frame, RecordingError>> =
+                (0..n).map(|j| Ok(stream_frame(&parts, j))).collect();
+            let summary = client
+                .ingest(frames, &IngestOptions::default(), |_| {})
+                .await
+                .unwrap();
+            assert_eq!(summary.frames, n);
+        }
+        let segment = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .find(|p| p.extension().is_some_and(|e| e == "log"))
+            .expect("a log segment");
+        let full = std::fs::metadata(&segment).unwrap().len();
+
+        // Garbage after the last record: cut off, reported with its offset, all frames kept.
+        let mut bytes = std::fs::read(&segment).unwrap();
+        bytes.extend_from_slice(&[0x5A; 123]);
+        std::fs::write(&segment, &bytes).unwrap();
+        let (k, ot, p) = recovered(dir.path(), &no_snapshots).await;
+        assert_eq!(k, n);
+        assert!(ot == engine_ot(&parts, n));
+        let out = p.output();
+        assert!(
+            out.contains("torn record") && out.contains(&format!("offset={full}")),
+            "no report of the torn tail at byte {full}:\n{out}"
+        );
+        drop(p);
+        assert_eq!(std::fs::metadata(&segment).unwrap().len(), full);
+
+        // The last record cut short: it is dropped, the frames before it are kept.
+        let f = std::fs::OpenOptions::new()
+            .write(true)
+            .open(&segment)
+            .unwrap();
+        f.set_len(full - 100).unwrap();
+        drop(f);
+        let (k, ot, p) = recovered(dir.path(), &no_snapshots).await;
+        assert_eq!(k, n - 1);
+        assert!(ot == engine_ot(&parts, n - 1));
+        assert!(p.output().contains("torn record"), "{}", p.output());
+        println!("torn tail: garbage cut at byte {full}; a cut-short last record dropped");
+    })
+    .await;
+}
