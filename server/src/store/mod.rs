@@ -96,6 +96,19 @@ pub enum StoreError {
         next: u64,
         reason: String,
     },
+    /// A whole record with a valid checksum in a payload format newer than this build's:
+    /// written by a newer Canopy. Refused rather than cut off, so a rollback cannot drop
+    /// acknowledged frames.
+    #[error(
+        "{}: the record at byte {offset} has payload format {version}, newer than this build reads ({supported}); run the newer build or restore a backup",
+        path.display()
+    )]
+    NewerFormat {
+        path: PathBuf,
+        offset: u64,
+        version: u8,
+        supported: u8,
+    },
     #[error("{}: bad record at byte {offset} ({reason}) in a segment that is not the last", path.display())]
     BadRecordInOlderSegment {
         path: PathBuf,
@@ -791,6 +804,14 @@ fn scan_segment(path: &Path, bytes: &[u8], last: bool) -> Result<SegmentScan, St
                 at += len;
             }
             Err(reason) => {
+                if let Some(version) = record::newer_format(&bytes[at..]) {
+                    return Err(StoreError::NewerFormat {
+                        path: path.to_owned(),
+                        offset: at as u64,
+                        version,
+                        supported: record::PAYLOAD_VERSION,
+                    });
+                }
                 if let Some(next) = record::valid_record_after(&bytes[at..]) {
                     return Err(StoreError::Corrupt {
                         path: path.to_owned(),

@@ -271,6 +271,16 @@ pub fn decode(bytes: &[u8]) -> Result<Decoded, String> {
     })
 }
 
+/// The payload format of the record at the start of `bytes` when it is whole, its
+/// checksum is valid and its format is newer than [`PAYLOAD_VERSION`]: a record this build
+/// cannot read but must not mistake for a torn one.
+pub fn newer_format(bytes: &[u8]) -> Option<u8> {
+    let n = u32_at(bytes.get(..RECORD_HEADER_BYTES)?, 0) as usize;
+    let payload = bytes.get(RECORD_HEADER_BYTES..RECORD_HEADER_BYTES + n)?;
+    let version = *payload.first()?;
+    (version > PAYLOAD_VERSION && u32_at(bytes, 4) == crc32fast::hash(payload)).then_some(version)
+}
+
 /// The payload's kind, max-range flag, sensor id length and point count, if its fixed
 /// fields are consistent with its length.
 fn shape(payload: &[u8]) -> Result<(u8, bool, usize, usize), String> {
@@ -354,6 +364,23 @@ mod tests {
             c[bit / 8] ^= 1 << (bit % 8);
             assert!(decode(&c).is_err(), "flip of bit {bit} went unnoticed");
         }
+    }
+
+    #[test]
+    fn a_newer_format_is_recognised_not_taken_for_damage() {
+        let mut b = sample(2).encode();
+        seal(&mut b, 5);
+        assert_eq!(newer_format(&b), None);
+        b[RECORD_HEADER_BYTES] = PAYLOAD_VERSION + 1;
+        let crc = crc32fast::hash(&b[RECORD_HEADER_BYTES..]);
+        b[4..8].copy_from_slice(&crc.to_le_bytes());
+        assert!(decode(&b).is_err());
+        assert_eq!(newer_format(&b), Some(PAYLOAD_VERSION + 1));
+        // A damaged newer record is damage, not a newer format.
+        let last = b.len() - 1;
+        b[last] ^= 1;
+        assert_eq!(newer_format(&b), None);
+        assert_eq!(newer_format(&b[..3]), None);
     }
 
     #[test]
