@@ -48,7 +48,9 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use crate::map_client::{quantile_sorted, ClientError, IngestOptions, MapClient, Occupancy};
+use crate::map_client::{
+    quantile_sorted, ClientError, ConnectOptions, IngestOptions, MapClient, Occupancy,
+};
 use crate::recording::{self, Frame, RecordingError};
 
 /// Most writers, and most readers, one run may have.
@@ -99,6 +101,8 @@ pub struct LoadOptions {
     pub box_edge_m: f64,
     /// Seed of the box generator; reader `i` uses `seed + i` (default `0x5eed`).
     pub seed: u64,
+    /// How every connection is made: token, TLS (default: neither).
+    pub connect: ConnectOptions,
 }
 
 impl LoadOptions {
@@ -114,6 +118,7 @@ impl LoadOptions {
             boxes_per_batch: 100,
             box_edge_m: 2.0,
             seed: 0x5eed,
+            connect: ConnectOptions::default(),
         }
     }
 
@@ -465,7 +470,7 @@ pub async fn run(url: &str, options: &LoadOptions) -> Result<LoadReport, LoadErr
     let frames = Arc::new(frames);
 
     let client_err = |role: String| move |error| LoadError::Client { role, error };
-    let info_client = MapClient::connect(url)
+    let info_client = MapClient::connect_with(url, &options.connect)
         .await
         .map_err(client_err("info".into()))?;
 
@@ -476,7 +481,7 @@ pub async fn run(url: &str, options: &LoadOptions) -> Result<LoadReport, LoadErr
     let mut writers = Vec::with_capacity(options.writers);
     for i in 0..options.writers {
         let role = format!("writer {i}");
-        let client = MapClient::connect(url)
+        let client = MapClient::connect_with(url, &options.connect)
             .await
             .map_err(client_err(role.clone()))?;
         let frames = Arc::clone(&frames);
@@ -515,7 +520,7 @@ pub async fn run(url: &str, options: &LoadOptions) -> Result<LoadReport, LoadErr
     let mut readers = Vec::with_capacity(options.readers);
     for i in 0..options.readers {
         let role = format!("reader {i}");
-        let client = MapClient::connect(url)
+        let client = MapClient::connect_with(url, &options.connect)
             .await
             .map_err(client_err(role.clone()))?;
         let rays = Arc::clone(&rays);

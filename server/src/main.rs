@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use canopy_client::recording;
 use canopy_server::map::{InsertStats, OccupancyMap, SensorModel};
-use canopy_server::service::{self, ServiceConfig};
+use canopy_server::service::{self, BearerToken, ServiceConfig, TlsIdentity, TlsIdentityError};
 use canopy_server::store::{Durability, StoreConfig};
 use clap::{Parser, Subcommand};
 
@@ -102,6 +102,16 @@ enum Command {
         /// by time).
         #[arg(long, default_value_t = 300.0)]
         snapshot_every_s: f64,
+        /// Require `authorization: Bearer <token>` on every call (except gRPC health), the
+        /// token read from this file (trailing whitespace dropped).
+        #[arg(long, value_name = "FILE")]
+        auth_token_file: Option<PathBuf>,
+        /// Serve TLS with this PEM certificate chain (needs --tls-key).
+        #[arg(long, value_name = "PEM", requires = "tls_key")]
+        tls_cert: Option<PathBuf>,
+        /// The PEM private key of --tls-cert.
+        #[arg(long, value_name = "PEM", requires = "tls_cert")]
+        tls_key: Option<PathBuf>,
     },
 }
 
@@ -151,6 +161,9 @@ fn run(cli: Cli) -> Result<()> {
             durability,
             snapshot_every_frames,
             snapshot_every_s,
+            auth_token_file,
+            tls_cert,
+            tls_key,
         } => {
             let model = SensorModel::from_probabilities(
                 prob_hit,
@@ -186,6 +199,16 @@ fn run(cli: Cli) -> Result<()> {
                         .then(|| Duration::from_secs_f64(snapshot_every_s)),
                 }),
             };
+            let auth_token = auth_token_file
+                .as_deref()
+                .map(BearerToken::from_file)
+                .transpose()
+                .context("--auth-token-file")?;
+            let tls = match (tls_cert, tls_key) {
+                (Some(cert), Some(key)) => Some(load_tls(&cert, &key)?),
+                (None, None) => None,
+                _ => bail!("--tls-cert and --tls-key go together"),
+            };
             let config = ServiceConfig {
                 resolution_m: resolution,
                 model,
@@ -193,11 +216,28 @@ fn run(cli: Cli) -> Result<()> {
                 max_points_per_frame,
                 initial_map,
                 store,
+                auth_token,
+                tls,
                 ..ServiceConfig::default()
             };
             serve(listen, config, Duration::from_secs_f64(grace))
         }
     }
+}
+
+/// Reads and checks the TLS certificate chain and key; errors name the file at fault.
+fn load_tls(cert: &std::path::Path, key: &std::path::Path) -> Result<TlsIdentity> {
+    let cert_pem = std::fs::read(cert).with_context(|| format!("--tls-cert {}", cert.display()))?;
+    let key_pem = std::fs::read(key).with_context(|| format!("--tls-key {}", key.display()))?;
+    TlsIdentity::from_pem(cert_pem, key_pem).map_err(|e| match e {
+        TlsIdentityError::PrivateKey(_) => anyhow::anyhow!("--tls-key {}: {e}", key.display()),
+        TlsIdentityError::Mismatch(_) => anyhow::anyhow!(
+            "--tls-key {} and --tls-cert {}: {e}",
+            key.display(),
+            cert.display()
+        ),
+        _ => anyhow::anyhow!("--tls-cert {}: {e}", cert.display()),
+    })
 }
 
 /// Reads a `.ot` or `.bt` map.

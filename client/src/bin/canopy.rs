@@ -13,6 +13,10 @@
 //!        [--cell C] [--allow-unknown] [--deadline-ms MS] [--json] [--out plan.png]
 //! ```
 //!
+//! Global options: `--server URL`, `--token-file FILE` (a bearer token sent with every
+//! call), `--ca-cert PEM` (TLS: trust these authorities for an `https://` server) and
+//! `--tls-domain NAME`.
+//!
 //! Errors are printed as `error: ...` on stderr, with exit code 1 (2 for bad arguments); a
 //! plan that does not succeed (blocked, no path, ..) is an error with the server's message.
 
@@ -27,8 +31,8 @@ use canopy_client::map_client::{DEFAULT_SENSOR_ID, DEFAULT_SERVER_URL, DEFAULT_W
 use canopy_client::render::plan::{render_plan, PlanOverlay};
 use canopy_client::render::{self, RenderOptions};
 use canopy_client::{
-    recording, Ack, IngestOptions, IngestSummary, MapClient, MapFormat, MapInfo, PlanReply,
-    PlanRequest,
+    recording, Ack, BearerToken, ConnectOptions, IngestOptions, IngestSummary, MapClient,
+    MapFormat, MapInfo, PlanReply, PlanRequest,
 };
 use clap::{Parser, Subcommand};
 
@@ -36,9 +40,22 @@ use clap::{Parser, Subcommand};
 #[derive(Debug, Parser)]
 #[command(name = "canopy", version)]
 struct Cli {
-    /// The server's URL.
+    /// The server's URL (https://host:port for TLS, with --ca-cert).
     #[arg(long, global = true, value_name = "URL", default_value = DEFAULT_SERVER_URL)]
     server: String,
+
+    /// Send the bearer token in this file with every call (trailing whitespace dropped).
+    #[arg(long, global = true, value_name = "FILE")]
+    token_file: Option<PathBuf>,
+
+    /// Trust the certificate authorities in this PEM file for an https:// server (a
+    /// server URL without a scheme then gets https://).
+    #[arg(long, global = true, value_name = "PEM")]
+    ca_cert: Option<PathBuf>,
+
+    /// The name the server's TLS certificate must carry (default: the URL's host).
+    #[arg(long, global = true, value_name = "NAME", requires = "ca_cert")]
+    tls_domain: Option<String>,
 
     #[command(subcommand)]
     command: Command,
@@ -285,7 +302,28 @@ fn main() -> ExitCode {
     }
 }
 
+/// The token, CA and domain of the global options, read from their files.
+fn connect_options(cli: &Cli) -> anyhow::Result<ConnectOptions> {
+    let token = cli
+        .token_file
+        .as_deref()
+        .map(BearerToken::from_file)
+        .transpose()
+        .context("--token-file")?;
+    let ca_cert_pem = cli
+        .ca_cert
+        .as_deref()
+        .map(|path| std::fs::read(path).with_context(|| format!("--ca-cert {}", path.display())))
+        .transpose()?;
+    Ok(ConnectOptions {
+        token,
+        ca_cert_pem,
+        domain: cli.tls_domain.clone(),
+    })
+}
+
 async fn run(cli: Cli) -> anyhow::Result<()> {
+    let connect = connect_options(&cli)?;
     if let Command::Load(args) = &cli.command {
         let mut options = LoadOptions::new(&args.recording);
         options.writers = args.writers;
@@ -293,6 +331,7 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
         options.readers = args.readers;
         options.duration = Duration::from_secs_f64(args.duration);
         options.boxes_per_batch = args.boxes;
+        options.connect = connect;
         let report = load::run(&cli.server, &options).await?;
         println!("{report}");
         return Ok(());
@@ -307,7 +346,7 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
         }
         _ => {}
     }
-    let client = MapClient::connect(&cli.server).await?;
+    let client = MapClient::connect_with(&cli.server, &connect).await?;
     let mut stdout = std::io::stdout().lock();
     match cli.command {
         // Run above: a load test opens its own connections.
@@ -722,6 +761,29 @@ mod tests {
         assert_eq!(
             [x0, y0, z0, x1, y1, z1],
             [-1.5, -2.0, -0.25, 1.0, 2.0, -0.1]
+        );
+    }
+
+    #[test]
+    fn token_and_tls_options_are_global_and_read_from_files() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let token = dir.path().join("token");
+        std::fs::write(&token, "t0ken\n").expect("write");
+        let token_s = token.to_str().expect("utf-8 path");
+        let cli = parse(&["info", "--token-file", token_s]).expect("parses");
+        let options = connect_options(&cli).expect("reads");
+        assert_eq!(
+            options.token.as_ref().map(BearerToken::expose),
+            Some("t0ken")
+        );
+        assert_eq!(options.ca_cert_pem, None);
+        let missing = dir.path().join("missing.pem");
+        let cli = parse(&["--ca-cert", missing.to_str().expect("utf-8"), "info"]).expect("parses");
+        let e = format!("{:#}", connect_options(&cli).expect_err("no such file"));
+        assert!(e.contains("--ca-cert") && e.contains("missing.pem"), "{e}");
+        assert!(
+            parse(&["--tls-domain", "x", "info"]).is_err(),
+            "--tls-domain needs --ca-cert"
         );
     }
 

@@ -10,6 +10,7 @@
 //! Answers are checked against the API's contract (counts, enum values, required fields) and
 //! a violation is a [`ClientError::BadResponse`].
 
+mod auth;
 mod convert;
 mod error;
 mod ingest;
@@ -21,7 +22,10 @@ use canopy_proto::v1 as pb;
 use canopy_proto::v1::map_service_client::MapServiceClient;
 use canopy_proto::v1::planner_service_client::PlannerServiceClient;
 use tokio_stream::StreamExt as _;
-use tonic::transport::{Channel, Endpoint};
+use tonic::service::interceptor::InterceptedService;
+use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint};
+
+pub use auth::{AttachToken, BearerToken, ConnectOptions, TokenError, AUTHORIZATION};
 
 pub use convert::{
     box_from_proto, box_to_proto, frame_from_proto, frame_to_proto, pack_points, pose_from_proto,
@@ -191,51 +195,121 @@ pub struct Leaf {
     pub occupied: bool,
 }
 
+/// The transport under [`MapClient`]'s generated clients: the channel, with the bearer
+/// token (if any) attached to every request.
+pub type AuthChannel = InterceptedService<Channel, AttachToken>;
+
 /// A typed client for one Canopy server: its map and its planner. Cheap to clone; clones
 /// share the connection.
 #[derive(Debug, Clone)]
 pub struct MapClient {
-    inner: MapServiceClient<Channel>,
-    planner: PlannerServiceClient<Channel>,
+    inner: MapServiceClient<AuthChannel>,
+    planner: PlannerServiceClient<AuthChannel>,
     url: String,
 }
 
 impl MapClient {
     /// Connects to the server at `url` (`http://host:port`; a URL without a scheme gets
-    /// `http://`), with [`MAX_MESSAGE_BYTES`] limits both ways and a [`CONNECT_TIMEOUT`].
+    /// `http://`), with [`MAX_MESSAGE_BYTES`] limits both ways and a [`CONNECT_TIMEOUT`];
+    /// no token, no TLS. See [`MapClient::connect_with`].
     ///
     /// # Errors
     /// [`ClientError::InvalidUrl`] if `url` is not a URI; [`ClientError::Connect`] if no
     /// connection can be made (the message carries the cause, e.g. connection refused).
     pub async fn connect(url: &str) -> Result<Self> {
+        Self::connect_with(url, &ConnectOptions::default()).await
+    }
+
+    /// [`MapClient::connect`] with a bearer token attached to every call and, for an
+    /// `https://` URL, TLS that trusts `options.ca_cert_pem` (a URL without a scheme gets
+    /// `https://` when a CA is given, else `http://`).
+    ///
+    /// # Errors
+    /// As [`MapClient::connect`]; [`ClientError::InvalidArgument`] for a CA that holds no
+    /// PEM certificate, or a CA or domain given with an `http://` URL (nothing would be
+    /// encrypted); [`ClientError::Connect`] for a failed TLS handshake (e.g. a server
+    /// certificate not signed by the CA, or not for the domain).
+    pub async fn connect_with(url: &str, options: &ConnectOptions) -> Result<Self> {
+        let ConnectOptions {
+            token,
+            ca_cert_pem,
+            domain,
+        } = options;
         let url = if url.contains("://") {
             url.to_owned()
+        } else if ca_cert_pem.is_some() {
+            format!("https://{url}")
         } else {
             format!("http://{url}")
         };
-        let endpoint = Endpoint::from_shared(url.clone())
+        let mut endpoint = Endpoint::from_shared(url.clone())
             .map_err(|e| ClientError::InvalidUrl {
                 url: url.clone(),
                 reason: error::error_chain(&e),
             })?
             .connect_timeout(CONNECT_TIMEOUT);
+        let https = endpoint.uri().scheme_str() == Some("https");
+        if https {
+            let mut tls = ClientTlsConfig::new();
+            if let Some(pem) = ca_cert_pem {
+                auth::check_certificates_pem(pem).map_err(|reason| {
+                    ClientError::InvalidArgument {
+                        field: "ca_cert_pem",
+                        reason,
+                    }
+                })?;
+                tls = tls.ca_certificate(Certificate::from_pem(pem));
+            }
+            if let Some(domain) = domain {
+                tls = tls.domain_name(domain.clone());
+            }
+            endpoint = endpoint
+                .tls_config(tls)
+                .map_err(|e| ClientError::InvalidArgument {
+                    field: "ca_cert_pem",
+                    reason: error::error_chain(&e),
+                })?;
+        } else {
+            let field = match (ca_cert_pem, domain) {
+                (Some(_), _) => Some("ca_cert_pem"),
+                (None, Some(_)) => Some("domain"),
+                (None, None) => None,
+            };
+            if let Some(field) = field {
+                return Err(ClientError::InvalidArgument {
+                    field,
+                    reason: format!("TLS settings with a plaintext URL {url}: use https://"),
+                });
+            }
+        }
         let channel = endpoint.connect().await.map_err(|e| ClientError::Connect {
             url: url.clone(),
             reason: error::error_chain(&e),
             transport: e,
         })?;
-        Ok(Self::from_channel(channel, url))
+        Ok(Self::from_channel_with(channel, url, token.as_ref()))
     }
 
     /// A client on an existing channel (for example a lazily connecting one); `url` is used
-    /// only in [`MapClient::url`]. Sets the [`MAX_MESSAGE_BYTES`] limits.
+    /// only in [`MapClient::url`]. Sets the [`MAX_MESSAGE_BYTES`] limits; sends no token.
     #[must_use]
     pub fn from_channel(channel: Channel, url: impl Into<String>) -> Self {
+        Self::from_channel_with(channel, url, None)
+    }
+
+    /// [`MapClient::from_channel`], attaching `token` (if any) to every call.
+    #[must_use]
+    pub fn from_channel_with(
+        channel: Channel,
+        url: impl Into<String>,
+        token: Option<&BearerToken>,
+    ) -> Self {
+        let attach = AttachToken::new(token);
         MapClient {
-            inner: MapServiceClient::new(channel.clone())
+            inner: MapServiceClient::with_interceptor(channel.clone(), attach.clone())
                 .max_decoding_message_size(MAX_MESSAGE_BYTES)
                 .max_encoding_message_size(MAX_MESSAGE_BYTES),
-            planner: PlannerServiceClient::new(channel)
+            planner: PlannerServiceClient::with_interceptor(channel, attach)
                 .max_decoding_message_size(MAX_MESSAGE_BYTES)
                 .max_encoding_message_size(MAX_MESSAGE_BYTES),
             url: url.into(),
@@ -251,13 +325,13 @@ impl MapClient {
     /// The generated tonic client on the same connection, for calls with hand-made
     /// messages (e.g. deliberately invalid ones).
     #[must_use]
-    pub fn raw(&self) -> MapServiceClient<Channel> {
+    pub fn raw(&self) -> MapServiceClient<AuthChannel> {
         self.inner.clone()
     }
 
     /// The generated `PlannerService` client on the same connection.
     #[must_use]
-    pub fn raw_planner(&self) -> PlannerServiceClient<Channel> {
+    pub fn raw_planner(&self) -> PlannerServiceClient<AuthChannel> {
         self.planner.clone()
     }
 

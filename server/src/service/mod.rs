@@ -16,6 +16,7 @@
 //! # Ok(()) }
 //! ```
 
+mod auth;
 mod convert;
 mod handlers;
 mod planner;
@@ -25,13 +26,18 @@ use std::future::Future;
 
 use canopy_proto::v1::map_service_server::MapServiceServer;
 use canopy_proto::v1::planner_service_server::PlannerServiceServer;
+use tonic::service::interceptor::InterceptedService;
 use tonic::transport::server::TcpIncoming;
-use tonic::transport::Server;
+use tonic::transport::{Server, ServerTlsConfig};
+
+pub use auth::{TlsIdentity, TlsIdentityError};
+pub use canopy_client::map_client::BearerToken;
 
 use crate::map::{MapError, OccupancyMap, SensorModel};
 use crate::store::{Store, StoreConfig, StoreError};
 
-/// The service's settings. [`Default`] gives a 0.1 m map with OctoMap's sensor model.
+/// The service's settings. [`Default`] gives a 0.1 m map with OctoMap's sensor model,
+/// plaintext and open to every caller. `Debug` shows neither the token nor the TLS key.
 #[derive(Debug, Clone)]
 pub struct ServiceConfig {
     /// Voxel edge of the initial (and each reset) map, metres; unused when `initial_map`
@@ -54,6 +60,13 @@ pub struct ServiceConfig {
     /// The data directory and what is kept there ([`crate::store`]); `None` (the default):
     /// nothing is kept, a restart starts from `initial_map`.
     pub store: Option<StoreConfig>,
+    /// Calls to every Canopy service (map, planner, reflection) must carry
+    /// `authorization: Bearer <token>`, else they fail with `Unauthenticated`; gRPC health
+    /// stays open for load balancers and probes. `None` (the default): no check.
+    pub auth_token: Option<BearerToken>,
+    /// Serve TLS (HTTP/2 over rustls) with this certificate and key; `None` (the default):
+    /// plaintext.
+    pub tls: Option<TlsIdentity>,
 }
 
 impl Default for ServiceConfig {
@@ -67,6 +80,8 @@ impl Default for ServiceConfig {
             max_message_bytes: 64 << 20,
             initial_map: None,
             store: None,
+            auth_token: None,
+            tls: None,
         }
     }
 }
@@ -88,6 +103,10 @@ pub enum ServeError {
     /// The blocking task that opens or closes the data directory failed (a defect).
     #[error("data directory worker failed: {0}")]
     Worker(String),
+    /// The TLS certificate and key could not be used (e.g. the key does not fit the
+    /// certificate).
+    #[error("TLS certificate and key: {0}")]
+    Tls(String),
     /// The gRPC server failed.
     #[error(transparent)]
     Transport(#[from] tonic::transport::Error),
@@ -107,10 +126,13 @@ impl From<tonic_reflection::server::Error> for ServeError {
 }
 
 /// Serves `MapService`, `PlannerService` (planning over the same map), gRPC health (both
-/// reported `SERVING`) and reflection (v1) on `listener` until `shutdown` completes; then stops accepting connections and returns
-/// once the open ones have finished (frames in flight are applied and acknowledged).
+/// reported `SERVING`) and reflection (v1) on `listener` until `shutdown` completes; then
+/// stops accepting connections and returns once the open ones have finished (frames in
+/// flight are applied and acknowledged). With `config.auth_token`, every service but health
+/// requires the token; with `config.tls`, connections are TLS only.
 ///
-/// Errors: an invalid `config` (before serving) or a transport failure.
+/// Errors: an invalid `config` (before serving; [`ServeError::Tls`] for a key that does not
+/// fit its certificate) or a transport failure.
 pub async fn serve(
     listener: tokio::net::TcpListener,
     config: ServiceConfig,
@@ -125,6 +147,8 @@ pub async fn serve(
         max_message_bytes,
         initial_map,
         store,
+        auth_token,
+        tls,
     } = config;
     if let Some(r) = default_max_range_m {
         if !(r.is_finite() && r > 0.0) {
@@ -161,12 +185,16 @@ pub async fn serve(
     };
     let map_server = handlers::MapServer::new(map, frames, version, limits, store);
     let closer = map_server.clone();
+    let check_enabled = auth_token.is_some();
+    let check = auth::CheckToken::new(auth_token);
     let planner = PlannerServiceServer::new(planner::PlannerServer::new(map_server.clone()))
         .max_decoding_message_size(max_message_bytes)
         .max_encoding_message_size(max_message_bytes);
+    let planner = InterceptedService::new(planner, check.clone());
     let service = MapServiceServer::new(map_server)
         .max_decoding_message_size(max_message_bytes)
         .max_encoding_message_size(max_message_bytes);
+    let service = InterceptedService::new(service, check.clone());
 
     let (health_reporter, health) = tonic_health::server::health_reporter();
     health_reporter
@@ -179,15 +207,26 @@ pub async fn serve(
         .register_encoded_file_descriptor_set(canopy_proto::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1()?;
+    let reflection = InterceptedService::new(reflection, check);
 
     let local = listener.local_addr().ok();
     // Nagle's algorithm would hold small acknowledgements back for a delayed ACK.
     let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
-    tracing::info!(addr = ?local, "serving canopy.v1.MapService and canopy.v1.PlannerService");
+    tracing::info!(
+        addr = ?local,
+        tls = tls.is_some(),
+        token_required = check_enabled,
+        "serving canopy.v1.MapService and canopy.v1.PlannerService"
+    );
     let mut builder = Server::builder()
         // Large frames: windows well above h2's 64 KiB default keep a 3.6 MB frame flowing.
         .initial_stream_window_size(8 << 20)
         .initial_connection_window_size(16 << 20);
+    if let Some(identity) = &tls {
+        builder = builder
+            .tls_config(ServerTlsConfig::new().identity(identity.to_tonic()))
+            .map_err(|e| ServeError::Tls(error_chain(&e)))?;
+    }
     let router = builder
         .add_service(health)
         .add_service(reflection)
@@ -212,4 +251,19 @@ pub async fn serve(
         .map_err(|e| ServeError::Worker(e.to_string()))??;
     tracing::info!("stopped");
     Ok(())
+}
+
+/// An error and its causes, joined with `: ` (tonic's own message is only "transport error").
+fn error_chain(err: &(dyn std::error::Error + 'static)) -> String {
+    let mut out = err.to_string();
+    let mut cause = err.source();
+    while let Some(e) = cause {
+        let text = e.to_string();
+        if !out.ends_with(&text) {
+            out.push_str(": ");
+            out.push_str(&text);
+        }
+        cause = e.source();
+    }
+    out
 }

@@ -7,4 +7,5 @@ mod cli;
 mod crash;
 mod parity;
 mod planner;
+mod security;
 mod service;
