@@ -21,6 +21,8 @@ struct Cli {
     command: Command,
 }
 
+// Parsed once at start: the size of the `Serve` variant does not matter.
+#[allow(clippy::large_enum_variant)]
 #[derive(Subcommand, Debug)]
 enum Command {
     /// Build a map offline from a recording, like OctoMap's graph2tree.
@@ -112,6 +114,18 @@ enum Command {
         /// The PEM private key of --tls-cert.
         #[arg(long, value_name = "PEM", requires = "tls_cert")]
         tls_key: Option<PathBuf>,
+        /// Serve Prometheus metrics (plain HTTP, GET /metrics) on this address (default: off).
+        #[arg(long, value_name = "ADDR")]
+        metrics_listen: Option<SocketAddr>,
+        /// Refuse QueryBoxes, QueryPoints and CastRays calls with more items than this.
+        #[arg(long, default_value_t = 100_000)]
+        max_batch: usize,
+        /// Refuse an ingest stream while this many are open.
+        #[arg(long, default_value_t = 64)]
+        max_ingest_streams: usize,
+        /// Refuse plans asking for a longer deadline; plans that give none get this one.
+        #[arg(long, value_name = "MS", default_value_t = 30_000)]
+        max_plan_deadline_ms: u64,
     },
 }
 
@@ -164,6 +178,10 @@ fn run(cli: Cli) -> Result<()> {
             auth_token_file,
             tls_cert,
             tls_key,
+            metrics_listen,
+            max_batch,
+            max_ingest_streams,
+            max_plan_deadline_ms,
         } => {
             let model = SensorModel::from_probabilities(
                 prob_hit,
@@ -209,6 +227,16 @@ fn run(cli: Cli) -> Result<()> {
                 (None, None) => None,
                 _ => bail!("--tls-cert and --tls-key go together"),
             };
+            let metrics_listener = metrics_listen
+                .map(|addr| {
+                    let l = std::net::TcpListener::bind(addr)
+                        .with_context(|| format!("--metrics-listen {addr}"))?;
+                    let bound = l.local_addr().context("the bound metrics address")?;
+                    // For scripts and tests that listen on port 0.
+                    println!("metrics on {bound}");
+                    anyhow::Ok(std::sync::Arc::new(l))
+                })
+                .transpose()?;
             let config = ServiceConfig {
                 resolution_m: resolution,
                 model,
@@ -218,6 +246,10 @@ fn run(cli: Cli) -> Result<()> {
                 store,
                 auth_token,
                 tls,
+                max_batch,
+                max_ingest_streams,
+                max_plan_deadline: Duration::from_millis(max_plan_deadline_ms),
+                metrics_listener,
                 ..ServiceConfig::default()
             };
             serve(listen, config, Duration::from_secs_f64(grace))

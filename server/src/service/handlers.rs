@@ -4,8 +4,8 @@
 use std::pin::Pin;
 use std::sync::Arc;
 
-use std::time::Instant;
-use tokio::sync::{RwLock, RwLockReadGuard, RwLockWriteGuard};
+use std::time::{Duration, Instant};
+use tokio::sync::{RwLock, RwLockReadGuard, RwLockWriteGuard, Semaphore};
 
 use canopy_proto::v1 as pb;
 use pb::map_service_server::MapService;
@@ -16,6 +16,7 @@ use tonic::{Request, Response, Status, Streaming};
 use tracing::Instrument;
 
 use super::convert::{self, Format, ScanFrame};
+use super::metrics::Metrics;
 use super::status;
 use crate::map::{MapError, MapStats, OccupancyMap, SensorModel};
 use crate::store::{FramePose, FrameRecord, Store, StoreError, Ticket};
@@ -47,15 +48,33 @@ pub(crate) struct Limits {
     pub default_max_range_m: Option<f64>,
     pub max_points_per_frame: usize,
     pub max_import_bytes: usize,
+    /// Most boxes, points or rays in one QueryBoxes, QueryPoints or CastRays call.
+    pub max_batch: usize,
+    /// Longest plan deadline; also the deadline of plans that give none.
+    pub max_plan_deadline: Duration,
+}
+
+/// Refuses a batch over `max` items with `ResourceExhausted` naming the field and limit.
+fn check_batch(field: &str, n: usize, max: usize) -> Result<(), Status> {
+    if n > max {
+        return Err(Status::resource_exhausted(format!(
+            "{field}: {n} items exceed the limit of {max} per call (--max-batch)"
+        )));
+    }
+    Ok(())
 }
 
 /// The service: one shared map (also read by [`super::planner::PlannerServer`]).
 #[derive(Debug, Clone)]
 pub(crate) struct MapServer {
     shared: Arc<RwLock<Shared>>,
-    limits: Limits,
+    pub(super) limits: Limits,
     /// The data directory; `None`: nothing is kept.
     store: Option<Arc<Store>>,
+    pub(super) metrics: Arc<Metrics>,
+    /// One permit per open ingest stream; none left: the next stream is refused.
+    ingest_streams: Arc<Semaphore>,
+    max_ingest_streams: usize,
 }
 
 /// A store failure as a status: the frame or change was not made durable, so it is not
@@ -81,7 +100,13 @@ impl MapServer {
         version: u64,
         limits: Limits,
         store: Option<Arc<Store>>,
+        metrics: Arc<Metrics>,
+        max_ingest_streams: usize,
     ) -> Self {
+        metrics.set_stats(&map.stats());
+        metrics
+            .map_version
+            .store(version, std::sync::atomic::Ordering::Relaxed);
         Self {
             shared: Arc::new(RwLock::new(Shared {
                 map,
@@ -91,6 +116,11 @@ impl MapServer {
             })),
             limits,
             store,
+            metrics,
+            ingest_streams: Arc::new(Semaphore::new(
+                max_ingest_streams.min(Semaphore::MAX_PERMITS),
+            )),
+            max_ingest_streams,
         }
     }
 
@@ -105,9 +135,12 @@ impl MapServer {
         }
         let shared = self.shared.blocking_read();
         store.rotate(shared.version)?;
-        store
+        let start = Instant::now();
+        let written = store
             .write_snapshot(&shared.map, shared.version, shared.frames_ingested)
-            .map(|_| ())
+            .map(|_| ());
+        self.metrics.snapshot_write.observe(start.elapsed());
+        written
     }
 
     /// After a failed write or sync of the log: snapshots the map as it is (frames applied
@@ -137,6 +170,7 @@ impl MapServer {
         }
         let store = Arc::clone(store);
         let shared = Arc::clone(&self.shared);
+        let metrics = Arc::clone(&self.metrics);
         tokio::task::spawn_blocking(move || {
             let taken = {
                 let shared = shared.blocking_read();
@@ -144,8 +178,10 @@ impl MapServer {
                     .rotate(shared.version)
                     .map(|()| (shared.map.clone(), shared.version, shared.frames_ingested))
             };
+            let start = Instant::now();
             let result = taken
                 .and_then(|(map, version, frames)| store.write_snapshot(&map, version, frames));
+            metrics.snapshot_write.observe(start.elapsed());
             if let Err(e) = result {
                 tracing::error!(error = %e, "periodic snapshot failed");
             }
@@ -156,7 +192,12 @@ impl MapServer {
     /// Waits until the frame of `ticket` is on disk. Blocking.
     fn sync(&self, ticket: Option<Ticket>) -> Result<(), Status> {
         match (&self.store, ticket) {
-            (Some(store), Some(t)) => store.sync(t).map_err(|e| unavailable(&e)),
+            (Some(store), Some(t)) => {
+                let start = Instant::now();
+                let synced = store.sync(t).map_err(|e| unavailable(&e));
+                self.metrics.wal_sync.observe(start.elapsed());
+                synced
+            }
             _ => Ok(()),
         }
     }
@@ -166,11 +207,25 @@ impl MapServer {
     // it, as it would with a writer-preferring lock under a steady ingest load. Both are
     // called only on the blocking pool.
     pub(super) fn read(&self) -> Result<RwLockReadGuard<'_, Shared>, Status> {
-        Ok(self.shared.blocking_read())
+        let start = Instant::now();
+        let guard = self.shared.blocking_read();
+        self.metrics.read_lock_wait.observe(start.elapsed());
+        Ok(guard)
     }
 
-    fn write(&self) -> Result<RwLockWriteGuard<'_, Shared>, Status> {
-        Ok(self.shared.blocking_write())
+    /// The write lock; the hold time is recorded when the guard is dropped.
+    fn write(&self) -> Result<WriteGuard<'_>, Status> {
+        let start = Instant::now();
+        let guard = self.shared.blocking_write();
+        let acquired = Instant::now();
+        self.metrics
+            .write_lock_wait
+            .observe(acquired.duration_since(start));
+        Ok(WriteGuard {
+            guard,
+            acquired,
+            metrics: &self.metrics,
+        })
     }
 
     /// Validates one frame, applies it and appends its record to the log (under the same
@@ -203,7 +258,9 @@ impl MapServer {
         let logged = self.store.as_ref().filter(|s| s.logs_frames());
         let encoded = logged.map(|_| record.encode());
         let grid = *self.read()?.map.grid();
+        let walk = Instant::now();
         let update = compute(&grid)?;
+        self.metrics.insert.observe(walk.elapsed());
         let mut shared = self.write()?;
         if let Some(store) = logged {
             if store.broken().is_some() {
@@ -220,17 +277,34 @@ impl MapServer {
             other => other,
         }
         .map_err(|e| status::engine("frame", e))?;
-        let apply_time_s = start.elapsed().as_secs_f64();
+        let apply_time = start.elapsed();
+        self.metrics.apply.observe(apply_time);
+        let apply_time_s = apply_time.as_secs_f64();
         shared.version += 1;
         shared.frames_ingested += 1;
         let version = shared.version;
         let ticket = match (logged, encoded) {
             (Some(store), Some(bytes)) => {
-                store.append(bytes, version).map_err(|e| unavailable(&e))?
+                let start = Instant::now();
+                let appended = store.append(bytes, version).map_err(|e| unavailable(&e));
+                self.metrics.wal_append.observe(start.elapsed());
+                appended?
             }
             _ => None,
         };
         drop(shared);
+        {
+            use std::sync::atomic::Ordering::Relaxed;
+            let m = &self.metrics;
+            m.frames_ingested.fetch_add(1, Relaxed);
+            m.points_ingested
+                .fetch_add(stats.points_used as u64, Relaxed);
+            m.points_skipped.fetch_add(
+                (stats.points_nonfinite + stats.points_out_of_bounds) as u64,
+                Relaxed,
+            );
+            m.map_version.fetch_max(version, Relaxed);
+        }
         self.snapshot_if_due(version);
         let ack = pb::FrameAck {
             sensor_id: record.sensor_id,
@@ -254,6 +328,7 @@ impl MapServer {
             _ => {
                 let stats = shared.map.stats();
                 *cache = Some((shared.version, stats));
+                self.metrics.set_stats(&stats);
                 stats
             }
         };
@@ -270,7 +345,12 @@ impl MapServer {
     fn replace(&self, map: OccupancyMap) -> Result<pb::MapInfo, Status> {
         let stats = map.stats();
         let tmp = match &self.store {
-            Some(store) => Some(store.prepare_snapshot(&map).map_err(|e| unavailable(&e))?),
+            Some(store) => {
+                let start = Instant::now();
+                let tmp = store.prepare_snapshot(&map).map_err(|e| unavailable(&e));
+                self.metrics.snapshot_write.observe(start.elapsed());
+                Some(tmp?)
+            }
             None => None,
         };
         let mut shared = self.write()?;
@@ -282,11 +362,44 @@ impl MapServer {
         shared.map = map;
         shared.frames_ingested = 0;
         shared.version += 1;
+        let version = shared.version;
         *shared
             .stats_cache
             .get_mut()
-            .unwrap_or_else(std::sync::PoisonError::into_inner) = Some((shared.version, stats));
-        Ok(convert::map_info(&stats, 0, shared.version))
+            .unwrap_or_else(std::sync::PoisonError::into_inner) = Some((version, stats));
+        self.metrics.set_stats(&stats);
+        self.metrics
+            .map_version
+            .fetch_max(version, std::sync::atomic::Ordering::Relaxed);
+        Ok(convert::map_info(&stats, 0, version))
+    }
+}
+
+/// The map's write guard; records the hold time in the metrics when dropped.
+struct WriteGuard<'a> {
+    guard: RwLockWriteGuard<'a, Shared>,
+    acquired: Instant,
+    metrics: &'a Metrics,
+}
+
+impl std::ops::Deref for WriteGuard<'_> {
+    type Target = Shared;
+    fn deref(&self) -> &Shared {
+        &self.guard
+    }
+}
+
+impl std::ops::DerefMut for WriteGuard<'_> {
+    fn deref_mut(&mut self) -> &mut Shared {
+        &mut self.guard
+    }
+}
+
+impl Drop for WriteGuard<'_> {
+    fn drop(&mut self) {
+        self.metrics
+            .write_lock_hold
+            .observe(self.acquired.elapsed());
     }
 }
 
@@ -308,6 +421,15 @@ impl MapService for MapServer {
         &self,
         request: Request<Streaming<pb::Frame>>,
     ) -> Result<Response<Self::IngestScansStream>, Status> {
+        // Held by the acknowledging stage, which ends last.
+        let permit = Arc::clone(&self.ingest_streams)
+            .try_acquire_owned()
+            .map_err(|_| {
+                Status::resource_exhausted(format!(
+                    "ingest streams: {} are open, the limit (--max-ingest-streams)",
+                    self.max_ingest_streams
+                ))
+            })?;
         let mut frames = request.into_inner();
         let (tx, rx) = mpsc::channel(ACK_QUEUE);
         let (applied_tx, mut applied_rx) =
@@ -315,6 +437,7 @@ impl MapService for MapServer {
         let server = self.clone();
         let syncer = server.clone();
         let sync_task = async move {
+            let _permit = permit;
             while let Some(item) = applied_rx.recv().await {
                 let result = match item {
                     Ok((ack, None)) => Ok(ack),
@@ -402,9 +525,11 @@ impl MapService for MapServer {
         &self,
         request: Request<pb::QueryBoxesRequest>,
     ) -> Result<Response<pb::QueryBoxesResponse>, Status> {
+        let start = Instant::now();
         let pb::QueryBoxesRequest { boxes } = request.into_inner();
+        check_batch("boxes", boxes.len(), self.limits.max_batch)?;
         let server = self.clone();
-        blocking(move || {
+        let answer = blocking(move || {
             let boxes = boxes
                 .into_iter()
                 .enumerate()
@@ -427,7 +552,9 @@ impl MapService for MapServer {
                 map_version: shared.version,
             }))
         })
-        .await
+        .await;
+        self.metrics.query_boxes.observe(start.elapsed());
+        answer
     }
 
     #[tracing::instrument(skip_all, fields(points = request.get_ref().points_world_m.len()))]
@@ -435,9 +562,15 @@ impl MapService for MapServer {
         &self,
         request: Request<pb::QueryPointsRequest>,
     ) -> Result<Response<pb::QueryPointsResponse>, Status> {
+        let start = Instant::now();
         let pb::QueryPointsRequest { points_world_m } = request.into_inner();
+        check_batch(
+            "points_world_m",
+            points_world_m.len(),
+            self.limits.max_batch,
+        )?;
         let server = self.clone();
-        blocking(move || {
+        let answer = blocking(move || {
             let points = points_world_m
                 .into_iter()
                 .enumerate()
@@ -461,7 +594,9 @@ impl MapService for MapServer {
                 map_version: shared.version,
             }))
         })
-        .await
+        .await;
+        self.metrics.query_points.observe(start.elapsed());
+        answer
     }
 
     #[tracing::instrument(skip_all, fields(rays = request.get_ref().rays.len()))]
@@ -469,9 +604,11 @@ impl MapService for MapServer {
         &self,
         request: Request<pb::CastRaysRequest>,
     ) -> Result<Response<pb::CastRaysResponse>, Status> {
+        let start = Instant::now();
         let pb::CastRaysRequest { rays } = request.into_inner();
+        check_batch("rays", rays.len(), self.limits.max_batch)?;
         let server = self.clone();
-        blocking(move || {
+        let answer = blocking(move || {
             let rays = rays
                 .into_iter()
                 .enumerate()
@@ -494,7 +631,9 @@ impl MapService for MapServer {
                 map_version: shared.version,
             }))
         })
-        .await
+        .await;
+        self.metrics.cast_rays.observe(start.elapsed());
+        answer
     }
 
     #[tracing::instrument(skip_all)]

@@ -19,10 +19,14 @@
 mod auth;
 mod convert;
 mod handlers;
+mod metrics;
 mod planner;
 mod status;
 
 use std::future::Future;
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+use std::time::Duration;
 
 use canopy_proto::v1::map_service_server::MapServiceServer;
 use canopy_proto::v1::planner_service_server::PlannerServiceServer;
@@ -67,6 +71,19 @@ pub struct ServiceConfig {
     /// Serve TLS (HTTP/2 over rustls) with this certificate and key; `None` (the default):
     /// plaintext.
     pub tls: Option<TlsIdentity>,
+    /// A QueryBoxes, QueryPoints or CastRays call with more items is refused with
+    /// `ResourceExhausted`. Default 100,000.
+    pub max_batch: usize,
+    /// Ingest streams open at once; the next is refused with `ResourceExhausted`. Default 64.
+    pub max_ingest_streams: usize,
+    /// Longest plan deadline: a request asking for more is `InvalidArgument`, one that gives
+    /// none gets this. Default 30 s.
+    pub max_plan_deadline: Duration,
+    /// Serve Prometheus metrics (`GET /metrics`, plain HTTP/1.1) on this listener, from
+    /// before the map is recovered (`canopy_ready` 0 until it is); `None` (the default): no
+    /// metrics endpoint. An `Arc` so that the configuration stays `Clone`; [`serve`] uses
+    /// a duplicate of the socket.
+    pub metrics_listener: Option<Arc<std::net::TcpListener>>,
 }
 
 impl Default for ServiceConfig {
@@ -82,6 +99,10 @@ impl Default for ServiceConfig {
             store: None,
             auth_token: None,
             tls: None,
+            max_batch: 100_000,
+            max_ingest_streams: 64,
+            max_plan_deadline: Duration::from_secs(30),
+            metrics_listener: None,
         }
     }
 }
@@ -107,6 +128,9 @@ pub enum ServeError {
     /// certificate).
     #[error("TLS certificate and key: {0}")]
     Tls(String),
+    /// The metrics listener could not be used.
+    #[error("metrics listener: {0}")]
+    Metrics(std::io::Error),
     /// The gRPC server failed.
     #[error(transparent)]
     Transport(#[from] tonic::transport::Error),
@@ -131,6 +155,11 @@ impl From<tonic_reflection::server::Error> for ServeError {
 /// flight are applied and acknowledged). With `config.auth_token`, every service but health
 /// requires the token; with `config.tls`, connections are TLS only.
 ///
+/// Readiness: the map is recovered from `config.store` (or loaded) before any gRPC
+/// connection is served; connections made meanwhile wait in `listener`'s backlog. Health
+/// reports both services `SERVING` right after, and `canopy_ready` turns 1. The metrics
+/// endpoint (`config.metrics_listener`) answers during recovery already.
+///
 /// Errors: an invalid `config` (before serving; [`ServeError::Tls`] for a key that does not
 /// fit its certificate) or a transport failure.
 pub async fn serve(
@@ -149,11 +178,35 @@ pub async fn serve(
         store,
         auth_token,
         tls,
+        max_batch,
+        max_ingest_streams,
+        max_plan_deadline,
+        metrics_listener,
     } = config;
     if let Some(r) = default_max_range_m {
         if !(r.is_finite() && r > 0.0) {
             return Err(MapError::InvalidMaxRange(r).into());
         }
+    }
+    let metrics = Arc::new(metrics::Metrics::default());
+    // Started first, so that a scrape during recovery sees `canopy_ready 0`.
+    let (metrics_stop, metrics_stopped) = tokio::sync::oneshot::channel::<()>();
+    if let Some(listener) = metrics_listener {
+        let listener = listener
+            .try_clone()
+            .and_then(|l| {
+                l.set_nonblocking(true)?;
+                tokio::net::TcpListener::from_std(l)
+            })
+            .map_err(ServeError::Metrics)?;
+        tracing::info!(addr = ?listener.local_addr().ok(), "serving metrics on /metrics");
+        tokio::spawn(metrics::serve_http(
+            listener,
+            Arc::clone(&metrics),
+            async move {
+                let _ = metrics_stopped.await;
+            },
+        ));
     }
     let initial = move || match initial_map {
         Some(map) => Ok(map),
@@ -182,8 +235,18 @@ pub async fn serve(
         default_max_range_m,
         max_points_per_frame,
         max_import_bytes,
+        max_batch,
+        max_plan_deadline,
     };
-    let map_server = handlers::MapServer::new(map, frames, version, limits, store);
+    let map_server = handlers::MapServer::new(
+        map,
+        frames,
+        version,
+        limits,
+        store,
+        Arc::clone(&metrics),
+        max_ingest_streams,
+    );
     let closer = map_server.clone();
     let check_enabled = auth_token.is_some();
     let check = auth::CheckToken::new(auth_token);
@@ -203,6 +266,7 @@ pub async fn serve(
     health_reporter
         .set_serving::<PlannerServiceServer<planner::PlannerServer>>()
         .await;
+    metrics.ready.store(1, Ordering::Relaxed);
     let reflection = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(canopy_proto::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
@@ -232,8 +296,10 @@ pub async fn serve(
         .add_service(reflection)
         .add_service(service)
         .add_service(planner);
+    let ready = Arc::clone(&metrics);
     let shutdown = async move {
         shutdown.await;
+        ready.ready.store(0, Ordering::Relaxed);
         tracing::info!("shutting down: no new connections; open streams finish");
         health_reporter
             .set_not_serving::<MapServiceServer<handlers::MapServer>>()
@@ -249,6 +315,7 @@ pub async fn serve(
     tokio::task::spawn_blocking(move || closer.close_store())
         .await
         .map_err(|e| ServeError::Worker(e.to_string()))??;
+    let _ = metrics_stop.send(());
     tracing::info!("stopped");
     Ok(())
 }

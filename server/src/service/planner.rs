@@ -3,7 +3,10 @@
 //!
 //! Planning holds the read lock, so it runs alongside queries and other plans and sees one
 //! map version throughout; a frame waiting to be applied waits for it (at most the
-//! request's deadline, or its node budget's worth of search).
+//! request's deadline, or its node budget's worth of search). Every plan has a deadline:
+//! at most the configured cap, which is also the deadline of a request that gives none.
+
+use std::time::Instant;
 
 use canopy_proto::v1 as pb;
 use pb::planner_service_server::PlannerService;
@@ -44,7 +47,20 @@ impl PlannerService for PlannerServer {
         &self,
         request: Request<pb::PlanRequest>,
     ) -> Result<Response<pb::PlanResponse>, Status> {
-        let req = convert::plan_request(request.into_inner())?;
+        let start = Instant::now();
+        let mut req = convert::plan_request(request.into_inner())?;
+        let cap = self.map.limits.max_plan_deadline;
+        req.deadline = match req.deadline {
+            None => Some(cap),
+            Some(d) if d <= cap => Some(d),
+            Some(d) => {
+                return Err(Status::invalid_argument(format!(
+                    "deadline_ms: {} exceeds the limit of {} ms (--max-plan-deadline-ms)",
+                    d.as_millis(),
+                    cap.as_millis()
+                )))
+            }
+        };
         let server = self.map.clone();
         let response = blocking(move || {
             let shared = server.read()?;
@@ -53,7 +69,9 @@ impl PlannerService for PlannerServer {
             drop(shared);
             convert::plan_response(result, version)
         })
-        .await?;
+        .await;
+        self.map.metrics.plan.observe(start.elapsed());
+        let response = response?;
         let status = pb::PlanStatus::try_from(response.status)
             .map_or("PLAN_STATUS_UNSPECIFIED", |s| s.as_str_name());
         let span = tracing::Span::current();

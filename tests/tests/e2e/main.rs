@@ -5,6 +5,8 @@
 
 mod cli;
 mod crash;
+mod limits;
+mod metrics;
 mod parity;
 mod planner;
 mod security;

@@ -91,7 +91,7 @@ fn unpack(bytes: &[u8]) -> Vec<[f32; 3]> {
         .collect()
 }
 
-fn v3(p: [f64; 3]) -> pb::Vec3 {
+pub(crate) fn v3(p: [f64; 3]) -> pb::Vec3 {
     pb::Vec3 {
         x: p[0],
         y: p[1],
@@ -103,7 +103,12 @@ fn v3f(p: [f32; 3]) -> pb::Vec3 {
     v3(p.map(f64::from))
 }
 
-fn world_frame(sensor: &str, sequence: u64, origin: [f32; 3], points: &[[f32; 3]]) -> pb::Frame {
+pub(crate) fn world_frame(
+    sensor: &str,
+    sequence: u64,
+    origin: [f32; 3],
+    points: &[[f32; 3]],
+) -> pb::Frame {
     pb::Frame {
         sensor_id: sensor.into(),
         sequence,
@@ -581,7 +586,7 @@ async fn readers_never_see_a_partly_applied_frame() {
     .await;
 }
 
-fn expect_status(end: Option<Status>, code: Code, needles: &[&str]) {
+pub(crate) fn expect_status(end: Option<Status>, code: Code, needles: &[&str]) {
     let s = end.unwrap_or_else(|| panic!("expected {code:?} with {needles:?}, got OK"));
     assert_eq!(s.code(), code, "{}", s.message());
     for n in needles {
