@@ -36,3 +36,25 @@ pub fn graph2tree(graph: &Path, dir: &Path, resolution: f64) -> (PathBuf, PathBu
     assert!(ot.exists(), "graph2tree wrote no {}", ot.display());
     (bt, ot)
 }
+
+/// A workspace binary built beside the running test executable (`target/<profile>/<name>`).
+/// Cargo gives a test only its own crate's binaries; `cargo test --workspace` builds the
+/// others (for their crates' own tests) before any test runs.
+///
+/// Panics, saying how to build it, when it is missing.
+pub fn workspace_binary(name: &str, package: &str) -> PathBuf {
+    let exe = std::env::current_exe().expect("test executable");
+    // target/<profile>/deps/<test>-<hash> -> target/<profile>/<name>
+    let dir = exe
+        .parent()
+        .and_then(Path::parent)
+        .expect("target directory");
+    let bin = dir.join(format!("{name}{}", std::env::consts::EXE_SUFFIX));
+    assert!(
+        bin.exists(),
+        "{} is missing: run the tests with `cargo test --workspace` (or build it with \
+         `cargo build -p {package} --bin {name}` in the same profile)",
+        bin.display()
+    );
+    bin
+}

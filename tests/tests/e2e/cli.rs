@@ -10,24 +10,12 @@ use std::process::{Command, Output};
 use canopy_client::{MapClient, MapFormat};
 use canopy_server::plan::worlds::walls_with_doors;
 use canopy_server::service::ServiceConfig;
+use canopy_tests::workspace_binary;
 
 use crate::service::{bounded, Server};
 
 fn canopy_binary() -> PathBuf {
-    let exe = std::env::current_exe().expect("test executable");
-    // target/<profile>/deps/e2e-<hash> -> target/<profile>/canopy
-    let dir = exe
-        .parent()
-        .and_then(Path::parent)
-        .expect("target directory");
-    let bin = dir.join(format!("canopy{}", std::env::consts::EXE_SUFFIX));
-    assert!(
-        bin.exists(),
-        "{} is missing: run the tests with `cargo test --workspace` (or build it with \
-         `cargo build -p canopy-client --bin canopy` in the same profile)",
-        bin.display()
-    );
-    bin
+    workspace_binary("canopy", "canopy-client")
 }
 
 /// Runs `canopy --server <url> <args>` off the runtime (the server keeps serving).

@@ -17,7 +17,7 @@ use std::time::{Duration, Instant};
 use canopy_client::recording::{self, Frame, Pose, RecordingError};
 use canopy_client::{IngestOptions, MapClient, MapFormat};
 use canopy_server::map::{OccupancyMap, ScanUpdate};
-use canopy_tests::data_dir;
+use canopy_tests::{data_dir, workspace_binary};
 
 use crate::service::bounded;
 
@@ -27,20 +27,7 @@ const CYCLES: u64 = 20;
 const POINTS_PER_FRAME: usize = 2500;
 
 fn server_binary() -> PathBuf {
-    let exe = std::env::current_exe().expect("test executable");
-    // target/<profile>/deps/e2e-<hash> -> target/<profile>/canopy-server
-    let dir = exe
-        .parent()
-        .and_then(Path::parent)
-        .expect("target directory");
-    let bin = dir.join(format!("canopy-server{}", std::env::consts::EXE_SUFFIX));
-    assert!(
-        bin.exists(),
-        "{} is missing: run the tests with `cargo test --workspace` (or build it with \
-         `cargo build -p canopy-server --bin canopy-server` in the same profile)",
-        bin.display()
-    );
-    bin
+    workspace_binary("canopy-server", "canopy-server")
 }
 
 /// A running `canopy-server serve` and everything it printed so far.

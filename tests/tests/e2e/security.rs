@@ -2,7 +2,7 @@
 //! with a CA and server certificate made for `localhost` at test time, over loopback; and the
 //! `canopy` binary with `--token-file`.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::Command;
 
 use canopy_client::recording::{Frame, Pose};
@@ -10,6 +10,7 @@ use canopy_client::{
     BearerToken, ClientError, ConnectOptions, IngestOptions, MapClient, Occupancy, PlanRequest,
 };
 use canopy_server::service::{ServiceConfig, TlsIdentity};
+use canopy_tests::workspace_binary;
 use tonic::Code;
 use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::health_client::HealthClient;
@@ -335,12 +336,7 @@ fn tls_identity_refuses_a_key_of_another_certificate() {
 }
 
 fn canopy_binary() -> PathBuf {
-    let exe = std::env::current_exe().expect("test executable");
-    let dir = exe
-        .parent()
-        .and_then(Path::parent)
-        .expect("target directory");
-    dir.join(format!("canopy{}", std::env::consts::EXE_SUFFIX))
+    workspace_binary("canopy", "canopy-client")
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
