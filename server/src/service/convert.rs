@@ -943,3 +943,121 @@ mod tests {
         );
     }
 }
+
+/// Property tests: every conversion at the edge either refuses its input with a status
+/// naming a field, or returns values that satisfy the contract the engine relies on.
+#[cfg(test)]
+mod properties {
+    use proptest::prelude::*;
+
+    use super::*;
+
+    /// Mostly ordinary numbers, with the values that break naive code mixed in.
+    fn number() -> impl Strategy<Value = f64> {
+        prop_oneof![
+            6 => -1e4f64..1e4,
+            1 => Just(f64::NAN),
+            1 => Just(f64::INFINITY),
+            1 => Just(f64::NEG_INFINITY),
+            1 => Just(1e300),
+            1 => Just(-0.0),
+        ]
+    }
+
+    fn vec3() -> impl Strategy<Value = Option<pb::Vec3>> {
+        prop::option::weighted(0.9, (number(), number(), number()))
+            .prop_map(|o| o.map(|(x, y, z)| pb::Vec3 { x, y, z }))
+    }
+
+    fn frame() -> impl Strategy<Value = pb::Frame> {
+        let quaternion = prop_oneof![
+            Just((1.0, 0.0, 0.0, 0.0)),
+            (number(), number(), number(), number()),
+        ];
+        let pose = (vec3(), prop::option::of(quaternion)).prop_map(|(t, q)| {
+            pb::frame::Frame::SensorToWorld(pb::Pose {
+                translation_m: t,
+                rotation: q.map(|(w, x, y, z)| pb::Quaternion { w, x, y, z }),
+            })
+        });
+        let origin = vec3().prop_map(|v| pb::frame::Frame::OriginWorldM(v.unwrap_or_default()));
+        let point_bytes = prop_oneof![
+            // Whole points, some of them NaN or infinite as f32.
+            prop::collection::vec(
+                prop_oneof![8 => -100f32..100.0, 1 => Just(f32::NAN), 1 => Just(f32::INFINITY)],
+                0..60
+            )
+            .prop_map(|v| v.iter().flat_map(|c| c.to_le_bytes()).collect::<Vec<u8>>()),
+            // Arbitrary bytes (often not a multiple of 12).
+            prop::collection::vec(any::<u8>(), 0..80),
+        ];
+        (
+            prop::option::of(prop_oneof![pose, origin]),
+            point_bytes,
+            prop::option::of(number()),
+        )
+            .prop_map(|(frame, points_xyz_f32, max_range_m)| pb::Frame {
+                sensor_id: "s".into(),
+                sequence: 1,
+                timestamp_s: 0.0,
+                frame,
+                points_xyz_f32,
+                max_range_m,
+            })
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(2000))]
+
+        #[test]
+        fn frames_are_refused_with_a_field_or_valid(f in frame(), cap in 1usize..30) {
+            let bytes = f.points_xyz_f32.len();
+            match scan(f, cap) {
+                Ok(s) => {
+                    prop_assert_eq!(s.points.len() * 12, bytes);
+                    prop_assert!(!s.points.is_empty() && s.points.len() <= cap);
+                    prop_assert!(s.points.iter().flatten().all(|c| c.is_finite()));
+                    match s.frame {
+                        ScanFrame::Sensor { translation_m, rotation_wxyz } => {
+                            prop_assert!(translation_m.iter().all(|c| c.is_finite()));
+                            let n: f32 = rotation_wxyz.iter().map(|c| c * c).sum::<f32>().sqrt();
+                            prop_assert!((n - 1.0).abs() < 1e-3, "norm {}", n);
+                        }
+                        ScanFrame::World { origin_m } => {
+                            prop_assert!(origin_m.iter().all(|c| c.is_finite()));
+                        }
+                    }
+                    if let Some(r) = s.max_range_m {
+                        prop_assert!(r.is_finite() && r > 0.0);
+                    }
+                }
+                Err(e) => {
+                    let status = Status::from(e);
+                    prop_assert!(
+                        matches!(status.code(), tonic::Code::InvalidArgument | tonic::Code::ResourceExhausted),
+                        "{:?}", status
+                    );
+                    prop_assert!(!status.message().is_empty());
+                }
+            }
+        }
+
+        #[test]
+        fn boxes_are_refused_with_a_field_or_ordered(
+            min in vec3(), max in vec3(), present in any::<bool>()
+        ) {
+            let b = present.then_some(pb::Box { min_m: min, max_m: max });
+            match box_m(b, "boxes[0]") {
+                Ok((lo, hi)) => {
+                    for i in 0..3 {
+                        prop_assert!(lo[i].is_finite() && hi[i].is_finite() && lo[i] <= hi[i]);
+                    }
+                }
+                Err(status) => {
+                    prop_assert_eq!(status.code(), tonic::Code::InvalidArgument);
+                    prop_assert!(status.message().starts_with("boxes[0]"), "{}", status.message());
+                }
+            }
+        }
+    }
+}
