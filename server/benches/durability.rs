@@ -10,14 +10,14 @@
 
 mod common;
 
-use common::median;
+use common::{median, Server};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use canopy_client::recording::{self, Frame};
 use canopy_client::{IngestOptions, MapClient};
-use canopy_server::service::{serve, ServiceConfig};
+use canopy_server::service::ServiceConfig;
 use canopy_server::store::{Durability, StoreConfig};
 
 /// Frames per stream (the rotation, repeated).
@@ -66,35 +66,15 @@ fn run_once(rt: &tokio::runtime::Runtime, mode: &Mode, frames: &[Frame]) -> (f64
         snapshot_every_frames: mode.snapshot_every_frames,
         snapshot_every: None,
     });
-    let (addr_tx, addr_rx) = std::sync::mpsc::channel();
-    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
     // The server on its own runtime (one worker per core), as in production.
-    let server = std::thread::spawn(move || {
-        let rt = tokio::runtime::Runtime::new().expect("server runtime");
-        rt.block_on(async move {
-            let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
-                .await
-                .expect("bind 127.0.0.1:0");
-            addr_tx
-                .send(listener.local_addr().expect("local address"))
-                .expect("send address");
-            let config = ServiceConfig {
-                store,
-                ..ServiceConfig::default()
-            };
-            serve(listener, config, async {
-                let _ = stopped.await;
-            })
-            .await
-            .expect("serve");
-        });
+    let server = Server::start(ServiceConfig {
+        store,
+        ..ServiceConfig::default()
     });
-    let addr = addr_rx.recv().expect("server address");
+    let url = server.url.clone();
     let frames = frames.to_vec();
     let summary = rt.block_on(async move {
-        let client = MapClient::connect(&format!("http://{addr}"))
-            .await
-            .expect("connect");
+        let client = MapClient::connect(&url).await.expect("connect");
         client
             .ingest(
                 frames.into_iter().map(Ok),
@@ -104,8 +84,7 @@ fn run_once(rt: &tokio::runtime::Runtime, mode: &Mode, frames: &[Frame]) -> (f64
             .await
             .expect("ingest")
     });
-    let _ = stop.send(());
-    server.join().expect("server thread");
+    drop(server);
     let s = summary.wall.as_secs_f64().max(1e-9);
     (summary.frames as f64 / s, summary.points as f64 / s)
 }

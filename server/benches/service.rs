@@ -19,7 +19,7 @@
 
 mod common;
 
-use common::median;
+use common::{median, Server};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -28,7 +28,7 @@ use canopy_client::load::{self, LoadOptions, LoadReport};
 use canopy_client::recording::{self, Frame};
 use canopy_client::{IngestOptions, MapClient};
 use canopy_server::map::OccupancyMap;
-use canopy_server::service::{serve, ServiceConfig};
+use canopy_server::service::ServiceConfig;
 
 /// gRPC / engine ingest throughput target.
 const INGEST_TARGET: f64 = 0.8;
@@ -80,53 +80,6 @@ fn pass(ok: bool) -> &'static str {
     }
 }
 
-/// An in-process server on 127.0.0.1:0, on its own runtime; stops when dropped.
-struct Server {
-    url: String,
-    stop: Option<tokio::sync::oneshot::Sender<()>>,
-    thread: Option<std::thread::JoinHandle<()>>,
-}
-
-impl Server {
-    fn start() -> Server {
-        let (addr_tx, addr_rx) = std::sync::mpsc::channel();
-        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-        let thread = std::thread::spawn(move || {
-            let rt = tokio::runtime::Runtime::new().expect("server runtime");
-            rt.block_on(async move {
-                let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
-                    .await
-                    .expect("bind 127.0.0.1:0");
-                addr_tx
-                    .send(listener.local_addr().expect("local address"))
-                    .expect("send address");
-                serve(listener, ServiceConfig::default(), async {
-                    let _ = stopped.await;
-                })
-                .await
-                .expect("serve");
-            });
-        });
-        let addr = addr_rx.recv().expect("server address");
-        Server {
-            url: format!("http://{addr}"),
-            stop: Some(stop),
-            thread: Some(thread),
-        }
-    }
-}
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        if let Some(stop) = self.stop.take() {
-            let _ = stop.send(());
-        }
-        if let Some(thread) = self.thread.take() {
-            let _ = thread.join();
-        }
-    }
-}
-
 struct IngestResult {
     reps: usize,
     points: usize,
@@ -146,7 +99,7 @@ impl IngestResult {
 /// gRPC ingest of the recording into a reset map vs the engine into a fresh map,
 /// alternating, `reps` times each after one warm-up of each.
 fn bench_ingest(rt: &tokio::runtime::Runtime, frames: &[Frame], reps: usize) -> IngestResult {
-    let server = Server::start();
+    let server = Server::start(ServiceConfig::default());
     let points: usize = frames.iter().map(|f| f.points_sensor.len()).sum();
     #[allow(clippy::cast_precision_loss)]
     let pts = points as f64;
@@ -199,7 +152,7 @@ fn bench_ingest(rt: &tokio::runtime::Runtime, frames: &[Frame], reps: usize) -> 
 }
 
 fn bench_load(rt: &tokio::runtime::Runtime, args: &Args, duration: Duration) -> LoadReport {
-    let server = Server::start();
+    let server = Server::start(ServiceConfig::default());
     let options = LoadOptions {
         writers: args.writers.unwrap_or(4),
         rate_hz: args.rate_hz.unwrap_or(10.0),
