@@ -71,9 +71,10 @@ spec:
           # server answers without a token. They speak plaintext only: with --tls-cert,
           # replace each `grpc:` by `tcpSocket: {port: grpc}`.
           #
-          # The server answers only after recovering the map (newest snapshot plus the log
-          # after it): the startup probe allows 10 minutes; raise failureThreshold for large
-          # maps or long logs, or the liveness probe would restart it mid-recovery.
+          # While the map is recovered (newest snapshot plus the log after it) health says
+          # NOT_SERVING, overall too: the startup probe allows 10 minutes; raise
+          # failureThreshold for large maps or long logs, or the liveness probe would
+          # restart it mid-recovery.
           startupProbe:
             grpc:
               port: 50051

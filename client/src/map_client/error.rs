@@ -62,6 +62,18 @@ pub enum ClientError {
         reason: String,
     },
 
+    /// The server did not report its map service `SERVING` in time
+    /// ([`MapClient::wait_until_serving`](super::MapClient::wait_until_serving)).
+    #[error("{service} not SERVING after {waited:?} (last health answer: {last})")]
+    NotReady {
+        /// The gRPC service waited for.
+        service: &'static str,
+        /// How long was waited.
+        waited: std::time::Duration,
+        /// The last health answer (`NOT_SERVING`) or why the health call failed.
+        last: String,
+    },
+
     /// A frame source handed to [`MapClient::ingest`](super::MapClient::ingest) failed.
     /// Frames read before the failure were sent and acknowledged.
     #[error(

@@ -20,10 +20,14 @@ use std::time::Duration;
 
 use canopy_proto::v1 as pb;
 use canopy_proto::v1::map_service_client::MapServiceClient;
+use canopy_proto::v1::map_service_server::SERVICE_NAME as MAP_SERVICE;
 use canopy_proto::v1::planner_service_client::PlannerServiceClient;
 use tokio_stream::StreamExt as _;
 use tonic::service::interceptor::InterceptedService;
 use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint};
+use tonic_health::pb::health_check_response::ServingStatus;
+use tonic_health::pb::health_client::HealthClient;
+use tonic_health::pb::HealthCheckRequest;
 
 pub use auth::{AttachToken, BearerToken, ConnectOptions, TokenError, AUTHORIZATION};
 
@@ -205,6 +209,7 @@ pub type AuthChannel = InterceptedService<Channel, AttachToken>;
 pub struct MapClient {
     inner: MapServiceClient<AuthChannel>,
     planner: PlannerServiceClient<AuthChannel>,
+    health: HealthClient<AuthChannel>,
     url: String,
 }
 
@@ -309,9 +314,10 @@ impl MapClient {
             inner: MapServiceClient::with_interceptor(channel.clone(), attach.clone())
                 .max_decoding_message_size(MAX_MESSAGE_BYTES)
                 .max_encoding_message_size(MAX_MESSAGE_BYTES),
-            planner: PlannerServiceClient::with_interceptor(channel, attach)
+            planner: PlannerServiceClient::with_interceptor(channel.clone(), attach.clone())
                 .max_decoding_message_size(MAX_MESSAGE_BYTES)
                 .max_encoding_message_size(MAX_MESSAGE_BYTES),
+            health: HealthClient::with_interceptor(channel, attach),
             url: url.into(),
         }
     }
@@ -511,6 +517,53 @@ impl MapClient {
             .map_err(ClientError::rpc(RPC))?
             .into_inner();
         MapInfo::try_from(response).map_err(|e| bad(RPC, &e))
+    }
+
+    /// Whether `canopy.v1.MapService` is ready (gRPC health `SERVING`). It is not while
+    /// the server recovers its map at start, and from the start of a shutdown; map calls
+    /// then fail with `Unavailable`.
+    ///
+    /// # Errors
+    /// [`ClientError::Rpc`] for a failed health call (e.g. `Unavailable` when the server
+    /// cannot be reached, `NotFound` from a server without the service).
+    pub async fn serving(&self) -> Result<bool> {
+        const RPC: &str = "grpc.health.v1.Health/Check";
+        let request = HealthCheckRequest {
+            service: MAP_SERVICE.to_owned(),
+        };
+        let response = self
+            .health
+            .clone()
+            .check(request)
+            .await
+            .map_err(ClientError::rpc(RPC))?
+            .into_inner();
+        Ok(response.status == ServingStatus::Serving as i32)
+    }
+
+    /// Waits until [`MapClient::serving`] says yes (the map is recovered), asking every
+    /// 50 ms for at most `timeout`. Transient health-call failures are retried too.
+    ///
+    /// # Errors
+    /// [`ClientError::NotReady`] when the map is not ready in time (carrying the last
+    /// answer or health-call error).
+    pub async fn wait_until_serving(&self, timeout: Duration) -> Result<()> {
+        let deadline = tokio::time::Instant::now() + timeout;
+        loop {
+            let last = match self.serving().await {
+                Ok(true) => return Ok(()),
+                Ok(false) => "NOT_SERVING".to_owned(),
+                Err(e) => e.to_string(),
+            };
+            if tokio::time::Instant::now() >= deadline {
+                return Err(ClientError::NotReady {
+                    service: MAP_SERVICE,
+                    waited: timeout,
+                    last,
+                });
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
     }
 
     /// The whole map as an OctoMap file in `format` (the bytes of a `.bt` or `.ot` file).

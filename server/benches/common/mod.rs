@@ -63,8 +63,23 @@ impl Server {
             });
         });
         let addr = addr_rx.recv().expect("server address");
+        let url = format!("http://{addr}");
+        // The map is recovered after the port opens (at once without a data directory).
+        tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .expect("client runtime")
+            .block_on(async {
+                let client = canopy_client::MapClient::connect(&url)
+                    .await
+                    .expect("connect");
+                client
+                    .wait_until_serving(std::time::Duration::from_secs(60))
+                    .await
+                    .expect("server ready");
+            });
         Server {
-            url: format!("http://{addr}"),
+            url,
             stop: Some(stop),
             thread: Some(thread),
         }

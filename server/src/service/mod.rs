@@ -21,6 +21,7 @@ mod convert;
 mod handlers;
 mod metrics;
 mod planner;
+mod ready;
 mod status;
 
 use std::future::Future;
@@ -30,9 +31,12 @@ use std::time::Duration;
 
 use canopy_proto::v1::map_service_server::MapServiceServer;
 use canopy_proto::v1::planner_service_server::PlannerServiceServer;
+use tonic::server::NamedService;
 use tonic::service::interceptor::InterceptedService;
 use tonic::transport::server::TcpIncoming;
 use tonic::transport::{Server, ServerTlsConfig};
+use tonic_health::server::HealthReporter;
+use tonic_health::ServingStatus;
 
 pub use auth::{TlsIdentity, TlsIdentityError};
 pub use canopy_client::map_client::BearerToken;
@@ -149,19 +153,22 @@ impl From<tonic_reflection::server::Error> for ServeError {
     }
 }
 
-/// Serves `MapService`, `PlannerService` (planning over the same map), gRPC health (both
-/// reported `SERVING`) and reflection (v1) on `listener` until `shutdown` completes; then
-/// stops accepting connections and returns once the open ones have finished (frames in
-/// flight are applied and acknowledged). With `config.auth_token`, every service but health
-/// requires the token; with `config.tls`, connections are TLS only.
+/// Serves `MapService`, `PlannerService` (planning over the same map), gRPC health and
+/// reflection (v1) on `listener` until `shutdown` completes; then stops accepting
+/// connections and returns once the open ones have finished (frames in flight are applied
+/// and acknowledged). With `config.auth_token`, every service but health requires the
+/// token; with `config.tls`, connections are TLS only.
 ///
-/// Readiness: the map is recovered from `config.store` (or loaded) before any gRPC
-/// connection is served; connections made meanwhile wait in `listener`'s backlog. Health
-/// reports both services `SERVING` right after, and `canopy_ready` turns 1. The metrics
-/// endpoint (`config.metrics_listener`) answers during recovery already.
+/// Readiness: gRPC is served at once, while the map is recovered from `config.store` (the
+/// newest snapshot loaded, the log replayed) or made. Meanwhile health reports
+/// `NOT_SERVING` for `canopy.v1.MapService`, `canopy.v1.PlannerService` and the server as a
+/// whole (`""`), their calls fail with `Unavailable`, and `canopy_ready` is 0. Once the map
+/// is ready all three turn `SERVING` and `canopy_ready` 1. At shutdown the two services turn
+/// `NOT_SERVING` again. The metrics endpoint (`config.metrics_listener`) answers throughout.
 ///
-/// Errors: an invalid `config` (before serving; [`ServeError::Tls`] for a key that does not
-/// fit its certificate) or a transport failure.
+/// Errors: an invalid `config` ([`ServeError::Tls`] for a key that does not fit its
+/// certificate, before serving; resolution, model or a data directory that cannot be
+/// recovered, after health has started answering) or a transport failure.
 pub async fn serve(
     listener: tokio::net::TcpListener,
     config: ServiceConfig,
@@ -208,65 +215,18 @@ pub async fn serve(
             },
         ));
     }
-    let initial = move || match initial_map {
-        Some(map) => Ok(map),
-        None => OccupancyMap::with_model(resolution_m, model),
-    };
-    let (map, frames, version, store) = match store {
-        None => (initial()?, 0, 0, None),
-        Some(config) => {
-            let opened = tokio::task::spawn_blocking(move || Store::open(config, model, initial))
-                .await
-                .map_err(|e| ServeError::Worker(e.to_string()))?;
-            let (store, r) = opened?;
-            tracing::info!(
-                dir = %store.dir().display(),
-                frames = r.frames,
-                version = r.version,
-                replayed = r.replayed,
-                existed = r.existed,
-                "data directory opened"
-            );
-            (r.map, r.frames, r.version, Some(std::sync::Arc::new(store)))
-        }
-    };
-    let limits = handlers::Limits {
-        model,
-        default_max_range_m,
-        max_points_per_frame,
-        max_import_bytes,
-        max_batch,
-        max_plan_deadline,
-    };
-    let map_server = handlers::MapServer::new(
-        map,
-        frames,
-        version,
-        limits,
-        store,
-        Arc::clone(&metrics),
-        max_ingest_streams,
-    );
-    let closer = map_server.clone();
     let check_enabled = auth_token.is_some();
     let check = auth::CheckToken::new(auth_token);
-    let planner = PlannerServiceServer::new(planner::PlannerServer::new(map_server.clone()))
-        .max_decoding_message_size(max_message_bytes)
-        .max_encoding_message_size(max_message_bytes);
-    let planner = InterceptedService::new(planner, check.clone());
-    let service = MapServiceServer::new(map_server)
-        .max_decoding_message_size(max_message_bytes)
-        .max_encoding_message_size(max_message_bytes);
-    let service = InterceptedService::new(service, check.clone());
+    // Routed from the start, installed once the map is recovered: until then calls get
+    // `Unavailable` and health says NOT_SERVING.
+    let map_slot = ready::Deferred::<MapServiceServer<handlers::MapServer>>::new(RECOVERING);
+    let planner_slot =
+        ready::Deferred::<PlannerServiceServer<planner::PlannerServer>>::new(RECOVERING);
+    let service = InterceptedService::new(map_slot.clone(), check.clone());
+    let planner = InterceptedService::new(planner_slot.clone(), check.clone());
 
     let (health_reporter, health) = tonic_health::server::health_reporter();
-    health_reporter
-        .set_serving::<MapServiceServer<handlers::MapServer>>()
-        .await;
-    health_reporter
-        .set_serving::<PlannerServiceServer<planner::PlannerServer>>()
-        .await;
-    metrics.ready.store(1, Ordering::Relaxed);
+    set_health(&health_reporter, ServingStatus::NotServing, true).await;
     let reflection = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(canopy_proto::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
@@ -297,20 +257,87 @@ pub async fn serve(
         .add_service(service)
         .add_service(planner);
     let ready = Arc::clone(&metrics);
+    let shutdown_health = health_reporter.clone();
     let shutdown = async move {
         shutdown.await;
         ready.ready.store(0, Ordering::Relaxed);
         tracing::info!("shutting down: no new connections; open streams finish");
-        health_reporter
-            .set_not_serving::<MapServiceServer<handlers::MapServer>>()
-            .await;
-        health_reporter
-            .set_not_serving::<PlannerServiceServer<planner::PlannerServer>>()
-            .await;
+        set_health(&shutdown_health, ServingStatus::NotServing, false).await;
     };
-    router
-        .serve_with_incoming_shutdown(incoming, shutdown)
-        .await?;
+    let serving = router.serve_with_incoming_shutdown(incoming, shutdown);
+    tokio::pin!(serving);
+    let recovery = async {
+        let initial = move || match initial_map {
+            Some(map) => Ok(map),
+            None => OccupancyMap::with_model(resolution_m, model),
+        };
+        let (map, frames, version, store) = match store {
+            None => (initial()?, 0, 0, None),
+            Some(config) => {
+                let dir = config.dir.clone();
+                tracing::info!(dir = %dir.display(), "recovering the map; health NOT_SERVING until done");
+                let opened =
+                    tokio::task::spawn_blocking(move || Store::open(config, model, initial))
+                        .await
+                        .map_err(|e| ServeError::Worker(e.to_string()))?;
+                let (store, r) = opened?;
+                tracing::info!(
+                    dir = %store.dir().display(),
+                    frames = r.frames,
+                    version = r.version,
+                    replayed = r.replayed,
+                    existed = r.existed,
+                    "data directory opened"
+                );
+                (r.map, r.frames, r.version, Some(std::sync::Arc::new(store)))
+            }
+        };
+        let limits = handlers::Limits {
+            model,
+            default_max_range_m,
+            max_points_per_frame,
+            max_import_bytes,
+            max_batch,
+            max_plan_deadline,
+        };
+        let map_server = handlers::MapServer::new(
+            map,
+            frames,
+            version,
+            limits,
+            store,
+            Arc::clone(&metrics),
+            max_ingest_streams,
+        );
+        planner_slot.install(
+            PlannerServiceServer::new(planner::PlannerServer::new(map_server.clone()))
+                .max_decoding_message_size(max_message_bytes)
+                .max_encoding_message_size(max_message_bytes),
+        );
+        map_slot.install(
+            MapServiceServer::new(map_server.clone())
+                .max_decoding_message_size(max_message_bytes)
+                .max_encoding_message_size(max_message_bytes),
+        );
+        set_health(&health_reporter, ServingStatus::Serving, true).await;
+        metrics.ready.store(1, Ordering::Relaxed);
+        tracing::info!("map ready: health SERVING");
+        Ok::<_, ServeError>(map_server)
+    };
+    let closer = tokio::select! {
+        // Recovery first: without a data directory it is done in its first poll, so no call
+        // ever sees the placeholder.
+        biased;
+        r = recovery => r?,
+        // Stopped (or failed) before the map was ready: nothing was accepted to make durable.
+        r = &mut serving => {
+            r?;
+            let _ = metrics_stop.send(());
+            tracing::info!("stopped before the map was ready");
+            return Ok(());
+        }
+    };
+    serving.await?;
     // Every stream has ended: make what was applied durable.
     tokio::task::spawn_blocking(move || closer.close_store())
         .await
@@ -318,6 +345,24 @@ pub async fn serve(
     let _ = metrics_stop.send(());
     tracing::info!("stopped");
     Ok(())
+}
+
+/// What map and planner calls get while the map is being recovered.
+const RECOVERING: &str = "the map is being recovered from the data directory: retry once \
+    grpc.health.v1 reports canopy.v1.MapService SERVING";
+
+/// Sets the health of both Canopy services, and with `overall` also of the server as a
+/// whole (the empty service name). At shutdown the server as a whole stays SERVING: it is
+/// alive and finishing streams.
+async fn set_health(health: &HealthReporter, status: ServingStatus, overall: bool) {
+    let map = <MapServiceServer<handlers::MapServer> as NamedService>::NAME;
+    let planner = <PlannerServiceServer<planner::PlannerServer> as NamedService>::NAME;
+    for name in [map, planner] {
+        health.set_service_status(name, status).await;
+    }
+    if overall {
+        health.set_service_status("", status).await;
+    }
 }
 
 /// An error and its causes, joined with `: ` (tonic's own message is only "transport error").

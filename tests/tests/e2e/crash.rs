@@ -31,16 +31,16 @@ fn server_binary() -> PathBuf {
 }
 
 /// A running `canopy-server serve` and everything it printed so far.
-struct Process {
-    child: Child,
-    url: String,
+pub(crate) struct Process {
+    pub(crate) child: Child,
+    pub(crate) url: String,
     output: Arc<Mutex<Vec<String>>>,
 }
 
 impl Process {
     /// Starts `serve --listen 127.0.0.1:0 --data-dir <dir> --durability wal <extra>` and
     /// waits for its `listening on ADDR` line.
-    fn start(dir: &Path, extra: &[&str]) -> Process {
+    pub(crate) fn start(dir: &Path, extra: &[&str]) -> Process {
         let mut child = Command::new(server_binary())
             .args(["serve", "--listen", "127.0.0.1:0", "--data-dir"])
             .arg(dir)
@@ -94,12 +94,12 @@ impl Process {
     }
 
     /// SIGKILL (`Child::kill`), then reap.
-    fn kill(&mut self) {
+    pub(crate) fn kill(&mut self) {
         let _ = self.child.kill();
         let _ = self.child.wait();
     }
 
-    fn output(&self) -> String {
+    pub(crate) fn output(&self) -> String {
         self.output.lock().unwrap().join("\n")
     }
 }
@@ -128,7 +128,7 @@ impl Rng {
 }
 
 /// The VLP-16 rotation cut into parts of about [`POINTS_PER_FRAME`] points.
-fn parts() -> Vec<Frame> {
+pub(crate) fn parts() -> Vec<Frame> {
     let path = data_dir().join("velodyne_vlp16/scans.graph");
     let mut out = Vec::new();
     for frame in recording::open(&path).unwrap() {
@@ -145,7 +145,7 @@ fn parts() -> Vec<Frame> {
 }
 
 /// Frame `j` of a stream: part `j` (cyclically), its pose shifted so that frames differ.
-fn stream_frame(parts: &[Frame], j: u64) -> Frame {
+pub(crate) fn stream_frame(parts: &[Frame], j: u64) -> Frame {
     let p = &parts[(j as usize) % parts.len()];
     let [x, y, z] = p.pose.translation_m;
     let s = j as f32;
@@ -179,12 +179,16 @@ fn engine_ot(parts: &[Frame], k: u64) -> Vec<u8> {
     ot
 }
 
-/// Connects, retrying while the fresh process starts serving.
-async fn connect(url: &str) -> MapClient {
+/// Connects, retrying while the fresh process starts, and waits until it has recovered its
+/// map (health `SERVING`).
+pub(crate) async fn connect(url: &str) -> MapClient {
     let deadline = Instant::now() + Duration::from_secs(20);
     loop {
         match MapClient::connect(url).await {
-            Ok(c) => return c,
+            Ok(c) => {
+                c.wait_until_serving(Duration::from_secs(60)).await.unwrap();
+                return c;
+            }
             Err(e) if Instant::now() < deadline => {
                 let _ = e;
                 tokio::time::sleep(Duration::from_millis(20)).await;
@@ -195,7 +199,7 @@ async fn connect(url: &str) -> MapClient {
 }
 
 /// The recovered frame count and map of a restarted server on `dir`.
-async fn recovered(dir: &Path, extra: &[&str]) -> (u64, Vec<u8>, Process) {
+pub(crate) async fn recovered(dir: &Path, extra: &[&str]) -> (u64, Vec<u8>, Process) {
     let p = Process::start(dir, extra);
     let client = connect(&p.url).await;
     let info = client.info().await.unwrap();
@@ -336,6 +340,101 @@ async fn a_torn_log_tail_is_reported_and_cut_off() {
         assert!(ot == engine_ot(&parts, n - 1));
         assert!(p.output().contains("torn record"), "{}", p.output());
         println!("torn tail: garbage cut at byte {full}; a cut-short last record dropped");
+    })
+    .await;
+}
+
+/// Health while the map is recovered: the restarted process answers gRPC health at once,
+/// `NOT_SERVING` (overall and for both services) while it replays a long log, refuses map
+/// and planner calls with `Unavailable` meanwhile, and turns `SERVING` with every frame.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn health_is_not_serving_while_the_log_is_replayed() {
+    use tonic_health::pb::health_check_response::ServingStatus;
+    use tonic_health::pb::health_client::HealthClient;
+    use tonic_health::pb::HealthCheckRequest;
+
+    bounded(async {
+        // Whole VLP-16 rotations at shifted poses: a replay of some 30 ms a frame.
+        let rotation = recording::open(&data_dir().join("velodyne_vlp16/scans.graph"))
+            .unwrap()
+            .next()
+            .unwrap()
+            .unwrap();
+        let n = 40u64;
+        let dir = tempfile::tempdir().unwrap();
+        let no_snapshots = ["--snapshot-every-frames", "0", "--snapshot-every-s", "0"];
+        {
+            let mut p = Process::start(dir.path(), &no_snapshots);
+            let client = connect(&p.url).await;
+            let frames: Vec<_> = (0..n)
+                .map(|j| {
+                    let [x, y, z] = rotation.pose.translation_m;
+                    let s = j as f32;
+                    Ok::<_, RecordingError>(Frame {
+                        seq: j,
+                        pose: Pose {
+                            translation_m: [x + 0.3 * s, y - 0.2 * s, z],
+                            rotation_wxyz: rotation.pose.rotation_wxyz,
+                        },
+                        points_sensor: rotation.points_sensor.clone(),
+                    })
+                })
+                .collect();
+            let summary = client
+                .ingest(frames, &IngestOptions::default(), |_| {})
+                .await
+                .unwrap();
+            assert_eq!(summary.frames, n);
+            // No snapshot at shutdown: the restart must replay all `n` records.
+            p.kill();
+        }
+
+        let started = Instant::now();
+        let p = Process::start(dir.path(), &no_snapshots);
+        let channel = tonic::transport::Endpoint::from_shared(p.url.clone())
+            .unwrap()
+            .connect()
+            .await
+            .unwrap();
+        let mut health = HealthClient::new(channel.clone());
+        let status = |service: &str| HealthCheckRequest {
+            service: service.to_owned(),
+        };
+        for service in ["", "canopy.v1.MapService", "canopy.v1.PlannerService"] {
+            let answer = health.check(status(service)).await.unwrap().into_inner();
+            assert_eq!(
+                answer.status,
+                ServingStatus::NotServing as i32,
+                "health of {service:?} {:.0} ms after the port opened, during recovery",
+                started.elapsed().as_secs_f64() * 1e3
+            );
+        }
+        let client = MapClient::from_channel(channel, p.url.clone());
+        assert!(!client.serving().await.unwrap());
+        let refused = client.info().await.unwrap_err();
+        assert_eq!(refused.code(), Some(tonic::Code::Unavailable), "{refused}");
+        assert!(refused.to_string().contains("being recovered"), "{refused}");
+        let planned = client
+            .plan(&canopy_client::PlanRequest::new([0.0; 3], [1.0, 0.0, 0.0]))
+            .await
+            .unwrap_err();
+        assert_eq!(planned.code(), Some(tonic::Code::Unavailable), "{planned}");
+
+        client
+            .wait_until_serving(Duration::from_secs(120))
+            .await
+            .unwrap();
+        let ready_after = started.elapsed();
+        for service in ["", "canopy.v1.MapService", "canopy.v1.PlannerService"] {
+            let answer = health.check(status(service)).await.unwrap().into_inner();
+            assert_eq!(answer.status, ServingStatus::Serving as i32, "{service:?}");
+        }
+        let info = client.info().await.unwrap();
+        assert_eq!(info.frames_ingested, n, "output:\n{}", p.output());
+        println!(
+            "recovery: {n} records replayed, NOT_SERVING until {:.2} s after the port opened",
+            ready_after.as_secs_f64()
+        );
     })
     .await;
 }
