@@ -300,6 +300,9 @@ fn serve(listen: SocketAddr, config: ServiceConfig, grace: Duration) -> Result<(
         .build()
         .context("starting the async runtime")?;
     runtime.block_on(async move {
+        // Past RLIMIT_FSIZE a write must fail (EFBIG), not SIGXFSZ kill the server.
+        #[cfg(unix)]
+        warn_on_file_size_limit()?;
         let listener = tokio::net::TcpListener::bind(listen)
             .await
             .with_context(|| format!("--listen {listen}"))?;
@@ -333,6 +336,26 @@ fn serve(listen: SocketAddr, config: ServiceConfig, grace: Duration) -> Result<(
             }
         }
     })
+}
+
+/// Handles SIGXFSZ, logging the first one: a write past `RLIMIT_FSIZE` then fails with
+/// EFBIG, which the store reports (refusing frames until it can snapshot), instead of the
+/// signal's default action killing the process. Call inside the runtime.
+#[cfg(unix)]
+fn warn_on_file_size_limit() -> Result<()> {
+    use tokio::signal::unix::{signal, SignalKind};
+    // SIGXFSZ: 25 on Linux (x86_64, aarch64 and most others) and the BSDs.
+    const SIGXFSZ: std::os::raw::c_int = 25;
+    let mut xfsz =
+        signal(SignalKind::from_raw(SIGXFSZ)).context("installing the SIGXFSZ handler")?;
+    // The task holds the handler for the life of the server.
+    tokio::spawn(async move {
+        if xfsz.recv().await.is_some() {
+            tracing::warn!("file size limit reached (SIGXFSZ): writes past it fail");
+        }
+        while xfsz.recv().await.is_some() {}
+    });
+    Ok(())
 }
 
 /// Waits for SIGINT or SIGTERM and names it.

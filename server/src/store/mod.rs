@@ -611,22 +611,35 @@ impl Store {
         }
         let path = self.finish_snapshot(tmp, version, frames)?;
         if let Some(wal) = &self.wal {
-            let _one = lock(&wal.sync_lock);
-            let mut s = lock(&wal.state);
-            match create_segment(&self.dir, version) {
-                Ok((file, seg)) => {
-                    s.file = Arc::new(file);
-                    s.path = seg;
-                    s.pending.clear();
-                    s.written = SEGMENT_HEADER_BYTES as u64;
-                    s.synced = s.appended;
-                    s.broken = None;
+            let started = {
+                let _one = lock(&wal.sync_lock);
+                let mut s = lock(&wal.state);
+                match create_segment(&self.dir, version) {
+                    Ok((file, seg)) => {
+                        s.file = Arc::new(file);
+                        s.path = seg;
+                        s.pending.clear();
+                        s.written = SEGMENT_HEADER_BYTES as u64;
+                        s.synced = s.appended;
+                        s.broken = None;
+                        true
+                    }
+                    Err(e) => {
+                        // The replacement is durable (the snapshot is in place); frames wait
+                        // for a snapshot that can also start a segment.
+                        tracing::error!(error = %e, "could not start a segment after a snapshot");
+                        s.broken = Some(e.to_string());
+                        false
+                    }
                 }
-                Err(e) => {
-                    // The replacement is durable (the snapshot is in place); frames wait
-                    // for a snapshot that can also start a segment.
-                    tracing::error!(error = %e, "could not start a segment after a snapshot");
-                    s.broken = Some(e.to_string());
+            };
+            // The segment just replaced was still current when the snapshot deleted what
+            // it supersedes, so it was kept: delete it now. Left, it would be replayed
+            // (every record skipped) at each start, and a torn tail in it (a failed write
+            // whose cut also failed) would fail recovery as a bad older segment.
+            if started {
+                if let Err(e) = self.delete_before(version) {
+                    tracing::warn!(error = %e, "could not delete superseded files");
                 }
             }
         }

@@ -5,6 +5,7 @@
 
 mod cli;
 mod crash;
+mod faults;
 mod limits;
 mod metrics;
 mod parity;
