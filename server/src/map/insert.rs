@@ -343,15 +343,16 @@ impl OccupancyMap {
                 w[1] = 0;
             }
             *marks = Default::default();
-            let n = brick.apply(
-                BrickUpdate {
-                    free: &free,
-                    occ: &occ,
-                },
-                &model,
-                hot,
-                &mut values,
-            );
+            let up = BrickUpdate {
+                free: &free,
+                occ: &occ,
+            };
+            // Saturated voxels only (a re-scan of mapped space): nothing to rewrite.
+            let n = if brick.unchanged_by(up, &model, hot) {
+                0
+            } else {
+                brick.apply(up, &model, hot, &mut values)
+            };
             stats.voxels_updated += n;
             // A brick expanded from a pruned leaf and left unchanged is still uniform: it
             // (and the nodes expanded above it) must be pruned again.

@@ -91,6 +91,7 @@ pub(crate) struct Brick {
 }
 
 /// What one scan does to a brick's voxels.
+#[derive(Clone, Copy)]
 pub(crate) struct BrickUpdate<'a> {
     /// Voxels to miss (already without the hits).
     pub free: &'a [u64; 8],
@@ -151,6 +152,34 @@ impl Brick {
             hot,
             &mut Vec::new(),
         );
+    }
+
+    /// Whether [`Self::apply`] of `up` would change nothing: every miss falls on a voxel
+    /// at clamp min (`hot`'s saturated mask) and every hit on a known voxel at clamp max.
+    /// Costs a few word operations, plus one rank per hit, instead of a pass over every
+    /// known voxel.
+    pub fn unchanged_by(&self, up: BrickUpdate<'_>, model: &SensorModel, hot: &Hot) -> bool {
+        if (0..8).any(|z| up.free[z] & !hot.words[z][0] != 0) {
+            return false;
+        }
+        let mut below = 0usize;
+        for z in 0..8 {
+            let (occ, known) = (up.occ[z], self.known[z]);
+            if occ & !known != 0 {
+                return false;
+            }
+            let mut bits = occ;
+            while bits != 0 {
+                let b = bits.trailing_zeros();
+                bits &= bits - 1;
+                let r = below + (known & ((1u64 << b) - 1)).count_ones() as usize;
+                if self.values[r] < model.clamp_max {
+                    return false;
+                }
+            }
+            below += known.count_ones() as usize;
+        }
+        true
     }
 
     /// Applies one scan's misses and hits (each voxel at most once, SPEC §3.3) and
