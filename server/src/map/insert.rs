@@ -600,6 +600,23 @@ pub(crate) fn walk_in_brick<const SKIP_SATURATED: bool, const NEAR: bool>(
     let mut ly = ky - (coord[1] << 3);
     let mut lz = kz - (coord[2] << 3);
     let mut marked = false;
+    // The marks of the current z-slice build up in a register and are stored when the ray
+    // changes slice or leaves: no read-modify-write of memory per voxel.
+    let mut acc = 0u64;
+    let mut sat = if SKIP_SATURATED {
+        hot.words[lz as usize][0]
+    } else {
+        0
+    };
+    macro_rules! flush {
+        () => {{
+            if acc != 0 {
+                hot.words[lz as usize][1] |= acc;
+                marked = true;
+                acc = 0;
+            }
+        }};
+    }
     macro_rules! step {
         ($k:ident, $t:ident, $d:ident, $s:ident, $l:ident, $face:expr) => {{
             $k += $s;
@@ -614,24 +631,34 @@ pub(crate) fn walk_in_brick<const SKIP_SATURATED: bool, const NEAR: bool>(
         }};
     }
     let exit = loop {
-        let w = &mut hot.words[lz as usize];
         let bit = 1u64 << (lx | ly << 3);
-        if !SKIP_SATURATED || w[0] & bit == 0 {
-            w[1] |= bit;
-            marked = true;
-        }
+        acc |= if SKIP_SATURATED { bit & !sat } else { bit };
         if tx < ty {
             if tx < tz {
                 step!(kx, tx, dx, sx, lx, 0)
             } else {
-                step!(kz, tz, dz, sz, lz, 4)
+                flush!();
+                step!(kz, tz, dz, sz, lz, 4);
+                if SKIP_SATURATED {
+                    sat = hot.words[lz as usize][0];
+                }
             }
         } else if ty < tz {
             step!(ky, ty, dy, sy, ly, 2)
         } else {
-            step!(kz, tz, dz, sz, lz, 4)
+            flush!();
+            step!(kz, tz, dz, sz, lz, 4);
+            if SKIP_SATURATED {
+                sat = hot.words[lz as usize][0];
+            }
         }
     };
+    // Left by x or y, or ended: the slice's marks are still in the register (after a z
+    // step they were stored already).
+    if acc != 0 {
+        hot.words[lz as usize][1] |= acc;
+        marked = true;
+    }
     walk.k = [kx, ky, kz];
     walk.t_max = [tx, ty, tz];
     (exit, marked)

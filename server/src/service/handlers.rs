@@ -71,6 +71,8 @@ pub(crate) struct MapServer {
     pub(super) limits: Limits,
     /// The data directory; `None`: nothing is kept.
     store: Option<Arc<Store>>,
+    /// Wakes the thread that takes periodic snapshots (with a store).
+    snapshots: Option<std::sync::mpsc::SyncSender<()>>,
     pub(super) metrics: Arc<Metrics>,
     /// One permit per open ingest stream; none left: the next stream is refused.
     ingest_streams: Arc<Semaphore>,
@@ -107,15 +109,20 @@ impl MapServer {
         metrics
             .map_version
             .store(version, std::sync::atomic::Ordering::Relaxed);
+        let shared = Arc::new(RwLock::new(Shared {
+            map,
+            frames_ingested: frames,
+            version,
+            stats_cache: std::sync::Mutex::new(None),
+        }));
+        let snapshots = store
+            .as_ref()
+            .and_then(|store| snapshot_thread(&shared, store, &metrics));
         Self {
-            shared: Arc::new(RwLock::new(Shared {
-                map,
-                frames_ingested: frames,
-                version,
-                stats_cache: std::sync::Mutex::new(None),
-            })),
+            shared,
             limits,
             store,
+            snapshots,
             metrics,
             ingest_streams: Arc::new(Semaphore::new(
                 max_ingest_streams.min(Semaphore::MAX_PERMITS),
@@ -159,8 +166,8 @@ impl MapServer {
         }
     }
 
-    /// Takes a periodic snapshot if one is due: the map is cloned and the log rotated
-    /// under the read lock, and the `.ot` written from the clone after releasing it.
+    /// Takes a periodic snapshot if one is due, on the snapshot thread (or, if it could not
+    /// be started, on the blocking pool): see [`take_snapshot`].
     fn snapshot_if_due(&self, version: u64) {
         let Some(store) = &self.store else {
             return;
@@ -168,25 +175,20 @@ impl MapServer {
         if !store.snapshot_due(version) {
             return;
         }
-        let store = Arc::clone(store);
-        let shared = Arc::clone(&self.shared);
-        let metrics = Arc::clone(&self.metrics);
-        tokio::task::spawn_blocking(move || {
-            let taken = {
-                let shared = shared.blocking_read();
-                store
-                    .rotate(shared.version)
-                    .map(|()| (shared.map.clone(), shared.version, shared.frames_ingested))
-            };
-            let start = Instant::now();
-            let result = taken
-                .and_then(|(map, version, frames)| store.write_snapshot(&map, version, frames));
-            metrics.snapshot_write.observe(start.elapsed());
-            if let Err(e) = result {
-                tracing::error!(error = %e, "periodic snapshot failed");
+        if let Some(wake) = &self.snapshots {
+            // Capacity 1, and one snapshot at a time (`snapshot_due`): a full channel
+            // only means that the thread has not woken yet.
+            if let Err(std::sync::mpsc::TrySendError::Disconnected(())) = wake.try_send(()) {
+                store.snapshot_done();
             }
-            store.snapshot_done();
-        });
+            return;
+        }
+        let (shared, store, metrics) = (
+            Arc::clone(&self.shared),
+            Arc::clone(store),
+            Arc::clone(&self.metrics),
+        );
+        tokio::task::spawn_blocking(move || take_snapshot(&shared, &store, &metrics));
     }
 
     /// Waits until the frame of `ticket` is on disk. Blocking.
@@ -372,6 +374,53 @@ impl MapServer {
             .map_version
             .fetch_max(version, std::sync::atomic::Ordering::Relaxed);
         Ok(convert::map_info(&stats, 0, version))
+    }
+}
+
+/// A periodic snapshot: the map is cloned and the log rotated under the read lock, and the
+/// `.ot` written from the clone after releasing it. Blocking.
+fn take_snapshot(shared: &RwLock<Shared>, store: &Store, metrics: &Metrics) {
+    let taken = {
+        let shared = shared.blocking_read();
+        store
+            .rotate(shared.version)
+            .map(|()| (shared.map.clone(), shared.version, shared.frames_ingested))
+    };
+    let start = Instant::now();
+    let result =
+        taken.and_then(|(map, version, frames)| store.write_snapshot(&map, version, frames));
+    metrics.snapshot_write.observe(start.elapsed());
+    if let Err(e) = result {
+        tracing::error!(error = %e, "periodic snapshot failed");
+    }
+    store.snapshot_done();
+}
+
+/// Starts the thread that takes periodic snapshots when woken; it ends when the last
+/// sender is dropped. One long-lived thread, rather than any thread of the blocking pool,
+/// so that every map clone is allocated in the same allocator arena and reuses the last
+/// one's memory: resident memory stays flat from snapshot to snapshot. `None` (logged)
+/// if the thread cannot be started.
+fn snapshot_thread(
+    shared: &Arc<RwLock<Shared>>,
+    store: &Arc<Store>,
+    metrics: &Arc<Metrics>,
+) -> Option<std::sync::mpsc::SyncSender<()>> {
+    let (wake, woken) = std::sync::mpsc::sync_channel::<()>(1);
+    let (shared, store, metrics) = (Arc::clone(shared), Arc::clone(store), Arc::clone(metrics));
+    let started = std::thread::Builder::new()
+        .name("canopy-snapshot".into())
+        .spawn(move || {
+            while woken.recv().is_ok() {
+                take_snapshot(&shared, &store, &metrics);
+            }
+        });
+    match started {
+        Ok(_) => Some(wake),
+        Err(e) => {
+            tracing::error!(error = %e, "no snapshot thread: snapshots use the blocking pool");
+            None
+        }
     }
 }
 
