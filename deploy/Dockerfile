@@ -27,14 +27,15 @@ COPY tests tests
 
 # The registry and target/ live in cache mounts, so a rebuild after a source change
 # recompiles only the workspace crates; the binaries are copied out of the cache in the
-# same step. The protobuf code is generated with protox (pure Rust): no protoc needed.
+# same step, stripped (the release profile keeps line tables for profiling: about 100 MB
+# unstripped). The protobuf code is generated with protox (pure Rust): no protoc needed.
 RUN --mount=type=cache,target=/usr/local/cargo/registry,sharing=locked \
     --mount=type=cache,target=/usr/local/cargo/git,sharing=locked \
     --mount=type=cache,target=/src/target,sharing=locked \
     cargo build --release --locked \
         -p canopy-server --bin canopy-server \
         -p canopy-client --bin canopy \
- && install -D -m 0755 -t /out target/release/canopy-server target/release/canopy
+ && install -D -s -m 0755 -t /out target/release/canopy-server target/release/canopy
 
 # --- runtime ----------------------------------------------------------------------------
 FROM debian:${DEBIAN_SUITE}-slim AS runtime

@@ -124,7 +124,7 @@ pub enum ServeError {
     /// The data directory could not be opened or recovered, or the map could not be made
     /// durable at shutdown.
     #[error("data directory: {0}")]
-    Store(#[from] StoreError),
+    Store(StoreError),
     /// The blocking task that opens or closes the data directory failed (a defect).
     #[error("data directory worker failed: {0}")]
     Worker(String),
@@ -140,10 +140,17 @@ pub enum ServeError {
     Transport(#[from] tonic::transport::Error),
 }
 
-// Not `#[from]`: the message already holds the cause, so it is not also a `source`.
+// Not `#[from]`: the messages already hold their causes, so they are not also `source`s
+// (printed as a chain, each cause would appear twice).
 impl From<MapError> for ServeError {
     fn from(e: MapError) -> Self {
         ServeError::Config(e)
+    }
+}
+
+impl From<StoreError> for ServeError {
+    fn from(e: StoreError) -> Self {
+        ServeError::Store(e)
     }
 }
 
