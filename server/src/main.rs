@@ -14,12 +14,6 @@ use canopy_server::service::{self, BearerToken, ServiceConfig, TlsIdentity, TlsI
 use canopy_server::store::{Durability, StoreConfig};
 use clap::{Parser, Subcommand};
 
-/// mimalloc rather than the system allocator: glibc keeps memory freed on the many pool
-/// threads in per-thread arenas, and a long ingest run's resident memory crept up with
-/// every snapshot's map clone.
-#[global_allocator]
-static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
-
 #[derive(Parser, Debug)]
 #[command(name = "canopy-server", version, about = "Canopy mapping server")]
 struct Cli {

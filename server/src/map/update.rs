@@ -37,7 +37,12 @@ impl ScanUpdate {
         max_range_m: Option<f64>,
     ) -> Result<ScanUpdate, MapError> {
         let mut stats = InsertStats::default();
-        let mut ends = Vec::with_capacity(points_world.len());
+        let Work {
+            mut ends,
+            mut index,
+            mut links,
+        } = SPARE_WORK.take().unwrap_or_default();
+        let mut bricks = SPARE_BRICKS.take().unwrap_or_default();
         let (ko, lo, hi) = scan_ends(
             grid,
             points_world,
@@ -49,11 +54,10 @@ impl ScanUpdate {
         // Sized up front: a LiDAR scan touches about one brick per point (21,637 for the
         // 22,591 returns of the VLP-16 rotation), and regrowing copies every entry.
         let guess = ends.len().clamp(64, 1 << 20);
-        let mut index: FxHashMap<u64, u32> =
-            FxHashMap::with_capacity_and_hasher(guess, Default::default());
-        let mut bricks: Vec<(Key, Hot, [u64; 8])> = Vec::with_capacity(guess);
+        index.reserve(guess);
+        bricks.reserve(guess);
         // Face neighbours found so far, as in the map's own walk.
-        let mut links: Vec<[u32; 6]> = Vec::with_capacity(guess);
+        links.reserve(guess);
         let res = grid.resolution_m();
         for &(end, ke, hit) in &ends {
             if ke != ko {
@@ -90,6 +94,12 @@ impl ScanUpdate {
                 bricks[b].2[i >> 6] |= 1 << (i & 63);
             }
         }
+        let mut work = Work { ends, index, links };
+        work.ends.clear();
+        work.index.clear();
+        work.links.clear();
+        let n = work.links.capacity().max(work.ends.capacity());
+        SPARE_WORK.put(work, n);
         Ok(ScanUpdate {
             resolution_m: res,
             lo,
@@ -120,6 +130,63 @@ impl ScanUpdate {
         self.bricks.len()
     }
 }
+
+impl Drop for ScanUpdate {
+    fn drop(&mut self) {
+        let mut bricks = std::mem::take(&mut self.bricks);
+        bricks.clear();
+        let n = bricks.capacity();
+        SPARE_BRICKS.put(bricks, n);
+    }
+}
+
+/// Buffers of [`ScanUpdate::compute`] kept for the next one: a scan's tables are megabytes
+/// (4.5 MB of bricks for a VLP-16 rotation), and allocating and freeing them for every frame
+/// on the server's many threads made the allocator's resident memory creep up. At most
+/// [`SPARE_SETS`] of each are kept, none over [`SPARE_MAX_ENTRIES`] entries.
+struct Spare<T>(std::sync::Mutex<Vec<T>>);
+
+const SPARE_SETS: usize = 4;
+const SPARE_MAX_ENTRIES: usize = 1 << 17;
+
+impl<T> Spare<T> {
+    const fn new() -> Self {
+        Spare(std::sync::Mutex::new(Vec::new()))
+    }
+
+    fn take(&self) -> Option<T> {
+        self.0
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .pop()
+    }
+
+    /// Keeps `t` (already emptied, with `entries` of capacity) unless it is too large or
+    /// the pool is full.
+    fn put(&self, t: T, entries: usize) {
+        if entries == 0 || entries > SPARE_MAX_ENTRIES {
+            return;
+        }
+        let mut pool = self
+            .0
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        if pool.len() < SPARE_SETS {
+            pool.push(t);
+        }
+    }
+}
+
+/// The tables only `compute` uses.
+#[derive(Default)]
+struct Work {
+    ends: Vec<([f32; 3], Key, bool)>,
+    index: FxHashMap<u64, u32>,
+    links: Vec<[u32; 6]>,
+}
+
+static SPARE_WORK: Spare<Work> = Spare::new();
+static SPARE_BRICKS: Spare<Vec<(Key, Hot, [u64; 8])>> = Spare::new();
 
 /// The update's entry for a brick, created when new.
 fn slot(
