@@ -20,6 +20,7 @@ use std::time::Instant;
 
 use canopy_client::recording::{self, Frame};
 use canopy_server::map::{BoxState, OccupancyMap};
+use canopy_server::plan::worlds::SplitMix64;
 
 struct Args {
     quick: bool,
@@ -127,18 +128,6 @@ fn ns(v: f64) -> String {
         format!("{v:.0} ns")
     } else {
         format!("{:.1} µs", v / 1e3)
-    }
-}
-
-/// Deterministic pseudo-random numbers (SplitMix64).
-struct Rng(u64);
-impl Rng {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
     }
 }
 
@@ -430,10 +419,10 @@ fn query_bench(scans: &Scans, bin: &Option<PathBuf>, quick: bool, out: &mut impl
         }
     })
     .expect("leaves");
-    let mut rng = Rng(42);
+    let mut rng = SplitMix64::new(42);
     let n = if quick { 60 } else { 200 };
     let picks: Vec<[f64; 3]> = (0..n)
-        .map(|_| centres[(rng.next() % centres.len() as u64) as usize])
+        .map(|_| centres[(rng.next_u64() % centres.len() as u64) as usize])
         .collect();
     let ot = std::env::temp_dir().join(format!("canopy-bench-{}.ot", std::process::id()));
     let wrote = std::fs::File::create(&ot)

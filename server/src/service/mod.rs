@@ -281,8 +281,7 @@ pub async fn serve(
         let (map, frames, version, store) = match store {
             None => (initial()?, 0, 0, None),
             Some(config) => {
-                let dir = config.dir.clone();
-                tracing::info!(dir = %dir.display(), "recovering the map; health NOT_SERVING until done");
+                tracing::info!(dir = %config.dir.display(), "recovering the map; health NOT_SERVING until done");
                 let opened =
                     tokio::task::spawn_blocking(move || Store::open(config, model, initial))
                         .await

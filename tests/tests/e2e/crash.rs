@@ -17,6 +17,7 @@ use std::time::{Duration, Instant};
 use canopy_client::recording::{self, Frame, Pose, RecordingError};
 use canopy_client::{IngestOptions, MapClient, MapFormat};
 use canopy_server::map::{OccupancyMap, ScanUpdate};
+use canopy_server::plan::worlds::SplitMix64;
 use canopy_tests::{data_dir, workspace_binary};
 
 use crate::service::bounded;
@@ -110,23 +111,6 @@ impl Drop for Process {
     }
 }
 
-/// SplitMix64: a seeded stream of random numbers.
-struct Rng(u64);
-
-impl Rng {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    fn below(&mut self, n: u64) -> u64 {
-        self.next() % n
-    }
-}
-
 /// The VLP-16 rotation cut into parts of about [`POINTS_PER_FRAME`] points.
 pub(crate) fn parts() -> Vec<Frame> {
     let path = data_dir().join("velodyne_vlp16/scans.graph");
@@ -159,10 +143,11 @@ pub(crate) fn stream_frame(parts: &[Frame], j: u64) -> Frame {
     }
 }
 
-/// The engine fed frames `0..k` the way the service inserts them, as `.ot` bytes.
-fn engine_ot(parts: &[Frame], k: u64) -> Vec<u8> {
+/// The engine fed stream frames `js`, in order, the way the service inserts them, as `.ot`
+/// bytes.
+pub(crate) fn engine_ot_of(parts: &[Frame], js: impl IntoIterator<Item = u64>) -> Vec<u8> {
     let mut map = OccupancyMap::new(0.1).unwrap();
-    for j in 0..k {
+    for j in js {
         let f = stream_frame(parts, j);
         let u = ScanUpdate::compute_sensor(
             map.grid(),
@@ -177,6 +162,11 @@ fn engine_ot(parts: &[Frame], k: u64) -> Vec<u8> {
     let mut ot = Vec::new();
     map.write_ot(&mut ot).unwrap();
     ot
+}
+
+/// The engine fed frames `0..k`, as `.ot` bytes.
+fn engine_ot(parts: &[Frame], k: u64) -> Vec<u8> {
+    engine_ot_of(parts, 0..k)
 }
 
 /// Connects, retrying while the fresh process starts, and waits until it has recovered its
@@ -214,13 +204,14 @@ async fn acknowledged_frames_survive_sigkill_at_random_points() {
         let start = Instant::now();
         let (mut total_acked, mut total_recovered, mut lost) = (0u64, 0u64, 0u64);
         for cycle in 0..CYCLES {
-            let mut rng = Rng(0xC0FFEE ^ (cycle * 0x1234_5678_9ABC));
-            let n = 6 + rng.below(25);
+            let mut rng = SplitMix64::new(0xC0FFEE ^ (cycle * 0x1234_5678_9ABC));
+            let mut below = |n: u64| rng.next_u64() % n;
+            let n = 6 + below(25);
             // Some cycles kill while the client waits for the first acknowledgement.
-            let kill_after = rng.below(n);
+            let kill_after = below(n);
             // Some cycles snapshot (and rotate the log) while frames stream.
-            let every = [0, 3, 5, 1000][rng.below(4) as usize].to_string();
-            let window = 1 + rng.below(6) as usize;
+            let every = [0, 3, 5, 1000][below(4) as usize].to_string();
+            let window = 1 + below(6) as usize;
             let dir = tempfile::tempdir().unwrap();
             let extra = ["--snapshot-every-frames", every.as_str()];
             let process = Arc::new(Mutex::new(Process::start(dir.path(), &extra)));
@@ -236,7 +227,7 @@ async fn acknowledged_frames_survive_sigkill_at_random_points() {
             let (a, p) = (Arc::clone(&acked), Arc::clone(&process));
             // Kill when the `kill_after`-th acknowledgement arrives (from the ack callback,
             // so more frames are in flight), or after a random delay when it is 0.
-            let delay = Duration::from_millis(rng.below(40));
+            let delay = Duration::from_millis(below(40));
             let killer = (kill_after == 0).then(|| {
                 let p = Arc::clone(&process);
                 tokio::spawn(async move {

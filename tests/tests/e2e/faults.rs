@@ -12,10 +12,9 @@ use std::process::Command;
 
 use canopy_client::recording::{Frame, RecordingError};
 use canopy_client::{ClientError, IngestOptions, MapClient, MapInfo};
-use canopy_server::map::{OccupancyMap, ScanUpdate};
 use tonic::Code;
 
-use crate::crash::{connect, parts, recovered, stream_frame, Process};
+use crate::crash::{connect, engine_ot_of, parts, recovered, stream_frame, Process};
 use crate::service::bounded;
 
 /// The soft file-size limit, bytes: a segment holds 6 of the ~30 KB records under it, and
@@ -49,26 +48,6 @@ fn names(dir: &Path, prefix: &str, suffix: &str) -> Vec<String> {
         .collect();
     out.sort();
     out
-}
-
-/// The engine fed stream frames `js`, in order, the way the service inserts them, as `.ot`.
-fn engine_ot_of(parts: &[Frame], js: impl IntoIterator<Item = u64>) -> Vec<u8> {
-    let mut map = OccupancyMap::new(0.1).unwrap();
-    for j in js {
-        let f = stream_frame(parts, j);
-        let u = ScanUpdate::compute_sensor(
-            map.grid(),
-            &f.points_sensor,
-            f.pose.translation_m,
-            f.pose.rotation_wxyz,
-            None,
-        )
-        .unwrap();
-        map.apply_update(&u).unwrap();
-    }
-    let mut ot = Vec::new();
-    map.write_ot(&mut ot).unwrap();
-    ot
 }
 
 /// Streams stream frames `js` over one `IngestScans` call, one unacknowledged at a time;
