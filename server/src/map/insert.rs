@@ -573,6 +573,24 @@ pub(crate) fn scan_ends(
     Ok((ko, lo, hi))
 }
 
+/// A brick's per-z-slice words as [`walk_in_brick`] uses them: the saturated-free mask it
+/// skips (read only with `SKIP_SATURATED`) and the free marks it sets.
+pub(crate) trait Slices {
+    fn saturated(&self, z: usize) -> u64;
+    fn mark(&mut self, z: usize, bits: u64);
+}
+
+impl Slices for Hot {
+    #[inline(always)]
+    fn saturated(&self, z: usize) -> u64 {
+        self.words[z][0]
+    }
+    #[inline(always)]
+    fn mark(&mut self, z: usize, bits: u64) {
+        self.words[z][1] |= bits;
+    }
+}
+
 /// Walks the ray inside one brick until it ends or leaves the brick, marking the voxels it
 /// passes (with `SKIP_SATURATED`, not those at clamp min), with the DDA state in scalars
 /// (SPEC §3 loop, ties to z then y). Returns the face it leaves by (`None`: the ray ended)
@@ -585,7 +603,7 @@ pub(crate) fn scan_ends(
 #[inline(always)]
 pub(crate) fn walk_in_brick<const SKIP_SATURATED: bool, const NEAR: bool>(
     walk: &mut Walk,
-    hot: &mut Hot,
+    hot: &mut impl Slices,
     coord: Key,
 ) -> (Option<usize>, bool) {
     // Walk inside this brick until the ray ends or leaves it, with the DDA
@@ -604,14 +622,14 @@ pub(crate) fn walk_in_brick<const SKIP_SATURATED: bool, const NEAR: bool>(
     // changes slice or leaves: no read-modify-write of memory per voxel.
     let mut acc = 0u64;
     let mut sat = if SKIP_SATURATED {
-        hot.words[lz as usize][0]
+        hot.saturated(lz as usize)
     } else {
         0
     };
     macro_rules! flush {
         () => {{
             if acc != 0 {
-                hot.words[lz as usize][1] |= acc;
+                hot.mark(lz as usize, acc);
                 marked = true;
                 acc = 0;
             }
@@ -640,7 +658,7 @@ pub(crate) fn walk_in_brick<const SKIP_SATURATED: bool, const NEAR: bool>(
                 flush!();
                 step!(kz, tz, dz, sz, lz, 4);
                 if SKIP_SATURATED {
-                    sat = hot.words[lz as usize][0];
+                    sat = hot.saturated(lz as usize);
                 }
             }
         } else if ty < tz {
@@ -649,14 +667,14 @@ pub(crate) fn walk_in_brick<const SKIP_SATURATED: bool, const NEAR: bool>(
             flush!();
             step!(kz, tz, dz, sz, lz, 4);
             if SKIP_SATURATED {
-                sat = hot.words[lz as usize][0];
+                sat = hot.saturated(lz as usize);
             }
         }
     };
     // Left by x or y, or ended: the slice's marks are still in the register (after a z
     // step they were stored already).
     if acc != 0 {
-        hot.words[lz as usize][1] |= acc;
+        hot.mark(lz as usize, acc);
         marked = true;
     }
     walk.k = [kx, ky, kz];

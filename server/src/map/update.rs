@@ -10,9 +10,9 @@
 
 use rustc_hash::FxHashMap;
 
-use super::insert::{scan_ends, transform, walk_in_brick, InsertStats, Walk};
+use super::insert::{scan_ends, transform, walk_in_brick, InsertStats, Slices, Walk};
 use super::key::{in_tree, Grid, Key};
-use super::tree::{brick_coord, local_index, pack, Hot};
+use super::tree::{brick_coord, local_index, pack};
 use super::{MapError, OccupancyMap};
 
 /// The voxels one scan marks, grouped by brick (see the module docs).
@@ -22,8 +22,8 @@ pub struct ScanUpdate {
     /// Key bounds of everything marked, so that the tree can grow first.
     lo: Key,
     hi: Key,
-    /// Brick coordinate, free marks (`words[z][1]`), occupied marks per z-slice.
-    bricks: Vec<(Key, Hot, [u64; 8])>,
+    /// The bricks marked, in the order first reached.
+    bricks: Bricks,
     stats: InsertStats,
 }
 
@@ -67,7 +67,7 @@ impl ScanUpdate {
                 loop {
                     let coord = brick_coord(walk.k);
                     let near = (0..3).all(|i| (eb[i] - coord[i]).abs() <= 1);
-                    let hot = &mut bricks[b].1;
+                    let hot = &mut bricks.free[b];
                     let (exit, _) = if near {
                         walk_in_brick::<false, true>(&mut walk, hot, coord)
                     } else {
@@ -91,7 +91,7 @@ impl ScanUpdate {
             if hit {
                 let b = slot(&mut index, &mut bricks, &mut links, brick_coord(ke));
                 let i = local_index(ke);
-                bricks[b].2[i >> 6] |= 1 << (i & 63);
+                bricks.occupied[b].0[i >> 6] |= 1 << (i & 63);
             }
         }
         let mut work = Work { ends, index, links };
@@ -127,7 +127,7 @@ impl ScanUpdate {
 
     /// Bricks the update touches.
     pub fn bricks(&self) -> usize {
-        self.bricks.len()
+        self.bricks.coords.len()
     }
 }
 
@@ -135,13 +135,13 @@ impl Drop for ScanUpdate {
     fn drop(&mut self) {
         let mut bricks = std::mem::take(&mut self.bricks);
         bricks.clear();
-        let n = bricks.capacity();
+        let n = bricks.coords.capacity();
         SPARE_BRICKS.put(bricks, n);
     }
 }
 
 /// Buffers of [`ScanUpdate::compute`] kept for the next one: a scan's tables are megabytes
-/// (4.5 MB of bricks for a VLP-16 rotation), and allocating and freeing them for every frame
+/// (3 MB of bricks for a VLP-16 rotation), and allocating and freeing them for every frame
 /// on the server's many threads made the allocator's resident memory creep up. At most
 /// [`SPARE_SETS`] of each are kept, none over [`SPARE_MAX_ENTRIES`] entries.
 struct Spare<T>(std::sync::Mutex<Vec<T>>);
@@ -186,19 +186,61 @@ struct Work {
 }
 
 static SPARE_WORK: Spare<Work> = Spare::new();
-static SPARE_BRICKS: Spare<Vec<(Key, Hot, [u64; 8])>> = Spare::new();
+static SPARE_BRICKS: Spare<Bricks> = Spare::new();
+
+/// A brick's 512 marks, one word per z-slice (bit `x + 8y`), on one cache line of its own:
+/// the walk goes from brick to brick in no order memory likes, so entering a brick should
+/// cost one line, not the several of a wider entry.
+#[derive(Debug, Clone, Copy, Default)]
+#[repr(align(64))]
+struct Slab([u64; 8]);
+
+impl Slices for Slab {
+    #[inline(always)]
+    fn saturated(&self, _: usize) -> u64 {
+        0
+    }
+    #[inline(always)]
+    fn mark(&mut self, z: usize, bits: u64) {
+        self.0[z] |= bits;
+    }
+}
+
+/// The update's bricks: coordinate, free marks and occupied marks, in parallel tables.
+#[derive(Debug, Clone, Default)]
+struct Bricks {
+    coords: Vec<Key>,
+    free: Vec<Slab>,
+    occupied: Vec<Slab>,
+}
+
+impl Bricks {
+    fn reserve(&mut self, n: usize) {
+        self.coords.reserve(n);
+        self.free.reserve(n);
+        self.occupied.reserve(n);
+    }
+
+    fn clear(&mut self) {
+        self.coords.clear();
+        self.free.clear();
+        self.occupied.clear();
+    }
+}
 
 /// The update's entry for a brick, created when new.
 fn slot(
     index: &mut FxHashMap<u64, u32>,
-    bricks: &mut Vec<(Key, Hot, [u64; 8])>,
+    bricks: &mut Bricks,
     links: &mut Vec<[u32; 6]>,
     coord: Key,
 ) -> usize {
     *index.entry(pack(coord)).or_insert_with(|| {
-        bricks.push((coord, Hot::default(), [0; 8]));
+        bricks.coords.push(coord);
+        bricks.free.push(Slab::default());
+        bricks.occupied.push(Slab::default());
         links.push([u32::MAX; 6]);
-        (bricks.len() - 1) as u32
+        (bricks.coords.len() - 1) as u32
     }) as usize
 }
 
@@ -220,7 +262,9 @@ impl OccupancyMap {
             stats.levels_grown += 1;
         }
         let mut scratch = std::mem::take(&mut self.scratch);
-        for (coord, hot, occ) in &update.bricks {
+        let bricks = &update.bricks;
+        let entries = bricks.coords.iter().zip(&bricks.free).zip(&bricks.occupied);
+        for ((coord, free), occ) in entries {
             let k = coord.map(|c| c << 3);
             let b = self.store.materialize(k, &self.model);
             let m = &mut self.store.marks[b as usize];
@@ -229,11 +273,11 @@ impl OccupancyMap {
                 scratch.touched.push(b);
             }
             let h = &mut self.store.hot[b as usize];
-            for (w, new) in h.words.iter_mut().zip(&hot.words) {
-                w[1] |= new[1];
+            for (w, new) in h.words.iter_mut().zip(&free.0) {
+                w[1] |= new;
             }
             let m = &mut self.store.marks[b as usize];
-            for (w, new) in m.occ.iter_mut().zip(occ) {
+            for (w, new) in m.occ.iter_mut().zip(&occ.0) {
                 *w |= new;
             }
         }
