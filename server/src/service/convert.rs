@@ -5,6 +5,7 @@
 //! `ResourceExhausted` for a frame over the point cap) whose message starts with the
 //! field's path, e.g. `frame.points_xyz_f32: length 13 is not a multiple of 12`.
 
+use std::fmt::{self, Display};
 use std::time::Duration;
 
 use canopy_proto::v1 as pb;
@@ -16,19 +17,40 @@ use crate::plan::{
     Aabb, Objective, Plan, PlanFailure, PlanRequest, PlanStats, Sample, Segment, State, Trajectory,
 };
 
+/// `parent.name`, a field's path: written out only when an error names it, so that a valid
+/// batch of a thousand boxes formats no strings.
+#[derive(Debug, Clone, Copy)]
+struct Member<'a, F>(F, &'a str);
+
+impl<F: Display> Display for Member<'_, F> {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}.{}", self.0, self.1)
+    }
+}
+
+/// `name[index]`, an element of a repeated field (see [`Member`]).
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Item(pub &'static str, pub usize);
+
+impl Display for Item {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}[{}]", self.0, self.1)
+    }
+}
+
 /// How far a rotation's norm may stray from 1.
 pub(crate) const QUATERNION_NORM_TOLERANCE: f64 = 1e-3;
 
-fn invalid(field: &str, what: impl std::fmt::Display) -> Status {
+fn invalid(field: impl Display, what: impl Display) -> Status {
     Status::invalid_argument(format!("{field}: {what}"))
 }
 
 /// A required message field.
-fn required<T>(v: Option<T>, field: &str) -> Result<T, Status> {
+fn required<T>(v: Option<T>, field: impl Display + Copy) -> Result<T, Status> {
     v.ok_or_else(|| invalid(field, "missing"))
 }
 
-fn finite(v: f64, field: &str) -> Result<f64, Status> {
+fn finite(v: f64, field: impl Display + Copy) -> Result<f64, Status> {
     if v.is_finite() {
         Ok(v)
     } else {
@@ -37,7 +59,7 @@ fn finite(v: f64, field: &str) -> Result<f64, Status> {
 }
 
 /// A finite f64 that also fits in f32 (the engine's point precision).
-fn finite_f32(v: f64, field: &str) -> Result<f32, Status> {
+fn finite_f32(v: f64, field: impl Display + Copy) -> Result<f32, Status> {
     let f = finite(v, field)? as f32;
     if f.is_finite() {
         Ok(f)
@@ -47,34 +69,40 @@ fn finite_f32(v: f64, field: &str) -> Result<f32, Status> {
 }
 
 /// A required vector with finite coordinates, metres.
-pub(crate) fn vec3(v: Option<pb::Vec3>, field: &str) -> Result<[f64; 3], Status> {
+pub(crate) fn vec3(v: Option<pb::Vec3>, field: impl Display + Copy) -> Result<[f64; 3], Status> {
     let pb::Vec3 { x, y, z } = required(v, field)?;
     Ok([
-        finite(x, &format!("{field}.x"))?,
-        finite(y, &format!("{field}.y"))?,
-        finite(z, &format!("{field}.z"))?,
+        finite(x, Member(field, "x"))?,
+        finite(y, Member(field, "y"))?,
+        finite(z, Member(field, "z"))?,
     ])
 }
 
 /// [`vec3`] in f32.
-pub(crate) fn vec3_f32(v: Option<pb::Vec3>, field: &str) -> Result<[f32; 3], Status> {
+pub(crate) fn vec3_f32(
+    v: Option<pb::Vec3>,
+    field: impl Display + Copy,
+) -> Result<[f32; 3], Status> {
     let pb::Vec3 { x, y, z } = required(v, field)?;
     Ok([
-        finite_f32(x, &format!("{field}.x"))?,
-        finite_f32(y, &format!("{field}.y"))?,
-        finite_f32(z, &format!("{field}.z"))?,
+        finite_f32(x, Member(field, "x"))?,
+        finite_f32(y, Member(field, "y"))?,
+        finite_f32(z, Member(field, "z"))?,
     ])
 }
 
 /// A required unit quaternion (w, x, y, z): finite, norm 1 within
 /// [`QUATERNION_NORM_TOLERANCE`]. Used as given, not renormalised (as OctoMap does).
-pub(crate) fn quaternion(q: Option<pb::Quaternion>, field: &str) -> Result<[f32; 4], Status> {
+pub(crate) fn quaternion(
+    q: Option<pb::Quaternion>,
+    field: impl Display + Copy,
+) -> Result<[f32; 4], Status> {
     let pb::Quaternion { w, x, y, z } = required(q, field)?;
     let wxyz = [
-        finite_f32(w, &format!("{field}.w"))?,
-        finite_f32(x, &format!("{field}.x"))?,
-        finite_f32(y, &format!("{field}.y"))?,
-        finite_f32(z, &format!("{field}.z"))?,
+        finite_f32(w, Member(field, "w"))?,
+        finite_f32(x, Member(field, "x"))?,
+        finite_f32(y, Member(field, "y"))?,
+        finite_f32(z, Member(field, "z"))?,
     ];
     let norm = (w * w + x * x + y * y + z * z).sqrt();
     if (norm - 1.0).abs() > QUATERNION_NORM_TOLERANCE {
@@ -89,10 +117,13 @@ pub(crate) fn quaternion(q: Option<pb::Quaternion>, field: &str) -> Result<[f32;
 }
 
 /// A box's min and max corners, metres, with `min <= max` on every axis.
-pub(crate) fn box_m(b: Option<pb::Box>, field: &str) -> Result<([f64; 3], [f64; 3]), Status> {
+pub(crate) fn box_m(
+    b: Option<pb::Box>,
+    field: impl Display + Copy,
+) -> Result<([f64; 3], [f64; 3]), Status> {
     let pb::Box { min_m, max_m } = required(b, field)?;
-    let min = vec3(min_m, &format!("{field}.min_m"))?;
-    let max = vec3(max_m, &format!("{field}.max_m"))?;
+    let min = vec3(min_m, Member(field, "min_m"))?;
+    let max = vec3(max_m, Member(field, "max_m"))?;
     for (axis, name) in ["x", "y", "z"].iter().enumerate() {
         if min[axis] > max[axis] {
             return Err(invalid(
@@ -257,24 +288,24 @@ pub(crate) struct RayCast {
     pub ignore_unknown: bool,
 }
 
-pub(crate) fn ray(r: pb::Ray, field: &str) -> Result<RayCast, Status> {
+pub(crate) fn ray(r: pb::Ray, field: impl Display + Copy) -> Result<RayCast, Status> {
     let pb::Ray {
         origin_world_m,
         direction_world,
         max_range_m,
         ignore_unknown,
     } = r;
-    let origin_m = vec3_f32(origin_world_m, &format!("{field}.origin_world_m"))?;
-    let direction = vec3_f32(direction_world, &format!("{field}.direction_world"))?;
+    let origin_m = vec3_f32(origin_world_m, Member(field, "origin_world_m"))?;
+    let direction = vec3_f32(direction_world, Member(field, "direction_world"))?;
     if direction == [0.0; 3] {
         return Err(invalid(
-            &format!("{field}.direction_world"),
+            Member(field, "direction_world"),
             "must be non-zero",
         ));
     }
     if !(max_range_m.is_finite() && max_range_m > 0.0) {
         return Err(invalid(
-            &format!("{field}.max_range_m"),
+            Member(field, "max_range_m"),
             format_args!("must be finite and > 0, got {max_range_m}"),
         ));
     }
@@ -297,7 +328,7 @@ pub(crate) enum Format {
 
 /// A `MapFormat` given as prost's raw `i32`: BT or OT; unspecified and unknown values are
 /// rejected.
-pub(crate) fn format(v: i32, field: &str) -> Result<Format, Status> {
+pub(crate) fn format(v: i32, field: impl Display + Copy) -> Result<Format, Status> {
     match pb::MapFormat::try_from(v) {
         Ok(pb::MapFormat::Bt) => Ok(Format::Bt),
         Ok(pb::MapFormat::Ot) => Ok(Format::Ot),
@@ -476,7 +507,10 @@ pub(crate) const MIN_SAMPLE_INTERVAL_S: f64 = 1e-3;
 
 /// A required kinematic state: a finite position, and a finite velocity and acceleration
 /// that are zero when absent.
-fn kinematic_state(s: Option<pb::KinematicState>, field: &str) -> Result<State, Status> {
+fn kinematic_state(
+    s: Option<pb::KinematicState>,
+    field: impl Display + Copy,
+) -> Result<State, Status> {
     let pb::KinematicState {
         position_m,
         velocity_mps,
@@ -484,17 +518,17 @@ fn kinematic_state(s: Option<pb::KinematicState>, field: &str) -> Result<State, 
     } = required(s, field)?;
     let zero_if_absent = |v: Option<pb::Vec3>, name: &str| match v {
         None => Ok([0.0; 3]),
-        Some(v) => vec3(Some(v), &format!("{field}.{name}")),
+        Some(v) => vec3(Some(v), Member(field, name)),
     };
     Ok(State {
-        position_m: vec3(position_m, &format!("{field}.position_m"))?,
+        position_m: vec3(position_m, Member(field, "position_m"))?,
         velocity_mps: zero_if_absent(velocity_mps, "velocity_mps")?,
         acceleration_mps2: zero_if_absent(acceleration_mps2, "acceleration_mps2")?,
     })
 }
 
 /// A required limit: finite and > 0.
-fn positive(v: f64, field: &str) -> Result<f64, Status> {
+fn positive(v: f64, field: impl Display + Copy) -> Result<f64, Status> {
     if v.is_finite() && v > 0.0 {
         Ok(v)
     } else {
@@ -506,7 +540,7 @@ fn positive(v: f64, field: &str) -> Result<f64, Status> {
 }
 
 /// A value whose 0 means the default (`None`); otherwise finite and > 0.
-fn positive_or_default(v: f64, field: &str) -> Result<Option<f64>, Status> {
+fn positive_or_default(v: f64, field: impl Display + Copy) -> Result<Option<f64>, Status> {
     if v == 0.0 {
         Ok(None)
     } else if v.is_finite() && v > 0.0 {
