@@ -77,6 +77,9 @@ pub(crate) struct MapServer {
     /// One permit per open ingest stream; none left: the next stream is refused.
     ingest_streams: Arc<Semaphore>,
     max_ingest_streams: usize,
+    /// Taken before the write lock, so that at most one writer waits in the lock's queue:
+    /// a reader then waits for one apply step, not for every writer queued before it.
+    writer_gate: Arc<std::sync::Mutex<()>>,
 }
 
 /// A store failure as a status: the frame or change was not made durable, so it is not
@@ -128,6 +131,7 @@ impl MapServer {
                 max_ingest_streams.min(Semaphore::MAX_PERMITS),
             )),
             max_ingest_streams,
+            writer_gate: Arc::default(),
         }
     }
 
@@ -205,8 +209,9 @@ impl MapServer {
     }
 
     // The lock is tokio's, which is fair (first come, first served): a reader that comes
-    // after a waiting writer waits for that one apply step, not for every writer behind
-    // it, as it would with a writer-preferring lock under a steady ingest load. Both are
+    // after a waiting writer waits for that apply step, not for every writer behind it, as
+    // it would with a writer-preferring lock under a steady ingest load. Writers queue on
+    // `writer_gate` before the lock, so at most one is ever ahead of a reader. Both are
     // called only on the blocking pool.
     pub(super) fn read(&self) -> Result<RwLockReadGuard<'_, Shared>, Status> {
         let start = Instant::now();
@@ -218,6 +223,10 @@ impl MapServer {
     /// The write lock; the hold time is recorded when the guard is dropped.
     fn write(&self) -> Result<WriteGuard<'_>, Status> {
         let start = Instant::now();
+        let gate = self
+            .writer_gate
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
         let guard = self.shared.blocking_write();
         let acquired = Instant::now();
         self.metrics
@@ -225,6 +234,7 @@ impl MapServer {
             .observe(acquired.duration_since(start));
         Ok(WriteGuard {
             guard,
+            _gate: gate,
             acquired,
             metrics: &self.metrics,
         })
@@ -426,7 +436,10 @@ fn snapshot_thread(
 
 /// The map's write guard; records the hold time in the metrics when dropped.
 struct WriteGuard<'a> {
+    // Declared before the gate: dropped first, so the lock is free when the next writer
+    // passes the gate.
     guard: RwLockWriteGuard<'a, Shared>,
+    _gate: std::sync::MutexGuard<'a, ()>,
     acquired: Instant,
     metrics: &'a Metrics,
 }
@@ -582,7 +595,7 @@ impl MapService for MapServer {
             let boxes = boxes
                 .into_iter()
                 .enumerate()
-                .map(|(i, b)| convert::box_m(Some(b), &format!("boxes[{i}]")))
+                .map(|(i, b)| convert::box_m(Some(b), convert::Item("boxes", i)))
                 .collect::<Result<Vec<_>, _>>()?;
             let shared = server.read()?;
             let states = boxes
@@ -623,7 +636,7 @@ impl MapService for MapServer {
             let points = points_world_m
                 .into_iter()
                 .enumerate()
-                .map(|(i, p)| convert::vec3(Some(p), &format!("points_world_m[{i}]")))
+                .map(|(i, p)| convert::vec3(Some(p), convert::Item("points_world_m", i)))
                 .collect::<Result<Vec<_>, _>>()?;
             let shared = server.read()?;
             let model = *shared.map.model();
@@ -661,7 +674,7 @@ impl MapService for MapServer {
             let rays = rays
                 .into_iter()
                 .enumerate()
-                .map(|(i, r)| convert::ray(r, &format!("rays[{i}]")))
+                .map(|(i, r)| convert::ray(r, convert::Item("rays", i)))
                 .collect::<Result<Vec<_>, _>>()?;
             let shared = server.read()?;
             let results = rays
@@ -852,5 +865,58 @@ impl MapService for MapServer {
             server.replace(map).map(Response::new)
         })
         .await
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::Mutex;
+
+    fn server() -> MapServer {
+        let limits = Limits {
+            model: SensorModel::default(),
+            default_max_range_m: None,
+            max_points_per_frame: 1000,
+            max_import_bytes: 1 << 20,
+            max_batch: 100,
+            max_plan_deadline: Duration::from_secs(1),
+        };
+        let map = OccupancyMap::new(0.1).expect("a valid resolution");
+        MapServer::new(map, 0, 0, limits, None, Arc::default(), 4)
+    }
+
+    /// Three writers want the map while one holds it, then a reader comes: the reader must
+    /// get in before the last of them (a fair lock alone would queue it behind all three).
+    /// The sleeps only let each thread reach its wait; the check is on the order.
+    #[test]
+    fn a_reader_waits_for_at_most_one_queued_writer() {
+        let server = server();
+        let order = Arc::new(Mutex::new(Vec::new()));
+        let held = server.write().expect("the write lock");
+        let settle = || std::thread::sleep(Duration::from_millis(100));
+        std::thread::scope(|scope| {
+            for name in ["writer 1", "writer 2", "writer 3"] {
+                let (server, order) = (&server, Arc::clone(&order));
+                scope.spawn(move || {
+                    let _w = server.write().expect("the write lock");
+                    order.lock().expect("not poisoned").push(name);
+                });
+            }
+            settle();
+            let (reader, order2) = (&server, Arc::clone(&order));
+            scope.spawn(move || {
+                let _r = reader.read().expect("the read lock");
+                order2.lock().expect("not poisoned").push("reader");
+            });
+            settle();
+            drop(held);
+        });
+        let order = order.lock().expect("not poisoned").clone();
+        let reader = order.iter().position(|&n| n == "reader");
+        assert!(
+            reader.is_some_and(|i| i < 3),
+            "the reader waited behind every queued writer: {order:?}"
+        );
     }
 }
