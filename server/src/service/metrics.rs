@@ -150,7 +150,7 @@ impl Metrics {
         histogram(
             &mut out,
             "canopy_write_lock_wait_seconds",
-            "Waiting for the map's write lock.",
+            "Waiting for the writers' turn and the map's write lock.",
             &self.write_lock_wait,
         );
         histogram(
