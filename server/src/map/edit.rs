@@ -69,6 +69,7 @@ impl OccupancyMap {
             }
         }
         self.store.finish_update(&touched);
+        self.changes.record_all();
         Ok((0..3)
             .map(|i| (i64::from(hi[i]) - i64::from(lo[i]) + 1) as u64)
             .product())

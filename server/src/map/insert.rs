@@ -331,6 +331,7 @@ impl OccupancyMap {
         let model = self.model;
         let mut changed = std::mem::take(&mut scratch.changed);
         let mut values = std::mem::take(&mut scratch.values);
+        let mut logged = Vec::new();
         for &b in &scratch.touched {
             let hot = &mut self.store.hot[b as usize];
             let marks = &mut self.store.marks[b as usize];
@@ -354,6 +355,9 @@ impl OccupancyMap {
                 brick.apply(up, &model, hot, &mut values)
             };
             stats.voxels_updated += n;
+            if n > 0 {
+                logged.push(super::tree::pack(brick.coord));
+            }
             // A brick expanded from a pruned leaf and left unchanged is still uniform: it
             // (and the nodes expanded above it) must be pruned again.
             let s = brick.summary;
@@ -363,6 +367,10 @@ impl OccupancyMap {
         }
         scratch.values = values;
         scratch.touched.clear();
+        // A batch that changed no value leaves the map in the state its stamp names.
+        if !logged.is_empty() {
+            self.changes.record(logged);
+        }
         self.store.finish_update(&changed);
         changed.clear();
         scratch.changed = changed;

@@ -19,6 +19,7 @@
 //! assert_eq!(map.query_box([0.0, 1.0, 0.0], [1.0, 2.0, 1.0]).unwrap(), BoxState::Unknown);
 //! ```
 
+mod changes;
 mod compare;
 mod edit;
 mod insert;
@@ -82,6 +83,8 @@ pub struct OccupancyMap {
     model: SensorModel,
     store: Store,
     scratch: insert::Scratch,
+    /// Which bricks each batch of changes touched, for [`ScanUpdate::set_aside_unchanged`].
+    changes: changes::Changes,
 }
 
 impl OccupancyMap {
@@ -98,6 +101,7 @@ impl OccupancyMap {
             model,
             store: Store::new(OCTOMAP_DEPTH),
             scratch: insert::Scratch::default(),
+            changes: changes::Changes::default(),
         })
     }
 
@@ -129,5 +133,6 @@ impl OccupancyMap {
     /// Forgets everything (keeps resolution and model).
     pub fn clear(&mut self) {
         self.store = Store::new(OCTOMAP_DEPTH);
+        self.changes.record_all();
     }
 }
