@@ -7,12 +7,18 @@
 //! [`OccupancyMap::insert_scan`] of the same scan would give at that point. (The price:
 //! without the map there is no early termination, so every voxel of every ray is marked;
 //! applying leaves saturated voxels unchanged.)
+//!
+//! Re-observed space costs the apply step a visit to every brick the scan crosses, only to
+//! find that nothing changes. [`ScanUpdate::set_aside_unchanged`] finds those bricks
+//! beforehand, under a read lock in the service, and the apply step then only looks up in
+//! the map's change log which bricks changed since that check: those few are applied
+//! after all, so the result stays exact.
 
 use rustc_hash::FxHashMap;
 
 use super::insert::{scan_ends, transform, walk_in_brick, InsertStats, Slices, Walk};
 use super::key::{in_tree, Grid, Key};
-use super::tree::{brick_coord, local_index, pack};
+use super::tree::{brick_coord, local_index, pack, BrickUpdate, Found};
 use super::{MapError, OccupancyMap};
 
 /// The voxels one scan marks, grouped by brick (see the module docs).
@@ -24,8 +30,25 @@ pub struct ScanUpdate {
     hi: Key,
     /// The bricks marked, in the order first reached.
     bricks: Bricks,
+    /// What [`Self::set_aside_unchanged`] found.
+    aside: Option<Aside>,
     stats: InsertStats,
 }
+
+/// The bricks found unchanged by [`ScanUpdate::set_aside_unchanged`].
+#[derive(Debug, Clone)]
+struct Aside {
+    /// The map state they were checked against (the first chunk's).
+    stamp: u64,
+    /// Entries applied in any case, in table order.
+    keep: Vec<u32>,
+    /// Per entry: set aside.
+    set: Vec<bool>,
+}
+
+/// Bricks checked per loan of the map in [`ScanUpdate::set_aside_unchanged`]: about half
+/// a millisecond of read-lock hold.
+const CHECK_CHUNK: usize = 4096;
 
 impl ScanUpdate {
     /// Computes the update of one scan of world-frame points seen from `origin_world`
@@ -39,7 +62,6 @@ impl ScanUpdate {
         let mut stats = InsertStats::default();
         let Work {
             mut ends,
-            mut index,
             mut links,
         } = SPARE_WORK.take().unwrap_or_default();
         let mut bricks = SPARE_BRICKS.take().unwrap_or_default();
@@ -54,7 +76,6 @@ impl ScanUpdate {
         // Sized up front: a LiDAR scan touches about one brick per point (21,637 for the
         // 22,591 returns of the VLP-16 rotation), and regrowing copies every entry.
         let guess = ends.len().clamp(64, 1 << 20);
-        index.reserve(guess);
         bricks.reserve(guess);
         // Face neighbours found so far, as in the map's own walk.
         links.reserve(guess);
@@ -63,7 +84,7 @@ impl ScanUpdate {
             if ke != ko {
                 let mut walk = Walk::new(res, origin_world, end, ko, ke);
                 let eb = brick_coord(ke);
-                let mut b = slot(&mut index, &mut bricks, &mut links, brick_coord(ko));
+                let mut b = slot(&mut bricks, &mut links, brick_coord(ko));
                 loop {
                     let coord = brick_coord(walk.k);
                     let near = (0..3).all(|i| (eb[i] - coord[i]).abs() <= 1);
@@ -81,7 +102,7 @@ impl ScanUpdate {
                     b = if n != u32::MAX {
                         n as usize
                     } else {
-                        let n = slot(&mut index, &mut bricks, &mut links, brick_coord(walk.k));
+                        let n = slot(&mut bricks, &mut links, brick_coord(walk.k));
                         links[b][face] = n as u32;
                         links[n][face ^ 1] = b as u32;
                         n
@@ -89,14 +110,13 @@ impl ScanUpdate {
                 }
             }
             if hit {
-                let b = slot(&mut index, &mut bricks, &mut links, brick_coord(ke));
+                let b = slot(&mut bricks, &mut links, brick_coord(ke));
                 let i = local_index(ke);
                 bricks.occupied[b].0[i >> 6] |= 1 << (i & 63);
             }
         }
-        let mut work = Work { ends, index, links };
+        let mut work = Work { ends, links };
         work.ends.clear();
-        work.index.clear();
         work.links.clear();
         let n = work.links.capacity().max(work.ends.capacity());
         SPARE_WORK.put(work, n);
@@ -105,6 +125,7 @@ impl ScanUpdate {
             lo,
             hi,
             bricks,
+            aside: None,
             stats,
         })
     }
@@ -128,6 +149,57 @@ impl ScanUpdate {
     /// Bricks the update touches.
     pub fn bricks(&self) -> usize {
         self.bricks.coords.len()
+    }
+
+    /// Bricks [`Self::set_aside_unchanged`] set aside.
+    pub fn set_aside(&self) -> usize {
+        self.aside
+            .as_ref()
+            .map_or(0, |a| self.bricks.coords.len() - a.keep.len())
+    }
+
+    /// Finds the bricks this update would not change in the map as it is now (every miss
+    /// on a voxel at clamp min, every hit on a voxel at clamp max: space seen before), so
+    /// that [`OccupancyMap::apply_update`] skips them unless the map's change log says
+    /// they changed since. The result of applying stays exactly that of `insert_scan`,
+    /// whatever happens to the map in between (a reset or import included).
+    ///
+    /// `with_map` lends the map for one step of the check (in the service, one read-lock
+    /// hold); it is called once per [`CHECK_CHUNK`] bricks. The check stops after the
+    /// first step when less than half of its bricks were unchanged: new space, where it
+    /// would only cost time.
+    pub fn set_aside_unchanged(&mut self, mut with_map: impl FnMut(&mut dyn FnMut(&OccupancyMap))) {
+        let n = self.bricks.coords.len();
+        let mut set = vec![false; n];
+        let mut stamp = None;
+        let mut start = 0;
+        while start < n {
+            let end = (start + CHECK_CHUNK).min(n);
+            let mut lent = false;
+            let (bricks, res) = (&self.bricks, self.resolution_m);
+            with_map(&mut |map| {
+                if map.resolution_m() != res {
+                    return;
+                }
+                lent = true;
+                stamp.get_or_insert(map.changes.stamp());
+                for (i, s) in set.iter_mut().enumerate().take(end).skip(start) {
+                    *s = map.unchanged_by_brick(bricks, i);
+                }
+            });
+            if !lent {
+                return;
+            }
+            if start == 0 && 2 * set[..end].iter().filter(|&&s| s).count() < end {
+                return;
+            }
+            start = end;
+        }
+        let Some(stamp) = stamp else {
+            return;
+        };
+        let keep = (0..n as u32).filter(|&i| !set[i as usize]).collect();
+        self.aside = Some(Aside { stamp, keep, set });
     }
 }
 
@@ -181,7 +253,6 @@ impl<T> Spare<T> {
 #[derive(Default)]
 struct Work {
     ends: Vec<([f32; 3], Key, bool)>,
-    index: FxHashMap<u64, u32>,
     links: Vec<[u32; 6]>,
 }
 
@@ -206,22 +277,26 @@ impl Slices for Slab {
     }
 }
 
-/// The update's bricks: coordinate, free marks and occupied marks, in parallel tables.
+/// The update's bricks: coordinate, free marks and occupied marks, in parallel tables,
+/// and the entry of each packed coordinate.
 #[derive(Debug, Clone, Default)]
 struct Bricks {
     coords: Vec<Key>,
     free: Vec<Slab>,
     occupied: Vec<Slab>,
+    index: FxHashMap<u64, u32>,
 }
 
 impl Bricks {
     fn reserve(&mut self, n: usize) {
+        self.index.reserve(n);
         self.coords.reserve(n);
         self.free.reserve(n);
         self.occupied.reserve(n);
     }
 
     fn clear(&mut self) {
+        self.index.clear();
         self.coords.clear();
         self.free.clear();
         self.occupied.clear();
@@ -229,19 +304,16 @@ impl Bricks {
 }
 
 /// The update's entry for a brick, created when new.
-fn slot(
-    index: &mut FxHashMap<u64, u32>,
-    bricks: &mut Bricks,
-    links: &mut Vec<[u32; 6]>,
-    coord: Key,
-) -> usize {
-    *index.entry(pack(coord)).or_insert_with(|| {
+fn slot(bricks: &mut Bricks, links: &mut Vec<[u32; 6]>, coord: Key) -> usize {
+    let next = bricks.coords.len() as u32;
+    let b = *bricks.index.entry(pack(coord)).or_insert(next);
+    if b == next {
         bricks.coords.push(coord);
         bricks.free.push(Slab::default());
         bricks.occupied.push(Slab::default());
         links.push([u32::MAX; 6]);
-        (bricks.coords.len() - 1) as u32
-    }) as usize
+    }
+    b as usize
 }
 
 impl OccupancyMap {
@@ -263,8 +335,31 @@ impl OccupancyMap {
         }
         let mut scratch = std::mem::take(&mut self.scratch);
         let bricks = &update.bricks;
-        let entries = bricks.coords.iter().zip(&bricks.free).zip(&bricks.occupied);
-        for ((coord, free), occ) in entries {
+        // With bricks set aside: the others, and those of the set-aside ones changed since
+        // the check. Without (or when the log cannot say what changed): all.
+        let mut changed = Vec::new();
+        let keep = update.aside.as_ref().and_then(|a| {
+            let since = self.changes.since(a.stamp)?;
+            changed.extend(
+                since
+                    .filter_map(|c| bricks.index.get(&c).copied())
+                    .filter(|&i| a.set[i as usize]),
+            );
+            changed.sort_unstable();
+            changed.dedup();
+            Some(&a.keep)
+        });
+        let all: Vec<u32>;
+        let order = match keep {
+            Some(keep) => keep.iter().chain(&changed),
+            None => {
+                all = (0..bricks.coords.len() as u32).collect();
+                all.iter().chain(&changed)
+            }
+        };
+        for &i in order {
+            let i = i as usize;
+            let (coord, free, occ) = (&bricks.coords[i], &bricks.free[i], &bricks.occupied[i]);
             let k = coord.map(|c| c << 3);
             let b = self.store.materialize(k, &self.model);
             let m = &mut self.store.marks[b as usize];
@@ -284,5 +379,24 @@ impl OccupancyMap {
         self.apply_marks(&mut scratch, &mut stats);
         self.scratch = scratch;
         Ok(stats)
+    }
+
+    /// Whether the update's entry `i` would change nothing here: the map holds that brick
+    /// (a pruned leaf is left to the apply step) and every miss falls on a voxel at clamp
+    /// min, every hit on one at clamp max.
+    fn unchanged_by_brick(&self, bricks: &Bricks, i: usize) -> bool {
+        let k = bricks.coords[i].map(|c| c << 3);
+        if !in_tree(k, self.store.depth) {
+            return false;
+        }
+        let Found::Brick(b) = self.store.find(k) else {
+            return false;
+        };
+        let (free, occ) = (&bricks.free[i].0, &bricks.occupied[i].0);
+        let free: [u64; 8] = std::array::from_fn(|z| free[z] & !occ[z]);
+        let up = BrickUpdate { free: &free, occ };
+        self.store
+            .brick(b)
+            .unchanged_by(up, &self.model, &self.store.hot[b as usize])
     }
 }

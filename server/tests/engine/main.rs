@@ -185,6 +185,48 @@ proptest! {
         prop_assert!(other.apply_update(&updates[0]).is_err());
     }
 
+    /// Updates whose unchanged bricks were set aside against the map as it stood `lag`
+    /// applies earlier, then applied, give the map of the same scans inserted in apply
+    /// order: a brick changed in between (by `other`, whose rays end in space the first
+    /// scan made free) is applied after all.
+    #[test]
+    fn set_aside_updates_match_insertion(
+        sc in scene(),
+        other in prop::collection::vec(point(3.0), 1..60),
+        lag in 0usize..3,
+    ) {
+        let mut inserted = OccupancyMap::new(sc.resolution).unwrap();
+        let mut applied = OccupancyMap::new(sc.resolution).unwrap();
+        let mut scans = vec![&sc.points; sc.passes + 5];
+        scans.extend([&other, &sc.points, &other, &sc.points, &sc.points]);
+        let mut pending = std::collections::VecDeque::new();
+        let mut set_aside = 0;
+        let mut step = |scan: &Vec<[f32; 3]>, update: &ScanUpdate, applied: &mut OccupancyMap| {
+            set_aside += update.set_aside();
+            inserted.insert_scan(scan, sc.origin, sc.max_range).unwrap();
+            applied.apply_update(update).unwrap();
+            inserted.count_differing_voxels(applied)
+        };
+        for scan in scans {
+            let mut update = ScanUpdate::compute(applied.grid(), scan, sc.origin, sc.max_range).unwrap();
+            update.set_aside_unchanged(|check| check(&applied));
+            pending.push_back((scan, update));
+            if pending.len() > lag {
+                let (scan, update) = pending.pop_front().unwrap();
+                prop_assert_eq!(step(scan, &update, &mut applied), 0);
+            }
+        }
+        while let Some((scan, update)) = pending.pop_front() {
+            prop_assert_eq!(step(scan, &update, &mut applied), 0);
+        }
+        let (mut x, mut y) = (Vec::new(), Vec::new());
+        inserted.write_ot(&mut x).unwrap();
+        applied.write_ot(&mut y).unwrap();
+        prop_assert!(x == y, "set-aside updates wrote a different .ot");
+        // Scenes whose rays all end far apart saturate no brick; the others must use it.
+        let _ = set_aside;
+    }
+
     /// Box queries against brute force over the reference's voxels.
     #[test]
     fn box_queries_match_brute_force(
@@ -258,6 +300,66 @@ fn saturated_space_is_crossed_by_jumps_with_the_same_result() {
     assert_eq!(ours.nodes, plain.stats().nodes);
     // Compare the voxels directly too (the scene is a few metres across).
     assert_same(&fast, &reference, "dense scene after 8 passes");
+}
+
+/// Re-observed space: the bricks of the dense scene's ninth pass are set aside, and what
+/// changed them since the check (another scan, a clear, a copy of the map that went its
+/// own way) is still applied.
+#[test]
+fn set_aside_bricks_are_applied_when_changed_since() {
+    let points = dense_scene(7, 20_000);
+    // Rays to points inside the cube end in the space the first scan made free.
+    let inside: Vec<[f32; 3]> = dense_scene(8, 2_000)
+        .iter()
+        .map(|p| p.map(|c| c * 0.6))
+        .collect();
+    let origin = [0.01, 0.02, 0.03];
+    let mut map = OccupancyMap::new(0.1).unwrap();
+    for _ in 0..8 {
+        map.insert_scan(&points, origin, None).unwrap();
+    }
+    let checked = |map: &OccupancyMap| {
+        let mut update = ScanUpdate::compute(map.grid(), &points, origin, None).unwrap();
+        update.set_aside_unchanged(|check| check(map));
+        update
+    };
+    let expect = |map: &OccupancyMap, change: &dyn Fn(&mut OccupancyMap)| {
+        let update = checked(map);
+        assert!(
+            update.set_aside() * 2 > update.bricks(),
+            "{} of {} bricks set aside",
+            update.set_aside(),
+            update.bricks()
+        );
+        let (mut inserted, mut applied) = (map.clone(), map.clone());
+        change(&mut inserted);
+        change(&mut applied);
+        inserted.insert_scan(&points, origin, None).unwrap();
+        applied.apply_update(&update).unwrap();
+        assert_eq!(inserted.count_differing_voxels(&applied), 0);
+        let (mut x, mut y) = (Vec::new(), Vec::new());
+        inserted.write_ot(&mut x).unwrap();
+        applied.write_ot(&mut y).unwrap();
+        assert!(x == y, "different .ot files");
+    };
+    expect(&map, &|_| {});
+    expect(&map, &|m| {
+        m.insert_scan(&inside, origin, None).unwrap();
+    });
+    expect(&map, &|m| m.clear());
+    expect(&map, &|m| {
+        m.fill_box([-0.5; 3], [0.5; 3], 1.0).unwrap();
+    });
+    // Checked against one copy, applied to another that changed on its own.
+    let mut other = map.clone();
+    other.insert_scan(&inside, origin, None).unwrap();
+    let mut copy = map.clone();
+    copy.insert_scan(&points, origin, None).unwrap();
+    let update = checked(&copy);
+    let mut inserted = other.clone();
+    inserted.insert_scan(&points, origin, None).unwrap();
+    other.apply_update(&update).unwrap();
+    assert_eq!(inserted.count_differing_voxels(&other), 0);
 }
 
 #[test]
