@@ -271,7 +271,11 @@ impl MapServer {
         let encoded = logged.map(|_| record.encode());
         let grid = *self.read()?.map.grid();
         let walk = Instant::now();
-        let update = compute(&grid)?;
+        let mut update = compute(&grid)?;
+        // Bricks the frame leaves as they are (space seen before) are found now, under
+        // short read-lock holds, so the write lock is held only for the others; the apply
+        // step still applies any of them changed since (see `ScanUpdate`).
+        update.set_aside_unchanged(|check| check(&self.shared.blocking_read().map));
         self.metrics.insert.observe(walk.elapsed());
         let mut shared = self.write()?;
         if let Some(store) = logged {
@@ -315,6 +319,9 @@ impl MapServer {
                 (stats.points_nonfinite + stats.points_out_of_bounds) as u64,
                 Relaxed,
             );
+            m.update_bricks.fetch_add(update.bricks() as u64, Relaxed);
+            m.update_bricks_set_aside
+                .fetch_add(update.set_aside() as u64, Relaxed);
             m.map_version.fetch_max(version, Relaxed);
         }
         self.snapshot_if_due(version);

@@ -72,7 +72,12 @@ pub(crate) struct Metrics {
     pub(crate) frames_ingested: AtomicU64,
     pub(crate) points_ingested: AtomicU64,
     pub(crate) points_skipped: AtomicU64,
-    /// Walking a frame's rays and building its update (no lock held).
+    /// Bricks in the updates of applied frames, and those of them set aside beforehand as
+    /// unchanged (so the apply step skipped them).
+    pub(crate) update_bricks: AtomicU64,
+    pub(crate) update_bricks_set_aside: AtomicU64,
+    /// Walking a frame's rays and building its update (no lock held), then finding the
+    /// bricks it leaves unchanged (short read-lock holds).
     pub(crate) insert: Histogram,
     /// Applying an update to the map (under the write lock).
     pub(crate) apply: Histogram,
@@ -135,10 +140,22 @@ impl Metrics {
             "Points of applied frames skipped (non-finite or out of the map's bounds).",
             &self.points_skipped,
         );
+        counter(
+            &mut out,
+            "canopy_update_bricks_total",
+            "Bricks (8x8x8 voxels) in the updates of applied frames.",
+            &self.update_bricks,
+        );
+        counter(
+            &mut out,
+            "canopy_update_bricks_set_aside_total",
+            "Bricks of those found unchanged before the write lock (the apply step skips them unless they changed since).",
+            &self.update_bricks_set_aside,
+        );
         histogram(
             &mut out,
             "canopy_insert_seconds",
-            "Ray walk and update build per frame, outside the lock.",
+            "Ray walk, update build and the read-locked check for bricks it leaves unchanged, per frame, outside the write lock.",
             &self.insert,
         );
         histogram(

@@ -101,6 +101,27 @@ async fn metrics_count_frames_points_and_queries() {
         assert!(body.contains("# TYPE canopy_frames_ingested_total counter"));
         assert!(body.contains("# TYPE canopy_apply_seconds histogram"));
 
+        // The same frame again and again: once its voxels are saturated, its bricks are
+        // found unchanged before the write lock.
+        assert_eq!(v("canopy_update_bricks_set_aside_total"), 0.0);
+        let first = v("canopy_update_bricks_total");
+        assert!(first > 0.0);
+        let again: Vec<_> = (2..12)
+            .map(|seq| world_frame("s", seq, [0.0; 3], &points))
+            .collect();
+        let (acks, end) = ingest(&mut client, again).await;
+        assert!(end.is_none(), "{end:?}");
+        assert_eq!(acks.len(), 10);
+        let (_, body) = get(metrics_addr, "/metrics").await;
+        let s = samples(&body);
+        let set_aside = s["canopy_update_bricks_set_aside_total"];
+        let total = s["canopy_update_bricks_total"];
+        assert_eq!(total, 11.0 * first);
+        assert!(
+            set_aside >= 4.0 * first && set_aside <= total,
+            "{set_aside} of {total} bricks set aside"
+        );
+
         let (status, _) = get(metrics_addr, "/nope").await;
         assert_eq!(status, "HTTP/1.1 404 Not Found");
         server.stop().await;

@@ -495,6 +495,63 @@ async fn concurrent_ingest_matches_engine_in_ack_order() {
     .await;
 }
 
+/// Two writers replay the VLP-16 rotation over and over, as `canopy load` does; every
+/// other frame of the second has its points drawn in to 60 % of their range, so its hits
+/// fall in space the first writer's frames have made free. Once that space is saturated,
+/// each frame's unchanged bricks are set aside before the write lock, often against a map
+/// the other writer changes before the frame is applied: the map must still be the
+/// engine's fed the frames in acknowledgement order.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_rotation_replayed_by_two_writers_matches_engine_in_ack_order() {
+    bounded(async {
+        let server = Server::start(ServiceConfig::default()).await;
+        let rotation = recording_frames("velodyne_vlp16", "vlp16", 1).remove(0);
+        let mut near = rotation.clone();
+        near.points_xyz_f32 = pack(
+            &unpack(&rotation.points_xyz_f32)
+                .iter()
+                .map(|p| p.map(|c| c * 0.6))
+                .collect::<Vec<_>>(),
+        );
+        let replay = |sensor: &str, other: &pb::Frame| -> Vec<pb::Frame> {
+            (0..16u64)
+                .map(|i| {
+                    let mut f = if i % 2 == 1 { other } else { &rotation }.clone();
+                    f.sensor_id = sensor.to_string();
+                    f.sequence = i;
+                    f
+                })
+                .collect()
+        };
+        let (a, b) = (replay("a", &rotation), replay("b", &near));
+        let (mut ca, mut cb) = (server.client().await, server.client().await);
+        let (fa, fb) = (a.clone(), b.clone());
+        let wa = tokio::spawn(async move { ingest(&mut ca, fa).await });
+        let wb = tokio::spawn(async move { ingest(&mut cb, fb).await });
+        let (acks_a, end_a) = wa.await.unwrap();
+        let (acks_b, end_b) = wb.await.unwrap();
+        assert!(end_a.is_none() && end_b.is_none(), "{end_a:?} {end_b:?}");
+        let mut order: Vec<(u64, &pb::Frame)> = acks_a
+            .iter()
+            .zip(&a)
+            .chain(acks_b.iter().zip(&b))
+            .map(|(ack, f)| (ack.map_version, f))
+            .collect();
+        order.sort_by_key(|&(v, _)| v);
+        let mut engine = OccupancyMap::new(0.1).unwrap();
+        for (_, f) in &order {
+            apply(&mut engine, f);
+        }
+        let mut client = server.client().await;
+        assert!(
+            export(&mut client, pb::MapFormat::Ot).await == ot(&engine),
+            "the service's map differs from the engine's fed the frames in ack order"
+        );
+        server.stop().await;
+    })
+    .await;
+}
+
 /// Frame `k` of the consistency test: rays in the horizontal plane z = 0.05 + 0.4 k m, so
 /// each frame touches its own voxel layer only; the returned probes are end points, which
 /// the frame makes occupied (a hit beats a miss within a scan) and which are unknown
