@@ -123,6 +123,10 @@ enum Command {
         /// Refuse an ingest stream while this many are open.
         #[arg(long, default_value_t = 64)]
         max_ingest_streams: usize,
+        /// Answer at most this many QueryBoxes, QueryPoints and CastRays calls at once; later
+        /// ones wait their turn (0: one per CPU core).
+        #[arg(long, default_value_t = 0)]
+        max_concurrent_queries: usize,
         /// Refuse plans asking for a longer deadline; plans that give none get this one.
         #[arg(long, value_name = "MS", default_value_t = 30_000)]
         max_plan_deadline_ms: u64,
@@ -181,6 +185,7 @@ fn run(cli: Cli) -> Result<()> {
             metrics_listen,
             max_batch,
             max_ingest_streams,
+            max_concurrent_queries,
             max_plan_deadline_ms,
         } => {
             let model = SensorModel::from_probabilities(
@@ -248,6 +253,7 @@ fn run(cli: Cli) -> Result<()> {
                 tls,
                 max_batch,
                 max_ingest_streams,
+                max_concurrent_queries,
                 max_plan_deadline: Duration::from_millis(max_plan_deadline_ms),
                 metrics_listener,
                 ..ServiceConfig::default()

@@ -52,6 +52,8 @@ pub(crate) struct Limits {
     pub max_batch: usize,
     /// Longest plan deadline; also the deadline of plans that give none.
     pub max_plan_deadline: Duration,
+    /// QueryBoxes, QueryPoints and CastRays calls answered at once (at least 1).
+    pub max_concurrent_queries: usize,
 }
 
 /// Refuses a batch over `max` items with `ResourceExhausted` naming the field and limit.
@@ -80,6 +82,9 @@ pub(crate) struct MapServer {
     /// Taken before the write lock, so that at most one writer waits in the lock's queue:
     /// a reader then waits for one apply step, not for every writer queued before it.
     writer_gate: Arc<std::sync::Mutex<()>>,
+    /// One permit per batched query being answered: CPU-bound reads beyond the cores only
+    /// slow each other and the frames being walked, so the rest wait here, in order.
+    query_slots: Arc<Semaphore>,
 }
 
 /// A store failure as a status: the frame or change was not made durable, so it is not
@@ -109,6 +114,7 @@ impl MapServer {
         max_ingest_streams: usize,
     ) -> Self {
         metrics.set_stats(&map.stats());
+        let limits_slots = limits.max_concurrent_queries;
         metrics
             .map_version
             .store(version, std::sync::atomic::Ordering::Relaxed);
@@ -132,6 +138,9 @@ impl MapServer {
             )),
             max_ingest_streams,
             writer_gate: Arc::default(),
+            query_slots: Arc::new(Semaphore::new(
+                limits_slots.clamp(1, Semaphore::MAX_PERMITS),
+            )),
         }
     }
 
@@ -218,6 +227,14 @@ impl MapServer {
         let guard = self.shared.blocking_read();
         self.metrics.read_lock_wait.observe(start.elapsed());
         Ok(guard)
+    }
+
+    /// A turn to answer a batched query (see `query_slots`).
+    async fn query_slot(&self) -> Result<tokio::sync::SemaphorePermit<'_>, Status> {
+        self.query_slots
+            .acquire()
+            .await
+            .map_err(|_| Status::unavailable("the server is shutting down"))
     }
 
     /// The write lock; the hold time is recorded when the guard is dropped.
@@ -597,6 +614,7 @@ impl MapService for MapServer {
         let start = Instant::now();
         let pb::QueryBoxesRequest { boxes } = request.into_inner();
         check_batch("boxes", boxes.len(), self.limits.max_batch)?;
+        let _slot = self.query_slot().await?;
         let server = self.clone();
         let answer = blocking(move || {
             let boxes = boxes
@@ -638,6 +656,7 @@ impl MapService for MapServer {
             points_world_m.len(),
             self.limits.max_batch,
         )?;
+        let _slot = self.query_slot().await?;
         let server = self.clone();
         let answer = blocking(move || {
             let points = points_world_m
@@ -676,6 +695,7 @@ impl MapService for MapServer {
         let start = Instant::now();
         let pb::CastRaysRequest { rays } = request.into_inner();
         check_batch("rays", rays.len(), self.limits.max_batch)?;
+        let _slot = self.query_slot().await?;
         let server = self.clone();
         let answer = blocking(move || {
             let rays = rays
@@ -888,6 +908,7 @@ mod tests {
             max_import_bytes: 1 << 20,
             max_batch: 100,
             max_plan_deadline: Duration::from_secs(1),
+            max_concurrent_queries: 2,
         };
         let map = OccupancyMap::new(0.1).expect("a valid resolution");
         MapServer::new(map, 0, 0, limits, None, Arc::default(), 4)
@@ -925,5 +946,41 @@ mod tests {
             reader.is_some_and(|i| i < 3),
             "the reader waited behind every queued writer: {order:?}"
         );
+    }
+
+    /// With both query slots taken, a QueryBoxes call waits; it is answered as soon as one
+    /// is given back.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn batched_queries_wait_for_a_free_slot() {
+        let server = server();
+        let call = |server: MapServer| async move {
+            let boxes = vec![pb::Box {
+                min_m: Some(pb::Vec3 {
+                    x: 0.0,
+                    y: 0.0,
+                    z: 0.0,
+                }),
+                max_m: Some(pb::Vec3 {
+                    x: 1.0,
+                    y: 1.0,
+                    z: 1.0,
+                }),
+            }];
+            server
+                .query_boxes(Request::new(pb::QueryBoxesRequest { boxes }))
+                .await
+        };
+        let first = server.query_slot().await.expect("a slot");
+        let _second = server.query_slot().await.expect("a slot");
+        let waiting = tokio::spawn(call(server.clone()));
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        assert!(!waiting.is_finished(), "answered without a free slot");
+        drop(first);
+        let answer = tokio::time::timeout(Duration::from_secs(10), waiting)
+            .await
+            .expect("answered once a slot is free")
+            .expect("the task ran")
+            .expect("a valid query");
+        assert_eq!(answer.into_inner().states.len(), 1);
     }
 }

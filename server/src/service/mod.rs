@@ -80,6 +80,10 @@ pub struct ServiceConfig {
     pub max_batch: usize,
     /// Ingest streams open at once; the next is refused with `ResourceExhausted`. Default 64.
     pub max_ingest_streams: usize,
+    /// QueryBoxes, QueryPoints and CastRays calls answered at once; later ones wait their
+    /// turn in arrival order. 0 (the default): one per CPU core. More would only make the
+    /// queries and the frames being walked preempt one another.
+    pub max_concurrent_queries: usize,
     /// Longest plan deadline: a request asking for more is `InvalidArgument`, one that gives
     /// none gets this. Default 30 s.
     pub max_plan_deadline: Duration,
@@ -105,6 +109,7 @@ impl Default for ServiceConfig {
             tls: None,
             max_batch: 100_000,
             max_ingest_streams: 64,
+            max_concurrent_queries: 0,
             max_plan_deadline: Duration::from_secs(30),
             metrics_listener: None,
         }
@@ -194,6 +199,7 @@ pub async fn serve(
         tls,
         max_batch,
         max_ingest_streams,
+        max_concurrent_queries,
         max_plan_deadline,
         metrics_listener,
     } = config;
@@ -305,6 +311,10 @@ pub async fn serve(
             max_import_bytes,
             max_batch,
             max_plan_deadline,
+            max_concurrent_queries: match max_concurrent_queries {
+                0 => std::thread::available_parallelism().map_or(1, usize::from),
+                n => n,
+            },
         };
         let map_server = handlers::MapServer::new(
             map,
