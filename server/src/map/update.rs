@@ -349,16 +349,7 @@ impl OccupancyMap {
             changed.dedup();
             Some(&a.keep)
         });
-        let all: Vec<u32>;
-        let order = match keep {
-            Some(keep) => keep.iter().chain(&changed),
-            None => {
-                all = (0..bricks.coords.len() as u32).collect();
-                all.iter().chain(&changed)
-            }
-        };
-        for &i in order {
-            let i = i as usize;
+        let mut merge = |i: usize| {
             let (coord, free, occ) = (&bricks.coords[i], &bricks.free[i], &bricks.occupied[i]);
             let k = coord.map(|c| c << 3);
             let b = self.store.materialize(k, &self.model);
@@ -375,6 +366,10 @@ impl OccupancyMap {
             for (w, new) in m.occ.iter_mut().zip(&occ.0) {
                 *w |= new;
             }
+        };
+        match keep {
+            Some(keep) => keep.iter().chain(&changed).for_each(|&i| merge(i as usize)),
+            None => (0..bricks.coords.len()).for_each(&mut merge),
         }
         self.apply_marks(&mut scratch, &mut stats);
         self.scratch = scratch;

@@ -68,14 +68,23 @@ fn finite_f32(v: f64, field: impl Display + Copy) -> Result<f32, Status> {
     }
 }
 
-/// A required vector with finite coordinates, metres.
-pub(crate) fn vec3(v: Option<pb::Vec3>, field: impl Display + Copy) -> Result<[f64; 3], Status> {
+/// A required vector, each coordinate checked by `each` under its own field name.
+fn coords<F: Display + Copy, T>(
+    v: Option<pb::Vec3>,
+    field: F,
+    each: impl Fn(f64, Member<'static, F>) -> Result<T, Status>,
+) -> Result<[T; 3], Status> {
     let pb::Vec3 { x, y, z } = required(v, field)?;
     Ok([
-        finite(x, Member(field, "x"))?,
-        finite(y, Member(field, "y"))?,
-        finite(z, Member(field, "z"))?,
+        each(x, Member(field, "x"))?,
+        each(y, Member(field, "y"))?,
+        each(z, Member(field, "z"))?,
     ])
+}
+
+/// A required vector with finite coordinates, metres.
+pub(crate) fn vec3(v: Option<pb::Vec3>, field: impl Display + Copy) -> Result<[f64; 3], Status> {
+    coords(v, field, finite)
 }
 
 /// [`vec3`] in f32.
@@ -83,12 +92,7 @@ pub(crate) fn vec3_f32(
     v: Option<pb::Vec3>,
     field: impl Display + Copy,
 ) -> Result<[f32; 3], Status> {
-    let pb::Vec3 { x, y, z } = required(v, field)?;
-    Ok([
-        finite_f32(x, Member(field, "x"))?,
-        finite_f32(y, Member(field, "y"))?,
-        finite_f32(z, Member(field, "z"))?,
-    ])
+    coords(v, field, finite_f32)
 }
 
 /// A required unit quaternion (w, x, y, z): finite, norm 1 within

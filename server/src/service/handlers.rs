@@ -114,7 +114,11 @@ impl MapServer {
         max_ingest_streams: usize,
     ) -> Self {
         metrics.set_stats(&map.stats());
-        let limits_slots = limits.max_concurrent_queries;
+        let query_slots = Arc::new(Semaphore::new(
+            limits
+                .max_concurrent_queries
+                .clamp(1, Semaphore::MAX_PERMITS),
+        ));
         metrics
             .map_version
             .store(version, std::sync::atomic::Ordering::Relaxed);
@@ -138,9 +142,7 @@ impl MapServer {
             )),
             max_ingest_streams,
             writer_gate: Arc::default(),
-            query_slots: Arc::new(Semaphore::new(
-                limits_slots.clamp(1, Semaphore::MAX_PERMITS),
-            )),
+            query_slots,
         }
     }
 

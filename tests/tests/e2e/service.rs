@@ -480,19 +480,27 @@ async fn concurrent_ingest_matches_engine_in_ack_order() {
         println!(
             "{reads} query batches during ingest; sensor switches in apply order: {interleaved}"
         );
-        let mut engine = OccupancyMap::new(0.1).unwrap();
-        for (_, f) in &order {
-            apply(&mut engine, f);
-        }
         let mut client = server.client().await;
-        assert!(
-            export(&mut client, pb::MapFormat::Ot).await == ot(&engine),
-            "the service's map differs from the engine's fed the frames in ack order"
-        );
+        assert_served_map_is_engines(&mut client, &order).await;
         assert_eq!(info(&mut client).await.frames_ingested, order.len() as u64);
         server.stop().await;
     })
     .await;
+}
+
+/// The served map, exported as `.ot`, must be the engine's fed the frames in this order.
+async fn assert_served_map_is_engines(
+    client: &mut MapServiceClient<Channel>,
+    order: &[(u64, &pb::Frame)],
+) {
+    let mut engine = OccupancyMap::new(0.1).unwrap();
+    for (_, f) in order {
+        apply(&mut engine, f);
+    }
+    assert!(
+        export(client, pb::MapFormat::Ot).await == ot(&engine),
+        "the service's map differs from the engine's fed the frames in ack order"
+    );
 }
 
 /// Two writers replay the VLP-16 rotation over and over, as `canopy load` does; every
@@ -538,15 +546,7 @@ async fn a_rotation_replayed_by_two_writers_matches_engine_in_ack_order() {
             .map(|(ack, f)| (ack.map_version, f))
             .collect();
         order.sort_by_key(|&(v, _)| v);
-        let mut engine = OccupancyMap::new(0.1).unwrap();
-        for (_, f) in &order {
-            apply(&mut engine, f);
-        }
-        let mut client = server.client().await;
-        assert!(
-            export(&mut client, pb::MapFormat::Ot).await == ot(&engine),
-            "the service's map differs from the engine's fed the frames in ack order"
-        );
+        assert_served_map_is_engines(&mut server.client().await, &order).await;
         server.stop().await;
     })
     .await;
