@@ -18,7 +18,7 @@ use rustc_hash::FxHashMap;
 
 use super::insert::{scan_ends, transform, walk_in_brick, InsertStats, Slices, Walk};
 use super::key::{in_tree, Grid, Key};
-use super::tree::{brick_coord, local_index, pack, BrickUpdate, Found};
+use super::tree::{brick_coord, local_index, pack, BrickUpdate, Found, NO_BRICK};
 use super::{MapError, OccupancyMap};
 
 /// The voxels one scan marks, grouped by brick (see the module docs).
@@ -80,11 +80,16 @@ impl ScanUpdate {
         // Face neighbours found so far, as in the map's own walk.
         links.reserve(guess);
         let res = grid.resolution_m();
+        let mut first = None;
         for &(end, ke, hit) in &ends {
+            // The brick the ray ended in, which usually holds its end voxel.
+            let mut last = None;
             if ke != ko {
                 let mut walk = Walk::new(res, origin_world, end, ko, ke);
                 let eb = brick_coord(ke);
-                let mut b = slot(&mut bricks, &mut links, brick_coord(ko));
+                // Every ray starts in the origin's brick.
+                let mut b =
+                    *first.get_or_insert_with(|| slot(&mut bricks, &mut links, brick_coord(ko)));
                 loop {
                     let coord = brick_coord(walk.k);
                     let near = (0..3).all(|i| (eb[i] - coord[i]).abs() <= 1);
@@ -95,6 +100,7 @@ impl ScanUpdate {
                         walk_in_brick::<false, false>(&mut walk, hot, coord)
                     };
                     let Some(face) = exit else {
+                        last = Some(b);
                         break;
                     };
                     // The next brick through the face link, else by its coordinate.
@@ -110,7 +116,11 @@ impl ScanUpdate {
                 }
             }
             if hit {
-                let b = slot(&mut bricks, &mut links, brick_coord(ke));
+                let eb = brick_coord(ke);
+                let b = match last {
+                    Some(b) if bricks.coords[b] == eb => b,
+                    _ => slot(&mut bricks, &mut links, eb),
+                };
                 let i = local_index(ke);
                 bricks.occupied[b].0[i >> 6] |= 1 << (i & 63);
             }
@@ -183,9 +193,7 @@ impl ScanUpdate {
                 }
                 lent = true;
                 stamp.get_or_insert(map.changes.stamp());
-                for (i, s) in set.iter_mut().enumerate().take(end).skip(start) {
-                    *s = map.unchanged_by_brick(bricks, i);
-                }
+                map.unchanged_by_bricks(bricks, start, &mut set[start..end]);
             });
             if !lent {
                 return;
@@ -376,17 +384,28 @@ impl OccupancyMap {
         Ok(stats)
     }
 
-    /// Whether the update's entry `i` would change nothing here: the map holds that brick
-    /// (a pruned leaf is left to the apply step) and every miss falls on a voxel at clamp
-    /// min, every hit on one at clamp max.
-    fn unchanged_by_brick(&self, bricks: &Bricks, i: usize) -> bool {
-        let k = bricks.coords[i].map(|c| c << 3);
-        if !in_tree(k, self.store.depth) {
-            return false;
+    /// For the update's entries from `first` on: whether each would change nothing here.
+    /// The map's bricks are all looked up first, so that the cache misses of those
+    /// lookups overlap instead of queueing behind each check.
+    fn unchanged_by_bricks(&self, bricks: &Bricks, first: usize, out: &mut [bool]) {
+        let ids: Vec<u32> = (first..first + out.len())
+            .map(|i| {
+                let k = bricks.coords[i].map(|c| c << 3);
+                match in_tree(k, self.store.depth).then(|| self.store.find(k)) {
+                    Some(Found::Brick(b)) => b,
+                    _ => NO_BRICK,
+                }
+            })
+            .collect();
+        for (j, (o, &b)) in out.iter_mut().zip(&ids).enumerate() {
+            *o = b != NO_BRICK && self.unchanged_by_brick(bricks, first + j, b);
         }
-        let Found::Brick(b) = self.store.find(k) else {
-            return false;
-        };
+    }
+
+    /// Whether the update's entry `i` would change nothing in the map's brick `b`: every
+    /// miss falls on a voxel at clamp min, every hit on one at clamp max. (A brick the map
+    /// does not hold, a pruned leaf say, is left to the apply step.)
+    fn unchanged_by_brick(&self, bricks: &Bricks, i: usize, b: u32) -> bool {
         let (free, occ) = (&bricks.free[i].0, &bricks.occupied[i].0);
         let free: [u64; 8] = std::array::from_fn(|z| free[z] & !occ[z]);
         let up = BrickUpdate { free: &free, occ };
