@@ -36,7 +36,7 @@ pub use io::FileError;
 pub use key::{Grid, Key, MAX_DEPTH, OCTOMAP_DEPTH};
 pub use model::{logodds, probability, SensorModel};
 pub use query::{BoxState, LeafInfo, MapStats, NodeInfo, RayHit};
-pub use update::ScanUpdate;
+pub use update::{ScanUpdate, PAUSE_RAYS};
 
 use tree::Store;
 

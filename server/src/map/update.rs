@@ -46,6 +46,10 @@ struct Aside {
     set: Vec<bool>,
 }
 
+/// Rays walked between two calls of the pause hook of [`ScanUpdate::compute_pausing`]:
+/// about a millisecond on one core (a VLP-16 rotation is 22,591 rays).
+pub const PAUSE_RAYS: usize = 1024;
+
 /// Bricks checked per loan of the map in [`ScanUpdate::set_aside_unchanged`]: about half
 /// a millisecond of read-lock hold.
 const CHECK_CHUNK: usize = 4096;
@@ -58,6 +62,18 @@ impl ScanUpdate {
         points_world: &[[f32; 3]],
         origin_world: [f32; 3],
         max_range_m: Option<f64>,
+    ) -> Result<ScanUpdate, MapError> {
+        Self::compute_pausing(grid, points_world, origin_world, max_range_m, &mut || {})
+    }
+
+    /// [`Self::compute`], calling `pause` after every [`PAUSE_RAYS`] rays: a point where
+    /// the caller may give the core away (the service yields to waiting queries there).
+    pub fn compute_pausing(
+        grid: &Grid,
+        points_world: &[[f32; 3]],
+        origin_world: [f32; 3],
+        max_range_m: Option<f64>,
+        pause: &mut dyn FnMut(),
     ) -> Result<ScanUpdate, MapError> {
         let mut stats = InsertStats::default();
         let Work {
@@ -81,7 +97,10 @@ impl ScanUpdate {
         links.reserve(guess);
         let res = grid.resolution_m();
         let mut first = None;
-        for &(end, ke, hit) in &ends {
+        for (n, &(end, ke, hit)) in ends.iter().enumerate() {
+            if n % PAUSE_RAYS == PAUSE_RAYS - 1 {
+                pause();
+            }
             // The brick the ray ended in, which usually holds its end voxel.
             let mut last = None;
             if ke != ko {
@@ -149,11 +168,25 @@ impl ScanUpdate {
         rotation_wxyz: [f32; 4],
         max_range_m: Option<f64>,
     ) -> Result<ScanUpdate, MapError> {
+        let pose = (translation_m, rotation_wxyz);
+        Self::compute_sensor_pausing(grid, points_sensor, pose, max_range_m, &mut || {})
+    }
+
+    /// [`Self::compute_sensor`] with the pauses of [`Self::compute_pausing`]; `pose` is
+    /// (translation, rotation w, x, y, z).
+    pub fn compute_sensor_pausing(
+        grid: &Grid,
+        points_sensor: &[[f32; 3]],
+        pose: ([f32; 3], [f32; 4]),
+        max_range_m: Option<f64>,
+        pause: &mut dyn FnMut(),
+    ) -> Result<ScanUpdate, MapError> {
+        let (translation_m, rotation_wxyz) = pose;
         let world: Vec<[f32; 3]> = points_sensor
             .iter()
             .map(|&p| transform(rotation_wxyz, translation_m, p))
             .collect();
-        Self::compute(grid, &world, translation_m, max_range_m)
+        Self::compute_pausing(grid, &world, translation_m, max_range_m, pause)
     }
 
     /// Bricks the update touches.

@@ -73,20 +73,27 @@ pub struct FrameRecord {
 impl FrameRecord {
     /// The frame's update, computed as the service computes it.
     pub fn compute(&self, grid: &Grid) -> Result<ScanUpdate, MapError> {
+        self.compute_pausing(grid, &mut || {})
+    }
+
+    /// [`Self::compute`] with the pauses of [`ScanUpdate::compute_pausing`].
+    pub fn compute_pausing(
+        &self,
+        grid: &Grid,
+        pause: &mut dyn FnMut(),
+    ) -> Result<ScanUpdate, MapError> {
+        let (points, range) = (&self.points, self.max_range_m);
         match self.pose {
             FramePose::World { origin_m } => {
-                ScanUpdate::compute(grid, &self.points, origin_m, self.max_range_m)
+                ScanUpdate::compute_pausing(grid, points, origin_m, range, pause)
             }
             FramePose::Sensor {
                 translation_m,
                 rotation_wxyz,
-            } => ScanUpdate::compute_sensor(
-                grid,
-                &self.points,
-                translation_m,
-                rotation_wxyz,
-                self.max_range_m,
-            ),
+            } => {
+                let pose = (translation_m, rotation_wxyz);
+                ScanUpdate::compute_sensor_pausing(grid, points, pose, range, pause)
+            }
         }
     }
 

@@ -8,7 +8,7 @@ use std::collections::HashMap;
 
 use canopy_server::map::reference::{ray_keys, ReferenceMap};
 use canopy_server::map::{
-    BoxState, FileError, InsertMode, Key, MapError, OccupancyMap, ScanUpdate,
+    BoxState, FileError, InsertMode, Key, MapError, OccupancyMap, ScanUpdate, PAUSE_RAYS,
 };
 use proptest::prelude::*;
 
@@ -300,6 +300,44 @@ fn saturated_space_is_crossed_by_jumps_with_the_same_result() {
     assert_eq!(ours.nodes, plain.stats().nodes);
     // Compare the voxels directly too (the scene is a few metres across).
     assert_same(&fast, &reference, "dense scene after 8 passes");
+}
+
+/// The walk's pause hook runs once per `PAUSE_RAYS` rays and the update it gives is the
+/// plain one, for world-frame and sensor-frame points.
+#[test]
+fn pausing_computation_pauses_per_rays_and_changes_nothing() {
+    let points = dense_scene(11, 20_000);
+    let origin = [0.01, 0.02, 0.03];
+    let grid = *OccupancyMap::new(0.1).unwrap().grid();
+    let ot = |update: &ScanUpdate| {
+        let mut map = OccupancyMap::new(0.1).unwrap();
+        map.apply_update(update).unwrap();
+        let mut out = Vec::new();
+        map.write_ot(&mut out).unwrap();
+        out
+    };
+    let mut pauses = 0;
+    let paused =
+        ScanUpdate::compute_pausing(&grid, &points, origin, None, &mut || pauses += 1).unwrap();
+    assert_eq!(pauses, points.len() / PAUSE_RAYS);
+    assert!(pauses >= 19);
+    let plain = ScanUpdate::compute(&grid, &points, origin, None).unwrap();
+    assert!(ot(&paused) == ot(&plain), "pausing changed the update");
+
+    let pose = ([0.5f32, -0.25, 0.125], [0.9f32, 0.1, -0.3, 0.3]);
+    let norm = pose.1.iter().map(|c| c * c).sum::<f32>().sqrt();
+    let pose = (pose.0, pose.1.map(|c| c / norm));
+    let mut pauses = 0;
+    let paused =
+        ScanUpdate::compute_sensor_pausing(&grid, &points, pose, None, &mut || pauses += 1)
+            .unwrap();
+    assert_eq!(pauses, points.len() / PAUSE_RAYS);
+    let plain = ScanUpdate::compute_sensor(&grid, &points, pose.0, pose.1, None).unwrap();
+    assert!(
+        ot(&paused) == ot(&plain),
+        "pausing changed the sensor-frame update"
+    );
+    assert!(ot(&paused) != ot(&ScanUpdate::compute(&grid, &points, origin, None).unwrap()));
 }
 
 /// Re-observed space: the bricks of the dense scene's ninth pass are set aside, and what
