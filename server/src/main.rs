@@ -124,9 +124,13 @@ enum Command {
         #[arg(long, default_value_t = 64)]
         max_ingest_streams: usize,
         /// Answer at most this many QueryBoxes, QueryPoints and CastRays calls at once; later
-        /// ones wait their turn (0: one per CPU core).
+        /// ones wait their turn (0: half the CPU cores, at least one).
         #[arg(long, default_value_t = 0)]
         max_concurrent_queries: usize,
+        /// Do not let frames being walked yield their core to batched queries in flight
+        /// (about once a millisecond of walking, by default).
+        #[arg(long)]
+        no_ingest_yield: bool,
         /// Refuse plans asking for a longer deadline; plans that give none get this one.
         #[arg(long, value_name = "MS", default_value_t = 30_000)]
         max_plan_deadline_ms: u64,
@@ -186,6 +190,7 @@ fn run(cli: Cli) -> Result<()> {
             max_batch,
             max_ingest_streams,
             max_concurrent_queries,
+            no_ingest_yield,
             max_plan_deadline_ms,
         } => {
             let model = SensorModel::from_probabilities(
@@ -254,6 +259,7 @@ fn run(cli: Cli) -> Result<()> {
                 max_batch,
                 max_ingest_streams,
                 max_concurrent_queries,
+                ingest_yield: !no_ingest_yield,
                 max_plan_deadline: Duration::from_millis(max_plan_deadline_ms),
                 metrics_listener,
                 ..ServiceConfig::default()

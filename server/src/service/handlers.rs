@@ -2,6 +2,7 @@
 //! under the map's lock on the blocking pool, convert back.
 
 use std::pin::Pin;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 
 use std::time::{Duration, Instant};
@@ -54,6 +55,9 @@ pub(crate) struct Limits {
     pub max_plan_deadline: Duration,
     /// QueryBoxes, QueryPoints and CastRays calls answered at once (at least 1).
     pub max_concurrent_queries: usize,
+    /// Whether a frame's walk gives its core away at its pause points while a batched
+    /// query is in flight.
+    pub ingest_yield: bool,
 }
 
 /// Refuses a batch over `max` items with `ResourceExhausted` naming the field and limit.
@@ -82,9 +86,49 @@ pub(crate) struct MapServer {
     /// Taken before the write lock, so that at most one writer waits in the lock's queue:
     /// a reader then waits for one apply step, not for every writer queued before it.
     writer_gate: Arc<std::sync::Mutex<()>>,
-    /// One permit per batched query being answered: CPU-bound reads beyond the cores only
-    /// slow each other and the frames being walked, so the rest wait here, in order.
+    /// One permit per batched query being answered (by default half the cores): more
+    /// CPU-bound reads at once only slow each other and the frames being walked, so the
+    /// rest wait here, in order.
     query_slots: Arc<Semaphore>,
+    /// Batched queries waiting for a slot or being answered (see [`yield_to_queries`]).
+    queries_in_flight: Arc<AtomicUsize>,
+}
+
+/// A batched query's turn: its slot, and its count in `queries_in_flight` from before it
+/// waited for the slot until it is answered.
+pub(crate) struct QueryTurn<'a> {
+    _permit: tokio::sync::SemaphorePermit<'a>,
+    _in_flight: InFlight<'a>,
+}
+
+/// One count in an in-flight counter, taken back when dropped (a cancelled call too).
+struct InFlight<'a>(&'a AtomicUsize);
+
+impl<'a> InFlight<'a> {
+    fn new(counter: &'a AtomicUsize) -> Self {
+        counter.fetch_add(1, Ordering::Relaxed);
+        InFlight(counter)
+    }
+}
+
+impl Drop for InFlight<'_> {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::Relaxed);
+    }
+}
+
+/// The pause hook of a frame's walk (every [`crate::map::PAUSE_RAYS`] rays, about a
+/// millisecond of CPU): gives the core away while a batched query is in flight, and says
+/// whether it did. Walking a frame takes tens of milliseconds; without this, a query woken
+/// behind it waits for the scheduler's time slice to end, which is most of a query's tail
+/// latency on a small machine. With no query in flight a frame does not yield, so frames
+/// do not churn among themselves.
+fn yield_to_queries(in_flight: &AtomicUsize) -> bool {
+    if in_flight.load(Ordering::Relaxed) == 0 {
+        return false;
+    }
+    std::thread::yield_now();
+    true
 }
 
 /// A store failure as a status: the frame or change was not made durable, so it is not
@@ -143,6 +187,7 @@ impl MapServer {
             max_ingest_streams,
             writer_gate: Arc::default(),
             query_slots,
+            queries_in_flight: Arc::default(),
         }
     }
 
@@ -231,12 +276,19 @@ impl MapServer {
         Ok(guard)
     }
 
-    /// A turn to answer a batched query (see `query_slots`).
-    async fn query_slot(&self) -> Result<tokio::sync::SemaphorePermit<'_>, Status> {
-        self.query_slots
+    /// A turn to answer a batched query (see `query_slots`); the query counts as in flight
+    /// while it waits too.
+    async fn query_slot(&self) -> Result<QueryTurn<'_>, Status> {
+        let in_flight = InFlight::new(&self.queries_in_flight);
+        let permit = self
+            .query_slots
             .acquire()
             .await
-            .map_err(|_| Status::unavailable("the server is shutting down"))
+            .map_err(|_| Status::unavailable("the server is shutting down"))?;
+        Ok(QueryTurn {
+            _permit: permit,
+            _in_flight: in_flight,
+        })
     }
 
     /// The write lock; the hold time is recorded when the guard is dropped.
@@ -290,7 +342,14 @@ impl MapServer {
         let encoded = logged.map(|_| record.encode());
         let grid = *self.read()?.map.grid();
         let walk = Instant::now();
-        let mut update = compute(&grid)?;
+        let mut pause = || {
+            if self.limits.ingest_yield {
+                yield_to_queries(&self.queries_in_flight);
+            }
+        };
+        let mut update = record
+            .compute_pausing(&grid, &mut pause)
+            .map_err(|e| status::engine("frame", e))?;
         // Bricks the frame leaves as they are (space seen before) are found now, under
         // short read-lock holds, so the write lock is held only for the others; the apply
         // step still applies any of them changed since (see `ScanUpdate`).
@@ -911,6 +970,7 @@ mod tests {
             max_batch: 100,
             max_plan_deadline: Duration::from_secs(1),
             max_concurrent_queries: 2,
+            ingest_yield: true,
         };
         let map = OccupancyMap::new(0.1).expect("a valid resolution");
         MapServer::new(map, 0, 0, limits, None, Arc::default(), 4)
@@ -972,11 +1032,18 @@ mod tests {
                 .query_boxes(Request::new(pb::QueryBoxesRequest { boxes }))
                 .await
         };
+        let in_flight = || server.queries_in_flight.load(Ordering::Relaxed);
         let first = server.query_slot().await.expect("a slot");
-        let _second = server.query_slot().await.expect("a slot");
+        let second = server.query_slot().await.expect("a slot");
+        assert_eq!(in_flight(), 2);
         let waiting = tokio::spawn(call(server.clone()));
         tokio::time::sleep(Duration::from_millis(200)).await;
         assert!(!waiting.is_finished(), "answered without a free slot");
+        assert_eq!(
+            in_flight(),
+            3,
+            "a query waiting for a slot counts as in flight"
+        );
         drop(first);
         let answer = tokio::time::timeout(Duration::from_secs(10), waiting)
             .await
@@ -984,5 +1051,27 @@ mod tests {
             .expect("the task ran")
             .expect("a valid query");
         assert_eq!(answer.into_inner().states.len(), 1);
+        drop(second);
+        assert_eq!(in_flight(), 0, "every turn is given back");
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_query_cancelled_while_waiting_is_no_longer_in_flight() {
+        let server = server();
+        let _first = server.query_slot().await.expect("a slot");
+        let _second = server.query_slot().await.expect("a slot");
+        let waiting = tokio::time::timeout(Duration::from_millis(100), server.query_slot()).await;
+        assert!(waiting.is_err(), "no third slot");
+        assert_eq!(server.queries_in_flight.load(Ordering::Relaxed), 2);
+    }
+
+    #[test]
+    fn a_walk_yields_only_while_a_query_is_in_flight() {
+        let in_flight = AtomicUsize::new(0);
+        assert!(!yield_to_queries(&in_flight));
+        let query = InFlight::new(&in_flight);
+        assert!(yield_to_queries(&in_flight));
+        drop(query);
+        assert!(!yield_to_queries(&in_flight));
     }
 }

@@ -81,9 +81,14 @@ pub struct ServiceConfig {
     /// Ingest streams open at once; the next is refused with `ResourceExhausted`. Default 64.
     pub max_ingest_streams: usize,
     /// QueryBoxes, QueryPoints and CastRays calls answered at once; later ones wait their
-    /// turn in arrival order. 0 (the default): one per CPU core. More would only make the
-    /// queries and the frames being walked preempt one another.
+    /// turn in arrival order. 0 (the default): half the CPU cores, at least one, so that
+    /// the other half stays with the frames being walked. More would only make the
+    /// queries and the frames preempt one another.
     pub max_concurrent_queries: usize,
+    /// While a batched query is in flight, each frame's walk yields its core about once a
+    /// millisecond (every [`crate::map::PAUSE_RAYS`] rays), so that the query runs then
+    /// instead of after the scheduler's time slice. Default true.
+    pub ingest_yield: bool,
     /// Longest plan deadline: a request asking for more is `InvalidArgument`, one that gives
     /// none gets this. Default 30 s.
     pub max_plan_deadline: Duration,
@@ -110,6 +115,7 @@ impl Default for ServiceConfig {
             max_batch: 100_000,
             max_ingest_streams: 64,
             max_concurrent_queries: 0,
+            ingest_yield: true,
             max_plan_deadline: Duration::from_secs(30),
             metrics_listener: None,
         }
@@ -200,6 +206,7 @@ pub async fn serve(
         max_batch,
         max_ingest_streams,
         max_concurrent_queries,
+        ingest_yield,
         max_plan_deadline,
         metrics_listener,
     } = config;
@@ -312,9 +319,10 @@ pub async fn serve(
             max_batch,
             max_plan_deadline,
             max_concurrent_queries: match max_concurrent_queries {
-                0 => std::thread::available_parallelism().map_or(1, usize::from),
+                0 => std::thread::available_parallelism().map_or(1, |n| (n.get() / 2).max(1)),
                 n => n,
             },
+            ingest_yield,
         };
         let map_server = handlers::MapServer::new(
             map,
