@@ -40,9 +40,7 @@ pub struct ScanUpdate {
 struct Aside {
     /// The map state they were checked against (the first chunk's).
     stamp: u64,
-    /// Entries applied in any case, in table order.
-    keep: Vec<u32>,
-    /// Per entry: set aside.
+    /// Per entry: set aside (the others are applied in any case).
     set: Vec<bool>,
 }
 
@@ -198,7 +196,7 @@ impl ScanUpdate {
     pub fn set_aside(&self) -> usize {
         self.aside
             .as_ref()
-            .map_or(0, |a| self.bricks.coords.len() - a.keep.len())
+            .map_or(0, |a| a.set.iter().filter(|&&s| s).count())
     }
 
     /// Finds the bricks this update would not change in the map as it is now (every miss
@@ -239,8 +237,7 @@ impl ScanUpdate {
         let Some(stamp) = stamp else {
             return;
         };
-        let keep = (0..n as u32).filter(|&i| !set[i as usize]).collect();
-        self.aside = Some(Aside { stamp, keep, set });
+        self.aside = Some(Aside { stamp, set });
     }
 }
 
@@ -379,7 +376,7 @@ impl OccupancyMap {
         // With bricks set aside: the others, and those of the set-aside ones changed since
         // the check. Without (or when the log cannot say what changed): all.
         let mut changed = Vec::new();
-        let keep = update.aside.as_ref().and_then(|a| {
+        let aside = update.aside.as_ref().and_then(|a| {
             let since = self.changes.since(a.stamp)?;
             changed.extend(
                 since
@@ -388,7 +385,7 @@ impl OccupancyMap {
             );
             changed.sort_unstable();
             changed.dedup();
-            Some(&a.keep)
+            Some(&a.set)
         });
         let mut merge = |i: usize| {
             let (coord, free, occ) = (&bricks.coords[i], &bricks.free[i], &bricks.occupied[i]);
@@ -408,8 +405,11 @@ impl OccupancyMap {
                 *w |= new;
             }
         };
-        match keep {
-            Some(keep) => keep.iter().chain(&changed).for_each(|&i| merge(i as usize)),
+        match aside {
+            Some(set) => (0..set.len())
+                .filter(|&i| !set[i])
+                .chain(changed.iter().map(|&i| i as usize))
+                .for_each(&mut merge),
             None => (0..bricks.coords.len()).for_each(&mut merge),
         }
         self.apply_marks(&mut scratch, &mut stats);

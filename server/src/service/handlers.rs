@@ -96,7 +96,7 @@ pub(crate) struct MapServer {
 
 /// A batched query's turn: its slot, and its count in `queries_in_flight` from before it
 /// waited for the slot until it is answered.
-pub(crate) struct QueryTurn<'a> {
+struct QueryTurn<'a> {
     _permit: tokio::sync::SemaphorePermit<'a>,
     _in_flight: InFlight<'a>,
 }
@@ -336,8 +336,11 @@ impl MapServer {
         // the map's contents); only applying it holds the write lock, so readers see a
         // frame all or nothing and wait at most one apply step. The record is encoded
         // here too; under the lock it only gets the map version and its checksum.
-        let compute =
-            |grid: &crate::map::Grid| record.compute(grid).map_err(|e| status::engine("frame", e));
+        let compute = |grid: &crate::map::Grid, pause: &mut dyn FnMut()| {
+            record
+                .compute_pausing(grid, pause)
+                .map_err(|e| status::engine("frame", e))
+        };
         let logged = self.store.as_ref().filter(|s| s.logs_frames());
         let encoded = logged.map(|_| record.encode());
         let grid = *self.read()?.map.grid();
@@ -347,9 +350,7 @@ impl MapServer {
                 yield_to_queries(&self.queries_in_flight);
             }
         };
-        let mut update = record
-            .compute_pausing(&grid, &mut pause)
-            .map_err(|e| status::engine("frame", e))?;
+        let mut update = compute(&grid, &mut pause)?;
         // Bricks the frame leaves as they are (space seen before) are found now, under
         // short read-lock holds, so the write lock is held only for the others; the apply
         // step still applies any of them changed since (see `ScanUpdate`).
@@ -363,10 +364,11 @@ impl MapServer {
         }
         let start = Instant::now();
         let stats = match shared.map.apply_update(&update) {
-            // The map was reset or imported at another resolution meanwhile: walk again.
+            // The map was reset or imported at another resolution meanwhile: walk again
+            // (under the write lock, so without yielding).
             Err(MapError::GridMismatch { .. }) => {
                 let grid = *shared.map.grid();
-                shared.map.apply_update(&compute(&grid)?)
+                shared.map.apply_update(&compute(&grid, &mut || {})?)
             }
             other => other,
         }
