@@ -25,6 +25,8 @@ mod edit;
 mod insert;
 mod io;
 mod key;
+#[cfg(target_arch = "x86_64")]
+mod lanes;
 mod model;
 mod query;
 pub mod reference;
@@ -36,7 +38,7 @@ pub use io::FileError;
 pub use key::{Grid, Key, MAX_DEPTH, OCTOMAP_DEPTH};
 pub use model::{logodds, probability, SensorModel};
 pub use query::{BoxState, LeafInfo, MapStats, NodeInfo, RayHit};
-pub use update::{ScanUpdate, PAUSE_RAYS};
+pub use update::{RayWalk, ScanUpdate, PAUSE_RAYS};
 
 use tree::Store;
 

@@ -6,7 +6,9 @@
 //! it is applied: [`OccupancyMap::apply_update`] then gives exactly the map that
 //! [`OccupancyMap::insert_scan`] of the same scan would give at that point. (The price:
 //! without the map there is no early termination, so every voxel of every ray is marked;
-//! applying leaves saturated voxels unchanged.)
+//! applying leaves saturated voxels unchanged.) Two walks give the same marks: one ray at
+//! a time, or eight at a time in AVX-512 lanes (`lanes.rs`) where the CPU has them; see
+//! [`RayWalk`].
 //!
 //! Re-observed space costs the apply step a visit to every brick the scan crosses, only to
 //! find that nothing changes. [`ScanUpdate::set_aside_unchanged`] finds those bricks
@@ -18,6 +20,8 @@ use rustc_hash::FxHashMap;
 
 use super::insert::{scan_ends, transform, walk_in_brick, InsertStats, Slices, Walk};
 use super::key::{in_tree, Grid, Key};
+#[cfg(target_arch = "x86_64")]
+use super::lanes;
 use super::tree::{brick_coord, local_index, pack, BrickUpdate, Found, NO_BRICK};
 use super::{MapError, OccupancyMap};
 
@@ -28,7 +32,7 @@ pub struct ScanUpdate {
     /// Key bounds of everything marked, so that the tree can grow first.
     lo: Key,
     hi: Key,
-    /// The bricks marked, in the order first reached.
+    /// The bricks marked, in the order the walk first marked them.
     bricks: Bricks,
     /// What [`Self::set_aside_unchanged`] found.
     aside: Option<Aside>,
@@ -42,6 +46,37 @@ struct Aside {
     stamp: u64,
     /// Per entry: set aside (the others are applied in any case).
     set: Vec<bool>,
+}
+
+/// How [`ScanUpdate::compute_with`] walks a scan's rays. Every walk gives the same update,
+/// bit for bit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RayWalk {
+    /// One ray at a time.
+    Scalar,
+    /// Eight rays at a time in AVX-512 lanes, on x86-64 CPUs with AVX-512 F and VL, for
+    /// scans whose bricks lie within 524,286 bricks of the origin's on each axis (419 km
+    /// at 0.1 m); the scalar walk otherwise.
+    Lanes,
+}
+
+impl RayWalk {
+    /// The fastest walk here: the lanes where the CPU has them.
+    pub fn best() -> RayWalk {
+        if Self::lanes_available() {
+            RayWalk::Lanes
+        } else {
+            RayWalk::Scalar
+        }
+    }
+
+    /// Whether this CPU has the lanes of [`RayWalk::Lanes`].
+    pub fn lanes_available() -> bool {
+        #[cfg(target_arch = "x86_64")]
+        return lanes::available();
+        #[cfg(not(target_arch = "x86_64"))]
+        return false;
+    }
 }
 
 /// Rays walked between two calls of the pause hook of [`ScanUpdate::compute_pausing`]:
@@ -73,82 +108,46 @@ impl ScanUpdate {
         max_range_m: Option<f64>,
         pause: &mut dyn FnMut(),
     ) -> Result<ScanUpdate, MapError> {
+        let scan = (points_world, origin_world, max_range_m);
+        Self::compute_with(grid, scan, RayWalk::best(), pause)
+    }
+
+    /// [`Self::compute_pausing`] of `scan` (world-frame points, origin, max range) with the
+    /// ray walk chosen. Every walk gives the same update.
+    pub fn compute_with(
+        grid: &Grid,
+        scan: (&[[f32; 3]], [f32; 3], Option<f64>),
+        walk: RayWalk,
+        pause: &mut dyn FnMut(),
+    ) -> Result<ScanUpdate, MapError> {
+        let (points_world, origin_world, max_range_m) = scan;
         let mut stats = InsertStats::default();
-        let Work {
-            mut ends,
-            mut links,
-        } = SPARE_WORK.take().unwrap_or_default();
+        let mut work = SPARE_WORK.take().unwrap_or_default();
         let mut bricks = SPARE_BRICKS.take().unwrap_or_default();
         let (ko, lo, hi) = scan_ends(
             grid,
             points_world,
             origin_world,
             max_range_m,
-            &mut ends,
+            &mut work.ends,
             &mut stats,
         )?;
         // Sized up front: a LiDAR scan touches about one brick per point (21,637 for the
         // 22,591 returns of the VLP-16 rotation), and regrowing copies every entry.
-        let guess = ends.len().clamp(64, 1 << 20);
+        let guess = work.ends.len().clamp(64, 1 << 20);
         bricks.reserve(guess);
-        // Face neighbours found so far, as in the map's own walk.
-        links.reserve(guess);
-        let res = grid.resolution_m();
-        let mut first = None;
-        for (n, &(end, ke, hit)) in ends.iter().enumerate() {
-            if n % PAUSE_RAYS == PAUSE_RAYS - 1 {
-                pause();
-            }
-            // The brick the ray ended in, which usually holds its end voxel.
-            let mut last = None;
-            if ke != ko {
-                let mut walk = Walk::new(res, origin_world, end, ko, ke);
-                let eb = brick_coord(ke);
-                // Every ray starts in the origin's brick.
-                let mut b =
-                    *first.get_or_insert_with(|| slot(&mut bricks, &mut links, brick_coord(ko)));
-                loop {
-                    let coord = brick_coord(walk.k);
-                    let near = (0..3).all(|i| (eb[i] - coord[i]).abs() <= 1);
-                    let hot = &mut bricks.free[b];
-                    let (exit, _) = if near {
-                        walk_in_brick::<false, true>(&mut walk, hot, coord)
-                    } else {
-                        walk_in_brick::<false, false>(&mut walk, hot, coord)
-                    };
-                    let Some(face) = exit else {
-                        last = Some(b);
-                        break;
-                    };
-                    // The next brick through the face link, else by its coordinate.
-                    let n = links[b][face];
-                    b = if n != u32::MAX {
-                        n as usize
-                    } else {
-                        let n = slot(&mut bricks, &mut links, brick_coord(walk.k));
-                        links[b][face] = n as u32;
-                        links[n][face ^ 1] = b as u32;
-                        n
-                    };
-                }
-            }
-            if hit {
-                let eb = brick_coord(ke);
-                let b = match last {
-                    Some(b) if bricks.coords[b] == eb => b,
-                    _ => slot(&mut bricks, &mut links, eb),
-                };
-                let i = local_index(ke);
-                bricks.occupied[b].0[i >> 6] |= 1 << (i & 63);
-            }
+        work.links.reserve(guess);
+        let from = (grid.resolution_m(), origin_world, ko);
+        if walk == RayWalk::Lanes && lanes_fit(ko, lo, hi) {
+            walk_in_lanes(&mut work, from, &mut bricks, pause);
+        } else {
+            walk_one_by_one(&mut work, from, &mut bricks, pause);
         }
-        let mut work = Work { ends, links };
-        work.ends.clear();
-        work.links.clear();
+        work.clear();
         let n = work.links.capacity().max(work.ends.capacity());
         SPARE_WORK.put(work, n);
         Ok(ScanUpdate {
-            resolution_m: res,
+            resolution_m: grid.resolution_m(),
             lo,
             hi,
             bricks,
@@ -241,6 +240,24 @@ impl ScanUpdate {
     }
 }
 
+/// Two updates are equal when they mark the same voxels of the same scan bounds with the
+/// same statistics, whatever order their bricks were reached in.
+impl PartialEq for ScanUpdate {
+    fn eq(&self, other: &ScanUpdate) -> bool {
+        let marked = |u: &ScanUpdate| -> FxHashMap<Key, ([u64; 8], [u64; 8])> {
+            let b = &u.bricks;
+            (0..b.coords.len())
+                .filter(|&i| b.free[i].0 != [0; 8] || b.occupied[i].0 != [0; 8])
+                .map(|i| (b.coords[i], (b.free[i].0, b.occupied[i].0)))
+                .collect()
+        };
+        self.resolution_m == other.resolution_m
+            && (self.lo, self.hi) == (other.lo, other.hi)
+            && self.stats == other.stats
+            && marked(self) == marked(other)
+    }
+}
+
 impl Drop for ScanUpdate {
     fn drop(&mut self) {
         let mut bricks = std::mem::take(&mut self.bricks);
@@ -292,6 +309,19 @@ impl<T> Spare<T> {
 struct Work {
     ends: Vec<([f32; 3], Key, bool)>,
     links: Vec<[u32; 6]>,
+    rays: Vec<Walk>,
+    #[cfg(target_arch = "x86_64")]
+    log: lanes::Log,
+    /// Packed brick → entry, for the lane walk.
+    cache: Vec<(u64, u32)>,
+}
+
+impl Work {
+    fn clear(&mut self) {
+        self.ends.clear();
+        self.links.clear();
+        self.rays.clear();
+    }
 }
 
 static SPARE_WORK: Spare<Work> = Spare::new();
@@ -352,6 +382,137 @@ fn slot(bricks: &mut Bricks, links: &mut Vec<[u32; 6]>, coord: Key) -> usize {
         links.push([u32::MAX; 6]);
     }
     b as usize
+}
+
+/// Where a scan's rays start: the resolution, the origin and its key.
+type RayStart = (f64, [f32; 3], Key);
+
+/// The scalar walk: each ray brick by brick, with the marks of a brick's z-slice in a
+/// register, and each hit marked as its ray ends.
+fn walk_one_by_one(work: &mut Work, from: RayStart, bricks: &mut Bricks, pause: &mut dyn FnMut()) {
+    let (res, origin_world, ko) = from;
+    let Work { ends, links, .. } = work;
+    let mut first = None;
+    for (n, &(end, ke, hit)) in ends.iter().enumerate() {
+        if n % PAUSE_RAYS == PAUSE_RAYS - 1 {
+            pause();
+        }
+        // The brick the ray ended in, which usually holds its end voxel.
+        let mut last = None;
+        if ke != ko {
+            let mut walk = Walk::new(res, origin_world, end, ko, ke);
+            let eb = brick_coord(ke);
+            // Every ray starts in the origin's brick.
+            let mut b = *first.get_or_insert_with(|| slot(bricks, links, brick_coord(ko)));
+            loop {
+                let coord = brick_coord(walk.k);
+                let near = (0..3).all(|i| (eb[i] - coord[i]).abs() <= 1);
+                let hot = &mut bricks.free[b];
+                let (exit, _) = if near {
+                    walk_in_brick::<false, true>(&mut walk, hot, coord)
+                } else {
+                    walk_in_brick::<false, false>(&mut walk, hot, coord)
+                };
+                let Some(face) = exit else {
+                    last = Some(b);
+                    break;
+                };
+                // The next brick through the face link, else by its coordinate.
+                let n = links[b][face];
+                b = if n != u32::MAX {
+                    n as usize
+                } else {
+                    let n = slot(bricks, links, brick_coord(walk.k));
+                    links[b][face] = n as u32;
+                    links[n][face ^ 1] = b as u32;
+                    n
+                };
+            }
+        }
+        if hit {
+            let eb = brick_coord(ke);
+            let b = match last {
+                Some(b) if bricks.coords[b] == eb => b,
+                _ => slot(bricks, links, eb),
+            };
+            mark_hit(bricks, b, ke);
+        }
+    }
+}
+
+fn mark_hit(bricks: &mut Bricks, b: usize, ke: Key) {
+    let i = local_index(ke);
+    bricks.occupied[b].0[i >> 6] |= 1 << (i & 63);
+}
+
+/// Whether [`walk_in_lanes`] can walk a scan with these keys (origin, bounds) here.
+#[cfg(target_arch = "x86_64")]
+fn lanes_fit(ko: Key, lo: Key, hi: Key) -> bool {
+    lanes::available() && lanes::fits(ko, lo, hi)
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+fn lanes_fit(_: Key, _: Key, _: Key) -> bool {
+    false
+}
+
+/// Entries of the brick cache of [`walk_in_lanes`]: more than the bricks a chunk of
+/// [`PAUSE_RAYS`] rays of a LiDAR scan passes through.
+const CACHE_ENTRIES: usize = 8192;
+
+/// The lane walk (see `lanes.rs`): [`PAUSE_RAYS`] rays at a time into the log, whose
+/// slices are then OR'd into the bricks through a small direct-mapped cache of packed
+/// brick → entry; the hits last.
+#[cfg(target_arch = "x86_64")]
+fn walk_in_lanes(work: &mut Work, from: RayStart, bricks: &mut Bricks, pause: &mut dyn FnMut()) {
+    let (res, origin_world, ko) = from;
+    let Work {
+        ends,
+        links,
+        rays,
+        log,
+        cache,
+    } = work;
+    cache.clear();
+    cache.resize(CACHE_ENTRIES, (u64::MAX, 0));
+    for (c, chunk) in ends.chunks(PAUSE_RAYS).enumerate() {
+        if c > 0 {
+            pause();
+        }
+        rays.clear();
+        rays.extend(
+            chunk
+                .iter()
+                .filter(|e| e.1 != ko)
+                .map(|&(end, ke, _)| Walk::new(res, origin_world, end, ko, ke)),
+        );
+        lanes::walk(rays, ko, log);
+        for (packed, z, marks) in log.entries() {
+            let h = (packed.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 51) as usize;
+            let e = &mut cache[h % CACHE_ENTRIES];
+            if e.0 != packed {
+                *e = (
+                    packed,
+                    slot(bricks, links, lanes::Log::brick(ko, packed)) as u32,
+                );
+            }
+            bricks.free[e.1 as usize].0[z] |= marks;
+        }
+    }
+    if ends.len() % PAUSE_RAYS == 0 && !ends.is_empty() {
+        pause();
+    }
+    for &(_, ke, hit) in ends.iter() {
+        if hit {
+            let b = slot(bricks, links, brick_coord(ke));
+            mark_hit(bricks, b, ke);
+        }
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+fn walk_in_lanes(work: &mut Work, from: RayStart, bricks: &mut Bricks, pause: &mut dyn FnMut()) {
+    walk_one_by_one(work, from, bricks, pause);
 }
 
 impl OccupancyMap {

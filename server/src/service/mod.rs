@@ -260,6 +260,7 @@ pub async fn serve(
         addr = ?local,
         tls = tls.is_some(),
         token_required = check_enabled,
+        ray_walk = ?crate::map::RayWalk::best(),
         "serving canopy.v1.MapService and canopy.v1.PlannerService"
     );
     let mut builder = Server::builder()

@@ -8,7 +8,7 @@ use std::collections::HashMap;
 
 use canopy_server::map::reference::{ray_keys, ReferenceMap};
 use canopy_server::map::{
-    BoxState, FileError, InsertMode, Key, MapError, OccupancyMap, ScanUpdate, PAUSE_RAYS,
+    BoxState, FileError, InsertMode, Key, MapError, OccupancyMap, RayWalk, ScanUpdate, PAUSE_RAYS,
 };
 use proptest::prelude::*;
 
@@ -321,6 +321,13 @@ fn pausing_computation_pauses_per_rays_and_changes_nothing() {
         ScanUpdate::compute_pausing(&grid, &points, origin, None, &mut || pauses += 1).unwrap();
     assert_eq!(pauses, points.len() / PAUSE_RAYS);
     assert!(pauses >= 19);
+    for walk in [RayWalk::Scalar, RayWalk::Lanes] {
+        let mut pauses = 0;
+        let scan = (&points[..], origin, None);
+        let update = ScanUpdate::compute_with(&grid, scan, walk, &mut || pauses += 1).unwrap();
+        assert_eq!(pauses, points.len() / PAUSE_RAYS, "{walk:?}");
+        assert!(update == paused, "{walk:?}");
+    }
     let plain = ScanUpdate::compute(&grid, &points, origin, None).unwrap();
     assert!(ot(&paused) == ot(&plain), "pausing changed the update");
 
@@ -338,6 +345,118 @@ fn pausing_computation_pauses_per_rays_and_changes_nothing() {
         "pausing changed the sensor-frame update"
     );
     assert!(ot(&paused) != ot(&ScanUpdate::compute(&grid, &points, origin, None).unwrap()));
+}
+
+/// Both ray walks of one scan, which must agree.
+fn both_walks(
+    grid: &canopy_server::map::Grid,
+    scan: (&[[f32; 3]], [f32; 3], Option<f64>),
+) -> (ScanUpdate, ScanUpdate) {
+    let scalar = ScanUpdate::compute_with(grid, scan, RayWalk::Scalar, &mut || {}).unwrap();
+    let lanes = ScanUpdate::compute_with(grid, scan, RayWalk::Lanes, &mut || {}).unwrap();
+    (scalar, lanes)
+}
+
+/// A scene with rays along axes and planes (points sharing origin coordinates) and points
+/// on voxel boundaries, where the walk's ties are decided.
+fn aligned(sc: &Scene, snaps: &[(u8, bool)]) -> Vec<[f32; 3]> {
+    let r = sc.resolution as f32;
+    sc.points
+        .iter()
+        .zip(snaps.iter().cycle())
+        .map(|(p, &(axes, boundary))| {
+            let mut p = *p;
+            for (a, c) in p.iter_mut().enumerate() {
+                if axes >> a & 1 == 1 {
+                    *c = sc.origin[a];
+                } else if boundary {
+                    *c = (*c / r).round() * r;
+                }
+            }
+            p
+        })
+        .collect()
+}
+
+/// The scene made symmetric in axes `i` and `j` (all three when `i == j`): the origin and
+/// every point get equal coordinates there, so those axes' `tMax` tie at every crossing.
+fn diagonal(sc: &Scene, i: usize, j: usize) -> ([f32; 3], Vec<[f32; 3]>) {
+    let same = |mut p: [f32; 3]| {
+        if i == j {
+            p = [p[i]; 3];
+        } else {
+            p[j] = p[i];
+        }
+        p
+    };
+    (
+        same(sc.origin),
+        sc.points.iter().map(|&p| same(p)).collect(),
+    )
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(256))]
+
+    /// The lane walk marks what the scalar walk marks: on random rays, on rays along axes
+    /// and planes or ending on voxel boundaries, and on rays whose axes tie.
+    #[test]
+    fn lane_walk_matches_scalar_walk(
+        sc in scene(),
+        snaps in prop::collection::vec((0u8..8, any::<bool>()), 1..16),
+        (i, j) in (0usize..3, 0usize..3),
+    ) {
+        let grid = *OccupancyMap::new(sc.resolution).unwrap().grid();
+        let (origin, tied) = diagonal(&sc, i, j);
+        for (origin, points) in [(sc.origin, sc.points.clone()), (sc.origin, aligned(&sc, &snaps)), (origin, tied)] {
+            let (scalar, lanes) = both_walks(&grid, (&points, origin, sc.max_range));
+            prop_assert!(scalar == lanes, "the walks differ");
+        }
+    }
+}
+
+/// The lane walk on the three recordings (every frame of the VLP-16 rotation and of
+/// OctoMap's scan, the Ouster's first frame), with and without a max range.
+#[test]
+fn lane_walk_matches_scalar_walk_on_recordings() {
+    if !RayWalk::lanes_available() {
+        eprintln!("this CPU has no AVX-512 lanes: nothing to compare");
+        return;
+    }
+    let data = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data");
+    let grid = *OccupancyMap::new(0.1).unwrap().grid();
+    for (name, frames) in [
+        ("velodyne_vlp16", usize::MAX),
+        ("octomap_scan", usize::MAX),
+        ("ouster_os1_128", 1),
+    ] {
+        let graph = data.join(name).join("scans.graph");
+        let mut bricks = 0;
+        for frame in canopy_client::recording::open(&graph).unwrap().take(frames) {
+            let frame = frame.unwrap();
+            let points = frame.points_world();
+            for range in [None, Some(7.5)] {
+                let (scalar, lanes) = both_walks(&grid, (&points, frame.origin_world(), range));
+                assert!(
+                    scalar == lanes,
+                    "{name}: the walks differ (max range {range:?})"
+                );
+                bricks += scalar.bricks();
+            }
+        }
+        assert!(bricks > 1_000, "{name}: only {bricks} bricks");
+    }
+}
+
+/// A ray too long for the lanes' packed brick offsets (60 km at 1 cm) is walked by the
+/// scalar walk, with the same result.
+#[test]
+fn lane_walk_leaves_scans_too_wide_for_it_to_the_scalar_walk() {
+    let grid = *OccupancyMap::new(0.01).unwrap().grid();
+    let points = [[60_000.0f32, 1.5, -2.0], [3.0, 4.0, 5.0]];
+    let (scalar, lanes) = both_walks(&grid, (&points, [0.005; 3], None));
+    assert!(scalar == lanes);
+    assert!(scalar.bricks() > 750_000, "{} bricks", scalar.bricks());
 }
 
 /// Re-observed space: the bricks of the dense scene's ninth pass are set aside, and what

@@ -1,0 +1,244 @@
+//! The scan-update walk, eight rays at a time in AVX-512 lanes.
+//!
+//! [`walk`] steps eight rays in lock-step, one per 64-bit lane, with the same f64 sums and
+//! comparisons as the scalar walk in `insert.rs` (SPEC §3: `tMax` and `tDelta` per axis,
+//! ties to z, then y). The axis of every step is a lane mask, so choosing it costs no
+//! branch, which is what the scalar walk spends most of its time mispredicting. A lane
+//! whose ray ends takes the next ray at once, so the lanes stay busy.
+//!
+//! Each lane keeps the marks of its ray's current z-slice of the current brick in a 64-bit
+//! word, as the scalar walk does in a register. When the ray leaves the slice, leaves the
+//! brick or ends, the word goes to a [`Log`] with the slice it belongs to; the caller then
+//! ORs the log into its bricks. Bricks are named in the log by their offset from the
+//! origin's brick, packed into 20 bits per axis ([`fits`] says whether a scan's bounds
+//! allow that).
+//!
+//! The walk ends a ray where the scalar one does: at the end key, which here is when every
+//! axis has taken as many steps as separate the origin's key from the end key (keys move
+//! only towards the end, one step at a time), or once every `tMax` is past the ray's
+//! length. The results are the scalar walk's, bit for bit; the engine tests compare the two
+//! on recordings and random scans.
+//!
+//! Only x86-64 CPUs with AVX-512 F and VL have the lanes ([`available`]); elsewhere the
+//! scalar walk runs.
+
+#![allow(unsafe_code)]
+
+use std::arch::x86_64::{
+    __m256i, __m512d, __m512i, _mm256_and_si256, _mm256_cmpeq_epi32_mask, _mm256_cmpgt_epu32_mask,
+    _mm256_mask_add_epi32, _mm256_mask_mov_epi32, _mm256_mask_sub_epi32, _mm256_or_si256,
+    _mm256_set1_epi32, _mm256_setzero_si256, _mm256_slli_epi32, _mm512_cmp_pd_mask,
+    _mm512_cvtepu32_epi64, _mm512_mask_add_epi64, _mm512_mask_add_pd, _mm512_mask_mov_epi64,
+    _mm512_mask_mov_pd, _mm512_maskz_compress_epi64, _mm512_maskz_mov_epi64, _mm512_or_si512,
+    _mm512_set1_epi64, _mm512_set1_pd, _mm512_setzero_pd, _mm512_setzero_si512, _mm512_slli_epi64,
+    _mm512_sllv_epi64, _mm512_storeu_si512, _CMP_GT_OQ, _CMP_LT_OQ,
+};
+
+use super::insert::Walk;
+use super::key::Key;
+use super::tree::brick_coord;
+
+/// Bits per axis of a packed brick offset.
+const FIELD_BITS: u32 = 20;
+/// Added to each axis's offset, so that every field is positive.
+const FIELD_BIAS: i64 = 1 << (FIELD_BITS - 1);
+const FIELD_MASK: u64 = (1 << FIELD_BITS) - 1;
+
+/// Whether this CPU has the lanes.
+pub(crate) fn available() -> bool {
+    std::arch::is_x86_feature_detected!("avx512f")
+        && std::arch::is_x86_feature_detected!("avx512vl")
+        && std::arch::is_x86_feature_detected!("popcnt")
+}
+
+/// Whether every brick between the key bounds `lo` and `hi` of a scan (which hold its
+/// origin `ko`) can be named by its packed offset from the origin's brick. A ray may step
+/// one voxel past its end key before its length stops it, hence the spare brick.
+pub(crate) fn fits(ko: Key, lo: Key, hi: Key) -> bool {
+    let (o, l, h) = (brick_coord(ko), brick_coord(lo), brick_coord(hi));
+    let reach = FIELD_BIAS - 2;
+    (0..3).all(|i| i64::from(o[i] - l[i]) <= reach && i64::from(h[i] - o[i]) <= reach)
+}
+
+/// What the lanes marked: one entry per z-slice of a brick a ray passed through (the same
+/// slice may come more than once).
+#[derive(Debug, Default)]
+pub(crate) struct Log {
+    /// Packed brick offset from the origin's brick, shifted left by 3, or'd with the slice.
+    slices: Vec<u64>,
+    /// The slice's marks, bit `x + 8y`.
+    marks: Vec<u64>,
+    len: usize,
+}
+
+impl Log {
+    /// Each entry: the packed brick offset (see [`Self::brick`]), the slice (0..8) and its
+    /// marks.
+    pub(crate) fn entries(&self) -> impl Iterator<Item = (u64, usize, u64)> + '_ {
+        self.slices[..self.len]
+            .iter()
+            .zip(&self.marks[..self.len])
+            .map(|(&s, &m)| (s >> 3, (s & 7) as usize, m))
+    }
+
+    /// The brick coordinate of a packed offset from the brick of the origin key `ko`.
+    pub(crate) fn brick(ko: Key, packed: u64) -> Key {
+        let o = brick_coord(ko);
+        let axis = |i: usize| {
+            let field = (packed >> (FIELD_BITS as usize * i)) & FIELD_MASK;
+            o[i] + (field as i64 - FIELD_BIAS) as i32
+        };
+        [axis(0), axis(1), axis(2)]
+    }
+
+    fn clear(&mut self) {
+        self.len = 0;
+    }
+
+    /// Room for eight more entries.
+    #[inline(always)]
+    fn reserve8(&mut self) {
+        if self.slices.len() < self.len + 8 {
+            let n = (self.len + 8).max(4096).next_power_of_two();
+            self.slices.resize(n, 0);
+            self.marks.resize(n, 0);
+        }
+    }
+}
+
+/// Walks `rays` (all from the origin key `ko`, with bounds that [`fits`]) into `log`,
+/// replacing what it held. Panics if the CPU lacks the lanes: check [`available`] first.
+pub(crate) fn walk(rays: &[Walk], ko: Key, log: &mut Log) {
+    assert!(available(), "the lane walk needs AVX-512 F and VL");
+    // SAFETY: the CPU has the target features `walk_lanes` is compiled for.
+    unsafe { walk_lanes(rays, ko, log) }
+}
+
+/// The per-lane state that changes when a lane takes a new ray.
+struct Lanes {
+    t: [__m512d; 3],
+    delta: [__m512d; 3],
+    len: __m512d,
+    /// Steps left per axis to the end key (-1 for an idle lane: never zero).
+    left: [__m256i; 3],
+    step: [__m256i; 3],
+    /// The key inside the current brick, 0..8 per axis.
+    local: [__m256i; 3],
+    /// The packed brick offset, and what one step on each axis adds to it.
+    brick: __m512i,
+    brick_step: [__m512i; 3],
+}
+
+#[target_feature(enable = "avx512f,avx512vl,popcnt")]
+fn walk_lanes(rays: &[Walk], ko: Key, log: &mut Log) {
+    log.clear();
+    let inf = _mm512_set1_pd(f64::INFINITY);
+    let idle = _mm256_set1_epi32(-1);
+    let zero = _mm256_setzero_si256();
+    let origin_brick =
+        _mm512_set1_epi64(FIELD_BIAS | FIELD_BIAS << FIELD_BITS | FIELD_BIAS << (2 * FIELD_BITS));
+    let mut s = Lanes {
+        t: [inf; 3],
+        delta: [_mm512_setzero_pd(); 3],
+        len: inf,
+        left: [idle; 3],
+        step: [zero; 3],
+        local: [zero; 3],
+        brick: origin_brick,
+        brick_step: [_mm512_setzero_si512(); 3],
+    };
+    let one = _mm256_set1_epi32(1);
+    let seven = _mm256_set1_epi32(7);
+    let bit = _mm512_set1_epi64(1);
+    let mut marks = _mm512_setzero_si512();
+    let mut live: u8 = 0;
+    let mut next = 0;
+    loop {
+        // Idle lanes take the next rays.
+        let mut free = !live;
+        while free != 0 && next < rays.len() {
+            let lane: u8 = 1 << free.trailing_zeros();
+            load(&mut s, lane, &rays[next], ko, origin_brick);
+            next += 1;
+            free &= !lane;
+            live |= lane;
+        }
+        if live == 0 {
+            break;
+        }
+        let done = loop {
+            log.reserve8();
+            // Mark the current voxel in its slice's word.
+            let [lx, ly, lz] = s.local;
+            let index = _mm256_or_si256(lx, _mm256_slli_epi32::<3>(ly));
+            marks = _mm512_or_si512(marks, _mm512_sllv_epi64(bit, _mm512_cvtepu32_epi64(index)));
+            let slice = _mm512_or_si512(_mm512_slli_epi64::<3>(s.brick), _mm512_cvtepu32_epi64(lz));
+            // One step per lane: the axis with the smallest tMax, ties to z, then y.
+            let [tx, ty, tz] = s.t;
+            let xy = _mm512_cmp_pd_mask::<_CMP_LT_OQ>(tx, ty);
+            let xz = _mm512_cmp_pd_mask::<_CMP_LT_OQ>(tx, tz);
+            let yz = _mm512_cmp_pd_mask::<_CMP_LT_OQ>(ty, tz);
+            let ax = xy & xz;
+            let ay = !xy & yz;
+            let az = !(ax | ay);
+            let axes = [ax, ay, az];
+            for (i, &m) in axes.iter().enumerate() {
+                s.t[i] = _mm512_mask_add_pd(s.t[i], m, s.t[i], s.delta[i]);
+                s.left[i] = _mm256_mask_sub_epi32(s.left[i], m, s.left[i], one);
+                s.local[i] = _mm256_mask_add_epi32(s.local[i], m, s.local[i], s.step[i]);
+            }
+            let [rx, ry, rz] = s.left;
+            let at_end =
+                _mm256_cmpeq_epi32_mask(_mm256_or_si256(_mm256_or_si256(rx, ry), rz), zero);
+            let [tx, ty, tz] = s.t;
+            let past = _mm512_cmp_pd_mask::<_CMP_GT_OQ>(tx, s.len)
+                & _mm512_cmp_pd_mask::<_CMP_GT_OQ>(ty, s.len)
+                & _mm512_cmp_pd_mask::<_CMP_GT_OQ>(tz, s.len);
+            let done = (at_end | past) & live;
+            let [lx, ly, lz] = s.local;
+            let left_brick =
+                _mm256_cmpgt_epu32_mask(_mm256_or_si256(_mm256_or_si256(lx, ly), lz), seven);
+            // A lane that changed slice or brick, or ended, hands its word to the log.
+            let out = (az | left_brick | done) & live;
+            let n = log.len;
+            // SAFETY: `reserve8` made room for eight entries from `n` in both tables.
+            unsafe {
+                let at = log.marks.as_mut_ptr().add(n);
+                _mm512_storeu_si512(at.cast(), _mm512_maskz_compress_epi64(out, marks));
+                let at = log.slices.as_mut_ptr().add(n);
+                _mm512_storeu_si512(at.cast(), _mm512_maskz_compress_epi64(out, slice));
+            }
+            log.len = n + out.count_ones() as usize;
+            marks = _mm512_maskz_mov_epi64(!out, marks);
+            for (i, &axis) in axes.iter().enumerate() {
+                let m = left_brick & axis;
+                s.brick = _mm512_mask_add_epi64(s.brick, m, s.brick, s.brick_step[i]);
+                s.local[i] = _mm256_and_si256(s.local[i], seven);
+            }
+            if done != 0 {
+                break done;
+            }
+        };
+        live &= !done;
+        s.len = _mm512_mask_mov_pd(s.len, done, inf);
+        s.left[0] = _mm256_mask_mov_epi32(s.left[0], done, idle);
+    }
+}
+
+/// Puts `ray` into the lanes of `lane` (one bit).
+#[target_feature(enable = "avx512f,avx512vl")]
+fn load(s: &mut Lanes, lane: u8, ray: &Walk, ko: Key, origin_brick: __m512i) {
+    let f = |v: &mut __m512d, x: f64| *v = _mm512_mask_mov_pd(*v, lane, _mm512_set1_pd(x));
+    let i32s = |v: &mut __m256i, x: i32| *v = _mm256_mask_mov_epi32(*v, lane, _mm256_set1_epi32(x));
+    for (i, &k) in ko.iter().enumerate() {
+        f(&mut s.t[i], ray.t_max[i]);
+        f(&mut s.delta[i], ray.t_delta[i]);
+        i32s(&mut s.left[i], (ray.end[i] - ray.k[i]).abs());
+        i32s(&mut s.step[i], ray.step[i]);
+        i32s(&mut s.local[i], k & 7);
+        let packed = i64::from(ray.step[i]) << (FIELD_BITS as usize * i);
+        s.brick_step[i] = _mm512_mask_mov_epi64(s.brick_step[i], lane, _mm512_set1_epi64(packed));
+    }
+    f(&mut s.len, ray.len);
+    s.brick = _mm512_mask_mov_epi64(s.brick, lane, origin_brick);
+}
