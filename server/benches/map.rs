@@ -2,7 +2,7 @@
 //!
 //! `cargo bench -p canopy-server --bench map` runs everything (a few minutes on 2 cores).
 //! Options after `--`: `--quick` (fewer repetitions), `--no-octomap`, `--only
-//! insert|saturate|cores|query|memory`; `CANOPY_BENCH_RECORDING=name` limits the recordings.
+//! insert|saturate|cores|query|memory|walk`; `CANOPY_BENCH_RECORDING=name` limits the recordings.
 //!
 //! OctoMap's figures come from `octomap_bench.cpp` beside this file, compiled against
 //! Debian's `liboctomap-dev` and run in the same bench run, on the same data. Every figure
@@ -19,7 +19,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use canopy_client::recording::{self, Frame};
-use canopy_server::map::{BoxState, OccupancyMap};
+use canopy_server::map::{BoxState, OccupancyMap, RayWalk, ScanUpdate};
 use canopy_server::plan::worlds::SplitMix64;
 
 struct Args {
@@ -209,7 +209,7 @@ fn main() {
         .filter(|n| rec.as_deref().is_none_or(|r| r == **n))
         .map(|n| load(n))
         .collect();
-    let bin = if args.octomap {
+    let bin = if args.octomap && args.only.as_deref() != Some("walk") {
         match octomap::build() {
             Ok(b) => Some(b),
             Err(e) => {
@@ -387,6 +387,10 @@ fn main() {
         out(String::new());
     }
 
+    if want("walk") {
+        walk_bench(&all, reps, &mut out);
+    }
+
     if want("query") {
         if let Some(scans) = all.iter().find(|s| s.name == "ouster_os1_128") {
             query_bench(scans, &bin, args.quick, &mut out);
@@ -394,19 +398,78 @@ fn main() {
     }
 
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("benches/results");
-    if args.only.is_none() && rec.is_none() && std::fs::create_dir_all(&dir).is_ok() {
-        let path = dir.join("latest.md");
+    // A full run is kept in latest.md, a run of the walk alone in walk.md.
+    let kept = match args.only.as_deref() {
+        None => Some("latest.md"),
+        Some("walk") => Some("walk.md"),
+        Some(_) => None,
+    };
+    if let (Some(file), None, Ok(())) = (kept, &rec, std::fs::create_dir_all(&dir)) {
+        let path = dir.join(file);
         let mut text = String::from("# Canopy map engine benchmark (raw output)\n\n");
-        let _ = writeln!(
-            text,
-            "`cargo bench -p canopy-server --bench map{}`\n",
-            if args.quick { " -- --quick" } else { "" }
-        );
+        let mut flags: Vec<&str> = Vec::new();
+        if args.quick {
+            flags.push("--quick");
+        }
+        if let Some(only) = &args.only {
+            flags.extend(["--only", only]);
+        }
+        let flags = if flags.is_empty() {
+            String::new()
+        } else {
+            format!(" -- {}", flags.join(" "))
+        };
+        let _ = writeln!(text, "`cargo bench -p canopy-server --bench map{flags}`\n");
         text.push_str(&report);
         if std::fs::write(&path, text).is_ok() {
             println!("(kept in {})", path.display());
         }
     }
+}
+
+/// Seconds to compute the scan updates of every frame of a recording with `walk`.
+fn time_updates(scans: &Scans, walk: RayWalk) -> f64 {
+    let grid = *OccupancyMap::new(0.1).expect("map").grid();
+    let s = Instant::now();
+    for (origin, points) in &scans.frames {
+        let scan = (&points[..], *origin, None);
+        let update = ScanUpdate::compute_with(&grid, scan, walk, &mut || {}).expect("update");
+        std::hint::black_box(&update);
+    }
+    s.elapsed().as_secs_f64()
+}
+
+/// The service's walk (scan updates computed apart from the map): one ray at a time
+/// against eight in AVX-512 lanes, runs alternating.
+fn walk_bench(all: &[Scans], reps: usize, out: &mut impl FnMut(String)) {
+    out("### Scan updates computed apart from the map (the service's walk), 0.1 m\n".into());
+    if !RayWalk::lanes_available() {
+        out("This CPU has no AVX-512 lanes: only the scalar walk runs.\n".into());
+        return;
+    }
+    out("| recording | scalar walk | lane walk | scalar / lanes |".into());
+    out("|---|---|---|---|".into());
+    for scans in all {
+        let r = if scans.name == "ouster_os1_128" {
+            reps.min(3)
+        } else {
+            reps * 3
+        };
+        let (mut scalar, mut lanes) = (Vec::new(), Vec::new());
+        for _ in 0..r {
+            scalar.push(time_updates(scans, RayWalk::Scalar));
+            lanes.push(time_updates(scans, RayWalk::Lanes));
+        }
+        let (a, b) = (median(&scalar), median(&lanes));
+        out(format!(
+            "| {} | {} | {} | {:.2}x |",
+            scans.name,
+            ms(a),
+            ms(b),
+            a / b
+        ));
+    }
+    out(String::new());
 }
 
 fn query_bench(scans: &Scans, bin: &Option<PathBuf>, quick: bool, out: &mut impl FnMut(String)) {
