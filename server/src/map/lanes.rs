@@ -8,8 +8,9 @@
 //!
 //! Each lane keeps the marks of its ray's current z-slice of the current brick in a 64-bit
 //! word, as the scalar walk does in a register. When the ray leaves the slice, leaves the
-//! brick or ends, the word goes to a [`Log`] with the slice it belongs to; the caller then
-//! ORs the log into its bricks. Bricks are named in the log by their offset from the
+//! brick or ends, the word goes to a [`Log`] with the slice it belongs to; the caller ORs
+//! the log into its bricks whenever it fills up ([`LOG_ENTRIES`], so that it stays in the
+//! cache) and at the end. Bricks are named in the log by their offset from the
 //! origin's brick, packed into 20 bits per axis ([`fits`] says whether a scan's bounds
 //! allow that).
 //!
@@ -60,6 +61,9 @@ pub(crate) fn fits(ko: Key, lo: Key, hi: Key) -> bool {
     (0..3).all(|i| i64::from(o[i] - l[i]) <= reach && i64::from(h[i] - o[i]) <= reach)
 }
 
+/// Entries of a [`Log`] (512 KiB).
+pub(crate) const LOG_ENTRIES: usize = 1 << 15;
+
 /// What the lanes marked: one entry per z-slice of a brick a ray passed through (the same
 /// slice may come more than once).
 #[derive(Debug, Default)]
@@ -91,27 +95,21 @@ impl Log {
         [axis(0), axis(1), axis(2)]
     }
 
+    /// Empties the log, with room for [`LOG_ENTRIES`].
     fn clear(&mut self) {
+        self.slices.resize(LOG_ENTRIES, 0);
+        self.marks.resize(LOG_ENTRIES, 0);
         self.len = 0;
-    }
-
-    /// Room for eight more entries.
-    #[inline(always)]
-    fn reserve8(&mut self) {
-        if self.slices.len() < self.len + 8 {
-            let n = (self.len + 8).max(4096).next_power_of_two();
-            self.slices.resize(n, 0);
-            self.marks.resize(n, 0);
-        }
     }
 }
 
-/// Walks `rays` (all from the origin key `ko`, with bounds that [`fits`]) into `log`,
-/// replacing what it held. Panics if the CPU lacks the lanes: check [`available`] first.
-pub(crate) fn walk(rays: &[Walk], ko: Key, log: &mut Log) {
+/// Walks `rays` (all from the origin key `ko`, with bounds that [`fits`]), handing `log` to
+/// `take` each time it fills up and once at the end. Panics if the CPU lacks the lanes:
+/// check [`available`] first.
+pub(crate) fn walk(rays: &[Walk], ko: Key, log: &mut Log, take: &mut dyn FnMut(&Log)) {
     assert!(available(), "the lane walk needs AVX-512 F and VL");
     // SAFETY: the CPU has the target features `walk_lanes` is compiled for.
-    unsafe { walk_lanes(rays, ko, log) }
+    unsafe { walk_lanes(rays, ko, log, take) }
 }
 
 /// The per-lane state that changes when a lane takes a new ray.
@@ -130,7 +128,7 @@ struct Lanes {
 }
 
 #[target_feature(enable = "avx512f,avx512vl,popcnt")]
-fn walk_lanes(rays: &[Walk], ko: Key, log: &mut Log) {
+fn walk_lanes(rays: &[Walk], ko: Key, log: &mut Log, take: &mut dyn FnMut(&Log)) {
     log.clear();
     let inf = _mm512_set1_pd(f64::INFINITY);
     let idle = _mm256_set1_epi32(-1);
@@ -166,8 +164,14 @@ fn walk_lanes(rays: &[Walk], ko: Key, log: &mut Log) {
         if live == 0 {
             break;
         }
+        if log.len > LOG_ENTRIES - 8 {
+            take(log);
+            log.len = 0;
+        }
+        // The log in locals while stepping: the loop holds no call and no reload.
+        let mut n = log.len;
+        let (marks_at, slices_at) = (log.marks.as_mut_ptr(), log.slices.as_mut_ptr());
         let done = loop {
-            log.reserve8();
             // Mark the current voxel in its slice's word.
             let [lx, ly, lz] = s.local;
             let index = _mm256_or_si256(lx, _mm256_slli_epi32::<3>(ly));
@@ -200,29 +204,31 @@ fn walk_lanes(rays: &[Walk], ko: Key, log: &mut Log) {
                 _mm256_cmpgt_epu32_mask(_mm256_or_si256(_mm256_or_si256(lx, ly), lz), seven);
             // A lane that changed slice or brick, or ended, hands its word to the log.
             let out = (az | left_brick | done) & live;
-            let n = log.len;
-            // SAFETY: `reserve8` made room for eight entries from `n` in both tables.
+            // SAFETY: both tables hold LOG_ENTRIES, and n + 8 <= LOG_ENTRIES (checked
+            // before the loop and at the end of each step).
             unsafe {
-                let at = log.marks.as_mut_ptr().add(n);
+                let at = marks_at.add(n);
                 _mm512_storeu_si512(at.cast(), _mm512_maskz_compress_epi64(out, marks));
-                let at = log.slices.as_mut_ptr().add(n);
+                let at = slices_at.add(n);
                 _mm512_storeu_si512(at.cast(), _mm512_maskz_compress_epi64(out, slice));
             }
-            log.len = n + out.count_ones() as usize;
+            n += out.count_ones() as usize;
             marks = _mm512_maskz_mov_epi64(!out, marks);
             for (i, &axis) in axes.iter().enumerate() {
                 let m = left_brick & axis;
                 s.brick = _mm512_mask_add_epi64(s.brick, m, s.brick, s.brick_step[i]);
                 s.local[i] = _mm256_and_si256(s.local[i], seven);
             }
-            if done != 0 {
+            if done != 0 || n > LOG_ENTRIES - 8 {
                 break done;
             }
         };
+        log.len = n;
         live &= !done;
         s.len = _mm512_mask_mov_pd(s.len, done, inf);
         s.left[0] = _mm256_mask_mov_epi32(s.left[0], done, idle);
     }
+    take(log);
 }
 
 /// Puts `ray` into the lanes of `lane` (one bit).

@@ -309,10 +309,17 @@ impl<T> Spare<T> {
 struct Work {
     ends: Vec<([f32; 3], Key, bool)>,
     links: Vec<[u32; 6]>,
-    rays: Vec<Walk>,
     #[cfg(target_arch = "x86_64")]
+    lanes: LaneWork,
+}
+
+/// The tables only the lane walk uses.
+#[cfg(target_arch = "x86_64")]
+#[derive(Default)]
+struct LaneWork {
+    rays: Vec<Walk>,
     log: lanes::Log,
-    /// Packed brick → entry, for the lane walk.
+    /// Packed brick offset → the update's entry.
     cache: Vec<(u64, u32)>,
 }
 
@@ -320,7 +327,8 @@ impl Work {
     fn clear(&mut self) {
         self.ends.clear();
         self.links.clear();
-        self.rays.clear();
+        #[cfg(target_arch = "x86_64")]
+        self.lanes.rays.clear();
     }
 }
 
@@ -456,25 +464,31 @@ fn lanes_fit(_: Key, _: Key, _: Key) -> bool {
     false
 }
 
-/// Entries of the brick cache of [`walk_in_lanes`]: more than the bricks a chunk of
-/// [`PAUSE_RAYS`] rays of a LiDAR scan passes through.
-const CACHE_ENTRIES: usize = 8192;
+/// Bits of the brick cache's index in [`walk_in_lanes`]: its 8,192 entries are more than
+/// the bricks a chunk of [`PAUSE_RAYS`] rays of a LiDAR scan passes through.
+const CACHE_BITS: u32 = 13;
 
 /// The lane walk (see `lanes.rs`): [`PAUSE_RAYS`] rays at a time into the log, whose
-/// slices are then OR'd into the bricks through a small direct-mapped cache of packed
-/// brick → entry; the hits last.
+/// slices are OR'd into the bricks through a small direct-mapped cache of packed brick →
+/// entry; the hits last.
 #[cfg(target_arch = "x86_64")]
 fn walk_in_lanes(work: &mut Work, from: RayStart, bricks: &mut Bricks, pause: &mut dyn FnMut()) {
     let (res, origin_world, ko) = from;
-    let Work {
-        ends,
-        links,
-        rays,
-        log,
-        cache,
-    } = work;
+    let Work { ends, links, lanes } = work;
+    let LaneWork { rays, log, cache } = lanes;
     cache.clear();
-    cache.resize(CACHE_ENTRIES, (u64::MAX, 0));
+    cache.resize(1 << CACHE_BITS, (u64::MAX, 0));
+    let mut take = |log: &lanes::Log| {
+        for (packed, z, marks) in log.entries() {
+            let h = packed.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> (64 - CACHE_BITS);
+            let e = &mut cache[h as usize];
+            if e.0 != packed {
+                let b = slot(bricks, links, lanes::Log::brick(ko, packed));
+                *e = (packed, b as u32);
+            }
+            bricks.free[e.1 as usize].0[z] |= marks;
+        }
+    };
     for (c, chunk) in ends.chunks(PAUSE_RAYS).enumerate() {
         if c > 0 {
             pause();
@@ -486,18 +500,7 @@ fn walk_in_lanes(work: &mut Work, from: RayStart, bricks: &mut Bricks, pause: &m
                 .filter(|e| e.1 != ko)
                 .map(|&(end, ke, _)| Walk::new(res, origin_world, end, ko, ke)),
         );
-        lanes::walk(rays, ko, log);
-        for (packed, z, marks) in log.entries() {
-            let h = (packed.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 51) as usize;
-            let e = &mut cache[h % CACHE_ENTRIES];
-            if e.0 != packed {
-                *e = (
-                    packed,
-                    slot(bricks, links, lanes::Log::brick(ko, packed)) as u32,
-                );
-            }
-            bricks.free[e.1 as usize].0[z] |= marks;
-        }
+        lanes::walk(rays, ko, log, &mut take);
     }
     if ends.len() % PAUSE_RAYS == 0 && !ends.is_empty() {
         pause();
