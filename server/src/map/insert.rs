@@ -13,7 +13,7 @@
 
 use super::key::{half_span, in_tree, Grid, Key, MAX_DEPTH};
 use super::tree::{brick_coord, local_index, BrickUpdate, Found, Hot, BRICK_VOXELS, NO_BRICK};
-use super::{MapError, OccupancyMap};
+use super::{MapError, OccupancyMap, RayWalk, ScanUpdate};
 
 /// How to insert a scan.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -23,6 +23,21 @@ pub enum InsertMode {
     EarlyTermination,
     /// Mark and update every voxel of every ray: the plain reference path.
     PerVoxel,
+    /// Compute the scan's [`ScanUpdate`] apart from the map (with [`RayWalk::best`]), set
+    /// aside the bricks it would not change and apply the rest (same result).
+    Update,
+}
+
+impl InsertMode {
+    /// The fastest mode here: [`InsertMode::Update`] where the CPU has the lane walk of
+    /// [`RayWalk::Lanes`] (about twice as fast), else [`InsertMode::EarlyTermination`].
+    pub fn fastest() -> InsertMode {
+        if RayWalk::lanes_available() {
+            InsertMode::Update
+        } else {
+            InsertMode::EarlyTermination
+        }
+    }
 }
 
 /// What one scan insertion did.
@@ -238,6 +253,7 @@ impl OccupancyMap {
     /// - Points with a NaN or infinite coordinate are skipped and counted.
     /// - The root grows to hold every point (up to ±2^29 voxels; farther points are skipped
     ///   and counted).
+    /// - It inserts in [`InsertMode::fastest`].
     ///
     /// Errors: a non-finite origin or one outside the largest map, or a `max_range_m` that
     /// is not > 0.
@@ -251,7 +267,7 @@ impl OccupancyMap {
             points_world,
             origin_world,
             max_range_m,
-            InsertMode::EarlyTermination,
+            InsertMode::fastest(),
         )
     }
 
@@ -271,7 +287,8 @@ impl OccupancyMap {
         self.insert_scan(&world, translation_m, max_range_m)
     }
 
-    /// [`Self::insert_scan`] with a chosen [`InsertMode`]; both modes give the same map.
+    /// [`Self::insert_scan`] with a chosen [`InsertMode`]; every mode gives the same map.
+    /// (`saturated_leaves_crossed` counts only [`InsertMode::EarlyTermination`]'s jumps.)
     pub fn insert_scan_with(
         &mut self,
         points_world: &[[f32; 3]],
@@ -279,6 +296,14 @@ impl OccupancyMap {
         max_range_m: Option<f64>,
         mode: InsertMode,
     ) -> Result<InsertStats, MapError> {
+        if mode == InsertMode::Update {
+            let mut update =
+                ScanUpdate::compute(&self.grid, points_world, origin_world, max_range_m)?;
+            if !self.is_empty() {
+                update.set_aside_unchanged(|check| check(self));
+            }
+            return self.apply_update(&update);
+        }
         let mut stats = InsertStats::default();
         let mut scratch = std::mem::take(&mut self.scratch);
         let (ko, lo, hi) = match scan_ends(

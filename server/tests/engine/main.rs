@@ -118,24 +118,32 @@ fn dense_scene(seed: u64, n: usize) -> Vec<[f32; 3]> {
 proptest! {
     #![proptest_config(ProptestConfig { cases: 64, ..ProptestConfig::default() })]
 
-    /// The engine, with and without early termination, against the SPEC §3 reference,
-    /// scan after scan (repeated passes saturate voxels and prune).
+    /// The engine in each insertion mode (early termination, per voxel, by update) against
+    /// the SPEC §3 reference, scan after scan (repeated passes saturate voxels and prune).
     #[test]
     fn insertion_matches_reference(sc in scene()) {
         let mut fast = OccupancyMap::new(sc.resolution).unwrap();
         let mut plain = OccupancyMap::new(sc.resolution).unwrap();
+        let mut by_update = OccupancyMap::new(sc.resolution).unwrap();
         let mut reference = ReferenceMap::new(sc.resolution).unwrap();
         for pass in 0..sc.passes {
-            fast.insert_scan_with(&sc.points, sc.origin, sc.max_range, InsertMode::EarlyTermination).unwrap();
-            plain.insert_scan_with(&sc.points, sc.origin, sc.max_range, InsertMode::PerVoxel).unwrap();
-            reference.insert_scan(&sc.points, sc.origin, sc.max_range);
+            let (points, origin, range) = (&sc.points, sc.origin, sc.max_range);
+            let f = fast.insert_scan_with(points, origin, range, InsertMode::EarlyTermination).unwrap();
+            plain.insert_scan_with(points, origin, range, InsertMode::PerVoxel).unwrap();
+            let u = by_update.insert_scan_with(points, origin, range, InsertMode::Update).unwrap();
+            reference.insert_scan(points, origin, range);
             assert_same(&fast, &reference, &format!("early termination, pass {pass}"));
+            assert_same(&by_update, &reference, &format!("by update, pass {pass}"));
             prop_assert_eq!(fast.count_differing_voxels(&plain), 0);
+            prop_assert_eq!(f.points_used, u.points_used);
+            prop_assert_eq!(f.rays_truncated, u.rays_truncated);
         }
-        let (mut a, mut b) = (Vec::new(), Vec::new());
+        let (mut a, mut b, mut c) = (Vec::new(), Vec::new(), Vec::new());
         fast.write_ot(&mut a).unwrap();
         plain.write_ot(&mut b).unwrap();
-        prop_assert!(a == b, "the two insertion paths wrote different .ot files");
+        by_update.write_ot(&mut c).unwrap();
+        prop_assert!(a == b, "early termination and per voxel wrote different .ot files");
+        prop_assert!(a == c, "early termination and by update wrote different .ot files");
     }
 
     /// Root growth: points beyond OctoMap's 16-level cube (±327.68 m at 1 cm) grow the
@@ -171,7 +179,7 @@ proptest! {
             .map(|s| ScanUpdate::compute(inserted.grid(), s, sc.origin, sc.max_range).unwrap())
             .collect();
         for (scan, update) in scans.iter().zip(&updates) {
-            let a = inserted.insert_scan(scan, sc.origin, sc.max_range).unwrap();
+            let a = inserted.insert_scan_with(scan, sc.origin, sc.max_range, InsertMode::EarlyTermination).unwrap();
             let b = applied.apply_update(update).unwrap();
             prop_assert_eq!(a.points_used, b.points_used);
             prop_assert_eq!(inserted.count_differing_voxels(&applied), 0);
@@ -203,7 +211,7 @@ proptest! {
         let mut set_aside = 0;
         let mut step = |scan: &Vec<[f32; 3]>, update: &ScanUpdate, applied: &mut OccupancyMap| {
             set_aside += update.set_aside();
-            inserted.insert_scan(scan, sc.origin, sc.max_range).unwrap();
+            inserted.insert_scan_with(scan, sc.origin, sc.max_range, InsertMode::EarlyTermination).unwrap();
             applied.apply_update(update).unwrap();
             inserted.count_differing_voxels(applied)
         };
@@ -280,7 +288,7 @@ fn saturated_space_is_crossed_by_jumps_with_the_same_result() {
     let mut jumps = 0;
     for _ in 0..8 {
         jumps = fast
-            .insert_scan(&points, origin, None)
+            .insert_scan_with(&points, origin, None, InsertMode::EarlyTermination)
             .unwrap()
             .saturated_leaves_crossed;
         plain
@@ -491,7 +499,10 @@ fn set_aside_bricks_are_applied_when_changed_since() {
         let (mut inserted, mut applied) = (map.clone(), map.clone());
         change(&mut inserted);
         change(&mut applied);
-        inserted.insert_scan(&points, origin, None).unwrap();
+        let early = InsertMode::EarlyTermination;
+        inserted
+            .insert_scan_with(&points, origin, None, early)
+            .unwrap();
         applied.apply_update(&update).unwrap();
         assert_eq!(inserted.count_differing_voxels(&applied), 0);
         let (mut x, mut y) = (Vec::new(), Vec::new());
@@ -514,7 +525,10 @@ fn set_aside_bricks_are_applied_when_changed_since() {
     copy.insert_scan(&points, origin, None).unwrap();
     let update = checked(&copy);
     let mut inserted = other.clone();
-    inserted.insert_scan(&points, origin, None).unwrap();
+    let early = InsertMode::EarlyTermination;
+    inserted
+        .insert_scan_with(&points, origin, None, early)
+        .unwrap();
     other.apply_update(&update).unwrap();
     assert_eq!(inserted.count_differing_voxels(&other), 0);
 }
