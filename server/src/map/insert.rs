@@ -15,7 +15,8 @@ use super::key::{half_span, in_tree, Grid, Key, MAX_DEPTH};
 use super::tree::{brick_coord, local_index, BrickUpdate, Found, Hot, BRICK_VOXELS, NO_BRICK};
 use super::{MapError, OccupancyMap, RayWalk, ScanUpdate};
 
-/// How to insert a scan.
+/// How to insert a scan. Every mode gives the same map. The default is early termination,
+/// which every CPU runs; [`InsertMode::fastest`] is what `insert_scan` uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum InsertMode {
     /// Skip saturated voxels and jump across saturated pruned leaves (same result).
