@@ -247,7 +247,7 @@ impl OccupancyMap {
     }
 
     /// Writes the map as an OctoMap `.bt` file: every leaf reduced to free or occupied,
-    /// then pruned the way OctoMap's `writeBinary` prunes (see [`ml_cutoff`]).
+    /// then pruned the way OctoMap's `writeBinary` prunes (see `ml_cutoff` in this file).
     pub fn write_bt(&self, mut w: impl Write) -> Result<(), FileError> {
         self.check_writable()?;
         let mut body = Vec::new();

@@ -205,7 +205,7 @@ impl ScanUpdate {
     /// whatever happens to the map in between (a reset or import included).
     ///
     /// `with_map` lends the map for one step of the check (in the service, one read-lock
-    /// hold); it is called once per [`CHECK_CHUNK`] bricks. The check stops after the
+    /// hold); it is called once per 4,096 bricks. The check stops after the
     /// first step when less than half of its bricks were unchanged: new space, where it
     /// would only cost time.
     pub fn set_aside_unchanged(&mut self, mut with_map: impl FnMut(&mut dyn FnMut(&OccupancyMap))) {
