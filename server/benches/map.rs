@@ -440,34 +440,49 @@ fn time_updates(scans: &Scans, walk: RayWalk) -> f64 {
 }
 
 /// The service's walk (scan updates computed apart from the map): one ray at a time
-/// against eight in AVX-512 lanes, runs alternating.
+/// against the lane walks this CPU has (eight rays in AVX-512, four in AVX2), runs
+/// alternating.
 fn walk_bench(all: &[Scans], reps: usize, out: &mut impl FnMut(String)) {
     out("### Scan updates computed apart from the map (the service's walk), 0.1 m\n".into());
-    if !RayWalk::lanes_available() {
-        out("This CPU has no AVX-512 lanes: only the scalar walk runs.\n".into());
+    let walks: Vec<(RayWalk, &str)> = [
+        (RayWalk::Lanes, "8 lanes (AVX-512)"),
+        (RayWalk::Lanes4, "4 lanes (AVX2)"),
+    ]
+    .into_iter()
+    .filter(|(w, _)| w.available())
+    .collect();
+    if walks.is_empty() {
+        out("This CPU has no lanes: only the scalar walk runs.\n".into());
         return;
     }
-    out("| recording | scalar walk | lane walk | scalar / lanes |".into());
-    out("|---|---|---|---|".into());
+    let mut head = String::from("| recording | scalar walk |");
+    let mut rule = String::from("|---|---|");
+    for (_, name) in &walks {
+        head.push_str(&format!(" {name} | scalar / {name} |"));
+        rule.push_str("---|---|");
+    }
+    out(head);
+    out(rule);
     for scans in all {
         let r = if scans.name == "ouster_os1_128" {
             reps.min(3)
         } else {
             reps * 3
         };
-        let (mut scalar, mut lanes) = (Vec::new(), Vec::new());
+        let mut times = vec![Vec::new(); walks.len() + 1];
         for _ in 0..r {
-            scalar.push(time_updates(scans, RayWalk::Scalar));
-            lanes.push(time_updates(scans, RayWalk::Lanes));
+            times[0].push(time_updates(scans, RayWalk::Scalar));
+            for (i, (w, _)) in walks.iter().enumerate() {
+                times[i + 1].push(time_updates(scans, *w));
+            }
         }
-        let (a, b) = (median(&scalar), median(&lanes));
-        out(format!(
-            "| {} | {} | {} | {:.2}x |",
-            scans.name,
-            ms(a),
-            ms(b),
-            a / b
-        ));
+        let scalar = median(&times[0]);
+        let mut row = format!("| {} | {} |", scans.name, ms(scalar));
+        for t in &times[1..] {
+            let m = median(t);
+            row.push_str(&format!(" {} | {:.2}x |", ms(m), scalar / m));
+        }
+        out(row);
     }
     out(String::new());
 }

@@ -30,10 +30,10 @@ pub enum InsertMode {
 }
 
 impl InsertMode {
-    /// The fastest mode here: [`InsertMode::Update`] where the CPU has the lane walk of
-    /// [`RayWalk::Lanes`] (about twice as fast), else [`InsertMode::EarlyTermination`].
+    /// The fastest mode here: [`InsertMode::Update`] where the CPU has a lane walk
+    /// ([`RayWalk::best`] is not the scalar walk), else [`InsertMode::EarlyTermination`].
     pub fn fastest() -> InsertMode {
-        if RayWalk::lanes_available() {
+        if RayWalk::best() != RayWalk::Scalar {
             InsertMode::Update
         } else {
             InsertMode::EarlyTermination

@@ -1,4 +1,5 @@
-//! The scan-update walk, eight rays at a time in AVX-512 lanes.
+//! The scan-update walk, eight rays at a time in AVX-512 lanes ([`walk`]) or four in AVX2
+//! lanes ([`walk4`]).
 //!
 //! [`walk`] steps eight rays in lock-step, one per 64-bit lane, with the same f64 sums and
 //! comparisons as the scalar walk in `insert.rs` (SPEC §3: `tMax` and `tDelta` per axis,
@@ -20,19 +21,31 @@
 //! length. The results are the scalar walk's, bit for bit; the engine tests compare the two
 //! on recordings and random scans.
 //!
-//! Only x86-64 CPUs with AVX-512 F and VL have the lanes ([`available`]); elsewhere the
-//! scalar walk runs.
+//! [`walk4`] does the same four rays at a time in 256-bit registers. Without AVX-512's mask
+//! registers and compress instruction, the masks are vectors and a table of lane orders
+//! packs the log entries; with only 16 registers, each lane's key offset from the origin
+//! brick's first key is one packed word (its bricks and slices are read off it), and so
+//! are the steps left to the end key.
+//!
+//! Only x86-64 CPUs have the lanes: AVX-512 F and VL for eight ([`available`]), AVX2 for
+//! four ([`available4`]); elsewhere the scalar walk runs.
 
 #![allow(unsafe_code)]
 
 use std::arch::x86_64::{
-    __m256i, __m512d, __m512i, _mm256_and_si256, _mm256_cmpeq_epi32_mask, _mm256_cmpgt_epu32_mask,
-    _mm256_mask_add_epi32, _mm256_mask_mov_epi32, _mm256_mask_sub_epi32, _mm256_or_si256,
-    _mm256_set1_epi32, _mm256_setzero_si256, _mm256_slli_epi32, _mm512_cmp_pd_mask,
-    _mm512_cvtepu32_epi64, _mm512_mask_add_epi64, _mm512_mask_add_pd, _mm512_mask_mov_epi64,
-    _mm512_mask_mov_pd, _mm512_maskz_compress_epi64, _mm512_maskz_mov_epi64, _mm512_or_si512,
-    _mm512_set1_epi64, _mm512_set1_pd, _mm512_setzero_pd, _mm512_setzero_si512, _mm512_slli_epi64,
-    _mm512_sllv_epi64, _mm512_storeu_si512, _CMP_GT_OQ, _CMP_LT_OQ,
+    __m256d, __m256i, __m512d, __m512i, _mm256_add_epi64, _mm256_add_pd, _mm256_and_pd,
+    _mm256_and_si256, _mm256_andnot_pd, _mm256_andnot_si256, _mm256_blendv_epi8, _mm256_blendv_pd,
+    _mm256_castpd_si256, _mm256_castsi256_pd, _mm256_cmp_pd, _mm256_cmpeq_epi32_mask,
+    _mm256_cmpeq_epi64, _mm256_cmpgt_epu32_mask, _mm256_loadu_si256, _mm256_mask_add_epi32,
+    _mm256_mask_mov_epi32, _mm256_mask_sub_epi32, _mm256_movemask_pd, _mm256_or_pd,
+    _mm256_or_si256, _mm256_permutevar8x32_epi32, _mm256_set1_epi32, _mm256_set1_epi64x,
+    _mm256_set1_pd, _mm256_setr_epi64x, _mm256_setzero_pd, _mm256_setzero_si256, _mm256_slli_epi32,
+    _mm256_slli_epi64, _mm256_sllv_epi64, _mm256_srli_epi64, _mm256_storeu_si256, _mm256_sub_epi64,
+    _mm256_xor_si256, _mm512_cmp_pd_mask, _mm512_cvtepu32_epi64, _mm512_mask_add_epi64,
+    _mm512_mask_add_pd, _mm512_mask_mov_epi64, _mm512_mask_mov_pd, _mm512_maskz_compress_epi64,
+    _mm512_maskz_mov_epi64, _mm512_or_si512, _mm512_set1_epi64, _mm512_set1_pd, _mm512_setzero_pd,
+    _mm512_setzero_si512, _mm512_slli_epi64, _mm512_sllv_epi64, _mm512_storeu_si512, _CMP_GT_OQ,
+    _CMP_LT_OQ,
 };
 
 use super::insert::Walk;
@@ -61,6 +74,18 @@ pub(crate) fn fits(ko: Key, lo: Key, hi: Key) -> bool {
     (0..3).all(|i| i64::from(o[i] - l[i]) <= reach && i64::from(h[i] - o[i]) <= reach)
 }
 
+/// How a [`Log`]'s slices are packed.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
+enum Packing {
+    /// Eight lanes: the brick's offset from the origin's brick in 20-bit fields, shifted
+    /// left by 3, or'd with the slice.
+    #[default]
+    Eight,
+    /// Four lanes: the key's offset from the origin brick's first key (plus a bias) in
+    /// 21-bit fields, with the key's x and y place in the brick cleared.
+    Four,
+}
+
 /// Entries of a [`Log`] (512 KiB).
 pub(crate) const LOG_ENTRIES: usize = 1 << 15;
 
@@ -68,6 +93,8 @@ pub(crate) const LOG_ENTRIES: usize = 1 << 15;
 /// slice may come more than once).
 #[derive(Debug, Default)]
 pub(crate) struct Log {
+    /// How the walk that filled it packs its slices.
+    packing: Packing,
     /// Packed brick offset from the origin's brick, shifted left by 3, or'd with the slice.
     slices: Vec<u64>,
     /// The slice's marks, bit `x + 8y`.
@@ -79,18 +106,32 @@ impl Log {
     /// Each entry: the packed brick offset (see [`Self::brick`]), the slice (0..8) and its
     /// marks.
     pub(crate) fn entries(&self) -> impl Iterator<Item = (u64, usize, u64)> + '_ {
+        // (shift, mask) of the brick and shift of the slice, for either packing.
+        let (brick_shift, brick_mask, z_shift) = match self.packing {
+            Packing::Eight => (3, u64::MAX, 0),
+            Packing::Four => (0, !(7 << (2 * FOUR_BITS)), 2 * FOUR_BITS),
+        };
         self.slices[..self.len]
             .iter()
             .zip(&self.marks[..self.len])
-            .map(|(&s, &m)| (s >> 3, (s & 7) as usize, m))
+            .map(move |(&s, &m)| {
+                let brick = (s >> brick_shift) & brick_mask;
+                (brick, ((s >> z_shift) & 7) as usize, m)
+            })
     }
 
-    /// The brick coordinate of a packed offset from the brick of the origin key `ko`.
-    pub(crate) fn brick(ko: Key, packed: u64) -> Key {
+    /// The brick coordinate of a packed brick (from [`Self::entries`]) of a walk from the
+    /// origin key `ko`.
+    pub(crate) fn brick(&self, ko: Key, packed: u64) -> Key {
         let o = brick_coord(ko);
         let axis = |i: usize| {
-            let field = (packed >> (FIELD_BITS as usize * i)) & FIELD_MASK;
-            o[i] + (field as i64 - FIELD_BIAS) as i32
+            if self.packing == Packing::Four {
+                let field = (packed >> (FOUR_BITS as usize * i)) & FOUR_MASK;
+                o[i] + ((field as i64 - FOUR_BIAS) >> 3) as i32
+            } else {
+                let field = (packed >> (FIELD_BITS as usize * i)) & FIELD_MASK;
+                o[i] + (field as i64 - FIELD_BIAS) as i32
+            }
         };
         [axis(0), axis(1), axis(2)]
     }
@@ -130,6 +171,7 @@ struct Lanes {
 #[target_feature(enable = "avx512f,avx512vl,popcnt")]
 fn walk_lanes(rays: &[Walk], ko: Key, log: &mut Log, take: &mut dyn FnMut(&Log)) {
     log.clear();
+    log.packing = Packing::Eight;
     let inf = _mm512_set1_pd(f64::INFINITY);
     let idle = _mm256_set1_epi32(-1);
     let zero = _mm256_setzero_si256();
@@ -247,4 +289,196 @@ fn load(s: &mut Lanes, lane: u8, ray: &Walk, ko: Key, origin_brick: __m512i) {
     }
     f(&mut s.len, ray.len);
     s.brick = _mm512_mask_mov_epi64(s.brick, lane, origin_brick);
+}
+
+// Four rays at a time in AVX2 (256-bit) lanes.
+
+/// Bits per axis of the AVX2 walk's packed key offsets (from the origin brick's first key).
+const FOUR_BITS: u32 = 21;
+/// Added to each axis's offset so that every field is positive (a multiple of 8, so the
+/// low 3 bits of a field are the key's place in its brick).
+const FOUR_BIAS: i64 = 1 << (FOUR_BITS - 1);
+const FOUR_MASK: u64 = (1 << FOUR_BITS) - 1;
+/// [`FOUR_BITS`] as a shift count.
+const FOUR_BITS_I: i32 = FOUR_BITS as i32;
+
+/// Whether this CPU has the four-ray lanes.
+pub(crate) fn available4() -> bool {
+    std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("popcnt")
+}
+
+/// [`fits`] for the four-ray lanes: keys within 2^20 - 16 voxels of the origin brick's
+/// first key on each axis, so that steps left per axis stay below 2^20.
+pub(crate) fn fits4(ko: Key, lo: Key, hi: Key) -> bool {
+    let base = brick_coord(ko).map(|b| i64::from(b) << 3);
+    let reach = FOUR_BIAS - 16;
+    (0..3).all(|i| base[i] - i64::from(lo[i]) <= reach && i64::from(hi[i]) - base[i] <= reach)
+}
+
+/// For each 4-bit lane mask, the 32-bit lane order that moves its 64-bit lanes to the front.
+const COMPRESS4: [[i32; 8]; 16] = {
+    let mut t = [[0i32; 8]; 16];
+    let mut m = 0;
+    while m < 16 {
+        let mut out = 0;
+        let mut lane = 0usize;
+        while lane < 4 {
+            if m >> lane & 1 == 1 {
+                t[m][2 * out] = 2 * lane as i32;
+                t[m][2 * out + 1] = 2 * lane as i32 + 1;
+                out += 1;
+            }
+            lane += 1;
+        }
+        m += 1;
+    }
+    t
+};
+
+/// [`walk`] four rays at a time with AVX2. Panics if the CPU lacks it: check
+/// [`available4`] first.
+pub(crate) fn walk4(rays: &[Walk], ko: Key, log: &mut Log, take: &mut dyn FnMut(&Log)) {
+    assert!(available4(), "the four-ray lane walk needs AVX2");
+    // SAFETY: the CPU has the target features `walk_lanes4` is compiled for.
+    unsafe { walk_lanes4(rays, ko, log, take) }
+}
+
+#[target_feature(enable = "avx2,popcnt")]
+fn walk_lanes4(rays: &[Walk], ko: Key, log: &mut Log, take: &mut dyn FnMut(&Log)) {
+    log.clear();
+    log.packing = Packing::Four;
+    let inf = _mm256_set1_pd(f64::INFINITY);
+    let ones = _mm256_set1_epi64x(-1);
+    let zero = _mm256_setzero_si256();
+    let mut t = [inf; 3];
+    let mut delta = [_mm256_setzero_pd(); 3];
+    let mut len = inf;
+    let mut left = ones;
+    let mut koff = zero;
+    let mut kstep = [zero; 3];
+    let units: [__m256i; 3] = [0, 1, 2].map(|i| _mm256_set1_epi64x(1 << (FOUR_BITS * i)));
+    let seven = _mm256_set1_epi64x(7);
+    let bit3 = _mm256_set1_epi64x(8 | 8 << FOUR_BITS | 8 << (2 * FOUR_BITS));
+    let xy_local = _mm256_set1_epi64x(7 | 7 << FOUR_BITS);
+    let one = _mm256_set1_epi64x(1);
+    let lane_bits = _mm256_setr_epi64x(1, 2, 4, 8);
+    let origin = {
+        let f = |i: usize| (FOUR_BIAS + i64::from(ko[i] & 7)) << (FOUR_BITS as usize * i);
+        _mm256_set1_epi64x(f(0) | f(1) | f(2))
+    };
+    let mut marks = zero;
+    let mut live: i32 = 0;
+    let mut next = 0;
+    loop {
+        let mut free = !live & 15;
+        while free != 0 && next < rays.len() {
+            let l = free.trailing_zeros() as usize;
+            let ray = &rays[next];
+            next += 1;
+            let lane = _mm256_cmpeq_epi64(
+                _mm256_and_si256(_mm256_set1_epi64x(1 << l), lane_bits),
+                lane_bits,
+            );
+            let lanef = _mm256_castsi256_pd(lane);
+            let put = |v: __m256i, x: i64| _mm256_blendv_epi8(v, _mm256_set1_epi64x(x), lane);
+            let putf = |v: __m256d, x: f64| _mm256_blendv_pd(v, _mm256_set1_pd(x), lanef);
+            let mut l_packed = 0i64;
+            for i in 0..3 {
+                t[i] = putf(t[i], ray.t_max[i]);
+                delta[i] = putf(delta[i], ray.t_delta[i]);
+                kstep[i] = put(kstep[i], i64::from(ray.step[i]) << (FOUR_BITS as usize * i));
+                l_packed += i64::from((ray.end[i] - ray.k[i]).abs()) << (FOUR_BITS as usize * i);
+            }
+            len = putf(len, ray.len);
+            left = put(left, l_packed);
+            koff = _mm256_blendv_epi8(koff, origin, lane);
+            free &= !(1 << l);
+            live |= 1 << l;
+        }
+        if live == 0 {
+            break;
+        }
+        if log.len > LOG_ENTRIES - 4 {
+            take(log);
+            log.len = 0;
+        }
+        let livev = _mm256_cmpeq_epi64(
+            _mm256_and_si256(_mm256_set1_epi64x(live.into()), lane_bits),
+            lane_bits,
+        );
+        let mut n = log.len;
+        let (marks_at, slices_at) = (log.marks.as_mut_ptr(), log.slices.as_mut_ptr());
+        let done = loop {
+            let lx = _mm256_and_si256(koff, seven);
+            let ly = _mm256_and_si256(_mm256_srli_epi64::<FOUR_BITS_I>(koff), seven);
+            let index = _mm256_or_si256(lx, _mm256_slli_epi64::<3>(ly));
+            marks = _mm256_or_si256(marks, _mm256_sllv_epi64(one, index));
+            let slice = _mm256_andnot_si256(xy_local, koff);
+            let [tx, ty, tz] = t;
+            let xy = _mm256_cmp_pd::<_CMP_LT_OQ>(tx, ty);
+            let xz = _mm256_cmp_pd::<_CMP_LT_OQ>(tx, tz);
+            let yz = _mm256_cmp_pd::<_CMP_LT_OQ>(ty, tz);
+            let ax = _mm256_and_pd(xy, xz);
+            let ay = _mm256_andnot_pd(xy, yz);
+            let az = _mm256_andnot_pd(_mm256_or_pd(ax, ay), _mm256_castsi256_pd(ones));
+            let axes = [ax, ay, az].map(|m| _mm256_castpd_si256(m));
+            t[0] = _mm256_add_pd(tx, _mm256_and_pd(ax, delta[0]));
+            t[1] = _mm256_add_pd(ty, _mm256_and_pd(ay, delta[1]));
+            t[2] = _mm256_add_pd(tz, _mm256_and_pd(az, delta[2]));
+            let pick = |v: [__m256i; 3]| {
+                _mm256_or_si256(
+                    _mm256_or_si256(
+                        _mm256_and_si256(axes[0], v[0]),
+                        _mm256_and_si256(axes[1], v[1]),
+                    ),
+                    _mm256_and_si256(axes[2], v[2]),
+                )
+            };
+            left = _mm256_sub_epi64(left, pick(units));
+            let old = koff;
+            koff = _mm256_add_epi64(koff, pick(kstep));
+            let at_end = _mm256_cmpeq_epi64(left, zero);
+            let [tx, ty, tz] = t;
+            let past = _mm256_and_pd(
+                _mm256_and_pd(
+                    _mm256_cmp_pd::<_CMP_GT_OQ>(tx, len),
+                    _mm256_cmp_pd::<_CMP_GT_OQ>(ty, len),
+                ),
+                _mm256_cmp_pd::<_CMP_GT_OQ>(tz, len),
+            );
+            let done = _mm256_and_si256(_mm256_or_si256(at_end, _mm256_castpd_si256(past)), livev);
+            let stay =
+                _mm256_cmpeq_epi64(_mm256_and_si256(_mm256_xor_si256(old, koff), bit3), zero);
+            let out = _mm256_and_si256(
+                _mm256_or_si256(
+                    _mm256_or_si256(axes[2], _mm256_andnot_si256(stay, ones)),
+                    done,
+                ),
+                livev,
+            );
+            let om = _mm256_movemask_pd(_mm256_castsi256_pd(out)) as usize;
+            // SAFETY: both tables hold LOG_ENTRIES, and n + 4 <= LOG_ENTRIES (checked
+            // before the loop and at the end of each step); `om` < 16.
+            unsafe {
+                let order = _mm256_loadu_si256(COMPRESS4[om].as_ptr().cast());
+                _mm256_storeu_si256(
+                    marks_at.add(n).cast(),
+                    _mm256_permutevar8x32_epi32(marks, order),
+                );
+                _mm256_storeu_si256(
+                    slices_at.add(n).cast(),
+                    _mm256_permutevar8x32_epi32(slice, order),
+                );
+            }
+            n += om.count_ones() as usize;
+            marks = _mm256_andnot_si256(out, marks);
+            let dm = _mm256_movemask_pd(_mm256_castsi256_pd(done));
+            if dm != 0 || n > LOG_ENTRIES - 4 {
+                break dm;
+            }
+        };
+        log.len = n;
+        live &= !done;
+    }
+    take(log);
 }

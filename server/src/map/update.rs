@@ -58,24 +58,32 @@ pub enum RayWalk {
     /// scans whose bricks lie within 524,286 bricks of the origin's on each axis (419 km
     /// at 0.1 m); the scalar walk otherwise.
     Lanes,
+    /// Four rays at a time in AVX2 lanes, on x86-64 CPUs with AVX2, for scans whose keys
+    /// lie within 1,048,560 voxels of the origin's brick on each axis (104 km at 0.1 m); the
+    /// scalar walk otherwise.
+    Lanes4,
 }
 
 impl RayWalk {
-    /// The fastest walk here: the lanes where the CPU has them.
+    /// The fastest walk here: the widest lanes the CPU has, else the scalar walk.
     pub fn best() -> RayWalk {
-        if Self::lanes_available() {
-            RayWalk::Lanes
-        } else {
-            RayWalk::Scalar
-        }
+        [RayWalk::Lanes, RayWalk::Lanes4]
+            .into_iter()
+            .find(|w| w.available())
+            .unwrap_or(RayWalk::Scalar)
     }
 
-    /// Whether this CPU has the lanes of [`RayWalk::Lanes`].
-    pub fn lanes_available() -> bool {
+    /// Whether this CPU runs this walk (a walk it does not run falls back to the scalar
+    /// walk).
+    pub fn available(self) -> bool {
         #[cfg(target_arch = "x86_64")]
-        return lanes::available();
+        return match self {
+            RayWalk::Scalar => true,
+            RayWalk::Lanes => lanes::available(),
+            RayWalk::Lanes4 => lanes::available4(),
+        };
         #[cfg(not(target_arch = "x86_64"))]
-        return false;
+        return self == RayWalk::Scalar;
     }
 }
 
@@ -138,10 +146,9 @@ impl ScanUpdate {
         bricks.reserve(guess);
         work.links.reserve(guess);
         let from = (grid.resolution_m(), origin_world, ko);
-        if walk == RayWalk::Lanes && lanes_fit(ko, lo, hi) {
-            walk_in_lanes(&mut work, from, &mut bricks, pause);
-        } else {
-            walk_one_by_one(&mut work, from, &mut bricks, pause);
+        match lanes_for(walk, ko, lo, hi) {
+            Some(lanes) => walk_in_lanes(&mut work, from, &mut bricks, lanes, pause),
+            None => walk_one_by_one(&mut work, from, &mut bricks, pause),
         }
         work.clear();
         let n = work.links.capacity().max(work.ends.capacity());
@@ -178,12 +185,25 @@ impl ScanUpdate {
         max_range_m: Option<f64>,
         pause: &mut dyn FnMut(),
     ) -> Result<ScanUpdate, MapError> {
+        let walk = RayWalk::best();
+        Self::compute_sensor_with(grid, points_sensor, pose, max_range_m, walk, pause)
+    }
+
+    /// [`Self::compute_sensor_pausing`] with the ray walk chosen.
+    pub fn compute_sensor_with(
+        grid: &Grid,
+        points_sensor: &[[f32; 3]],
+        pose: ([f32; 3], [f32; 4]),
+        max_range_m: Option<f64>,
+        walk: RayWalk,
+        pause: &mut dyn FnMut(),
+    ) -> Result<ScanUpdate, MapError> {
         let (translation_m, rotation_wxyz) = pose;
         let world: Vec<[f32; 3]> = points_sensor
             .iter()
             .map(|&p| transform(rotation_wxyz, translation_m, p))
             .collect();
-        Self::compute_pausing(grid, &world, translation_m, max_range_m, pause)
+        Self::compute_with(grid, (&world, translation_m, max_range_m), walk, pause)
     }
 
     /// Bricks the update touches.
@@ -453,15 +473,25 @@ fn mark_hit(bricks: &mut Bricks, b: usize, ke: Key) {
     bricks.occupied[b].0[i >> 6] |= 1 << (i & 63);
 }
 
-/// Whether [`walk_in_lanes`] can walk a scan with these keys (origin, bounds) here.
+/// A lane walk of `lanes.rs`.
 #[cfg(target_arch = "x86_64")]
-fn lanes_fit(ko: Key, lo: Key, hi: Key) -> bool {
-    lanes::available() && lanes::fits(ko, lo, hi)
+type LaneWalk = fn(&[Walk], Key, &mut lanes::Log, &mut dyn FnMut(&lanes::Log));
+#[cfg(not(target_arch = "x86_64"))]
+type LaneWalk = ();
+
+/// The lane walk that runs `walk` for a scan with these keys (origin, bounds) here, if any.
+#[cfg(target_arch = "x86_64")]
+fn lanes_for(walk: RayWalk, ko: Key, lo: Key, hi: Key) -> Option<LaneWalk> {
+    match walk {
+        RayWalk::Lanes if lanes::available() && lanes::fits(ko, lo, hi) => Some(lanes::walk),
+        RayWalk::Lanes4 if lanes::available4() && lanes::fits4(ko, lo, hi) => Some(lanes::walk4),
+        _ => None,
+    }
 }
 
 #[cfg(not(target_arch = "x86_64"))]
-fn lanes_fit(_: Key, _: Key, _: Key) -> bool {
-    false
+fn lanes_for(_: RayWalk, _: Key, _: Key, _: Key) -> Option<LaneWalk> {
+    None
 }
 
 /// Bits of the brick cache's index in [`walk_in_lanes`]: its 8,192 entries are more than
@@ -472,7 +502,13 @@ const CACHE_BITS: u32 = 13;
 /// slices are OR'd into the bricks through a small direct-mapped cache of packed brick →
 /// entry; the hits last.
 #[cfg(target_arch = "x86_64")]
-fn walk_in_lanes(work: &mut Work, from: RayStart, bricks: &mut Bricks, pause: &mut dyn FnMut()) {
+fn walk_in_lanes(
+    work: &mut Work,
+    from: RayStart,
+    bricks: &mut Bricks,
+    walk: LaneWalk,
+    pause: &mut dyn FnMut(),
+) {
     let (res, origin_world, ko) = from;
     let Work { ends, links, lanes } = work;
     let LaneWork { rays, log, cache } = lanes;
@@ -483,7 +519,7 @@ fn walk_in_lanes(work: &mut Work, from: RayStart, bricks: &mut Bricks, pause: &m
             let h = packed.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> (64 - CACHE_BITS);
             let e = &mut cache[h as usize];
             if e.0 != packed {
-                let b = slot(bricks, links, lanes::Log::brick(ko, packed));
+                let b = slot(bricks, links, log.brick(ko, packed));
                 *e = (packed, b as u32);
             }
             bricks.free[e.1 as usize].0[z] |= marks;
@@ -500,7 +536,7 @@ fn walk_in_lanes(work: &mut Work, from: RayStart, bricks: &mut Bricks, pause: &m
                 .filter(|e| e.1 != ko)
                 .map(|&(end, ke, _)| Walk::new(res, origin_world, end, ko, ke)),
         );
-        lanes::walk(rays, ko, log, &mut take);
+        walk(rays, ko, log, &mut take);
     }
     if ends.len() % PAUSE_RAYS == 0 && !ends.is_empty() {
         pause();
@@ -514,7 +550,13 @@ fn walk_in_lanes(work: &mut Work, from: RayStart, bricks: &mut Bricks, pause: &m
 }
 
 #[cfg(not(target_arch = "x86_64"))]
-fn walk_in_lanes(work: &mut Work, from: RayStart, bricks: &mut Bricks, pause: &mut dyn FnMut()) {
+fn walk_in_lanes(
+    work: &mut Work,
+    from: RayStart,
+    bricks: &mut Bricks,
+    _: LaneWalk,
+    pause: &mut dyn FnMut(),
+) {
     walk_one_by_one(work, from, bricks, pause);
 }
 

@@ -356,13 +356,18 @@ fn pausing_computation_pauses_per_rays_and_changes_nothing() {
 }
 
 /// Both ray walks of one scan, which must agree.
-fn both_walks(
+/// The scan's update by the scalar walk, and the lane walks (eight and four rays at a
+/// time) whose update differs from it.
+fn lane_walks_differing(
     grid: &canopy_server::map::Grid,
     scan: (&[[f32; 3]], [f32; 3], Option<f64>),
-) -> (ScanUpdate, ScanUpdate) {
+) -> (ScanUpdate, Vec<RayWalk>) {
     let scalar = ScanUpdate::compute_with(grid, scan, RayWalk::Scalar, &mut || {}).unwrap();
-    let lanes = ScanUpdate::compute_with(grid, scan, RayWalk::Lanes, &mut || {}).unwrap();
-    (scalar, lanes)
+    let differing = [RayWalk::Lanes, RayWalk::Lanes4]
+        .into_iter()
+        .filter(|&w| ScanUpdate::compute_with(grid, scan, w, &mut || {}).unwrap() != scalar)
+        .collect();
+    (scalar, differing)
 }
 
 /// A scene with rays along axes and planes (points sharing origin coordinates) and points
@@ -417,18 +422,18 @@ proptest! {
         let grid = *OccupancyMap::new(sc.resolution).unwrap().grid();
         let (origin, tied) = diagonal(&sc, i, j);
         for (origin, points) in [(sc.origin, sc.points.clone()), (sc.origin, aligned(&sc, &snaps)), (origin, tied)] {
-            let (scalar, lanes) = both_walks(&grid, (&points, origin, sc.max_range));
-            prop_assert!(scalar == lanes, "the walks differ");
+            let (_, differing) = lane_walks_differing(&grid, (&points, origin, sc.max_range));
+            prop_assert!(differing.is_empty(), "{:?} differ from the scalar walk", differing);
         }
     }
 }
 
-/// The lane walk on the three recordings (every frame of the VLP-16 rotation and of
+/// The lane walks on the three recordings (every frame of the VLP-16 rotation and of
 /// OctoMap's scan, the Ouster's first frame), with and without a max range.
 #[test]
 fn lane_walk_matches_scalar_walk_on_recordings() {
-    if !RayWalk::lanes_available() {
-        eprintln!("this CPU has no AVX-512 lanes: nothing to compare");
+    if RayWalk::best() == RayWalk::Scalar {
+        eprintln!("this CPU has no lanes: nothing to compare");
         return;
     }
     let data = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data");
@@ -444,10 +449,11 @@ fn lane_walk_matches_scalar_walk_on_recordings() {
             let frame = frame.unwrap();
             let points = frame.points_world();
             for range in [None, Some(7.5)] {
-                let (scalar, lanes) = both_walks(&grid, (&points, frame.origin_world(), range));
+                let scan = (&points[..], frame.origin_world(), range);
+                let (scalar, differing) = lane_walks_differing(&grid, scan);
                 assert!(
-                    scalar == lanes,
-                    "{name}: the walks differ (max range {range:?})"
+                    differing.is_empty(),
+                    "{name}: {differing:?} differ from the scalar walk (max range {range:?})"
                 );
                 bricks += scalar.bricks();
             }
@@ -456,15 +462,18 @@ fn lane_walk_matches_scalar_walk_on_recordings() {
     }
 }
 
-/// A ray too long for the lanes' packed brick offsets (60 km at 1 cm) is walked by the
-/// scalar walk, with the same result.
+/// Rays too long for the lanes' packed offsets are walked by the scalar walk, with the
+/// same result: 150 km at 0.1 m (past the four lanes' reach, within the eight lanes') and
+/// 60 km at 1 cm (past both).
 #[test]
 fn lane_walk_leaves_scans_too_wide_for_it_to_the_scalar_walk() {
-    let grid = *OccupancyMap::new(0.01).unwrap().grid();
-    let points = [[60_000.0f32, 1.5, -2.0], [3.0, 4.0, 5.0]];
-    let (scalar, lanes) = both_walks(&grid, (&points, [0.005; 3], None));
-    assert!(scalar == lanes);
-    assert!(scalar.bricks() > 750_000, "{} bricks", scalar.bricks());
+    for (resolution, far, bricks) in [(0.1, 150_000.0f32, 187_000), (0.01, 60_000.0, 750_000)] {
+        let grid = *OccupancyMap::new(resolution).unwrap().grid();
+        let points = [[far, 1.5, -2.0], [3.0, 4.0, 5.0]];
+        let (scalar, differing) = lane_walks_differing(&grid, (&points, [0.005; 3], None));
+        assert!(differing.is_empty(), "{differing:?} differ at {far} m");
+        assert!(scalar.bricks() > bricks, "{} bricks", scalar.bricks());
+    }
 }
 
 /// Re-observed space: the bricks of the dense scene's ninth pass are set aside, and what
