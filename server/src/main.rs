@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use canopy_client::recording;
-use canopy_server::map::{InsertStats, OccupancyMap, SensorModel};
+use canopy_server::map::{InsertStats, OccupancyMap, RayWalk, SensorModel};
 use canopy_server::service::{self, BearerToken, ServiceConfig, TlsIdentity, TlsIdentityError};
 use canopy_server::store::{Durability, StoreConfig};
 use clap::{Parser, Subcommand};
@@ -131,10 +131,35 @@ enum Command {
         /// (about once a millisecond of walking, by default).
         #[arg(long)]
         no_ingest_yield: bool,
+        /// How frames' rays are walked: `auto` (the widest lanes the CPU has), `lanes8`
+        /// (AVX-512), `lanes4` (AVX2) or `scalar`. Every walk gives the same map; one the
+        /// CPU lacks falls back to the scalar walk.
+        #[arg(long, value_enum, default_value_t = WalkArg::Auto)]
+        ray_walk: WalkArg,
         /// Refuse plans asking for a longer deadline; plans that give none get this one.
         #[arg(long, value_name = "MS", default_value_t = 30_000)]
         max_plan_deadline_ms: u64,
     },
+}
+
+/// `--ray-walk`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum WalkArg {
+    Auto,
+    Lanes8,
+    Lanes4,
+    Scalar,
+}
+
+impl WalkArg {
+    fn walk(self) -> RayWalk {
+        match self {
+            WalkArg::Auto => RayWalk::best(),
+            WalkArg::Lanes8 => RayWalk::Lanes,
+            WalkArg::Lanes4 => RayWalk::Lanes4,
+            WalkArg::Scalar => RayWalk::Scalar,
+        }
+    }
 }
 
 fn main() -> ExitCode {
@@ -191,6 +216,7 @@ fn run(cli: Cli) -> Result<()> {
             max_ingest_streams,
             max_concurrent_queries,
             no_ingest_yield,
+            ray_walk,
             max_plan_deadline_ms,
         } => {
             let model = SensorModel::from_probabilities(
@@ -260,6 +286,7 @@ fn run(cli: Cli) -> Result<()> {
                 max_ingest_streams,
                 max_concurrent_queries,
                 ingest_yield: !no_ingest_yield,
+                ray_walk: ray_walk.walk(),
                 max_plan_deadline: Duration::from_millis(max_plan_deadline_ms),
                 metrics_listener,
                 ..ServiceConfig::default()

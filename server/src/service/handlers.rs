@@ -19,7 +19,7 @@ use tracing::Instrument;
 use super::convert::{self, Format, ScanFrame};
 use super::metrics::Metrics;
 use super::status;
-use crate::map::{MapError, MapStats, OccupancyMap, SensorModel};
+use crate::map::{MapError, MapStats, OccupancyMap, RayWalk, SensorModel};
 use crate::store::{FramePose, FrameRecord, Store, StoreError, Ticket};
 
 /// Bytes per `ExportMap` chunk.
@@ -58,6 +58,8 @@ pub(crate) struct Limits {
     /// Whether a frame's walk gives its core away at its pause points while a batched
     /// query is in flight.
     pub ingest_yield: bool,
+    /// How frames' rays are walked.
+    pub ray_walk: RayWalk,
 }
 
 /// Refuses a batch over `max` items with `ResourceExhausted` naming the field and limit.
@@ -338,7 +340,7 @@ impl MapServer {
         // here too; under the lock it only gets the map version and its checksum.
         let compute = |grid: &crate::map::Grid, pause: &mut dyn FnMut()| {
             record
-                .compute_pausing(grid, pause)
+                .compute_with(grid, self.limits.ray_walk, pause)
                 .map_err(|e| status::engine("frame", e))
         };
         let logged = self.store.as_ref().filter(|s| s.logs_frames());
@@ -973,6 +975,7 @@ mod tests {
             max_plan_deadline: Duration::from_secs(1),
             max_concurrent_queries: 2,
             ingest_yield: true,
+            ray_walk: RayWalk::best(),
         };
         let map = OccupancyMap::new(0.1).expect("a valid resolution");
         MapServer::new(map, 0, 0, limits, None, Arc::default(), 4)

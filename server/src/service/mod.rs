@@ -41,7 +41,7 @@ use tonic_health::ServingStatus;
 pub use auth::{TlsIdentity, TlsIdentityError};
 pub use canopy_client::map_client::BearerToken;
 
-use crate::map::{MapError, OccupancyMap, SensorModel};
+use crate::map::{MapError, OccupancyMap, RayWalk, SensorModel};
 use crate::store::{Store, StoreConfig, StoreError};
 
 /// The service's settings. [`Default`] gives a 0.1 m map with OctoMap's sensor model,
@@ -89,6 +89,9 @@ pub struct ServiceConfig {
     /// millisecond (every [`crate::map::PAUSE_RAYS`] rays), so that the query runs then
     /// instead of after the scheduler's time slice. Default true.
     pub ingest_yield: bool,
+    /// How frames' rays are walked. Default [`RayWalk::best`]; every walk gives the same
+    /// map, and one the CPU lacks falls back to the scalar walk.
+    pub ray_walk: RayWalk,
     /// Longest plan deadline: a request asking for more is `InvalidArgument`, one that gives
     /// none gets this. Default 30 s.
     pub max_plan_deadline: Duration,
@@ -116,6 +119,7 @@ impl Default for ServiceConfig {
             max_ingest_streams: 64,
             max_concurrent_queries: 0,
             ingest_yield: true,
+            ray_walk: RayWalk::best(),
             max_plan_deadline: Duration::from_secs(30),
             metrics_listener: None,
         }
@@ -207,6 +211,7 @@ pub async fn serve(
         max_ingest_streams,
         max_concurrent_queries,
         ingest_yield,
+        ray_walk,
         max_plan_deadline,
         metrics_listener,
     } = config;
@@ -260,7 +265,7 @@ pub async fn serve(
         addr = ?local,
         tls = tls.is_some(),
         token_required = check_enabled,
-        ray_walk = ?crate::map::RayWalk::best(),
+        ray_walk = ?(if ray_walk.available() { ray_walk } else { RayWalk::Scalar }),
         "serving canopy.v1.MapService and canopy.v1.PlannerService"
     );
     let mut builder = Server::builder()
@@ -324,6 +329,7 @@ pub async fn serve(
                 n => n,
             },
             ingest_yield,
+            ray_walk,
         };
         let map_server = handlers::MapServer::new(
             map,

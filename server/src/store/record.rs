@@ -27,7 +27,7 @@
 //! A record holds exactly what the service applied (the effective max range included), so
 //! replaying it gives a bit-identical map.
 
-use crate::map::{Grid, MapError, ScanUpdate};
+use crate::map::{Grid, MapError, RayWalk, ScanUpdate};
 
 /// Segment magic; the trailing digit is the segment format version.
 pub const SEGMENT_MAGIC: &[u8; 8] = b"CNPYWAL1";
@@ -82,17 +82,27 @@ impl FrameRecord {
         grid: &Grid,
         pause: &mut dyn FnMut(),
     ) -> Result<ScanUpdate, MapError> {
+        self.compute_with(grid, RayWalk::best(), pause)
+    }
+
+    /// [`Self::compute_pausing`] with the ray walk chosen (the same update in any case).
+    pub fn compute_with(
+        &self,
+        grid: &Grid,
+        walk: RayWalk,
+        pause: &mut dyn FnMut(),
+    ) -> Result<ScanUpdate, MapError> {
         let (points, range) = (&self.points, self.max_range_m);
         match self.pose {
             FramePose::World { origin_m } => {
-                ScanUpdate::compute_pausing(grid, points, origin_m, range, pause)
+                ScanUpdate::compute_with(grid, (points, origin_m, range), walk, pause)
             }
             FramePose::Sensor {
                 translation_m,
                 rotation_wxyz,
             } => {
                 let pose = (translation_m, rotation_wxyz);
-                ScanUpdate::compute_sensor_pausing(grid, points, pose, range, pause)
+                ScanUpdate::compute_sensor_with(grid, points, pose, range, walk, pause)
             }
         }
     }

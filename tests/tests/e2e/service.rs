@@ -10,7 +10,7 @@ use std::time::Duration;
 use canopy_client::recording::{self, Pose};
 use canopy_proto::v1 as pb;
 use canopy_proto::v1::map_service_client::MapServiceClient;
-use canopy_server::map::OccupancyMap;
+use canopy_server::map::{OccupancyMap, RayWalk};
 use canopy_server::service::{serve, ServeError, ServiceConfig};
 use canopy_tests::data_dir;
 use tokio::sync::{mpsc, oneshot};
@@ -406,6 +406,39 @@ async fn serial_ingest_matches_engine() {
         }
         assert_eq!(streamed as u64, stats.occupied_leaves);
         server.stop().await;
+    })
+    .await;
+}
+
+/// A server told to walk rays one at a time, four or eight at a time (`--ray-walk`) serves
+/// the engine's map, for sensor-frame and world-frame frames (a walk the CPU lacks falls
+/// back to the scalar one, which must give the same map too).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_ray_walk_serves_the_engines_map() {
+    bounded(async {
+        let frames = recording_frames("velodyne_vlp16", "vlp16", 4);
+        let mut engine = OccupancyMap::new(0.1).unwrap();
+        for f in &frames {
+            apply(&mut engine, f);
+        }
+        for ray_walk in [RayWalk::Scalar, RayWalk::Lanes4, RayWalk::Lanes] {
+            let server = Server::start(ServiceConfig {
+                ray_walk,
+                ..ServiceConfig::default()
+            })
+            .await;
+            let mut client = server.client().await;
+            let (acks, end) = ingest(&mut client, frames.clone()).await;
+            assert!(
+                end.is_none() && acks.len() == frames.len(),
+                "{ray_walk:?}: {end:?}"
+            );
+            assert!(
+                export(&mut client, pb::MapFormat::Ot).await == ot(&engine),
+                "{ray_walk:?}: the served map differs from the engine's"
+            );
+            server.stop().await;
+        }
     })
     .await;
 }
