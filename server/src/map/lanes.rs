@@ -103,24 +103,21 @@ pub(crate) struct Log {
 }
 
 impl Log {
-    /// Each entry: the packed brick offset (see [`Self::brick`]), the slice (0..8) and its
-    /// marks.
-    pub(crate) fn entries(&self) -> impl Iterator<Item = (u64, usize, u64)> + '_ {
-        // (shift, mask) of the brick and shift of the slice, for either packing.
-        let (brick_shift, brick_mask, z_shift) = match self.packing {
-            Packing::Eight => (3, u64::MAX, 0),
-            Packing::Four => (0, !(7 << (2 * FOUR_BITS)), 2 * FOUR_BITS),
-        };
-        self.slices[..self.len]
-            .iter()
-            .zip(&self.marks[..self.len])
-            .map(move |(&s, &m)| {
-                let brick = (s >> brick_shift) & brick_mask;
-                (brick, ((s >> z_shift) & 7) as usize, m)
-            })
+    /// Calls `f` with each entry: the packed brick (see [`Self::brick`]), the slice (0..8)
+    /// and its marks. One loop per packing, so that each has its shifts as constants.
+    #[inline]
+    pub(crate) fn for_each(&self, mut f: impl FnMut(u64, usize, u64)) {
+        let entries = self.slices[..self.len].iter().zip(&self.marks[..self.len]);
+        match self.packing {
+            Packing::Eight => entries.for_each(|(&s, &m)| f(s >> 3, (s & 7) as usize, m)),
+            Packing::Four => {
+                let z = 2 * FOUR_BITS;
+                entries.for_each(|(&s, &m)| f(s & !(7 << z), ((s >> z) & 7) as usize, m));
+            }
+        }
     }
 
-    /// The brick coordinate of a packed brick (from [`Self::entries`]) of a walk from the
+    /// The brick coordinate of a packed brick (from [`Self::for_each`]) of a walk from the
     /// origin key `ko`.
     pub(crate) fn brick(&self, ko: Key, packed: u64) -> Key {
         let o = brick_coord(ko);

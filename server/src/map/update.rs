@@ -515,7 +515,7 @@ fn walk_in_lanes(
     cache.clear();
     cache.resize(1 << CACHE_BITS, (u64::MAX, 0));
     let mut take = |log: &lanes::Log| {
-        for (packed, z, marks) in log.entries() {
+        log.for_each(|packed, z, marks| {
             let h = packed.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> (64 - CACHE_BITS);
             let e = &mut cache[h as usize];
             if e.0 != packed {
@@ -523,7 +523,7 @@ fn walk_in_lanes(
                 *e = (packed, b as u32);
             }
             bricks.free[e.1 as usize].0[z] |= marks;
-        }
+        });
     };
     for (c, chunk) in ends.chunks(PAUSE_RAYS).enumerate() {
         if c > 0 {
