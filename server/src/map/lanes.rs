@@ -133,8 +133,9 @@ impl Log {
         [axis(0), axis(1), axis(2)]
     }
 
-    /// Empties the log, with room for [`LOG_ENTRIES`].
-    fn clear(&mut self) {
+    /// Empties the log for a walk that packs its slices so, with room for [`LOG_ENTRIES`].
+    fn start(&mut self, packing: Packing) {
+        self.packing = packing;
         self.slices.resize(LOG_ENTRIES, 0);
         self.marks.resize(LOG_ENTRIES, 0);
         self.len = 0;
@@ -155,7 +156,7 @@ struct Lanes {
     t: [__m512d; 3],
     delta: [__m512d; 3],
     len: __m512d,
-    /// Steps left per axis to the end key (-1 for an idle lane: never zero).
+    /// Steps left per axis to the end key (-1 before a lane's first ray).
     left: [__m256i; 3],
     step: [__m256i; 3],
     /// The key inside the current brick, 0..8 per axis.
@@ -167,8 +168,7 @@ struct Lanes {
 
 #[target_feature(enable = "avx512f,avx512vl,popcnt")]
 fn walk_lanes(rays: &[Walk], ko: Key, log: &mut Log, take: &mut dyn FnMut(&Log)) {
-    log.clear();
-    log.packing = Packing::Eight;
+    log.start(Packing::Eight);
     let inf = _mm512_set1_pd(f64::INFINITY);
     let idle = _mm256_set1_epi32(-1);
     let zero = _mm256_setzero_si256();
@@ -263,9 +263,9 @@ fn walk_lanes(rays: &[Walk], ko: Key, log: &mut Log, take: &mut dyn FnMut(&Log))
             }
         };
         log.len = n;
+        // A finished lane steps on idle until it takes a ray: `live` keeps it out of the
+        // log and from ending again.
         live &= !done;
-        s.len = _mm512_mask_mov_pd(s.len, done, inf);
-        s.left[0] = _mm256_mask_mov_epi32(s.left[0], done, idle);
     }
     take(log);
 }
@@ -342,8 +342,7 @@ pub(crate) fn walk4(rays: &[Walk], ko: Key, log: &mut Log, take: &mut dyn FnMut(
 
 #[target_feature(enable = "avx2,popcnt")]
 fn walk_lanes4(rays: &[Walk], ko: Key, log: &mut Log, take: &mut dyn FnMut(&Log)) {
-    log.clear();
-    log.packing = Packing::Four;
+    log.start(Packing::Four);
     let inf = _mm256_set1_pd(f64::INFINITY);
     let ones = _mm256_set1_epi64x(-1);
     let zero = _mm256_setzero_si256();
