@@ -19,7 +19,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use canopy_client::recording::{self, Frame};
-use canopy_server::map::{BoxState, OccupancyMap, RayWalk, ScanUpdate};
+use canopy_server::map::{BoxState, InsertMode, OccupancyMap, RayWalk, Scan, ScanWalker};
 use canopy_server::plan::worlds::SplitMix64;
 
 struct Args {
@@ -49,7 +49,7 @@ fn data_dir() -> PathBuf {
 struct Scans {
     name: &'static str,
     graph: PathBuf,
-    frames: Vec<([f32; 3], Vec<[f32; 3]>)>,
+    frames: Vec<Scan>,
     points: usize,
 }
 
@@ -61,9 +61,9 @@ fn load(name: &'static str) -> Scans {
         .expect("read recording");
     let frames: Vec<_> = frames
         .iter()
-        .map(|f| (f.origin_world(), f.points_world()))
+        .map(|f| Scan::world(f.points_world(), f.origin_world()))
         .collect();
-    let points = frames.iter().map(|f| f.1.len()).sum();
+    let points = frames.iter().map(|f| f.points.len()).sum();
     Scans {
         name,
         graph,
@@ -73,8 +73,9 @@ fn load(name: &'static str) -> Scans {
 }
 
 fn insert_all(map: &mut OccupancyMap, scans: &Scans) {
-    for (origin, points) in &scans.frames {
-        map.insert_scan(points, *origin, None).expect("insert");
+    for scan in &scans.frames {
+        map.insert_scan(scan, InsertMode::fastest())
+            .expect("insert");
     }
 }
 
@@ -430,11 +431,12 @@ fn main() {
 /// Seconds to compute the scan updates of every frame of a recording with `walk`.
 fn time_updates(scans: &Scans, walk: RayWalk) -> f64 {
     let grid = *OccupancyMap::new(0.1).expect("map").grid();
+    let mut walker = ScanWalker::new(walk).expect("walker");
     let s = Instant::now();
-    for (origin, points) in &scans.frames {
-        let scan = (&points[..], *origin, None);
-        let update = ScanUpdate::compute_with(&grid, scan, walk, &mut || {}).expect("update");
-        std::hint::black_box(&update);
+    for scan in &scans.frames {
+        let update = walker.compute(&grid, scan, &mut || {}).expect("update");
+        assert_eq!(update.walk(), walk, "the {walk} walk did not run");
+        walker.recycle(std::hint::black_box(update));
     }
     s.elapsed().as_secs_f64()
 }
@@ -445,7 +447,7 @@ fn time_updates(scans: &Scans, walk: RayWalk) -> f64 {
 fn walk_bench(all: &[Scans], reps: usize, out: &mut impl FnMut(String)) {
     out("### Scan updates computed apart from the map (the service's walk), 0.1 m\n".into());
     let walks: Vec<(RayWalk, &str)> = [
-        (RayWalk::Lanes, "8 lanes (AVX-512)"),
+        (RayWalk::Lanes8, "8 lanes (AVX-512)"),
         (RayWalk::Lanes4, "4 lanes (AVX2)"),
     ]
     .into_iter()

@@ -28,7 +28,7 @@ use std::path::Path;
 use std::time::Duration;
 
 use canopy_client::recording::{self, Frame};
-use canopy_server::map::OccupancyMap;
+use canopy_server::map::{InsertMode, OccupancyMap, Scan};
 use canopy_server::plan::worlds::{forest, forest_is_solvable, free_points};
 use canopy_server::plan::{plan, Aabb, PlanRequest, PlanStats};
 use common::{machine, median};
@@ -190,7 +190,8 @@ fn main() {
         .expect("read recording");
     let mut map = OccupancyMap::new(0.1).expect("map");
     for f in &frames {
-        map.insert_scan(&f.points_world(), f.origin_world(), None)
+        let scan = Scan::world(f.points_world(), f.origin_world());
+        map.insert_scan(&scan, InsertMode::fastest())
             .expect("insert");
     }
     let o = frames[0].origin_world().map(f64::from);

@@ -27,7 +27,7 @@ use std::time::{Duration, Instant};
 use canopy_client::load::{self, LoadOptions, LoadReport};
 use canopy_client::recording::{self, Frame};
 use canopy_client::{IngestOptions, MapClient};
-use canopy_server::map::OccupancyMap;
+use canopy_server::map::{InsertMode, OccupancyMap, Scan};
 use canopy_server::service::ServiceConfig;
 
 /// gRPC / engine ingest throughput target.
@@ -119,15 +119,21 @@ fn bench_ingest(rt: &tokio::runtime::Runtime, frames: &[Frame], reps: usize) -> 
             assert_eq!(summary.points as usize, points);
 
             let mut map = OccupancyMap::new(0.1).expect("map");
+            let scans: Vec<Scan> = frames
+                .iter()
+                .map(|f| {
+                    let pose = &f.pose;
+                    Scan::sensor(
+                        f.points_sensor.clone(),
+                        pose.translation_m,
+                        pose.rotation_wxyz,
+                    )
+                })
+                .collect();
             let start = Instant::now();
-            for f in frames {
-                map.insert_scan_sensor(
-                    &f.points_sensor,
-                    f.pose.translation_m,
-                    f.pose.rotation_wxyz,
-                    None,
-                )
-                .expect("insert");
+            for scan in &scans {
+                map.insert_scan(scan, InsertMode::fastest())
+                    .expect("insert");
             }
             let engine = start.elapsed().as_secs_f64();
             drop(map);
@@ -209,7 +215,7 @@ fn main() {
         out("| path | time per rotation | points/s | of engine |".into());
         out("|---|---|---|---|".into());
         out(format!(
-            "| engine in-process (`insert_scan_sensor`) | {:.1} ms | {:.0} | 100% |",
+            "| engine in-process (`insert_scan`) | {:.1} ms | {:.0} | 100% |",
             r.engine_ms, r.engine_pps
         ));
         out(format!(

@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use canopy_client::recording;
-use canopy_server::map::{InsertStats, OccupancyMap, RayWalk, SensorModel};
+use canopy_server::map::{InsertMode, InsertStats, OccupancyMap, RayWalk, Scan, SensorModel};
 use canopy_server::service::{self, BearerToken, ServiceConfig, TlsIdentity, TlsIdentityError};
 use canopy_server::store::{Durability, StoreConfig};
 use clap::{Parser, Subcommand};
@@ -132,8 +132,8 @@ enum Command {
         #[arg(long)]
         no_ingest_yield: bool,
         /// How frames' rays are walked: `auto` (the widest lanes the CPU has), `lanes8`
-        /// (AVX-512), `lanes4` (AVX2) or `scalar`. Every walk gives the same map; one the
-        /// CPU lacks falls back to the scalar walk.
+        /// (AVX-512), `lanes4` (AVX2) or `scalar`. Every walk gives the same map; asking
+        /// for one the CPU lacks is an error.
         #[arg(long, value_enum, default_value_t = WalkArg::Auto)]
         ray_walk: WalkArg,
         /// Refuse plans asking for a longer deadline; plans that give none get this one.
@@ -155,7 +155,7 @@ impl WalkArg {
     fn walk(self) -> RayWalk {
         match self {
             WalkArg::Auto => RayWalk::best(),
-            WalkArg::Lanes8 => RayWalk::Lanes,
+            WalkArg::Lanes8 => RayWalk::Lanes8,
             WalkArg::Lanes4 => RayWalk::Lanes4,
             WalkArg::Scalar => RayWalk::Scalar,
         }
@@ -450,10 +450,11 @@ fn build_map(
     let mut count = 0usize;
     for frame in frames {
         let frame = frame?;
-        let points = frame.points_world();
+        let scan =
+            Scan::world(frame.points_world(), frame.origin_world()).with_max_range_m(max_range);
         let t = Instant::now();
         let s = map
-            .insert_scan(&points, frame.origin_world(), max_range)
+            .insert_scan(&scan, InsertMode::fastest())
             .with_context(|| format!("frame {}", frame.seq))?;
         insert_s += t.elapsed().as_secs_f64();
         count += 1;

@@ -1,7 +1,7 @@
 //! Voxel-by-voxel comparison of two maps, without expanding pruned leaves.
 
 use super::query::NodeRef;
-use super::tree::{Slot, Store};
+use super::tree::{Octree, Slot};
 use super::OccupancyMap;
 
 /// A node of one map during the comparison: stored, or a virtual child of a leaf.
@@ -15,24 +15,24 @@ enum Side {
 
 impl OccupancyMap {
     /// Number of voxels whose state differs between the two maps: known in one and not the
-    /// other, or known in both with log-odds that are not bit-identical. Maps of different
-    /// depths or resolutions compare as `u64::MAX`.
-    pub fn count_differing_voxels(&self, other: &OccupancyMap) -> u64 {
+    /// other, or known in both with log-odds that are not bit-identical. `None` for maps of
+    /// different depths or resolutions, whose voxels do not pair up.
+    pub fn count_differing_voxels(&self, other: &OccupancyMap) -> Option<u64> {
         if self.store.depth != other.store.depth || self.resolution_m() != other.resolution_m() {
-            return u64::MAX;
+            return None;
         }
         let d = self.store.depth;
-        diff(
+        Some(diff(
             &self.store,
             &other.store,
             side(&self.store, NodeRef::Slot(self.store.root)),
             side(&other.store, NodeRef::Slot(other.store.root)),
             d,
-        )
+        ))
     }
 }
 
-fn side(store: &Store, n: NodeRef) -> Side {
+fn side(store: &Octree, n: NodeRef) -> Side {
     match n {
         NodeRef::Slot(Slot::Empty) => Side::Absent,
         NodeRef::Slot(Slot::Leaf(v)) => Side::Uniform(v),
@@ -43,7 +43,7 @@ fn side(store: &Store, n: NodeRef) -> Side {
     }
 }
 
-fn children(store: &Store, s: Side) -> [Side; 8] {
+fn children(store: &Octree, s: Side) -> [Side; 8] {
     match s {
         Side::Absent => [Side::Absent; 8],
         Side::Uniform(v) => [Side::Uniform(v); 8],
@@ -55,7 +55,7 @@ fn children(store: &Store, s: Side) -> [Side; 8] {
 }
 
 /// Known voxels below a side.
-fn known_voxels(store: &Store, s: Side, levels: u32) -> u64 {
+fn known_voxels(store: &Octree, s: Side, levels: u32) -> u64 {
     match s {
         Side::Absent => 0,
         Side::Uniform(_) => 1u64 << (3 * levels),
@@ -67,7 +67,7 @@ fn known_voxels(store: &Store, s: Side, levels: u32) -> u64 {
 }
 
 /// `levels`: how many levels lie below this node (its edge is 2^levels voxels).
-fn diff(a: &Store, b: &Store, sa: Side, sb: Side, levels: u32) -> u64 {
+fn diff(a: &Octree, b: &Octree, sa: Side, sb: Side, levels: u32) -> u64 {
     match (sa, sb) {
         (Side::Absent, Side::Absent) => 0,
         (Side::Uniform(x), Side::Uniform(y)) => {

@@ -13,10 +13,10 @@
 
 use super::key::{half_span, in_tree, Grid, Key, MAX_DEPTH};
 use super::tree::{brick_coord, local_index, BrickUpdate, Found, Hot, BRICK_VOXELS, NO_BRICK};
-use super::{MapError, OccupancyMap, RayWalk, ScanUpdate};
+use super::{MapError, OccupancyMap, RayWalk, Scan, ScanWalker};
 
 /// How to insert a scan. Every mode gives the same map. The default is early termination,
-/// which every CPU runs; [`InsertMode::fastest`] is what `insert_scan` uses.
+/// which every CPU runs; [`InsertMode::fastest`] is the fastest this CPU runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum InsertMode {
     /// Skip saturated voxels and jump across saturated pruned leaves (same result).
@@ -24,19 +24,19 @@ pub enum InsertMode {
     EarlyTermination,
     /// Mark and update every voxel of every ray: the plain reference path.
     PerVoxel,
-    /// Compute the scan's [`ScanUpdate`] apart from the map (with [`RayWalk::best`]), set
-    /// aside the bricks it would not change and apply the rest (same result).
-    Update,
+    /// Compute the scan's [`ScanUpdate`](super::ScanUpdate) apart from the map with this
+    /// walk, set aside the bricks it would not change and apply the rest (same result).
+    /// [`InsertStats::walk`] says which walk ran.
+    Update(RayWalk),
 }
 
 impl InsertMode {
-    /// The fastest mode here: [`InsertMode::Update`] where the CPU has a lane walk
-    /// ([`RayWalk::best`] is not the scalar walk), else [`InsertMode::EarlyTermination`].
+    /// The fastest mode here: [`InsertMode::Update`] with [`RayWalk::best`] where the CPU
+    /// has a lane walk, else [`InsertMode::EarlyTermination`].
     pub fn fastest() -> InsertMode {
-        if RayWalk::best() != RayWalk::Scalar {
-            InsertMode::Update
-        } else {
-            InsertMode::EarlyTermination
+        match RayWalk::best() {
+            RayWalk::Scalar => InsertMode::EarlyTermination,
+            lanes => InsertMode::Update(lanes),
         }
     }
 }
@@ -56,8 +56,13 @@ pub struct InsertStats {
     pub voxels_updated: usize,
     /// Levels the root grew by to hold this scan.
     pub levels_grown: u32,
-    /// Times a ray jumped across a saturated-free pruned leaf.
+    /// Times a ray jumped across a saturated-free pruned leaf (only
+    /// [`InsertMode::EarlyTermination`] jumps).
     pub saturated_leaves_crossed: usize,
+    /// The walk that marked the rays, for a scan inserted by update
+    /// ([`InsertMode::Update`], or [`OccupancyMap::apply_update`]): the one asked for, or
+    /// the scalar walk for a scan too wide for its lanes. `None` in the other modes.
+    pub walk: Option<RayWalk>,
 }
 
 /// Buffers reused from scan to scan.
@@ -65,6 +70,8 @@ pub struct InsertStats {
 pub(crate) struct Scratch {
     /// End point of each usable ray, its key, and whether it is a hit.
     ends: Vec<([f32; 3], Key, bool)>,
+    /// A sensor-frame scan's points in the world frame.
+    world: Vec<[f32; 3]>,
     pub(crate) touched: Vec<u32>,
     /// Touched bricks where some value changed.
     changed: Vec<u32>,
@@ -246,75 +253,41 @@ impl Walk {
 }
 
 impl OccupancyMap {
-    /// Inserts one scan of world-frame points seen from `origin_world`, exactly as OctoMap's
-    /// `insertPointCloud(scan, origin, max_range, lazy=false, discretize=false)`.
+    /// Inserts one scan exactly as OctoMap's
+    /// `insertPointCloud(scan, origin, max_range, lazy=false, discretize=false)`, in any
+    /// [`InsertMode`] (every mode gives the same map; [`InsertMode::fastest`] is the fastest
+    /// this CPU runs).
     ///
-    /// - `max_range_m`: `None` for unlimited; rays longer than it are cut there and give no
-    ///   occupied update.
+    /// - Rays longer than the scan's max range are cut there and give no occupied update.
     /// - Points with a NaN or infinite coordinate are skipped and counted.
     /// - The root grows to hold every point (up to ±2^29 voxels; farther points are skipped
     ///   and counted).
-    /// - It inserts in [`InsertMode::fastest`].
     ///
-    /// Errors: a non-finite origin or one outside the largest map, or a `max_range_m` that
-    /// is not > 0.
-    pub fn insert_scan(
-        &mut self,
-        points_world: &[[f32; 3]],
-        origin_world: [f32; 3],
-        max_range_m: Option<f64>,
-    ) -> Result<InsertStats, MapError> {
-        self.insert_scan_with(
-            points_world,
-            origin_world,
-            max_range_m,
-            InsertMode::fastest(),
-        )
-    }
-
-    /// Inserts sensor-frame points given the sensor-to-world pose (translation in metres,
-    /// unit quaternion w, x, y, z). The transform is done in f32 as OctoMap does.
-    pub fn insert_scan_sensor(
-        &mut self,
-        points_sensor: &[[f32; 3]],
-        translation_m: [f32; 3],
-        rotation_wxyz: [f32; 4],
-        max_range_m: Option<f64>,
-    ) -> Result<InsertStats, MapError> {
-        let world: Vec<[f32; 3]> = points_sensor
-            .iter()
-            .map(|&p| transform(rotation_wxyz, translation_m, p))
-            .collect();
-        self.insert_scan(&world, translation_m, max_range_m)
-    }
-
-    /// [`Self::insert_scan`] with a chosen [`InsertMode`]; every mode gives the same map.
-    /// (`saturated_leaves_crossed` counts only [`InsertMode::EarlyTermination`]'s jumps.)
-    pub fn insert_scan_with(
-        &mut self,
-        points_world: &[[f32; 3]],
-        origin_world: [f32; 3],
-        max_range_m: Option<f64>,
-        mode: InsertMode,
-    ) -> Result<InsertStats, MapError> {
-        if mode == InsertMode::Update {
-            let mut update =
-                ScanUpdate::compute(&self.grid, points_world, origin_world, max_range_m)?;
-            if !self.is_empty() {
-                update.set_aside_unchanged(|check| check(self));
-            }
-            return self.apply_update(&update);
+    /// Errors: a non-finite origin or one outside the largest map, a max range that is not
+    /// > 0, or an [`InsertMode::Update`] walk this CPU lacks ([`MapError::WalkUnavailable`]).
+    pub fn insert_scan(&mut self, scan: &Scan, mode: InsertMode) -> Result<InsertStats, MapError> {
+        if let InsertMode::Update(walk) = mode {
+            let mut walker = match self.walker.take() {
+                Some(w) if w.walk() == walk => w,
+                _ => ScanWalker::new(walk)?,
+            };
+            let inserted = self.insert_by_update(&mut walker, scan);
+            self.walker = Some(walker);
+            return inserted;
         }
         let mut stats = InsertStats::default();
         let mut scratch = std::mem::take(&mut self.scratch);
-        let (ko, lo, hi) = match scan_ends(
+        let origin_world = scan.origin_world();
+        let mut world = std::mem::take(&mut scratch.world);
+        let points_world = scan.points_world(&mut world);
+        let ends = scan_ends(
             &self.grid,
-            points_world,
-            origin_world,
-            max_range_m,
+            (points_world, origin_world, scan.max_range_m),
             &mut scratch.ends,
             &mut stats,
-        ) {
+        );
+        scratch.world = world;
+        let (ko, lo, hi) = match ends {
             Ok(r) => r,
             Err(e) => {
                 self.scratch = scratch;
@@ -347,6 +320,22 @@ impl OccupancyMap {
         stats.saturated_leaves_crossed = std::mem::take(&mut scratch.jumps);
         self.scratch = scratch;
         Ok(stats)
+    }
+
+    /// [`InsertMode::Update`] with `walker`: the update computed apart from the map, the
+    /// bricks it would not change set aside (none on an empty map), the rest applied.
+    fn insert_by_update(
+        &mut self,
+        walker: &mut ScanWalker,
+        scan: &Scan,
+    ) -> Result<InsertStats, MapError> {
+        let mut update = walker.compute(&self.grid, scan, &mut || {})?;
+        if !self.is_empty() {
+            update.set_aside_unchanged(|check| check(self));
+        }
+        let applied = self.apply_update(&update);
+        walker.recycle(update);
+        applied
     }
 
     /// Pass 3 of a scan: applies the marks of every touched brick, once per voxel, hits
@@ -531,17 +520,19 @@ impl OccupancyMap {
     }
 }
 
+/// A scan's world-frame points, origin and max range, as pass 1 takes them.
+pub(crate) type WorldScan<'a> = (&'a [[f32; 3]], [f32; 3], Option<f64>);
+
 /// Pass 1 of a scan (SPEC §3.1): checks the origin and the range, computes each usable
 /// ray's end point (cut at `max_range_m`), its key and whether it is a hit, counts the
 /// points skipped, and returns the origin's key with the key bounds the tree must hold.
 pub(crate) fn scan_ends(
     grid: &Grid,
-    points_world: &[[f32; 3]],
-    origin_world: [f32; 3],
-    max_range_m: Option<f64>,
+    scan: WorldScan<'_>,
     ends: &mut Vec<([f32; 3], Key, bool)>,
     stats: &mut InsertStats,
 ) -> Result<(Key, Key, Key), MapError> {
+    let (points_world, origin_world, max_range_m) = scan;
     for (axis, &c) in origin_world.iter().enumerate() {
         if !c.is_finite() {
             return Err(MapError::NonFinite {
@@ -714,22 +705,6 @@ pub(crate) fn walk_in_brick<const SKIP_SATURATED: bool, const NEAR: bool>(
     walk.k = [kx, ky, kz];
     walk.t_max = [tx, ty, tz];
     (exit, marked)
-}
-
-/// Sensor-to-world transform in f32, as OctoMap's `pose6d::transform`:
-/// `q * (0, p) * q^-1 + t` with the quaternion product expanded.
-pub(crate) fn transform(q: [f32; 4], t: [f32; 3], p: [f32; 3]) -> [f32; 3] {
-    let mul = |a: [f32; 4], b: [f32; 4]| -> [f32; 4] {
-        [
-            a[0] * b[0] - a[1] * b[1] - a[2] * b[2] - a[3] * b[3],
-            a[2] * b[3] - b[2] * a[3] + a[0] * b[1] + b[0] * a[1],
-            a[3] * b[1] - b[3] * a[1] + a[0] * b[2] + b[0] * a[2],
-            a[1] * b[2] - b[1] * a[2] + a[0] * b[3] + b[0] * a[3],
-        ]
-    };
-    let inv = [q[0], -q[1], -q[2], -q[3]];
-    let r = mul(mul(q, [0.0, p[0], p[1], p[2]]), inv);
-    [r[1] + t[0], r[2] + t[1], r[3] + t[2]]
 }
 
 const _: () = assert!(BRICK_VOXELS == 512);

@@ -11,7 +11,7 @@ use std::io::{self, BufRead, BufReader, Read, Write};
 
 use super::key::{half_span, Key, OCTOMAP_DEPTH};
 use super::query::{child_offset, NodeRef};
-use super::tree::{Slot, Store, Summary};
+use super::tree::{Octree, Slot, Summary};
 use super::{OccupancyMap, SensorModel};
 
 const OT_MAGIC: &str = "# Octomap OcTree file";
@@ -293,7 +293,7 @@ impl OccupancyMap {
 /// The reader of one node (and its subtree) of a file body.
 type NodeReader<R> = fn(
     &mut Counted<BufReader<R>>,
-    &mut Store,
+    &mut Octree,
     &SensorModel,
     u32,
     Key,
@@ -347,7 +347,7 @@ fn new_map(header: &Header, model: SensorModel, offset: u64) -> Result<Occupancy
     })
 }
 
-fn write_ot_node(store: &Store, node: NodeRef, out: &mut Vec<u8>, count: &mut u64) {
+fn write_ot_node(store: &Octree, node: NodeRef, out: &mut Vec<u8>, count: &mut u64) {
     *count += 1;
     let value = store.node_summary(node).max;
     out.extend_from_slice(&value.to_le_bytes());
@@ -386,7 +386,7 @@ fn ml_uniform(s: Summary, model: &SensorModel) -> Option<bool> {
 /// the first level where the pass pruned nothing. A pass at depth t prunes exactly the
 /// non-leaf nodes at t whose whole subtree reduces to one side of the threshold (when all
 /// deeper passes ran). So such nodes are pruned only at depths from the returned cutoff down.
-pub(crate) fn ml_cutoff(store: &Store, model: &SensorModel) -> u32 {
+pub(crate) fn ml_cutoff(store: &Octree, model: &SensorModel) -> u32 {
     let d = store.depth;
     let mut has = vec![false; d as usize + 1];
     let mut stack = vec![(NodeRef::Slot(store.root), 0u32)];
@@ -410,7 +410,7 @@ pub(crate) fn ml_cutoff(store: &Store, model: &SensorModel) -> u32 {
 }
 
 struct BtWriter<'a> {
-    store: &'a Store,
+    store: &'a Octree,
     model: &'a SensorModel,
     cutoff: u32,
 }
@@ -456,7 +456,7 @@ fn child_key(lo: Key, t: u32, i: usize) -> Key {
 
 fn read_ot_node<R: BufRead>(
     r: &mut Counted<R>,
-    store: &mut Store,
+    store: &mut Octree,
     model: &SensorModel,
     t: u32,
     lo: Key,
@@ -501,7 +501,7 @@ fn read_ot_node<R: BufRead>(
 
 fn read_bt_node<R: BufRead>(
     r: &mut Counted<R>,
-    store: &mut Store,
+    store: &mut Octree,
     model: &SensorModel,
     t: u32,
     lo: Key,

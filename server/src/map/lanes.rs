@@ -1,7 +1,7 @@
-//! The scan-update walk, eight rays at a time in AVX-512 lanes ([`walk`]) or four in AVX2
+//! The scan-update walk, eight rays at a time in AVX-512 lanes ([`walk8`]) or four in AVX2
 //! lanes ([`walk4`]).
 //!
-//! [`walk`] steps eight rays in lock-step, one per 64-bit lane, with the same f64 sums and
+//! [`walk8`] steps eight rays in lock-step, one per 64-bit lane, with the same f64 sums and
 //! comparisons as the scalar walk in `insert.rs` (SPEC §3: `tMax` and `tDelta` per axis,
 //! ties to z, then y). The axis of every step is a lane mask, so choosing it costs no
 //! branch, which is what the scalar walk spends most of its time mispredicting. A lane
@@ -12,7 +12,7 @@
 //! brick or ends, the word goes to a [`Log`] with the slice it belongs to; the caller ORs
 //! the log into its bricks whenever it fills up ([`LOG_ENTRIES`], so that it stays in the
 //! cache) and at the end. Bricks are named in the log by their offset from the
-//! origin's brick, packed into 20 bits per axis ([`fits`] says whether a scan's bounds
+//! origin's brick, packed into 20 bits per axis ([`fits8`] says whether a scan's bounds
 //! allow that).
 //!
 //! The walk ends a ray where the scalar one does: at the end key, which here is when every
@@ -27,7 +27,7 @@
 //! brick's first key is one packed word (its bricks and slices are read off it), and so
 //! are the steps left to the end key.
 //!
-//! Only x86-64 CPUs have the lanes: AVX-512 F and VL for eight ([`available`]), AVX2 for
+//! Only x86-64 CPUs have the lanes: AVX-512 F and VL for eight ([`available8`]), AVX2 for
 //! four ([`available4`]); elsewhere the scalar walk runs.
 
 #![allow(unsafe_code)]
@@ -59,7 +59,7 @@ const FIELD_BIAS: i64 = 1 << (FIELD_BITS - 1);
 const FIELD_MASK: u64 = (1 << FIELD_BITS) - 1;
 
 /// Whether this CPU has the lanes.
-pub(crate) fn available() -> bool {
+pub(crate) fn available8() -> bool {
     std::arch::is_x86_feature_detected!("avx512f")
         && std::arch::is_x86_feature_detected!("avx512vl")
         && std::arch::is_x86_feature_detected!("popcnt")
@@ -68,7 +68,7 @@ pub(crate) fn available() -> bool {
 /// Whether every brick between the key bounds `lo` and `hi` of a scan (which hold its
 /// origin `ko`) can be named by its packed offset from the origin's brick. A ray may step
 /// one voxel past its end key before its length stops it, hence the spare brick.
-pub(crate) fn fits(ko: Key, lo: Key, hi: Key) -> bool {
+pub(crate) fn fits8(ko: Key, lo: Key, hi: Key) -> bool {
     let (o, l, h) = (brick_coord(ko), brick_coord(lo), brick_coord(hi));
     let reach = FIELD_BIAS - 2;
     (0..3).all(|i| i64::from(o[i] - l[i]) <= reach && i64::from(h[i] - o[i]) <= reach)
@@ -142,12 +142,13 @@ impl Log {
     }
 }
 
-/// Walks `rays` (all from the origin key `ko`, with bounds that [`fits`]), handing `log` to
+/// Walks `rays` (all from the origin key `ko`, with bounds that [`fits8`]), handing `log` to
 /// `take` each time it fills up and once at the end. Panics if the CPU lacks the lanes:
-/// check [`available`] first.
-pub(crate) fn walk(rays: &[Walk], ko: Key, log: &mut Log, take: &mut dyn FnMut(&Log)) {
-    assert!(available(), "the lane walk needs AVX-512 F and VL");
-    // SAFETY: the CPU has the target features `walk_lanes` is compiled for.
+/// check [`available8`] first.
+pub(crate) fn walk8(rays: &[Walk], ko: Key, log: &mut Log, take: &mut dyn FnMut(&Log)) {
+    assert!(available8(), "the lane walk needs AVX-512 F and VL");
+    // SAFETY: `walk_lanes` is compiled for AVX-512 F and VL and popcnt, and the assert
+    // above checked at run time that this CPU has all three.
     unsafe { walk_lanes(rays, ko, log, take) }
 }
 
@@ -210,6 +211,7 @@ fn walk_lanes(rays: &[Walk], ko: Key, log: &mut Log, take: &mut dyn FnMut(&Log))
         // The log in locals while stepping: the loop holds no call and no reload.
         let mut n = log.len;
         let (marks_at, slices_at) = (log.marks.as_mut_ptr(), log.slices.as_mut_ptr());
+        let room = log.marks.len().min(log.slices.len());
         let done = loop {
             // Mark the current voxel in its slice's word.
             let [lx, ly, lz] = s.local;
@@ -243,8 +245,13 @@ fn walk_lanes(rays: &[Walk], ko: Key, log: &mut Log, take: &mut dyn FnMut(&Log))
                 _mm256_cmpgt_epu32_mask(_mm256_or_si256(_mm256_or_si256(lx, ly), lz), seven);
             // A lane that changed slice or brick, or ended, hands its word to the log.
             let out = (az | left_brick | done) & live;
-            // SAFETY: both tables hold LOG_ENTRIES, and n + 8 <= LOG_ENTRIES (checked
-            // before the loop and at the end of each step).
+            // SAFETY: each store writes 8 u64s at entry n of its table. Invariants:
+            // - `Log::start` sized both tables to LOG_ENTRIES (`room`), and nothing resizes
+            //   them while the raw pointers live (the loop holds no call that sees `log`);
+            // - n <= LOG_ENTRIES - 8 when a step starts: the log is handed over and
+            //   emptied before the loop when fuller, and the loop breaks once a step leaves
+            //   it fuller, since a step adds at most 8 entries (one per lane).
+            debug_assert!(n + 8 <= room, "log entry {n} of {room}");
             unsafe {
                 let at = marks_at.add(n);
                 _mm512_storeu_si512(at.cast(), _mm512_maskz_compress_epi64(out, marks));
@@ -304,7 +311,7 @@ pub(crate) fn available4() -> bool {
     std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("popcnt")
 }
 
-/// [`fits`] for the four-ray lanes: keys within 2^20 - 16 voxels of the origin brick's
+/// [`fits8`] for the four-ray lanes: keys within 2^20 - 16 voxels of the origin brick's
 /// first key on each axis, so that steps left per axis stay below 2^20.
 pub(crate) fn fits4(ko: Key, lo: Key, hi: Key) -> bool {
     let base = brick_coord(ko).map(|b| i64::from(b) << 3);
@@ -332,11 +339,12 @@ const COMPRESS4: [[i32; 8]; 16] = {
     t
 };
 
-/// [`walk`] four rays at a time with AVX2. Panics if the CPU lacks it: check
+/// [`walk8`]'s walk four rays at a time with AVX2. Panics if the CPU lacks it: check
 /// [`available4`] first.
 pub(crate) fn walk4(rays: &[Walk], ko: Key, log: &mut Log, take: &mut dyn FnMut(&Log)) {
     assert!(available4(), "the four-ray lane walk needs AVX2");
-    // SAFETY: the CPU has the target features `walk_lanes4` is compiled for.
+    // SAFETY: `walk_lanes4` is compiled for AVX2 and popcnt, and the assert above checked
+    // at run time that this CPU has both.
     unsafe { walk_lanes4(rays, ko, log, take) }
 }
 
@@ -404,6 +412,7 @@ fn walk_lanes4(rays: &[Walk], ko: Key, log: &mut Log, take: &mut dyn FnMut(&Log)
         );
         let mut n = log.len;
         let (marks_at, slices_at) = (log.marks.as_mut_ptr(), log.slices.as_mut_ptr());
+        let room = log.marks.len().min(log.slices.len());
         let done = loop {
             let lx = _mm256_and_si256(koff, seven);
             let ly = _mm256_and_si256(_mm256_srli_epi64::<FOUR_BITS_I>(koff), seven);
@@ -453,8 +462,16 @@ fn walk_lanes4(rays: &[Walk], ko: Key, log: &mut Log, take: &mut dyn FnMut(&Log)
                 livev,
             );
             let om = _mm256_movemask_pd(_mm256_castsi256_pd(out)) as usize;
-            // SAFETY: both tables hold LOG_ENTRIES, and n + 4 <= LOG_ENTRIES (checked
-            // before the loop and at the end of each step); `om` < 16.
+            // SAFETY: each store writes 4 u64s at entry n of its table, and the load reads
+            // row `om` of COMPRESS4. Invariants:
+            // - `Log::start` sized both tables to LOG_ENTRIES (`room`), and nothing resizes
+            //   them while the raw pointers live (the loop holds no call that sees `log`);
+            // - n <= LOG_ENTRIES - 4 when a step starts: the log is handed over and
+            //   emptied before the loop when fuller, and the loop breaks once a step leaves
+            //   it fuller, since a step adds at most 4 entries (one per lane);
+            // - `om` is a 4-bit movemask, < 16 = COMPRESS4.len().
+            debug_assert!(n + 4 <= room, "log entry {n} of {room}");
+            debug_assert!(om < COMPRESS4.len());
             unsafe {
                 let order = _mm256_loadu_si256(COMPRESS4[om].as_ptr().cast());
                 _mm256_storeu_si256(

@@ -10,10 +10,11 @@
 //! `impl Read` / `impl Write`.
 //!
 //! ```
-//! use canopy_server::map::{BoxState, OccupancyMap};
+//! use canopy_server::map::{BoxState, InsertMode, OccupancyMap, Scan};
 //! let mut map = OccupancyMap::new(0.1).unwrap();
 //! // One ray from the origin to a wall 2 m ahead.
-//! map.insert_scan(&[[2.0, 0.05, 0.05]], [0.0, 0.05, 0.05], None).unwrap();
+//! let scan = Scan::world(vec![[2.0, 0.05, 0.05]], [0.0, 0.05, 0.05]);
+//! map.insert_scan(&scan, InsertMode::fastest()).unwrap();
 //! assert_eq!(map.query_box([0.5, 0.0, 0.0], [1.0, 0.1, 0.1]).unwrap(), BoxState::Free);
 //! assert_eq!(map.query_box([1.9, 0.0, 0.0], [2.1, 0.1, 0.1]).unwrap(), BoxState::Occupied);
 //! assert_eq!(map.query_box([0.0, 1.0, 0.0], [1.0, 2.0, 1.0]).unwrap(), BoxState::Unknown);
@@ -29,7 +30,10 @@ mod key;
 mod lanes;
 mod model;
 mod query;
+#[cfg(any(test, feature = "test-support"))]
+#[doc(hidden)]
 pub mod reference;
+mod scan;
 mod tree;
 mod update;
 
@@ -38,9 +42,10 @@ pub use io::FileError;
 pub use key::{Grid, Key, MAX_DEPTH, OCTOMAP_DEPTH};
 pub use model::{logodds, probability, SensorModel};
 pub use query::{BoxState, LeafInfo, MapStats, NodeInfo, RayHit};
-pub use update::{RayWalk, ScanUpdate, PAUSE_RAYS};
+pub use scan::{Scan, ScanPose};
+pub use update::{RayWalk, ScanUpdate, ScanWalker, PAUSE_RAYS};
 
-use tree::Store;
+use tree::Octree;
 
 /// Errors of the map engine. Each names the offending argument.
 #[non_exhaustive]
@@ -76,6 +81,9 @@ pub enum MapError {
     /// A depth beyond the tree's.
     #[error("depth {depth} exceeds the tree depth {tree_depth}")]
     InvalidDepth { depth: u32, tree_depth: u32 },
+    /// A ray walk this CPU cannot run.
+    #[error("the {0} ray walk needs CPU features this machine lacks (see RayWalk::available)")]
+    WalkUnavailable(RayWalk),
 }
 
 /// A probabilistic occupancy map (see the module docs).
@@ -83,10 +91,12 @@ pub enum MapError {
 pub struct OccupancyMap {
     grid: Grid,
     model: SensorModel,
-    store: Store,
+    store: Octree,
     scratch: insert::Scratch,
     /// Which bricks each batch of changes touched, for [`ScanUpdate::set_aside_unchanged`].
     changes: changes::Changes,
+    /// The tables of the last [`InsertMode::Update`] insertion, for the next.
+    walker: Option<ScanWalker>,
 }
 
 impl OccupancyMap {
@@ -101,9 +111,10 @@ impl OccupancyMap {
         Ok(Self {
             grid,
             model,
-            store: Store::new(OCTOMAP_DEPTH),
+            store: Octree::new(OCTOMAP_DEPTH),
             scratch: insert::Scratch::default(),
             changes: changes::Changes::default(),
+            walker: None,
         })
     }
 
@@ -134,7 +145,7 @@ impl OccupancyMap {
 
     /// Forgets everything (keeps resolution and model).
     pub fn clear(&mut self) {
-        self.store = Store::new(OCTOMAP_DEPTH);
+        self.store = Octree::new(OCTOMAP_DEPTH);
         self.changes.record_all();
     }
 }

@@ -7,7 +7,7 @@
 
 use super::insert::Walk;
 use super::key::{half_span, in_tree, Key};
-use super::tree::{Slot, Store, Summary};
+use super::tree::{Octree, Slot, Summary};
 use super::{MapError, OccupancyMap};
 
 /// The answer of a box query.
@@ -97,7 +97,7 @@ pub(crate) fn child_offset(i: usize) -> [i64; 3] {
     [(i & 1) as i64, (i >> 1 & 1) as i64, (i >> 2 & 1) as i64]
 }
 
-impl Store {
+impl Octree {
     /// Summary of a brick sub-cube, from the masks: per z-slice, the sub-cube's bits, and
     /// each known voxel's value found by its rank.
     pub(crate) fn sub_summary(&self, brick: u32, lo: [u8; 3], edge: u8) -> Summary {

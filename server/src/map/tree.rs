@@ -305,7 +305,7 @@ pub(crate) struct Marks {
     pub touched: bool,
 }
 
-/// "No neighbour known" in [`Store::nbr`].
+/// "No neighbour known" in [`Octree::nbr`].
 pub(crate) const NO_BRICK: u32 = u32::MAX;
 
 /// A brick coordinate packed into a u64 for the hash index (21 bits per axis, which holds
@@ -347,9 +347,9 @@ pub(crate) enum Found {
     },
 }
 
-/// The octree store. See the module docs.
+/// The octree: inner nodes over 8×8×8 bricks. See the module docs.
 #[derive(Debug, Clone)]
-pub(crate) struct Store {
+pub(crate) struct Octree {
     /// Number of levels: keys lie in `[-2^(depth-1), 2^(depth-1))`; voxels at `depth`.
     pub depth: u32,
     pub root: Slot,
@@ -368,9 +368,9 @@ pub(crate) struct Store {
     live_bricks: usize,
 }
 
-impl Store {
-    pub fn new(depth: u32) -> Store {
-        Store {
+impl Octree {
+    pub fn new(depth: u32) -> Octree {
+        Octree {
             depth,
             root: Slot::Empty,
             nodes: Vec::new(),

@@ -1,14 +1,15 @@
 //! A scan's update computed apart from the map, for applying under a short write lock.
 //!
-//! [`ScanUpdate::compute`] walks the rays of a scan against nothing but the key grid and
+//! [`ScanWalker::compute`] walks the rays of a scan against nothing but the key grid and
 //! records, brick by brick, the voxels SPEC §3 marks free and occupied. It does not look
 //! at the map, so it needs no lock, and it stays valid whatever happens to the map before
 //! it is applied: [`OccupancyMap::apply_update`] then gives exactly the map that
 //! [`OccupancyMap::insert_scan`] of the same scan would give at that point. (The price:
 //! without the map there is no early termination, so every voxel of every ray is marked;
-//! applying leaves saturated voxels unchanged.) Two walks give the same marks: one ray at
-//! a time, or eight at a time in AVX-512 lanes (`lanes.rs`) where the CPU has them; see
-//! [`RayWalk`].
+//! applying leaves saturated voxels unchanged.) Three walks give the same marks: one ray at
+//! a time, or four or eight at a time in AVX2 or AVX-512 lanes (`lanes.rs`) where the CPU
+//! has them; see [`RayWalk`]. Each update says which walk made it ([`ScanUpdate::walk`]),
+//! so that tests can prove the lanes ran.
 //!
 //! Re-observed space costs the apply step a visit to every brick the scan crosses, only to
 //! find that nothing changes. [`ScanUpdate::set_aside_unchanged`] finds those bricks
@@ -18,14 +19,15 @@
 
 use rustc_hash::FxHashMap;
 
-use super::insert::{scan_ends, transform, walk_in_brick, InsertStats, Slices, Walk};
+use super::insert::{scan_ends, walk_in_brick, InsertStats, Slices, Walk};
 use super::key::{in_tree, Grid, Key};
 #[cfg(target_arch = "x86_64")]
 use super::lanes;
 use super::tree::{brick_coord, local_index, pack, BrickUpdate, Found, NO_BRICK};
-use super::{MapError, OccupancyMap};
+use super::{MapError, OccupancyMap, Scan};
 
-/// The voxels one scan marks, grouped by brick (see the module docs).
+/// The voxels one scan marks, grouped by brick (see the module docs). Made by
+/// [`ScanWalker::compute`].
 #[derive(Debug, Clone)]
 pub struct ScanUpdate {
     resolution_m: f64,
@@ -36,6 +38,7 @@ pub struct ScanUpdate {
     bricks: Bricks,
     /// What [`Self::set_aside_unchanged`] found.
     aside: Option<Aside>,
+    /// `stats.walk` is the walk that ran.
     stats: InsertStats,
 }
 
@@ -48,111 +51,179 @@ struct Aside {
     set: Vec<bool>,
 }
 
-/// How [`ScanUpdate::compute_with`] walks a scan's rays. Every walk gives the same update,
-/// bit for bit.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// How [`ScanWalker`] walks a scan's rays. Every walk gives the same update, bit for bit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum RayWalk {
-    /// One ray at a time.
+    /// One ray at a time; every CPU.
     Scalar,
+    /// Four rays at a time in AVX2 lanes, on x86-64 CPUs with AVX2, for scans whose keys
+    /// lie within 1,048,560 voxels of the origin's brick on each axis (104 km at 0.1 m).
+    Lanes4,
     /// Eight rays at a time in AVX-512 lanes, on x86-64 CPUs with AVX-512 F and VL, for
     /// scans whose bricks lie within 524,286 bricks of the origin's on each axis (419 km
-    /// at 0.1 m); the scalar walk otherwise.
-    Lanes,
-    /// Four rays at a time in AVX2 lanes, on x86-64 CPUs with AVX2, for scans whose keys
-    /// lie within 1,048,560 voxels of the origin's brick on each axis (104 km at 0.1 m); the
-    /// scalar walk otherwise.
-    Lanes4,
+    /// at 0.1 m).
+    Lanes8,
 }
 
 impl RayWalk {
+    /// Every walk, scalar first.
+    pub const ALL: [RayWalk; 3] = [RayWalk::Scalar, RayWalk::Lanes4, RayWalk::Lanes8];
+
     /// The fastest walk here: the widest lanes the CPU has, else the scalar walk.
     pub fn best() -> RayWalk {
-        [RayWalk::Lanes, RayWalk::Lanes4]
+        [RayWalk::Lanes8, RayWalk::Lanes4]
             .into_iter()
             .find(|w| w.available())
             .unwrap_or(RayWalk::Scalar)
     }
 
-    /// Whether this CPU runs this walk (a walk it does not run falls back to the scalar
-    /// walk).
+    /// Whether this CPU runs this walk.
     pub fn available(self) -> bool {
         #[cfg(target_arch = "x86_64")]
         return match self {
             RayWalk::Scalar => true,
-            RayWalk::Lanes => lanes::available(),
             RayWalk::Lanes4 => lanes::available4(),
+            RayWalk::Lanes8 => lanes::available8(),
         };
         #[cfg(not(target_arch = "x86_64"))]
         return self == RayWalk::Scalar;
     }
+
+    /// The walk's name, as the CLI spells it: `scalar`, `lanes4` or `lanes8`.
+    pub fn name(self) -> &'static str {
+        match self {
+            RayWalk::Scalar => "scalar",
+            RayWalk::Lanes4 => "lanes4",
+            RayWalk::Lanes8 => "lanes8",
+        }
+    }
 }
 
-/// Rays walked between two calls of the pause hook of [`ScanUpdate::compute_pausing`]:
-/// about a millisecond on one core (a VLP-16 rotation is 22,591 rays).
+impl std::fmt::Display for RayWalk {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// Rays walked between two calls of the pause hook of [`ScanWalker::compute`]: about a
+/// millisecond on one core (a VLP-16 rotation is 22,591 rays).
 pub const PAUSE_RAYS: usize = 1024;
 
 /// Bricks checked per loan of the map in [`ScanUpdate::set_aside_unchanged`]: about half
 /// a millisecond of read-lock hold.
 const CHECK_CHUNK: usize = 4096;
 
-impl ScanUpdate {
-    /// Computes the update of one scan of world-frame points seen from `origin_world`
-    /// (the same arguments and errors as [`OccupancyMap::insert_scan`]).
+/// Computes scans' [`ScanUpdate`]s with one [`RayWalk`], keeping its tables from one scan
+/// to the next: a scan's tables are megabytes (3 MB of bricks for a VLP-16 rotation), and
+/// allocating them for every frame made the allocator's resident memory creep up on a
+/// server's many threads. Hand each update back with [`Self::recycle`] once applied.
+///
+/// ```
+/// use canopy_server::map::{OccupancyMap, RayWalk, Scan, ScanWalker};
+/// let mut map = OccupancyMap::new(0.1).unwrap();
+/// let mut walker = ScanWalker::new(RayWalk::Scalar).unwrap();
+/// let scan = Scan::world(vec![[2.0, 0.05, 0.05]], [0.0, 0.05, 0.05]);
+/// let update = walker.compute(map.grid(), &scan, &mut || {}).unwrap();
+/// assert_eq!(update.walk(), RayWalk::Scalar);
+/// map.apply_update(&update).unwrap();
+/// walker.recycle(update);
+/// ```
+#[derive(Debug)]
+pub struct ScanWalker {
+    walk: RayWalk,
+    work: Work,
+    /// Emptied brick tables of recycled updates, at most [`SPARE_SETS`].
+    spare: Vec<Bricks>,
+}
+
+/// Brick tables a [`ScanWalker`] keeps, and the largest it keeps (entries).
+const SPARE_SETS: usize = 2;
+const SPARE_MAX_ENTRIES: usize = 1 << 17;
+
+impl Clone for ScanWalker {
+    /// A walker with the same walk and fresh tables.
+    fn clone(&self) -> Self {
+        ScanWalker {
+            walk: self.walk,
+            work: Work::default(),
+            spare: Vec::new(),
+        }
+    }
+}
+
+impl ScanWalker {
+    /// A walker with `walk`. Errors: a walk this CPU lacks ([`MapError::WalkUnavailable`]).
+    pub fn new(walk: RayWalk) -> Result<ScanWalker, MapError> {
+        if !walk.available() {
+            return Err(MapError::WalkUnavailable(walk));
+        }
+        Ok(ScanWalker {
+            walk,
+            work: Work::default(),
+            spare: Vec::new(),
+        })
+    }
+
+    /// A walker with [`RayWalk::best`].
+    pub fn best() -> ScanWalker {
+        ScanWalker {
+            walk: RayWalk::best(),
+            work: Work::default(),
+            spare: Vec::new(),
+        }
+    }
+
+    /// The walk it was made with (a scan too wide for the lanes is walked by the scalar
+    /// walk; [`ScanUpdate::walk`] says which ran).
+    pub fn walk(&self) -> RayWalk {
+        self.walk
+    }
+
+    /// Computes the update of `scan` for a map on `grid` (the same errors as
+    /// [`OccupancyMap::insert_scan`], but none for the walk), calling `pause` after every
+    /// [`PAUSE_RAYS`] rays: a point where the caller may give the core away (the service
+    /// yields to waiting queries there).
     pub fn compute(
+        &mut self,
         grid: &Grid,
-        points_world: &[[f32; 3]],
-        origin_world: [f32; 3],
-        max_range_m: Option<f64>,
-    ) -> Result<ScanUpdate, MapError> {
-        Self::compute_pausing(grid, points_world, origin_world, max_range_m, &mut || {})
-    }
-
-    /// [`Self::compute`], calling `pause` after every [`PAUSE_RAYS`] rays: a point where
-    /// the caller may give the core away (the service yields to waiting queries there).
-    pub fn compute_pausing(
-        grid: &Grid,
-        points_world: &[[f32; 3]],
-        origin_world: [f32; 3],
-        max_range_m: Option<f64>,
+        scan: &Scan,
         pause: &mut dyn FnMut(),
     ) -> Result<ScanUpdate, MapError> {
-        let scan = (points_world, origin_world, max_range_m);
-        Self::compute_with(grid, scan, RayWalk::best(), pause)
-    }
-
-    /// [`Self::compute_pausing`] of `scan` (world-frame points, origin, max range) with the
-    /// ray walk chosen. Every walk gives the same update.
-    pub fn compute_with(
-        grid: &Grid,
-        scan: (&[[f32; 3]], [f32; 3], Option<f64>),
-        walk: RayWalk,
-        pause: &mut dyn FnMut(),
-    ) -> Result<ScanUpdate, MapError> {
-        let (points_world, origin_world, max_range_m) = scan;
         let mut stats = InsertStats::default();
-        let mut work = SPARE_WORK.take().unwrap_or_default();
-        let mut bricks = SPARE_BRICKS.take().unwrap_or_default();
-        let (ko, lo, hi) = scan_ends(
+        let work = &mut self.work;
+        let mut bricks = self.spare.pop().unwrap_or_default();
+        let origin_world = scan.origin_world();
+        let mut world = std::mem::take(&mut work.world);
+        let ends = scan_ends(
             grid,
-            points_world,
-            origin_world,
-            max_range_m,
+            (
+                scan.points_world(&mut world),
+                origin_world,
+                scan.max_range_m,
+            ),
             &mut work.ends,
             &mut stats,
-        )?;
+        );
+        work.world = world;
+        let (ko, lo, hi) = ends?;
         // Sized up front: a LiDAR scan touches about one brick per point (21,637 for the
         // 22,591 returns of the VLP-16 rotation), and regrowing copies every entry.
         let guess = work.ends.len().clamp(64, 1 << 20);
         bricks.reserve(guess);
         work.links.reserve(guess);
         let from = (grid.resolution_m(), origin_world, ko);
-        match lanes_for(walk, ko, lo, hi) {
-            Some(lanes) => walk_in_lanes(&mut work, from, &mut bricks, lanes, pause),
-            None => walk_one_by_one(&mut work, from, &mut bricks, pause),
-        }
+        let walk = match lanes_for(self.walk, ko, lo, hi) {
+            Some((walk, lanes)) => {
+                walk_in_lanes(work, from, &mut bricks, lanes, pause);
+                walk
+            }
+            None => {
+                walk_one_by_one(work, from, &mut bricks, pause);
+                RayWalk::Scalar
+            }
+        };
+        stats.walk = Some(walk);
         work.clear();
-        let n = work.links.capacity().max(work.ends.capacity());
-        SPARE_WORK.put(work, n);
         Ok(ScanUpdate {
             resolution_m: grid.resolution_m(),
             lo,
@@ -163,47 +234,21 @@ impl ScanUpdate {
         })
     }
 
-    /// [`Self::compute`] for sensor-frame points and the sensor-to-world pose (translation
-    /// in metres, unit quaternion w, x, y, z), transformed in f32 as OctoMap does.
-    pub fn compute_sensor(
-        grid: &Grid,
-        points_sensor: &[[f32; 3]],
-        translation_m: [f32; 3],
-        rotation_wxyz: [f32; 4],
-        max_range_m: Option<f64>,
-    ) -> Result<ScanUpdate, MapError> {
-        let pose = (translation_m, rotation_wxyz);
-        Self::compute_sensor_pausing(grid, points_sensor, pose, max_range_m, &mut || {})
+    /// Keeps `update`'s tables for a later [`Self::compute`] (unless this walker keeps
+    /// enough already or they are too large to keep).
+    pub fn recycle(&mut self, update: ScanUpdate) {
+        let mut bricks = update.bricks;
+        if self.spare.len() < SPARE_SETS && bricks.coords.capacity() <= SPARE_MAX_ENTRIES {
+            bricks.clear();
+            self.spare.push(bricks);
+        }
     }
+}
 
-    /// [`Self::compute_sensor`] with the pauses of [`Self::compute_pausing`]; `pose` is
-    /// (translation, rotation w, x, y, z).
-    pub fn compute_sensor_pausing(
-        grid: &Grid,
-        points_sensor: &[[f32; 3]],
-        pose: ([f32; 3], [f32; 4]),
-        max_range_m: Option<f64>,
-        pause: &mut dyn FnMut(),
-    ) -> Result<ScanUpdate, MapError> {
-        let walk = RayWalk::best();
-        Self::compute_sensor_with(grid, points_sensor, pose, max_range_m, walk, pause)
-    }
-
-    /// [`Self::compute_sensor_pausing`] with the ray walk chosen.
-    pub fn compute_sensor_with(
-        grid: &Grid,
-        points_sensor: &[[f32; 3]],
-        pose: ([f32; 3], [f32; 4]),
-        max_range_m: Option<f64>,
-        walk: RayWalk,
-        pause: &mut dyn FnMut(),
-    ) -> Result<ScanUpdate, MapError> {
-        let (translation_m, rotation_wxyz) = pose;
-        let world: Vec<[f32; 3]> = points_sensor
-            .iter()
-            .map(|&p| transform(rotation_wxyz, translation_m, p))
-            .collect();
-        Self::compute_with(grid, (&world, translation_m, max_range_m), walk, pause)
+impl ScanUpdate {
+    /// The walk that marked the rays.
+    pub fn walk(&self) -> RayWalk {
+        self.stats.walk.unwrap_or(RayWalk::Scalar)
     }
 
     /// Bricks the update touches.
@@ -261,7 +306,7 @@ impl ScanUpdate {
 }
 
 /// Two updates are equal when they mark the same voxels of the same scan bounds with the
-/// same statistics, whatever order their bricks were reached in.
+/// same statistics, whatever walk made them and whatever order their bricks were reached in.
 impl PartialEq for ScanUpdate {
     fn eq(&self, other: &ScanUpdate) -> bool {
         let marked = |u: &ScanUpdate| -> FxHashMap<Key, ([u64; 8], [u64; 8])> {
@@ -273,61 +318,23 @@ impl PartialEq for ScanUpdate {
         };
         self.resolution_m == other.resolution_m
             && (self.lo, self.hi) == (other.lo, other.hi)
-            && self.stats == other.stats
+            && InsertStats {
+                walk: None,
+                ..self.stats
+            } == InsertStats {
+                walk: None,
+                ..other.stats
+            }
             && marked(self) == marked(other)
     }
 }
 
-impl Drop for ScanUpdate {
-    fn drop(&mut self) {
-        let mut bricks = std::mem::take(&mut self.bricks);
-        bricks.clear();
-        let n = bricks.coords.capacity();
-        SPARE_BRICKS.put(bricks, n);
-    }
-}
-
-/// Buffers of [`ScanUpdate::compute`] kept for the next one: a scan's tables are megabytes
-/// (3 MB of bricks for a VLP-16 rotation), and allocating and freeing them for every frame
-/// on the server's many threads made the allocator's resident memory creep up. At most
-/// [`SPARE_SETS`] of each are kept, none over [`SPARE_MAX_ENTRIES`] entries.
-struct Spare<T>(std::sync::Mutex<Vec<T>>);
-
-const SPARE_SETS: usize = 4;
-const SPARE_MAX_ENTRIES: usize = 1 << 17;
-
-impl<T> Spare<T> {
-    const fn new() -> Self {
-        Spare(std::sync::Mutex::new(Vec::new()))
-    }
-
-    fn take(&self) -> Option<T> {
-        self.0
-            .lock()
-            .unwrap_or_else(std::sync::PoisonError::into_inner)
-            .pop()
-    }
-
-    /// Keeps `t` (already emptied, with `entries` of capacity) unless it is too large or
-    /// the pool is full.
-    fn put(&self, t: T, entries: usize) {
-        if entries == 0 || entries > SPARE_MAX_ENTRIES {
-            return;
-        }
-        let mut pool = self
-            .0
-            .lock()
-            .unwrap_or_else(std::sync::PoisonError::into_inner);
-        if pool.len() < SPARE_SETS {
-            pool.push(t);
-        }
-    }
-}
-
 /// The tables only `compute` uses.
-#[derive(Default)]
+#[derive(Debug, Default)]
 struct Work {
     ends: Vec<([f32; 3], Key, bool)>,
+    /// A sensor-frame scan's points in the world frame.
+    world: Vec<[f32; 3]>,
     links: Vec<[u32; 6]>,
     #[cfg(target_arch = "x86_64")]
     lanes: LaneWork,
@@ -335,7 +342,7 @@ struct Work {
 
 /// The tables only the lane walk uses.
 #[cfg(target_arch = "x86_64")]
-#[derive(Default)]
+#[derive(Debug, Default)]
 struct LaneWork {
     rays: Vec<Walk>,
     log: lanes::Log,
@@ -351,9 +358,6 @@ impl Work {
         self.lanes.rays.clear();
     }
 }
-
-static SPARE_WORK: Spare<Work> = Spare::new();
-static SPARE_BRICKS: Spare<Bricks> = Spare::new();
 
 /// A brick's 512 marks, one word per z-slice (bit `x + 8y`), on one cache line of its own:
 /// the walk goes from brick to brick in no order memory likes, so entering a brick should
@@ -479,18 +483,19 @@ type LaneWalk = fn(&[Walk], Key, &mut lanes::Log, &mut dyn FnMut(&lanes::Log));
 #[cfg(not(target_arch = "x86_64"))]
 type LaneWalk = ();
 
-/// The lane walk that runs `walk` for a scan with these keys (origin, bounds) here, if any.
+/// The lane walk that runs `walk` for a scan with these keys (origin, bounds), if `walk`
+/// has lanes and the scan fits them (the walker checked that the CPU has them).
 #[cfg(target_arch = "x86_64")]
-fn lanes_for(walk: RayWalk, ko: Key, lo: Key, hi: Key) -> Option<LaneWalk> {
+fn lanes_for(walk: RayWalk, ko: Key, lo: Key, hi: Key) -> Option<(RayWalk, LaneWalk)> {
     match walk {
-        RayWalk::Lanes if lanes::available() && lanes::fits(ko, lo, hi) => Some(lanes::walk),
-        RayWalk::Lanes4 if lanes::available4() && lanes::fits4(ko, lo, hi) => Some(lanes::walk4),
+        RayWalk::Lanes8 if lanes::fits8(ko, lo, hi) => Some((walk, lanes::walk8)),
+        RayWalk::Lanes4 if lanes::fits4(ko, lo, hi) => Some((walk, lanes::walk4)),
         _ => None,
     }
 }
 
 #[cfg(not(target_arch = "x86_64"))]
-fn lanes_for(_: RayWalk, _: Key, _: Key, _: Key) -> Option<LaneWalk> {
+fn lanes_for(_: RayWalk, _: Key, _: Key, _: Key) -> Option<(RayWalk, LaneWalk)> {
     None
 }
 
@@ -510,7 +515,9 @@ fn walk_in_lanes(
     pause: &mut dyn FnMut(),
 ) {
     let (res, origin_world, ko) = from;
-    let Work { ends, links, lanes } = work;
+    let Work {
+        ends, links, lanes, ..
+    } = work;
     let LaneWork { rays, log, cache } = lanes;
     cache.clear();
     cache.resize(1 << CACHE_BITS, (u64::MAX, 0));

@@ -12,10 +12,11 @@ use canopy_proto::v1 as pb;
 use tonic::Status;
 
 use super::status;
-use crate::map::{BoxState, Grid, LeafInfo, MapStats, RayHit, SensorModel};
+use crate::map::{BoxState, Grid, LeafInfo, MapStats, RayHit, Scan, ScanPose, SensorModel};
 use crate::plan::{
     Aabb, Objective, Plan, PlanFailure, PlanRequest, PlanStats, Sample, Segment, State, Trajectory,
 };
+use crate::store::FrameRecord;
 
 /// `parent.name`, a field's path: written out only when an error names it, so that a valid
 /// batch of a thousand boxes formats no strings.
@@ -142,30 +143,6 @@ pub(crate) fn box_m(
     Ok((min, max))
 }
 
-/// Where a scan's points are and where they were seen from.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub(crate) enum ScanFrame {
-    /// Points in the sensor frame; the sensor-to-world pose.
-    Sensor {
-        translation_m: [f32; 3],
-        rotation_wxyz: [f32; 4],
-    },
-    /// Points in the world frame, seen from this origin (metres).
-    World { origin_m: [f32; 3] },
-}
-
-/// A validated frame: at least one point, all finite, at most the cap.
-#[derive(Debug, Clone, PartialEq)]
-pub(crate) struct Scan {
-    pub sensor_id: String,
-    pub sequence: u64,
-    pub frame: ScanFrame,
-    /// Metres, in the frame [`Scan::frame`] names.
-    pub points: Vec<[f32; 3]>,
-    /// `None`: the server's default.
-    pub max_range_m: Option<f64>,
-}
-
 /// Why a frame was rejected, before it is turned into a status.
 #[derive(Debug)]
 pub(crate) enum FrameError {
@@ -188,10 +165,10 @@ impl From<FrameError> for Status {
     }
 }
 
-/// Validates a frame: a frame of reference, 1 to `max_points` finite points packed as 12-byte
-/// little-endian f32 triples, a finite timestamp and a max range that is absent, 0 (the
-/// server's default) or finite and > 0.
-pub(crate) fn scan(f: pb::Frame, max_points: usize) -> Result<Scan, FrameError> {
+/// Validates a frame into the record the log keeps: a frame of reference, 1 to `max_points`
+/// finite points packed as 12-byte little-endian f32 triples, a finite timestamp and a max
+/// range that is absent, 0 (the server's default: `None` here) or finite and > 0.
+pub(crate) fn frame_record(f: pb::Frame, max_points: usize) -> Result<FrameRecord, FrameError> {
     let pb::Frame {
         sensor_id,
         sequence,
@@ -205,11 +182,11 @@ pub(crate) fn scan(f: pb::Frame, max_points: usize) -> Result<Scan, FrameError> 
         Some(pb::frame::Frame::SensorToWorld(pb::Pose {
             translation_m,
             rotation,
-        })) => ScanFrame::Sensor {
+        })) => ScanPose::Sensor {
             translation_m: vec3_f32(translation_m, "frame.sensor_to_world.translation_m")?,
             rotation_wxyz: quaternion(rotation, "frame.sensor_to_world.rotation")?,
         },
-        Some(pb::frame::Frame::OriginWorldM(v)) => ScanFrame::World {
+        Some(pb::frame::Frame::OriginWorldM(v)) => ScanPose::World {
             origin_m: vec3_f32(Some(v), "frame.origin_world_m")?,
         },
         None => {
@@ -233,12 +210,14 @@ pub(crate) fn scan(f: pb::Frame, max_points: usize) -> Result<Scan, FrameError> 
         }
     };
     let points = points(&points_xyz_f32, max_points)?;
-    Ok(Scan {
+    Ok(FrameRecord {
         sensor_id,
         sequence,
-        frame,
-        points,
-        max_range_m,
+        scan: Scan {
+            points,
+            pose: frame,
+            max_range_m,
+        },
     })
 }
 
@@ -793,7 +772,7 @@ mod tests {
         }
     }
 
-    fn message(r: Result<Scan, FrameError>) -> String {
+    fn message(r: Result<FrameRecord, FrameError>) -> String {
         match r {
             Ok(_) => String::from("accepted"),
             Err(e) => Status::from(e).message().to_owned(),
@@ -803,20 +782,21 @@ mod tests {
     #[test]
     fn rejects_bad_points_naming_the_field() {
         assert_eq!(
-            message(scan(frame(vec![0; 13]), 10)),
+            message(frame_record(frame(vec![0; 13]), 10)),
             "frame.points_xyz_f32: length 13 is not a multiple of 12"
         );
-        assert!(message(scan(frame(vec![]), 10)).contains("empty"));
+        assert!(message(frame_record(frame(vec![]), 10)).contains("empty"));
         let nan: Vec<u8> = [1.0f32, f32::NAN, 0.0]
             .iter()
             .flat_map(|v| v.to_le_bytes())
             .collect();
-        assert!(message(scan(frame(nan), 10)).contains("point 0 has a non-finite coordinate (y"));
+        assert!(message(frame_record(frame(nan), 10))
+            .contains("point 0 has a non-finite coordinate (y"));
         assert!(matches!(
-            scan(frame(vec![0; 24]), 1),
+            frame_record(frame(vec![0; 24]), 1),
             Err(FrameError::TooLarge(_))
         ));
-        assert_eq!(message(scan(frame(vec![0; 24]), 2)), "accepted");
+        assert_eq!(message(frame_record(frame(vec![0; 24]), 2)), "accepted");
     }
 
     #[test]
@@ -1050,18 +1030,18 @@ mod properties {
         #[test]
         fn frames_are_refused_with_a_field_or_valid(f in frame(), cap in 1usize..30) {
             let bytes = f.points_xyz_f32.len();
-            match scan(f, cap) {
-                Ok(s) => {
+            match frame_record(f, cap) {
+                Ok(FrameRecord { scan: s, .. }) => {
                     prop_assert_eq!(s.points.len() * 12, bytes);
                     prop_assert!(!s.points.is_empty() && s.points.len() <= cap);
                     prop_assert!(s.points.iter().flatten().all(|c| c.is_finite()));
-                    match s.frame {
-                        ScanFrame::Sensor { translation_m, rotation_wxyz } => {
+                    match s.pose {
+                        ScanPose::Sensor { translation_m, rotation_wxyz } => {
                             prop_assert!(translation_m.iter().all(|c| c.is_finite()));
                             let n: f32 = rotation_wxyz.iter().map(|c| c * c).sum::<f32>().sqrt();
                             prop_assert!((n - 1.0).abs() < 1e-3, "norm {}", n);
                         }
-                        ScanFrame::World { origin_m } => {
+                        ScanPose::World { origin_m } => {
                             prop_assert!(origin_m.iter().all(|c| c.is_finite()));
                         }
                     }

@@ -16,11 +16,11 @@ use tokio_stream::Stream;
 use tonic::{Request, Response, Status, Streaming};
 use tracing::Instrument;
 
-use super::convert::{self, Format, ScanFrame};
+use super::convert::{self, Format};
 use super::metrics::Metrics;
 use super::status;
-use crate::map::{MapError, MapStats, OccupancyMap, RayWalk, SensorModel};
-use crate::store::{FramePose, FrameRecord, Store, StoreError, Ticket};
+use crate::map::{MapError, MapStats, OccupancyMap, RayWalk, ScanUpdate, ScanWalker, SensorModel};
+use crate::store::{Store, StoreError, Ticket};
 
 /// Bytes per `ExportMap` chunk.
 const EXPORT_CHUNK_BYTES: usize = 1 << 20;
@@ -28,6 +28,9 @@ const EXPORT_CHUNK_BYTES: usize = 1 << 20;
 const ACK_QUEUE: usize = 16;
 /// Leaf batches queued per `StreamLeaves` call.
 const LEAF_QUEUE: usize = 4;
+
+/// Walkers kept between frames: more frames than this walked at once allocate their own.
+const WALKERS_KEPT: usize = 4;
 
 /// The map and its counters, under one lock so that every answer sees them together.
 #[derive(Debug)]
@@ -94,6 +97,8 @@ pub(crate) struct MapServer {
     query_slots: Arc<Semaphore>,
     /// Batched queries waiting for a slot or being answered (see [`yield_to_queries`]).
     queries_in_flight: Arc<AtomicUsize>,
+    /// Walkers with their tables, kept from frame to frame (one per frame being walked).
+    walkers: Arc<std::sync::Mutex<Vec<ScanWalker>>>,
 }
 
 /// A batched query's turn: its slot, and its count in `queries_in_flight` from before it
@@ -190,6 +195,33 @@ impl MapServer {
             writer_gate: Arc::default(),
             query_slots,
             queries_in_flight: Arc::default(),
+            walkers: Arc::default(),
+        }
+    }
+
+    /// A walker with the configured walk, and its tables from an earlier frame if one is
+    /// free. Errors: a walk this CPU lacks (`serve` refuses such a configuration first).
+    fn walker(&self) -> Result<ScanWalker, Status> {
+        let kept = self
+            .walkers
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .pop();
+        match kept {
+            Some(w) => Ok(w),
+            None => ScanWalker::new(self.limits.ray_walk).map_err(|e| status::engine("frame", e)),
+        }
+    }
+
+    /// Keeps `walker` (and the tables of `update`) for a later frame.
+    fn keep_walker(&self, mut walker: ScanWalker, update: ScanUpdate) {
+        walker.recycle(update);
+        let mut kept = self
+            .walkers
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        if kept.len() < WALKERS_KEPT {
+            kept.push(walker);
         }
     }
 
@@ -317,30 +349,17 @@ impl MapServer {
     /// write-lock hold, so the log order is the apply order). The acknowledgement may be
     /// sent only after [`MapServer::sync`] of the returned ticket. Blocking.
     fn apply_frame(&self, frame: pb::Frame) -> Result<(pb::FrameAck, Option<Ticket>), Status> {
-        let scan = convert::scan(frame, self.limits.max_points_per_frame)?;
-        let record = FrameRecord {
-            sensor_id: scan.sensor_id,
-            sequence: scan.sequence,
-            pose: match scan.frame {
-                ScanFrame::Sensor {
-                    translation_m,
-                    rotation_wxyz,
-                } => FramePose::Sensor {
-                    translation_m,
-                    rotation_wxyz,
-                },
-                ScanFrame::World { origin_m } => FramePose::World { origin_m },
-            },
-            points: scan.points,
-            max_range_m: scan.max_range_m.or(self.limits.default_max_range_m),
-        };
+        let mut record = convert::frame_record(frame, self.limits.max_points_per_frame)?;
+        let scan = &mut record.scan;
+        scan.max_range_m = scan.max_range_m.or(self.limits.default_max_range_m);
         // Rays are walked and the update built without any lock (it does not depend on
         // the map's contents); only applying it holds the write lock, so readers see a
         // frame all or nothing and wait at most one apply step. The record is encoded
         // here too; under the lock it only gets the map version and its checksum.
-        let compute = |grid: &crate::map::Grid, pause: &mut dyn FnMut()| {
-            record
-                .compute_with(grid, self.limits.ray_walk, pause)
+        let mut walker = self.walker()?;
+        let mut compute = |grid: &crate::map::Grid, pause: &mut dyn FnMut()| {
+            walker
+                .compute(grid, &record.scan, pause)
                 .map_err(|e| status::engine("frame", e))
         };
         let logged = self.store.as_ref().filter(|s| s.logs_frames());
@@ -406,6 +425,7 @@ impl MapServer {
                 .fetch_add(update.set_aside() as u64, Relaxed);
             m.map_version.fetch_max(version, Relaxed);
         }
+        self.keep_walker(walker, update);
         self.snapshot_if_due(version);
         let ack = pb::FrameAck {
             sensor_id: record.sensor_id,

@@ -90,7 +90,7 @@ pub struct ServiceConfig {
     /// instead of after the scheduler's time slice. Default true.
     pub ingest_yield: bool,
     /// How frames' rays are walked. Default [`RayWalk::best`]; every walk gives the same
-    /// map, and one the CPU lacks falls back to the scalar walk.
+    /// map. A walk the CPU lacks makes [`serve`] fail with [`ServeError::Config`].
     pub ray_walk: RayWalk,
     /// Longest plan deadline: a request asking for more is `InvalidArgument`, one that gives
     /// none gets this. Default 30 s.
@@ -130,7 +130,7 @@ impl Default for ServiceConfig {
 #[non_exhaustive]
 #[derive(Debug, thiserror::Error)]
 pub enum ServeError {
-    /// The configuration is unusable (resolution, model or default max range).
+    /// The configuration is unusable (resolution, model, default max range or ray walk).
     #[error("invalid service configuration: {0}")]
     Config(MapError),
     /// The compiled-in descriptor sets could not be read for reflection (a build defect).
@@ -220,6 +220,9 @@ pub async fn serve(
             return Err(MapError::InvalidMaxRange(r).into());
         }
     }
+    if !ray_walk.available() {
+        return Err(MapError::WalkUnavailable(ray_walk).into());
+    }
     let metrics = Arc::new(metrics::Metrics::default());
     // Started first, so that a scrape during recovery sees `canopy_ready 0`.
     let (metrics_stop, metrics_stopped) = tokio::sync::oneshot::channel::<()>();
@@ -265,7 +268,7 @@ pub async fn serve(
         addr = ?local,
         tls = tls.is_some(),
         token_required = check_enabled,
-        ray_walk = ?(if ray_walk.available() { ray_walk } else { RayWalk::Scalar }),
+        ray_walk = %ray_walk,
         "serving canopy.v1.MapService and canopy.v1.PlannerService"
     );
     let mut builder = Server::builder()

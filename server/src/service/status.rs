@@ -18,8 +18,8 @@ pub(crate) enum EngineError {
 
 /// The gRPC code of an engine error. Bad arguments and bad files are the client's
 /// (`InvalidArgument`); a map too large for OctoMap's files cannot be exported in its
-/// current state (`FailedPrecondition`); an I/O error on an in-memory buffer is ours
-/// (`Internal`).
+/// current state (`FailedPrecondition`); an I/O error on an in-memory buffer and a ray walk
+/// this CPU lacks are ours (`Internal`).
 fn code(e: &EngineError) -> Code {
     match e {
         EngineError::Map(
@@ -42,6 +42,8 @@ fn code(e: &EngineError) -> Code {
         ) => Code::InvalidArgument,
         EngineError::File(FileError::TooDeep { .. })
         | EngineError::Map(MapError::GridMismatch { .. }) => Code::FailedPrecondition,
+        // The server's own configuration, which `serve` checks before serving.
+        EngineError::Map(MapError::WalkUnavailable(_)) => Code::Internal,
         EngineError::File(FileError::Io { .. }) => Code::Internal,
     }
 }

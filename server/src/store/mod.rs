@@ -29,9 +29,9 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
-use crate::map::{FileError, MapError, OccupancyMap, SensorModel};
+use crate::map::{FileError, MapError, OccupancyMap, ScanWalker, SensorModel};
 use record::SEGMENT_HEADER_BYTES;
-pub use record::{FramePose, FrameRecord};
+pub use record::{FrameRecord, RecordError};
 
 /// What is written to the data directory.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -84,7 +84,7 @@ pub enum StoreError {
         source: io::Error,
     },
     #[error("{}: bad segment header: {reason}", path.display())]
-    BadHeader { path: PathBuf, reason: String },
+    BadHeader { path: PathBuf, reason: RecordError },
     #[error(
         "{}: corrupt record at byte {offset} ({reason}), followed by a valid record at byte \
          {next}: not a torn tail, refusing to drop the records after it",
@@ -94,7 +94,7 @@ pub enum StoreError {
         path: PathBuf,
         offset: u64,
         next: u64,
-        reason: String,
+        reason: RecordError,
     },
     /// A whole record with a valid checksum in a payload format newer than this build's:
     /// written by a newer Canopy. Refused rather than cut off, so a rollback cannot drop
@@ -113,7 +113,7 @@ pub enum StoreError {
     BadRecordInOlderSegment {
         path: PathBuf,
         offset: u64,
-        reason: String,
+        reason: RecordError,
     },
     #[error(
         "{}: the record at byte {offset} is for map version {found}, expected {expected}",
@@ -711,6 +711,7 @@ fn replay_segment(
         });
     }
     let mut applied = 0;
+    let mut walker = ScanWalker::best();
     for (offset, d) in scan.records {
         if d.map_version <= *version {
             // Superseded by the snapshot (a segment left by a crash before its deletion).
@@ -729,8 +730,11 @@ fn replay_segment(
             offset,
             source,
         };
-        let update = d.frame.compute(map.grid()).map_err(replay)?;
+        let update = walker
+            .compute(map.grid(), &d.frame.scan, &mut || {})
+            .map_err(replay)?;
         map.apply_update(&update).map_err(replay)?;
+        walker.recycle(update);
         *version += 1;
         *frames += 1;
         applied += 1;
@@ -775,7 +779,7 @@ fn replay_segment(
 struct SegmentScan {
     start: u64,
     records: Vec<(u64, record::Decoded)>,
-    torn: Option<(u64, String)>,
+    torn: Option<(u64, RecordError)>,
 }
 
 /// Reads a segment's records. A bad record followed by a valid one is

@@ -27,7 +27,7 @@
 //! A record holds exactly what the service applied (the effective max range included), so
 //! replaying it gives a bit-identical map.
 
-use crate::map::{Grid, MapError, RayWalk, ScanUpdate};
+use crate::map::{Scan, ScanPose};
 
 /// Segment magic; the trailing digit is the segment format version.
 pub const SEGMENT_MAGIC: &[u8; 8] = b"CNPYWAL1";
@@ -45,17 +45,32 @@ const FIXED_BYTES: usize = 36;
 const KIND_WORLD: u8 = 1;
 const KIND_SENSOR: u8 = 2;
 
-/// Where a frame's points are and how the sensor saw them.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum FramePose {
-    /// Points in the world frame, seen from this origin (metres).
-    World { origin_m: [f32; 3] },
-    /// Points in the sensor frame; the sensor-to-world pose (metres; unit quaternion w, x,
-    /// y, z).
-    Sensor {
-        translation_m: [f32; 3],
-        rotation_wxyz: [f32; 4],
-    },
+/// Why bytes are not a whole, valid segment header or record.
+#[non_exhaustive]
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum RecordError {
+    #[error("{0} bytes, shorter than the {SEGMENT_HEADER_BYTES}-byte header")]
+    ShortSegmentHeader(usize),
+    #[error("bad magic {:?}", String::from_utf8_lossy(.0))]
+    BadMagic([u8; 8]),
+    #[error("{0} bytes left, shorter than a record header")]
+    ShortRecordHeader(usize),
+    #[error("the record claims {claimed} payload bytes but only {left} are left")]
+    Truncated { claimed: usize, left: usize },
+    #[error("checksum mismatch (stored {stored:#010x}, computed {computed:#010x})")]
+    Checksum { stored: u32, computed: u32 },
+    #[error("payload of {0} bytes is too short")]
+    ShortPayload(usize),
+    #[error("unknown payload version {0}")]
+    UnknownVersion(u8),
+    #[error("unknown pose kind {0}")]
+    UnknownPoseKind(u8),
+    #[error("bad flag bytes")]
+    BadFlags,
+    #[error("payload of {actual} bytes, but its fields describe {described}")]
+    LengthMismatch { actual: usize, described: u64 },
+    #[error("sensor id is not UTF-8: {0}")]
+    SensorId(std::str::Utf8Error),
 }
 
 /// One accepted frame, as logged: enough to apply it again exactly.
@@ -63,70 +78,33 @@ pub enum FramePose {
 pub struct FrameRecord {
     pub sensor_id: String,
     pub sequence: u64,
-    pub pose: FramePose,
-    /// Metres, in the frame [`FrameRecord::pose`] names.
-    pub points: Vec<[f32; 3]>,
-    /// The max range the frame was applied with (the server's default filled in), metres.
-    pub max_range_m: Option<f64>,
+    /// The scan as applied: its max range is the effective one (the server's default
+    /// filled in).
+    pub scan: Scan,
 }
 
 impl FrameRecord {
-    /// The frame's update, computed as the service computes it.
-    pub fn compute(&self, grid: &Grid) -> Result<ScanUpdate, MapError> {
-        self.compute_pausing(grid, &mut || {})
-    }
-
-    /// [`Self::compute`] with the pauses of [`ScanUpdate::compute_pausing`].
-    pub fn compute_pausing(
-        &self,
-        grid: &Grid,
-        pause: &mut dyn FnMut(),
-    ) -> Result<ScanUpdate, MapError> {
-        self.compute_with(grid, RayWalk::best(), pause)
-    }
-
-    /// [`Self::compute_pausing`] with the ray walk chosen (the same update in any case).
-    pub fn compute_with(
-        &self,
-        grid: &Grid,
-        walk: RayWalk,
-        pause: &mut dyn FnMut(),
-    ) -> Result<ScanUpdate, MapError> {
-        let (points, range) = (&self.points, self.max_range_m);
-        match self.pose {
-            FramePose::World { origin_m } => {
-                ScanUpdate::compute_with(grid, (points, origin_m, range), walk, pause)
-            }
-            FramePose::Sensor {
-                translation_m,
-                rotation_wxyz,
-            } => {
-                let pose = (translation_m, rotation_wxyz);
-                ScanUpdate::compute_sensor_with(grid, points, pose, range, walk, pause)
-            }
-        }
-    }
-
     /// The whole record (header and payload) with map version 0 and no checksum yet: the
     /// expensive part, done before taking any lock. [`seal`] fills both in.
     pub fn encode(&self) -> Vec<u8> {
         let pose_len = pose_bytes(self.pose_kind());
-        let n = FIXED_BYTES + pose_len + self.sensor_id.len() + 12 * self.points.len();
+        let scan = &self.scan;
+        let n = FIXED_BYTES + pose_len + self.sensor_id.len() + 12 * scan.points.len();
         let mut b = Vec::with_capacity(RECORD_HEADER_BYTES + n);
         b.extend_from_slice(&(n as u32).to_le_bytes());
         b.extend_from_slice(&0u32.to_le_bytes());
         b.push(PAYLOAD_VERSION);
         b.push(self.pose_kind());
-        b.push(u8::from(self.max_range_m.is_some()));
+        b.push(u8::from(scan.max_range_m.is_some()));
         b.push(0);
         b.extend_from_slice(&0u64.to_le_bytes());
         b.extend_from_slice(&self.sequence.to_le_bytes());
-        b.extend_from_slice(&self.max_range_m.unwrap_or(0.0).to_le_bytes());
+        b.extend_from_slice(&scan.max_range_m.unwrap_or(0.0).to_le_bytes());
         b.extend_from_slice(&(self.sensor_id.len() as u32).to_le_bytes());
-        b.extend_from_slice(&(self.points.len() as u32).to_le_bytes());
-        let pose: Vec<f32> = match self.pose {
-            FramePose::World { origin_m } => origin_m.to_vec(),
-            FramePose::Sensor {
+        b.extend_from_slice(&(scan.points.len() as u32).to_le_bytes());
+        let pose: Vec<f32> = match scan.pose {
+            ScanPose::World { origin_m } => origin_m.to_vec(),
+            ScanPose::Sensor {
                 translation_m,
                 rotation_wxyz,
             } => translation_m
@@ -139,7 +117,7 @@ impl FrameRecord {
             b.extend_from_slice(&v.to_le_bytes());
         }
         b.extend_from_slice(self.sensor_id.as_bytes());
-        for p in &self.points {
+        for p in &scan.points {
             for c in p {
                 b.extend_from_slice(&c.to_le_bytes());
             }
@@ -149,9 +127,9 @@ impl FrameRecord {
     }
 
     fn pose_kind(&self) -> u8 {
-        match self.pose {
-            FramePose::World { .. } => KIND_WORLD,
-            FramePose::Sensor { .. } => KIND_SENSOR,
+        match self.scan.pose {
+            ScanPose::World { .. } => KIND_WORLD,
+            ScanPose::Sensor { .. } => KIND_SENSOR,
         }
     }
 }
@@ -172,18 +150,17 @@ pub fn segment_header(start_version: u64) -> [u8; SEGMENT_HEADER_BYTES] {
 }
 
 /// The start version of a segment's header, or why the header is not one.
-pub fn parse_segment_header(bytes: &[u8]) -> Result<u64, String> {
+pub fn parse_segment_header(bytes: &[u8]) -> Result<u64, RecordError> {
+    let Some(magic) = bytes.get(..8) else {
+        return Err(RecordError::ShortSegmentHeader(bytes.len()));
+    };
     if bytes.len() < SEGMENT_HEADER_BYTES {
-        return Err(format!(
-            "{} bytes, shorter than the {SEGMENT_HEADER_BYTES}-byte header",
-            bytes.len()
-        ));
+        return Err(RecordError::ShortSegmentHeader(bytes.len()));
     }
-    if &bytes[..8] != SEGMENT_MAGIC {
-        return Err(format!(
-            "bad magic {:?}",
-            String::from_utf8_lossy(&bytes[..8])
-        ));
+    if magic != SEGMENT_MAGIC {
+        let mut m = [0u8; 8];
+        m.copy_from_slice(magic);
+        return Err(RecordError::BadMagic(m));
     }
     Ok(u64_at(bytes, 8))
 }
@@ -222,46 +199,41 @@ pub struct Decoded {
 
 /// Decodes the record at the start of `bytes`; `Err` says why it is not a whole, valid
 /// record (too short, a bad checksum, a malformed payload).
-pub fn decode(bytes: &[u8]) -> Result<Decoded, String> {
+pub fn decode(bytes: &[u8]) -> Result<Decoded, RecordError> {
     if bytes.len() < RECORD_HEADER_BYTES {
-        return Err(format!(
-            "{} bytes left, shorter than a record header",
-            bytes.len()
-        ));
+        return Err(RecordError::ShortRecordHeader(bytes.len()));
     }
     let n = u32_at(bytes, 0) as usize;
     let Some(payload) = bytes.get(RECORD_HEADER_BYTES..RECORD_HEADER_BYTES + n) else {
-        return Err(format!(
-            "the record claims {n} payload bytes but only {} are left",
-            bytes.len() - RECORD_HEADER_BYTES
-        ));
+        return Err(RecordError::Truncated {
+            claimed: n,
+            left: bytes.len() - RECORD_HEADER_BYTES,
+        });
     };
     // Cheap structural checks first, so that scanning for a valid record past a bad one
     // rarely computes a checksum.
     let p = shape(payload)?;
-    let crc = u32_at(bytes, 4);
-    let actual = crc32fast::hash(payload);
-    if crc != actual {
-        return Err(format!(
-            "checksum mismatch (stored {crc:#010x}, computed {actual:#010x})"
-        ));
+    let stored = u32_at(bytes, 4);
+    let computed = crc32fast::hash(payload);
+    if stored != computed {
+        return Err(RecordError::Checksum { stored, computed });
     }
     let (kind, has_range, s, m) = p;
     let pose_at = FIXED_BYTES;
     let f = |i: usize| f32_at(payload, pose_at + 4 * i);
     let pose = if kind == KIND_WORLD {
-        FramePose::World {
+        ScanPose::World {
             origin_m: [f(0), f(1), f(2)],
         }
     } else {
-        FramePose::Sensor {
+        ScanPose::Sensor {
             translation_m: [f(0), f(1), f(2)],
             rotation_wxyz: [f(3), f(4), f(5), f(6)],
         }
     };
     let id_at = pose_at + pose_bytes(kind);
     let sensor_id = std::str::from_utf8(&payload[id_at..id_at + s])
-        .map_err(|e| format!("sensor id is not UTF-8: {e}"))?
+        .map_err(RecordError::SensorId)?
         .to_owned();
     let points_at = id_at + s;
     let points = (0..m)
@@ -279,9 +251,11 @@ pub fn decode(bytes: &[u8]) -> Result<Decoded, String> {
         frame: FrameRecord {
             sensor_id,
             sequence: u64_at(payload, 12),
-            pose,
-            points,
-            max_range_m: has_range.then_some(range),
+            scan: Scan {
+                points,
+                pose,
+                max_range_m: has_range.then_some(range),
+            },
         },
         map_version: u64_at(payload, 4),
         len: RECORD_HEADER_BYTES + n,
@@ -300,28 +274,28 @@ pub fn newer_format(bytes: &[u8]) -> Option<u8> {
 
 /// The payload's kind, max-range flag, sensor id length and point count, if its fixed
 /// fields are consistent with its length.
-fn shape(payload: &[u8]) -> Result<(u8, bool, usize, usize), String> {
+fn shape(payload: &[u8]) -> Result<(u8, bool, usize, usize), RecordError> {
     if payload.len() < FIXED_BYTES {
-        return Err(format!("payload of {} bytes is too short", payload.len()));
+        return Err(RecordError::ShortPayload(payload.len()));
     }
     if payload[0] != PAYLOAD_VERSION {
-        return Err(format!("unknown payload version {}", payload[0]));
+        return Err(RecordError::UnknownVersion(payload[0]));
     }
     let kind = payload[1];
     if kind != KIND_WORLD && kind != KIND_SENSOR {
-        return Err(format!("unknown pose kind {kind}"));
+        return Err(RecordError::UnknownPoseKind(kind));
     }
     if payload[2] > 1 || payload[3] != 0 {
-        return Err("bad flag bytes".into());
+        return Err(RecordError::BadFlags);
     }
     let s = u32_at(payload, 28) as usize;
     let m = u32_at(payload, 32) as usize;
-    let expected = (FIXED_BYTES + pose_bytes(kind) + s) as u64 + 12 * m as u64;
-    if expected != payload.len() as u64 {
-        return Err(format!(
-            "payload of {} bytes, but its fields describe {expected}",
-            payload.len()
-        ));
+    let described = (FIXED_BYTES + pose_bytes(kind) + s) as u64 + 12 * m as u64;
+    if described != payload.len() as u64 {
+        return Err(RecordError::LengthMismatch {
+            actual: payload.len(),
+            described,
+        });
     }
     Ok((kind, payload[2] == 1, s, m))
 }
@@ -339,23 +313,18 @@ mod tests {
     use super::*;
 
     pub(crate) fn sample(i: u64) -> FrameRecord {
+        let points = (0..(5 + i))
+            .map(|k| [k as f32 * 0.3, 2.0 - k as f32, 1.5])
+            .collect();
+        let scan = if i.is_multiple_of(2) {
+            Scan::world(points, [0.5, -1.0, 0.25 * i as f32])
+        } else {
+            Scan::sensor(points, [1.0, 2.0, 3.0], [0.5, 0.5, 0.5, 0.5])
+        };
         FrameRecord {
             sensor_id: format!("lidar-{i}"),
             sequence: 100 + i,
-            pose: if i.is_multiple_of(2) {
-                FramePose::World {
-                    origin_m: [0.5, -1.0, 0.25 * i as f32],
-                }
-            } else {
-                FramePose::Sensor {
-                    translation_m: [1.0, 2.0, 3.0],
-                    rotation_wxyz: [0.5, 0.5, 0.5, 0.5],
-                }
-            },
-            points: (0..(5 + i))
-                .map(|k| [k as f32 * 0.3, 2.0 - k as f32, 1.5])
-                .collect(),
-            max_range_m: (i.is_multiple_of(3)).then_some(12.5),
+            scan: scan.with_max_range_m((i.is_multiple_of(3)).then_some(12.5)),
         }
     }
 

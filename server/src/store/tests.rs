@@ -4,8 +4,9 @@
 
 use std::path::Path;
 
-use super::record::{FramePose, FrameRecord, SEGMENT_HEADER_BYTES};
+use super::record::{FrameRecord, SEGMENT_HEADER_BYTES};
 use super::*;
+use crate::map::{Scan, ScanUpdate, ScanWalker};
 
 /// A small frame: a fan of rays from an origin that moves with `i`.
 fn frame(i: u64) -> FrameRecord {
@@ -20,20 +21,24 @@ fn frame(i: u64) -> FrameRecord {
             ]
         })
         .collect();
+    let points = points_rel(points, o, i);
+    let scan = if i.is_multiple_of(2) {
+        Scan::world(points, o)
+    } else {
+        Scan::sensor(points, o, [0.9238795, 0.0, 0.0, 0.38268343])
+    };
     FrameRecord {
         sensor_id: "test".into(),
         sequence: i,
-        pose: if i.is_multiple_of(2) {
-            FramePose::World { origin_m: o }
-        } else {
-            FramePose::Sensor {
-                translation_m: o,
-                rotation_wxyz: [0.9238795, 0.0, 0.0, 0.38268343],
-            }
-        },
-        points: points_rel(points, o, i),
-        max_range_m: (i.is_multiple_of(3)).then_some(2.5),
+        scan: scan.with_max_range_m((i.is_multiple_of(3)).then_some(2.5)),
     }
+}
+
+/// A frame's update, as the service computes it.
+fn compute(f: &FrameRecord, map: &OccupancyMap) -> ScanUpdate {
+    ScanWalker::best()
+        .compute(map.grid(), &f.scan, &mut || {})
+        .unwrap()
 }
 
 /// Sensor frames get their points relative to the origin.
@@ -73,7 +78,7 @@ fn open(dir: &Path) -> Result<(Store, Recovered), StoreError> {
 fn engine(frames: impl IntoIterator<Item = u64>) -> OccupancyMap {
     let mut map = OccupancyMap::new(0.1).unwrap();
     for i in frames {
-        let u = frame(i).compute(map.grid()).unwrap();
+        let u = compute(&frame(i), &map);
         map.apply_update(&u).unwrap();
     }
     map
@@ -89,7 +94,7 @@ fn ot(map: &OccupancyMap) -> Vec<u8> {
 fn ingest(store: &Store, map: &mut OccupancyMap, version: &mut u64, range: std::ops::Range<u64>) {
     for i in range {
         let f = frame(i);
-        let u = f.compute(map.grid()).unwrap();
+        let u = compute(&f, map);
         map.apply_update(&u).unwrap();
         *version += 1;
         let t = store.append(f.encode(), *version).unwrap().unwrap();
@@ -216,7 +221,7 @@ fn snapshots_resets_and_the_log_recover_the_engines_map() {
     let mut v = 8;
     for i in 20..23 {
         let f = frame(i);
-        let u = f.compute(map.grid()).unwrap();
+        let u = compute(&f, &map);
         map.apply_update(&u).unwrap();
         v += 1;
         let t = store.append(f.encode(), v).unwrap().unwrap();

@@ -8,9 +8,70 @@ use std::collections::HashMap;
 
 use canopy_server::map::reference::{ray_keys, ReferenceMap};
 use canopy_server::map::{
-    BoxState, FileError, InsertMode, Key, MapError, OccupancyMap, RayWalk, ScanUpdate, PAUSE_RAYS,
+    BoxState, FileError, Grid, InsertMode, InsertStats, Key, MapError, OccupancyMap, RayWalk, Scan,
+    ScanUpdate, ScanWalker, PAUSE_RAYS,
 };
 use proptest::prelude::*;
+
+/// Inserts world-frame points seen from `origin` in `mode`.
+fn insert_with(
+    map: &mut OccupancyMap,
+    points: &[[f32; 3]],
+    origin: [f32; 3],
+    max_range_m: Option<f64>,
+    mode: InsertMode,
+) -> Result<InsertStats, MapError> {
+    let scan = Scan::world(points.to_vec(), origin).with_max_range_m(max_range_m);
+    map.insert_scan(&scan, mode)
+}
+
+/// [`insert_with`] in the fastest mode here.
+fn insert(
+    map: &mut OccupancyMap,
+    points: &[[f32; 3]],
+    origin: [f32; 3],
+    max_range_m: Option<f64>,
+) -> Result<InsertStats, MapError> {
+    insert_with(map, points, origin, max_range_m, InsertMode::fastest())
+}
+
+/// The update of world-frame points by `walk`, which must be the walk that ran.
+fn compute_by(walk: RayWalk, grid: &Grid, scan: &Scan, pause: &mut dyn FnMut()) -> ScanUpdate {
+    let update = ScanWalker::new(walk)
+        .unwrap()
+        .compute(grid, scan, pause)
+        .unwrap();
+    assert_eq!(
+        update.walk(),
+        walk,
+        "asked for the {walk} walk, the {} walk ran",
+        update.walk()
+    );
+    update
+}
+
+/// The update of world-frame points by the best walk here.
+fn compute(
+    grid: &Grid,
+    points: &[[f32; 3]],
+    origin: [f32; 3],
+    max_range_m: Option<f64>,
+) -> Result<ScanUpdate, MapError> {
+    let scan = Scan::world(points.to_vec(), origin).with_max_range_m(max_range_m);
+    ScanWalker::best().compute(grid, &scan, &mut || {})
+}
+
+/// The lane walks this CPU runs. Each one it lacks is reported as skipped by `test`, so
+/// that a machine without lanes cannot pass a lane test silently.
+fn lane_walks(test: &str) -> Vec<RayWalk> {
+    let (have, lack): (Vec<RayWalk>, Vec<RayWalk>) = [RayWalk::Lanes4, RayWalk::Lanes8]
+        .into_iter()
+        .partition(|w| w.available());
+    for walk in lack {
+        eprintln!("{test}: SKIPPED for the {walk} walk: this CPU lacks it");
+    }
+    have
+}
 
 /// Every known voxel of the engine's map, pruned leaves expanded (small maps only).
 fn voxels(map: &OccupancyMap) -> HashMap<Key, f32> {
@@ -128,13 +189,16 @@ proptest! {
         let mut reference = ReferenceMap::new(sc.resolution).unwrap();
         for pass in 0..sc.passes {
             let (points, origin, range) = (&sc.points, sc.origin, sc.max_range);
-            let f = fast.insert_scan_with(points, origin, range, InsertMode::EarlyTermination).unwrap();
-            plain.insert_scan_with(points, origin, range, InsertMode::PerVoxel).unwrap();
-            let u = by_update.insert_scan_with(points, origin, range, InsertMode::Update).unwrap();
+            let f = insert_with(&mut fast, points, origin, range, InsertMode::EarlyTermination).unwrap();
+            insert_with(&mut plain, points, origin, range, InsertMode::PerVoxel).unwrap();
+            let walk = RayWalk::best();
+            let u = insert_with(&mut by_update, points, origin, range, InsertMode::Update(walk)).unwrap();
+            prop_assert_eq!(u.walk, Some(walk));
+            prop_assert_eq!(f.walk, None);
             reference.insert_scan(points, origin, range);
             assert_same(&fast, &reference, &format!("early termination, pass {pass}"));
             assert_same(&by_update, &reference, &format!("by update, pass {pass}"));
-            prop_assert_eq!(fast.count_differing_voxels(&plain), 0);
+            prop_assert_eq!(fast.count_differing_voxels(&plain), Some(0));
             prop_assert_eq!(f.points_used, u.points_used);
             prop_assert_eq!(f.rays_truncated, u.rays_truncated);
         }
@@ -157,7 +221,7 @@ proptest! {
         let mut map = OccupancyMap::new(0.01).unwrap();
         let mut reference = ReferenceMap::new(0.01).unwrap();
         for scan in [&near, &far, &near] {
-            let s = map.insert_scan(scan, origin, None).unwrap();
+            let s = insert(&mut map, scan, origin, None).unwrap();
             reference.insert_scan(scan, origin, None);
             prop_assert_eq!(s.points_used, scan.len());
         }
@@ -176,13 +240,13 @@ proptest! {
         scans.push(second);
         let updates: Vec<ScanUpdate> = scans
             .iter()
-            .map(|s| ScanUpdate::compute(inserted.grid(), s, sc.origin, sc.max_range).unwrap())
+            .map(|s| compute(inserted.grid(), s, sc.origin, sc.max_range).unwrap())
             .collect();
         for (scan, update) in scans.iter().zip(&updates) {
-            let a = inserted.insert_scan_with(scan, sc.origin, sc.max_range, InsertMode::EarlyTermination).unwrap();
+            let a = insert_with(&mut inserted, scan, sc.origin, sc.max_range, InsertMode::EarlyTermination).unwrap();
             let b = applied.apply_update(update).unwrap();
             prop_assert_eq!(a.points_used, b.points_used);
-            prop_assert_eq!(inserted.count_differing_voxels(&applied), 0);
+            prop_assert_eq!(inserted.count_differing_voxels(&applied), Some(0));
         }
         let (mut x, mut y) = (Vec::new(), Vec::new());
         inserted.write_ot(&mut x).unwrap();
@@ -211,21 +275,21 @@ proptest! {
         let mut set_aside = 0;
         let mut step = |scan: &Vec<[f32; 3]>, update: &ScanUpdate, applied: &mut OccupancyMap| {
             set_aside += update.set_aside();
-            inserted.insert_scan_with(scan, sc.origin, sc.max_range, InsertMode::EarlyTermination).unwrap();
+            insert_with(&mut inserted, scan, sc.origin, sc.max_range, InsertMode::EarlyTermination).unwrap();
             applied.apply_update(update).unwrap();
             inserted.count_differing_voxels(applied)
         };
         for scan in scans {
-            let mut update = ScanUpdate::compute(applied.grid(), scan, sc.origin, sc.max_range).unwrap();
+            let mut update = compute(applied.grid(), scan, sc.origin, sc.max_range).unwrap();
             update.set_aside_unchanged(|check| check(&applied));
             pending.push_back((scan, update));
             if pending.len() > lag {
                 let (scan, update) = pending.pop_front().unwrap();
-                prop_assert_eq!(step(scan, &update, &mut applied), 0);
+                prop_assert_eq!(step(scan, &update, &mut applied), Some(0));
             }
         }
         while let Some((scan, update)) = pending.pop_front() {
-            prop_assert_eq!(step(scan, &update, &mut applied), 0);
+            prop_assert_eq!(step(scan, &update, &mut applied), Some(0));
         }
         let (mut x, mut y) = (Vec::new(), Vec::new());
         inserted.write_ot(&mut x).unwrap();
@@ -244,7 +308,7 @@ proptest! {
         let mut map = OccupancyMap::new(sc.resolution).unwrap();
         let mut reference = ReferenceMap::new(sc.resolution).unwrap();
         for _ in 0..sc.passes {
-            map.insert_scan(&sc.points, sc.origin, sc.max_range).unwrap();
+            insert(&mut map, &sc.points, sc.origin, sc.max_range).unwrap();
             reference.insert_scan(&sc.points, sc.origin, sc.max_range);
         }
         for (c, half) in boxes {
@@ -266,7 +330,7 @@ fn ray_quirk_of_octomap_is_reproduced() {
     assert_eq!(keys[0], [0, 0, 0]);
     assert_eq!(keys[18], [0, 18, 0]);
     let mut map = OccupancyMap::new(0.1).unwrap();
-    let s = map.insert_scan(&[[0.0, 2.0, 0.0]], [0.0; 3], None).unwrap();
+    let s = insert(&mut map, &[[0.0, 2.0, 0.0]], [0.0; 3], None).unwrap();
     assert_eq!(s.voxels_updated, 20);
     assert_eq!(
         map.logodds_at([0.05, 1.85, 0.05]).unwrap(),
@@ -287,19 +351,22 @@ fn saturated_space_is_crossed_by_jumps_with_the_same_result() {
     let mut plain = OccupancyMap::new(0.1).unwrap();
     let mut jumps = 0;
     for _ in 0..8 {
-        jumps = fast
-            .insert_scan_with(&points, origin, None, InsertMode::EarlyTermination)
-            .unwrap()
-            .saturated_leaves_crossed;
-        plain
-            .insert_scan_with(&points, origin, None, InsertMode::PerVoxel)
-            .unwrap();
+        jumps = insert_with(
+            &mut fast,
+            &points,
+            origin,
+            None,
+            InsertMode::EarlyTermination,
+        )
+        .unwrap()
+        .saturated_leaves_crossed;
+        insert_with(&mut plain, &points, origin, None, InsertMode::PerVoxel).unwrap();
     }
     assert!(
         jumps > 1000,
         "expected rays to jump saturated leaves, got {jumps}"
     );
-    assert_eq!(fast.count_differing_voxels(&plain), 0);
+    assert_eq!(fast.count_differing_voxels(&plain), Some(0));
     let mut reference = ReferenceMap::new(0.1).unwrap();
     for _ in 0..8 {
         reference.insert_scan(&points, origin, None);
@@ -324,48 +391,48 @@ fn pausing_computation_pauses_per_rays_and_changes_nothing() {
         map.write_ot(&mut out).unwrap();
         out
     };
-    let mut pauses = 0;
-    let paused =
-        ScanUpdate::compute_pausing(&grid, &points, origin, None, &mut || pauses += 1).unwrap();
-    assert_eq!(pauses, points.len() / PAUSE_RAYS);
-    assert!(pauses >= 19);
-    for walk in [RayWalk::Scalar, RayWalk::Lanes] {
+    let scan = Scan::world(points.clone(), origin);
+    let mut walks = vec![RayWalk::Scalar];
+    walks.extend(lane_walks(
+        "pausing_computation_pauses_per_rays_and_changes_nothing",
+    ));
+    let plain = compute(&grid, &points, origin, None).unwrap();
+    for &walk in &walks {
         let mut pauses = 0;
-        let scan = (&points[..], origin, None);
-        let update = ScanUpdate::compute_with(&grid, scan, walk, &mut || pauses += 1).unwrap();
-        assert_eq!(pauses, points.len() / PAUSE_RAYS, "{walk:?}");
-        assert!(update == paused, "{walk:?}");
+        let update = compute_by(walk, &grid, &scan, &mut || pauses += 1);
+        assert_eq!(pauses, points.len() / PAUSE_RAYS, "{walk}");
+        assert!(pauses >= 19);
+        assert!(update == plain, "{walk}");
+        assert!(
+            ot(&update) == ot(&plain),
+            "pausing changed the {walk} update"
+        );
     }
-    let plain = ScanUpdate::compute(&grid, &points, origin, None).unwrap();
-    assert!(ot(&paused) == ot(&plain), "pausing changed the update");
 
     let pose = ([0.5f32, -0.25, 0.125], [0.9f32, 0.1, -0.3, 0.3]);
     let norm = pose.1.iter().map(|c| c * c).sum::<f32>().sqrt();
-    let pose = (pose.0, pose.1.map(|c| c / norm));
-    let mut pauses = 0;
-    let paused =
-        ScanUpdate::compute_sensor_pausing(&grid, &points, pose, None, &mut || pauses += 1)
-            .unwrap();
-    assert_eq!(pauses, points.len() / PAUSE_RAYS);
-    let plain = ScanUpdate::compute_sensor(&grid, &points, pose.0, pose.1, None).unwrap();
-    assert!(
-        ot(&paused) == ot(&plain),
-        "pausing changed the sensor-frame update"
-    );
-    assert!(ot(&paused) != ot(&ScanUpdate::compute(&grid, &points, origin, None).unwrap()));
+    let sensor = Scan::sensor(points.clone(), pose.0, pose.1.map(|c| c / norm));
+    let plain = compute_by(RayWalk::Scalar, &grid, &sensor, &mut || {});
+    for &walk in &walks {
+        let mut pauses = 0;
+        let paused = compute_by(walk, &grid, &sensor, &mut || pauses += 1);
+        assert_eq!(pauses, points.len() / PAUSE_RAYS);
+        assert!(
+            ot(&paused) == ot(&plain),
+            "pausing changed the sensor-frame update ({walk})"
+        );
+    }
+    assert!(ot(&plain) != ot(&compute(&grid, &points, origin, None).unwrap()));
 }
 
-/// Both ray walks of one scan, which must agree.
-/// The scan's update by the scalar walk, and the lane walks (eight and four rays at a
-/// time) whose update differs from it.
-fn lane_walks_differing(
-    grid: &canopy_server::map::Grid,
-    scan: (&[[f32; 3]], [f32; 3], Option<f64>),
-) -> (ScanUpdate, Vec<RayWalk>) {
-    let scalar = ScanUpdate::compute_with(grid, scan, RayWalk::Scalar, &mut || {}).unwrap();
-    let differing = [RayWalk::Lanes, RayWalk::Lanes4]
-        .into_iter()
-        .filter(|&w| ScanUpdate::compute_with(grid, scan, w, &mut || {}).unwrap() != scalar)
+/// The scan's update by the scalar walk, and those of `walks` whose update differs from it;
+/// each walk must be the one that ran.
+fn lane_walks_differing(grid: &Grid, scan: &Scan, walks: &[RayWalk]) -> (ScanUpdate, Vec<RayWalk>) {
+    let scalar = compute_by(RayWalk::Scalar, grid, scan, &mut || {});
+    let differing = walks
+        .iter()
+        .copied()
+        .filter(|&w| compute_by(w, grid, scan, &mut || {}) != scalar)
         .collect();
     (scalar, differing)
 }
@@ -420,9 +487,11 @@ proptest! {
         (i, j) in (0usize..3, 0usize..3),
     ) {
         let grid = *OccupancyMap::new(sc.resolution).unwrap().grid();
+        let walks = lane_walks("lane_walk_matches_scalar_walk");
         let (origin, tied) = diagonal(&sc, i, j);
         for (origin, points) in [(sc.origin, sc.points.clone()), (sc.origin, aligned(&sc, &snaps)), (origin, tied)] {
-            let (_, differing) = lane_walks_differing(&grid, (&points, origin, sc.max_range));
+            let scan = Scan::world(points, origin).with_max_range_m(sc.max_range);
+            let (_, differing) = lane_walks_differing(&grid, &scan, &walks);
             prop_assert!(differing.is_empty(), "{:?} differ from the scalar walk", differing);
         }
     }
@@ -432,10 +501,7 @@ proptest! {
 /// OctoMap's scan, the Ouster's first frame), with and without a max range.
 #[test]
 fn lane_walk_matches_scalar_walk_on_recordings() {
-    if RayWalk::best() == RayWalk::Scalar {
-        eprintln!("this CPU has no lanes: nothing to compare");
-        return;
-    }
+    let walks = lane_walks("lane_walk_matches_scalar_walk_on_recordings");
     let data = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data");
     let grid = *OccupancyMap::new(0.1).unwrap().grid();
     for (name, frames) in [
@@ -449,8 +515,9 @@ fn lane_walk_matches_scalar_walk_on_recordings() {
             let frame = frame.unwrap();
             let points = frame.points_world();
             for range in [None, Some(7.5)] {
-                let scan = (&points[..], frame.origin_world(), range);
-                let (scalar, differing) = lane_walks_differing(&grid, scan);
+                let scan =
+                    Scan::world(points.clone(), frame.origin_world()).with_max_range_m(range);
+                let (scalar, differing) = lane_walks_differing(&grid, &scan, &walks);
                 assert!(
                     differing.is_empty(),
                     "{name}: {differing:?} differ from the scalar walk (max range {range:?})"
@@ -464,16 +531,52 @@ fn lane_walk_matches_scalar_walk_on_recordings() {
 
 /// Rays too long for the lanes' packed offsets are walked by the scalar walk, with the
 /// same result: 150 km at 0.1 m (past the four lanes' reach, within the eight lanes') and
-/// 60 km at 1 cm (past both).
+/// 60 km at 1 cm (past both). The update says which walk ran.
 #[test]
 fn lane_walk_leaves_scans_too_wide_for_it_to_the_scalar_walk() {
-    for (resolution, far, bricks) in [(0.1, 150_000.0f32, 187_000), (0.01, 60_000.0, 750_000)] {
+    let test = "lane_walk_leaves_scans_too_wide_for_it_to_the_scalar_walk";
+    let cases = [
+        (
+            0.1,
+            150_000.0f32,
+            187_000,
+            [RayWalk::Scalar, RayWalk::Lanes8],
+        ),
+        (0.01, 60_000.0, 750_000, [RayWalk::Scalar, RayWalk::Scalar]),
+    ];
+    for (resolution, far, bricks, [by4, by8]) in cases {
         let grid = *OccupancyMap::new(resolution).unwrap().grid();
-        let points = [[far, 1.5, -2.0], [3.0, 4.0, 5.0]];
-        let (scalar, differing) = lane_walks_differing(&grid, (&points, [0.005; 3], None));
-        assert!(differing.is_empty(), "{differing:?} differ at {far} m");
+        let scan = Scan::world(vec![[far, 1.5, -2.0], [3.0, 4.0, 5.0]], [0.005; 3]);
+        let scalar = compute_by(RayWalk::Scalar, &grid, &scan, &mut || {});
         assert!(scalar.bricks() > bricks, "{} bricks", scalar.bricks());
+        for walk in lane_walks(test) {
+            let update = ScanWalker::new(walk)
+                .unwrap()
+                .compute(&grid, &scan, &mut || {})
+                .unwrap();
+            let ran = if walk == RayWalk::Lanes4 { by4 } else { by8 };
+            assert_eq!(update.walk(), ran, "{walk} at {far} m");
+            assert!(update == scalar, "{walk} differs at {far} m");
+        }
     }
+}
+
+/// A walker can be made exactly for the walks this CPU runs; the others are an error
+/// naming the walk, never a silent fallback.
+#[test]
+fn a_walk_the_cpu_lacks_is_an_error() {
+    for walk in RayWalk::ALL {
+        match ScanWalker::new(walk) {
+            Ok(w) => assert!(walk.available() && w.walk() == walk),
+            Err(e) => {
+                assert!(!walk.available());
+                assert_eq!(e, MapError::WalkUnavailable(walk));
+                assert!(e.to_string().contains(walk.name()), "{e}");
+                eprintln!("a_walk_the_cpu_lacks_is_an_error: {walk} refused here: {e}");
+            }
+        }
+    }
+    assert!(RayWalk::best().available());
 }
 
 /// Re-observed space: the bricks of the dense scene's ninth pass are set aside, and what
@@ -490,10 +593,10 @@ fn set_aside_bricks_are_applied_when_changed_since() {
     let origin = [0.01, 0.02, 0.03];
     let mut map = OccupancyMap::new(0.1).unwrap();
     for _ in 0..8 {
-        map.insert_scan(&points, origin, None).unwrap();
+        insert(&mut map, &points, origin, None).unwrap();
     }
     let checked = |map: &OccupancyMap| {
-        let mut update = ScanUpdate::compute(map.grid(), &points, origin, None).unwrap();
+        let mut update = compute(map.grid(), &points, origin, None).unwrap();
         update.set_aside_unchanged(|check| check(map));
         update
     };
@@ -509,11 +612,9 @@ fn set_aside_bricks_are_applied_when_changed_since() {
         change(&mut inserted);
         change(&mut applied);
         let early = InsertMode::EarlyTermination;
-        inserted
-            .insert_scan_with(&points, origin, None, early)
-            .unwrap();
+        insert_with(&mut inserted, &points, origin, None, early).unwrap();
         applied.apply_update(&update).unwrap();
-        assert_eq!(inserted.count_differing_voxels(&applied), 0);
+        assert_eq!(inserted.count_differing_voxels(&applied), Some(0));
         let (mut x, mut y) = (Vec::new(), Vec::new());
         inserted.write_ot(&mut x).unwrap();
         applied.write_ot(&mut y).unwrap();
@@ -521,7 +622,7 @@ fn set_aside_bricks_are_applied_when_changed_since() {
     };
     expect(&map, &|_| {});
     expect(&map, &|m| {
-        m.insert_scan(&inside, origin, None).unwrap();
+        insert(m, &inside, origin, None).unwrap();
     });
     expect(&map, &|m| m.clear());
     expect(&map, &|m| {
@@ -529,17 +630,15 @@ fn set_aside_bricks_are_applied_when_changed_since() {
     });
     // Checked against one copy, applied to another that changed on its own.
     let mut other = map.clone();
-    other.insert_scan(&inside, origin, None).unwrap();
+    insert(&mut other, &inside, origin, None).unwrap();
     let mut copy = map.clone();
-    copy.insert_scan(&points, origin, None).unwrap();
+    insert(&mut copy, &points, origin, None).unwrap();
     let update = checked(&copy);
     let mut inserted = other.clone();
     let early = InsertMode::EarlyTermination;
-    inserted
-        .insert_scan_with(&points, origin, None, early)
-        .unwrap();
+    insert_with(&mut inserted, &points, origin, None, early).unwrap();
     other.apply_update(&update).unwrap();
-    assert_eq!(inserted.count_differing_voxels(&other), 0);
+    assert_eq!(inserted.count_differing_voxels(&other), Some(0));
 }
 
 #[test]
@@ -547,12 +646,12 @@ fn root_grows_for_far_points_and_keeps_keys() {
     let mut map = OccupancyMap::new(0.01).unwrap();
     let mut reference = ReferenceMap::new(0.01).unwrap();
     let near = [[1.0f32, 0.5, 0.25], [-2.0, 1.0, 0.5]];
-    map.insert_scan(&near, [0.0; 3], None).unwrap();
+    insert(&mut map, &near, [0.0; 3], None).unwrap();
     reference.insert_scan(&near, [0.0; 3], None);
     assert_eq!(map.depth(), 16);
     // 400 m at 1 cm lies outside OctoMap's ±327.68 m cube.
     let far = [[400.0f32, 3.0, -2.0], [-1.0, -390.0, 1.0]];
-    let s = map.insert_scan(&far, [0.5, 0.5, 0.5], None).unwrap();
+    let s = insert(&mut map, &far, [0.5, 0.5, 0.5], None).unwrap();
     reference.insert_scan(&far, [0.5, 0.5, 0.5], None);
     assert!(s.levels_grown >= 1);
     assert_eq!(map.depth(), 17);
@@ -563,13 +662,13 @@ fn root_grows_for_far_points_and_keeps_keys() {
     ));
     // ±100 km at 0.1 m.
     let mut map = OccupancyMap::new(0.1).unwrap();
-    let s = map
-        .insert_scan(
-            &[[100_000.0, -100_000.0, 5.0]],
-            [99_990.0, -99_990.0, 5.0],
-            None,
-        )
-        .unwrap();
+    let s = insert(
+        &mut map,
+        &[[100_000.0, -100_000.0, 5.0]],
+        [99_990.0, -99_990.0, 5.0],
+        None,
+    )
+    .unwrap();
     assert_eq!(s.points_used, 1);
     assert_eq!(
         map.query_box([100_000.0, -100_000.0, 5.0], [100_000.05, -99_999.95, 5.05])
@@ -588,27 +687,27 @@ fn non_finite_and_huge_points_are_skipped_and_counted() {
         [1.0e30, 0.0, 0.0],
         [1.0, 1.0, 1.0],
     ];
-    let s = map.insert_scan(&pts, [0.0; 3], None).unwrap();
+    let s = insert(&mut map, &pts, [0.0; 3], None).unwrap();
     assert_eq!(s.points_nonfinite, 3);
     assert_eq!(s.points_out_of_bounds, 1);
     assert_eq!(s.points_used, 1);
     assert_eq!(map.depth(), 16);
     assert!(matches!(
-        map.insert_scan(&pts, [f32::NAN, 0.0, 0.0], None),
+        insert(&mut map, &pts, [f32::NAN, 0.0, 0.0], None),
         Err(MapError::NonFinite {
             field: "origin.x",
             ..
         })
     ));
     assert!(matches!(
-        map.insert_scan(&pts, [0.0; 3], Some(-1.0)),
+        insert(&mut map, &pts, [0.0; 3], Some(-1.0)),
         Err(MapError::InvalidMaxRange(_))
     ));
-    assert!(map.insert_scan(&pts, [0.0; 3], Some(f64::NAN)).is_err());
+    assert!(insert(&mut map, &pts, [0.0; 3], Some(f64::NAN)).is_err());
     // The map is untouched by the refused calls.
     assert_eq!(map.stats().nodes, {
         let mut m = OccupancyMap::new(0.1).unwrap();
-        m.insert_scan(&pts, [0.0; 3], None).unwrap();
+        insert(&mut m, &pts, [0.0; 3], None).unwrap();
         m.stats().nodes
     });
 }
@@ -643,7 +742,7 @@ fn small_map() -> OccupancyMap {
     let mut pts = dense_scene(3, 3000);
     pts.push([1.6, 0.05, 0.05]);
     for _ in 0..3 {
-        map.insert_scan(&pts, [0.0, 0.0, 0.0], None).unwrap();
+        insert(&mut map, &pts, [0.0, 0.0, 0.0], None).unwrap();
     }
     map
 }
@@ -654,7 +753,7 @@ fn ot_and_bt_round_trip() {
     let mut ot = Vec::new();
     map.write_ot(&mut ot).unwrap();
     let back = OccupancyMap::read_ot(&ot[..]).unwrap();
-    assert_eq!(back.count_differing_voxels(&map), 0);
+    assert_eq!(back.count_differing_voxels(&map), Some(0));
     let mut ot2 = Vec::new();
     back.write_ot(&mut ot2).unwrap();
     assert!(ot == ot2, ".ot bytes changed on a round trip");

@@ -2,7 +2,7 @@
 //! checked here independently (control points, dense samples by brute-force voxel lookup,
 //! continuity, limits, end states), and every failure is the right one.
 
-use canopy_server::map::{BoxState, OccupancyMap};
+use canopy_server::map::{BoxState, InsertMode, OccupancyMap, Scan};
 use canopy_server::plan::bezier::evaluate;
 use canopy_server::plan::worlds::{forest, forest_is_solvable, walls_with_doors, World};
 use canopy_server::plan::{plan, Aabb, Objective, Plan, PlanError, PlanRequest, State};
@@ -333,8 +333,8 @@ fn plans_on_a_map_built_from_a_real_recording() {
         .unwrap();
     let mut map = OccupancyMap::new(RES).unwrap();
     for f in &frames {
-        map.insert_scan(&f.points_world(), f.origin_world(), None)
-            .unwrap();
+        let scan = Scan::world(f.points_world(), f.origin_world());
+        map.insert_scan(&scan, InsertMode::fastest()).unwrap();
     }
     let o = frames[0].origin_world().map(f64::from);
     let region = Aabb::new(

@@ -16,7 +16,7 @@ use canopy_client::map_client::{box_to_proto, frame_to_proto, vec3_to_proto};
 use canopy_client::recording::pcd::read_pcd;
 use canopy_client::recording::{write_graph, Frame, GraphReader, Pose};
 use canopy_proto::v1 as pb;
-use canopy_server::map::OccupancyMap;
+use canopy_server::map::{InsertMode, OccupancyMap, Scan};
 use prost::Message;
 
 /// Checks that every PCD seed parses, with the expected number of finite points.
@@ -39,11 +39,16 @@ fn put(dir: &Path, name: &str, bytes: &[u8]) {
     fs::write(dir.join(name), bytes).unwrap();
 }
 
+fn insert(map: &mut OccupancyMap, points: &[[f32; 3]], origin: [f32; 3]) {
+    let scan = Scan::world(points.to_vec(), origin);
+    map.insert_scan(&scan, InsertMode::fastest()).unwrap();
+}
+
 /// Maps: empty, one ray, a small fan of rays (some pruning), and one at another resolution.
 fn maps() -> Vec<(&'static str, OccupancyMap)> {
     let empty = OccupancyMap::new(0.1).unwrap();
     let mut one = OccupancyMap::new(0.1).unwrap();
-    one.insert_scan(&[[0.45, 0.05, 0.05]], [0.0; 3], None).unwrap();
+    insert(&mut one, &[[0.45, 0.05, 0.05]], [0.0; 3]);
     let mut fan = OccupancyMap::new(0.1).unwrap();
     let pts: Vec<[f32; 3]> = (0..24)
         .map(|i| {
@@ -52,12 +57,10 @@ fn maps() -> Vec<(&'static str, OccupancyMap)> {
         })
         .collect();
     for _ in 0..4 {
-        fan.insert_scan(&pts, [0.0; 3], None).unwrap();
+        insert(&mut fan, &pts, [0.0; 3]);
     }
     let mut coarse = OccupancyMap::new(0.25).unwrap();
-    coarse
-        .insert_scan(&[[1.0, -1.0, 0.5], [-0.7, 0.3, 0.2]], [0.1, 0.1, 0.1], None)
-        .unwrap();
+    insert(&mut coarse, &[[1.0, -1.0, 0.5], [-0.7, 0.3, 0.2]], [0.1, 0.1, 0.1]);
     vec![("empty", empty), ("one_ray", one), ("fan", fan), ("coarse", coarse)]
 }
 
@@ -307,7 +310,7 @@ fn main() {
         map.write_bt(&mut bt).unwrap();
         put(&root.join("read_bt"), &format!("{name}.bt"), &bt);
         let back = OccupancyMap::read_ot(&ot[..]).unwrap();
-        assert_eq!(back.count_differing_voxels(&map), 0, "seed {name}.ot");
+        assert_eq!(back.count_differing_voxels(&map), Some(0), "seed {name}.ot");
         OccupancyMap::read_bt(&bt[..]).unwrap();
     }
     for (i, fs) in frames().iter().enumerate() {

@@ -19,7 +19,7 @@ fuzz_target!(|data: &[u8]| {
     if second.resolution_m() == first.resolution_m() {
         assert_eq!(
             second.count_differing_voxels(&first),
-            0,
+            Some(0),
             "voxels changed on a .ot round trip"
         );
     }
@@ -27,5 +27,5 @@ fuzz_target!(|data: &[u8]| {
     second.write_ot(&mut bytes2).expect("second write_ot");
     assert!(bytes1 == bytes2, ".ot bytes changed on a second round trip");
     let third = OccupancyMap::read_ot(&bytes2[..]).expect("second write_ot output reads back");
-    assert_eq!(third.count_differing_voxels(&second), 0);
+    assert_eq!(third.count_differing_voxels(&second), Some(0));
 });

@@ -16,7 +16,7 @@ use std::time::{Duration, Instant};
 
 use canopy_client::recording::{self, Frame, Pose, RecordingError};
 use canopy_client::{IngestOptions, MapClient, MapFormat};
-use canopy_server::map::{OccupancyMap, ScanUpdate};
+use canopy_server::map::{OccupancyMap, Scan, ScanWalker};
 use canopy_server::plan::worlds::SplitMix64;
 use canopy_tests::{data_dir, workspace_binary};
 
@@ -149,14 +149,10 @@ pub(crate) fn engine_ot_of(parts: &[Frame], js: impl IntoIterator<Item = u64>) -
     let mut map = OccupancyMap::new(0.1).unwrap();
     for j in js {
         let f = stream_frame(parts, j);
-        let u = ScanUpdate::compute_sensor(
-            map.grid(),
-            &f.points_sensor,
-            f.pose.translation_m,
-            f.pose.rotation_wxyz,
-            None,
-        )
-        .unwrap();
+        let scan = Scan::sensor(f.points_sensor, f.pose.translation_m, f.pose.rotation_wxyz);
+        let u = ScanWalker::best()
+            .compute(map.grid(), &scan, &mut || {})
+            .unwrap();
         map.apply_update(&u).unwrap();
     }
     let mut ot = Vec::new();

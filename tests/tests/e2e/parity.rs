@@ -5,7 +5,7 @@ use std::fs::File;
 use std::io::BufReader;
 
 use canopy_client::recording;
-use canopy_server::map::OccupancyMap;
+use canopy_server::map::{InsertMode, OccupancyMap, Scan};
 use canopy_tests::{data_dir, graph2tree, RECORDINGS};
 
 /// What `canopy-server build-map` does: stream the recording's frames into the engine.
@@ -13,8 +13,8 @@ fn build(input: &std::path::Path) -> OccupancyMap {
     let mut map = OccupancyMap::new(0.1).unwrap();
     for frame in recording::open(input).unwrap() {
         let frame = frame.unwrap();
-        map.insert_scan(&frame.points_world(), frame.origin_world(), None)
-            .unwrap();
+        let scan = Scan::world(frame.points_world(), frame.origin_world());
+        map.insert_scan(&scan, InsertMode::fastest()).unwrap();
     }
     map
 }
@@ -27,7 +27,7 @@ fn parity(name: &str) {
 
     // Voxel by voxel: OctoMap's full-probability map read back with Canopy's reader.
     let theirs = OccupancyMap::read_ot(BufReader::new(File::open(&ref_ot).unwrap())).unwrap();
-    let differing = ours.count_differing_voxels(&theirs);
+    let differing = ours.count_differing_voxels(&theirs).unwrap();
     let (a, b) = (ours.stats(), theirs.stats());
     println!(
         "{name}: {} nodes, {} leaves; OctoMap {} nodes, {} leaves; {differing} differing voxels",
@@ -82,7 +82,7 @@ fn kitti_layout_gives_the_graphs_map() {
         let dir = data_dir().join(name);
         let from_graph = build(&dir.join("scans.graph"));
         let from_kitti = build(&dir);
-        let differing = from_graph.count_differing_voxels(&from_kitti);
+        let differing = from_graph.count_differing_voxels(&from_kitti).unwrap();
         let known = from_graph.stats().leaves;
         println!("{name}: {differing} voxels differ between the graph and KITTI layouts");
         if name != "octomap_scan" {

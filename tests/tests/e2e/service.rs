@@ -10,7 +10,7 @@ use std::time::Duration;
 use canopy_client::recording::{self, Pose};
 use canopy_proto::v1 as pb;
 use canopy_proto::v1::map_service_client::MapServiceClient;
-use canopy_server::map::{OccupancyMap, RayWalk};
+use canopy_server::map::{InsertMode, OccupancyMap, RayWalk, Scan};
 use canopy_server::service::{serve, ServeError, ServiceConfig};
 use canopy_tests::data_dir;
 use tokio::sync::{mpsc, oneshot};
@@ -138,19 +138,18 @@ fn sensor_frame(sensor: &str, sequence: u64, pose: &Pose, points: &[[f32; 3]]) -
 fn apply(map: &mut OccupancyMap, f: &pb::Frame) {
     let points = unpack(&f.points_xyz_f32);
     let f32x3 = |v: &pb::Vec3| [v.x as f32, v.y as f32, v.z as f32];
-    match f.frame.as_ref().unwrap() {
-        pb::frame::Frame::OriginWorldM(o) => map.insert_scan(&points, f32x3(o), None),
+    let scan = match f.frame.as_ref().unwrap() {
+        pb::frame::Frame::OriginWorldM(o) => Scan::world(points, f32x3(o)),
         pb::frame::Frame::SensorToWorld(p) => {
             let q = p.rotation.unwrap();
-            map.insert_scan_sensor(
-                &points,
+            Scan::sensor(
+                points,
                 f32x3(&p.translation_m.unwrap()),
                 [q.w as f32, q.x as f32, q.y as f32, q.z as f32],
-                None,
             )
         }
-    }
-    .unwrap();
+    };
+    map.insert_scan(&scan, InsertMode::fastest()).unwrap();
 }
 
 /// The recording's frames, each cut into `parts` frames of consecutive points; the parts
@@ -311,9 +310,8 @@ async fn serial_ingest_matches_engine() {
         let (acks, end) = ingest(&mut client, vec![whole]).await;
         assert!(end.is_none() && acks.len() == 1, "{end:?}");
         let mut parity = OccupancyMap::new(0.1).unwrap();
-        parity
-            .insert_scan(&rec.points_world(), rec.origin_world(), None)
-            .unwrap();
+        let scan = Scan::world(rec.points_world(), rec.origin_world());
+        parity.insert_scan(&scan, InsertMode::fastest()).unwrap();
         assert_eq!(export(&mut client, pb::MapFormat::Ot).await, ot(&parity));
 
         // Queries answer as the engine does.
@@ -411,8 +409,8 @@ async fn serial_ingest_matches_engine() {
 }
 
 /// A server told to walk rays one at a time, four or eight at a time (`--ray-walk`) serves
-/// the engine's map, for sensor-frame and world-frame frames (a walk the CPU lacks falls
-/// back to the scalar one, which must give the same map too).
+/// the engine's map, for sensor-frame and world-frame frames. A walk the CPU lacks is
+/// refused by `serve` (and reported as skipped here).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn every_ray_walk_serves_the_engines_map() {
     bounded(async {
@@ -421,7 +419,25 @@ async fn every_ray_walk_serves_the_engines_map() {
         for f in &frames {
             apply(&mut engine, f);
         }
-        for ray_walk in [RayWalk::Scalar, RayWalk::Lanes4, RayWalk::Lanes] {
+        for ray_walk in RayWalk::ALL {
+            if !ray_walk.available() {
+                let config = ServiceConfig {
+                    ray_walk,
+                    ..ServiceConfig::default()
+                };
+                let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+                let refused = serve(listener, config, async {}).await;
+                assert!(
+                    refused
+                        .as_ref()
+                        .is_err_and(|e| e.to_string().contains(ray_walk.name())),
+                    "{ray_walk}: {refused:?}"
+                );
+                eprintln!(
+                    "every_ray_walk_serves_the_engines_map: SKIPPED {ray_walk}: this CPU lacks it"
+                );
+                continue;
+            }
             let server = Server::start(ServiceConfig {
                 ray_walk,
                 ..ServiceConfig::default()
