@@ -1,10 +1,12 @@
 //! The map engine: an OctoMap-exact probabilistic occupancy octree.
 //!
-//! [`OccupancyMap`] gives, voxel for voxel, the map OctoMap's
+//! [`OccupancyMap`] gives, voxel for voxel, the map OctoMap 1.9's
 //! `insertPointCloud(scan, origin, maxrange, lazy=false, discretize=false)` builds, and writes
-//! it byte for byte as OctoMap's `.bt`/`.ot` files. It does much less work to get there:
-//! rays skip saturated space (SPEC §3, "exact early termination") and box queries answer
-//! from per-node summaries (SPEC §4).
+//! it byte for byte as OctoMap's `.bt`/`.ot` files. It does much less work to get there: rays
+//! skip saturated space ([early termination](#early-termination)), scans can be walked apart
+//! from the map, several rays at a time ([insert modes](#insert-modes-and-the-update-path)),
+//! and box queries answer from per-node summaries
+//! ([box queries](#per-node-summaries-and-box-queries)).
 //!
 //! The engine does no I/O of its own: scans come in as slices, files go through
 //! `impl Read` / `impl Write`.
@@ -18,6 +20,228 @@
 //! assert_eq!(map.query_box([1.9, 0.0, 0.0], [2.1, 0.1, 0.1]).unwrap(), BoxState::Occupied);
 //! assert_eq!(map.query_box([0.0, 1.0, 0.0], [1.0, 2.0, 1.0]).unwrap(), BoxState::Unknown);
 //! ```
+//!
+//! The sections below state what every operation computes; the code cites them by name.
+//! "Exact" means bit-identical f32 log-odds and the same known/unknown voxels as OctoMap;
+//! the parity tests check it against OctoMap's own `graph2tree` on real recordings.
+//!
+//! # Keys and extent
+//!
+//! - A map has one resolution `res` in metres (the voxel edge). `inv = 1 / res` is computed
+//!   once in f64, and the voxel key of a coordinate `c` on one axis is
+//!   `k = floor(inv * c)` in f64, as an `i32`: multiply by the reciprocal, never divide by
+//!   `res`, or keys differ from OctoMap's at voxel borders. A point's coordinates are f32,
+//!   widened to f64 first. The voxel's centre is `(k + 0.5) * res` in f64. See [`Grid`].
+//! - OctoMap stores `k + 32768` as a `u16` in a tree of [`OCTOMAP_DEPTH`] = 16 levels, so its
+//!   keys run from -32768 to 32767 per axis: a cube of ±3,276.8 m at 0.1 m. Canopy keeps the
+//!   signed key ([`Key`]), so that the tree can grow without changing any key (see
+//!   [growth](#growth-past-the-16-level-cube)).
+//! - Child index. In a tree of `D` levels (root at depth 0, voxels at depth `D`), a node at
+//!   depth `t` picks the child for key `k` from bit `b = D - 1 - t` of the offset key
+//!   `u = k + 2^(D-1)` on each axis: `index = x_b | y_b << 1 | z_b << 2`. With `D = 16` this is
+//!   OctoMap's order, which the files and every iteration follow.
+//!
+//! # Sensor model
+//!
+//! Occupancy is stored as log-odds `l(p) = ln(p / (1 - p))`, computed in f64 and stored as
+//! f32. [`SensorModel`] holds five parameters, all configurable; OctoMap's defaults are:
+//!
+//! | parameter | probability | log-odds (f32) | f32 bits |
+//! |---|---|---|---|
+//! | hit | 0.7 | 0.84729785 | `0x3F58E883` |
+//! | miss | 0.4 | -0.40546510 | `0xBECF991F` |
+//! | clamp min | 0.1192 | -2.0000279 | `0xC0000075` |
+//! | clamp max | 0.971 | 3.5110307 | `0x4060B4BA` |
+//! | occupied threshold | 0.5 | 0.0 | `0` |
+//!
+//! A voxel never touched is **unknown**: it has no node. A known voxel is **occupied** when
+//! `l >= threshold` (so a voxel at exactly 0.0 is occupied, as in OctoMap), else **free**.
+//!
+//! # Scan insertion
+//!
+//! One scan is a set of points in the world frame (f32) seen from one sensor origin `o`, and
+//! an optional maximum range. [`OccupancyMap::insert_scan`] applies it in three steps, so
+//! that the order of the points does not matter:
+//!
+//! 1. **Marks.** For each point `p` (points with a NaN or infinite coordinate are skipped and
+//!    counted in [`InsertStats`]):
+//!    - with no maximum range, or `|p - o| <= max_range` (in f32): every voxel of the
+//!      [exact walk](#the-exact-walk) from `o` to `p` is marked *free*, and the voxel of
+//!      `p` *occupied* (if its key is in the key range, even when the walk was dropped);
+//!    - beyond the range: the ray is cut at `e = o + normalize(p - o) * max_range` (f32), the
+//!      walk from `o` to `e` is marked free, and nothing is marked occupied (not even `e`'s
+//!      voxel).
+//! 2. **A hit wins.** A voxel marked both free and occupied in the same scan is only occupied.
+//! 3. **One update per voxel.** Every free voxel gets the miss update once, then every
+//!    occupied voxel the hit update once (see [voxel update](#voxel-update)). However many rays
+//!    cross a voxel, it is updated at most once per scan.
+//!
+//! ## Voxel update
+//!
+//! Updating a voxel of value `l` by `u` (the hit or the miss log-odds) is `l = l + u`, then
+//! `if l < min { l = min } else if l > max { l = max }`, all in f32, with `min`/`max` the
+//! clamping log-odds. A voxel seen for the first time starts at 0.0. So a voxel at clamp max
+//! receiving `u >= 0`, or at clamp min receiving `u <= 0`, keeps its value: it is
+//! *saturated*. See [`SensorModel::update`].
+//!
+//! ## The tree and pruning
+//!
+//! The tree is OctoMap's canonical tree, a function of the voxel values alone:
+//! - an inner node holds the maximum of its children's values (what [`OccupancyMap::search`]
+//!   answers at a coarse depth);
+//! - a node exists if and only if some voxel below it is known;
+//! - **pruning**: a node whose 8 children all exist, are all leaves and hold bit-identical
+//!   values becomes a leaf of that value. Updating a voxel inside a pruned leaf first expands
+//!   it into 8 children carrying its value; a path into unknown space creates only the
+//!   children it needs, each at 0.0 before its update.
+//!
+//! Canopy does not store that tree node by node: below a small arena of inner nodes it keeps
+//! dense bricks of 8×8×8 voxels (values and bit masks), and it reads, writes, counts and
+//! iterates as if it were the canonical tree. A uniform brick or subtree is stored as one
+//! pruned leaf.
+//!
+//! # The exact walk
+//!
+//! The free voxels of a ray from `o` to `e` are OctoMap's `computeRayKeys`, an
+//! Amanatides–Woo walk whose f32/f64 mix must be reproduced exactly:
+//!
+//! - If the key of `o` or of `e` is outside the key range, the whole ray is dropped (no
+//!   free voxels). For OctoMap that range is its 16-level cube; Canopy grows the tree to
+//!   hold the scan first ([growth](#growth-past-the-16-level-cube)), so only keys past
+//!   [`MAX_DEPTH`] levels are out of range. If both keys are equal, the ray is empty.
+//! - The walk emits the key of `o` first and never the key of `e`.
+//! - Setup: `dir = e - o` in f32, `len = |dir|` rounded to f32, `dir = dir / len` in f32. On
+//!   each axis `i`, `step_i` is the sign of `dir_i` (0 when `dir_i` is 0). For a non-zero
+//!   step, the border the ray crosses first is `centre(k_i) + (step_i * res * 0.5)`, with the
+//!   half-voxel offset rounded to f32 and widened back to f64; then
+//!   `tMax_i = (border - o_i) / dir_i` and `tDelta_i = res / |dir_i|`, in f64. For a zero
+//!   step both are `f64::MAX`.
+//! - Loop: take the axis of the smallest `tMax` with strict comparisons, so that ties go to
+//!   z, then y, then x
+//!   (`if t0 < t1 { if t0 < t2 { x } else { z } } else if t1 < t2 { y } else { z }`); step
+//!   that axis's key by `step` and add `tDelta` to its `tMax` (repeated addition, never a
+//!   multiplication). Stop if the key is now the key of `e`; else stop if every `tMax`
+//!   exceeds `len`; else emit the key and go on.
+//! - A quirk this reproduces: from (0, 0, 0) to (0, 2, 0) at 0.1 m the walk emits 19 keys
+//!   (0 to 18 on y), not 20.
+//!
+//! The lane walks (eight or four rays at a time, see
+//! [insert modes](#insert-modes-and-the-update-path)) perform exactly these sums and
+//! comparisons in SIMD lanes, so their keys are this walk's, bit for bit.
+//!
+//! # Early termination
+//!
+//! The reference paper's Algorithm 2, made exact: work is skipped only where it cannot change
+//! the result.
+//! - A miss into a voxel at clamp min changes nothing, so it is not marked.
+//! - A hit is always marked, because it must cancel the same voxel's misses (step 2 of
+//!   [scan insertion](#scan-insertion)); on a voxel at clamp max it changes nothing and costs
+//!   no summary update.
+//! - A region whose voxels are all known and at clamp min is, by the pruning rule, one pruned
+//!   leaf. A ray that enters such a leaf jumps to where it leaves it, without emitting the
+//!   voxels in between. The jump advances the walk's keys and `tMax` sums exactly as the
+//!   voxel-by-voxel loop would (the same repeated additions, the same tie rule), so the rest
+//!   of the ray follows the same key sequence.
+//!
+//! # Insert modes and the update path
+//!
+//! Every mode gives the same map ([`InsertMode`]):
+//! - [`InsertMode::EarlyTermination`]: marks into the map's bricks, skipping as
+//!   [above](#early-termination).
+//! - [`InsertMode::PerVoxel`]: marks and updates every voxel of every ray; the plain reference
+//!   path.
+//! - [`InsertMode::Update`]: computes the scan's [`ScanUpdate`] apart from the map, sets
+//!   aside the bricks it would not change, and applies the rest.
+//!
+//! A [`ScanUpdate`] holds, brick by brick, the voxels the scan marks free and occupied
+//! (steps 1–2 of [scan insertion](#scan-insertion)). It reads only the key grid, never the
+//! map, so it is computed without a lock, and applying it with
+//! [`OccupancyMap::apply_update`] gives exactly the map that inserting the same scan at that
+//! moment would give. Without the map there is no early termination, so every voxel of every
+//! ray is marked; applying leaves saturated voxels unchanged.
+//!
+//! Re-observed space would cost the apply step a visit to every brick the scan crosses for
+//! nothing. So before the apply, under a read lock, the update finds the bricks it would not
+//! change (every miss on a voxel at clamp min, every hit on one at clamp max) and sets them
+//! aside. The map keeps a change log: which bricks each batch of changes (a scan applied, a
+//! fill, a clear) altered, under stamps unique in the process. The apply step still applies
+//! a brick that was set aside if the log says it changed since the check (or cannot say),
+//! so the result stays exact whatever happened in between.
+//!
+//! The walk of an update is a [`RayWalk`]: one ray at a time, eight rays at a time in AVX-512
+//! lanes (x86-64 with AVX-512 F and VL) or four in AVX2 lanes, found at run time. Each lane
+//! steps one ray with the exact walk's own f64 sums and tie rule, so the axis of a step is a
+//! lane mask rather than a mispredicted branch, and a lane whose ray ends takes the next ray
+//! at once. [`InsertMode::fastest`] is `Update` where the CPU has lanes and
+//! `EarlyTermination` elsewhere.
+//!
+//! # Per-node summaries and box queries
+//!
+//! Every node keeps a summary of its subtree: the minimum and maximum log-odds of its known
+//! voxels and whether every voxel below it is known (the paper's Table I, `lo_min` and
+//! `lo_max`, plus a "fully known" bit).
+//!
+//! [`OccupancyMap::query_box`]`(min, max)` answers [`BoxState`] over the voxels whose cubes
+//! overlap the box's interior (a voxel that only touches a face does not count; on an axis
+//! where `min == max`, the voxels containing that coordinate): `Occupied` if any is
+//! occupied, else `Unknown` if any is unknown, else `Free`. Parts of the box outside the tree
+//! are unknown. It divides and conquers from the root (the paper's Algorithm 1, extended):
+//! - a node the box does not overlap is skipped;
+//! - a node whose summary decides every part of it answers without descending: fully known
+//!   with max below the threshold is `Free`; fully known with min at or above it is
+//!   `Occupied`; a missing node is `Unknown`;
+//! - a node entirely inside the box answers from its summary: max at or above the threshold
+//!   is `Occupied`, else not fully known is `Unknown`, else `Free`;
+//! - otherwise the children the box reaches are visited, stopping at the first `Occupied`.
+//!   Once an unknown voxel was found, only an occupied one can change the answer, so
+//!   subtrees whose max is below the threshold are skipped. (A partly known node whose known
+//!   voxels are all occupied may overlap the box only where it is unknown: its summary alone
+//!   cannot answer.)
+//!
+//! The paper bounds the cost by a power 2/3 of the box's size in voxels (its surface rather
+//! than its volume); a box in open space takes a handful of node visits.
+//!
+//! ## Other queries
+//!
+//! - [`OccupancyMap::search`]: the node at a depth holding a point, with OctoMap's `search`
+//!   semantics: a pruned leaf answers for the whole cube below it, a missing child is
+//!   unknown.
+//! - [`OccupancyMap::cast_ray`]: the first occupied voxel along a ray within a range
+//!   (OctoMap's `castRay`), the origin's voxel checked first; unknown space stops the ray
+//!   unless it is ignored.
+//! - [`OccupancyMap::visit_leaves`]: the leaves overlapping a box, in depth-first child order,
+//!   optionally cut at a depth.
+//!
+//! # File formats
+//!
+//! Both formats are OctoMap's, byte for byte; readers take `impl Read`, writers
+//! `impl Write`, and a truncated or corrupt file gives a [`FileError`] naming the byte offset.
+//! - Both start with a first line that names the format, a free comment line, `#`, then
+//!   `id OcTree`, `size N` (the nodes in the body, the root included), `res R` (printed like
+//!   C's `%g`) and `data`, each on its own line.
+//! - **`.ot`** (lossless, first line `# Octomap OcTree file`): the body is pre-order over every
+//!   node: its f32 little-endian log-odds, a one-byte child mask (bit `i`: child `i` exists),
+//!   then its children in index order.
+//! - **`.bt`** (max-likelihood, first line `# Octomap OcTree binary file`): writing first turns
+//!   every leaf into clamp min or clamp max by its side of the threshold and prunes. The body
+//!   is pre-order over the nodes that have children, root first: each gives two bytes with
+//!   two bits per child (child `i` in bits `2(i mod 4)` and `2(i mod 4) + 1` of byte `i / 4`:
+//!   00 absent, 01 free leaf, 10 occupied leaf, 11 has children), followed by its children
+//!   that have children, in index order. OctoMap's pruning after the max-likelihood
+//!   conversion stops at the first level (from the deepest up) where it pruned nothing;
+//!   Canopy reproduces that quirk, so its `.bt` files match OctoMap's.
+//! - A map that has grown past 16 levels cannot be written in either format:
+//!   [`FileError::TooDeep`], never a silent truncation.
+//!
+//! # Growth past the 16-level cube
+//!
+//! The reference paper's automatic boundary expansion. When a scan reaches outside the tree,
+//! the root grows one level at a time: each child of the old root moves one level down, into
+//! the inner corner of a new node, so every key keeps its voxel and the tree keeps the same
+//! voxel grid. The deepest tree is [`MAX_DEPTH`] levels (keys in [-2^23, 2^23), about ±838 km
+//! at 0.1 m); points beyond it are skipped and counted, an origin beyond it is an error. While
+//! all data lies inside OctoMap's cube the tree stays at 16 levels and every result is
+//! OctoMap's. [`OccupancyMap::depth`] says how deep a map is.
 
 mod changes;
 mod compare;
