@@ -1,10 +1,11 @@
-//! The planner (SPEC §7): A* over grid cells validated by box queries, a corridor of free
-//! boxes grown by binary search over box queries, and a Bézier trajectory fitted by one QP
-//! that provably stays inside the corridor, then checked against the map.
+//! The planner: a trajectory from a start state to a goal state through the map's free
+//! space, guaranteed to stay in it. It follows the reference paper's Section III (a path, a
+//! corridor of free boxes, a Bézier trajectory inside them) and makes each step checkable:
+//! A* over grid cells validated by box queries, a corridor grown by binary search over box
+//! queries, one QP whose constraints keep the whole continuous curve inside the corridor, and
+//! a final check against the map.
 //!
-//! Pure engine code: no async, no sockets, no files. The robot is an axis-aligned cube of
-//! half edge `robot_radius_m`; a corridor box is free space, and the robot's centre stays
-//! in the box shrunk by the radius, so the robot stays in free space.
+//! Pure engine code: no async, no sockets, no files.
 //!
 //! ```
 //! use canopy_server::map::OccupancyMap;
@@ -17,6 +18,110 @@
 //! let p = plan(&map, &PlanRequest::new([1.0, 2.0, 1.5], [9.0, 2.0, 1.5])).unwrap();
 //! assert!(p.duration_s > 0.0 && p.length_m >= 8.0);
 //! ```
+//!
+//! The sections below state the design; the code cites them by name. Every test of a plan
+//! checks what they promise, from the plan and the map alone.
+//!
+//! # The robot and free space
+//!
+//! The robot is an axis-aligned cube of half edge `robot_radius_m` (default 0.3 m). A region
+//! is safe when [`crate::map::OccupancyMap::query_box`] calls it `Free`; unknown space counts
+//! as blocked unless the request allows it. A corridor box is free space, so the robot may be
+//! anywhere inside it: its centre stays in the box shrunk by the radius. Start and goal need
+//! free space of the radius plus half a search cell around them (0.4 m with the defaults at
+//! 0.1 m); otherwise the plan fails with `StartBlocked` or `GoalBlocked`.
+//!
+//! # Path
+//!
+//! A* over grid cells, cubes of edge `cell_size_m`, laid out so that the start is the centre
+//! of cell `[0, 0, 0]`.
+//! - A cell is traversable when the cell grown by the robot radius is free: one box query,
+//!   cached.
+//! - Moves go to the 26 neighbours. A diagonal move also needs every cell of the 2×2 (or
+//!   2×2×2) block it cuts through, so the robot's swept box of every move is free, and
+//!   consecutive corridor boxes can share volume.
+//! - Step costs are Euclidean; the heuristic is the 3-D octile distance, exact on an empty
+//!   grid, hence admissible and consistent.
+//! - The default cell is two voxels. With it, a grid of cells three times larger (about 27
+//!   times fewer cells in open space) is searched first, and the fine grid only where the
+//!   coarse one finds no way (a door narrower than a coarse cell and the robot).
+//! - The search is bounded: a region (by default the box around start and goal grown by
+//!   half their distance, at least 5 m, on every side), a node budget (default 500,000
+//!   cells expanded) and an optional deadline. Running out of them is `NoPath`,
+//!   `BudgetExhausted` or `DeadlineExceeded`, never a partial path.
+//!
+//! # Corridor
+//!
+//! Each path cell not already inside the last box's centre region grows into the largest
+//! free axis-aligned box it can, within the search region and an edge limit (`max_box_m`,
+//! default 6 m):
+//! - the seed is the block of the previous path cell and the new one, grown by the robot
+//!   radius (free, since A* moved through it), so the centre regions of consecutive boxes
+//!   share at least a whole cell;
+//! - the box grows face by face, each face's offset found by binary search with box queries,
+//!   down to the map's voxel edge;
+//! - boxes inside the box before or after them are dropped; the overlaps of what remains
+//!   still chain.
+//!
+//! # Trajectory
+//!
+//! One Bézier segment of degree `n` (5 to 7, default 5) per corridor box; the QP's variables
+//! are the control points, and the objective is the integral of the squared jerk (default) or
+//! snap.
+//! - **In the box.** Every control point of a segment lies in its box shrunk by the robot
+//!   radius. A Bézier curve lies in the convex hull of its control points, so the whole
+//!   continuous segment does, not only samples of it.
+//! - **Continuity.** Position, velocity and acceleration are continuous at the joints, and the
+//!   start and goal position, velocity and acceleration are met: linear equalities.
+//! - **Limits.** The request bounds the Euclidean norms of velocity and acceleration
+//!   (`v_max_mps`, `a_max_mps2`, default 2 m/s and 2 m/s²). A derivative of a Bézier curve is a
+//!   Bézier curve whose control points are differences of the original ones, so bounding
+//!   those bounds the derivative everywhere. Each axis component is bounded by `limit / √3`
+//!   (a box inside the ball), stretched for the first and last segment just enough to hold
+//!   the start and goal velocity and acceleration. All constraints are linear.
+//! - **Objective.** In Bernstein form, per axis and segment, `T^(1 - 2k) cᵀ H c` with
+//!   `H = (n! / (n - k)!)² Δᵏᵀ G Δᵏ`, `G` the Gram matrix of the Bernstein basis of degree
+//!   `n - k`, `Δ` the forward difference and `k` 3 (jerk) or 4 (snap).
+//! - The axes are independent (box bounds, per-axis limits, per-axis objective), so the QP
+//!   is block-diagonal and clarabel solves it as three small QPs with the same matrices.
+//!
+//! # Times
+//!
+//! Segment durations come from a trapezoidal speed profile along the polyline from the start
+//! through the centres of consecutive boxes' overlaps to the goal, with the per-axis-safe
+//! limits. When the QP is infeasible, or its solution fails verification, every duration is
+//! stretched by ×1.3 and the QP solved again, up to a number of attempts (default 8). A start
+//! velocity pointing at a near box wall gets a short extra first segment (in a copy of the
+//! first box) to brake in; the goal likewise. Nothing is clamped after solving: each solution
+//! is verified against its boxes, limits and boundary states, within the solver's tolerance.
+//!
+//! # Check
+//!
+//! Before a plan is returned, the trajectory is sampled at most half a voxel apart in space
+//! and 0.05 s apart in time, both ends of every segment included. Every sample must have its
+//! robot box `Free` in the map (or unknown, where allowed), its centre inside its segment's
+//! shrunk box, and speed and acceleration within the limits. A trajectory that fails is
+//! `CheckFailed`, never a success: the QP's constraints imply the check, so a failure is a
+//! bug guard.
+//!
+//! # Outcomes
+//!
+//! [`plan`] returns a [`Plan`] (path cells, corridor boxes, the trajectory, samples and
+//! [`PlanStats`] per phase) or a [`PlanFailure`] holding a [`PlanError`] and the statistics so
+//! far. The service maps each error to a `PlanStatus` of its reply, not an RPC error, except
+//! an invalid request (NaN, a negative radius, inverted bounds, a degree outside 5–7, a start
+//! outside the bounds, a cell under half a voxel):
+//!
+//! | [`PlanError`] | `PlanStatus` | when |
+//! |---|---|---|
+//! | `InvalidRequest` | none: `InvalidArgument` | a field out of range, named |
+//! | `StartBlocked` | `START_BLOCKED` | the robot's box or cell at the start is not free |
+//! | `GoalBlocked` | `GOAL_BLOCKED` | the same at the goal |
+//! | `NoPath` | `NO_PATH` | A* expanded every reachable cell inside the bounds |
+//! | `BudgetExhausted` | `BUDGET_EXHAUSTED` | the node budget ran out first |
+//! | `DeadlineExceeded` | `DEADLINE_EXCEEDED` | the deadline passed (the phase is named) |
+//! | `TrajectoryInfeasible` | `TRAJECTORY_INFEASIBLE` | no QP attempt gave a verified trajectory |
+//! | `CheckFailed` | `CHECK_FAILED` | the final check rejected the trajectory |
 
 mod astar;
 pub mod bezier;
