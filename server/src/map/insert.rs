@@ -1,15 +1,15 @@
-//! Scan insertion (SPEC §3): the exact voxel walk, with exact early termination.
+//! [Scan insertion](crate::map#scan-insertion): the exact voxel walk, with exact early termination.
 //!
 //! A scan is applied in three steps, as OctoMap does: mark the free voxels of every ray and
 //! the occupied end voxels, drop the free marks that are also occupied, then update each
 //! marked voxel once. Marks are bits in the bricks' scratch words, so no hash set is built.
 //!
-//! Early termination (the paper's Algorithm 2, made exact): a miss into a voxel at clamp
-//! min changes nothing, so it is not marked, and a ray that enters a pruned leaf at clamp
-//! min jumps to where it leaves that leaf. (Hits are always marked, because a hit must
-//! cancel the same voxel's misses; a hit that changes nothing costs no summary update.) The jump evolves
-//! the walk's state exactly as the voxel-by-voxel loop would (same keys, same `tMax`
-//! sums), so the rest of the ray is unchanged.
+//! Early termination (the paper's Algorithm 2, made exact): a miss into a voxel at clamp min
+//! changes nothing, so it is not marked, and a ray that enters a pruned leaf at clamp min jumps to
+//! where it leaves that leaf. (Hits are always marked, because a hit must cancel the same voxel's
+//! misses; a hit that changes nothing costs no summary update.) The jump evolves the walk's state
+//! exactly as the voxel-by-voxel loop would (same keys, same `tMax` sums), so the rest of the ray
+//! is unchanged.
 
 use super::key::{half_span, in_tree, Grid, Key, MAX_DEPTH};
 use super::tree::{brick_coord, local_index, BrickUpdate, Found, Hot, BRICK_VOXELS, NO_BRICK};
@@ -103,7 +103,7 @@ enum Region {
     Saturated(Cube),
 }
 
-/// The DDA state of one ray (SPEC §3, `ray_keys`).
+/// The DDA state of one ray ([the exact walk](crate::map#the-exact-walk)).
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct Walk {
     pub k: Key,
@@ -338,8 +338,9 @@ impl OccupancyMap {
         applied
     }
 
-    /// Pass 3 of a scan: applies the marks of every touched brick, once per voxel, hits
-    /// winning over misses (SPEC §3.2–3.4), then refreshes summaries and pruning.
+    /// Pass 3 of a scan: applies the marks of every touched brick, once per voxel, hits winning
+    /// over misses ([scan insertion](crate::map#scan-insertion) steps 2–3), then refreshes
+    /// summaries and pruning.
     pub(crate) fn apply_marks(&mut self, scratch: &mut Scratch, stats: &mut InsertStats) {
         // Pass 3: apply, once per voxel; hits win over misses. Only bricks where a value
         // changed need their summaries (and their ancestors') recomputed.
@@ -523,9 +524,10 @@ impl OccupancyMap {
 /// A scan's world-frame points, origin and max range, as pass 1 takes them.
 pub(crate) type WorldScan<'a> = (&'a [[f32; 3]], [f32; 3], Option<f64>);
 
-/// Pass 1 of a scan (SPEC §3.1): checks the origin and the range, computes each usable
-/// ray's end point (cut at `max_range_m`), its key and whether it is a hit, counts the
-/// points skipped, and returns the origin's key with the key bounds the tree must hold.
+/// Pass 1 of a scan ([scan insertion](crate::map#scan-insertion) step 1): checks the origin and the
+/// range, computes each usable ray's end point (cut at `max_range_m`), its key and whether it is a
+/// hit, counts the points skipped, and returns the origin's key with the key bounds the tree must
+/// hold.
 pub(crate) fn scan_ends(
     grid: &Grid,
     scan: WorldScan<'_>,
@@ -616,15 +618,15 @@ impl Slices for Hot {
     }
 }
 
-/// Walks the ray inside one brick until it ends or leaves the brick, marking the voxels it
-/// passes (with `SKIP_SATURATED`, not those at clamp min), with the DDA state in scalars
-/// (SPEC §3 loop, ties to z then y). Returns the face it leaves by (`None`: the ray ended)
-/// and whether it marked anything. `walk.k` must lie in the brick at `coord`.
+/// Walks the ray inside one brick until it ends or leaves the brick, marking the voxels it passes
+/// (with `SKIP_SATURATED`, not those at clamp min), with the DDA state in scalars ([the exact
+/// walk](crate::map#the-exact-walk), ties to z then y). Returns the face it leaves by (`None`: the
+/// ray ended) and whether it marked anything. `walk.k` must lie in the brick at `coord`.
 ///
-/// `NEAR`: whether the brick is the end voxel's brick or one of its 26 neighbours. Elsewhere the two
-/// ways a ray ends cannot happen and are not tested: the end key is not in the brick, and
-/// `min(tMax) > len` means the voxel just entered holds the point at distance `len`, the
-/// end point up to f32 rounding (micrometres), so it lies in or next to the end voxel.
+/// `NEAR`: whether the brick is the end voxel's brick or one of its 26 neighbours. Elsewhere the
+/// two ways a ray ends cannot happen and are not tested: the end key is not in the brick, and
+/// `min(tMax) > len` means the voxel just entered holds the point at distance `len`, the end point
+/// up to f32 rounding (micrometres), so it lies in or next to the end voxel.
 #[inline(always)]
 pub(crate) fn walk_in_brick<const SKIP_SATURATED: bool, const NEAR: bool>(
     walk: &mut Walk,
@@ -632,7 +634,7 @@ pub(crate) fn walk_in_brick<const SKIP_SATURATED: bool, const NEAR: bool>(
     coord: Key,
 ) -> (Option<usize>, bool) {
     // Walk inside this brick until the ray ends or leaves it, with the DDA
-    // state in scalars (SPEC §3 loop, ties to z then y).
+    // state in scalars (the exact walk of the map docs, ties to z then y).
     let [mut kx, mut ky, mut kz] = walk.k;
     let [mut tx, mut ty, mut tz] = walk.t_max;
     let [dx, dy, dz] = walk.t_delta;

@@ -1,5 +1,5 @@
 //! OctoMap's `.ot` (full log-odds) and `.bt` (max-likelihood) files, byte for byte
-//! (SPEC §5). Readers take `impl Read`, writers `impl Write`.
+//! ([file formats](crate::map#file-formats)). Readers take `impl Read`, writers `impl Write`.
 //!
 //! `.ot` body: pre-order over every node, each as its f32 little-endian log-odds and a
 //! one-byte child mask (bit i: child i exists). `.bt` body: pre-order over the nodes that

@@ -1,4 +1,4 @@
-//! Voxel keys and the key grid (SPEC §1).
+//! Voxel keys and the key grid (the [map docs](crate::map#keys-and-extent)).
 //!
 //! A voxel key is an `i32` per axis: `k = floor(c / res)`, computed as `floor(inv * c)` in
 //! f64 with `inv = 1 / res`. OctoMap stores `k + 32768` as a u16; Canopy keeps the signed

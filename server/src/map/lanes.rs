@@ -2,10 +2,10 @@
 //! lanes ([`walk4`]).
 //!
 //! [`walk8`] steps eight rays in lock-step, one per 64-bit lane, with the same f64 sums and
-//! comparisons as the scalar walk in `insert.rs` (SPEC §3: `tMax` and `tDelta` per axis,
-//! ties to z, then y). The axis of every step is a lane mask, so choosing it costs no
-//! branch, which is what the scalar walk spends most of its time mispredicting. A lane
-//! whose ray ends takes the next ray at once, so the lanes stay busy.
+//! comparisons as the scalar walk in `insert.rs` ([the exact walk](crate::map#the-exact-walk):
+//! `tMax` and `tDelta` per axis, ties to z, then y). The axis of every step is a lane mask, so
+//! choosing it costs no branch, which is what the scalar walk spends most of its time
+//! mispredicting. A lane whose ray ends takes the next ray at once, so the lanes stay busy.
 //!
 //! Each lane keeps the marks of its ray's current z-slice of the current brick in a 64-bit
 //! word, as the scalar walk does in a register. When the ray leaves the slice, leaves the

@@ -60,8 +60,10 @@
 //!
 //! # Scan insertion
 //!
-//! One scan is a set of points in the world frame (f32) seen from one sensor origin `o`, and
-//! an optional maximum range. [`OccupancyMap::insert_scan`] applies it in three steps, so
+//! One [`Scan`] is a set of points (f32) seen from one sensor origin `o`, and an optional
+//! maximum range. Its points are given in the world frame, or in the sensor frame with the
+//! sensor-to-world pose ([`ScanPose`]; moved into the world frame in f32, as OctoMap does,
+//! with the translation as `o`). [`OccupancyMap::insert_scan`] applies it in three steps, so
 //! that the order of the points does not matter:
 //!
 //! 1. **Marks.** For each point `p` (points with a NaN or infinite coordinate are skipped and
@@ -151,8 +153,9 @@
 //!   [above](#early-termination).
 //! - [`InsertMode::PerVoxel`]: marks and updates every voxel of every ray; the plain reference
 //!   path.
-//! - [`InsertMode::Update`]: computes the scan's [`ScanUpdate`] apart from the map, sets
-//!   aside the bricks it would not change, and applies the rest.
+//! - [`InsertMode::Update`]: computes the scan's [`ScanUpdate`] apart from the map with a
+//!   given [`RayWalk`], sets aside the bricks it would not change, and applies the rest.
+//!   [`InsertStats::walk`] says which walk ran.
 //!
 //! A [`ScanUpdate`] holds, brick by brick, the voxels the scan marks free and occupied
 //! (steps 1–2 of [scan insertion](#scan-insertion)). It reads only the key grid, never the
@@ -169,8 +172,11 @@
 //! a brick that was set aside if the log says it changed since the check (or cannot say),
 //! so the result stays exact whatever happened in between.
 //!
-//! The walk of an update is a [`RayWalk`]: one ray at a time, eight rays at a time in AVX-512
-//! lanes (x86-64 with AVX-512 F and VL) or four in AVX2 lanes, found at run time. Each lane
+//! A [`ScanWalker`] computes updates with one [`RayWalk`] and keeps its tables from scan to
+//! scan: one ray at a time, eight rays at a time in AVX-512 lanes (x86-64 with AVX-512 F and
+//! VL) or four in AVX2 lanes. A walker is made only for a walk the CPU runs (checked at run
+//! time); a scan too wide for the lanes' packed offsets is walked one ray at a time, and
+//! [`ScanUpdate::walk`] says which walk ran. Each lane
 //! steps one ray with the exact walk's own f64 sums and tie rule, so the axis of a step is a
 //! lane mask rather than a mispredicted branch, and a lane whose ray ends takes the next ray
 //! at once. [`InsertMode::fastest`] is `Update` where the CPU has lanes and

@@ -1,4 +1,5 @@
-//! The sensor model: log-odds updates and clamping bounds (SPEC §2).
+//! The sensor model: log-odds updates and clamping bounds (the [map
+//! docs](crate::map#sensor-model)).
 
 use super::MapError;
 
@@ -93,7 +94,7 @@ impl SensorModel {
         })
     }
 
-    /// One voxel update: add, then clamp (f32 arithmetic, SPEC §3.4).
+    /// One voxel update: add, then clamp (f32 arithmetic; [voxel update](crate::map#voxel-update)).
     #[inline]
     pub fn update(&self, value: f32, delta: f32) -> f32 {
         let v = value + delta;

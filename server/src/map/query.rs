@@ -1,5 +1,5 @@
-//! Queries (SPEC §4): box state by divide and conquer, node lookup at any depth, ray casts,
-//! leaf iteration and statistics.
+//! Queries ([map docs](crate::map#per-node-summaries-and-box-queries)): box state by divide and
+//! conquer, node lookup at any depth, ray casts, leaf iteration and statistics.
 //!
 //! Boxes are given by their min and max corners in world metres. A voxel takes part when its
 //! cube overlaps the box's interior (touching a face is not enough); on an axis where

@@ -1,7 +1,7 @@
-//! A plain reference model, for tests and benchmarks only: voxel values in a hash map,
-//! filled by a direct transcription of SPEC §3 (ray keys into sets, then one update per
-//! voxel) and queried by brute force. It shares no code with the engine's fast paths
-//! except the key grid and the sensor model.
+//! A plain reference model, for tests and benchmarks only: voxel values in a hash map, filled by a
+//! direct transcription of the [scan insertion](crate::map#scan-insertion) rules (ray keys into
+//! sets, then one update per voxel) and queried by brute force. It shares no code with the engine's
+//! fast paths except the key grid and the sensor model.
 
 use std::collections::{HashMap, HashSet};
 
@@ -17,8 +17,8 @@ pub struct ReferenceMap {
     pub voxels: HashMap<Key, f32>,
 }
 
-/// The voxels of the ray from `o` to `e` (SPEC §3 `ray_keys`): key(o) first, key(e)
-/// never; empty when both share a voxel.
+/// The voxels of the ray from `o` to `e` ([the exact walk](crate::map#the-exact-walk)): key(o)
+/// first, key(e) never; empty when both share a voxel.
 pub fn ray_keys(grid: &Grid, o: [f32; 3], e: [f32; 3]) -> Vec<Key> {
     let (Some(ko), Some(ke)) = (grid.key(o), grid.key(e)) else {
         return Vec::new();
@@ -88,7 +88,7 @@ impl ReferenceMap {
         })
     }
 
-    /// SPEC §3, step by step. Non-finite points are skipped.
+    /// [Scan insertion](crate::map#scan-insertion), step by step. Non-finite points are skipped.
     pub fn insert_scan(&mut self, points: &[[f32; 3]], origin: [f32; 3], max_range: Option<f64>) {
         let mut free: HashSet<Key> = HashSet::new();
         let mut occ: HashSet<Key> = HashSet::new();

@@ -1,9 +1,9 @@
 //! Storage: a pointer-free octree over dense 8×8×8 bricks.
 //!
-//! The canonical OctoMap tree (SPEC §3.5–3.6) is a function of the voxel values alone: a
-//! node exists iff a voxel below it is known, it is a leaf iff every voxel below it is known
-//! with the same value, and an inner node holds the max of its children. Canonical storage
-//! therefore need not copy OctoMap's layout. Canopy keeps:
+//! The canonical OctoMap tree ([the tree and pruning](crate::map#the-tree-and-pruning)) is a
+//! function of the voxel values alone: a node exists iff a voxel below it is known, it is a leaf
+//! iff every voxel below it is known with the same value, and an inner node holds the max of its
+//! children. Canonical storage therefore need not copy OctoMap's layout. Canopy keeps:
 //! - inner nodes in an arena (`Vec<Inner>`, u32 indices), down to depth `D - 3`;
 //! - at depth `D - 3`, a child is a *brick*: 512 voxels, values plus bit masks, one u64 per
 //!   z-slice (bit `x + 8y` of word `z`);
@@ -182,9 +182,9 @@ impl Brick {
         true
     }
 
-    /// Applies one scan's misses and hits (each voxel at most once, SPEC §3.3) and
-    /// recomputes masks and summary in the same pass. Returns how many voxels changed
-    /// value or became known.
+    /// Applies one scan's misses and hits (each voxel at most once; [scan
+    /// insertion](crate::map#scan-insertion) step 3) and recomputes masks and summary in the same
+    /// pass. Returns how many voxels changed value or became known.
     pub fn apply(
         &mut self,
         up: BrickUpdate<'_>,
@@ -198,8 +198,8 @@ impl Brick {
         let mut min = f32::INFINITY;
         let mut max = f32::NEG_INFINITY;
         let mut full = true;
-        // A voxel seen for the first time starts at 0.0 (SPEC §3.4), so its new value is
-        // one of two constants.
+        // A voxel seen for the first time starts at 0.0 (map docs, "Voxel update"), so its new
+        // value is one of two constants.
         let fresh_hit = model.update(0.0, model.hit);
         let fresh_miss = model.update(0.0, model.miss);
         for z in 0..8 {
@@ -430,7 +430,8 @@ impl Octree {
             + self.nbr.capacity() * size_of::<[u32; 6]>()
     }
 
-    /// Child index of key `k` below a node at depth `t` (SPEC §1, on the offset key).
+    /// Child index of key `k` below a node at depth `t` ([keys and
+    /// extent](crate::map#keys-and-extent), on the offset key).
     #[inline]
     pub fn child_index(&self, k: Key, t: u32) -> usize {
         let h = half_span(self.depth);

@@ -1,15 +1,15 @@
 //! A scan's update computed apart from the map, for applying under a short write lock.
 //!
-//! [`ScanWalker::compute`] walks the rays of a scan against nothing but the key grid and
-//! records, brick by brick, the voxels SPEC §3 marks free and occupied. It does not look
-//! at the map, so it needs no lock, and it stays valid whatever happens to the map before
-//! it is applied: [`OccupancyMap::apply_update`] then gives exactly the map that
-//! [`OccupancyMap::insert_scan`] of the same scan would give at that point. (The price:
-//! without the map there is no early termination, so every voxel of every ray is marked;
-//! applying leaves saturated voxels unchanged.) Three walks give the same marks: one ray at
-//! a time, or four or eight at a time in AVX2 or AVX-512 lanes (`lanes.rs`) where the CPU
-//! has them; see [`RayWalk`]. Each update says which walk made it ([`ScanUpdate::walk`]),
-//! so that tests can prove the lanes ran.
+//! [`ScanWalker::compute`] walks the rays of a scan against nothing but the key grid and records,
+//! brick by brick, the voxels [scan insertion](crate::map#scan-insertion) marks free and occupied.
+//! It does not look at the map, so it needs no lock, and it stays valid whatever happens to the map
+//! before it is applied: [`OccupancyMap::apply_update`] then gives exactly the map that
+//! [`OccupancyMap::insert_scan`] of the same scan would give at that point. (The price: without the
+//! map there is no early termination, so every voxel of every ray is marked; applying leaves
+//! saturated voxels unchanged.) Three walks give the same marks: one ray at a time, or four or
+//! eight at a time in AVX2 or AVX-512 lanes (`lanes.rs`) where the CPU has them; see [`RayWalk`].
+//! Each update says which walk made it ([`ScanUpdate::walk`]), so that tests can prove the lanes
+//! ran.
 //!
 //! Re-observed space costs the apply step a visit to every brick the scan crosses, only to
 //! find that nothing changes. [`ScanUpdate::set_aside_unchanged`] finds those bricks
@@ -568,7 +568,7 @@ fn walk_in_lanes(
 }
 
 impl OccupancyMap {
-    /// Applies an update computed by [`ScanUpdate::compute`]: the map becomes what
+    /// Applies an update computed by [`ScanWalker::compute`]: the map becomes what
     /// `insert_scan` of that scan would make of it now.
     ///
     /// Errors: an update computed for another resolution ([`MapError::GridMismatch`]).

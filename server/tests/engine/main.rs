@@ -1,6 +1,6 @@
-//! The engine against its naive references: the hash-map voxel model of SPEC §3, the
-//! per-voxel insertion path and brute-force box queries for the map; brute-force voxel
-//! checks of every trajectory for the planner. Plus bad input and file damage.
+//! The engine against its naive references: the hash-map voxel model of the map docs' scan
+//! insertion rules, the per-voxel insertion path and brute-force box queries for the map;
+//! brute-force voxel checks of every trajectory for the planner. Plus bad input and file damage.
 
 #![allow(clippy::unwrap_used)]
 
@@ -179,8 +179,9 @@ fn dense_scene(seed: u64, n: usize) -> Vec<[f32; 3]> {
 proptest! {
     #![proptest_config(ProptestConfig { cases: 64, ..ProptestConfig::default() })]
 
-    /// The engine in each insertion mode (early termination, per voxel, by update) against
-    /// the SPEC §3 reference, scan after scan (repeated passes saturate voxels and prune).
+    /// The engine in each insertion mode (early termination, per voxel, by update) against the
+    /// reference model of the map docs' scan insertion, scan after scan (repeated passes saturate
+    /// voxels and prune).
     #[test]
     fn insertion_matches_reference(sc in scene()) {
         let mut fast = OccupancyMap::new(sc.resolution).unwrap();
@@ -323,7 +324,8 @@ proptest! {
 
 #[test]
 fn ray_quirk_of_octomap_is_reproduced() {
-    // SPEC §3: (0,0,0) -> (0,2,0) at 0.1 m emits 19 keys, not 20.
+    // The exact walk's quirk (map docs, "The exact walk"): (0,0,0) -> (0,2,0) at 0.1 m emits 19
+    // keys, not 20.
     let grid = canopy_server::map::Grid::new(0.1).unwrap();
     let keys = ray_keys(&grid, [0.0; 3], [0.0, 2.0, 0.0]);
     assert_eq!(keys.len(), 19);
