@@ -258,48 +258,6 @@ proptest! {
         prop_assert!(other.apply_update(&updates[0]).is_err());
     }
 
-    /// Updates whose unchanged bricks were set aside against the map as it stood `lag`
-    /// applies earlier, then applied, give the map of the same scans inserted in apply
-    /// order: a brick changed in between (by `other`, whose rays end in space the first
-    /// scan made free) is applied after all.
-    #[test]
-    fn set_aside_updates_match_insertion(
-        sc in scene(),
-        other in prop::collection::vec(point(3.0), 1..60),
-        lag in 0usize..3,
-    ) {
-        let mut inserted = OccupancyMap::new(sc.resolution).unwrap();
-        let mut applied = OccupancyMap::new(sc.resolution).unwrap();
-        let mut scans = vec![&sc.points; sc.passes + 5];
-        scans.extend([&other, &sc.points, &other, &sc.points, &sc.points]);
-        let mut pending = std::collections::VecDeque::new();
-        let mut set_aside = 0;
-        let mut step = |scan: &Vec<[f32; 3]>, update: &ScanUpdate, applied: &mut OccupancyMap| {
-            set_aside += update.set_aside();
-            insert_with(&mut inserted, scan, sc.origin, sc.max_range, InsertMode::EarlyTermination).unwrap();
-            applied.apply_update(update).unwrap();
-            inserted.count_differing_voxels(applied)
-        };
-        for scan in scans {
-            let mut update = compute(applied.grid(), scan, sc.origin, sc.max_range).unwrap();
-            update.set_aside_unchanged(|check| check(&applied));
-            pending.push_back((scan, update));
-            if pending.len() > lag {
-                let (scan, update) = pending.pop_front().unwrap();
-                prop_assert_eq!(step(scan, &update, &mut applied), Some(0));
-            }
-        }
-        while let Some((scan, update)) = pending.pop_front() {
-            prop_assert_eq!(step(scan, &update, &mut applied), Some(0));
-        }
-        let (mut x, mut y) = (Vec::new(), Vec::new());
-        inserted.write_ot(&mut x).unwrap();
-        applied.write_ot(&mut y).unwrap();
-        prop_assert!(x == y, "set-aside updates wrote a different .ot");
-        // Scenes whose rays all end far apart saturate no brick; the others must use it.
-        let _ = set_aside;
-    }
-
     /// Box queries against brute force over the reference's voxels.
     #[test]
     fn box_queries_match_brute_force(
@@ -320,6 +278,68 @@ proptest! {
             prop_assert_eq!(map.query_box(min, max).unwrap(), expected, "box {:?}..{:?}", min, max);
         }
     }
+}
+
+/// Updates whose unchanged bricks were set aside against the map as it stood `lag`
+/// applies earlier, then applied, give the map of the same scans inserted in apply
+/// order: a brick changed in between (by `other`, whose rays end in space the first
+/// scan made free) is applied after all. Returns the bricks set aside.
+fn set_aside_case(sc: Scene, other: Vec<[f32; 3]>, lag: usize) -> Result<usize, TestCaseError> {
+    let mut inserted = OccupancyMap::new(sc.resolution).unwrap();
+    let mut applied = OccupancyMap::new(sc.resolution).unwrap();
+    let mut scans = vec![&sc.points; sc.passes + 5];
+    scans.extend([&other, &sc.points, &other, &sc.points, &sc.points]);
+    let mut pending = std::collections::VecDeque::new();
+    let mut set_aside = 0;
+    let mut step = |scan: &Vec<[f32; 3]>, update: &ScanUpdate, applied: &mut OccupancyMap| {
+        set_aside += update.set_aside();
+        insert_with(
+            &mut inserted,
+            scan,
+            sc.origin,
+            sc.max_range,
+            InsertMode::EarlyTermination,
+        )
+        .unwrap();
+        applied.apply_update(update).unwrap();
+        inserted.count_differing_voxels(applied)
+    };
+    for scan in scans {
+        let mut update = compute(applied.grid(), scan, sc.origin, sc.max_range).unwrap();
+        update.set_aside_unchanged(|check| check(&applied));
+        pending.push_back((scan, update));
+        if pending.len() > lag {
+            let (scan, update) = pending.pop_front().unwrap();
+            prop_assert_eq!(step(scan, &update, &mut applied), Some(0));
+        }
+    }
+    while let Some((scan, update)) = pending.pop_front() {
+        prop_assert_eq!(step(scan, &update, &mut applied), Some(0));
+    }
+    let (mut x, mut y) = (Vec::new(), Vec::new());
+    inserted.write_ot(&mut x).unwrap();
+    applied.write_ot(&mut y).unwrap();
+    prop_assert!(x == y, "set-aside updates wrote a different .ot");
+    Ok(set_aside)
+}
+
+/// [`set_aside_case`] over random scenes; scenes whose rays all end far apart saturate no
+/// brick, but the cases together must have set bricks aside, or the fast path never ran.
+#[test]
+fn set_aside_updates_match_insertion() {
+    let mut runner = proptest::test_runner::TestRunner::new(ProptestConfig {
+        cases: 64,
+        ..ProptestConfig::default()
+    });
+    let cases = (scene(), prop::collection::vec(point(3.0), 1..60), 0usize..3);
+    let set_aside = std::cell::Cell::new(0);
+    runner
+        .run(&cases, |(sc, other, lag)| {
+            set_aside.set(set_aside.get() + set_aside_case(sc, other, lag)?);
+            Ok(())
+        })
+        .unwrap();
+    assert!(set_aside.get() > 0, "no case set a brick aside");
 }
 
 #[test]
