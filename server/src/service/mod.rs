@@ -142,11 +142,12 @@ pub enum ServeError {
     Store(StoreError),
     /// The blocking task that opens or closes the data directory failed (a defect).
     #[error("data directory worker failed: {0}")]
-    Worker(String),
+    Worker(tokio::task::JoinError),
     /// The TLS certificate and key could not be used (e.g. the key does not fit the
-    /// certificate).
-    #[error("TLS certificate and key: {0}")]
-    Tls(String),
+    /// certificate). The message holds the error's causes: tonic's own is only "transport
+    /// error".
+    #[error("TLS certificate and key: {}", error_chain(.0))]
+    Tls(tonic::transport::Error),
     /// The metrics listener could not be used.
     #[error("metrics listener: {0}")]
     Metrics(std::io::Error),
@@ -275,7 +276,7 @@ pub async fn serve(
     if let Some(identity) = &tls {
         builder = builder
             .tls_config(ServerTlsConfig::new().identity(identity.to_tonic()))
-            .map_err(|e| ServeError::Tls(error_chain(&e)))?;
+            .map_err(ServeError::Tls)?;
     }
     let router = builder
         .add_service(health)
@@ -304,7 +305,7 @@ pub async fn serve(
                 let opened =
                     tokio::task::spawn_blocking(move || Store::open(config, model, initial))
                         .await
-                        .map_err(|e| ServeError::Worker(e.to_string()))?;
+                        .map_err(ServeError::Worker)?;
                 let (store, r) = opened?;
                 tracing::info!(
                     dir = %store.dir().display(),
@@ -372,7 +373,7 @@ pub async fn serve(
     // Every stream has ended: make what was applied durable.
     tokio::task::spawn_blocking(move || closer.close_store())
         .await
-        .map_err(|e| ServeError::Worker(e.to_string()))??;
+        .map_err(ServeError::Worker)??;
     let _ = metrics_stop.send(());
     tracing::info!("stopped");
     Ok(())
