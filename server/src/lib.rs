@@ -4,7 +4,6 @@
 //! The engine is a library with no runtime, no sockets and no file paths: scans come in as
 //! slices, files go through `impl Read` / `impl Write`. The service wraps it in tonic.
 
-pub mod demo;
 pub mod map;
 pub mod plan;
 pub mod service;

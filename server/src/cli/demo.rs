@@ -18,7 +18,7 @@ use canopy_client::render::{self, RenderOptions};
 use canopy_client::PlanRequest;
 use canopy_client::{recording, IngestOptions, MapClient, MapFormat, Ray, RayResult};
 
-use crate::service::{self, ServiceConfig};
+use canopy_server::service::{self, ServiceConfig};
 
 /// The bundled demo recording: one real VLP-16 rotation (an OctoMap `.graph`).
 pub const BUNDLED_RECORDING: &str = concat!(
@@ -31,6 +31,35 @@ const SHUTDOWN_GRACE: Duration = Duration::from_secs(10);
 
 /// Rays cast from the sensor, each towards a measured point of the first frame.
 const RAY_TARGETS: usize = 4;
+
+// No doc comment: clap would take it for the subcommand's, which `Command::Demo` gives.
+#[derive(clap::Args, Debug)]
+pub(crate) struct Args {
+    /// The recording to stream (default: the bundled VLP-16 rotation).
+    #[arg(long, default_value = BUNDLED_RECORDING)]
+    input: PathBuf,
+    /// Folder for map.bt and map.png.
+    #[arg(long, default_value = ".")]
+    out_dir: PathBuf,
+    /// Voxel edge in metres.
+    #[arg(long, default_value_t = 0.1)]
+    resolution: f64,
+}
+
+/// `canopy-server demo`: runs the demo, printing its progress to stdout.
+pub(crate) fn run_command(args: Args) -> Result<()> {
+    let Args {
+        input,
+        out_dir,
+        resolution,
+    } = args;
+    let options = DemoOptions {
+        input,
+        out_dir,
+        resolution_m: resolution,
+    };
+    run(&options, &mut std::io::stdout().lock()).map(|_| ())
+}
 
 /// What the demo reads and where it writes.
 #[derive(Debug, Clone, PartialEq)]

@@ -1,0 +1,110 @@
+//! `canopy-server build-map`: a map built offline from a recording, like OctoMap's
+//! graph2tree.
+
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use canopy_client::recording;
+use canopy_server::map::{InsertStats, OccupancyMap};
+
+use super::{format_of, Format};
+
+// No doc comment: clap would take it for the subcommand's, which `Command::BuildMap` gives.
+#[derive(clap::Args, Debug)]
+pub(crate) struct Args {
+    /// A `.graph` file, a KITTI folder (velodyne/ + poses.txt) or a PCD folder.
+    #[arg(long)]
+    input: PathBuf,
+    /// Output map; the format follows the extension (.ot or .bt).
+    #[arg(long)]
+    output: PathBuf,
+    /// Voxel edge in metres.
+    #[arg(long, default_value_t = 0.1, allow_negative_numbers = true)]
+    resolution: f64,
+    /// Cut rays at this range in metres (default: unlimited).
+    #[arg(long, allow_negative_numbers = true)]
+    max_range: Option<f64>,
+}
+
+/// Inserts every frame of the recording into a new map and writes it.
+pub(crate) fn run(args: Args) -> Result<()> {
+    let Args {
+        input,
+        output,
+        resolution,
+        max_range,
+    } = args;
+    let (input, output) = (input.as_path(), output.as_path());
+    let format = format_of(output)?;
+    let mut map = OccupancyMap::new(resolution).context("--resolution")?;
+    if let Some(r) = max_range {
+        if r.is_nan() || r <= 0.0 {
+            bail!("--max-range: max_range must be > 0, got {r}");
+        }
+    }
+    let frames = recording::open(input).with_context(|| format!("--input {}", input.display()))?;
+    let mut total = InsertStats::default();
+    let mut insert_s = 0.0;
+    let mut count = 0usize;
+    for frame in frames {
+        let frame = frame?;
+        let points = frame.points_world();
+        let t = Instant::now();
+        let s = map
+            .insert_scan(&points, frame.origin_world(), max_range)
+            .with_context(|| format!("frame {}", frame.seq))?;
+        insert_s += t.elapsed().as_secs_f64();
+        count += 1;
+        total.points_used += s.points_used;
+        total.points_nonfinite += s.points_nonfinite;
+        total.points_out_of_bounds += s.points_out_of_bounds;
+        total.rays_truncated += s.rays_truncated;
+        total.voxels_updated += s.voxels_updated;
+    }
+    println!(
+        "inserted {count} frames, {} points in {:.3} s ({:.0} points/s); skipped {} non-finite, {} out of bounds; {} rays cut at max range",
+        total.points_used,
+        insert_s,
+        total.points_used as f64 / insert_s.max(1e-9),
+        total.points_nonfinite,
+        total.points_out_of_bounds,
+        total.rays_truncated
+    );
+    let st = map.stats();
+    println!(
+        "map: {} nodes ({} leaves, {} occupied), depth {}, {:.1} MB in memory ({} bricks, {} inner nodes stored)",
+        st.nodes,
+        st.leaves,
+        st.occupied_leaves,
+        st.depth,
+        st.memory_bytes as f64 / 1e6,
+        st.stored_bricks,
+        st.stored_inner_nodes
+    );
+    if let Some((lo, hi)) = st.bounds_m {
+        println!(
+            "bounds: [{:.1}, {:.1}, {:.1}] .. [{:.1}, {:.1}, {:.1}] m ({:.1} x {:.1} x {:.1} m^3)",
+            lo[0],
+            lo[1],
+            lo[2],
+            hi[0],
+            hi[1],
+            hi[2],
+            hi[0] - lo[0],
+            hi[1] - lo[1],
+            hi[2] - lo[2]
+        );
+    }
+    let file = File::create(output).with_context(|| format!("creating {}", output.display()))?;
+    let w = BufWriter::new(file);
+    match format {
+        Format::Ot => map.write_ot(w),
+        Format::Bt => map.write_bt(w),
+    }
+    .with_context(|| format!("writing {}", output.display()))?;
+    println!("wrote {}", output.display());
+    Ok(())
+}
