@@ -16,14 +16,12 @@ use tokio_stream::Stream;
 use tonic::{Request, Response, Status, Streaming};
 use tracing::Instrument;
 
-use super::convert::{self, Format, ScanFrame};
+use super::convert::{self, Format};
 use super::metrics::Metrics;
 use super::status;
 use crate::map::{MapError, MapStats, OccupancyMap, RayWalk, SensorModel};
-use crate::store::{FramePose, FrameRecord, Store, StoreError, Ticket};
+use crate::store::{Store, StoreError, Ticket};
 
-/// Bytes per `ExportMap` chunk.
-const EXPORT_CHUNK_BYTES: usize = 1 << 20;
 /// Acknowledgements queued per ingest stream before the server stops reading its frames.
 const ACK_QUEUE: usize = 16;
 /// Leaf batches queued per `StreamLeaves` call.
@@ -318,22 +316,7 @@ impl MapServer {
     /// sent only after [`MapServer::sync`] of the returned ticket. Blocking.
     fn apply_frame(&self, frame: pb::Frame) -> Result<(pb::FrameAck, Option<Ticket>), Status> {
         let scan = convert::scan(frame, self.limits.max_points_per_frame)?;
-        let record = FrameRecord {
-            sensor_id: scan.sensor_id,
-            sequence: scan.sequence,
-            pose: match scan.frame {
-                ScanFrame::Sensor {
-                    translation_m,
-                    rotation_wxyz,
-                } => FramePose::Sensor {
-                    translation_m,
-                    rotation_wxyz,
-                },
-                ScanFrame::World { origin_m } => FramePose::World { origin_m },
-            },
-            points: scan.points,
-            max_range_m: scan.max_range_m.or(self.limits.default_max_range_m),
-        };
+        let record = convert::frame_record(scan, self.limits.default_max_range_m);
         // Rays are walked and the update built without any lock (it does not depend on
         // the map's contents); only applying it holds the write lock, so readers see a
         // frame all or nothing and wait at most one apply step. The record is encoded
@@ -874,18 +857,7 @@ impl MapService for MapServer {
         })
         .await?;
         tracing::debug!(bytes = bytes.len(), "exporting");
-        let n = bytes.len().div_ceil(EXPORT_CHUNK_BYTES);
-        let chunks = (0..n).map(move |i| {
-            let end = (i + 1) * EXPORT_CHUNK_BYTES;
-            Ok(pb::FileChunk {
-                format: if i == 0 {
-                    pb::MapFormat::from(format).into()
-                } else {
-                    pb::MapFormat::Unspecified.into()
-                },
-                data: bytes[i * EXPORT_CHUNK_BYTES..end.min(bytes.len())].to_vec(),
-            })
-        });
+        let chunks = convert::file_chunks(bytes, format).map(Ok);
         Ok(Response::new(Box::pin(tokio_stream::iter(chunks))))
     }
 

@@ -1,0 +1,110 @@
+//! Map files (`ExportMap`, `ImportMap`), `ResetMap` and `MapInfo`.
+
+use std::fmt::Display;
+
+use canopy_proto::v1 as pb;
+use tonic::Status;
+
+use super::{invalid, pb_vec3};
+use crate::map::MapStats;
+
+/// Bytes per `ExportMap` chunk.
+const EXPORT_CHUNK_BYTES: usize = 1 << 20;
+
+/// An OctoMap file format.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Format {
+    /// `.bt`: max-likelihood.
+    Bt,
+    /// `.ot`: full log-odds.
+    Ot,
+}
+
+/// A `MapFormat` given as prost's raw `i32`: BT or OT; unspecified and unknown values are
+/// rejected.
+pub(crate) fn format(v: i32, field: impl Display + Copy) -> Result<Format, Status> {
+    match pb::MapFormat::try_from(v) {
+        Ok(pb::MapFormat::Bt) => Ok(Format::Bt),
+        Ok(pb::MapFormat::Ot) => Ok(Format::Ot),
+        Ok(pb::MapFormat::Unspecified) => Err(invalid(
+            field,
+            "MAP_FORMAT_UNSPECIFIED: choose MAP_FORMAT_BT or MAP_FORMAT_OT",
+        )),
+        Err(_) => Err(invalid(field, format_args!("unknown MapFormat value {v}"))),
+    }
+}
+
+impl From<Format> for pb::MapFormat {
+    fn from(f: Format) -> Self {
+        match f {
+            Format::Bt => pb::MapFormat::Bt,
+            Format::Ot => pb::MapFormat::Ot,
+        }
+    }
+}
+
+/// `ResetMap`'s resolution: `None` keeps the current one (the request says 0).
+pub(crate) fn reset_resolution(r: pb::ResetMapRequest) -> Result<Option<f64>, Status> {
+    let pb::ResetMapRequest { resolution_m } = r;
+    if resolution_m == 0.0 {
+        Ok(None)
+    } else if resolution_m.is_finite() && resolution_m > 0.0 {
+        Ok(Some(resolution_m))
+    } else {
+        Err(invalid(
+            "resolution_m",
+            format_args!(
+                "must be finite and > 0 (or 0 to keep the current one), got {resolution_m}"
+            ),
+        ))
+    }
+}
+
+/// An exported file as `ExportMap` chunks: the first names the format, the others leave it
+/// unspecified.
+pub(crate) fn file_chunks(
+    bytes: Vec<u8>,
+    format: Format,
+) -> impl Iterator<Item = pb::FileChunk> + Send {
+    let n = bytes.len().div_ceil(EXPORT_CHUNK_BYTES);
+    (0..n).map(move |i| {
+        let end = (i + 1) * EXPORT_CHUNK_BYTES;
+        pb::FileChunk {
+            format: if i == 0 {
+                pb::MapFormat::from(format).into()
+            } else {
+                pb::MapFormat::Unspecified.into()
+            },
+            data: bytes[i * EXPORT_CHUNK_BYTES..end.min(bytes.len())].to_vec(),
+        }
+    })
+}
+
+pub(crate) fn map_info(s: &MapStats, frames_ingested: u64, map_version: u64) -> pb::MapInfo {
+    pb::MapInfo {
+        resolution_m: s.resolution_m,
+        tree_depth: s.depth,
+        bounds_world: s.bounds_m.map(|(lo, hi)| pb::Box {
+            min_m: Some(pb_vec3(lo)),
+            max_m: Some(pb_vec3(hi)),
+        }),
+        nodes: s.nodes,
+        leaves: s.leaves,
+        occupied_leaves: s.occupied_leaves,
+        memory_bytes: s.memory_bytes,
+        frames_ingested,
+        map_version,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rejects_unspecified_and_unknown_formats() {
+        assert!(format(7, "format").is_err());
+        assert!(format(0, "format").is_err());
+        assert_eq!(format(2, "format").ok(), Some(Format::Ot));
+    }
+}
