@@ -18,10 +18,13 @@
 
 mod auth;
 mod convert;
-mod handlers;
+mod ingest;
+mod map_service;
 mod metrics;
 mod planner;
 mod ready;
+mod snapshots;
+mod state;
 mod status;
 
 use std::future::Future;
@@ -245,7 +248,7 @@ pub async fn serve(
     let check = auth::CheckToken::new(auth_token);
     // Routed from the start, installed once the map is recovered: until then calls get
     // `Unavailable` and health says NOT_SERVING.
-    let map_slot = ready::Deferred::<MapServiceServer<handlers::MapServer>>::new(RECOVERING);
+    let map_slot = ready::Deferred::<MapServiceServer<map_service::MapServer>>::new(RECOVERING);
     let planner_slot =
         ready::Deferred::<PlannerServiceServer<planner::PlannerServer>>::new(RECOVERING);
     let service = InterceptedService::new(map_slot.clone(), check.clone());
@@ -318,7 +321,7 @@ pub async fn serve(
                 (r.map, r.frames, r.version, Some(std::sync::Arc::new(store)))
             }
         };
-        let limits = handlers::Limits {
+        let limits = map_service::Limits {
             model,
             default_max_range_m,
             max_points_per_frame,
@@ -332,7 +335,7 @@ pub async fn serve(
             ingest_yield,
             ray_walk,
         };
-        let map_server = handlers::MapServer::new(
+        let map_server = map_service::MapServer::new(
             map,
             frames,
             version,
@@ -387,7 +390,7 @@ const RECOVERING: &str = "the map is being recovered from the data directory: re
 /// whole (the empty service name). At shutdown the server as a whole stays SERVING: it is
 /// alive and finishing streams.
 async fn set_health(health: &HealthReporter, status: ServingStatus, overall: bool) {
-    let map = <MapServiceServer<handlers::MapServer> as NamedService>::NAME;
+    let map = <MapServiceServer<map_service::MapServer> as NamedService>::NAME;
     let planner = <PlannerServiceServer<planner::PlannerServer> as NamedService>::NAME;
     for name in [map, planner] {
         health.set_service_status(name, status).await;

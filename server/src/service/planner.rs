@@ -13,7 +13,8 @@ use pb::planner_service_server::PlannerService;
 use tonic::{Request, Response, Status};
 
 use super::convert;
-use super::handlers::{blocking, MapServer};
+use super::map_service::MapServer;
+use super::state::blocking;
 use crate::plan;
 
 /// The planner over the map of a [`MapServer`] (the same map, shared).
@@ -63,7 +64,7 @@ impl PlannerService for PlannerServer {
         };
         let server = self.map.clone();
         let response = blocking(move || {
-            let shared = server.read()?;
+            let shared = server.lock.read();
             let result = plan::plan(&shared.map, &req);
             let version = shared.version;
             drop(shared);

@@ -1,11 +1,12 @@
 //! Engine errors to gRPC statuses, in one exhaustive `match` each: map and file errors to
-//! codes, planning errors to `PlanStatus` values.
+//! codes, planning errors to `PlanStatus` values; data directory errors are `Unavailable`.
 
 use canopy_proto::v1 as pb;
 use tonic::{Code, Status};
 
 use crate::map::{FileError, MapError};
 use crate::plan::PlanError;
+use crate::store::StoreError;
 
 /// An error of the engine: a map operation or a map file.
 #[derive(Debug, thiserror::Error)]
@@ -51,6 +52,12 @@ fn code(e: &EngineError) -> Code {
 pub(crate) fn engine(context: &str, e: impl Into<EngineError>) -> Status {
     let e = e.into();
     Status::new(code(&e), format!("{context}: {e}"))
+}
+
+/// A store failure as a status: the frame or change was not made durable, so it is not
+/// acknowledged; the client may retry later.
+pub(crate) fn durability(e: &StoreError) -> Status {
+    Status::unavailable(format!("durability: {e}"))
 }
 
 /// The `PlanStatus` of a planning failure. A failure to plan is an answer, not an RPC

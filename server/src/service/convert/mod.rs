@@ -22,7 +22,7 @@ use tonic::Status;
 pub(crate) use frame::{frame_record, scan};
 pub(crate) use map::{file_chunks, format, map_info, reset_resolution, Format};
 pub(crate) use plan::{plan_request, plan_response};
-pub(crate) use query::{leaf, leaves_query, occupancy, point_state, ray, ray_result};
+pub(crate) use query::{leaf, leaves_query, occupancy, point_state, ray, ray_result, LeavesQuery};
 
 /// `parent.name`, a field's path: written out only when an error names it, so that a valid
 /// batch of a thousand boxes formats no strings.

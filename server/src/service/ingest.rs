@@ -1,0 +1,258 @@
+//! The ingest pipeline of `IngestScans`: each frame is validated, its rays walked outside
+//! the lock, applied under the write lock together with its log append (so that the log
+//! order is the apply order), then synced and acknowledged in order.
+//!
+//! Two stages per stream: the first applies frames and appends their records; the second
+//! syncs and acknowledges them in order, so frame n+1 is applied while frame n is synced,
+//! and one sync covers every record appended before it. A log that failed earlier is
+//! healed by a snapshot before the next frame is applied.
+
+use std::sync::atomic::Ordering::Relaxed;
+use std::sync::Arc;
+use std::time::Instant;
+
+use canopy_proto::v1 as pb;
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Status, Streaming};
+use tracing::Instrument;
+
+use super::convert;
+use super::map_service::MapServer;
+use super::state::{blocking, Shared};
+use super::status;
+use crate::map::MapError;
+use crate::store::{Store, StoreError, Ticket};
+
+/// Acknowledgements queued per ingest stream before the server stops reading its frames.
+const ACK_QUEUE: usize = 16;
+
+/// A frame applied, and the ticket of its log record (`None`: not logged).
+type Applied = (pb::FrameAck, Option<Ticket>);
+
+impl MapServer {
+    /// Applies a stream's frames in order, one acknowledgement each, sent once the frame's
+    /// log record is synced (with durability `wal`). A bad frame, or a log that cannot be
+    /// written, ends the stream with its status; the frames before it stay applied. A
+    /// stream over the limit of open streams is refused with `ResourceExhausted`.
+    pub(super) fn ingest(
+        &self,
+        mut frames: Streaming<pb::Frame>,
+    ) -> Result<ReceiverStream<Result<pb::FrameAck, Status>>, Status> {
+        // Held by the acknowledging stage, which ends last.
+        let permit = Arc::clone(&self.ingest_streams)
+            .try_acquire_owned()
+            .map_err(|_| {
+                Status::resource_exhausted(format!(
+                    "ingest streams: {} are open, the limit (--max-ingest-streams)",
+                    self.max_ingest_streams
+                ))
+            })?;
+        let (tx, rx) = mpsc::channel(ACK_QUEUE);
+        let (applied_tx, mut applied_rx) = mpsc::channel::<Result<Applied, Status>>(ACK_QUEUE);
+        let server = self.clone();
+        let syncer = server.clone();
+        let sync_task = async move {
+            let _permit = permit;
+            while let Some(item) = applied_rx.recv().await {
+                let result = match item {
+                    Ok((ack, None)) => Ok(ack),
+                    Ok((ack, ticket)) => {
+                        let s = syncer.clone();
+                        let seq = ack.sequence;
+                        blocking(move || s.sync(ticket))
+                            .await
+                            .map(|()| ack)
+                            .map_err(|e| {
+                                tracing::warn!(seq, error = %e.message(), "frame not acknowledged");
+                                Status::new(
+                                    e.code(),
+                                    format!("{} (frame sequence {seq})", e.message()),
+                                )
+                            })
+                    }
+                    Err(e) => Err(e),
+                };
+                let failed = result.is_err();
+                // The client has gone, or the stream ends with an error.
+                if tx.send(result).await.is_err() || failed {
+                    break;
+                }
+            }
+        };
+        tokio::spawn(sync_task.instrument(tracing::Span::current()));
+        let tx = applied_tx;
+        let task = async move {
+            loop {
+                let frame = match frames.message().await {
+                    Ok(Some(frame)) => frame,
+                    Ok(None) => break,
+                    Err(e) => {
+                        // A frame that could not be decoded (e.g. over the message size
+                        // limit), or a client that went away: end the stream with it.
+                        tracing::info!(error = %e, "ingest stream broke off");
+                        let e = if e.code() == tonic::Code::OutOfRange {
+                            Status::resource_exhausted(format!("frame: {}", e.message()))
+                        } else {
+                            e
+                        };
+                        let _ = tx.send(Err(e)).await;
+                        break;
+                    }
+                };
+                let (sensor, seq) = (frame.sensor_id.clone(), frame.sequence);
+                let s = server.clone();
+                let result = blocking(move || s.apply_frame(frame)).await;
+                let failed = match &result {
+                    Ok((ack, _)) => {
+                        tracing::debug!(
+                            sensor,
+                            seq,
+                            points = ack.points_used,
+                            apply_s = ack.apply_time_s,
+                            version = ack.map_version,
+                            "frame applied"
+                        );
+                        false
+                    }
+                    Err(e) => {
+                        tracing::info!(sensor, seq, error = %e.message(), "frame rejected");
+                        true
+                    }
+                };
+                let result = result.map_err(|e| {
+                    Status::new(
+                        e.code(),
+                        format!("{} (frame sequence {seq}, sensor {sensor:?})", e.message()),
+                    )
+                });
+                // The client has gone: stop reading its frames.
+                if tx.send(result).await.is_err() || failed {
+                    break;
+                }
+            }
+        };
+        tokio::spawn(task.instrument(tracing::Span::current()));
+        Ok(ReceiverStream::new(rx))
+    }
+
+    /// Validates one frame, applies it and appends its record to the log (under the same
+    /// write-lock hold, so the log order is the apply order). The acknowledgement may be
+    /// sent only after [`MapServer::sync`] of the returned ticket. Blocking.
+    fn apply_frame(&self, frame: pb::Frame) -> Result<Applied, Status> {
+        let scan = convert::scan(frame, self.limits.max_points_per_frame)?;
+        let record = convert::frame_record(scan, self.limits.default_max_range_m);
+        // Rays are walked and the update built without any lock (it does not depend on
+        // the map's contents); only applying it holds the write lock, so readers see a
+        // frame all or nothing and wait at most one apply step. The record is encoded
+        // here too; under the lock it only gets the map version and its checksum.
+        let compute = |grid: &crate::map::Grid, pause: &mut dyn FnMut()| {
+            record
+                .compute_with(grid, self.limits.ray_walk, pause)
+                .map_err(|e| status::engine("frame", e))
+        };
+        let logged = self.store.as_ref().filter(|s| s.logs_frames());
+        let encoded = logged.map(|_| record.encode());
+        let grid = *self.lock.read().map.grid();
+        let walk = Instant::now();
+        let mut pause = || {
+            if self.limits.ingest_yield {
+                self.queries.yield_to_queries();
+            }
+        };
+        let mut update = compute(&grid, &mut pause)?;
+        // Bricks the frame leaves as they are (space seen before) are found now, under
+        // short read-lock holds, so the write lock is held only for the others; the apply
+        // step still applies any of them changed since (see `ScanUpdate`).
+        update.set_aside_unchanged(|check| check(&self.lock.read_unrecorded().map));
+        self.metrics.insert.observe(walk.elapsed());
+        let mut shared = self.lock.write();
+        if let Some(store) = logged {
+            if store.broken().is_some() {
+                heal(store, &shared)?;
+            }
+        }
+        let start = Instant::now();
+        let stats = match shared.map.apply_update(&update) {
+            // The map was reset or imported at another resolution meanwhile: walk again
+            // (under the write lock, so without yielding).
+            Err(MapError::GridMismatch { .. }) => {
+                let grid = *shared.map.grid();
+                shared.map.apply_update(&compute(&grid, &mut || {})?)
+            }
+            other => other,
+        }
+        .map_err(|e| status::engine("frame", e))?;
+        let apply_time = start.elapsed();
+        self.metrics.apply.observe(apply_time);
+        let apply_time_s = apply_time.as_secs_f64();
+        shared.version += 1;
+        shared.frames_ingested += 1;
+        let version = shared.version;
+        let ticket = match (logged, encoded) {
+            (Some(store), Some(bytes)) => {
+                let start = Instant::now();
+                let appended = store
+                    .append(bytes, version)
+                    .map_err(|e| status::durability(&e));
+                self.metrics.wal_append.observe(start.elapsed());
+                appended?
+            }
+            _ => None,
+        };
+        drop(shared);
+        let m = &self.metrics;
+        m.frames_ingested.fetch_add(1, Relaxed);
+        m.points_ingested
+            .fetch_add(stats.points_used as u64, Relaxed);
+        m.points_skipped.fetch_add(
+            (stats.points_nonfinite + stats.points_out_of_bounds) as u64,
+            Relaxed,
+        );
+        m.update_bricks.fetch_add(update.bricks() as u64, Relaxed);
+        m.update_bricks_set_aside
+            .fetch_add(update.set_aside() as u64, Relaxed);
+        m.map_version.fetch_max(version, Relaxed);
+        if let Some(snapshots) = &self.snapshots {
+            snapshots.if_due(version);
+        }
+        let ack = pb::FrameAck {
+            sensor_id: record.sensor_id,
+            sequence: record.sequence,
+            points_used: stats.points_used as u64,
+            points_skipped: (stats.points_nonfinite + stats.points_out_of_bounds) as u64,
+            apply_time_s,
+            map_version: version,
+        };
+        Ok((ack, ticket))
+    }
+
+    /// Waits until the frame of `ticket` is on disk. Blocking.
+    fn sync(&self, ticket: Option<Ticket>) -> Result<(), Status> {
+        match (&self.store, ticket) {
+            (Some(store), Some(t)) => {
+                let start = Instant::now();
+                let synced = store.sync(t).map_err(|e| status::durability(&e));
+                self.metrics.wal_sync.observe(start.elapsed());
+                synced
+            }
+            _ => Ok(()),
+        }
+    }
+}
+
+/// After a failed write or sync of the log: snapshots the map as it is (frames applied
+/// but not logged included) and starts a new segment. Called under the write lock.
+fn heal(store: &Store, shared: &Shared) -> Result<(), Status> {
+    tracing::info!("write-ahead log failed earlier: taking a snapshot to recover");
+    let tmp = store
+        .prepare_snapshot(&shared.map)
+        .map_err(|e| status::durability(&e))?;
+    store
+        .install_snapshot(tmp, shared.version, shared.frames_ingested)
+        .map_err(|e| status::durability(&e))?;
+    match store.broken() {
+        Some(why) => Err(status::durability(&StoreError::Broken(why))),
+        None => Ok(()),
+    }
+}

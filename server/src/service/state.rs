@@ -1,0 +1,322 @@
+//! The shared map and the discipline of its lock: who may wait for it, and for how long.
+//!
+//! One map, under one reader-writer lock, with its counters. The lock is tokio's, which is
+//! fair (first come, first served): a reader that comes after a waiting writer waits for
+//! that apply step, not for every writer behind it, as it would with a writer-preferring
+//! lock under a steady ingest load. Writers queue on a gate before the lock, so at most one
+//! is ever ahead of a reader. The lock is taken only on the blocking pool ([`blocking`]).
+//!
+//! Batched queries (QueryBoxes, QueryPoints, CastRays) also take a turn ([`QuerySlots`])
+//! before the read lock: more CPU-bound reads at once only slow each other and the frames
+//! being walked.
+
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
+use std::time::Instant;
+
+use tokio::sync::{RwLock, RwLockReadGuard, RwLockWriteGuard, Semaphore, SemaphorePermit};
+use tonic::Status;
+
+use super::metrics::Metrics;
+use crate::map::{MapStats, OccupancyMap};
+
+/// The map and its counters, under one lock so that every answer sees them together.
+#[derive(Debug)]
+pub(super) struct Shared {
+    pub(super) map: OccupancyMap,
+    /// Frames applied to this map since it was created, loaded, imported or reset.
+    pub(super) frames_ingested: u64,
+    /// Incremented by every change (an applied frame, an import, a reset); never goes back.
+    pub(super) version: u64,
+    /// The map's statistics at a version: `stats()` walks the whole tree, so repeated
+    /// `GetMapInfo` calls on an unchanged map reuse them.
+    stats_cache: Mutex<Option<(u64, MapStats)>>,
+}
+
+impl Shared {
+    /// `frames` and `version`: where the map's numbering continues (e.g. after recovery).
+    pub(super) fn new(map: OccupancyMap, frames: u64, version: u64) -> Self {
+        Self {
+            map,
+            frames_ingested: frames,
+            version,
+            stats_cache: Mutex::new(None),
+        }
+    }
+
+    /// The map's statistics: cached for the current version, else computed (a walk of the
+    /// whole tree), cached and published in `metrics`.
+    pub(super) fn stats(&self, metrics: &Metrics) -> MapStats {
+        let mut cache = self
+            .stats_cache
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner);
+        match *cache {
+            Some((version, stats)) if version == self.version => stats,
+            _ => {
+                let stats = self.map.stats();
+                *cache = Some((self.version, stats));
+                metrics.set_stats(&stats);
+                stats
+            }
+        }
+    }
+
+    /// Serves `map`, whose statistics are `stats`, from now on: no frames yet, the next
+    /// version, which it returns.
+    pub(super) fn replace(&mut self, map: OccupancyMap, stats: MapStats) -> u64 {
+        self.map = map;
+        self.frames_ingested = 0;
+        self.version += 1;
+        let version = self.version;
+        *self
+            .stats_cache
+            .get_mut()
+            .unwrap_or_else(PoisonError::into_inner) = Some((version, stats));
+        version
+    }
+}
+
+/// The shared map's lock, with the gate that writers pass first; clones share both. Every
+/// method blocks: call them on the blocking pool.
+#[derive(Debug, Clone)]
+pub(super) struct MapLock {
+    shared: Arc<RwLock<Shared>>,
+    /// Taken before the write lock, so that at most one writer waits in the lock's queue:
+    /// a reader then waits for one apply step, not for every writer queued before it.
+    writer_gate: Arc<Mutex<()>>,
+    metrics: Arc<Metrics>,
+}
+
+impl MapLock {
+    pub(super) fn new(shared: Shared, metrics: Arc<Metrics>) -> Self {
+        Self {
+            shared: Arc::new(RwLock::new(shared)),
+            writer_gate: Arc::default(),
+            metrics,
+        }
+    }
+
+    /// The read lock; the wait is recorded in the metrics.
+    pub(super) fn read(&self) -> RwLockReadGuard<'_, Shared> {
+        let start = Instant::now();
+        let guard = self.shared.blocking_read();
+        self.metrics.read_lock_wait.observe(start.elapsed());
+        guard
+    }
+
+    /// The read lock, its wait not recorded: for the server's own short reads (setting a
+    /// frame's unchanged bricks aside, snapshots), which are not a caller's wait.
+    pub(super) fn read_unrecorded(&self) -> RwLockReadGuard<'_, Shared> {
+        self.shared.blocking_read()
+    }
+
+    /// The write lock, after the writers' gate; the wait is recorded now, the hold time
+    /// when the guard is dropped.
+    pub(super) fn write(&self) -> WriteGuard<'_> {
+        let start = Instant::now();
+        let gate = self
+            .writer_gate
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner);
+        let guard = self.shared.blocking_write();
+        let acquired = Instant::now();
+        self.metrics
+            .write_lock_wait
+            .observe(acquired.duration_since(start));
+        WriteGuard {
+            guard,
+            _gate: gate,
+            acquired,
+            metrics: &self.metrics,
+        }
+    }
+}
+
+/// The map's write guard; records the hold time in the metrics when dropped.
+pub(super) struct WriteGuard<'a> {
+    // Declared before the gate: dropped first, so the lock is free when the next writer
+    // passes the gate.
+    guard: RwLockWriteGuard<'a, Shared>,
+    _gate: MutexGuard<'a, ()>,
+    acquired: Instant,
+    metrics: &'a Metrics,
+}
+
+impl std::ops::Deref for WriteGuard<'_> {
+    type Target = Shared;
+    fn deref(&self) -> &Shared {
+        &self.guard
+    }
+}
+
+impl std::ops::DerefMut for WriteGuard<'_> {
+    fn deref_mut(&mut self) -> &mut Shared {
+        &mut self.guard
+    }
+}
+
+impl Drop for WriteGuard<'_> {
+    fn drop(&mut self) {
+        self.metrics
+            .write_lock_hold
+            .observe(self.acquired.elapsed());
+    }
+}
+
+/// Turns to answer a batched query, and the count of those in flight; clones share both.
+#[derive(Debug, Clone)]
+pub(super) struct QuerySlots {
+    /// One permit per batched query being answered; the rest wait here, in order.
+    slots: Arc<Semaphore>,
+    /// Batched queries waiting for a slot or being answered (see [`yield_to_queries`]).
+    in_flight: Arc<AtomicUsize>,
+}
+
+impl QuerySlots {
+    /// `slots` queries answered at once (at least 1).
+    pub(super) fn new(slots: usize) -> Self {
+        Self {
+            slots: Arc::new(Semaphore::new(slots.clamp(1, Semaphore::MAX_PERMITS))),
+            in_flight: Arc::default(),
+        }
+    }
+
+    /// A turn to answer a batched query; the query counts as in flight while it waits too.
+    pub(super) async fn turn(&self) -> Result<QueryTurn<'_>, Status> {
+        let in_flight = InFlight::new(&self.in_flight);
+        let permit = self
+            .slots
+            .acquire()
+            .await
+            .map_err(|_| Status::unavailable("the server is shutting down"))?;
+        Ok(QueryTurn {
+            _permit: permit,
+            _in_flight: in_flight,
+        })
+    }
+
+    /// The pause hook of a frame's walk: see [`yield_to_queries`].
+    pub(super) fn yield_to_queries(&self) -> bool {
+        yield_to_queries(&self.in_flight)
+    }
+
+    /// Batched queries waiting for a turn or being answered.
+    #[cfg(test)]
+    pub(super) fn in_flight(&self) -> usize {
+        self.in_flight.load(Ordering::Relaxed)
+    }
+}
+
+/// A batched query's turn: its slot, and its count in the in-flight counter from before it
+/// waited for the slot until it is answered.
+#[derive(Debug)]
+pub(super) struct QueryTurn<'a> {
+    _permit: SemaphorePermit<'a>,
+    _in_flight: InFlight<'a>,
+}
+
+/// One count in an in-flight counter, taken back when dropped (a cancelled call too).
+#[derive(Debug)]
+struct InFlight<'a>(&'a AtomicUsize);
+
+impl<'a> InFlight<'a> {
+    fn new(counter: &'a AtomicUsize) -> Self {
+        counter.fetch_add(1, Ordering::Relaxed);
+        InFlight(counter)
+    }
+}
+
+impl Drop for InFlight<'_> {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::Relaxed);
+    }
+}
+
+/// The pause hook of a frame's walk (every [`crate::map::PAUSE_RAYS`] rays, about a
+/// millisecond of CPU): gives the core away while a batched query is in flight, and says
+/// whether it did. Walking a frame takes tens of milliseconds; without this, a query woken
+/// behind it waits for the scheduler's time slice to end, which is most of a query's tail
+/// latency on a small machine. With no query in flight a frame does not yield, so frames
+/// do not churn among themselves.
+fn yield_to_queries(in_flight: &AtomicUsize) -> bool {
+    if in_flight.load(Ordering::Relaxed) == 0 {
+        return false;
+    }
+    std::thread::yield_now();
+    true
+}
+
+/// Runs CPU work on the blocking pool, never on the reactor.
+pub(super) async fn blocking<T: Send + 'static>(
+    f: impl FnOnce() -> Result<T, Status> + Send + 'static,
+) -> Result<T, Status> {
+    tokio::task::spawn_blocking(f)
+        .await
+        .map_err(|e| Status::internal(format!("map worker failed: {e}")))?
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::time::Duration;
+
+    fn slots() -> QuerySlots {
+        QuerySlots::new(2)
+    }
+
+    /// Three writers want the map while one holds it, then a reader comes: the reader must
+    /// get in before the last of them (a fair lock alone would queue it behind all three).
+    /// The sleeps only let each thread reach its wait; the check is on the order.
+    #[test]
+    fn a_reader_waits_for_at_most_one_queued_writer() {
+        let map = OccupancyMap::new(0.1).expect("a valid resolution");
+        let lock = MapLock::new(Shared::new(map, 0, 0), Arc::default());
+        let order = Arc::new(Mutex::new(Vec::new()));
+        let held = lock.write();
+        let settle = || std::thread::sleep(Duration::from_millis(100));
+        std::thread::scope(|scope| {
+            for name in ["writer 1", "writer 2", "writer 3"] {
+                let (lock, order) = (&lock, Arc::clone(&order));
+                scope.spawn(move || {
+                    let _w = lock.write();
+                    order.lock().expect("not poisoned").push(name);
+                });
+            }
+            settle();
+            let (reader, order2) = (&lock, Arc::clone(&order));
+            scope.spawn(move || {
+                let _r = reader.read();
+                order2.lock().expect("not poisoned").push("reader");
+            });
+            settle();
+            drop(held);
+        });
+        let order = order.lock().expect("not poisoned").clone();
+        let reader = order.iter().position(|&n| n == "reader");
+        assert!(
+            reader.is_some_and(|i| i < 3),
+            "the reader waited behind every queued writer: {order:?}"
+        );
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_query_cancelled_while_waiting_is_no_longer_in_flight() {
+        let slots = slots();
+        let _first = slots.turn().await.expect("a slot");
+        let _second = slots.turn().await.expect("a slot");
+        let waiting = tokio::time::timeout(Duration::from_millis(100), slots.turn()).await;
+        assert!(waiting.is_err(), "no third slot");
+        assert_eq!(slots.in_flight(), 2);
+    }
+
+    #[test]
+    fn a_walk_yields_only_while_a_query_is_in_flight() {
+        let in_flight = AtomicUsize::new(0);
+        assert!(!yield_to_queries(&in_flight));
+        let query = InFlight::new(&in_flight);
+        assert!(yield_to_queries(&in_flight));
+        drop(query);
+        assert!(!yield_to_queries(&in_flight));
+    }
+}
