@@ -4,12 +4,15 @@
 use std::fs::File;
 use std::io::BufReader;
 use std::net::SocketAddr;
+use std::num::NonZeroUsize;
 use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::{bail, Context, Result};
 use canopy_server::map::{OccupancyMap, RayWalk, SensorModel};
-use canopy_server::service::{self, BearerToken, ServiceConfig, TlsIdentity, TlsIdentityError};
+use canopy_server::service::{
+    self, BearerToken, IngestYield, ServiceConfig, TlsIdentity, TlsIdentityError,
+};
 use canopy_server::store::{Durability, StoreConfig};
 
 use super::{format_of, Format};
@@ -225,8 +228,12 @@ fn config(args: Args) -> Result<(SocketAddr, ServiceConfig, Duration)> {
         tls,
         max_batch,
         max_ingest_streams,
-        max_concurrent_queries,
-        ingest_yield: !no_ingest_yield,
+        max_concurrent_queries: NonZeroUsize::new(max_concurrent_queries),
+        ingest_yield: if no_ingest_yield {
+            IngestYield::Never
+        } else {
+            IngestYield::ToQueries
+        },
         ray_walk: ray_walk.walk(),
         max_plan_deadline: Duration::from_millis(max_plan_deadline_ms),
         metrics_listener,

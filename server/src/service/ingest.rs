@@ -21,6 +21,7 @@ use super::convert;
 use super::map_service::MapServer;
 use super::state::{blocking, Shared};
 use super::status;
+use super::IngestYield;
 use crate::map::MapError;
 use crate::store::{Store, StoreError, Ticket};
 
@@ -155,10 +156,11 @@ impl MapServer {
         let encoded = logged.map(|_| record.encode());
         let grid = *self.lock.read().map.grid();
         let walk = Instant::now();
-        let mut pause = || {
-            if self.limits.ingest_yield {
+        let mut pause = || match self.limits.ingest_yield {
+            IngestYield::ToQueries => {
                 self.queries.yield_to_queries();
             }
+            IngestYield::Never => {}
         };
         let mut update = compute(&grid, &mut pause)?;
         // Bricks the frame leaves as they are (space seen before) are found now, under

@@ -3,6 +3,7 @@
 //! converts the answer back. Frames go through the ingest pipeline ([`super::ingest`]);
 //! imports and resets are made durable by a snapshot ([`super::snapshots`]).
 
+use std::num::NonZeroUsize;
 use std::pin::Pin;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -19,6 +20,7 @@ use super::metrics::{Histogram, Metrics};
 use super::snapshots::Snapshots;
 use super::state::{blocking, MapLock, QuerySlots, Shared};
 use super::status;
+use super::IngestYield;
 use crate::map::{Grid, LeafInfo, MapError, OccupancyMap, RayWalk, SensorModel};
 use crate::store::Store;
 
@@ -36,11 +38,11 @@ pub(crate) struct Limits {
     pub max_batch: usize,
     /// Longest plan deadline; also the deadline of plans that give none.
     pub max_plan_deadline: Duration,
-    /// QueryBoxes, QueryPoints and CastRays calls answered at once (at least 1).
-    pub max_concurrent_queries: usize,
+    /// QueryBoxes, QueryPoints and CastRays calls answered at once.
+    pub max_concurrent_queries: NonZeroUsize,
     /// Whether a frame's walk gives its core away at its pause points while a batched
     /// query is in flight.
-    pub ingest_yield: bool,
+    pub ingest_yield: IngestYield,
     /// How frames' rays are walked.
     pub ray_walk: RayWalk,
 }
@@ -441,8 +443,8 @@ mod tests {
             max_import_bytes: 1 << 20,
             max_batch: 100,
             max_plan_deadline: Duration::from_secs(1),
-            max_concurrent_queries: 2,
-            ingest_yield: true,
+            max_concurrent_queries: NonZeroUsize::new(2).expect("non-zero"),
+            ingest_yield: IngestYield::ToQueries,
             ray_walk: RayWalk::best(),
         };
         let map = OccupancyMap::new(0.1).expect("a valid resolution");

@@ -28,6 +28,7 @@ mod state;
 mod status;
 
 use std::future::Future;
+use std::num::NonZeroUsize;
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::Duration;
@@ -84,14 +85,13 @@ pub struct ServiceConfig {
     /// Ingest streams open at once; the next is refused with `ResourceExhausted`. Default 64.
     pub max_ingest_streams: usize,
     /// QueryBoxes, QueryPoints and CastRays calls answered at once; later ones wait their
-    /// turn in arrival order. 0 (the default): half the CPU cores, at least one, so that
-    /// the other half stays with the frames being walked. More would only make the
+    /// turn in arrival order. `None` (the default): half the CPU cores, at least one, so
+    /// that the other half stays with the frames being walked. More would only make the
     /// queries and the frames preempt one another.
-    pub max_concurrent_queries: usize,
-    /// While a batched query is in flight, each frame's walk yields its core about once a
-    /// millisecond (every [`crate::map::PAUSE_RAYS`] rays), so that the query runs then
-    /// instead of after the scheduler's time slice. Default true.
-    pub ingest_yield: bool,
+    pub max_concurrent_queries: Option<NonZeroUsize>,
+    /// Whether frames being walked yield their core to batched queries in flight. Default
+    /// [`IngestYield::ToQueries`].
+    pub ingest_yield: IngestYield,
     /// How frames' rays are walked. Default [`RayWalk::best`]; every walk gives the same
     /// map, and one the CPU lacks falls back to the scalar walk.
     pub ray_walk: RayWalk,
@@ -120,13 +120,28 @@ impl Default for ServiceConfig {
             tls: None,
             max_batch: 100_000,
             max_ingest_streams: 64,
-            max_concurrent_queries: 0,
-            ingest_yield: true,
+            max_concurrent_queries: None,
+            ingest_yield: IngestYield::ToQueries,
             ray_walk: RayWalk::best(),
             max_plan_deadline: Duration::from_secs(30),
             metrics_listener: None,
         }
     }
+}
+
+/// Whether a frame's walk gives its core away to batched queries (QueryBoxes, QueryPoints,
+/// CastRays) in flight.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum IngestYield {
+    /// While a batched query is in flight, each frame's walk yields its core about once a
+    /// millisecond (every [`crate::map::PAUSE_RAYS`] rays), so that the query runs then
+    /// instead of after the scheduler's time slice. With no query in flight, frames do not
+    /// yield.
+    #[default]
+    ToQueries,
+    /// Frames never yield: a query woken behind a frame being walked may wait for the
+    /// scheduler's time slice to end.
+    Never,
 }
 
 /// Why [`serve`] stopped.
@@ -328,10 +343,7 @@ pub async fn serve(
             max_import_bytes,
             max_batch,
             max_plan_deadline,
-            max_concurrent_queries: match max_concurrent_queries {
-                0 => std::thread::available_parallelism().map_or(1, |n| (n.get() / 2).max(1)),
-                n => n,
-            },
+            max_concurrent_queries: max_concurrent_queries.unwrap_or_else(half_the_cores),
             ingest_yield,
             ray_walk,
         };
@@ -380,6 +392,14 @@ pub async fn serve(
     let _ = metrics_stop.send(());
     tracing::info!("stopped");
     Ok(())
+}
+
+/// Half the CPU cores, at least one: the default number of batched queries answered at once.
+fn half_the_cores() -> NonZeroUsize {
+    std::thread::available_parallelism()
+        .ok()
+        .and_then(|n| NonZeroUsize::new(n.get() / 2))
+        .unwrap_or(NonZeroUsize::MIN)
 }
 
 /// What map and planner calls get while the map is being recovered.

@@ -10,6 +10,7 @@
 //! before the read lock: more CPU-bound reads at once only slow each other and the frames
 //! being walked.
 
+use std::num::NonZeroUsize;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
 use std::time::Instant;
@@ -174,10 +175,10 @@ pub(super) struct QuerySlots {
 }
 
 impl QuerySlots {
-    /// `slots` queries answered at once (at least 1).
-    pub(super) fn new(slots: usize) -> Self {
+    /// `slots` queries answered at once.
+    pub(super) fn new(slots: NonZeroUsize) -> Self {
         Self {
-            slots: Arc::new(Semaphore::new(slots.clamp(1, Semaphore::MAX_PERMITS))),
+            slots: Arc::new(Semaphore::new(slots.get().min(Semaphore::MAX_PERMITS))),
             in_flight: Arc::default(),
         }
     }
@@ -262,7 +263,7 @@ mod tests {
     use std::time::Duration;
 
     fn slots() -> QuerySlots {
-        QuerySlots::new(2)
+        QuerySlots::new(NonZeroUsize::new(2).expect("non-zero"))
     }
 
     /// Three writers want the map while one holds it, then a reader comes: the reader must
