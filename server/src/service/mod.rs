@@ -18,13 +18,17 @@
 
 mod auth;
 mod convert;
-mod handlers;
+mod ingest;
+mod map_service;
 mod metrics;
 mod planner;
 mod ready;
+mod snapshots;
+mod state;
 mod status;
 
 use std::future::Future;
+use std::num::NonZeroUsize;
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::Duration;
@@ -81,14 +85,13 @@ pub struct ServiceConfig {
     /// Ingest streams open at once; the next is refused with `ResourceExhausted`. Default 64.
     pub max_ingest_streams: usize,
     /// QueryBoxes, QueryPoints and CastRays calls answered at once; later ones wait their
-    /// turn in arrival order. 0 (the default): half the CPU cores, at least one, so that
-    /// the other half stays with the frames being walked. More would only make the
+    /// turn in arrival order. `None` (the default): half the CPU cores, at least one, so
+    /// that the other half stays with the frames being walked. More would only make the
     /// queries and the frames preempt one another.
-    pub max_concurrent_queries: usize,
-    /// While a batched query is in flight, each frame's walk yields its core about once a
-    /// millisecond (every [`crate::map::PAUSE_RAYS`] rays), so that the query runs then
-    /// instead of after the scheduler's time slice. Default true.
-    pub ingest_yield: bool,
+    pub max_concurrent_queries: Option<NonZeroUsize>,
+    /// Whether frames being walked yield their core to batched queries in flight. Default
+    /// [`IngestYield::ToQueries`].
+    pub ingest_yield: IngestYield,
     /// How frames' rays are walked. Default [`RayWalk::best`]; every walk gives the same
     /// map. A walk the CPU lacks makes [`serve`] fail with [`ServeError::Config`].
     pub ray_walk: RayWalk,
@@ -117,13 +120,28 @@ impl Default for ServiceConfig {
             tls: None,
             max_batch: 100_000,
             max_ingest_streams: 64,
-            max_concurrent_queries: 0,
-            ingest_yield: true,
+            max_concurrent_queries: None,
+            ingest_yield: IngestYield::ToQueries,
             ray_walk: RayWalk::best(),
             max_plan_deadline: Duration::from_secs(30),
             metrics_listener: None,
         }
     }
+}
+
+/// Whether a frame's walk gives its core away to batched queries (QueryBoxes, QueryPoints,
+/// CastRays) in flight.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum IngestYield {
+    /// While a batched query is in flight, each frame's walk yields its core about once a
+    /// millisecond (every [`crate::map::PAUSE_RAYS`] rays), so that the query runs then
+    /// instead of after the scheduler's time slice. With no query in flight, frames do not
+    /// yield.
+    #[default]
+    ToQueries,
+    /// Frames never yield: a query woken behind a frame being walked may wait for the
+    /// scheduler's time slice to end.
+    Never,
 }
 
 /// Why [`serve`] stopped.
@@ -142,11 +160,12 @@ pub enum ServeError {
     Store(StoreError),
     /// The blocking task that opens or closes the data directory failed (a defect).
     #[error("data directory worker failed: {0}")]
-    Worker(String),
+    Worker(tokio::task::JoinError),
     /// The TLS certificate and key could not be used (e.g. the key does not fit the
-    /// certificate).
-    #[error("TLS certificate and key: {0}")]
-    Tls(String),
+    /// certificate). The message holds the error's causes: tonic's own is only "transport
+    /// error".
+    #[error("TLS certificate and key: {}", error_chain(.0))]
+    Tls(tonic::transport::Error),
     /// The metrics listener could not be used.
     #[error("metrics listener: {0}")]
     Metrics(std::io::Error),
@@ -247,7 +266,7 @@ pub async fn serve(
     let check = auth::CheckToken::new(auth_token);
     // Routed from the start, installed once the map is recovered: until then calls get
     // `Unavailable` and health says NOT_SERVING.
-    let map_slot = ready::Deferred::<MapServiceServer<handlers::MapServer>>::new(RECOVERING);
+    let map_slot = ready::Deferred::<MapServiceServer<map_service::MapServer>>::new(RECOVERING);
     let planner_slot =
         ready::Deferred::<PlannerServiceServer<planner::PlannerServer>>::new(RECOVERING);
     let service = InterceptedService::new(map_slot.clone(), check.clone());
@@ -278,7 +297,7 @@ pub async fn serve(
     if let Some(identity) = &tls {
         builder = builder
             .tls_config(ServerTlsConfig::new().identity(identity.to_tonic()))
-            .map_err(|e| ServeError::Tls(error_chain(&e)))?;
+            .map_err(ServeError::Tls)?;
     }
     let router = builder
         .add_service(health)
@@ -307,7 +326,7 @@ pub async fn serve(
                 let opened =
                     tokio::task::spawn_blocking(move || Store::open(config, model, initial))
                         .await
-                        .map_err(|e| ServeError::Worker(e.to_string()))?;
+                        .map_err(ServeError::Worker)?;
                 let (store, r) = opened?;
                 tracing::info!(
                     dir = %store.dir().display(),
@@ -320,21 +339,18 @@ pub async fn serve(
                 (r.map, r.frames, r.version, Some(std::sync::Arc::new(store)))
             }
         };
-        let limits = handlers::Limits {
+        let limits = map_service::Limits {
             model,
             default_max_range_m,
             max_points_per_frame,
             max_import_bytes,
             max_batch,
             max_plan_deadline,
-            max_concurrent_queries: match max_concurrent_queries {
-                0 => std::thread::available_parallelism().map_or(1, |n| (n.get() / 2).max(1)),
-                n => n,
-            },
+            max_concurrent_queries: max_concurrent_queries.unwrap_or_else(half_the_cores),
             ingest_yield,
             ray_walk,
         };
-        let map_server = handlers::MapServer::new(
+        let map_server = map_service::MapServer::new(
             map,
             frames,
             version,
@@ -375,10 +391,18 @@ pub async fn serve(
     // Every stream has ended: make what was applied durable.
     tokio::task::spawn_blocking(move || closer.close_store())
         .await
-        .map_err(|e| ServeError::Worker(e.to_string()))??;
+        .map_err(ServeError::Worker)??;
     let _ = metrics_stop.send(());
     tracing::info!("stopped");
     Ok(())
+}
+
+/// Half the CPU cores, at least one: the default number of batched queries answered at once.
+fn half_the_cores() -> NonZeroUsize {
+    std::thread::available_parallelism()
+        .ok()
+        .and_then(|n| NonZeroUsize::new(n.get() / 2))
+        .unwrap_or(NonZeroUsize::MIN)
 }
 
 /// What map and planner calls get while the map is being recovered.
@@ -389,7 +413,7 @@ const RECOVERING: &str = "the map is being recovered from the data directory: re
 /// whole (the empty service name). At shutdown the server as a whole stays SERVING: it is
 /// alive and finishing streams.
 async fn set_health(health: &HealthReporter, status: ServingStatus, overall: bool) {
-    let map = <MapServiceServer<handlers::MapServer> as NamedService>::NAME;
+    let map = <MapServiceServer<map_service::MapServer> as NamedService>::NAME;
     let planner = <PlannerServiceServer<planner::PlannerServer> as NamedService>::NAME;
     for name in [map, planner] {
         health.set_service_status(name, status).await;
