@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 
 use rustls_pki_types::pem::PemObject as _;
 use rustls_pki_types::CertificateDer;
+use subtle::ConstantTimeEq as _;
 use tonic::metadata::{Ascii, MetadataValue};
 
 /// The metadata key a bearer token travels in (lower case, as HTTP/2 requires).
@@ -88,20 +89,11 @@ impl BearerToken {
         &self.0
     }
 
-    /// Whether `presented` is this token, in time that depends only on the lengths (an
-    /// XOR-fold over all bytes, with no early exit at the first difference).
+    /// Whether `presented` is this token, in time that depends only on the lengths
+    /// ([`subtle::ConstantTimeEq`]: no early exit at the first difference).
     #[must_use]
     pub fn matches(&self, presented: &[u8]) -> bool {
-        let expected = self.0.as_bytes();
-        if expected.len() != presented.len() {
-            return false;
-        }
-        let diff = expected
-            .iter()
-            .zip(presented)
-            .fold(0u8, |acc, (a, b)| acc | (a ^ b));
-        // black_box: keep the optimiser from turning the fold into an early-exit compare.
-        std::hint::black_box(diff) == 0
+        self.0.as_bytes().ct_eq(presented).into()
     }
 
     /// `Bearer <token>` as a metadata value marked sensitive (never printed by tonic).
