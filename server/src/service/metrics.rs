@@ -1,5 +1,6 @@
-//! Prometheus metrics: a registry of atomics shared by the handlers, and a minimal HTTP/1.1
-//! endpoint (`GET /metrics`, text exposition format 0.0.4) on its own listener.
+//! Prometheus metrics: a registry of atomics shared by the handlers, and an HTTP/1.1
+//! endpoint (`GET /metrics`, text exposition format 0.0.4; served by hyper) on its own
+//! listener.
 //!
 //! Counters and histograms are lock-free atomics updated on the request paths. Latency
 //! histograms keep fixed buckets (seconds), a sum (nanoseconds, exposed as seconds) and a
@@ -8,13 +9,20 @@
 //! scrape never walks the tree; they may lag frames applied since. `canopy_map_version` is
 //! set after every change.
 
+use std::convert::Infallible;
 use std::fmt::Write as _;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
-use tokio::io::{AsyncReadExt as _, AsyncWriteExt as _};
-use tokio::net::{TcpListener, TcpStream};
+use http_body_util::Full;
+use hyper::body::{Bytes, Incoming};
+use hyper::header::{HeaderValue, ALLOW, CONTENT_TYPE};
+use hyper::server::conn::http1;
+use hyper::service::service_fn;
+use hyper::{Method, Request, Response, StatusCode};
+use hyper_util::rt::{TokioIo, TokioTimer};
+use tokio::net::TcpListener;
 
 use crate::map::MapStats;
 
@@ -246,19 +254,31 @@ impl Metrics {
     }
 }
 
-/// The longest request head read, bytes; a longer one is answered 431 and closed.
+/// The longest request head read, bytes; a longer one is answered 431 and closed (hyper's
+/// smallest allowed buffer).
 const MAX_REQUEST_HEAD: usize = 8 << 10;
-/// A client that sends no complete request head in this time is dropped.
+/// A connection that has not sent its request head and received the answer in this time is
+/// dropped.
 const REQUEST_TIMEOUT: Duration = Duration::from_secs(10);
+/// The path served.
+const METRICS_PATH: &str = "/metrics";
+/// Content type of the text exposition format.
+const EXPOSITION_TYPE: &str = "text/plain; version=0.0.4; charset=utf-8";
 
-/// Serves `GET /metrics` on `listener` until `shutdown` completes; one request per
-/// connection (`Connection: close`). Other paths get 404, other methods 405.
+/// Serves `GET /metrics` (and `HEAD`) over HTTP/1.1 on `listener` until `shutdown`
+/// completes; one request per connection (`Connection: close`). Other paths get 404, other
+/// methods 405.
 pub(crate) async fn serve_http(
     listener: TcpListener,
     metrics: Arc<Metrics>,
     shutdown: impl std::future::Future<Output = ()>,
 ) {
     tokio::pin!(shutdown);
+    let mut http = http1::Builder::new();
+    http.timer(TokioTimer::new())
+        .header_read_timeout(REQUEST_TIMEOUT)
+        .max_buf_size(MAX_REQUEST_HEAD)
+        .keep_alive(false);
     loop {
         let stream = tokio::select! {
             () = &mut shutdown => return,
@@ -273,74 +293,112 @@ pub(crate) async fn serve_http(
             },
         };
         let metrics = Arc::clone(&metrics);
+        let service = service_fn(move |request: Request<Incoming>| {
+            let response = answer(&request, &metrics);
+            async move { Ok::<_, Infallible>(response) }
+        });
+        let connection = http.serve_connection(TokioIo::new(stream), service);
         tokio::spawn(async move {
-            if let Err(e) = tokio::time::timeout(REQUEST_TIMEOUT, answer(stream, &metrics)).await {
-                tracing::debug!(error = %e, "metrics: request timed out");
+            match tokio::time::timeout(REQUEST_TIMEOUT, connection).await {
+                Ok(Ok(())) => {}
+                Ok(Err(e)) => tracing::debug!(error = %e, "metrics: connection failed"),
+                Err(e) => tracing::debug!(error = %e, "metrics: request timed out"),
             }
         });
     }
 }
 
-/// Reads one request head and writes the answer.
-async fn answer(mut stream: TcpStream, metrics: &Metrics) {
-    let mut head = Vec::with_capacity(1024);
-    let mut buf = [0u8; 1024];
-    let complete = loop {
-        if head.windows(4).any(|w| w == b"\r\n\r\n") || head.windows(2).any(|w| w == b"\n\n") {
-            break true;
-        }
-        if head.len() > MAX_REQUEST_HEAD {
-            break false;
-        }
-        match stream.read(&mut buf).await {
-            Ok(0) | Err(_) => break !head.is_empty() && head.contains(&b'\n'),
-            Ok(n) => head.extend_from_slice(&buf[..n]),
-        }
+/// The answer to one request (hyper leaves the body out for `HEAD`).
+fn answer(request: &Request<Incoming>, metrics: &Metrics) -> Response<Full<Bytes>> {
+    let plain = |status: StatusCode, body: &'static str| {
+        let mut response = Response::new(Full::new(Bytes::from_static(body.as_bytes())));
+        *response.status_mut() = status;
+        response
+            .headers_mut()
+            .insert(CONTENT_TYPE, HeaderValue::from_static("text/plain"));
+        response
     };
-    let line = head
-        .split(|&b| b == b'\n')
-        .next()
-        .map(|l| String::from_utf8_lossy(l).trim_end().to_owned())
-        .unwrap_or_default();
-    let mut parts = line.split(' ');
-    let (method, target) = (parts.next().unwrap_or(""), parts.next().unwrap_or(""));
-    let path = target.split('?').next().unwrap_or("");
-    let (status, content_type, body) = if !complete {
-        (
-            "431 Request Header Fields Too Large",
-            "text/plain",
-            "request head too large\n".to_owned(),
-        )
-    } else if path != "/metrics" {
-        ("404 Not Found", "text/plain", "not found\n".to_owned())
-    } else if method != "GET" && method != "HEAD" {
-        (
-            "405 Method Not Allowed",
-            "text/plain",
-            "method not allowed\n".to_owned(),
-        )
-    } else {
-        (
-            "200 OK",
-            "text/plain; version=0.0.4; charset=utf-8",
-            metrics.render(),
-        )
-    };
-    let mut response = format!(
-        "HTTP/1.1 {status}\r\nContent-Type: {content_type}\r\nContent-Length: {}\r\nConnection: close\r\n\r\n",
-        body.len()
-    )
-    .into_bytes();
-    if method != "HEAD" {
-        response.extend_from_slice(body.as_bytes());
+    if request.uri().path() != METRICS_PATH {
+        return plain(StatusCode::NOT_FOUND, "not found\n");
     }
-    let _ = stream.write_all(&response).await;
-    let _ = stream.shutdown().await;
+    if request.method() != Method::GET && request.method() != Method::HEAD {
+        let mut response = plain(StatusCode::METHOD_NOT_ALLOWED, "method not allowed\n");
+        response
+            .headers_mut()
+            .insert(ALLOW, HeaderValue::from_static("GET, HEAD"));
+        return response;
+    }
+    let mut response = Response::new(Full::new(Bytes::from(metrics.render())));
+    response
+        .headers_mut()
+        .insert(CONTENT_TYPE, HeaderValue::from_static(EXPOSITION_TYPE));
+    response
 }
 
 #[cfg(test)]
 mod tests {
+    use tokio::io::{AsyncReadExt as _, AsyncWriteExt as _};
+
     use super::*;
+
+    /// Sends `request` to a fresh endpoint and returns the whole answer (the endpoint
+    /// closes the connection after it).
+    async fn exchange(request: &[u8]) -> String {
+        let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
+        let addr = listener.local_addr().expect("address");
+        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        let server = tokio::spawn(serve_http(
+            listener,
+            Arc::new(Metrics::default()),
+            async move {
+                let _ = stopped.await;
+            },
+        ));
+        let mut stream = tokio::net::TcpStream::connect(addr).await.expect("connect");
+        stream.write_all(request).await.expect("send");
+        let mut answer = Vec::new();
+        let read = stream.read_to_end(&mut answer);
+        tokio::time::timeout(Duration::from_secs(5), read)
+            .await
+            .expect("the endpoint closes the connection")
+            .expect("read");
+        let _ = stop.send(());
+        server.await.expect("server task");
+        String::from_utf8(answer).expect("UTF-8 answer")
+    }
+
+    #[tokio::test]
+    async fn endpoint_answers_metrics_and_refuses_the_rest() {
+        let get = exchange(b"GET /metrics?x=1 HTTP/1.1\r\nHost: h\r\n\r\n").await;
+        assert!(get.starts_with("HTTP/1.1 200 OK\r\n"), "{get}");
+        assert!(get.contains(EXPOSITION_TYPE), "{get}");
+        assert!(get.contains("connection: close"), "{get}");
+        assert!(get.contains("\r\n\r\n# HELP canopy_"), "{get}");
+        assert!(get.ends_with("canopy_ready 0\n"), "{get}");
+
+        let head = exchange(b"HEAD /metrics HTTP/1.1\r\nHost: h\r\n\r\n").await;
+        assert!(head.starts_with("HTTP/1.1 200 OK\r\n"), "{head}");
+        assert!(head.ends_with("\r\n\r\n"), "no body: {head}");
+
+        let other = exchange(b"GET /nope HTTP/1.1\r\nHost: h\r\n\r\n").await;
+        assert!(other.starts_with("HTTP/1.1 404 Not Found\r\n"), "{other}");
+        let post = exchange(b"POST /metrics HTTP/1.1\r\nHost: h\r\n\r\n").await;
+        assert!(
+            post.starts_with("HTTP/1.1 405 Method Not Allowed\r\n"),
+            "{post}"
+        );
+        assert!(post.contains("allow: GET, HEAD"), "{post}");
+
+        // A head that fills the buffer without ending (exactly, so that nothing is left
+        // unread when the endpoint closes, which would reset the connection).
+        let mut big = b"GET /metrics HTTP/1.1\r\nX-Big: ".to_vec();
+        big.resize(MAX_REQUEST_HEAD, b'a');
+        let big = exchange(&big).await;
+        assert!(
+            big.starts_with("HTTP/1.1 431 Request Header Fields Too Large\r\n"),
+            "{big}"
+        );
+    }
 
     #[test]
     fn histogram_buckets_are_cumulative_and_sum_in_seconds() {
