@@ -22,10 +22,9 @@
 //! # Ok::<(), std::io::Error>(())
 //! ```
 
-use super::{
-    fetch_leaves, palette, pixel_size, render_side_view, render_top_view, Image, RenderOptions,
-    CORRIDOR, GOAL, START, TRAJECTORY, UNKNOWN,
-};
+use super::map::fetch_leaves;
+use super::palette::{palette, CORRIDOR, GOAL, START, TRAJECTORY, UNKNOWN};
+use super::{pixel_size, render_side_view, render_top_view, Image, RenderOptions};
 use crate::map_client::BoxM;
 use crate::map_client::Result;
 use crate::{Leaf, MapClient, MapInfo, PlanReply, PlanRequest};
@@ -268,9 +267,9 @@ mod tests {
         }
     }
 
-    /// A 10 x 4 x 5 m room (the map's bounds; only the plan's area is drawn) at 1 m pixels, a 3 m pillar at x, y in [5, 6) x [2, 3), a
-    /// corridor box each side of it (z 0..4) and a straight trajectory along y = 0.5,
-    /// z = 1.5.
+    /// A 10 x 4 x 5 m room (the map's bounds; only the plan's area is drawn) at 1 m pixels,
+    /// a 3 m pillar at x, y in [5, 6) x [2, 3), a corridor box each side of it (z 0..4) and
+    /// a straight trajectory along y = 0.5, z = 1.5.
     fn picture() -> PlanPicture {
         let leaves = [
             occupied([5.0, 2.0, 0.0], 1.0),

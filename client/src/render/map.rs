@@ -1,0 +1,134 @@
+//! Pictures of a map on a server: the pixel edge and the tree depth to stream its leaves at,
+//! and [`render_map`], which fetches them and draws the top view.
+
+use super::{render_top_view, Image, RenderOptions};
+use crate::map_client::Result;
+use crate::{Leaf, LeafFilter, MapClient, MapInfo};
+
+/// What [`render_map`] drew.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RenderedMap {
+    /// The picture.
+    pub image: Image,
+    /// The map description it was drawn from (bounds, resolution, version).
+    pub info: MapInfo,
+    /// Leaves streamed from the server.
+    pub leaves: usize,
+    /// The coarsest depth asked of `StreamLeaves` (`None`: voxel level).
+    pub coarsest_depth: Option<u32>,
+}
+
+/// The pixel edge (metres) a picture of a map with these bounds and resolution gets: the
+/// asked-for pixel (or the resolution), enlarged so that no side exceeds `max_px`.
+#[must_use]
+pub fn pixel_size(bounds: ([f64; 3], [f64; 3]), resolution_m: f64, options: &RenderOptions) -> f64 {
+    let asked = match options.pixel_m {
+        Some(p) if p.is_finite() && p > 0.0 => p,
+        _ => resolution_m,
+    };
+    let (lo, hi) = bounds;
+    let longest = (hi[0] - lo[0]).max(hi[1] - lo[1]);
+    let max_px = f64::from(options.max_px.max(1));
+    if longest.is_finite() && longest / asked > max_px {
+        longest / max_px
+    } else {
+        asked
+    }
+}
+
+/// The coarsest depth to stream leaves at for a `pixel_m` picture: the depth whose node
+/// edge is the largest power-of-two multiple of the resolution not over the pixel, so that
+/// leaves are at most one pixel wide and not much smaller. `None`: voxel level.
+#[must_use]
+pub fn coarsest_depth_for(pixel_m: f64, resolution_m: f64, tree_depth: u32) -> Option<u32> {
+    let ratio = pixel_m / resolution_m;
+    if !(ratio.is_finite() && ratio >= 2.0) {
+        return None;
+    }
+    #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+    let levels = ((ratio.log2() + 1e-9).floor() as u32).min(tree_depth.saturating_sub(1));
+    (levels > 0).then(|| tree_depth - levels)
+}
+
+/// Fetches the map's description and its leaves (`StreamLeaves` over the map's bounds, at a
+/// depth chosen by [`coarsest_depth_for`]; free leaves only if `options.include_free`; for a
+/// slice, only a thin layer around the slice height) and draws them with
+/// [`render_top_view`]. An empty map gives a 1 x 1 white picture.
+///
+/// # Errors
+/// Any error of [`MapClient::info`] or [`MapClient::stream_leaves`].
+pub async fn render_map(client: &MapClient, options: &RenderOptions) -> Result<RenderedMap> {
+    let info = client.info().await?;
+    let Some(bounds) = info.bounds_world_m else {
+        let image = render_top_view(&[], ([0.0; 3], [0.0; 3]), options);
+        return Ok(RenderedMap {
+            image,
+            info,
+            leaves: 0,
+            coarsest_depth: None,
+        });
+    };
+    let pixel_m = pixel_size(bounds, info.resolution_m, options);
+    let (mut lo, mut hi) = bounds;
+    if let Some(z) = options.slice_z_m {
+        let half = 0.25 * info.resolution_m;
+        lo[2] = z - half;
+        hi[2] = z + half;
+    }
+    let (leaves, coarsest_depth) =
+        fetch_leaves(client, &info, (lo, hi), pixel_m, options.include_free).await?;
+    let options = RenderOptions {
+        pixel_m: Some(pixel_m),
+        ..*options
+    };
+    let image = render_top_view(&leaves, bounds, &options);
+    Ok(RenderedMap {
+        image,
+        info,
+        leaves: leaves.len(),
+        coarsest_depth,
+    })
+}
+
+/// The occupied (and, if `include_free`, free) leaves overlapping `area`, streamed at the
+/// depth [`coarsest_depth_for`] gives for `pixel_m` pictures of the map `info` describes;
+/// and that depth.
+pub(super) async fn fetch_leaves(
+    client: &MapClient,
+    info: &MapInfo,
+    area: ([f64; 3], [f64; 3]),
+    pixel_m: f64,
+    include_free: bool,
+) -> Result<(Vec<Leaf>, Option<u32>)> {
+    let coarsest_depth = coarsest_depth_for(pixel_m, info.resolution_m, info.tree_depth);
+    let filter = LeafFilter {
+        include_free,
+        include_occupied: true,
+        coarsest_depth,
+    };
+    let leaves = client.stream_leaves(area, filter).await?;
+    Ok((leaves, coarsest_depth))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn depth_follows_the_pixel_size() {
+        assert_eq!(coarsest_depth_for(0.1, 0.1, 16), None);
+        assert_eq!(coarsest_depth_for(0.19, 0.1, 16), None);
+        assert_eq!(coarsest_depth_for(0.2, 0.1, 16), Some(15));
+        assert_eq!(coarsest_depth_for(0.5, 0.1, 16), Some(14));
+        assert_eq!(coarsest_depth_for(1e9, 0.1, 16), Some(1));
+        let bounds = ([0.0; 3], [1000.0, 10.0, 1.0]);
+        assert!(
+            (pixel_size(bounds, 0.1, &RenderOptions::default()) - 1000.0 / 4096.0).abs() < 1e-12
+        );
+        let coarse = RenderOptions {
+            pixel_m: Some(2.0),
+            ..RenderOptions::default()
+        };
+        assert!((pixel_size(bounds, 0.1, &coarse) - 2.0).abs() < 1e-12);
+    }
+}
