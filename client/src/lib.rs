@@ -58,8 +58,8 @@ pub mod recording;
 pub mod render;
 
 pub use map_client::{
-    Ack, BearerToken, BezierSegment, ClientError, ConnectOptions, IngestOptions, IngestSummary,
-    KinematicState, Leaf, LeafFilter, MapClient, MapFormat, MapInfo, Objective, Occupancy,
-    PlanReply, PlanRequest, PlanStatistics, PlanStatus, Ray, RayResult, TrajectorySample,
-    Versioned, VoxelState,
+    error_chain, Ack, BearerToken, BezierSegment, ClientError, ConnectOptions, IngestOptions,
+    IngestSummary, KinematicState, Leaf, LeafFilter, MapClient, MapFormat, MapInfo, Objective,
+    Occupancy, PlanReply, PlanRequest, PlanStatistics, PlanStatus, Ray, RayResult,
+    TrajectorySample, Versioned, VoxelState,
 };

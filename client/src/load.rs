@@ -49,7 +49,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use crate::map_client::{
-    quantile_sorted, ClientError, ConnectOptions, IngestOptions, MapClient, Occupancy,
+    error_chain, quantile_sorted, ClientError, ConnectOptions, IngestOptions, MapClient, Occupancy,
 };
 use crate::recording::{self, Frame, RecordingError};
 
@@ -196,7 +196,7 @@ pub enum LoadError {
         reason: String,
     },
     /// The recording could not be read.
-    #[error("reading the recording: {}", chain(.0))]
+    #[error("reading the recording: {}", error_chain(.0))]
     Recording(RecordingError),
     /// The recording has no points to replay or to put boxes around.
     #[error("{}: the recording has no points", .0.display())]
@@ -223,18 +223,6 @@ pub enum LoadError {
         /// The task's failure.
         reason: String,
     },
-}
-
-/// An error and its causes, joined with `: `.
-fn chain(err: &(dyn std::error::Error + 'static)) -> String {
-    let mut out = err.to_string();
-    let mut source = err.source();
-    while let Some(e) = source {
-        out.push_str(": ");
-        out.push_str(&e.to_string());
-        source = e.source();
-    }
-    out
 }
 
 /// Quantiles of a set of durations (nearest rank).

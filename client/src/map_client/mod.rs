@@ -36,7 +36,7 @@ pub use convert::{
     pose_to_proto, unpack_points, vec3_from_proto, vec3_to_proto, ConvertError, MapFormat,
     Occupancy, BYTES_PER_POINT,
 };
-pub use error::{ClientError, Result};
+pub use error::{error_chain, ClientError, Result};
 pub use ingest::{
     quantile_sorted, Ack, IngestOptions, IngestSummary, DEFAULT_SENSOR_ID, DEFAULT_WINDOW,
 };
