@@ -10,6 +10,7 @@
 
 pub mod graph;
 pub mod kitti;
+pub mod lzf;
 pub mod pcd;
 mod stream;
 

@@ -1,4 +1,5 @@
 //! canopy-client's integration tests, one module per concern.
 
+mod lzf;
 mod map_client;
 mod recording;

@@ -736,7 +736,7 @@ proptest! {
             input.extend_from_slice(&bytes);
             let _ = pcd::read_pcd(input.as_slice());
         }
-        let _ = pcd::lzf_decompress(&bytes, 1000);
+        let _ = recording::lzf::decompress(&bytes, 1000);
     }
 
     #[test]
