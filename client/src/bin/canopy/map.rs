@@ -1,0 +1,116 @@
+//! The commands on the whole map: `canopy info`, `export`, `import` and `reset`.
+
+use std::io::Write;
+use std::path::Path;
+
+use anyhow::Context as _;
+use canopy_client::{MapClient, MapFormat, MapInfo};
+
+/// The format named by a map file's extension, or an error naming the path.
+pub(crate) fn format_of(path: &Path) -> anyhow::Result<MapFormat> {
+    MapFormat::from_path(path).with_context(|| {
+        format!(
+            "{}: cannot tell the map format: the name must end in .bt or .ot",
+            path.display()
+        )
+    })
+}
+
+/// Prints the map's description.
+pub(crate) async fn info(client: &MapClient, out: &mut impl Write) -> anyhow::Result<()> {
+    let info = client.info().await?;
+    print_info(out, client.url(), &info)?;
+    Ok(())
+}
+
+/// Downloads the map into `path` (format from its extension).
+pub(crate) async fn export(
+    client: &MapClient,
+    path: &Path,
+    out: &mut impl Write,
+) -> anyhow::Result<()> {
+    let format = format_of(path)?;
+    let bytes = client.export(format).await?;
+    std::fs::write(path, &bytes)
+        .with_context(|| format!("{}: cannot write the map", path.display()))?;
+    writeln!(
+        out,
+        "wrote {} ({} bytes, {format})",
+        path.display(),
+        bytes.len()
+    )?;
+    Ok(())
+}
+
+/// Replaces the map with the file at `path` (format from its extension).
+pub(crate) async fn import(
+    client: &MapClient,
+    path: &Path,
+    out: &mut impl Write,
+) -> anyhow::Result<()> {
+    let format = format_of(path)?;
+    let bytes =
+        std::fs::read(path).with_context(|| format!("{}: cannot read the map", path.display()))?;
+    let info = client.import(format, &bytes).await?;
+    writeln!(out, "imported {} ({} bytes)", path.display(), bytes.len())?;
+    print_info(out, client.url(), &info)?;
+    Ok(())
+}
+
+/// Empties the map, with a new resolution if given.
+pub(crate) async fn reset(
+    client: &MapClient,
+    resolution: Option<f64>,
+    out: &mut impl Write,
+) -> anyhow::Result<()> {
+    let info = client.reset(resolution).await?;
+    writeln!(out, "map reset: resolution {} m", info.resolution_m)?;
+    Ok(())
+}
+
+fn print_info(out: &mut impl Write, url: &str, info: &MapInfo) -> std::io::Result<()> {
+    let v3 = |v: [f64; 3]| format!("[{}, {}, {}]", v[0], v[1], v[2]);
+    writeln!(out, "server           {url}")?;
+    writeln!(out, "resolution_m     {}", info.resolution_m)?;
+    writeln!(out, "tree_depth       {}", info.tree_depth)?;
+    match info.bounds_world_m {
+        Some((lo, hi)) => writeln!(out, "bounds_world_m   {} .. {}", v3(lo), v3(hi))?,
+        None => writeln!(out, "bounds_world_m   (empty map)")?,
+    }
+    writeln!(out, "nodes            {}", info.nodes)?;
+    writeln!(out, "leaves           {}", info.leaves)?;
+    writeln!(out, "occupied_leaves  {}", info.occupied_leaves)?;
+    writeln!(out, "memory_bytes     {}", info.memory_bytes)?;
+    writeln!(out, "frames_ingested  {}", info.frames_ingested)?;
+    writeln!(out, "map_version      {}", info.map_version)?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{parse, Command};
+
+    #[test]
+    fn export_import_reset() {
+        let cli = parse(&["export", "--out", "map.ot"]).expect("parses");
+        assert!(matches!(&cli.command, Command::Export { out } if out == Path::new("map.ot")));
+        assert!(parse(&["export"]).is_err());
+        let cli = parse(&["import", "map.bt"]).expect("parses");
+        assert!(matches!(&cli.command, Command::Import { path } if path == Path::new("map.bt")));
+        let cli = parse(&["reset"]).expect("parses");
+        assert!(matches!(cli.command, Command::Reset { resolution: None }));
+        let cli = parse(&["reset", "--resolution", "0.05"]).expect("parses");
+        assert!(matches!(cli.command, Command::Reset { resolution: Some(r) } if r == 0.05));
+        assert!(parse(&["reset", "--resolution", "0"]).is_err());
+    }
+
+    #[test]
+    fn format_from_extension() {
+        assert_eq!(format_of(Path::new("out/map.bt")).ok(), Some(MapFormat::Bt));
+        assert_eq!(format_of(Path::new("MAP.OT")).ok(), Some(MapFormat::Ot));
+        let err = format_of(Path::new("map.png")).expect_err("not a map format");
+        assert!(err.to_string().contains("map.png"), "{err}");
+        assert!(format_of(Path::new("map")).is_err());
+    }
+}
