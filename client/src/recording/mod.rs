@@ -550,20 +550,10 @@ pub fn read_poses<R: Read>(reader: R, path: &Path) -> Result<Vec<Pose>, Recordin
         reason,
     };
     loop {
-        buf.clear();
-        let cap = u64::try_from(MAX_POSE_LINE).unwrap_or(u64::MAX);
-        let n = src
-            .read_line(cap, &mut buf)
-            .map_err(|e| RecordingError::io(path, e))?;
-        if n == 0 {
-            break;
-        }
         line += 1;
-        if buf.len() >= MAX_POSE_LINE && !buf.ends_with(b"\n") {
-            return Err(bad(line, None, "line is longer than 64 KiB".to_owned()));
-        }
-        let Ok(text) = std::str::from_utf8(&buf) else {
-            return Err(bad(line, None, "line is not UTF-8 text".to_owned()));
+        let bad_line = |reason: &str| bad(line, None, reason.to_owned());
+        let Some(text) = src.text_line(MAX_POSE_LINE, &mut buf, path, bad_line)? else {
+            break;
         };
         if text.trim().is_empty() {
             first_blank.get_or_insert(line);

@@ -2,6 +2,9 @@
 //! byte offset (relative to the start of the stream) where it happened.
 
 use std::io::{self, BufRead, BufReader, Read};
+use std::path::Path;
+
+use super::RecordingError;
 
 /// Buffer size for all readers: large enough that per-field reads are cheap memcpys.
 const BUF_CAPACITY: usize = 64 * 1024;
@@ -82,12 +85,42 @@ impl<R: Read> Counted<R> {
         Ok(n.saturating_sub(left))
     }
 
-    /// Appends one line (up to and including `\n`, at most `cap` bytes) to `buf`; returns
-    /// the number of bytes read (0 at the end of the stream).
-    pub(crate) fn read_line(&mut self, cap: u64, buf: &mut Vec<u8>) -> io::Result<usize> {
-        let n = (&mut self.inner).take(cap).read_until(b'\n', buf)?;
+    /// Reads the next line (up to and including `\n`, at most `max` bytes) into `buf`,
+    /// which it clears first, as UTF-8 text; `Ok(None)` at the end of the stream.
+    ///
+    /// # Errors
+    /// [`RecordingError::Io`] naming `path`; `bad_line("line is longer than 64 KiB")` (the
+    /// limit) for a line with no `\n` within `max` bytes, or `bad_line("line is not UTF-8
+    /// text")`.
+    pub(crate) fn text_line<'b>(
+        &mut self,
+        max: usize,
+        buf: &'b mut Vec<u8>,
+        path: &Path,
+        bad_line: impl FnOnce(&str) -> RecordingError,
+    ) -> Result<Option<&'b str>, RecordingError> {
+        buf.clear();
+        let cap = u64::try_from(max).unwrap_or(u64::MAX);
+        let n = (&mut self.inner)
+            .take(cap)
+            .read_until(b'\n', buf)
+            .map_err(|e| RecordingError::io(path, e))?;
         self.advance(n);
-        Ok(n)
+        if n == 0 {
+            return Ok(None);
+        }
+        if buf.len() >= max && !buf.ends_with(b"\n") {
+            let limit = if max.is_multiple_of(1 << 20) {
+                format!("{} MiB", max >> 20)
+            } else {
+                format!("{} KiB", max >> 10)
+            };
+            return Err(bad_line(&format!("line is longer than {limit}")));
+        }
+        match std::str::from_utf8(buf) {
+            Ok(text) => Ok(Some(text)),
+            Err(_) => Err(bad_line("line is not UTF-8 text")),
+        }
     }
 
     /// Appends up to `n` bytes to `out`, growing it as data arrives (so a bogus `n` costs

@@ -55,18 +55,8 @@ fn io_error(e: png::EncodingError) -> io::Error {
 #[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
+    use crate::render::view::tests::leaf;
     use crate::render::{render_top_view, RenderOptions};
-    use crate::Leaf;
-
-    fn leaf(min: [f64; 3], size: f64, occupied: bool) -> Leaf {
-        Leaf {
-            min_world_m: min,
-            size_m: size,
-            depth: 16,
-            logodds: if occupied { 1.0 } else { -1.0 },
-            occupied,
-        }
-    }
 
     /// Decodes a PNG with the `png` crate, palette expanded: (width, height, RGB bytes).
     fn decode_png(bytes: &[u8]) -> (u32, u32, Vec<u8>) {

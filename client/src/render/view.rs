@@ -223,11 +223,12 @@ fn render_view(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::render::{ramp_colour, FREE_RGB, SLICE_OCCUPIED_RGB, UNKNOWN_RGB};
 
-    fn leaf(min: [f64; 3], size: f64, occupied: bool) -> Leaf {
+    /// A voxel-level leaf (log-odds 1 occupied, -1 free).
+    pub(crate) fn leaf(min: [f64; 3], size: f64, occupied: bool) -> Leaf {
         Leaf {
             min_world_m: min,
             size_m: size,

@@ -59,24 +59,14 @@ pub(super) fn read_ascii<R: std::io::Read>(
     let mut buf = Vec::new();
     let mut read = 0u64;
     while read < h.points {
-        buf.clear();
-        let cap = u64::try_from(MAX_DATA_LINE).unwrap_or(u64::MAX);
-        let n = src
-            .read_line(cap, &mut buf)
-            .map_err(|e| RecordingError::io(path, e))?;
-        if n == 0 {
+        line += 1;
+        let bad_line = |reason: &str| err(line, reason.to_owned());
+        let Some(text) = src.text_line(MAX_DATA_LINE, &mut buf, path, bad_line)? else {
             return Err(RecordingError::Truncated {
                 path: path.to_path_buf(),
                 offset: src.offset(),
                 field: format!("PCD ascii point {read} of {}", h.points),
             });
-        }
-        line += 1;
-        if buf.len() >= MAX_DATA_LINE && !buf.ends_with(b"\n") {
-            return Err(err(line, "line is longer than 1 MiB".to_owned()));
-        }
-        let Ok(text) = std::str::from_utf8(&buf) else {
-            return Err(err(line, "line is not UTF-8 text".to_owned()));
         };
         let text = text.trim();
         if text.is_empty() {

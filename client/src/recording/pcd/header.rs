@@ -100,25 +100,15 @@ pub(super) fn read_header<R: std::io::Read>(
     let mut h = HeaderLines::default();
     let mut buf = Vec::new();
     loop {
-        buf.clear();
-        let cap = u64::try_from(MAX_HEADER_LINE).unwrap_or(u64::MAX);
-        let n = src
-            .read_line(cap, &mut buf)
-            .map_err(|e| RecordingError::io(path, e))?;
-        if n == 0 {
+        *line += 1;
+        let l = *line;
+        let bad_line = |reason: &str| err(l, format!("header {reason}"));
+        let Some(text) = src.text_line(MAX_HEADER_LINE, &mut buf, path, bad_line)? else {
             return Err(RecordingError::Truncated {
                 path: path.to_path_buf(),
                 offset: src.offset(),
                 field: "the PCD header (no DATA line)".to_owned(),
             });
-        }
-        *line += 1;
-        let l = *line;
-        if buf.len() >= MAX_HEADER_LINE && !buf.ends_with(b"\n") {
-            return Err(err(l, "header line is longer than 64 KiB".to_owned()));
-        }
-        let Ok(text) = std::str::from_utf8(&buf) else {
-            return Err(err(l, "header line is not UTF-8 text".to_owned()));
         };
         let text = text.trim();
         if text.is_empty() || text.starts_with('#') {
