@@ -6,92 +6,34 @@
 
 use std::fs::File;
 use std::io::Read;
-use std::iter::FusedIterator;
 use std::path::{Path, PathBuf};
 
 use super::stream::Counted;
-use super::{Frame, Pose, RecordingError, ScanFolder, POSES_FILE};
+use super::{FolderLayout, FolderReader, RecordingError};
 
 /// Bytes per point record.
 const RECORD: usize = 16;
 /// Records decoded per read.
 const CHUNK_RECORDS: usize = 4096;
 
-/// Streaming reader of a KITTI odometry folder: `dir/velodyne/*.bin` (sorted by file name)
-/// with `dir/poses.txt`.
-///
-/// `open` lists the scans and reads `poses.txt` (small); each `.bin` is read only when its
-/// frame is requested. Frame `seq` is the zero-based scan index. The iterator ends after the
-/// last scan or after the first error.
-#[derive(Debug)]
-pub struct KittiReader {
-    folder: ScanFolder,
-}
+/// The KITTI odometry layout: `dir/velodyne/*.bin` scans with `dir/poses.txt`.
+#[derive(Debug, Clone, Copy)]
+pub struct Kitti;
 
-impl KittiReader {
-    /// Opens a KITTI folder.
-    ///
-    /// # Errors
-    /// [`RecordingError::Io`] if `velodyne/` or `poses.txt` cannot be read,
-    /// [`RecordingError::BadPoseLine`] for a malformed pose line, and
-    /// [`RecordingError::MissingPose`] if `poses.txt` has fewer lines than there are scans
-    /// (extra lines are ignored).
-    pub fn open(dir: &Path) -> Result<Self, RecordingError> {
-        let folder = ScanFolder::open(&dir.join("velodyne"), "bin", &dir.join(POSES_FILE))?;
-        Ok(KittiReader { folder })
+impl FolderLayout for Kitti {
+    const EXTENSION: &'static str = "bin";
+
+    fn scan_dir(dir: &Path) -> PathBuf {
+        dir.join("velodyne")
     }
 
-    /// Number of scans.
-    #[must_use]
-    pub fn len(&self) -> usize {
-        self.folder.scans.len()
-    }
-
-    /// True if `velodyne/` holds no `.bin` files.
-    #[must_use]
-    pub fn is_empty(&self) -> bool {
-        self.folder.scans.is_empty()
-    }
-
-    /// Total number of frames (always known).
-    #[must_use]
-    pub fn len_hint(&self) -> Option<usize> {
-        Some(self.len())
-    }
-
-    /// The scan files, in frame order.
-    #[must_use]
-    pub fn scan_paths(&self) -> &[PathBuf] {
-        &self.folder.scans
-    }
-
-    /// The pose of each scan, in frame order.
-    #[must_use]
-    pub fn poses(&self) -> &[Pose] {
-        &self.folder.poses
-    }
-
-    /// Reads frame `index` (random access; does not move the iterator), or `None` if out of
-    /// range.
-    #[must_use]
-    pub fn frame(&self, index: usize) -> Option<Result<Frame, RecordingError>> {
-        self.folder.frame(index, read_scan_file)
+    fn read_points(path: &Path) -> Result<Vec<[f32; 3]>, RecordingError> {
+        read_scan_file(path)
     }
 }
 
-impl Iterator for KittiReader {
-    type Item = Result<Frame, RecordingError>;
-
-    fn next(&mut self) -> Option<Self::Item> {
-        self.folder.next_frame(read_scan_file)
-    }
-
-    fn size_hint(&self) -> (usize, Option<usize>) {
-        (0, Some(self.folder.remaining()))
-    }
-}
-
-impl FusedIterator for KittiReader {}
+/// Streaming reader of a KITTI odometry folder (see [`FolderReader`]).
+pub type KittiReader = FolderReader<Kitti>;
 
 /// Reads one KITTI `.bin` scan file.
 ///

@@ -8,6 +8,7 @@
 //!
 //! All readers are fused on error: after an iterator yields `Some(Err(_))` it yields `None`.
 
+mod folder;
 pub mod graph;
 pub mod kitti;
 pub mod lzf;
@@ -19,6 +20,7 @@ use std::io::Read;
 use std::iter::FusedIterator;
 use std::path::{Path, PathBuf};
 
+pub use folder::{FolderLayout, FolderReader};
 pub use graph::{write_graph, GraphReader};
 pub use kitti::KittiReader;
 pub use pcd::PcdFolderReader;
@@ -506,7 +508,7 @@ pub fn open(path: &Path) -> Result<Recording, RecordingError> {
             "a directory with velodyne/ but no poses.txt",
         ));
     }
-    let has_pcd = !list_files(path, "pcd")?.is_empty();
+    let has_pcd = !folder::list_files(path, "pcd")?.is_empty();
     match (has_pcd, has_poses) {
         (true, true) => Ok(PcdFolderReader::open(path)?.into()),
         (true, false) => Err(not_a_recording(
@@ -627,100 +629,6 @@ fn check_rotation(m: &[f64; 12]) -> Result<(), String> {
         ));
     }
     Ok(())
-}
-
-/// Lists the regular files directly in `dir` whose extension is exactly `ext`, sorted by
-/// file name (byte order).
-pub(crate) fn list_files(dir: &Path, ext: &str) -> Result<Vec<PathBuf>, RecordingError> {
-    let entries = fs::read_dir(dir).map_err(|e| RecordingError::io(dir, e))?;
-    let mut files = Vec::new();
-    for entry in entries {
-        let entry = entry.map_err(|e| RecordingError::io(dir, e))?;
-        let path = entry.path();
-        if path.extension().is_some_and(|e| e == ext) && path.is_file() {
-            files.push(path);
-        }
-    }
-    files.sort_by(|a, b| a.file_name().cmp(&b.file_name()));
-    Ok(files)
-}
-
-/// A folder of scan files with one pose each from `poses.txt`; shared by the KITTI and PCD
-/// folder readers.
-#[derive(Debug)]
-pub(crate) struct ScanFolder {
-    pub(crate) scans: Vec<PathBuf>,
-    pub(crate) poses: Vec<Pose>,
-    pub(crate) next: usize,
-    pub(crate) failed: bool,
-}
-
-impl ScanFolder {
-    /// Lists `scan_dir/*.ext` and reads `poses_path`, checking there is a pose per scan
-    /// (extra poses after the last scan are ignored).
-    pub(crate) fn open(
-        scan_dir: &Path,
-        ext: &str,
-        poses_path: &Path,
-    ) -> Result<Self, RecordingError> {
-        let scans = list_files(scan_dir, ext)?;
-        let file = File::open(poses_path).map_err(|e| RecordingError::io(poses_path, e))?;
-        let mut poses = read_poses(file, poses_path)?;
-        if let Some(scan) = scans.get(poses.len()) {
-            return Err(RecordingError::MissingPose {
-                path: poses_path.to_path_buf(),
-                scan: scan.clone(),
-                index: poses.len(),
-                poses: poses.len(),
-            });
-        }
-        poses.truncate(scans.len());
-        Ok(ScanFolder {
-            scans,
-            poses,
-            next: 0,
-            failed: false,
-        })
-    }
-
-    /// Reads frame `index` with `read_points`, or `None` past the end.
-    pub(crate) fn frame(
-        &self,
-        index: usize,
-        read_points: fn(&Path) -> Result<Vec<[f32; 3]>, RecordingError>,
-    ) -> Option<Result<Frame, RecordingError>> {
-        let path = self.scans.get(index)?;
-        let pose = *self.poses.get(index)?;
-        Some(read_points(path).map(|points_sensor| Frame {
-            seq: u64::try_from(index).unwrap_or(u64::MAX),
-            pose,
-            points_sensor,
-        }))
-    }
-
-    /// Iterator step: the next frame, fused after the first error.
-    pub(crate) fn next_frame(
-        &mut self,
-        read_points: fn(&Path) -> Result<Vec<[f32; 3]>, RecordingError>,
-    ) -> Option<Result<Frame, RecordingError>> {
-        if self.failed {
-            return None;
-        }
-        let item = self.frame(self.next, read_points)?;
-        self.next = self.next.saturating_add(1);
-        if item.is_err() {
-            self.failed = true;
-        }
-        Some(item)
-    }
-
-    pub(crate) fn remaining(&self) -> usize {
-        if self.failed {
-            0
-        } else {
-            self.scans.len().saturating_sub(self.next)
-        }
-    }
 }
 
 #[cfg(test)]

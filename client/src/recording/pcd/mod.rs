@@ -21,87 +21,30 @@ mod decode;
 mod header;
 
 use std::fs::File;
-use std::iter::FusedIterator;
 use std::path::{Path, PathBuf};
 
 use super::stream::Counted;
-use super::{Frame, Pose, RecordingError, ScanFolder, POSES_FILE, STREAM_NAME};
+use super::{FolderLayout, FolderReader, RecordingError, STREAM_NAME};
 use header::DataKind;
 
-/// Streaming reader of a folder of PCD files: `dir/*.pcd` (sorted by file name) with
-/// `dir/poses.txt`, line `i` being the pose of the `i`-th file.
-///
-/// Each file is read only when its frame is requested. Frame `seq` is the zero-based file
-/// index. The iterator ends after the last file or after the first error.
-#[derive(Debug)]
-pub struct PcdFolderReader {
-    folder: ScanFolder,
-}
+/// A folder of PCD files: `dir/*.pcd` with `dir/poses.txt`.
+#[derive(Debug, Clone, Copy)]
+pub struct PcdFolder;
 
-impl PcdFolderReader {
-    /// Opens a PCD folder.
-    ///
-    /// # Errors
-    /// [`RecordingError::Io`] if the folder or `poses.txt` cannot be read,
-    /// [`RecordingError::BadPoseLine`] for a malformed pose line, and
-    /// [`RecordingError::MissingPose`] if `poses.txt` has fewer lines than there are PCD
-    /// files (extra lines are ignored).
-    pub fn open(dir: &Path) -> Result<Self, RecordingError> {
-        let folder = ScanFolder::open(dir, "pcd", &dir.join(POSES_FILE))?;
-        Ok(PcdFolderReader { folder })
+impl FolderLayout for PcdFolder {
+    const EXTENSION: &'static str = "pcd";
+
+    fn scan_dir(dir: &Path) -> PathBuf {
+        dir.to_path_buf()
     }
 
-    /// Number of PCD files.
-    #[must_use]
-    pub fn len(&self) -> usize {
-        self.folder.scans.len()
-    }
-
-    /// True if the folder holds no `.pcd` files.
-    #[must_use]
-    pub fn is_empty(&self) -> bool {
-        self.folder.scans.is_empty()
-    }
-
-    /// Total number of frames (always known).
-    #[must_use]
-    pub fn len_hint(&self) -> Option<usize> {
-        Some(self.len())
-    }
-
-    /// The PCD files, in frame order.
-    #[must_use]
-    pub fn scan_paths(&self) -> &[PathBuf] {
-        &self.folder.scans
-    }
-
-    /// The pose of each file, in frame order.
-    #[must_use]
-    pub fn poses(&self) -> &[Pose] {
-        &self.folder.poses
-    }
-
-    /// Reads frame `index` (random access; does not move the iterator), or `None` if out of
-    /// range.
-    #[must_use]
-    pub fn frame(&self, index: usize) -> Option<Result<Frame, RecordingError>> {
-        self.folder.frame(index, read_pcd_file)
+    fn read_points(path: &Path) -> Result<Vec<[f32; 3]>, RecordingError> {
+        read_pcd_file(path)
     }
 }
 
-impl Iterator for PcdFolderReader {
-    type Item = Result<Frame, RecordingError>;
-
-    fn next(&mut self) -> Option<Self::Item> {
-        self.folder.next_frame(read_pcd_file)
-    }
-
-    fn size_hint(&self) -> (usize, Option<usize>) {
-        (0, Some(self.folder.remaining()))
-    }
-}
-
-impl FusedIterator for PcdFolderReader {}
+/// Streaming reader of a folder of PCD files (see [`FolderReader`]).
+pub type PcdFolderReader = FolderReader<PcdFolder>;
 
 /// Reads the x, y, z of every finite point of a PCD file (sensor frame, metres).
 ///
