@@ -21,7 +21,13 @@
 //! use canopy_client::render::{encode_png, render_top_view, RenderOptions};
 //! use canopy_client::Leaf;
 //!
-//! let leaf = Leaf { min_world_m: [0.0, 0.0, 0.0], size_m: 1.0, depth: 16, logodds: 1.0, occupied: true };
+//! let leaf = Leaf {
+//!     min_world_m: [0.0, 0.0, 0.0],
+//!     size_m: 1.0,
+//!     depth: 16,
+//!     logodds: 1.0,
+//!     occupied: true,
+//! };
 //! let image = render_top_view(&[leaf], ([0.0; 3], [2.0, 1.0, 1.0]), &RenderOptions::default());
 //! assert_eq!((image.width, image.height), (2, 1));
 //! let mut png = Vec::new();

@@ -1,7 +1,8 @@
 //! `canopy`: the command-line client of a Canopy mapping server.
 //!
 //! ```text
-//! canopy [--server URL] ingest <RECORDING> [--rate HZ] [--sensor-id ID] [--max-range M] [--window N]
+//! canopy [--server URL] ingest <RECORDING> [--rate HZ] [--sensor-id ID] [--max-range M]
+//!        [--window N]
 //! canopy [--server URL] query box X0 Y0 Z0 X1 Y1 Z1     # prints occupied, free or unknown
 //! canopy [--server URL] query point X Y Z               # prints the state and log-odds
 //! canopy [--server URL] info
