@@ -26,6 +26,8 @@ mod planner;
 mod probe;
 pub mod traj;
 mod types;
+#[cfg(any(test, feature = "test-support"))]
+#[doc(hidden)]
 pub mod worlds;
 
 pub use planner::{plan, Plan, PlanError, PlanFailure, PlanRequest, PlanStats};

@@ -2,6 +2,10 @@
 //! and boxes in a 40 m × 40 m × 5 m volume (the size of the Btraj benchmark), and halls
 //! split by walls with doors. Space inside the volume is known (free or occupied), space
 //! outside it is unknown.
+//!
+//! Test support, not public API: compiled only for the crate's own tests and with the
+//! `test-support` feature, which the crate's benches and integration tests and the
+//! end-to-end tests crate enable.
 
 use crate::map::{MapError, OccupancyMap};
 
