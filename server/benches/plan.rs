@@ -1,4 +1,4 @@
-//! The planner's benchmark (SPEC §7): seeded random forests and the map built from a real
+//! The planner's benchmark: seeded random forests and the map built from a real
 //! recording.
 //!
 //! `cargo bench -p canopy-server --bench plan` (about a minute on 2 cores). Options after

@@ -1,4 +1,4 @@
-//! A* over grid cells (SPEC §7.1).
+//! A* over grid cells: the planner's first phase (see [the planner's design](super)).
 //!
 //! Cells are cubes of edge `cell_m`, laid out so that the start lies at the centre of cell
 //! `[0, 0, 0]`. A cell is traversable when the cell grown by the robot radius is free (one
@@ -350,7 +350,8 @@ pub(crate) fn search(
         let d = OFFSET[k];
         f64::from(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt()
     });
-    // Room for a typical search (~100 pages, 800 kB) up front: growing copies all pages.
+    // Room for 128 pages (1 MiB; a typical search makes ~100) up front: growing copies all
+    // pages.
     let mut nodes = Nodes::with_capacity(128);
     let start_id = nodes.id(start);
     nodes.slots[start_id as usize] = Node {

@@ -1,6 +1,6 @@
-//! Bernstein/Bézier math for the trajectory QP (SPEC §7.3): evaluation with time derivatives,
-//! derivative control points, and the Bernstein-form Hessian of the squared-derivative
-//! energy; plus evaluation of whole [`Trajectory`]s.
+//! Bernstein/Bézier math for the trajectory QP ([`traj`](super::traj)): evaluation with
+//! time derivatives, derivative control points, and the Bernstein-form Hessian of the
+//! squared-derivative energy; plus evaluation of whole [`Trajectory`]s.
 //!
 //! A segment of degree `n` has `n + 1` control points `p[0..=n]` in metres and lives on local
 //! time `t ∈ [0, T]` (`T = duration_s`), with `u = t / T`:

@@ -1,4 +1,4 @@
-//! The final check (SPEC §7.5): the trajectory, sampled densely, against its corridor,
+//! The final check, the planner's last phase: the trajectory, sampled densely, against its corridor,
 //! the map and the limits. Nothing that fails here is returned as a plan.
 
 use super::bezier::derivative_control_points;

@@ -1,4 +1,4 @@
-//! Corridor inflation (SPEC §7.2): each kept path cell grows, face by face, into the
+//! Corridor inflation, the planner's second phase: each kept path cell grows, face by face, into the
 //! largest free axis-aligned box within a size limit, by binary search over the face
 //! offset with box queries.
 //!

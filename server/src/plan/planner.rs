@@ -46,7 +46,8 @@ pub struct PlanRequest {
     pub max_box_m: f64,
     /// Time between the samples returned with the plan, seconds. Default 0.05.
     pub sample_interval_s: f64,
-    /// Duration stretches (x1.3) tried when the QP is infeasible. Default 8.
+    /// Duration stretches (x1.3) tried when the QP is infeasible or its solution fails
+    /// verification. Default 8.
     pub max_qp_attempts: u32,
 }
 
@@ -101,8 +102,8 @@ pub struct PlanStats {
 pub struct Plan {
     /// The A* cells, start's first.
     pub path_cells: Vec<Aabb>,
-    /// The corridor: free boxes, one per trajectory segment (a box may repeat when an
-    /// extra start segment was needed).
+    /// The corridor: free boxes, one per trajectory segment (the first or the last box
+    /// repeats when an extra start or goal segment was needed).
     pub corridor: Vec<Aabb>,
     pub trajectory: Trajectory,
     /// States every `sample_interval_s`, both ends included.
@@ -336,8 +337,8 @@ fn search_cells(
     }
 }
 
-/// Plans a trajectory from `req.start` to `req.goal` through the free space of `map`
-/// (SPEC §7; see the module docs). Only a plan that passed the final check is returned.
+/// Plans a trajectory from `req.start` to `req.goal` through the free space of `map` (see
+/// [the planner's design](crate::plan)). Only a plan that passed the final check is returned.
 pub fn plan(map: &OccupancyMap, req: &PlanRequest) -> Result<Plan, PlanFailure> {
     let t_start = Instant::now();
     let mut stats = PlanStats::default();

@@ -34,7 +34,7 @@ fn norm(v: [f64; 3]) -> f64 {
     dist(v, [0.0; 3])
 }
 
-/// Everything SPEC §7 promises of a returned plan, checked from the plan and the map.
+/// Everything `plan::plan` promises of a returned plan, checked from the plan and the map.
 fn assert_valid(map: &OccupancyMap, req: &PlanRequest, p: &Plan, context: &str) {
     let r = req.robot_radius_m;
     let segs = &p.trajectory.segments;

@@ -6,7 +6,7 @@ use super::TrajectoryRequest;
 use crate::plan::{Aabb, State};
 
 /// The initial amount (m) by which the QP's boxes are shrunk inside the request's boxes.
-pub const QP_SHRINK_M: f64 = 1e-6;
+pub(super) const QP_SHRINK_M: f64 = 1e-6;
 /// The shortest duration (s) of an inserted start or goal segment.
 pub const MIN_EXTRA_SEGMENT_S: f64 = 1e-3;
 

@@ -47,12 +47,13 @@
 //!   symmetrically (an extra last segment in a copy of the last box). A single box whose
 //!   start and goal velocities (or accelerations) cannot share one inscribed box also gets a
 //!   start segment.
-//! * **Epsilon shrink.** The QP's boxes are shrunk by [`QP_SHRINK_M`] (at most a quarter of
-//!   the box's or its overlaps' width, and never past the start or goal point), so solver
+//! * **Epsilon shrink.** The QP's boxes are shrunk by `1e-6` m (at most a quarter of the
+//!   box's or its overlaps' width, and never past the start or goal point), so solver
 //!   round-off cannot put a returned control point outside its box. Nothing is clamped after
-//!   solving: every solution is verified (control points in their boxes within
-//!   [`CONTROL_POINT_TOL_M`], derivative control points within the Euclidean limits, which
-//!   bounds the continuous curve, continuity and boundary states within [`CONTINUITY_TOL`]);
+//!   solving: every solution is verified (control points in their boxes within `1e-7` m,
+//!   derivative control points within the Euclidean limits, which bounds the continuous
+//!   curve, continuity and boundary states within `1e-6`: metres for position, and
+//!   `1e-6 * (1 + limit)` for velocity and acceleration);
 //!   a failed verification counts as a failed attempt (and grows the shrink tenfold when a
 //!   box was the problem).
 
@@ -66,15 +67,12 @@ mod verify;
 #[cfg(test)]
 mod tests;
 
-pub use layout::{MIN_EXTRA_SEGMENT_S, QP_SHRINK_M};
-pub use request::{
-    TrajectoryError, TrajectoryRequest, TrajectoryStats, ENDPOINT_TOL_M, MAX_ATTEMPTS_LIMIT,
-};
+pub use layout::MIN_EXTRA_SEGMENT_S;
+pub use request::{TrajectoryError, TrajectoryRequest, TrajectoryStats, MAX_ATTEMPTS_LIMIT};
 pub use times::MIN_SEGMENT_S;
-pub use verify::{CONTINUITY_TOL, CONTROL_POINT_TOL_M, LIMIT_REL_TOL};
 
 use super::types::Trajectory;
-use layout::Layout;
+use layout::{Layout, QP_SHRINK_M};
 use objective::{cost, order};
 use qp::{Qp, Solve};
 use request::validate;
@@ -88,9 +86,9 @@ pub const STRETCH_FACTOR: f64 = 1.3;
 /// for the formulation), returning it with statistics.
 ///
 /// The returned trajectory has one segment per box (plus an inserted start and/or goal
-/// segment, see [`TrajectoryStats`]); every control point lies in its box within
-/// [`CONTROL_POINT_TOL_M`], velocity and acceleration norms stay within the limits (relative
-/// [`LIMIT_REL_TOL`]) on the whole continuous curve, and it is continuous to acceleration.
+/// segment, see [`TrajectoryStats`]); every control point lies in its box within `1e-7` m,
+/// velocity and acceleration norms stay within the limits (to a relative `1e-6`) on the
+/// whole continuous curve, and it is continuous to acceleration.
 ///
 /// # Errors
 /// [`TrajectoryError::InvalidRequest`] naming the field for a malformed request;

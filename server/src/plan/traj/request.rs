@@ -8,14 +8,14 @@ use crate::plan::{Aabb, Objective, State};
 /// The largest accepted [`TrajectoryRequest::max_attempts`] (`1.3^64 ≈ 2e7`).
 pub const MAX_ATTEMPTS_LIMIT: u32 = 64;
 /// How far (m) the start and goal may lie outside their boxes.
-pub const ENDPOINT_TOL_M: f64 = 1e-8;
+pub(super) const ENDPOINT_TOL_M: f64 = 1e-8;
 
 /// What [`fit`](super::fit) fits: a corridor, boundary states, limits and options.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TrajectoryRequest<'a> {
     /// Boxes the trajectory must stay in, in order (already shrunk by the robot radius by the
     /// caller); consecutive boxes overlap. The start position is in `boxes[0]`, the goal in
-    /// the last one.
+    /// the last one (each within `1e-8` m).
     pub boxes: &'a [Aabb],
     /// The state at `t = 0` (world frame).
     pub start: State,

@@ -3,6 +3,7 @@
 
 use std::time::Instant;
 
+use super::verify::{CONTINUITY_TOL, CONTROL_POINT_TOL_M, LIMIT_REL_TOL};
 use super::*;
 use crate::plan::worlds::SplitMix64;
 use crate::plan::{bezier, Aabb, Objective, Segment, State};

@@ -5,12 +5,12 @@ use super::{distance, norm, Layout, TrajectoryRequest};
 use crate::plan::{bezier, Sample, Segment, State, Trajectory};
 
 /// How far (m) a returned control point may lie outside its box.
-pub const CONTROL_POINT_TOL_M: f64 = 1e-7;
+pub(super) const CONTROL_POINT_TOL_M: f64 = 1e-7;
 /// Relative tolerance on the velocity and acceleration limits in verification.
-pub const LIMIT_REL_TOL: f64 = 1e-6;
+pub(super) const LIMIT_REL_TOL: f64 = 1e-6;
 /// Tolerance on continuity and boundary states: metres for position, and
 /// `CONTINUITY_TOL * (1 + limit)` for velocity and acceleration.
-pub const CONTINUITY_TOL: f64 = 1e-6;
+pub(super) const CONTINUITY_TOL: f64 = 1e-6;
 
 pub(super) enum Failure {
     Box(String),
