@@ -187,9 +187,9 @@ impl Trajectory {
     }
 
     /// The state at `t_s` seconds from the start. `t_s` is clamped into
-    /// `[0, duration_s()]` (NaN counts as 0); at a joint the later segment is used. An empty
-    /// trajectory gives an all-zero sample at `t_s = 0`.
-    pub fn eval(&self, t_s: f64) -> Sample {
+    /// `[0, duration_s()]` (NaN counts as 0); at a joint the later segment is used. `None`
+    /// for an empty trajectory.
+    pub fn eval(&self, t_s: f64) -> Option<Sample> {
         let total = self.duration_s();
         let t = if t_s.is_nan() {
             0.0
@@ -203,26 +203,21 @@ impl Trajectory {
                 let local = (t - start).clamp(0.0, seg.duration_s.max(0.0));
                 let mut s = seg.eval_local(local);
                 s.t_s = t;
-                return s;
+                return Some(s);
             }
             start += seg.duration_s;
         }
-        Sample {
-            t_s: 0.0,
-            position_m: [0.0; 3],
-            velocity_mps: [0.0; 3],
-            acceleration_mps2: [0.0; 3],
-        }
+        None
     }
 
-    /// Samples at `t = 0, dt, 2 dt, …` and at `t = duration_s()` (always both ends; an empty
-    /// or zero-length trajectory gives the single sample at 0). When `dt_s` is not positive
-    /// and finite, or would give more than [`MAX_SAMPLES`] samples, the step is enlarged to
-    /// `duration / (MAX_SAMPLES - 1)`.
+    /// Samples at `t = 0, dt, 2 dt, …` and at `t = duration_s()` (always both ends; a
+    /// zero-length trajectory gives the single sample at 0, an empty one none). When `dt_s`
+    /// is not positive and finite, or would give more than [`MAX_SAMPLES`] samples, the step
+    /// is enlarged to `duration / (MAX_SAMPLES - 1)`.
     pub fn samples(&self, dt_s: f64) -> Vec<Sample> {
         let total = self.duration_s();
-        if self.segments.is_empty() || total.is_nan() || total <= 0.0 {
-            return vec![self.eval(0.0)];
+        if total.is_nan() || total <= 0.0 {
+            return self.eval(0.0).into_iter().collect();
         }
         let min_dt = total / (MAX_SAMPLES - 1) as f64;
         let dt = if dt_s.is_finite() && dt_s >= min_dt {
@@ -443,17 +438,18 @@ mod tests {
     fn trajectory_eval_clamps_and_picks_segments() {
         let tr = two_segment_trajectory();
         assert_eq!(tr.duration_s(), 3.0);
-        assert_eq!(tr.eval(-1.0).position_m, [0.0; 3]);
-        assert_eq!(tr.eval(f64::NAN).t_s, 0.0);
-        assert_eq!(tr.eval(0.5).position_m, [1.0, 0.0, 0.0]);
-        assert_eq!(tr.eval(0.5).velocity_mps, [2.0, 0.0, 0.0]);
-        let end = tr.eval(10.0);
+        let at = |t: f64| tr.eval(t).unwrap_or_else(|| panic!("no sample at {t}"));
+        assert_eq!(at(-1.0).position_m, [0.0; 3]);
+        assert_eq!(at(f64::NAN).t_s, 0.0);
+        assert_eq!(at(0.5).position_m, [1.0, 0.0, 0.0]);
+        assert_eq!(at(0.5).velocity_mps, [2.0, 0.0, 0.0]);
+        let end = at(10.0);
         assert_eq!(end.t_s, 3.0);
         assert_eq!(end.position_m, [2.0, 8.0, 0.0]);
-        assert_eq!(tr.eval(2.0).position_m, [2.0, 4.0, 0.0]);
+        assert_eq!(at(2.0).position_m, [2.0, 4.0, 0.0]);
         let empty = Trajectory::default();
-        assert_eq!(empty.eval(1.0).position_m, [0.0; 3]);
-        assert_eq!(empty.samples(0.1).len(), 1);
+        assert_eq!(empty.eval(1.0), None);
+        assert!(empty.samples(0.1).is_empty());
     }
 
     #[test]
@@ -467,7 +463,7 @@ mod tests {
             assert!(w[0].t_s < w[1].t_s);
         }
         for x in &s {
-            assert_eq!(x.position_m, tr.eval(x.t_s).position_m);
+            assert_eq!(Some(x.position_m), tr.eval(x.t_s).map(|s| s.position_m));
         }
         assert_eq!(tr.samples(0.0).len(), MAX_SAMPLES);
         assert_eq!(tr.samples(f64::NAN).len(), MAX_SAMPLES);

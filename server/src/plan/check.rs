@@ -68,9 +68,12 @@ pub(crate) fn check(
         let n = by_space.max(by_time).clamp(1.0, 1e6) as usize;
         for j in 0..=n {
             let t = t0 + seg.duration_s * j as f64 / n as f64;
-            let s = traj.eval(t);
-            count += 1;
             let fail = |what: String| Violation { t_s: t, what };
+            // Some for every t: the loop runs over the trajectory's segments.
+            let Some(s) = traj.eval(t) else {
+                return Err(fail("the trajectory has no segments".to_owned()));
+            };
+            count += 1;
             if !region.contains_point(s.position_m, BOX_SLACK_M) {
                 return Err(fail(format!(
                     "position {:?} leaves its corridor box {region:?}",

@@ -30,5 +30,7 @@ mod types;
 #[doc(hidden)]
 pub mod worlds;
 
-pub use planner::{plan, Plan, PlanError, PlanFailure, PlanRequest, PlanStats};
+pub use planner::{
+    plan, Blocked, BlockedRegion, Obstruction, Plan, PlanError, PlanFailure, PlanRequest, PlanStats,
+};
 pub use types::{Aabb, Objective, Sample, Segment, State, Trajectory};

@@ -121,10 +121,11 @@ pub enum PlanError {
     #[error("{field} {reason}")]
     InvalidRequest { field: &'static str, reason: String },
     /// The robot's box at the start is occupied or unknown, or so is the start's cell.
-    #[error("start is blocked: {0}")]
-    StartBlocked(String),
-    #[error("goal is blocked: {0}")]
-    GoalBlocked(String),
+    #[error("start is blocked: {}", .0.describe("start"))]
+    StartBlocked(Blocked),
+    /// Likewise at the goal.
+    #[error("goal is blocked: {}", .0.describe("goal"))]
+    GoalBlocked(Blocked),
     /// A* expanded every reachable cell inside the bounds.
     #[error("no path inside the search bounds ({expanded} cells expanded)")]
     NoPath { expanded: u64 },
@@ -132,12 +133,71 @@ pub enum PlanError {
     BudgetExhausted { budget: u64 },
     #[error("deadline exceeded during {phase}")]
     DeadlineExceeded { phase: &'static str },
+    /// The trajectory QP found no trajectory (any failure of [`traj::fit`] but its deadline).
     #[error("no trajectory fits the corridor: {0}")]
-    TrajectoryInfeasible(String),
+    TrajectoryInfeasible(TrajectoryError),
     /// The final check rejected the trajectory (a bug guard: the QP's constraints imply
     /// the check).
     #[error("trajectory failed the check at t = {t_s:.3} s: {what}")]
     CheckFailed { t_s: f64, what: String },
+}
+
+/// Why the start or the goal is blocked: which box around it the map did not give as free.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Blocked {
+    pub region: BlockedRegion,
+    pub by: Obstruction,
+}
+
+/// The box around the start or the goal that must be free.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum BlockedRegion {
+    /// The robot's own box.
+    Robot,
+    /// The A* search cell holding the point, of edge `cell_m`, grown by the robot radius.
+    SearchCell { cell_m: f64 },
+}
+
+/// What the map holds in a box that must be free.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Obstruction {
+    /// Some of it is occupied.
+    Occupied,
+    /// Some of it is unknown (or outside the map), and unknown space is not allowed.
+    Unknown,
+}
+
+impl Obstruction {
+    /// What blocks a box in state `state`; `None` when the robot may be there.
+    fn of(state: BoxState, allow_unknown: bool) -> Option<Obstruction> {
+        match state {
+            BoxState::Free => None,
+            BoxState::Unknown if allow_unknown => None,
+            BoxState::Unknown => Some(Obstruction::Unknown),
+            BoxState::Occupied => Some(Obstruction::Occupied),
+        }
+    }
+}
+
+impl Blocked {
+    /// The reason in words, for the start or the goal (`end`).
+    fn describe(&self, end: &str) -> String {
+        let what = match self.region {
+            BlockedRegion::Robot => format!("the robot's box at the {end}"),
+            BlockedRegion::SearchCell { cell_m } => {
+                format!("the {end}'s {cell_m} m search cell grown by the robot radius")
+            }
+        };
+        let why = match self.by {
+            Obstruction::Occupied => "overlaps an obstacle",
+            Obstruction::Unknown => "reaches into unknown space (or outside the map)",
+        };
+        let hint = match self.region {
+            BlockedRegion::Robot => "",
+            BlockedRegion::SearchCell { .. } => " (try a smaller cell_size_m)",
+        };
+        format!("{what} {why}{hint}")
+    }
 }
 
 /// A failure with the statistics gathered until then.
@@ -262,11 +322,11 @@ fn validate(map: &OccupancyMap, req: &PlanRequest) -> Result<(f64, Aabb), PlanEr
     Ok((cell, bounds))
 }
 
-fn blocked_reason(state: BoxState, what: &str) -> String {
-    match state {
-        BoxState::Occupied => format!("{what} overlaps an obstacle"),
-        BoxState::Unknown => format!("{what} reaches into unknown space (or outside the map)"),
-        BoxState::Free => format!("{what} is free"),
+fn blocked(is_start: bool, b: Blocked) -> PlanError {
+    if is_start {
+        PlanError::StartBlocked(b)
+    } else {
+        PlanError::GoalBlocked(b)
     }
 }
 
@@ -287,7 +347,6 @@ fn search_cells(
         .into_iter()
         .enumerate()
     {
-        let what = if is_start { "start" } else { "goal" };
         let field = if is_start {
             "start.position_m"
         } else {
@@ -298,17 +357,9 @@ fn search_cells(
             (PlanError::InvalidRequest { field, reason }, 0)
         })?;
         let cs = probe.state(&grid.cell_box(c).inflated(r));
-        if !(cs == BoxState::Free || (cs == BoxState::Unknown && req.allow_unknown)) {
-            let m = blocked_reason(
-                cs,
-                &format!("the {what}'s {cell_m} m search cell grown by the robot radius"),
-            ) + " (try a smaller cell_size_m)";
-            let e = if is_start {
-                PlanError::StartBlocked(m)
-            } else {
-                PlanError::GoalBlocked(m)
-            };
-            return Err((e, 0));
+        if let Some(by) = Obstruction::of(cs, req.allow_unknown) {
+            let region = BlockedRegion::SearchCell { cell_m };
+            return Err((blocked(is_start, Blocked { region, by }), 0));
         }
         cells[k] = c;
     }
@@ -356,16 +407,10 @@ pub fn plan(map: &OccupancyMap, req: &PlanRequest) -> Result<Plan, PlanFailure> 
 
     // Start and goal: the robot's own box must be free.
     for (is_start, p) in [(true, req.start.position_m), (false, req.goal.position_m)] {
-        let what = if is_start { "start" } else { "goal" };
         let robot = probe.state(&Aabb::around(p, r));
-        if !(robot == BoxState::Free || (robot == BoxState::Unknown && req.allow_unknown)) {
-            let m = blocked_reason(robot, &format!("the robot's box at the {what}"));
-            let e = if is_start {
-                PlanError::StartBlocked(m)
-            } else {
-                PlanError::GoalBlocked(m)
-            };
-            return Err(fail(e, stats));
+        if let Some(by) = Obstruction::of(robot, req.allow_unknown) {
+            let region = BlockedRegion::Robot;
+            return Err(fail(blocked(is_start, Blocked { region, by }), stats));
         }
     }
 
@@ -461,7 +506,7 @@ pub fn plan(map: &OccupancyMap, req: &PlanRequest) -> Result<Plan, PlanFailure> 
         Err(e) => {
             let pe = match e {
                 TrajectoryError::DeadlineExceeded => PlanError::DeadlineExceeded { phase: "qp" },
-                other => PlanError::TrajectoryInfeasible(other.to_string()),
+                other => PlanError::TrajectoryInfeasible(other),
             };
             return Err(fail(pe, stats));
         }
@@ -524,4 +569,32 @@ pub fn plan(map: &OccupancyMap, req: &PlanRequest) -> Result<Plan, PlanFailure> 
         length_m,
         stats,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn blocked_errors_say_which_box_and_why() {
+        let robot = Blocked {
+            region: BlockedRegion::Robot,
+            by: Obstruction::Occupied,
+        };
+        assert_eq!(
+            PlanError::StartBlocked(robot).to_string(),
+            "start is blocked: the robot's box at the start overlaps an obstacle"
+        );
+        let cell = Blocked {
+            region: BlockedRegion::SearchCell { cell_m: 0.2 },
+            by: Obstruction::Unknown,
+        };
+        assert_eq!(
+            PlanError::GoalBlocked(cell).to_string(),
+            "goal is blocked: the goal's 0.2 m search cell grown by the robot radius reaches \
+             into unknown space (or outside the map) (try a smaller cell_size_m)"
+        );
+        assert_eq!(Obstruction::of(BoxState::Unknown, true), None);
+        assert_eq!(Obstruction::of(BoxState::Free, false), None);
+    }
 }

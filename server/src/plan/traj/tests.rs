@@ -157,8 +157,11 @@ fn check(req: &TrajectoryRequest<'_>, traj: &Trajectory, stats: &TrajectoryStats
             "{label}: joint {s} {a:?} {b:?}"
         );
     }
-    let first = traj.eval(0.0);
-    let last = traj.eval(traj.duration_s());
+    let at = |t: f64| {
+        traj.eval(t)
+            .unwrap_or_else(|| panic!("{label}: empty trajectory"))
+    };
+    let (first, last) = (at(0.0), at(traj.duration_s()));
     for (x, st, what) in [(first, &req.start, "start"), (last, &req.goal, "goal")] {
         assert!(
             close(x.position_m, st.position_m, CONTINUITY_TOL),
