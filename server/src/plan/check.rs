@@ -1,5 +1,5 @@
-//! The final check, the planner's last phase: the trajectory, sampled densely, against its corridor,
-//! the map and the limits. Nothing that fails here is returned as a plan.
+//! The final check, the planner's last phase: the trajectory, sampled densely, against its
+//! corridor, the map and the limits. Nothing that fails here is returned as a plan.
 
 use super::bezier::derivative_control_points;
 use super::probe::Probe;

@@ -1,6 +1,6 @@
-//! Corridor inflation, the planner's second phase: each kept path cell grows, face by face, into the
-//! largest free axis-aligned box within a size limit, by binary search over the face
-//! offset with box queries.
+//! Corridor inflation, the planner's second phase: each kept path cell grows, face by face,
+//! into the largest free axis-aligned box within a size limit, by binary search over the
+//! face offset with box queries.
 //!
 //! Corridor boxes are free space: the robot, an axis-aligned cube of half edge `r`, may be
 //! anywhere inside one, so its centre may be anywhere in the box shrunk by `r`. A new box

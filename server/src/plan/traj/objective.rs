@@ -27,7 +27,7 @@ pub(super) fn objective_matrix(n: usize, k: usize, durations_s: &[f64]) -> CscMa
     let max_diag = (0..width).fold(0.0f64, |m, i| m.max(h[(i, i)]));
     let w_max = weights.iter().fold(0.0f64, |m, w| m.max(*w));
     let norm_main = 1.0 / (max_diag * w_max).max(f64::MIN_POSITIVE);
-    // Snap only: a faint jerk term makes the minimiser unique (module docs).
+    // Snap only: a faint jerk term makes the minimiser unique (see `traj`'s docs).
     let reg = (k == 4).then(|| {
         let h3 = bezier::derivative_energy_hessian(n, 3);
         let w3: Vec<f64> = durations_s.iter().map(|t| t.powi(-5)).collect();

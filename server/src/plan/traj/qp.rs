@@ -72,7 +72,7 @@ pub(super) struct Qp {
 }
 
 impl Qp {
-    /// Builds the QPs of `layout` (module docs; `A x + s = b`, equalities first).
+    /// Builds the QPs of `layout` (the [formulation](super); `A x + s = b`, equalities first).
     pub(super) fn new(req: &TrajectoryRequest<'_>, layout: &Layout) -> Qp {
         let n = req.degree;
         let nf = n as f64;

@@ -67,7 +67,7 @@ impl Trapezoid {
 }
 
 /// Durations per box from a trapezoidal profile along the polyline start → overlap centres →
-/// goal (see the [module docs](super)).
+/// goal (see the [formulation](super)).
 pub(super) fn allocate_durations(req: &TrajectoryRequest<'_>) -> Vec<f64> {
     let mut waypoints = Vec::with_capacity(req.boxes.len() + 1);
     waypoints.push(req.start.position_m);

@@ -12,11 +12,15 @@ pub(super) const LIMIT_REL_TOL: f64 = 1e-6;
 /// `CONTINUITY_TOL * (1 + limit)` for velocity and acceleration.
 pub(super) const CONTINUITY_TOL: f64 = 1e-6;
 
+/// Why a solution failed verification: a control point outside its box (the next attempt
+/// shrinks the QP's boxes further) or any other check, with the first check that failed.
 pub(super) enum Failure {
     Box(String),
     Other(String),
 }
 
+/// Checks `traj` against `layout`'s boxes, the Euclidean limits (on the derivative control
+/// points, which bounds the whole curve), the boundary states and continuity at joints.
 pub(super) fn verify(
     req: &TrajectoryRequest<'_>,
     layout: &Layout,
