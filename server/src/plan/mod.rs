@@ -131,7 +131,11 @@ mod planner;
 mod probe;
 pub mod traj;
 mod types;
+#[cfg(any(test, feature = "test-support"))]
+#[doc(hidden)]
 pub mod worlds;
 
-pub use planner::{plan, Plan, PlanError, PlanFailure, PlanRequest, PlanStats};
+pub use planner::{
+    plan, Blocked, BlockedRegion, Obstruction, Plan, PlanError, PlanFailure, PlanRequest, PlanStats,
+};
 pub use types::{Aabb, Objective, Sample, Segment, State, Trajectory};
