@@ -220,6 +220,7 @@ impl MapServer {
         m.update_bricks_set_aside
             .fetch_add(update.set_aside() as u64, Relaxed);
         m.map_version.fetch_max(version, Relaxed);
+        m.frames_walked(update.walk()).fetch_add(1, Relaxed);
         self.walkers.keep(walker, update);
         if let Some(snapshots) = &self.snapshots {
             snapshots.if_due(version);

@@ -24,7 +24,7 @@ use hyper::{Method, Request, Response, StatusCode};
 use hyper_util::rt::{TokioIo, TokioTimer};
 use tokio::net::TcpListener;
 
-use crate::map::MapStats;
+use crate::map::{MapStats, RayWalk};
 
 /// Upper bounds of the latency buckets, seconds (`+Inf` is implied).
 const BUCKETS_S: [f64; 12] = [
@@ -84,6 +84,9 @@ pub(crate) struct Metrics {
     /// unchanged (so the apply step skipped them).
     pub(crate) update_bricks: AtomicU64,
     pub(crate) update_bricks_set_aside: AtomicU64,
+    /// Frames walked by each walk, in [`RayWalk::ALL`]'s order: the one configured, or the
+    /// scalar walk for a frame too wide for its lanes.
+    pub(crate) frames_walked: [AtomicU64; 3],
     /// Walking a frame's rays and building its update (no lock held), then finding the
     /// bricks it leaves unchanged (short read-lock holds).
     pub(crate) insert: Histogram,
@@ -108,6 +111,15 @@ pub(crate) struct Metrics {
 }
 
 impl Metrics {
+    /// The counter of frames walked by `walk`.
+    pub(crate) fn frames_walked(&self, walk: RayWalk) -> &AtomicU64 {
+        &self.frames_walked[match walk {
+            RayWalk::Scalar => 0,
+            RayWalk::Lanes4 => 1,
+            RayWalk::Lanes8 => 2,
+        }]
+    }
+
     /// Sets the node and memory gauges from statistics computed anyway.
     pub(crate) fn set_stats(&self, stats: &MapStats) {
         self.map_nodes.store(stats.nodes, Ordering::Relaxed);
@@ -160,6 +172,15 @@ impl Metrics {
             "Bricks of those found unchanged before the write lock (the apply step skips them unless they changed since).",
             &self.update_bricks_set_aside,
         );
+        let _ = writeln!(
+            out,
+            "# HELP canopy_frames_walked_total Frames whose rays were walked, by walk (scalar, lanes4, lanes8).\n\
+             # TYPE canopy_frames_walked_total counter"
+        );
+        for (walk, n) in RayWalk::ALL.iter().zip(&self.frames_walked) {
+            let n = n.load(Ordering::Relaxed);
+            let _ = writeln!(out, "canopy_frames_walked_total{{walk=\"{walk}\"}} {n}");
+        }
         histogram(
             &mut out,
             "canopy_insert_seconds",

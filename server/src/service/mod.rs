@@ -33,6 +33,7 @@ use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::Duration;
 
+use canopy_client::error_chain;
 use canopy_proto::v1::map_service_server::MapServiceServer;
 use canopy_proto::v1::planner_service_server::PlannerServiceServer;
 use tonic::server::NamedService;
@@ -421,19 +422,4 @@ async fn set_health(health: &HealthReporter, status: ServingStatus, overall: boo
     if overall {
         health.set_service_status("", status).await;
     }
-}
-
-/// An error and its causes, joined with `: ` (tonic's own message is only "transport error").
-fn error_chain(err: &(dyn std::error::Error + 'static)) -> String {
-    let mut out = err.to_string();
-    let mut cause = err.source();
-    while let Some(e) = cause {
-        let text = e.to_string();
-        if !out.ends_with(&text) {
-            out.push_str(": ");
-            out.push_str(&text);
-        }
-        cause = e.source();
-    }
-    out
 }

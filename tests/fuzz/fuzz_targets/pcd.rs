@@ -2,7 +2,7 @@
 //! LZF decompressor on its own (output length from the first two bytes).
 #![no_main]
 
-use canopy_client::recording::pcd::{lzf_decompress, read_pcd};
+use canopy_client::recording::{lzf, pcd::read_pcd};
 use libfuzzer_sys::fuzz_target;
 
 fuzz_target!(|data: &[u8]| {
@@ -14,7 +14,7 @@ fuzz_target!(|data: &[u8]| {
     }
     if let [a, b, rest @ ..] = data {
         let out_len = usize::from(u16::from_le_bytes([*a, *b]));
-        if let Ok(out) = lzf_decompress(rest, out_len) {
+        if let Ok(out) = lzf::decompress(rest, out_len) {
             assert_eq!(out.len(), out_len);
         }
     }

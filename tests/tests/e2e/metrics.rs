@@ -11,7 +11,7 @@ use tokio::io::{AsyncReadExt as _, AsyncWriteExt as _};
 use crate::service::{bounded, ingest, v3, world_frame, Server};
 
 /// Sends one request and returns the status line and the body.
-async fn get(addr: std::net::SocketAddr, path: &str) -> (String, String) {
+pub(crate) async fn get(addr: std::net::SocketAddr, path: &str) -> (String, String) {
     let mut stream = tokio::net::TcpStream::connect(addr).await.unwrap();
     let request = format!("GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n");
     stream.write_all(request.as_bytes()).await.unwrap();
@@ -23,7 +23,7 @@ async fn get(addr: std::net::SocketAddr, path: &str) -> (String, String) {
 }
 
 /// Sample lines (`name{labels} value`) by series.
-fn samples(body: &str) -> HashMap<String, f64> {
+pub(crate) fn samples(body: &str) -> HashMap<String, f64> {
     body.lines()
         .filter(|l| !l.starts_with('#') && !l.is_empty())
         .map(|l| {

@@ -5,6 +5,7 @@
 use std::collections::BTreeSet;
 use std::future::Future;
 use std::net::SocketAddr;
+use std::sync::Arc;
 use std::time::Duration;
 
 use canopy_client::recording::{self, Pose};
@@ -409,8 +410,8 @@ async fn serial_ingest_matches_engine() {
 }
 
 /// A server told to walk rays one at a time, four or eight at a time (`--ray-walk`) serves
-/// the engine's map, for sensor-frame and world-frame frames. A walk the CPU lacks is
-/// refused by `serve` (and reported as skipped here).
+/// the engine's map, for sensor-frame and world-frame frames, and its metrics say that walk
+/// walked every frame. A walk the CPU lacks is refused by `serve` (and reported as skipped).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn every_ray_walk_serves_the_engines_map() {
     bounded(async {
@@ -438,8 +439,11 @@ async fn every_ray_walk_serves_the_engines_map() {
                 );
                 continue;
             }
+            let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+            let metrics_addr = listener.local_addr().unwrap();
             let server = Server::start(ServiceConfig {
                 ray_walk,
+                metrics_listener: Some(Arc::new(listener)),
                 ..ServiceConfig::default()
             })
             .await;
@@ -449,6 +453,16 @@ async fn every_ray_walk_serves_the_engines_map() {
                 end.is_none() && acks.len() == frames.len(),
                 "{ray_walk:?}: {end:?}"
             );
+            let (_, body) = crate::metrics::get(metrics_addr, "/metrics").await;
+            let walked = crate::metrics::samples(&body);
+            for walk in RayWalk::ALL {
+                let n = walked[&format!("canopy_frames_walked_total{{walk=\"{walk}\"}}")];
+                let expected = if walk == ray_walk { frames.len() } else { 0 };
+                assert_eq!(
+                    n, expected as f64,
+                    "asked for {ray_walk}: {n} frames by {walk}"
+                );
+            }
             assert!(
                 export(&mut client, pb::MapFormat::Ot).await == ot(&engine),
                 "{ray_walk:?}: the served map differs from the engine's"
