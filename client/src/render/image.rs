@@ -24,9 +24,10 @@ pub struct Image {
     /// The world axes (0 x, 1 y, 2 z) of the columns and of the rows: `[0, 1]` in a top
     /// view, `[0, 2]` or `[1, 2]` in a side view.
     pub axes: [usize; 2],
-    /// Heights (metres) mapped to the two ends of the colour ramp ([`RAMP_LOW_QUANTILE`](super::RAMP_LOW_QUANTILE)
-    /// and [`RAMP_HIGH_QUANTILE`](super::RAMP_HIGH_QUANTILE) of the occupied leaf centres), in a top or side view with
-    /// occupied leaves; `None` otherwise.
+    /// Heights (metres) mapped to the two ends of the colour ramp
+    /// ([`RAMP_LOW_QUANTILE`](super::RAMP_LOW_QUANTILE) and
+    /// [`RAMP_HIGH_QUANTILE`](super::RAMP_HIGH_QUANTILE) of the occupied leaf centres), in a top or
+    /// side view with occupied leaves; `None` otherwise.
     pub z_range_m: Option<(f64, f64)>,
 }
 

@@ -51,7 +51,8 @@ async fn serve_world(world: &World) -> (Server, MapClient) {
     (server, client)
 }
 
-/// Everything the planner docs (`canopy_server::plan`) promise of a plan, checked from the reply and `QueryBoxes`.
+/// Everything the planner docs (`canopy_server::plan`) promise of a plan, checked from the reply
+/// and `QueryBoxes`.
 async fn assert_valid_plan(client: &MapClient, req: &PlanRequest, p: &PlanReply, what: &str) {
     assert_eq!(p.status, PlanStatus::Success, "{what}: {}", p.message);
     let r = req.robot_radius_m;
