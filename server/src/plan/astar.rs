@@ -443,6 +443,7 @@ mod tests {
     use super::*;
     use crate::map::OccupancyMap;
     use crate::plan::worlds::SplitMix64;
+    use crate::plan::UnknownSpace;
 
     /// Dijkstra over the same graph (same moves, same passability), no heuristic.
     fn dijkstra(
@@ -542,7 +543,7 @@ mod tests {
                 node_budget: 1_000_000,
                 deadline: None,
             };
-            let mut probe = Probe::new(&map, false);
+            let mut probe = Probe::new(&map, UnknownSpace::Blocked);
             let found = search(&grid, s, g, &limits, 0.1, &mut probe);
             let reference = dijkstra(&grid, s, g, &volume, 0.1, &mut probe);
             match (found, reference) {

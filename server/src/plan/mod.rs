@@ -138,4 +138,4 @@ pub mod worlds;
 pub use planner::{
     plan, Blocked, BlockedRegion, Obstruction, Plan, PlanError, PlanFailure, PlanRequest, PlanStats,
 };
-pub use types::{Aabb, Objective, Sample, Segment, State, Trajectory};
+pub use types::{Aabb, Objective, Sample, Segment, State, Trajectory, UnknownSpace};

@@ -9,7 +9,7 @@ use super::check::{self, CheckSpec};
 use super::corridor::{self, CorridorLimits};
 use super::probe::Probe;
 use super::traj::{self, TrajectoryError, TrajectoryRequest};
-use super::types::{Aabb, Objective, Sample, State, Trajectory};
+use super::types::{Aabb, Objective, Sample, State, Trajectory, UnknownSpace};
 
 /// What to plan. [`PlanRequest::new`] fills in the documented defaults.
 #[derive(Debug, Clone, PartialEq)]
@@ -29,8 +29,9 @@ pub struct PlanRequest {
     /// A* cell edge, metres; `None`: two voxels, with a first pass on cells three times
     /// as large (the fine grid is searched only where the coarse one finds no way).
     pub cell_size_m: Option<f64>,
-    /// Whether unknown space counts as free. Default false (unknown blocks).
-    pub allow_unknown: bool,
+    /// Whether the robot may move through unknown space. Default
+    /// [`UnknownSpace::Blocked`].
+    pub unknown_space: UnknownSpace,
     /// Region the search, the corridor and the trajectory stay in; `None`: the box around
     /// start and goal grown by half their distance (at least 5 m) on every side.
     pub bounds: Option<Aabb>,
@@ -61,7 +62,7 @@ impl PlanRequest {
             v_max_mps: 2.0,
             a_max_mps2: 2.0,
             cell_size_m: None,
-            allow_unknown: false,
+            unknown_space: UnknownSpace::Blocked,
             bounds: None,
             node_budget: 500_000,
             deadline: None,
@@ -169,12 +170,11 @@ pub enum Obstruction {
 
 impl Obstruction {
     /// What blocks a box in state `state`; `None` when the robot may be there.
-    fn of(state: BoxState, allow_unknown: bool) -> Option<Obstruction> {
-        match state {
-            BoxState::Free => None,
-            BoxState::Unknown if allow_unknown => None,
-            BoxState::Unknown => Some(Obstruction::Unknown),
-            BoxState::Occupied => Some(Obstruction::Occupied),
+    fn of(state: BoxState, unknown_space: UnknownSpace) -> Option<Obstruction> {
+        match (state, unknown_space) {
+            (BoxState::Free, _) | (BoxState::Unknown, UnknownSpace::Traversable) => None,
+            (BoxState::Unknown, UnknownSpace::Blocked) => Some(Obstruction::Unknown),
+            (BoxState::Occupied, _) => Some(Obstruction::Occupied),
         }
     }
 }
@@ -357,7 +357,7 @@ fn search_cells(
             (PlanError::InvalidRequest { field, reason }, 0)
         })?;
         let cs = probe.state(&grid.cell_box(c).inflated(r));
-        if let Some(by) = Obstruction::of(cs, req.allow_unknown) {
+        if let Some(by) = Obstruction::of(cs, req.unknown_space) {
             let region = BlockedRegion::SearchCell { cell_m };
             return Err((blocked(is_start, Blocked { region, by }), 0));
         }
@@ -403,12 +403,12 @@ pub fn plan(map: &OccupancyMap, req: &PlanRequest) -> Result<Plan, PlanFailure> 
     let (cell_m, bounds) = validate(map, req).map_err(|e| fail(e, stats))?;
     let deadline = req.deadline.map(|d| t_start + d);
     let r = req.robot_radius_m;
-    let mut probe = Probe::new(map, req.allow_unknown);
+    let mut probe = Probe::new(map, req.unknown_space);
 
     // Start and goal: the robot's own box must be free.
     for (is_start, p) in [(true, req.start.position_m), (false, req.goal.position_m)] {
         let robot = probe.state(&Aabb::around(p, r));
-        if let Some(by) = Obstruction::of(robot, req.allow_unknown) {
+        if let Some(by) = Obstruction::of(robot, req.unknown_space) {
             let region = BlockedRegion::Robot;
             return Err(fail(blocked(is_start, Blocked { region, by }), stats));
         }
@@ -594,7 +594,10 @@ mod tests {
             "goal is blocked: the goal's 0.2 m search cell grown by the robot radius reaches \
              into unknown space (or outside the map) (try a smaller cell_size_m)"
         );
-        assert_eq!(Obstruction::of(BoxState::Unknown, true), None);
-        assert_eq!(Obstruction::of(BoxState::Free, false), None);
+        assert_eq!(
+            Obstruction::of(BoxState::Unknown, UnknownSpace::Traversable),
+            None
+        );
+        assert_eq!(Obstruction::of(BoxState::Free, UnknownSpace::Blocked), None);
     }
 }

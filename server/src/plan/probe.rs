@@ -5,22 +5,22 @@ use std::time::{Duration, Instant};
 
 use crate::map::{BoxState, OccupancyMap};
 
-use super::types::Aabb;
+use super::types::{Aabb, UnknownSpace};
 
 /// Answers "is this box free?" from the map and keeps the count and time of the queries.
 #[derive(Debug)]
 pub(crate) struct Probe<'a> {
     map: &'a OccupancyMap,
-    allow_unknown: bool,
+    unknown_space: UnknownSpace,
     pub queries: u64,
     pub query_time: Duration,
 }
 
 impl<'a> Probe<'a> {
-    pub fn new(map: &'a OccupancyMap, allow_unknown: bool) -> Probe<'a> {
+    pub fn new(map: &'a OccupancyMap, unknown_space: UnknownSpace) -> Probe<'a> {
         Probe {
             map,
-            allow_unknown,
+            unknown_space,
             queries: 0,
             query_time: Duration::ZERO,
         }
@@ -40,10 +40,9 @@ impl<'a> Probe<'a> {
 
     /// Whether the box may be flown through: free, or unknown when unknown space is allowed.
     pub fn is_free(&mut self, b: &Aabb) -> bool {
-        match self.state(b) {
-            BoxState::Free => true,
-            BoxState::Unknown => self.allow_unknown,
-            BoxState::Occupied => false,
+        match (self.state(b), self.unknown_space) {
+            (BoxState::Free, _) | (BoxState::Unknown, UnknownSpace::Traversable) => true,
+            (BoxState::Unknown, UnknownSpace::Blocked) | (BoxState::Occupied, _) => false,
         }
     }
 

@@ -5,7 +5,9 @@
 use canopy_server::map::{BoxState, InsertMode, OccupancyMap, Scan};
 use canopy_server::plan::bezier::evaluate;
 use canopy_server::plan::worlds::{forest, forest_is_solvable, walls_with_doors, World};
-use canopy_server::plan::{plan, Aabb, Objective, Plan, PlanError, PlanRequest, State};
+use canopy_server::plan::{
+    plan, Aabb, Objective, Plan, PlanError, PlanRequest, State, UnknownSpace,
+};
 
 const RES: f64 = 0.1;
 
@@ -251,7 +253,7 @@ fn failures_are_the_right_ones() {
     // Allowing unknown space does not open a way through a wall, only around through
     // unknown space outside the hall.
     let mut req = request(&w);
-    req.allow_unknown = true;
+    req.unknown_space = UnknownSpace::Traversable;
     match plan(&sealed, &req) {
         Ok(p) => {
             for s in &p.samples {

@@ -10,6 +10,7 @@ use tonic::Status;
 use super::{box_m, invalid, pb_vec3, required, vec3, Member};
 use crate::plan::{
     Aabb, Objective, Plan, PlanFailure, PlanRequest, PlanStats, Sample, Segment, State, Trajectory,
+    UnknownSpace,
 };
 use crate::service::status;
 
@@ -140,6 +141,10 @@ pub(crate) fn plan_request(r: pb::PlanRequest) -> Result<PlanRequest, Status> {
             ))
         }
     };
+    let unknown_space = match allow_unknown {
+        false => UnknownSpace::Blocked,
+        true => UnknownSpace::Traversable,
+    };
     Ok(PlanRequest {
         start,
         goal,
@@ -147,7 +152,7 @@ pub(crate) fn plan_request(r: pb::PlanRequest) -> Result<PlanRequest, Status> {
         v_max_mps: positive(v_max_mps, "v_max_mps")?,
         a_max_mps2: positive(a_max_mps2, "a_max_mps2")?,
         cell_size_m: positive_or_default(cell_size_m, "cell_size_m")?,
-        allow_unknown,
+        unknown_space,
         bounds,
         node_budget,
         deadline: (deadline_ms != 0).then(|| Duration::from_millis(u64::from(deadline_ms))),
