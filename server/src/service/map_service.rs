@@ -365,8 +365,7 @@ fn matching_leaves(map: &OccupancyMap, q: &convert::LeavesQuery) -> Result<Vec<L
     let model = *map.model();
     let mut leaves = Vec::new();
     map.visit_leaves(q.min_m, q.max_m, q.max_depth, |l| {
-        let occupied = model.is_occupied(l.logodds);
-        if (occupied && q.include_occupied) || (!occupied && q.include_free) {
+        if q.states.includes(model.is_occupied(l.logodds)) {
             leaves.push(*l);
         }
     })

@@ -17,6 +17,7 @@ pub(crate) struct RayCast {
     pub direction: [f32; 3],
     /// Finite, > 0.
     pub max_range_m: f64,
+    /// Walk through unknown voxels (the engine's `cast_ray` flag).
     pub ignore_unknown: bool,
 }
 
@@ -54,13 +55,31 @@ pub(crate) const DEFAULT_LEAF_BATCH: usize = 4096;
 /// The largest batch a client may ask for (about 3 MB encoded).
 pub(crate) const MAX_LEAF_BATCH: usize = 65_536;
 
+/// Which leaves a `StreamLeaves` request asks for: at least one of the two states.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum LeafStates {
+    Occupied,
+    Free,
+    All,
+}
+
+impl LeafStates {
+    /// Whether a leaf that is occupied (`occupied`) or free (`!occupied`) is asked for.
+    pub fn includes(self, occupied: bool) -> bool {
+        match self {
+            LeafStates::Occupied => occupied,
+            LeafStates::Free => !occupied,
+            LeafStates::All => true,
+        }
+    }
+}
+
 /// A validated `StreamLeaves` request.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) struct LeavesQuery {
     pub min_m: [f64; 3],
     pub max_m: [f64; 3],
-    pub include_free: bool,
-    pub include_occupied: bool,
+    pub states: LeafStates,
     /// `None`: voxel level.
     pub max_depth: Option<u32>,
     pub batch: usize,
@@ -75,12 +94,17 @@ pub(crate) fn leaves_query(r: pb::StreamLeavesRequest) -> Result<LeavesQuery, St
         batch_size,
     } = r;
     let (min_m, max_m) = box_m(r#box, "box")?;
-    if !include_free && !include_occupied {
-        return Err(invalid(
-            "include_free",
-            "include_free and include_occupied are both false: nothing to stream",
-        ));
-    }
+    let states = match (include_free, include_occupied) {
+        (false, true) => LeafStates::Occupied,
+        (true, false) => LeafStates::Free,
+        (true, true) => LeafStates::All,
+        (false, false) => {
+            return Err(invalid(
+                "include_free",
+                "include_free and include_occupied are both false: nothing to stream",
+            ))
+        }
+    };
     let batch = match batch_size as usize {
         0 => DEFAULT_LEAF_BATCH,
         n if n <= MAX_LEAF_BATCH => n,
@@ -94,8 +118,7 @@ pub(crate) fn leaves_query(r: pb::StreamLeavesRequest) -> Result<LeavesQuery, St
     Ok(LeavesQuery {
         min_m,
         max_m,
-        include_free,
-        include_occupied,
+        states,
         max_depth: (max_depth != 0).then_some(max_depth),
         batch,
     })
