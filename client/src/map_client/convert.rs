@@ -116,6 +116,58 @@ impl fmt::Display for Occupancy {
     }
 }
 
+/// How unknown space (never observed, or outside the map) is treated: by a ray
+/// ([`Ray::unknown_space`](super::Ray::unknown_space)) and by the planner
+/// ([`PlanRequest::unknown_space`](super::PlanRequest::unknown_space)).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub enum UnknownSpace {
+    /// Unknown space blocks like an obstacle: a ray stops at the first unknown voxel and
+    /// reports it ([`RayResult::Unknown`](super::RayResult::Unknown)); a plan keeps to
+    /// known free space. The default.
+    #[default]
+    Blocked,
+    /// Unknown space is passed through: a ray stops only at an occupied voxel; a plan may
+    /// go through unknown space (optimistic: it may meet an obstacle no scan has seen).
+    Traversable,
+}
+
+impl UnknownSpace {
+    /// The wire value: the bool `Ray.ignore_unknown` and `PlanRequest.allow_unknown`,
+    /// `true` for [`UnknownSpace::Traversable`].
+    #[must_use]
+    pub fn to_proto(self) -> bool {
+        match self {
+            UnknownSpace::Blocked => false,
+            UnknownSpace::Traversable => true,
+        }
+    }
+}
+
+/// Which leaves [`MapClient::stream_leaves`](super::MapClient::stream_leaves) returns, by
+/// state (a leaf is known, so it is free or occupied).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub enum LeafStates {
+    /// Occupied leaves only: the obstacles. The default.
+    #[default]
+    Occupied,
+    /// Free leaves only.
+    Free,
+    /// Occupied and free leaves: all the known space.
+    All,
+}
+
+impl LeafStates {
+    /// The wire value: `StreamLeavesRequest`'s `(include_free, include_occupied)`.
+    #[must_use]
+    pub fn to_proto(self) -> (bool, bool) {
+        match self {
+            LeafStates::Occupied => (false, true),
+            LeafStates::Free => (true, false),
+            LeafStates::All => (true, true),
+        }
+    }
+}
+
 /// OctoMap's two file formats.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum MapFormat {

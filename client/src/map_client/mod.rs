@@ -33,8 +33,8 @@ pub use auth::{AttachToken, BearerToken, ConnectOptions, TokenError, AUTHORIZATI
 
 pub use convert::{
     box_from_proto, box_to_proto, frame_from_proto, frame_to_proto, pack_points, pose_from_proto,
-    pose_to_proto, unpack_points, vec3_from_proto, vec3_to_proto, ConvertError, MapFormat,
-    Occupancy, BYTES_PER_POINT,
+    pose_to_proto, unpack_points, vec3_from_proto, vec3_to_proto, ConvertError, LeafStates,
+    MapFormat, Occupancy, UnknownSpace, BYTES_PER_POINT,
 };
 pub use error::{error_chain, ClientError, Result};
 pub use ingest::{
@@ -85,14 +85,15 @@ pub struct Ray {
     pub direction_world: [f64; 3],
     /// How far to look, metres; must be positive and finite.
     pub max_range_m: f64,
-    /// Walk through unknown voxels instead of stopping at the first one.
-    pub ignore_unknown: bool,
+    /// Whether the ray stops at the first unknown voxel ([`UnknownSpace::Blocked`]) or
+    /// walks through unknown voxels ([`UnknownSpace::Traversable`]).
+    pub unknown_space: UnknownSpace,
 }
 
 /// What a ray found ([`MapClient::cast_rays`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum RayResult {
-    /// Nothing occupied (and, unless ignored, nothing unknown) within range.
+    /// Nothing occupied (and, with [`UnknownSpace::Blocked`], nothing unknown) within range.
     Clear,
     /// The first occupied voxel on the ray.
     Occupied {
@@ -165,10 +166,8 @@ impl TryFrom<pb::MapInfo> for MapInfo {
 /// Which leaves [`MapClient::stream_leaves`] returns.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct LeafFilter {
-    /// Return free leaves (default `false`).
-    pub include_free: bool,
-    /// Return occupied leaves (default `true`).
-    pub include_occupied: bool,
+    /// Free leaves, occupied leaves or both (default [`LeafStates::Occupied`]).
+    pub states: LeafStates,
     /// Report nodes at this depth as leaves (coarser output, fewer leaves); `None` (the
     /// default): voxel level.
     pub coarsest_depth: Option<u32>,
@@ -177,8 +176,7 @@ pub struct LeafFilter {
 impl Default for LeafFilter {
     fn default() -> Self {
         LeafFilter {
-            include_free: false,
-            include_occupied: true,
+            states: LeafStates::Occupied,
             coarsest_depth: None,
         }
     }
@@ -485,7 +483,7 @@ impl MapClient {
                     origin_world_m: Some(vec3_to_proto(r.origin_world_m)),
                     direction_world: Some(vec3_to_proto(r.direction_world)),
                     max_range_m: r.max_range_m,
-                    ignore_unknown: r.ignore_unknown,
+                    ignore_unknown: r.unknown_space.to_proto(),
                 })
                 .collect(),
         };
@@ -681,10 +679,10 @@ impl MapClient {
     ) -> Result<u64> {
         const RPC: &str = "StreamLeaves";
         let LeafFilter {
-            include_free,
-            include_occupied,
+            states,
             coarsest_depth,
         } = filter;
+        let (include_free, include_occupied) = states.to_proto();
         let request = pb::StreamLeavesRequest {
             r#box: Some(box_to_proto(box_world_m.0, box_world_m.1)),
             include_free,

@@ -10,7 +10,9 @@ use std::time::Duration;
 use canopy_proto::v1 as pb;
 use serde_json::{json, Value};
 
-use super::convert::{box_from_proto, box_to_proto, vec3_from_proto, vec3_to_proto, ConvertError};
+use super::convert::{
+    box_from_proto, box_to_proto, vec3_from_proto, vec3_to_proto, ConvertError, UnknownSpace,
+};
 use super::error::{ClientError, Result};
 
 /// A box `(min_world_m, max_world_m)`, metres.
@@ -84,8 +86,9 @@ pub struct PlanRequest {
     pub a_max_mps2: f64,
     /// A* cell edge, metres; `None`: the server's (two voxels).
     pub cell_size_m: Option<f64>,
-    /// Let the robot fly through unknown space. Default `false`.
-    pub allow_unknown: bool,
+    /// Whether the robot may move through unknown space. Default [`UnknownSpace::Blocked`]
+    /// (known free space only).
+    pub unknown_space: UnknownSpace,
     /// The region the plan stays in; `None`: the server's (start and goal's box, grown).
     pub bounds_world_m: Option<BoxM>,
     /// Most A* cells expanded; `None`: the server's (500,000).
@@ -113,7 +116,7 @@ impl PlanRequest {
             v_max_mps: 2.0,
             a_max_mps2: 2.0,
             cell_size_m: None,
-            allow_unknown: false,
+            unknown_space: UnknownSpace::Blocked,
             bounds_world_m: None,
             node_budget: None,
             deadline: None,
@@ -138,7 +141,7 @@ impl PlanRequest {
             v_max_mps,
             a_max_mps2,
             cell_size_m,
-            allow_unknown,
+            unknown_space,
             bounds_world_m,
             node_budget,
             deadline,
@@ -186,7 +189,7 @@ impl PlanRequest {
             v_max_mps: *v_max_mps,
             a_max_mps2: *a_max_mps2,
             cell_size_m: not_zero(*cell_size_m, "cell_size_m")?,
-            allow_unknown: *allow_unknown,
+            allow_unknown: unknown_space.to_proto(),
             bounds_world: bounds_world_m.map(|(lo, hi)| box_to_proto(lo, hi)),
             node_budget: not_zero(*node_budget, "node_budget")?,
             deadline_ms,

@@ -56,7 +56,7 @@ fn io_error(e: png::EncodingError) -> io::Error {
 mod tests {
     use super::*;
     use crate::render::view::tests::leaf;
-    use crate::render::{render_top_view, RenderOptions};
+    use crate::render::{render_top_view, FreeSpace, RenderOptions};
 
     /// Decodes a PNG with the `png` crate, palette expanded: (width, height, RGB bytes).
     fn decode_png(bytes: &[u8]) -> (u32, u32, Vec<u8>) {
@@ -87,7 +87,7 @@ mod tests {
         }
         let options = RenderOptions {
             pixel_m: Some(1.0),
-            include_free: true,
+            free_space: FreeSpace::Shown,
             ..RenderOptions::default()
         };
         let image = render_top_view(&leaves, bounds, &options);

@@ -1,9 +1,9 @@
 //! Pictures of a map on a server: the pixel edge and the tree depth to stream its leaves at,
 //! and [`render_map`], which fetches them and draws the top view.
 
-use super::{render_top_view, Image, RenderOptions};
+use super::{render_top_view, FreeSpace, Image, RenderOptions};
 use crate::map_client::Result;
-use crate::{Leaf, LeafFilter, MapClient, MapInfo};
+use crate::{Leaf, LeafFilter, LeafStates, MapClient, MapInfo};
 
 /// What [`render_map`] drew.
 #[derive(Debug, Clone, PartialEq)]
@@ -51,8 +51,8 @@ pub fn coarsest_depth_for(pixel_m: f64, resolution_m: f64, tree_depth: u32) -> O
 }
 
 /// Fetches the map's description and its leaves (`StreamLeaves` over the map's bounds, at a
-/// depth chosen by [`coarsest_depth_for`]; free leaves only if `options.include_free`; for a
-/// slice, only a thin layer around the slice height) and draws them with
+/// depth chosen by [`coarsest_depth_for`]; free leaves only if `options.free_space` shows
+/// them; for a slice, only a thin layer around the slice height) and draws them with
 /// [`render_top_view`]. An empty map gives a 1 x 1 white picture.
 ///
 /// # Errors
@@ -76,7 +76,7 @@ pub async fn render_map(client: &MapClient, options: &RenderOptions) -> Result<R
         hi[2] = z + half;
     }
     let (leaves, coarsest_depth) =
-        fetch_leaves(client, &info, (lo, hi), pixel_m, options.include_free).await?;
+        fetch_leaves(client, &info, (lo, hi), pixel_m, options.free_space).await?;
     let options = RenderOptions {
         pixel_m: Some(pixel_m),
         ..*options
@@ -90,20 +90,22 @@ pub async fn render_map(client: &MapClient, options: &RenderOptions) -> Result<R
     })
 }
 
-/// The occupied (and, if `include_free`, free) leaves overlapping `area`, streamed at the
-/// depth [`coarsest_depth_for`] gives for `pixel_m` pictures of the map `info` describes;
-/// and that depth.
+/// The occupied (and, if `free_space` shows them, free) leaves overlapping `area`, streamed
+/// at the depth [`coarsest_depth_for`] gives for `pixel_m` pictures of the map `info`
+/// describes; and that depth.
 pub(super) async fn fetch_leaves(
     client: &MapClient,
     info: &MapInfo,
     area: ([f64; 3], [f64; 3]),
     pixel_m: f64,
-    include_free: bool,
+    free_space: FreeSpace,
 ) -> Result<(Vec<Leaf>, Option<u32>)> {
     let coarsest_depth = coarsest_depth_for(pixel_m, info.resolution_m, info.tree_depth);
     let filter = LeafFilter {
-        include_free,
-        include_occupied: true,
+        states: match free_space {
+            FreeSpace::Hidden => LeafStates::Occupied,
+            FreeSpace::Shown => LeafStates::All,
+        },
         coarsest_depth,
     };
     let leaves = client.stream_leaves(area, filter).await?;

@@ -56,6 +56,18 @@ pub use view::{render_side_view, render_top_view};
 /// Longest image side, pixels, by default.
 pub const DEFAULT_MAX_PX: u32 = 4096;
 
+/// Whether a picture shows free space. Occupied leaves are always drawn and unknown space is
+/// white either way.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub enum FreeSpace {
+    /// Free leaves are not drawn (nor fetched by [`render_map`]): free space looks unknown.
+    /// The default.
+    #[default]
+    Hidden,
+    /// Free leaves are drawn light grey where no occupied leaf is.
+    Shown,
+}
+
 /// How [`render_top_view`] draws.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RenderOptions {
@@ -66,8 +78,8 @@ pub struct RenderOptions {
     /// Draw a horizontal slice at this height (metres, world frame) instead of the top
     /// view: only leaves with `min z <= slice_z_m < min z + size`.
     pub slice_z_m: Option<f64>,
-    /// Draw free leaves (light grey); otherwise free leaves in the input are ignored.
-    pub include_free: bool,
+    /// Whether free leaves are drawn (light grey) or ignored. Default [`FreeSpace::Hidden`].
+    pub free_space: FreeSpace,
     /// Longest side of the image, pixels (at least 1; default [`DEFAULT_MAX_PX`]).
     pub max_px: u32,
 }
@@ -77,7 +89,7 @@ impl Default for RenderOptions {
         RenderOptions {
             pixel_m: None,
             slice_z_m: None,
-            include_free: false,
+            free_space: FreeSpace::Hidden,
             max_px: DEFAULT_MAX_PX,
         }
     }

@@ -209,8 +209,8 @@ pub struct RenderedPlan {
 }
 
 /// Fetches the map's description and the occupied leaves (free ones too if
-/// `options.include_free`) in the area of the picture, and draws the plan over them with
-/// [`render_plan_views`].
+/// `options.free_space` shows them) in the area of the picture, and draws the plan over them
+/// with [`render_plan_views`].
 ///
 /// # Errors
 /// Any error of [`MapClient::info`] or [`MapClient::stream_leaves`].
@@ -232,7 +232,7 @@ pub async fn render_plan(
     });
     let leaves = match area {
         Some(area) => {
-            fetch_leaves(client, &info, area, pixel_m, options.include_free)
+            fetch_leaves(client, &info, area, pixel_m, options.free_space)
                 .await?
                 .0
         }

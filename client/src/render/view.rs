@@ -3,7 +3,7 @@
 use super::palette::{
     palette, ramp_index, FREE, RAMP_HIGH_QUANTILE, RAMP_LOW_QUANTILE, SLICE_OCCUPIED, UNKNOWN,
 };
-use super::{Image, RenderOptions};
+use super::{FreeSpace, Image, RenderOptions};
 use crate::Leaf;
 
 /// The pixel grid of an image being drawn: columns along world axis `axes[0]`, rows
@@ -151,7 +151,11 @@ fn render_view(
         axes,
     };
 
-    let wanted = |l: &&Leaf| finite_leaf(l) && (l.occupied || options.include_free);
+    let free_shown = match options.free_space {
+        FreeSpace::Hidden => false,
+        FreeSpace::Shown => true,
+    };
+    let wanted = |l: &&Leaf| finite_leaf(l) && (l.occupied || free_shown);
     if let Some(z) = options.slice_z_m {
         let mut cells = std::mem::take(&mut image.pixels);
         for leaf in leaves.iter().filter(wanted) {
@@ -251,7 +255,7 @@ pub(crate) mod tests {
         ];
         let options = RenderOptions {
             pixel_m: Some(1.0),
-            include_free: true,
+            free_space: FreeSpace::Shown,
             ..RenderOptions::default()
         };
         let image = render_top_view(&leaves, bounds, &options);
@@ -271,7 +275,7 @@ pub(crate) mod tests {
         assert_eq!(image.rgb(3, 1), Some(FREE_RGB));
         assert_eq!(image.rgb(4, 0), None);
 
-        // Without include_free the free block stays unknown.
+        // With free space hidden the free block stays unknown.
         let image = render_top_view(&leaves, bounds, &RenderOptions::default());
         assert_eq!((image.width, image.height), (4, 2), "pixel = smallest leaf");
         assert_eq!(image.rgb(2, 1), Some(UNKNOWN_RGB));
@@ -289,7 +293,7 @@ pub(crate) mod tests {
         let options = RenderOptions {
             pixel_m: Some(1.0),
             slice_z_m: Some(1.5),
-            include_free: true,
+            free_space: FreeSpace::Shown,
             ..RenderOptions::default()
         };
         let image = render_top_view(&leaves, bounds, &options);

@@ -10,7 +10,8 @@ use std::time::{Duration, Instant};
 use canopy_client::map_client::{frame_from_proto, frame_to_proto, MAX_MESSAGE_BYTES};
 use canopy_client::recording::{Frame, Pose, RecordingError};
 use canopy_client::{
-    ClientError, IngestOptions, LeafFilter, MapClient, MapFormat, Occupancy, Ray, RayResult,
+    ClientError, IngestOptions, LeafFilter, LeafStates, MapClient, MapFormat, Occupancy, Ray,
+    RayResult, UnknownSpace,
 };
 use canopy_proto::v1 as pb;
 use canopy_proto::v1::map_service_server::{MapService, MapServiceServer};
@@ -555,13 +556,13 @@ async fn queries_convert_both_ways() {
         origin_world_m: [0.0; 3],
         direction_world: [1.0, 0.0, 0.0],
         max_range_m: 10.0,
-        ignore_unknown: false,
+        unknown_space: UnknownSpace::Blocked,
     };
     let hits = client
         .cast_rays(&[
             ray,
             Ray {
-                ignore_unknown: true,
+                unknown_space: UnknownSpace::Traversable,
                 ..ray
             },
         ])
@@ -617,6 +618,19 @@ async fn leaves_export_import_reset() {
         .await
         .unwrap();
     assert!(coarse.iter().all(|l| l.depth == 12));
+    // The fake server marks its leaves occupied exactly when the request includes occupied
+    // leaves.
+    let free = client
+        .stream_leaves(
+            ([0.0; 3], [1.0; 3]),
+            LeafFilter {
+                states: LeafStates::Free,
+                ..LeafFilter::default()
+            },
+        )
+        .await
+        .unwrap();
+    assert!(free.iter().all(|l| !l.occupied));
 
     let bytes = client.export(MapFormat::Bt).await.unwrap();
     assert_eq!(bytes, [0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 2, 2, 2, 2, 2]);

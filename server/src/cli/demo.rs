@@ -14,9 +14,10 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context as _, Result};
 use canopy_client::render::plan::{render_plan, PlanOverlay};
-use canopy_client::render::{self, RenderOptions};
-use canopy_client::PlanRequest;
-use canopy_client::{recording, IngestOptions, MapClient, MapFormat, Ray, RayResult};
+use canopy_client::render::{self, FreeSpace, RenderOptions};
+use canopy_client::{
+    recording, IngestOptions, MapClient, MapFormat, PlanRequest, Ray, RayResult, UnknownSpace,
+};
 
 use canopy_server::service::{self, ServiceConfig};
 
@@ -341,7 +342,7 @@ async fn drive(
                 origin_world_m: origin,
                 direction_world: d,
                 max_range_m: range + 1.0,
-                ignore_unknown: false,
+                unknown_space: UnknownSpace::Blocked,
             }
         })
         .filter(|r| r.max_range_m > 1.0 + options.resolution_m)
@@ -412,7 +413,7 @@ async fn drive(
     let png_path = options.out_dir.join("map.png");
     let t = Instant::now();
     let render_options = RenderOptions {
-        include_free: true,
+        free_space: FreeSpace::Shown,
         ..RenderOptions::default()
     };
     let rendered = render::render_map(&client, &render_options).await?;
@@ -468,20 +469,19 @@ async fn plan(
             (range > 3.0).then(|| [origin[0] + d[0] * s, origin[1] + d[1] * s, origin[2]])
         })
         .collect();
-    for allow_unknown in [false, true] {
+    for unknown_space in [UnknownSpace::Blocked, UnknownSpace::Traversable] {
         for goal in &goals {
             let req = PlanRequest {
-                allow_unknown,
+                unknown_space,
                 deadline: Some(Duration::from_secs(2)),
                 ..PlanRequest::new(origin, *goal)
             };
             let t = Instant::now();
             let reply = client.plan(&req).await?;
             let rpc_ms = ms(t.elapsed());
-            let space = if allow_unknown {
-                "known and unknown space"
-            } else {
-                "known free space"
+            let space = match unknown_space {
+                UnknownSpace::Blocked => "known free space",
+                UnknownSpace::Traversable => "known and unknown space",
             };
             if !reply.is_success() {
                 if goal != &goals[0] {

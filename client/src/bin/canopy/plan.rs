@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context as _};
 use canopy_client::render::plan::{render_plan, PlanOverlay};
 use canopy_client::render::{self, RenderOptions};
-use canopy_client::{MapClient, PlanReply, PlanRequest};
+use canopy_client::{MapClient, PlanReply, PlanRequest, UnknownSpace};
 
 use crate::args::{finite_f64, non_negative_f64, positive_f64};
 use crate::ms;
@@ -71,7 +71,10 @@ pub(crate) async fn run(
     request.v_max_mps = args.vmax;
     request.a_max_mps2 = args.amax;
     request.cell_size_m = args.cell;
-    request.allow_unknown = args.allow_unknown;
+    request.unknown_space = match args.allow_unknown {
+        false => UnknownSpace::Blocked,
+        true => UnknownSpace::Traversable,
+    };
     request.deadline = args.deadline_ms.map(Duration::from_millis);
     let start = Instant::now();
     let reply = client.plan(&request).await?;

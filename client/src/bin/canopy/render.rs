@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::Context as _;
-use canopy_client::render::{self, RenderOptions};
+use canopy_client::render::{self, FreeSpace, RenderOptions};
 use canopy_client::MapClient;
 
 use crate::args::{finite_f64, positive_f64};
@@ -41,7 +41,11 @@ pub(crate) async fn run(
     let options = RenderOptions {
         pixel_m: args.pixel,
         slice_z_m: args.slice_z,
-        include_free: args.free || args.slice_z.is_some(),
+        // A slice always shows free space.
+        free_space: match args.free || args.slice_z.is_some() {
+            false => FreeSpace::Hidden,
+            true => FreeSpace::Shown,
+        },
         max_px: args.max_px,
     };
     let start = Instant::now();
