@@ -223,6 +223,20 @@ fn check_box(min: [f64; 3], max: [f64; 3]) -> Result<(), MapError> {
     Ok(())
 }
 
+/// How a ray or a plan treats space the map has never observed (and space outside the map).
+///
+/// Moving through unknown space is optimistic: an obstacle no scan has seen may be there. The
+/// default is the conservative choice.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum UnknownSpace {
+    /// Unknown space blocks like an obstacle: a ray stops there, a plan uses only known free
+    /// space. The default.
+    #[default]
+    Blocked,
+    /// Unknown space is passed through: only occupied space stops a ray or blocks a plan.
+    Traversable,
+}
+
 impl OccupancyMap {
     /// Inclusive key range of the voxels a metric box selects (see the module docs).
     ///
@@ -482,14 +496,15 @@ impl OccupancyMap {
     }
 
     /// Casts a ray from `origin_m` along `direction` and reports the first occupied voxel
-    /// within `max_range_m` (OctoMap `castRay`). Unknown voxels stop the ray unless
-    /// `ignore_unknown`. The origin's own voxel is checked first.
+    /// within `max_range_m` (OctoMap `castRay`). Unknown voxels stop the ray
+    /// ([`UnknownSpace::Blocked`]) or are walked through ([`UnknownSpace::Traversable`],
+    /// OctoMap's `ignoreUnknownCells`). The origin's own voxel is checked first.
     pub fn cast_ray(
         &self,
         origin_m: [f32; 3],
         direction: [f32; 3],
         max_range_m: f64,
-        ignore_unknown: bool,
+        unknown: UnknownSpace,
     ) -> Result<RayHit, MapError> {
         for i in 0..3 {
             for (field, v) in [
@@ -543,7 +558,7 @@ impl OccupancyMap {
                     centre_m,
                     distance_m,
                 }),
-                None if !ignore_unknown => Some(RayHit::Unknown {
+                None if unknown == UnknownSpace::Blocked => Some(RayHit::Unknown {
                     key: k,
                     centre_m,
                     distance_m,

@@ -135,7 +135,8 @@ mod types;
 #[doc(hidden)]
 pub mod worlds;
 
+pub use crate::map::UnknownSpace;
 pub use planner::{
     plan, Blocked, BlockedRegion, Obstruction, Plan, PlanError, PlanFailure, PlanRequest, PlanStats,
 };
-pub use types::{Aabb, Objective, Sample, Segment, State, Trajectory, UnknownSpace};
+pub use types::{Aabb, Objective, Sample, Segment, State, Trajectory};

@@ -9,7 +9,8 @@ use super::check::{self, CheckSpec};
 use super::corridor::{self, CorridorLimits};
 use super::probe::Probe;
 use super::traj::{self, TrajectoryError, TrajectoryRequest};
-use super::types::{Aabb, Objective, Sample, State, Trajectory, UnknownSpace};
+use super::types::{Aabb, Objective, Sample, State, Trajectory};
+use crate::map::UnknownSpace;
 
 /// What to plan. [`PlanRequest::new`] fills in the documented defaults.
 #[derive(Debug, Clone, PartialEq)]

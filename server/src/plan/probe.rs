@@ -5,7 +5,8 @@ use std::time::{Duration, Instant};
 
 use crate::map::{BoxState, OccupancyMap};
 
-use super::types::{Aabb, UnknownSpace};
+use super::types::Aabb;
+use crate::map::UnknownSpace;
 
 /// Answers "is this box free?" from the map and keeps the count and time of the queries.
 #[derive(Debug)]

@@ -94,20 +94,6 @@ pub enum Objective {
     MinimumSnap,
 }
 
-/// How the planner treats space the map has never observed (and space outside the map).
-///
-/// Planning through unknown space is optimistic: the robot may meet an obstacle no scan has
-/// seen. The default is the conservative choice.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub enum UnknownSpace {
-    /// Unknown space blocks the robot like an obstacle: only known free space is used. The
-    /// default.
-    #[default]
-    Blocked,
-    /// The robot may move through unknown space; only occupied space blocks it.
-    Traversable,
-}
-
 /// One Bézier segment: `degree + 1` control points in world metres, over local time
 /// `[0, duration_s]`.
 #[derive(Debug, Clone, PartialEq)]

@@ -235,7 +235,7 @@ impl MapService for MapServer {
             &self.metrics.cast_rays,
             convert::ray,
             |map, r| {
-                let hit = map.cast_ray(r.origin_m, r.direction, r.max_range_m, r.ignore_unknown)?;
+                let hit = map.cast_ray(r.origin_m, r.direction, r.max_range_m, r.unknown)?;
                 Ok(convert::ray_result(hit))
             },
             |results, map_version| pb::CastRaysResponse {

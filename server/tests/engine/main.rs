@@ -9,7 +9,7 @@ use std::collections::HashMap;
 use canopy_server::map::reference::{ray_keys, ReferenceMap};
 use canopy_server::map::{
     BoxState, FileError, Grid, InsertMode, InsertStats, Key, MapError, OccupancyMap, RayWalk, Scan,
-    ScanUpdate, ScanWalker, PAUSE_RAYS,
+    ScanUpdate, ScanWalker, UnknownSpace, PAUSE_RAYS,
 };
 use proptest::prelude::*;
 
@@ -859,7 +859,12 @@ fn search_cast_and_leaves() {
     let map = small_map();
     // The walls of the dense scene are occupied at ±1.6 m.
     let hit = map
-        .cast_ray([0.0, 0.0, 0.0], [1.0, 0.0, 0.0], 10.0, true)
+        .cast_ray(
+            [0.0, 0.0, 0.0],
+            [1.0, 0.0, 0.0],
+            10.0,
+            UnknownSpace::Traversable,
+        )
         .unwrap();
     match hit {
         canopy_server::map::RayHit::Occupied { centre_m, .. } => {
@@ -868,16 +873,17 @@ fn search_cast_and_leaves() {
         other => panic!("expected a hit, got {other:?}"),
     }
     assert!(matches!(
-        map.cast_ray([0.0; 3], [1.0, 0.0, 0.0], 1.0, true).unwrap(),
+        map.cast_ray([0.0; 3], [1.0, 0.0, 0.0], 1.0, UnknownSpace::Traversable)
+            .unwrap(),
         canopy_server::map::RayHit::Clear
     ));
     assert!(matches!(
-        map.cast_ray([0.0; 3], [0.0, 0.0, 1.0], 10.0, false)
+        map.cast_ray([0.0; 3], [0.0, 0.0, 1.0], 10.0, UnknownSpace::Blocked)
             .unwrap(),
         canopy_server::map::RayHit::Unknown { .. } | canopy_server::map::RayHit::Occupied { .. }
     ));
     assert!(matches!(
-        map.cast_ray([0.0; 3], [0.0; 3], 1.0, false),
+        map.cast_ray([0.0; 3], [0.0; 3], 1.0, UnknownSpace::Blocked),
         Err(MapError::ZeroDirection)
     ));
     // Coarse search answers with the max of the children.

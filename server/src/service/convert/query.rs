@@ -7,7 +7,7 @@ use canopy_proto::v1 as pb;
 use tonic::Status;
 
 use super::{box_m, invalid, pb_vec3, vec3_f32, Member};
-use crate::map::{BoxState, Grid, LeafInfo, RayHit, SensorModel};
+use crate::map::{BoxState, Grid, LeafInfo, RayHit, SensorModel, UnknownSpace};
 
 /// A validated ray cast.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -17,8 +17,8 @@ pub(crate) struct RayCast {
     pub direction: [f32; 3],
     /// Finite, > 0.
     pub max_range_m: f64,
-    /// Walk through unknown voxels (the engine's `cast_ray` flag).
-    pub ignore_unknown: bool,
+    /// Whether unknown voxels stop the ray.
+    pub unknown: UnknownSpace,
 }
 
 pub(crate) fn ray(r: pb::Ray, field: impl Display + Copy) -> Result<RayCast, Status> {
@@ -46,7 +46,11 @@ pub(crate) fn ray(r: pb::Ray, field: impl Display + Copy) -> Result<RayCast, Sta
         origin_m,
         direction,
         max_range_m,
-        ignore_unknown,
+        unknown: if ignore_unknown {
+            UnknownSpace::Traversable
+        } else {
+            UnknownSpace::Blocked
+        },
     })
 }
 
