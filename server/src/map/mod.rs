@@ -259,6 +259,7 @@ mod key;
 #[cfg(target_arch = "x86_64")]
 mod lanes;
 mod model;
+pub mod native;
 mod query;
 #[cfg(any(test, feature = "test-support"))]
 #[doc(hidden)]
@@ -271,6 +272,7 @@ pub use insert::{InsertMode, InsertStats};
 pub use io::FileError;
 pub use key::{Grid, Key, MAX_DEPTH, OCTOMAP_DEPTH};
 pub use model::{logodds, probability, SensorModel};
+pub use native::{NativeMeta, NATIVE_EXTENSION, NATIVE_MAGIC, NATIVE_VERSION};
 pub use query::{BoxState, LeafInfo, MapStats, NodeInfo, RayHit};
 pub use scan::{Scan, ScanPose};
 pub use update::{RayWalk, ScanUpdate, ScanWalker, PAUSE_RAYS};
