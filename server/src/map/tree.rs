@@ -150,7 +150,7 @@ impl Brick {
             },
             model,
             hot,
-            &mut Vec::new(),
+            &mut Vec::with_capacity(self.values.len()),
         );
     }
 
