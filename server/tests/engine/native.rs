@@ -1,0 +1,414 @@
+//! The native map file: round trips of every kind of map (empty, small, pruned, grown past
+//! OctoMap's cube, a real recording's) give the same voxels, depth, model and `.ot` bytes;
+//! every prefix and every bit flip of a small file is an error naming its offset.
+
+use std::path::Path;
+use std::time::Instant;
+
+use canopy_server::map::{
+    FileError, InsertMode, NativeMeta, OccupancyMap, Scan, SensorModel, NATIVE_EXTENSION,
+    NATIVE_MAGIC, NATIVE_VERSION,
+};
+
+use super::{dense_scene, insert, small_map};
+
+fn native(map: &OccupancyMap, meta: NativeMeta) -> Vec<u8> {
+    let mut out = Vec::new();
+    map.write_native(&mut out, meta).unwrap();
+    out
+}
+
+fn ot(map: &OccupancyMap) -> Vec<u8> {
+    let mut out = Vec::new();
+    map.write_ot(&mut out).unwrap();
+    out
+}
+
+/// Writes, reads back and checks that nothing changed: voxels, depth, resolution, model,
+/// meta, the native bytes of the copy and, within 16 levels, the `.ot` bytes. Returns
+/// the file.
+fn round_trip(map: &OccupancyMap, context: &str) -> Vec<u8> {
+    let meta = NativeMeta {
+        map_version: 0x0123_4567_89ab_cdef,
+        frames: 42,
+    };
+    let file = native(map, meta);
+    assert_eq!(file[..8], NATIVE_MAGIC, "{context}");
+    let (back, back_meta) = OccupancyMap::read_native(&file[..])
+        .unwrap_or_else(|e| panic!("{context}: the file does not read back: {e}"));
+    assert_eq!(back_meta, meta, "{context}");
+    assert_eq!(back.depth(), map.depth(), "{context}");
+    assert_eq!(back.resolution_m(), map.resolution_m(), "{context}");
+    let bits = |m: &SensorModel| {
+        [
+            m.hit,
+            m.miss,
+            m.clamp_min,
+            m.clamp_max,
+            m.occupancy_threshold,
+        ]
+        .map(f32::to_bits)
+    };
+    assert_eq!(bits(back.model()), bits(map.model()), "{context}");
+    assert_eq!(back.count_differing_voxels(map), Some(0), "{context}");
+    assert_eq!(back.stats().nodes, map.stats().nodes, "{context}");
+    assert!(
+        native(&back, meta) == file,
+        "{context}: native bytes changed"
+    );
+    if map.depth() == 16 {
+        assert!(ot(&back) == ot(map), "{context}: .ot bytes changed");
+    }
+    file
+}
+
+#[test]
+fn constants_name_the_format() {
+    assert_eq!(NATIVE_EXTENSION, "cmap");
+    assert_eq!(&NATIVE_MAGIC, b"CNPYMAP\n");
+    assert_eq!(NATIVE_VERSION, 1);
+}
+
+#[test]
+fn empty_maps_round_trip() {
+    let file = round_trip(&OccupancyMap::new(0.1).unwrap(), "empty at 0.1 m");
+    assert_eq!(file.len(), 80, "an empty map is its header");
+    let model = SensorModel::from_probabilities(0.8, 0.3, 0.05, 0.99, 0.6).unwrap();
+    round_trip(
+        &OccupancyMap::with_model(0.037, model).unwrap(),
+        "empty, own model",
+    );
+    let (back, meta) = OccupancyMap::read_native(&file[..]).unwrap();
+    assert!(back.is_empty());
+    assert_eq!(meta.frames, 42);
+}
+
+#[test]
+fn small_maps_round_trip() {
+    round_trip(&small_map(), "small map");
+    let model = SensorModel::from_probabilities(0.9, 0.45, 0.2, 0.8, 0.55).unwrap();
+    let mut map = OccupancyMap::with_model(0.05, model).unwrap();
+    insert(&mut map, &[[1.0, 0.5, -0.25]], [0.0; 3], None).unwrap();
+    round_trip(&map, "one ray, own model");
+    let mut map = OccupancyMap::new(0.1).unwrap();
+    map.fill_keys([3, -4, 5], [3, -4, 5], 1.5).unwrap();
+    round_trip(&map, "one voxel");
+}
+
+/// Pruned leaves at brick level and far above it, beside partly known bricks.
+#[test]
+fn maps_with_pruned_leaves_round_trip() {
+    let mut map = OccupancyMap::new(0.1).unwrap();
+    // 256³ voxels aligned to a depth-8 node: one leaf, edge 256.
+    map.fill_keys([0; 3], [255; 3], -1.0).unwrap();
+    // Uniform bricks (leaves at brick level) and ragged ones around them.
+    map.fill_keys([-40, -3, -17], [-1, 20, 9], 2.0).unwrap();
+    let stats = map.stats();
+    assert!(stats.leaves > 100 && stats.stored_bricks > 10, "{stats:?}");
+    round_trip(&map, "fills");
+    let mut pts = dense_scene(11, 4000);
+    pts.push([1.6, 0.05, 0.05]);
+    for _ in 0..5 {
+        insert(&mut map, &pts, [-0.3, 0.2, 0.1], None).unwrap();
+    }
+    round_trip(&map, "fills and saturated scans");
+}
+
+/// A map grown past OctoMap's cube, which `.ot` cannot hold, reads back whole.
+#[test]
+fn grown_maps_round_trip() {
+    let mut map = OccupancyMap::new(0.1).unwrap();
+    let origin = [5_000.0f32, -4_990.0, 12.0];
+    let pts: Vec<[f32; 3]> = dense_scene(5, 3000)
+        .iter()
+        .map(|p| {
+            [
+                p[0] * 4.0 + origin[0],
+                p[1] * 4.0 + origin[1],
+                p[2] + origin[2],
+            ]
+        })
+        .collect();
+    for _ in 0..3 {
+        insert(&mut map, &pts, origin, None).unwrap();
+    }
+    insert(&mut map, &[[1.0, 2.0, 3.0]], [0.0; 3], None).unwrap();
+    assert!(map.depth() >= 17, "depth {}", map.depth());
+    assert!(matches!(
+        map.write_ot(Vec::new()),
+        Err(FileError::TooDeep { .. })
+    ));
+    round_trip(&map, "5 km from the origin");
+
+    let mut map = OccupancyMap::new(0.1).unwrap();
+    let far = [
+        [300_000.0f32, -200_000.0, 5.0],
+        [299_990.0, -199_995.0, 6.0],
+    ];
+    insert(&mut map, &far, [299_995.0, -199_999.0, 5.0], None).unwrap();
+    map.fill_keys([-64, -64, -64], [63, 63, 63], -2.0).unwrap();
+    assert!(map.depth() >= 22, "depth {}", map.depth());
+    round_trip(&map, "300 km from the origin");
+}
+
+/// The VLP-16 recording's map; prints sizes and times against `.ot` (not asserted).
+#[test]
+fn recording_map_round_trips() {
+    let graph =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/velodyne_vlp16/scans.graph");
+    let mut map = OccupancyMap::new(0.1).unwrap();
+    let mut frames = 0u64;
+    for frame in canopy_client::recording::open(&graph).unwrap() {
+        let frame = frame.unwrap();
+        let scan = Scan::world(frame.points_world(), frame.origin_world());
+        map.insert_scan(&scan, InsertMode::fastest()).unwrap();
+        frames += 1;
+    }
+    let meta = NativeMeta {
+        map_version: frames,
+        frames,
+    };
+    let file = round_trip(&map, "VLP-16");
+
+    let best = |f: &mut dyn FnMut()| {
+        (0..5)
+            .map(|_| {
+                let t = Instant::now();
+                f();
+                t.elapsed().as_secs_f64() * 1e3
+            })
+            .fold(f64::INFINITY, f64::min)
+    };
+    let ot_bytes = ot(&map);
+    let w_native = best(&mut || drop(native(&map, meta)));
+    let r_native = best(&mut || drop(OccupancyMap::read_native(&file[..]).unwrap()));
+    let w_ot = best(&mut || drop(ot(&map)));
+    let r_ot = best(&mut || drop(OccupancyMap::read_ot(&ot_bytes[..]).unwrap()));
+    let stats = map.stats();
+    println!(
+        "VLP-16 map ({frames} frames, {} bricks, {} nodes): native {} bytes, write \
+         {w_native:.1} ms, read {r_native:.1} ms; .ot {} bytes, write {w_ot:.1} ms, read \
+         {r_ot:.1} ms (best of 5)",
+        stats.stored_bricks,
+        stats.nodes,
+        file.len(),
+        ot_bytes.len(),
+    );
+}
+
+/// A small file with bricks and leaves in both sections.
+fn small_file() -> Vec<u8> {
+    let mut map = OccupancyMap::new(0.1).unwrap();
+    map.fill_keys([0; 3], [15; 3], -1.5).unwrap();
+    map.fill_keys([-16, 0, 0], [-1, 7, 7], 0.5).unwrap();
+    insert(
+        &mut map,
+        &[[0.45, -0.3, 0.2], [-0.2, 0.3, -0.1]],
+        [0.0; 3],
+        None,
+    )
+    .unwrap();
+    let stats = map.stats();
+    assert!(stats.stored_bricks >= 2, "{stats:?}");
+    let file = native(&map, NativeMeta::default());
+    let leaves = u64::from_le_bytes(file[48..56].try_into().unwrap());
+    assert!(leaves >= 2, "{leaves} leaves");
+    file
+}
+
+/// The offset an error names, checking that its message says it.
+fn offset_of(e: &FileError) -> u64 {
+    let offset = match e {
+        FileError::Truncated { offset, .. }
+        | FileError::Corrupt { offset, .. }
+        | FileError::BadHeader { offset, .. }
+        | FileError::Io { offset, .. } => *offset,
+        other => panic!("unexpected error {other}"),
+    };
+    let text = e.to_string();
+    assert!(text.contains(&format!("at byte {offset}")), "{text}");
+    offset
+}
+
+#[test]
+fn every_prefix_is_truncated() {
+    let file = small_file();
+    for cut in 0..file.len() {
+        match OccupancyMap::read_native(&file[..cut]) {
+            Err(e @ FileError::Truncated { .. }) => {
+                assert!(offset_of(&e) as usize <= cut, "cut at {cut}: {e}")
+            }
+            Err(e) => panic!("cut at {cut}: unexpected error {e}"),
+            Ok(_) => panic!("cut at {cut}: a truncated file was accepted"),
+        }
+    }
+}
+
+#[test]
+fn every_bit_flip_is_an_error() {
+    let file = small_file();
+    for bit in 0..file.len() * 8 {
+        let mut bad = file.clone();
+        bad[bit / 8] ^= 1 << (bit % 8);
+        match OccupancyMap::read_native(&bad[..]) {
+            Ok(_) => panic!("flip of bit {bit} (byte {}) was accepted", bit / 8),
+            Err(e) => assert!(offset_of(&e) as usize <= file.len(), "bit {bit}: {e}"),
+        }
+    }
+}
+
+/// Recomputes the header checksum after an edit.
+fn reseal_header(file: &mut [u8]) {
+    let crc = crc32fast::hash(&file[..76]);
+    file[76..80].copy_from_slice(&crc.to_le_bytes());
+}
+
+/// Recomputes the checksum of the block at `at` after an edit.
+fn reseal_block(file: &mut [u8], at: usize) {
+    let n = u32::from_le_bytes(file[at + 4..at + 8].try_into().unwrap()) as usize;
+    let crc = crc32fast::hash(&file[at..at + 8 + n]);
+    file[at + 8 + n..at + 12 + n].copy_from_slice(&crc.to_le_bytes());
+}
+
+fn corrupt_at(bytes: &[u8]) -> (u64, String) {
+    match OccupancyMap::read_native(bytes) {
+        Err(e @ FileError::Corrupt { .. }) => (offset_of(&e), e.to_string()),
+        other => panic!("expected a corrupt-file error, got {other:?}"),
+    }
+}
+
+#[test]
+fn wrong_magic_version_and_damage_are_named() {
+    let file = small_file();
+    // Another format, or a newer version of this one (with a valid checksum).
+    let map = small_map();
+    for other in [ot(&map), b"hello, world".to_vec()] {
+        match OccupancyMap::read_native(&other[..]) {
+            Err(e @ FileError::BadHeader { offset: 0, .. }) => {
+                assert!(e.to_string().contains("not a Canopy map file"), "{e}")
+            }
+            other => panic!("expected a bad magic, got {other:?}"),
+        }
+    }
+    assert!(matches!(
+        OccupancyMap::read_ot(&file[..]),
+        Err(FileError::BadMagic { .. })
+    ));
+    let mut newer = file.clone();
+    newer[8..12].copy_from_slice(&2u32.to_le_bytes());
+    reseal_header(&mut newer);
+    match OccupancyMap::read_native(&newer[..]) {
+        Err(e @ FileError::BadHeader { offset: 8, .. }) => {
+            assert!(e.to_string().contains("version 2"), "{e}")
+        }
+        other => panic!("expected a version error, got {other:?}"),
+    }
+    // A depth, resolution or model value the engine cannot hold, with valid checksums.
+    for (at, bytes) in [
+        (12, 25u32.to_le_bytes().to_vec()),
+        (12, 15u32.to_le_bytes().to_vec()),
+        (16, (-0.1f64).to_le_bytes().to_vec()),
+        (64, f32::NAN.to_le_bytes().to_vec()),
+    ] {
+        let mut bad = file.clone();
+        bad[at..at + bytes.len()].copy_from_slice(&bytes);
+        reseal_header(&mut bad);
+        match OccupancyMap::read_native(&bad[..]) {
+            Err(e @ FileError::BadHeader { .. }) => assert_eq!(offset_of(&e), at as u64),
+            other => panic!("field at {at}: expected a bad header, got {other:?}"),
+        }
+    }
+    // Bytes after the end.
+    let mut longer = file.clone();
+    longer.push(0);
+    assert_eq!(corrupt_at(&longer).0, file.len() as u64);
+    // A length field that lies: no allocation of it, an error at the field.
+    let mut lying = file.clone();
+    lying[84..88].copy_from_slice(&u32::MAX.to_le_bytes());
+    assert_eq!(corrupt_at(&lying).0, 84);
+    let mut lying = file.clone();
+    lying[84..88].copy_from_slice(&(1u32 << 20).to_le_bytes());
+    assert!(matches!(
+        OccupancyMap::read_native(&lying[..]),
+        Err(FileError::Truncated { offset: 88, .. })
+    ));
+    // A checksum mismatch names the block.
+    let mut flipped = file.clone();
+    flipped[100] ^= 4;
+    let (at, text) = corrupt_at(&flipped);
+    assert_eq!(at, 80);
+    assert!(
+        text.contains("checksum mismatch in a brick block"),
+        "{text}"
+    );
+}
+
+/// Records that pass their checksums but cannot be part of a map are refused, with the
+/// offset of the record.
+#[test]
+fn impossible_records_are_refused() {
+    let file = small_file();
+    let bricks = u64::from_le_bytes(file[40..48].try_into().unwrap()) as usize;
+    // The small file holds one brick block at 80 and one leaf block after it.
+    let brick_block_len = u32::from_le_bytes(file[84..88].try_into().unwrap()) as usize;
+    let leaf_block = 80 + 12 + brick_block_len;
+    assert_eq!(
+        u32::from_le_bytes(file[80..84].try_into().unwrap()) as usize,
+        bricks,
+        "one brick block"
+    );
+    let first_leaf = leaf_block + 8;
+    let edit = |at: usize, bytes: &[u8], block: usize| {
+        let mut bad = file.clone();
+        bad[at..at + bytes.len()].copy_from_slice(bytes);
+        reseal_block(&mut bad, block);
+        corrupt_at(&bad)
+    };
+    // A brick outside the tree, a brick without known voxels, a NaN value.
+    let (at, text) = edit(88, &(1i32 << 20).to_le_bytes(), 80);
+    assert_eq!((at, text.contains("outside")), (88, true), "{text}");
+    let (at, text) = edit(100, &[0u8; 64], 80);
+    assert_eq!((at, text.contains("no known voxel")), (100, true), "{text}");
+    let (at, _) = edit(164, &f32::NAN.to_le_bytes(), 80);
+    assert_eq!(at, 164);
+    // The second brick made a copy of the first.
+    let first = 76
+        + 4 * {
+            let mut n = 0;
+            for z in 0..8 {
+                let w = u64::from_le_bytes(file[100 + 8 * z..108 + 8 * z].try_into().unwrap());
+                n += w.count_ones() as usize;
+            }
+            n
+        };
+    let second = 88 + first;
+    let coord: Vec<u8> = file[88..100].to_vec();
+    let (at, text) = edit(second, &coord, 80);
+    assert_eq!(
+        (at as usize, text.contains("twice")),
+        (second, true),
+        "{text}"
+    );
+    // A leaf below brick level, a misaligned leaf, a leaf over a brick.
+    let (at, _) = edit(first_leaf + 12, &14u32.to_le_bytes(), leaf_block);
+    assert_eq!(at as usize, first_leaf + 12);
+    let key = i32::from_le_bytes(file[first_leaf..first_leaf + 4].try_into().unwrap());
+    let (at, text) = edit(first_leaf, &(key + 1).to_le_bytes(), leaf_block);
+    assert_eq!(
+        (at as usize, text.contains("corner")),
+        (first_leaf, true),
+        "{text}"
+    );
+    let mut over = Vec::new();
+    for a in 0..3 {
+        let c = i32::from_le_bytes(file[88 + 4 * a..92 + 4 * a].try_into().unwrap());
+        over.extend_from_slice(&(c << 3).to_le_bytes());
+    }
+    over.extend_from_slice(&13u32.to_le_bytes());
+    let (at, text) = edit(first_leaf, &over, leaf_block);
+    assert_eq!(
+        (at as usize, text.contains("overlaps")),
+        (first_leaf, true),
+        "{text}"
+    );
+}
