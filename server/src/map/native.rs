@@ -41,11 +41,12 @@
 //! A file is the 80-byte header, blocks of brick records until `B` bricks, blocks of leaf
 //! records until `L` leaves, then the end of the stream. Bricks and leaves follow the
 //! tree's depth-first child order, so one map always gives the same bytes. This writer
-//! keeps block payloads near 64 KiB, so that a writer streams with a small buffer and a
-//! reader never allocates more than one block, whatever a length field says.
+//! writes a block once its payload reaches 64 KiB, so that it streams with a small buffer;
+//! a reader never holds more than one block (at most 1 MiB), whatever a length field says.
 //!
-//! Every byte after the magic and version is covered by a checksum, and the counts in the
-//! header say where the file ends, so a torn, damaged or extended file is a [`FileError`]
+//! Every byte is covered by a checksum (the magic and version are checked first, so that
+//! another format or a newer version is named as such), and the counts in the header say
+//! where the file ends, so a torn, damaged or extended file is a [`FileError`]
 //! naming the byte offset, never a different map: a wrong magic or an unknown version is
 //! [`FileError::BadHeader`] at byte 0 or 8, a short file [`FileError::Truncated`], a
 //! checksum mismatch, an impossible field (a key outside the tree, a misaligned leaf, a
@@ -98,10 +99,12 @@ impl OccupancyMap {
     /// Writes the map as a native Canopy map file (lossless, any depth; see the
     /// [format](crate::map::native)), with `meta` in its header.
     ///
-    /// The file is written block by block (about 64 KiB each) as the tree is walked; the
-    /// only copy is of the brick ids and the pruned leaves, a few bytes each.
+    /// The file is written block by block (about 64 KiB each); besides one block, the
+    /// only copy is a list of the bricks (4 bytes each) and the pruned leaves (20 bytes
+    /// each) in file order.
     ///
-    /// Errors: the writer's ([`FileError::Io`], with the offset it failed at).
+    /// Errors: the writer's ([`FileError::Io`], with the offset of the header or block it
+    /// was writing).
     pub fn write_native(&self, w: impl Write, meta: NativeMeta) -> Result<(), FileError> {
         let store = &self.store;
         let mut bricks = Vec::with_capacity(store.live_bricks());

@@ -412,3 +412,58 @@ fn impossible_records_are_refused() {
         "{text}"
     );
 }
+
+/// A writer that takes `left` bytes, then fails.
+struct FailingWriter {
+    left: usize,
+}
+
+impl std::io::Write for FailingWriter {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        if self.left == 0 {
+            return Err(std::io::Error::other("disk full"));
+        }
+        let n = buf.len().min(self.left);
+        self.left -= n;
+        Ok(n)
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
+/// A reader that hands out one byte per call.
+struct Trickle<'a>(&'a [u8]);
+
+impl std::io::Read for Trickle<'_> {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        match (self.0.split_first(), buf.first_mut()) {
+            (Some((&b, rest)), Some(out)) => {
+                *out = b;
+                self.0 = rest;
+                Ok(1)
+            }
+            _ => Ok(0),
+        }
+    }
+}
+
+/// Streams: a writer's failure names the offset of the write that failed; a reader that
+/// gives one byte at a time reads the same map.
+#[test]
+fn streams_fail_and_trickle_cleanly() {
+    let map = small_map();
+    let file = native(&map, NativeMeta::default());
+    assert!(file.len() > 1 << 16, "{} bytes: one block only", file.len());
+    for left in [0, 79, 80, 81, 70_000, file.len() - 1] {
+        match map.write_native(FailingWriter { left }, NativeMeta::default()) {
+            Err(FileError::Io { offset, .. }) => {
+                assert!(offset as usize <= left, "{left}: offset {offset}")
+            }
+            other => panic!("{left} bytes of room: expected an I/O error, got {other:?}"),
+        }
+    }
+    let (back, _) = OccupancyMap::read_native(Trickle(&file)).unwrap();
+    assert_eq!(back.count_differing_voxels(&map), Some(0));
+}
