@@ -467,3 +467,55 @@ fn streams_fail_and_trickle_cleanly() {
     let (back, _) = OccupancyMap::read_native(Trickle(&file)).unwrap();
     assert_eq!(back.count_differing_voxels(&map), Some(0));
 }
+
+/// Damage with the checksums recomputed (as a crafted file would carry) reaches the
+/// record checks: it never panics, and a file that still reads is a map that writes back
+/// to a file reading as the same map.
+#[test]
+fn resealed_damage_never_panics() {
+    let file = small_file();
+    let mut blocks = Vec::new();
+    let mut at = 80;
+    while at < file.len() {
+        let n = u32::from_le_bytes(file[at + 4..at + 8].try_into().unwrap()) as usize;
+        blocks.push((at, n));
+        at += 12 + n;
+    }
+    let mut s = 0x9e37_79b9_7f4a_7c15u64;
+    let mut next = move || {
+        s = s
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (s >> 33) as usize
+    };
+    let (mut read, mut refused) = (0, 0);
+    for _ in 0..3000 {
+        let mut bad = file.clone();
+        let target = next() % (blocks.len() + 1);
+        for _ in 0..1 + next() % 4 {
+            let (i, bit) = match target.checked_sub(1).map(|b| blocks[b]) {
+                None => (12 + next() % 64, next() % 8),
+                Some((at, n)) => (at + 8 + next() % n, next() % 8),
+            };
+            bad[i] ^= 1 << bit;
+        }
+        match target.checked_sub(1).map(|b| blocks[b]) {
+            None => reseal_header(&mut bad),
+            Some((at, _)) => reseal_block(&mut bad, at),
+        }
+        match OccupancyMap::read_native(&bad[..]) {
+            Ok((map, meta)) => {
+                read += 1;
+                let again = native(&map, meta);
+                let (back, _) = OccupancyMap::read_native(&again[..]).unwrap();
+                assert_eq!(back.count_differing_voxels(&map), Some(0));
+                assert!(native(&back, meta) == again, "native bytes changed");
+            }
+            Err(e) => {
+                refused += 1;
+                offset_of(&e);
+            }
+        }
+    }
+    assert!(read > 0 && refused > 0, "{read} read, {refused} refused");
+}
