@@ -272,7 +272,10 @@ pub use insert::{InsertMode, InsertStats};
 pub use io::FileError;
 pub use key::{Grid, Key, MAX_DEPTH, OCTOMAP_DEPTH};
 pub use model::{logodds, probability, SensorModel};
-pub use native::{NativeMeta, NATIVE_EXTENSION, NATIVE_MAGIC, NATIVE_VERSION};
+pub use native::{
+    set_native_meta, NativeMeta, NATIVE_EXTENSION, NATIVE_HEADER_BYTES, NATIVE_MAGIC,
+    NATIVE_VERSION,
+};
 pub use query::{BoxState, LeafInfo, MapStats, NodeInfo, RayHit, UnknownSpace};
 pub use scan::{Scan, ScanPose};
 pub use update::{RayWalk, ScanUpdate, ScanWalker, PAUSE_RAYS};

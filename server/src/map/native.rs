@@ -92,6 +92,42 @@ pub struct NativeMeta {
     pub frames: u64,
 }
 
+/// Bytes of a native file's header, which [`set_native_meta`] rewrites.
+pub const NATIVE_HEADER_BYTES: usize = HEADER_BYTES;
+
+/// Rewrites the [`NativeMeta`] in the header of a native file (its first
+/// [`NATIVE_HEADER_BYTES`] bytes) and the header's checksum, leaving the map as it is: for a
+/// file written before its map version was known (a snapshot prepared outside the lock).
+///
+/// Errors: [`FileError::Truncated`] for a short header, [`FileError::BadHeader`] for one
+/// that is not a valid native header of this version (wrong magic or version, bad checksum).
+pub fn set_native_meta(header: &mut [u8], meta: NativeMeta) -> Result<(), FileError> {
+    let Some(h) = header.get_mut(..HEADER_BYTES) else {
+        return Err(FileError::Truncated {
+            offset: header.len() as u64,
+            what: "the 80-byte header",
+        });
+    };
+    let bad = |offset: u64, reason: &str| FileError::BadHeader {
+        offset,
+        reason: reason.to_owned(),
+    };
+    if h[..8] != NATIVE_MAGIC {
+        return Err(bad(0, "not a Canopy map file header"));
+    }
+    if u32_at(h, 8) != NATIVE_VERSION {
+        return Err(bad(8, "a format version this build does not write"));
+    }
+    if crc32fast::hash(&h[..HEADER_CRC_AT]) != u32_at(h, HEADER_CRC_AT) {
+        return Err(bad(HEADER_CRC_AT as u64, "header checksum mismatch"));
+    }
+    h[24..32].copy_from_slice(&meta.map_version.to_le_bytes());
+    h[32..40].copy_from_slice(&meta.frames.to_le_bytes());
+    let crc = crc32fast::hash(&h[..HEADER_CRC_AT]);
+    h[HEADER_CRC_AT..].copy_from_slice(&crc.to_le_bytes());
+    Ok(())
+}
+
 /// One leaf record: lowest voxel key, depth, value.
 type LeafRecord = (Key, u32, f32);
 

@@ -1,8 +1,11 @@
 //! Durability: snapshots and the write-ahead log, in one data directory.
 //!
 //! The directory holds
-//! - `snapshot-<V>-<F>.ot`: the map at map version V (20 digits) holding F frames (20 digits,
-//!   the frame count since the map was created, reset or imported), as OctoMap's `.ot`;
+//! - `snapshot-<V>-<F>.cmap`: the map at map version V (20 digits) holding F frames (20
+//!   digits, the frame count since the map was created, reset or imported), as a native map
+//!   file ([`crate::map::native`]: any depth, so maps grown past OctoMap's 16-level cube are
+//!   kept too; V and F are in its header as well). Recovery also reads the
+//!   `snapshot-<V>-<F>.ot` files of older builds;
 //!   written to `<name>.tmp`, synced, renamed and the directory synced, so a file with the
 //!   final name is always complete;
 //! - `wal-<V>.log`: the frames applied after map version V, one record each, in apply order
@@ -29,7 +32,10 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
-use crate::map::{FileError, MapError, OccupancyMap, ScanWalker, SensorModel};
+use crate::map::{
+    set_native_meta, FileError, MapError, NativeMeta, OccupancyMap, ScanWalker, SensorModel,
+    NATIVE_EXTENSION, NATIVE_HEADER_BYTES,
+};
 use record::SEGMENT_HEADER_BYTES;
 pub use record::{FrameRecord, RecordError};
 
@@ -219,16 +225,45 @@ fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
 }
 
 fn snapshot_name(version: u64, frames: u64) -> String {
-    format!("snapshot-{version:020}-{frames:020}.ot")
+    format!("snapshot-{version:020}-{frames:020}.{NATIVE_EXTENSION}")
+}
+
+/// Writes the map version and frame count into the header of a prepared snapshot (whose
+/// version was not known when it was written), and syncs it.
+fn stamp(tmp: &Path, version: u64, frames: u64) -> Result<(), StoreError> {
+    use std::io::{Read, Seek};
+    let mut file = OpenOptions::new()
+        .read(true)
+        .write(true)
+        .open(tmp)
+        .map_err(io_err(tmp))?;
+    let mut header = [0u8; NATIVE_HEADER_BYTES];
+    file.read_exact(&mut header).map_err(io_err(tmp))?;
+    let meta = NativeMeta {
+        map_version: version,
+        frames,
+    };
+    set_native_meta(&mut header, meta).map_err(|source| StoreError::Snapshot {
+        path: tmp.to_owned(),
+        source,
+    })?;
+    file.seek(io::SeekFrom::Start(0))
+        .and_then(|_| file.write_all(&header))
+        .and_then(|()| file.sync_data())
+        .map_err(io_err(tmp))
 }
 
 fn segment_name(start: u64) -> String {
     format!("wal-{start:020}.log")
 }
 
-/// The (version, frames) of a snapshot file name, `None` if it is not one.
+/// The (version, frames) of a snapshot file name (native, or `.ot` as older builds wrote
+/// them), `None` if it is not one.
 fn parse_snapshot_name(name: &str) -> Option<(u64, u64)> {
-    let rest = name.strip_prefix("snapshot-")?.strip_suffix(".ot")?;
+    let rest = name.strip_prefix("snapshot-")?;
+    let rest = rest
+        .strip_suffix(&format!(".{NATIVE_EXTENSION}"))
+        .or_else(|| rest.strip_suffix(".ot"))?;
     let (v, f) = rest.split_once('-')?;
     Some((v.parse().ok()?, f.parse().ok()?))
 }
@@ -238,6 +273,28 @@ fn parse_segment_name(name: &str) -> Option<u64> {
         .strip_suffix(".log")?
         .parse()
         .ok()
+}
+
+/// A snapshot's map: a native file, with the sensor model the map was built with, or an
+/// `.ot` file of an older build, which holds no model and is read with `model`.
+fn read_snapshot(path: &Path, model: SensorModel) -> Result<OccupancyMap, StoreError> {
+    let file = io::BufReader::new(File::open(path).map_err(io_err(path))?);
+    let snapshot = |source| StoreError::Snapshot {
+        path: path.to_owned(),
+        source,
+    };
+    if path.extension().is_some_and(|e| e == "ot") {
+        return OccupancyMap::read_ot_with_model(file, model).map_err(snapshot);
+    }
+    let (map, _) = OccupancyMap::read_native(file).map_err(snapshot)?;
+    if *map.model() != model {
+        tracing::warn!(
+            path = %path.display(),
+            "the snapshot's sensor model differs from the configured one: serving the map \
+             with the model it was built with (a reset or import takes the configured one)"
+        );
+    }
+    Ok(map)
 }
 
 fn sync_dir(dir: &Path) -> Result<(), StoreError> {
@@ -291,12 +348,7 @@ impl Store {
         let existed = !snapshots.is_empty() || !segments.is_empty();
         let (mut map, mut frames, mut version) = match snapshots.last() {
             Some((v, f, path)) => {
-                let file = File::open(path).map_err(io_err(path))?;
-                let map = OccupancyMap::read_ot_with_model(io::BufReader::new(file), model)
-                    .map_err(|source| StoreError::Snapshot {
-                        path: path.clone(),
-                        source,
-                    })?;
+                let map = read_snapshot(path, model)?;
                 tracing::info!(path = %path.display(), version = v, frames = f, "loaded snapshot");
                 (map, *f, *v)
             }
@@ -527,21 +579,31 @@ impl Store {
         version: u64,
         frames: u64,
     ) -> Result<PathBuf, StoreError> {
-        let tmp = self.prepare_snapshot(map)?;
+        let meta = NativeMeta {
+            map_version: version,
+            frames,
+        };
+        let tmp = self.write_tmp(map, meta)?;
         self.finish_snapshot(tmp, version, frames)
     }
 
     /// The first half of a snapshot: `map` written and synced to a temporary file, which
-    /// [`Store::install_snapshot`] or [`Store::write_snapshot`] later renames.
+    /// [`Store::install_snapshot`] later stamps with its map version and renames.
     pub fn prepare_snapshot(&self, map: &OccupancyMap) -> Result<PathBuf, StoreError> {
+        self.write_tmp(map, NativeMeta::default())
+    }
+
+    /// `map` as a native map file with `meta`, written and synced to a temporary file.
+    fn write_tmp(&self, map: &OccupancyMap, meta: NativeMeta) -> Result<PathBuf, StoreError> {
         let n = self.tmp_counter.fetch_add(1, Ordering::Relaxed);
-        let tmp = self
-            .dir
-            .join(format!("snapshot-{}-{n}.ot.tmp", std::process::id()));
+        let tmp = self.dir.join(format!(
+            "snapshot-{}-{n}.{NATIVE_EXTENSION}.tmp",
+            std::process::id()
+        ));
         let file = File::create(&tmp).map_err(io_err(&tmp))?;
         let mut w = io::BufWriter::new(file);
         let written = map
-            .write_ot(&mut w)
+            .write_native(&mut w, meta)
             .map_err(|source| StoreError::Snapshot {
                 path: tmp.clone(),
                 source,
@@ -608,6 +670,10 @@ impl Store {
                 s.written += buf.len() as u64;
                 s.synced = s.appended;
             }
+        }
+        if let Err(e) = stamp(&tmp, version, frames) {
+            let _ = fs::remove_file(&tmp);
+            return Err(e);
         }
         let path = self.finish_snapshot(tmp, version, frames)?;
         if let Some(wal) = &self.wal {

@@ -278,3 +278,54 @@ fn garbage_after_the_last_record_is_cut_off() {
     assert_eq!(r.version, 3);
     assert!(ot(&r.map) == ot(&engine(0..3)));
 }
+
+/// Snapshots are native map files stamped with their version and frames (prepared ones
+/// too); a map grown past OctoMap's 16 levels is kept; an `.ot` snapshot of an older build
+/// still recovers.
+#[test]
+fn snapshots_are_native_files_and_older_ot_snapshots_still_recover() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path();
+    let (store, mut r) = open(path).unwrap();
+    let mut v = 0;
+    ingest(&store, &mut r.map, &mut v, 0..4);
+    // Points 5 km out grow the map to 17 levels, which .ot cannot hold.
+    let far = Scan::world(
+        vec![[5000.0, 20.0, 3.0], [5001.0, -4.0, 1.0]],
+        [4990.0, 0.0, 1.0],
+    );
+    r.map
+        .insert_scan(&far, crate::map::InsertMode::fastest())
+        .unwrap();
+    assert!(r.map.depth() > 16);
+    let tmp = store.prepare_snapshot(&r.map).unwrap();
+    store.install_snapshot(tmp, 9, 4).unwrap();
+    let (snaps, _) = list(path).unwrap();
+    assert_eq!(snaps.len(), 1);
+    let name = snaps[0].2.file_name().unwrap().to_str().unwrap().to_owned();
+    assert_eq!(name, format!("snapshot-{:020}-{:020}.cmap", 9, 4));
+    let bytes = std::fs::read(&snaps[0].2).unwrap();
+    let (read, meta) = OccupancyMap::read_native(&bytes[..]).unwrap();
+    assert_eq!((meta.map_version, meta.frames), (9, 4));
+    assert_eq!(read.count_differing_voxels(&r.map), Some(0));
+    drop(store);
+    let (_, back) = open(path).unwrap();
+    assert_eq!((back.version, back.frames), (9, 4));
+    assert_eq!(back.map.count_differing_voxels(&r.map), Some(0));
+
+    // An older build's directory: an .ot snapshot and a log after it.
+    let old = tempfile::tempdir().unwrap();
+    let map = engine(0..3);
+    let mut ot_bytes = Vec::new();
+    map.write_ot(&mut ot_bytes).unwrap();
+    let snapshot = old.path().join(format!("snapshot-{:020}-{:020}.ot", 3, 3));
+    std::fs::write(snapshot, ot_bytes).unwrap();
+    let (store, mut r) = open(old.path()).unwrap();
+    assert_eq!((r.version, r.frames, r.replayed), (3, 3, 0));
+    let mut v = 3;
+    ingest(&store, &mut r.map, &mut v, 3..5);
+    drop(store);
+    let (_, r) = open(old.path()).unwrap();
+    assert_eq!((r.version, r.frames), (5, 5));
+    assert!(ot(&r.map) == ot(&engine(0..5)));
+}

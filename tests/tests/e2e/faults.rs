@@ -148,8 +148,8 @@ async fn a_failed_log_write_is_refused_and_repaired_by_a_snapshot() {
         // replaced the old segment with one starting after it.
         let version = k + 1;
         assert_eq!(
-            names(dir.path(), "snapshot-", ".ot"),
-            [format!("snapshot-{version:020}-{version:020}.ot")]
+            names(dir.path(), "snapshot-", ".cmap"),
+            [format!("snapshot-{version:020}-{version:020}.cmap")]
         );
         assert_eq!(
             names(dir.path(), "wal-", ".log"),
@@ -211,7 +211,7 @@ async fn a_log_that_stays_full_refuses_frames_and_loses_nothing_acknowledged() {
         // The failed repairs left no snapshot behind, finished or not.
         assert_eq!(
             names(dir.path(), "snapshot-", ""),
-            [format!("snapshot-{:020}-{:020}.ot", 0, 0)]
+            [format!("snapshot-{:020}-{:020}.cmap", 0, 0)]
         );
 
         p.kill();
