@@ -217,7 +217,8 @@
 //!   (OctoMap's `castRay`), the origin's voxel checked first; unknown space stops the ray
 //!   unless it is ignored.
 //! - [`OccupancyMap::visit_leaves`]: the leaves overlapping a box, in depth-first child order,
-//!   optionally cut at a depth.
+//!   optionally cut at a depth; [`OccupancyMap::visit_leaves_from`] walks them in parts, each
+//!   resumed from a [`LeafCursor`] that stays valid while the map changes.
 //!
 //! # File formats
 //!
@@ -271,7 +272,7 @@ pub use insert::{InsertMode, InsertStats};
 pub use io::FileError;
 pub use key::{Grid, Key, MAX_DEPTH, OCTOMAP_DEPTH};
 pub use model::{logodds, probability, SensorModel};
-pub use query::{BoxState, LeafInfo, MapStats, NodeInfo, RayHit};
+pub use query::{BoxState, LeafCursor, LeafInfo, MapStats, NodeInfo, RayHit};
 pub use scan::{Scan, ScanPose};
 pub use update::{RayWalk, ScanUpdate, ScanWalker, PAUSE_RAYS};
 

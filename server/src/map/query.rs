@@ -5,8 +5,11 @@
 //! cube overlaps the box's interior (touching a face is not enough); on an axis where
 //! `min == max` the box selects the voxels containing that coordinate.
 
+use std::num::NonZeroUsize;
+use std::ops::ControlFlow;
+
 use super::insert::Walk;
-use super::key::{half_span, in_tree, Key};
+use super::key::{half_span, in_tree, Key, MAX_DEPTH};
 use super::tree::{Octree, Slot, Summary};
 use super::{MapError, OccupancyMap};
 
@@ -36,7 +39,7 @@ pub struct NodeInfo {
     pub is_leaf: bool,
 }
 
-/// A leaf reported by [`OccupancyMap::visit_leaves`].
+/// A leaf reported by [`OccupancyMap::visit_leaves`] and [`OccupancyMap::visit_leaves_from`].
 pub type LeafInfo = NodeInfo;
 
 /// What a ray cast found.
@@ -574,72 +577,59 @@ impl OccupancyMap {
     /// Calls `f` for every leaf overlapping the box (see the module docs), in depth-first
     /// child order. Nodes at `max_depth` (if given) are reported as leaves, with the max of
     /// their children as value.
+    ///
+    /// Errors: a non-finite coordinate or an inverted box.
     pub fn visit_leaves(
         &self,
         min: [f64; 3],
         max: [f64; 3],
         max_depth: Option<u32>,
-        mut f: impl FnMut(&LeafInfo),
+        f: impl FnMut(&LeafInfo),
     ) -> Result<(), MapError> {
-        let (lo, hi) = self.box_keys(min, max)?;
-        let d = self.store.depth;
-        let max_depth = max_depth.unwrap_or(d).min(d);
-        let h = half_span(d);
-        self.visit_node(
-            NodeRef::Slot(self.store.root),
-            0,
-            [-h; 3],
-            lo,
-            hi,
-            max_depth,
-            &mut f,
-        );
-        Ok(())
+        self.visit_leaves_from(min, max, max_depth, None, NonZeroUsize::MAX, f)
+            .map(|_| ())
     }
 
-    #[allow(clippy::too_many_arguments)]
-    fn visit_node(
+    /// [`Self::visit_leaves`] in parts: calls `f` for at most `budget` leaves, from `cursor`
+    /// on (`None`: from the first leaf), and returns where the next part starts, or `None`
+    /// when no leaf is left. Parts walked one after another on an unchanged map report
+    /// exactly the leaves of one [`Self::visit_leaves`] call, in its order.
+    ///
+    /// The cursor is a position in the depth-first child order, not a reference into the
+    /// tree, so it stays valid while the map changes (frames, pruning, growth past 16
+    /// levels, even a reset or import): a part walked after changes reports the leaves of
+    /// the map as it is then, from that position on. A leaf that now straddles the position
+    /// (say, pruned from voxels that were partly reported) is reported whole.
+    ///
+    /// Errors: a non-finite coordinate or an inverted box.
+    pub fn visit_leaves_from(
         &self,
-        node: NodeRef,
-        t: u32,
-        node_lo: [i64; 3],
-        lo: [i64; 3],
-        hi: [i64; 3],
-        max_depth: u32,
-        f: &mut impl FnMut(&LeafInfo),
-    ) {
-        let edge = 1i64 << (self.store.depth - t);
-        if !(0..3).all(|i| node_lo[i] <= hi[i] && node_lo[i] + edge > lo[i]) {
-            return;
-        }
-        let s = self.store.node_summary(node);
-        if s.min > s.max {
-            return;
-        }
-        let children = if t < max_depth {
-            self.store.node_children(node)
-        } else {
-            None
+        min: [f64; 3],
+        max: [f64; 3],
+        max_depth: Option<u32>,
+        cursor: Option<LeafCursor>,
+        budget: NonZeroUsize,
+        f: impl FnMut(&LeafInfo),
+    ) -> Result<Option<LeafCursor>, MapError> {
+        let (lo, hi) = self.box_keys(min, max)?;
+        let d = self.store.depth;
+        let h = half_span(d);
+        let mut walk = LeafWalk {
+            map: self,
+            lo,
+            hi,
+            max_depth: max_depth.unwrap_or(d).min(d),
+            resume: cursor.map(|c| c.0),
+            left: budget.get(),
+            last_max: None,
+            f,
         };
-        match children {
-            None => f(&LeafInfo {
-                depth: t,
-                key_min: node_lo.map(|c| c as i32),
-                edge_voxels: edge as u64,
-                logodds: s.max,
-                is_leaf: true,
-            }),
-            Some(children) => {
-                let half = edge / 2;
-                for (i, c) in children.iter().enumerate() {
-                    if let Some(c) = c {
-                        let off = child_offset(i);
-                        let clo = [0, 1, 2].map(|a| node_lo[a] + off[a] * half);
-                        self.visit_node(*c, t + 1, clo, lo, hi, max_depth, f);
-                    }
-                }
-            }
-        }
+        let root = NodeRef::Slot(self.store.root);
+        Ok(match walk.visit(root, 0, [-h; 3]) {
+            ControlFlow::Continue(()) => None,
+            // Stopped at a leaf past the budget, so at least one leaf was reported.
+            ControlFlow::Break(()) => walk.last_max.map(|k| LeafCursor(position(k) + 1)),
+        })
     }
 
     /// Node and leaf counts of the canonical tree, memory and bounds. Walks the whole tree.
@@ -691,6 +681,146 @@ impl OccupancyMap {
             stored_bricks: self.store.live_bricks() as u64,
             bounds_m: (leaves > 0)
                 .then(|| (bmin.map(|k| k as f64 * res), bmax.map(|k| k as f64 * res))),
+        }
+    }
+}
+
+/// Where a leaf walk in parts ([`OccupancyMap::visit_leaves_from`]) goes on.
+///
+/// A position in the depth-first child order of the deepest tree Canopy builds (the Morton
+/// order of keys), which orders the leaves of a tree of any depth as that tree's own walk
+/// does: a tree grown by a level keeps its old nodes in the same order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub struct LeafCursor(u128);
+
+/// Position of a key in the depth-first child order of a [`MAX_DEPTH`]-level tree: the
+/// offset key's bits interleaved, x lowest (as child indices are), most significant level
+/// first.
+fn position(k: Key) -> u128 {
+    let h = half_span(MAX_DEPTH);
+    let spread = |c: i32| -> u128 {
+        // In [0, 2^24): the low 21 bits spread by the usual magic masks, then the top 3.
+        let u = (i64::from(c) + h) as u64;
+        let mut x = u & 0x1f_ffff;
+        x = (x | x << 32) & 0x1f_0000_0000_ffff;
+        x = (x | x << 16) & 0x1f_0000_ff00_00ff;
+        x = (x | x << 8) & 0x100f_00f0_0f00_f00f;
+        x = (x | x << 4) & 0x10c3_0c30_c30c_30c3;
+        x = (x | x << 2) & 0x1249_2492_4924_9249;
+        let top = u >> 21;
+        let top = (top & 1) | (top >> 1 & 1) << 3 | (top >> 2 & 1) << 6;
+        u128::from(x) | u128::from(top) << 63
+    };
+    spread(k[0]) | spread(k[1]) << 1 | spread(k[2]) << 2
+}
+
+/// The state of one [`OccupancyMap::visit_leaves_from`] walk.
+struct LeafWalk<'a, F> {
+    map: &'a OccupancyMap,
+    /// The box, an inclusive key range.
+    lo: [i64; 3],
+    hi: [i64; 3],
+    max_depth: u32,
+    /// Nodes wholly before this position are skipped; `None` once the walk has passed it
+    /// (every later node lies after it).
+    resume: Option<u128>,
+    /// Leaves still to report.
+    left: usize,
+    /// Max corner of the last leaf reported.
+    last_max: Option<Key>,
+    f: F,
+}
+
+impl<F: FnMut(&LeafInfo)> LeafWalk<'_, F> {
+    /// Reports the leaves of `node` (at depth `t`, lowest key `node_lo`); breaks at the
+    /// first leaf past the budget.
+    fn visit(&mut self, node: NodeRef, t: u32, node_lo: [i64; 3]) -> ControlFlow<()> {
+        let store = &self.map.store;
+        let edge = 1i64 << (store.depth - t);
+        let (lo, hi) = (self.lo, self.hi);
+        if !(0..3).all(|i| node_lo[i] <= hi[i] && node_lo[i] + edge > lo[i]) {
+            return ControlFlow::Continue(());
+        }
+        let node_max = node_lo.map(|c| (c + edge - 1) as i32);
+        if let Some(p) = self.resume {
+            // Positions grow with each coordinate, so the corners bound the node's.
+            if position(node_max) < p {
+                return ControlFlow::Continue(());
+            }
+            if position(node_lo.map(|c| c as i32)) >= p {
+                self.resume = None;
+            }
+        }
+        let s = store.node_summary(node);
+        if s.min > s.max {
+            return ControlFlow::Continue(());
+        }
+        let children = if t < self.max_depth {
+            store.node_children(node)
+        } else {
+            None
+        };
+        match children {
+            None => {
+                if self.left == 0 {
+                    return ControlFlow::Break(());
+                }
+                self.left -= 1;
+                self.last_max = Some(node_max);
+                (self.f)(&LeafInfo {
+                    depth: t,
+                    key_min: node_lo.map(|c| c as i32),
+                    edge_voxels: edge as u64,
+                    logodds: s.max,
+                    is_leaf: true,
+                });
+            }
+            Some(children) => {
+                let half = edge / 2;
+                for (i, c) in children.iter().enumerate() {
+                    if let Some(c) = c {
+                        let off = child_offset(i);
+                        let clo = [0, 1, 2].map(|a| node_lo[a] + off[a] * half);
+                        self.visit(*c, t + 1, clo)?;
+                    }
+                }
+            }
+        }
+        ControlFlow::Continue(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The interleaving by bit, the naive way.
+    fn naive_position(k: Key) -> u128 {
+        let h = half_span(MAX_DEPTH);
+        let mut p = 0u128;
+        for bit in 0..MAX_DEPTH {
+            for (axis, &c) in k.iter().enumerate() {
+                let u = (i64::from(c) + h) as u128;
+                p |= (u >> bit & 1) << (3 * bit + axis as u32);
+            }
+        }
+        p
+    }
+
+    #[test]
+    fn positions_interleave_the_offset_keys() {
+        let h = half_span(MAX_DEPTH) as i32;
+        let keys = [
+            [0, 0, 0],
+            [-h, -h, -h],
+            [h - 1, h - 1, h - 1],
+            [-h, h - 1, 0],
+            [123_457, -7_654_321, 1 << 20],
+            [-1, 1, -(1 << 22)],
+            [(1 << 21) - 1, 1 << 21, -(1 << 21)],
+        ];
+        for k in keys {
+            assert_eq!(position(k), naive_position(k), "key {k:?}");
         }
     }
 }

@@ -907,4 +907,5 @@ fn search_cast_and_leaves() {
 
 mod cli;
 mod edit;
+mod leaves;
 mod plan;
