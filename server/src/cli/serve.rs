@@ -87,6 +87,9 @@ pub(crate) struct Args {
     /// Refuse an ingest stream while this many are open.
     #[arg(long, default_value_t = 64)]
     max_ingest_streams: usize,
+    /// Refuse a StreamLeaves or ExportMap call while this many of them are open.
+    #[arg(long, default_value_t = 16)]
+    max_streams: usize,
     /// Answer at most this many QueryBoxes, QueryPoints and CastRays calls at once; later
     /// ones wait their turn (0: half the CPU cores, at least one).
     #[arg(long, default_value_t = 0)]
@@ -155,6 +158,7 @@ fn config(args: Args) -> Result<(SocketAddr, ServiceConfig, Duration)> {
         metrics_listen,
         max_batch,
         max_ingest_streams,
+        max_streams,
         max_concurrent_queries,
         no_ingest_yield,
         ray_walk,
@@ -228,6 +232,7 @@ fn config(args: Args) -> Result<(SocketAddr, ServiceConfig, Duration)> {
         tls,
         max_batch,
         max_ingest_streams,
+        max_streams,
         max_concurrent_queries: NonZeroUsize::new(max_concurrent_queries),
         ingest_yield: if no_ingest_yield {
             IngestYield::Never

@@ -1,7 +1,8 @@
 //! The `MapService` handlers: each validates and converts its request ([`super::convert`]),
 //! calls the engine under the map's lock on the blocking pool ([`super::state`]), and
 //! converts the answer back. Frames go through the ingest pipeline ([`super::ingest`]);
-//! imports and resets are made durable by a snapshot ([`super::snapshots`]).
+//! imports and resets are made durable by a snapshot ([`super::snapshots`]); leaves and
+//! exported files are streamed in bounded memory ([`super::streams`]).
 
 use std::num::NonZeroUsize;
 use std::pin::Pin;
@@ -10,7 +11,7 @@ use std::time::{Duration, Instant};
 
 use canopy_proto::v1 as pb;
 use pb::map_service_server::MapService;
-use tokio::sync::{mpsc, Semaphore};
+use tokio::sync::Semaphore;
 use tokio_stream::wrappers::ReceiverStream;
 use tokio_stream::Stream;
 use tonic::{Request, Response, Status, Streaming};
@@ -21,12 +22,10 @@ use super::metrics::{Histogram, Metrics};
 use super::snapshots::Snapshots;
 use super::state::{blocking, MapLock, QuerySlots, Shared};
 use super::status;
+use super::streams::{self, LeafWalk, StreamSlots};
 use super::IngestYield;
-use crate::map::{Grid, LeafInfo, MapError, OccupancyMap, RayWalk, SensorModel};
+use crate::map::{MapError, OccupancyMap, RayWalk, SensorModel};
 use crate::store::Store;
-
-/// Leaf batches queued per `StreamLeaves` call.
-const LEAF_QUEUE: usize = 4;
 
 /// What the handlers need from the configuration.
 #[derive(Debug, Clone, Copy)]
@@ -46,6 +45,8 @@ pub(crate) struct Limits {
     pub ingest_yield: IngestYield,
     /// How frames' rays are walked.
     pub ray_walk: RayWalk,
+    /// StreamLeaves and ExportMap calls open at once; the next is refused.
+    pub max_streams: usize,
 }
 
 /// The service: one shared map (also read by [`super::planner::PlannerServer`]).
@@ -66,6 +67,8 @@ pub(crate) struct MapServer {
     pub(super) queries: QuerySlots,
     /// The ray walkers of frames, with their tables.
     pub(super) walkers: Arc<Walkers>,
+    /// One permit per open StreamLeaves or ExportMap call.
+    pub(super) streams: StreamSlots,
 }
 
 impl MapServer {
@@ -100,6 +103,7 @@ impl MapServer {
             max_ingest_streams,
             queries,
             walkers: Arc::new(Walkers::new(limits.ray_walk)),
+            streams: StreamSlots::new(limits.max_streams),
         }
     }
 
@@ -264,27 +268,23 @@ impl MapService for MapServer {
 
     type StreamLeavesStream = ReceiverStream<Result<pb::LeafBatch, Status>>;
 
-    /// Collects the matching leaves under the read lock, then streams them after releasing
-    /// it, so a slow client never holds writers up.
+    /// Walks the matching leaves in parts, each under a short read-lock hold, and sends
+    /// each part as a batch with the map version it was read at, so that neither writers
+    /// nor the server's memory wait on a slow client ([`super::streams`]).
     #[tracing::instrument(skip_all, fields(max_depth = request.get_ref().max_depth))]
     async fn stream_leaves(
         &self,
         request: Request<pb::StreamLeavesRequest>,
     ) -> Result<Response<Self::StreamLeavesStream>, Status> {
+        let permit = self.streams.open("StreamLeaves")?;
         let q = convert::leaves_query(request.into_inner())?;
-        let lock = self.lock.clone();
-        let (leaves, grid, model) = blocking(move || {
-            let shared = lock.read();
-            let leaves = matching_leaves(&shared.map, &q)?;
-            Ok((leaves, *shared.map.grid(), *shared.map.model()))
-        })
-        .await?;
-        tracing::debug!(leaves = leaves.len(), "streaming leaves");
-        Ok(Response::new(leaf_batches(leaves, grid, model, q.batch)))
+        let batches = LeafWalk::new(q).stream(self.lock.clone(), permit).await?;
+        Ok(Response::new(batches))
     }
 
     type ExportMapStream = BoxStream<pb::FileChunk>;
 
+    /// Streams the file as it is written, under the read lock ([`super::streams`]).
     #[tracing::instrument(skip_all, fields(format = request.get_ref().format))]
     async fn export_map(
         &self,
@@ -292,21 +292,9 @@ impl MapService for MapServer {
     ) -> Result<Response<Self::ExportMapStream>, Status> {
         let pb::ExportMapRequest { format } = request.into_inner();
         let format = convert::format(format, "format")?;
-        let lock = self.lock.clone();
-        let bytes = blocking(move || {
-            let shared = lock.read();
-            let mut bytes = Vec::new();
-            match format {
-                Format::Bt => shared.map.write_bt(&mut bytes),
-                Format::Ot => shared.map.write_ot(&mut bytes),
-            }
-            .map_err(|e| status::engine("map", e))?;
-            Ok(bytes)
-        })
-        .await?;
-        tracing::debug!(bytes = bytes.len(), "exporting");
-        let chunks = convert::file_chunks(bytes, format).map(Ok);
-        Ok(Response::new(Box::pin(tokio_stream::iter(chunks))))
+        let permit = self.streams.open("ExportMap")?;
+        let chunks = streams::export(self.lock.clone(), format, permit).await?;
+        Ok(Response::new(Box::pin(chunks)))
     }
 
     /// Reads the whole file (up to the import cap), parses it outside the lock, and swaps
@@ -350,53 +338,6 @@ impl MapService for MapServer {
         })
         .await
     }
-}
-
-/// The leaves of a `StreamLeaves` query, `max_depth` checked against the tree's depth.
-fn matching_leaves(map: &OccupancyMap, q: &convert::LeavesQuery) -> Result<Vec<LeafInfo>, Status> {
-    if let Some(depth) = q.max_depth {
-        if depth > map.depth() {
-            return Err(Status::invalid_argument(format!(
-                "max_depth: {depth} exceeds the tree depth {}",
-                map.depth()
-            )));
-        }
-    }
-    let model = *map.model();
-    let mut leaves = Vec::new();
-    map.visit_leaves(q.min_m, q.max_m, q.max_depth, |l| {
-        let occupied = model.is_occupied(l.logodds);
-        if (occupied && q.include_occupied) || (!occupied && q.include_free) {
-            leaves.push(*l);
-        }
-    })
-    .map_err(|e| status::engine("box", e))?;
-    Ok(leaves)
-}
-
-/// Streams `leaves` in batches of `batch`, converted on the blocking pool; stops when the
-/// client goes away.
-fn leaf_batches(
-    leaves: Vec<LeafInfo>,
-    grid: Grid,
-    model: SensorModel,
-    batch: usize,
-) -> ReceiverStream<Result<pb::LeafBatch, Status>> {
-    let (tx, rx) = mpsc::channel(LEAF_QUEUE);
-    tokio::task::spawn_blocking(move || {
-        for chunk in leaves.chunks(batch) {
-            let batch = pb::LeafBatch {
-                leaves: chunk
-                    .iter()
-                    .map(|l| convert::leaf(l, &grid, &model))
-                    .collect(),
-            };
-            if tx.blocking_send(Ok(batch)).is_err() {
-                break;
-            }
-        }
-    });
-    ReceiverStream::new(rx)
 }
 
 /// The file of an `ImportMap` stream: the format of its first chunk (each later chunk
@@ -450,6 +391,7 @@ mod tests {
             max_concurrent_queries: NonZeroUsize::new(2).expect("non-zero"),
             ingest_yield: IngestYield::ToQueries,
             ray_walk: RayWalk::best(),
+            max_streams: 2,
         };
         let map = OccupancyMap::new(0.1).expect("a valid resolution");
         MapServer::new(map, 0, 0, limits, None, Arc::default(), 4)

@@ -26,6 +26,7 @@ mod ready;
 mod snapshots;
 mod state;
 mod status;
+mod streams;
 
 use std::future::Future;
 use std::num::NonZeroUsize;
@@ -85,6 +86,10 @@ pub struct ServiceConfig {
     pub max_batch: usize,
     /// Ingest streams open at once; the next is refused with `ResourceExhausted`. Default 64.
     pub max_ingest_streams: usize,
+    /// StreamLeaves and ExportMap calls open at once, both kinds together; the next is
+    /// refused with `ResourceExhausted`. Each holds a few megabytes at most (a few batches
+    /// or chunks queued for its client). Default 16.
+    pub max_streams: usize,
     /// QueryBoxes, QueryPoints and CastRays calls answered at once; later ones wait their
     /// turn in arrival order. `None` (the default): half the CPU cores, at least one, so
     /// that the other half stays with the frames being walked. More would only make the
@@ -121,6 +126,7 @@ impl Default for ServiceConfig {
             tls: None,
             max_batch: 100_000,
             max_ingest_streams: 64,
+            max_streams: 16,
             max_concurrent_queries: None,
             ingest_yield: IngestYield::ToQueries,
             ray_walk: RayWalk::best(),
@@ -229,6 +235,7 @@ pub async fn serve(
         tls,
         max_batch,
         max_ingest_streams,
+        max_streams,
         max_concurrent_queries,
         ingest_yield,
         ray_walk,
@@ -350,6 +357,7 @@ pub async fn serve(
             max_concurrent_queries: max_concurrent_queries.unwrap_or_else(half_the_cores),
             ingest_yield,
             ray_walk,
+            max_streams,
         };
         let map_server = map_service::MapServer::new(
             map,

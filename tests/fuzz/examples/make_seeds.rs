@@ -223,6 +223,7 @@ fn messages(dir: &Path) {
                 logodds: 0.85,
                 occupied: true,
             }],
+            map_version: 1,
         }
         .encode(b)
         .unwrap()

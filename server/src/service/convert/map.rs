@@ -8,9 +8,6 @@ use tonic::Status;
 use super::{invalid, pb_vec3};
 use crate::map::MapStats;
 
-/// Bytes per `ExportMap` chunk.
-const EXPORT_CHUNK_BYTES: usize = 1 << 20;
-
 /// An OctoMap file format.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(crate) enum Format {
@@ -58,26 +55,6 @@ pub(crate) fn reset_resolution(r: pb::ResetMapRequest) -> Result<Option<f64>, St
             ),
         ))
     }
-}
-
-/// An exported file as `ExportMap` chunks: the first names the format, the others leave it
-/// unspecified.
-pub(crate) fn file_chunks(
-    bytes: Vec<u8>,
-    format: Format,
-) -> impl Iterator<Item = pb::FileChunk> + Send {
-    let n = bytes.len().div_ceil(EXPORT_CHUNK_BYTES);
-    (0..n).map(move |i| {
-        let end = (i + 1) * EXPORT_CHUNK_BYTES;
-        pb::FileChunk {
-            format: if i == 0 {
-                pb::MapFormat::from(format).into()
-            } else {
-                pb::MapFormat::Unspecified.into()
-            },
-            data: bytes[i * EXPORT_CHUNK_BYTES..end.min(bytes.len())].to_vec(),
-        }
-    })
 }
 
 pub(crate) fn map_info(s: &MapStats, frames_ingested: u64, map_version: u64) -> pb::MapInfo {
