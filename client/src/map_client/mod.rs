@@ -652,7 +652,9 @@ impl MapClient {
     }
 
     /// The leaves overlapping the box `(min_world_m, max_world_m)` that pass `filter`, in the
-    /// server's order, collected from all batches.
+    /// server's order, collected from all batches. The server reads the map in parts, so
+    /// with frames arriving meanwhile the batches may see different map versions
+    /// ([`MapClient::stream_leaves_each`] gives each batch's).
     ///
     /// # Errors
     /// As [`MapClient::stream_leaves_each`].
@@ -662,13 +664,16 @@ impl MapClient {
         filter: LeafFilter,
     ) -> Result<Vec<Leaf>> {
         let mut out = Vec::new();
-        self.stream_leaves_each(box_world_m, filter, |batch| out.extend(batch))
+        self.stream_leaves_each(box_world_m, filter, |batch| out.extend(batch.value))
             .await?;
         Ok(out)
     }
 
     /// [`MapClient::stream_leaves`], handing each batch to `on_batch` as it arrives (for maps
-    /// too large to hold as one list). Returns the number of leaves.
+    /// too large to hold as one list), with the map version it was read at: the server
+    /// reads each batch under its own short read lock, so versions never decrease from one
+    /// batch to the next, and later batches may see frames applied since the earlier ones.
+    /// Returns the number of leaves.
     ///
     /// # Errors
     /// [`ClientError::Rpc`] (e.g. `InvalidArgument` for an inverted box or a depth beyond
@@ -677,7 +682,7 @@ impl MapClient {
         &self,
         box_world_m: ([f64; 3], [f64; 3]),
         filter: LeafFilter,
-        mut on_batch: impl FnMut(Vec<Leaf>),
+        mut on_batch: impl FnMut(Versioned<Vec<Leaf>>),
     ) -> Result<u64> {
         const RPC: &str = "StreamLeaves";
         let LeafFilter {
@@ -719,7 +724,10 @@ impl MapClient {
                 })
                 .collect::<Result<Vec<_>>>()?;
             count += leaves.len() as u64;
-            on_batch(leaves);
+            on_batch(Versioned {
+                value: leaves,
+                map_version: batch.map_version,
+            });
         }
         Ok(count)
     }

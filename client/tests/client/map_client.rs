@@ -245,9 +245,11 @@ impl MapService for Mock {
         let batches = vec![
             Ok(pb::LeafBatch {
                 leaves: (0..3).map(leaf).collect(),
+                map_version: 7,
             }),
             Ok(pb::LeafBatch {
                 leaves: (3..5).map(leaf).collect(),
+                map_version: 8,
             }),
         ];
         Ok(Response::new(Box::pin(tokio_stream::iter(batches))))
@@ -617,6 +619,15 @@ async fn leaves_export_import_reset() {
         .await
         .unwrap();
     assert!(coarse.iter().all(|l| l.depth == 12));
+    // Each batch with the map version it was read at.
+    let mut batches = Vec::new();
+    let n = client
+        .stream_leaves_each(([0.0; 3], [1.0; 3]), LeafFilter::default(), |b| {
+            batches.push((b.map_version, b.value.len()))
+        })
+        .await
+        .unwrap();
+    assert_eq!((n, batches), (5, vec![(7, 3), (8, 2)]));
 
     let bytes = client.export(MapFormat::Bt).await.unwrap();
     assert_eq!(bytes, [0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 2, 2, 2, 2, 2]);
