@@ -12,3 +12,4 @@ mod parity;
 mod planner;
 mod security;
 mod service;
+mod streams;
