@@ -266,7 +266,7 @@ impl MapService for MapServer {
         .await
     }
 
-    type StreamLeavesStream = ReceiverStream<Result<pb::LeafBatch, Status>>;
+    type StreamLeavesStream = BoxStream<pb::LeafBatch>;
 
     /// Walks the matching leaves in parts, each under a short read-lock hold, and sends
     /// each part as a batch with the map version it was read at, so that neither writers
@@ -279,7 +279,7 @@ impl MapService for MapServer {
         let permit = self.streams.open("StreamLeaves")?;
         let q = convert::leaves_query(request.into_inner())?;
         let batches = LeafWalk::new(q).stream(self.lock.clone(), permit).await?;
-        Ok(Response::new(batches))
+        Ok(Response::new(Box::pin(batches)))
     }
 
     type ExportMapStream = BoxStream<pb::FileChunk>;

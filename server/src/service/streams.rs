@@ -19,6 +19,7 @@ use std::sync::Arc;
 use canopy_proto::v1 as pb;
 use tokio::sync::{mpsc, OwnedSemaphorePermit, Semaphore};
 use tokio_stream::wrappers::ReceiverStream;
+use tokio_stream::{Stream, StreamExt};
 use tonic::Status;
 
 use super::convert::{self, Format, LeavesQuery};
@@ -143,12 +144,12 @@ impl LeafWalk {
 
     /// Reads the first batch (its errors are the call's), then streams the rest from a task
     /// that reads each batch once the channel has room; stops when the client goes away.
-    /// `permit` is held until the stream ends.
+    /// `permit` is held until the stream is dropped (sent to its end, or the client gone).
     pub(super) async fn stream(
         mut self,
         lock: MapLock,
         permit: OwnedSemaphorePermit,
-    ) -> Result<ReceiverStream<Result<pb::LeafBatch, Status>>, Status> {
+    ) -> Result<impl Stream<Item = Result<pb::LeafBatch, Status>>, Status> {
         let first_lock = lock.clone();
         let (walk, mut batch) = blocking(move || {
             let batch = self.next_batch(&first_lock)?;
@@ -158,7 +159,6 @@ impl LeafWalk {
         let (tx, rx) = mpsc::channel(LEAF_QUEUE);
         let mut walk = walk;
         tokio::spawn(async move {
-            let _permit = permit;
             loop {
                 if let Some(b) = batch.take() {
                     if tx.send(Ok(b)).await.is_err() {
@@ -183,7 +183,7 @@ impl LeafWalk {
                 }
             }
         });
-        Ok(ReceiverStream::new(rx))
+        Ok(holding(permit, ReceiverStream::new(rx)))
     }
 }
 
@@ -195,15 +195,14 @@ fn keeps(q: &LeavesQuery, occupied: bool) -> bool {
 /// The chunks of an `ExportMap` file: the map written in `format` on the blocking pool,
 /// under the read lock, into a [`ChunkWriter`]. The first chunk, or the error met before
 /// it, is awaited here, so that an unwritable map fails the call itself. `permit` is held
-/// until the file is written.
+/// until the stream is dropped.
 pub(super) async fn export(
     lock: MapLock,
     format: Format,
     permit: OwnedSemaphorePermit,
-) -> Result<impl tokio_stream::Stream<Item = Result<pb::FileChunk, Status>>, Status> {
+) -> Result<impl Stream<Item = Result<pb::FileChunk, Status>>, Status> {
     let (tx, mut rx) = mpsc::channel(EXPORT_QUEUE);
     tokio::task::spawn_blocking(move || {
-        let _permit = permit;
         let mut out = ChunkWriter::new(tx.clone(), format);
         let shared = lock.read();
         let written = write(&shared.map, format, &mut out);
@@ -225,10 +224,16 @@ pub(super) async fn export(
         None => return Err(Status::internal("the export worker ended without a chunk")),
     };
     let rest = ReceiverStream::new(rx);
-    Ok(tokio_stream::StreamExt::chain(
-        tokio_stream::once(Ok(first)),
-        rest,
-    ))
+    Ok(holding(permit, tokio_stream::once(Ok(first)).chain(rest)))
+}
+
+/// `stream`, holding `permit` until it is dropped: what a stream has queued for its client
+/// counts against the limit until the client has read it or gone away.
+fn holding<S: Stream>(permit: OwnedSemaphorePermit, stream: S) -> impl Stream<Item = S::Item> {
+    stream.map(move |item| {
+        let _held = &permit;
+        item
+    })
 }
 
 /// Writes the map as a `format` file.

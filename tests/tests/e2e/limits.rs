@@ -123,6 +123,78 @@ async fn an_ingest_stream_over_the_limit_is_refused_until_one_ends() {
     .await;
 }
 
+/// `max_streams` counts leaf and export streams together, each until its client has read
+/// it to the end or gone away.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_leaf_or_export_stream_over_the_limit_is_refused_until_one_ends() {
+    bounded(async {
+        let server = Server::start(ServiceConfig {
+            max_streams: 1,
+            ..ServiceConfig::default()
+        })
+        .await;
+        let mut client = server.client().await;
+        let points: Vec<[f32; 3]> = (0..50).map(|i| [2.0, i as f32 * 0.1, 0.5]).collect();
+        let (_, end) = ingest(&mut client, vec![world_frame("a", 1, [0.0; 3], &points)]).await;
+        assert!(end.is_none());
+        let leaves = |batch_size| pb::StreamLeavesRequest {
+            r#box: Some(pb::Box {
+                min_m: Some(v3([-10.0; 3])),
+                max_m: Some(v3([10.0; 3])),
+            }),
+            include_free: true,
+            include_occupied: true,
+            max_depth: 0,
+            batch_size,
+        };
+        // One leaf per batch: far more batches than the stream queues, none read.
+        let open = client.stream_leaves(leaves(1)).await.unwrap();
+        let mut other = server.client().await;
+        let e = other.stream_leaves(leaves(0)).await.err();
+        expect_status(
+            e,
+            Code::ResourceExhausted,
+            &["StreamLeaves", "--max-streams"],
+        );
+        let e = other
+            .export_map(pb::ExportMapRequest {
+                format: pb::MapFormat::Bt.into(),
+            })
+            .await
+            .err();
+        expect_status(
+            e,
+            Code::ResourceExhausted,
+            &["ExportMap", "limit (--max-streams)"],
+        );
+        drop(open);
+        let mut accepted = false;
+        for _ in 0..100 {
+            match other
+                .export_map(pb::ExportMapRequest {
+                    format: pb::MapFormat::Bt.into(),
+                })
+                .await
+            {
+                Ok(chunks) => {
+                    let mut chunks = chunks.into_inner();
+                    let first = chunks.message().await.unwrap().unwrap();
+                    assert_eq!(first.format, pb::MapFormat::Bt as i32);
+                    assert!(first.data.starts_with(b"# Octomap OcTree binary file"));
+                    accepted = true;
+                    break;
+                }
+                Err(e) => assert_eq!(e.code(), Code::ResourceExhausted),
+            }
+            // The slot is returned once the server has seen the stream dropped.
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+        assert!(accepted, "the stream slot was not returned");
+        server.stop().await;
+    })
+    .await;
+}
+
 fn plan_request(deadline_ms: u32) -> pb::PlanRequest {
     let state = |p| pb::KinematicState {
         position_m: Some(v3(p)),
