@@ -741,10 +741,10 @@ impl<F: FnMut(&LeafInfo)> LeafWalk<'_, F> {
         if !(0..3).all(|i| node_lo[i] <= hi[i] && node_lo[i] + edge > lo[i]) {
             return ControlFlow::Continue(());
         }
-        let node_max = node_lo.map(|c| (c + edge - 1) as i32);
+        let node_max = || node_lo.map(|c| (c + edge - 1) as i32);
         if let Some(p) = self.resume {
             // Positions grow with each coordinate, so the corners bound the node's.
-            if position(node_max) < p {
+            if position(node_max()) < p {
                 return ControlFlow::Continue(());
             }
             if position(node_lo.map(|c| c as i32)) >= p {
@@ -766,7 +766,7 @@ impl<F: FnMut(&LeafInfo)> LeafWalk<'_, F> {
                     return ControlFlow::Break(());
                 }
                 self.left -= 1;
-                self.last_max = Some(node_max);
+                self.last_max = Some(node_max());
                 (self.f)(&LeafInfo {
                     depth: t,
                     key_min: node_lo.map(|c| c as i32),
