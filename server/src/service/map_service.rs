@@ -276,8 +276,8 @@ impl MapService for MapServer {
         &self,
         request: Request<pb::StreamLeavesRequest>,
     ) -> Result<Response<Self::StreamLeavesStream>, Status> {
-        let permit = self.streams.open("StreamLeaves")?;
         let q = convert::leaves_query(request.into_inner())?;
+        let permit = self.streams.open("StreamLeaves")?;
         let batches = LeafWalk::new(q).stream(self.lock.clone(), permit).await?;
         Ok(Response::new(Box::pin(batches)))
     }
