@@ -217,7 +217,8 @@
 //!   (OctoMap's `castRay`), the origin's voxel checked first; unknown space stops the ray
 //!   unless it is ignored.
 //! - [`OccupancyMap::visit_leaves`]: the leaves overlapping a box, in depth-first child order,
-//!   optionally cut at a depth.
+//!   optionally cut at a depth; [`OccupancyMap::visit_leaves_from`] walks them in parts, each
+//!   resumed from a [`LeafCursor`] that stays valid while the map changes.
 //!
 //! # File formats
 //!
@@ -276,7 +277,7 @@ pub use native::{
     set_native_meta, NativeMeta, NATIVE_EXTENSION, NATIVE_HEADER_BYTES, NATIVE_MAGIC,
     NATIVE_VERSION,
 };
-pub use query::{BoxState, LeafInfo, MapStats, NodeInfo, RayHit, UnknownSpace};
+pub use query::{BoxState, LeafCursor, LeafInfo, MapStats, NodeInfo, RayHit, UnknownSpace};
 pub use scan::{Scan, ScanPose};
 pub use update::{RayWalk, ScanUpdate, ScanWalker, PAUSE_RAYS};
 

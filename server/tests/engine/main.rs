@@ -913,5 +913,6 @@ fn search_cast_and_leaves() {
 
 mod cli;
 mod edit;
+mod leaves;
 mod native;
 mod plan;
