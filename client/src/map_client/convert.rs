@@ -175,11 +175,14 @@ pub enum MapFormat {
     Bt,
     /// `.ot`: full log-odds.
     Ot,
+    /// `.cmap`: Canopy's native map file: lossless, any depth (also maps grown past
+    /// OctoMap's 16-level cube), with its sensor model; fast to write and read.
+    Native,
 }
 
 impl MapFormat {
-    /// The format named by a file's extension: `.bt` or `.ot`, in any case; `None` for any
-    /// other extension or none.
+    /// The format named by a file's extension: `.bt`, `.ot` or `.cmap`, in any case; `None`
+    /// for any other extension or none.
     #[must_use]
     pub fn from_path(path: &Path) -> Option<Self> {
         let ext = path.extension()?.to_str()?;
@@ -187,17 +190,20 @@ impl MapFormat {
             Some(MapFormat::Bt)
         } else if ext.eq_ignore_ascii_case("ot") {
             Some(MapFormat::Ot)
+        } else if ext.eq_ignore_ascii_case("cmap") {
+            Some(MapFormat::Native)
         } else {
             None
         }
     }
 
-    /// The file extension, without the dot: `bt` or `ot`.
+    /// The file extension, without the dot: `bt`, `ot` or `cmap`.
     #[must_use]
     pub fn extension(self) -> &'static str {
         match self {
             MapFormat::Bt => "bt",
             MapFormat::Ot => "ot",
+            MapFormat::Native => "cmap",
         }
     }
 
@@ -207,6 +213,7 @@ impl MapFormat {
         match self {
             MapFormat::Bt => pb::MapFormat::Bt,
             MapFormat::Ot => pb::MapFormat::Ot,
+            MapFormat::Native => pb::MapFormat::Native,
         }
     }
 
@@ -218,6 +225,7 @@ impl MapFormat {
         match pb::MapFormat::try_from(value) {
             Ok(pb::MapFormat::Bt) => Ok(MapFormat::Bt),
             Ok(pb::MapFormat::Ot) => Ok(MapFormat::Ot),
+            Ok(pb::MapFormat::Native) => Ok(MapFormat::Native),
             Ok(pb::MapFormat::Unspecified) | Err(_) => {
                 Err(ConvertError::UnknownEnum { field, value })
             }

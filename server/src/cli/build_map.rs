@@ -8,7 +8,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use canopy_client::recording;
-use canopy_server::map::{InsertMode, InsertStats, OccupancyMap, Scan};
+use canopy_server::map::{InsertMode, InsertStats, NativeMeta, OccupancyMap, Scan};
 
 use super::{format_of, Format};
 
@@ -18,7 +18,8 @@ pub(crate) struct Args {
     /// A `.graph` file, a KITTI folder (velodyne/ + poses.txt) or a PCD folder.
     #[arg(long)]
     input: PathBuf,
-    /// Output map; the format follows the extension (.ot or .bt).
+    /// Output map; the format follows the extension (.ot, .bt or .cmap: Canopy's native
+    /// file, which holds maps of any size).
     #[arg(long)]
     output: PathBuf,
     /// Voxel edge in metres.
@@ -104,6 +105,14 @@ pub(crate) fn run(args: Args) -> Result<()> {
     match format {
         Format::Ot => map.write_ot(w),
         Format::Bt => map.write_bt(w),
+        // Each frame is one change, as the service numbers its map versions.
+        Format::Native => map.write_native(
+            w,
+            NativeMeta {
+                map_version: count as u64,
+                frames: count as u64,
+            },
+        ),
     }
     .with_context(|| format!("writing {}", output.display()))?;
     println!("wrote {}", output.display());

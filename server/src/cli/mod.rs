@@ -5,6 +5,7 @@ mod demo;
 mod serve;
 
 use anyhow::{bail, Result};
+use canopy_server::map::NATIVE_EXTENSION;
 use clap::{Parser, Subcommand};
 
 #[derive(Parser, Debug)]
@@ -44,6 +45,8 @@ impl Cli {
 enum Format {
     Ot,
     Bt,
+    /// Canopy's native map file.
+    Native,
 }
 
 /// The format `path`'s extension names.
@@ -51,6 +54,10 @@ fn format_of(path: &std::path::Path) -> Result<Format> {
     match path.extension().and_then(|e| e.to_str()) {
         Some("ot") => Ok(Format::Ot),
         Some("bt") => Ok(Format::Bt),
-        _ => bail!("--output {}: extension must be .ot or .bt", path.display()),
+        Some(NATIVE_EXTENSION) => Ok(Format::Native),
+        _ => bail!(
+            "--output {}: extension must be .ot, .bt or .{NATIVE_EXTENSION}",
+            path.display()
+        ),
     }
 }

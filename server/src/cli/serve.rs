@@ -9,7 +9,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::{bail, Context, Result};
-use canopy_server::map::{OccupancyMap, RayWalk, SensorModel};
+use canopy_server::map::{OccupancyMap, RayWalk, SensorModel, NATIVE_EXTENSION};
 use canopy_server::service::{
     self, BearerToken, IngestYield, ServiceConfig, TlsIdentity, TlsIdentityError,
 };
@@ -29,7 +29,7 @@ pub(crate) struct Args {
     /// Cut rays at this range in metres for frames that give none (default: unlimited).
     #[arg(long, allow_negative_numbers = true)]
     max_range: Option<f64>,
-    /// Start from this map (.ot or .bt).
+    /// Start from this map (.ot, .bt or .cmap).
     #[arg(long)]
     load: Option<PathBuf>,
     /// Refuse frames with more points than this.
@@ -265,12 +265,18 @@ fn load_tls(cert: &std::path::Path, key: &std::path::Path) -> Result<TlsIdentity
 
 /// Reads a `.ot` or `.bt` map.
 fn load_map(path: &std::path::Path, model: SensorModel) -> Result<OccupancyMap> {
-    let format = format_of(path)
-        .map_err(|_| anyhow::anyhow!("--load {}: extension must be .ot or .bt", path.display()))?;
+    let format = format_of(path).map_err(|_| {
+        anyhow::anyhow!(
+            "--load {}: extension must be .ot, .bt or .{NATIVE_EXTENSION}",
+            path.display()
+        )
+    })?;
     let r = BufReader::new(File::open(path).with_context(|| format!("--load {}", path.display()))?);
     match format {
         Format::Ot => OccupancyMap::read_ot_with_model(r, model),
         Format::Bt => OccupancyMap::read_bt_with_model(r, model),
+        // A native file holds its own sensor model.
+        Format::Native => OccupancyMap::read_native(r).map(|(map, _)| map),
     }
     .with_context(|| format!("--load {}", path.display()))
 }

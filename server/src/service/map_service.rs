@@ -312,6 +312,8 @@ impl MapService for MapServer {
             let map = match format {
                 Format::Bt => OccupancyMap::read_bt_with_model(bytes.as_slice(), model),
                 Format::Ot => OccupancyMap::read_ot_with_model(bytes.as_slice(), model),
+                // A native file holds its own sensor model.
+                Format::Native => OccupancyMap::read_native(bytes.as_slice()).map(|(map, _)| map),
             }
             .map_err(|e| status::engine("chunks.data", e))?;
             server.replace(map).map(Response::new)

@@ -25,7 +25,7 @@ use tonic::Status;
 use super::convert::{self, Format, LeavesQuery};
 use super::state::{blocking, MapLock};
 use super::status;
-use crate::map::{LeafCursor, LeafInfo, OccupancyMap};
+use crate::map::{LeafCursor, LeafInfo, NativeMeta, OccupancyMap};
 
 /// Leaf batches queued per `StreamLeaves` call, besides the one being sent.
 const LEAF_QUEUE: usize = 2;
@@ -205,7 +205,11 @@ pub(super) async fn export(
     tokio::task::spawn_blocking(move || {
         let mut out = ChunkWriter::new(tx.clone(), format);
         let shared = lock.read();
-        let written = write(&shared.map, format, &mut out);
+        let meta = NativeMeta {
+            map_version: shared.version,
+            frames: shared.frames_ingested,
+        };
+        let written = write(&shared.map, format, meta, &mut out);
         drop(shared);
         let sent =
             written.and_then(|()| out.finish().map_err(|e| Status::unavailable(e.to_string())));
@@ -236,11 +240,17 @@ fn holding<S: Stream>(permit: OwnedSemaphorePermit, stream: S) -> impl Stream<It
     })
 }
 
-/// Writes the map as a `format` file.
-fn write(map: &OccupancyMap, format: Format, out: &mut ChunkWriter) -> Result<(), Status> {
+/// Writes the map as a `format` file (a native one with `meta` in its header).
+fn write(
+    map: &OccupancyMap,
+    format: Format,
+    meta: NativeMeta,
+    out: &mut ChunkWriter,
+) -> Result<(), Status> {
     match format {
         Format::Bt => map.write_bt(out),
         Format::Ot => map.write_ot(out),
+        Format::Native => map.write_native(out, meta),
     }
     .map_err(|e| status::engine("map", e))
 }

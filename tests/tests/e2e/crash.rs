@@ -425,3 +425,144 @@ async fn health_is_not_serving_while_the_log_is_replayed() {
     })
     .await;
 }
+
+/// Where the grown-map test's frames are: 5 km from the origin, as a fleet's city frame puts
+/// them, past OctoMap's ±3.2 km cube (a 17-level map at 0.1 m).
+const FAR_M: f32 = 5000.0;
+
+/// Stream frame `j` moved [`FAR_M`] along x.
+fn far_frame(parts: &[Frame], j: u64) -> Frame {
+    let mut f = stream_frame(parts, j);
+    f.pose.translation_m[0] += FAR_M;
+    f
+}
+
+/// The engine fed far frames `0..k` the way the service inserts them.
+fn far_engine(parts: &[Frame], k: u64) -> OccupancyMap {
+    let mut map = OccupancyMap::new(0.1).unwrap();
+    let mut walker = ScanWalker::best();
+    for j in 0..k {
+        let f = far_frame(parts, j);
+        let scan = Scan::sensor(f.points_sensor, f.pose.translation_m, f.pose.rotation_wxyz);
+        let u = walker.compute(map.grid(), &scan, &mut || {}).unwrap();
+        map.apply_update(&u).unwrap();
+        walker.recycle(u);
+    }
+    map
+}
+
+/// The `.log` bytes and snapshot files in a data directory.
+fn log_bytes_and_snapshots(dir: &Path) -> (u64, usize) {
+    let (mut log, mut snapshots) = (0, 0);
+    for entry in std::fs::read_dir(dir).unwrap() {
+        let path = entry.unwrap().path();
+        match path.extension().and_then(|e| e.to_str()) {
+            Some("log") => log += std::fs::metadata(&path).unwrap().len(),
+            Some("cmap") => snapshots += 1,
+            _ => {}
+        }
+    }
+    (log, snapshots)
+}
+
+/// A map grown past 16 levels (frames 5 km out) is snapshotted like any other, so the log
+/// stays bounded; a SIGKILL at a random point loses no acknowledged frame; the map exports
+/// as a native file (and refuses `.ot`, which cannot hold it) equal to the engine's.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn grown_maps_are_snapshotted_and_survive_sigkill() {
+    bounded(async {
+        let parts = Arc::new(parts());
+        let extra = ["--snapshot-every-frames", "2"];
+        let (mut total_acked, mut lost) = (0u64, 0u64);
+        for cycle in 0..4u64 {
+            let mut rng = SplitMix64::new(0xFA4 ^ (cycle * 0x9E37_79B9));
+            let n = 8 + rng.next_u64() % 8;
+            let kill_after = 1 + rng.next_u64() % n;
+            let dir = tempfile::tempdir().unwrap();
+            let process = Arc::new(Mutex::new(Process::start(dir.path(), &extra)));
+            let url = process.lock().unwrap().url.clone();
+            let client = connect(&url).await;
+            let acked = Arc::new(AtomicU64::new(0));
+            let frames: Vec<Result<Frame, RecordingError>> =
+                (0..n).map(|j| Ok(far_frame(&parts, j))).collect();
+            let (a, p) = (Arc::clone(&acked), Arc::clone(&process));
+            let result = client
+                .ingest(frames, &IngestOptions::default(), move |_ack| {
+                    let count = a.fetch_add(1, Ordering::SeqCst) + 1;
+                    if count == kill_after {
+                        p.lock().unwrap().kill();
+                    }
+                })
+                .await;
+            process.lock().unwrap().kill();
+            let acked = acked.load(Ordering::SeqCst);
+            if result.is_ok() {
+                assert_eq!(acked, n);
+            }
+            let p = Process::start(dir.path(), &extra);
+            let client = connect(&p.url).await;
+            let info = client.info().await.unwrap();
+            let k = info.frames_ingested;
+            assert!(
+                k >= acked,
+                "cycle {cycle}: {acked} acknowledged, {k} recovered"
+            );
+            assert!(k <= n);
+            let native = client.export(MapFormat::Native).await.unwrap();
+            let (served, _) = OccupancyMap::read_native(native.as_slice()).unwrap();
+            assert!(
+                served.depth() > 16,
+                "cycle {cycle}: depth {}",
+                served.depth()
+            );
+            assert_eq!(
+                served.count_differing_voxels(&far_engine(&parts, k)),
+                Some(0),
+                "cycle {cycle}: the recovered map differs from the engine fed {k} frames"
+            );
+            let ot = client.export(MapFormat::Ot).await;
+            assert!(
+                ot.as_ref()
+                    .is_err_and(|e| e.to_string().contains("16 levels")),
+                "cycle {cycle}: .ot export of a 17-level map: {:?}",
+                ot.map(|b| b.len())
+            );
+            lost += acked.saturating_sub(k);
+            total_acked += acked;
+            drop(p);
+        }
+        assert_eq!(lost, 0);
+
+        // 40 frames with a snapshot every 2: the log keeps only the frames since the last
+        // snapshot (the snapshot thread may lag a few frames behind a fast stream), not all.
+        let n = 40;
+        let dir = tempfile::tempdir().unwrap();
+        let p = Process::start(dir.path(), &extra);
+        let client = connect(&p.url).await;
+        let frames: Vec<Result<Frame, RecordingError>> =
+            (0..n).map(|j| Ok(far_frame(&parts, j))).collect();
+        let summary = client
+            .ingest(frames, &IngestOptions::default(), |_| {})
+            .await
+            .unwrap();
+        assert_eq!(summary.frames, n);
+        let (log, snapshots) = log_bytes_and_snapshots(dir.path());
+        let frame_bytes = POINTS_PER_FRAME as u64 * 12;
+        println!(
+            "grown maps: {total_acked} acknowledged frames over SIGKILLs, {lost} lost; after \
+             {n} frames the log holds {log} bytes ({:.1} frames), {snapshots} snapshot(s)",
+            log as f64 / frame_bytes as f64
+        );
+        // One, or two for the moment between a rename and the deletion of the older one.
+        assert!(
+            (1..=2).contains(&snapshots),
+            "{snapshots} snapshots: older ones are kept"
+        );
+        assert!(
+            log < 20 * frame_bytes,
+            "the log grew to {log} bytes after {n} frames"
+        );
+        drop(p);
+    })
+    .await;
+}

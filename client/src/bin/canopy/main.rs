@@ -6,8 +6,8 @@
 //! canopy [--server URL] query box X0 Y0 Z0 X1 Y1 Z1     # prints occupied, free or unknown
 //! canopy [--server URL] query point X Y Z               # prints the state and log-odds
 //! canopy [--server URL] info
-//! canopy [--server URL] export --out map.bt|map.ot
-//! canopy [--server URL] import map.bt|map.ot
+//! canopy [--server URL] export --out map.bt|map.ot|map.cmap
+//! canopy [--server URL] import map.bt|map.ot|map.cmap
 //! canopy [--server URL] reset [--resolution R]
 //! canopy [--server URL] render --out map.png [--slice-z Z] [--pixel M] [--free] [--max-px N]
 //! canopy [--server URL] plan --from X Y Z --to X Y Z [--radius R] [--vmax V] [--amax A]
@@ -72,15 +72,17 @@ enum Command {
     Query(query::Query),
     /// Print the map's resolution, bounds, sizes and version.
     Info,
-    /// Download the map as an OctoMap file (.bt or .ot, from the extension).
+    /// Download the map as an OctoMap file (.bt, .ot) or Canopy's own (.cmap: any size), by
+    /// the extension.
     Export {
-        /// Where to write the map: a path ending in .bt or .ot.
+        /// Where to write the map: a path ending in .bt, .ot or .cmap.
         #[arg(long, value_name = "PATH")]
         out: PathBuf,
     },
-    /// Replace the map with an OctoMap file (.bt or .ot, from the extension).
+    /// Replace the map with an OctoMap file (.bt, .ot) or Canopy's own (.cmap), by the
+    /// extension.
     Import {
-        /// The map file: a path ending in .bt or .ot.
+        /// The map file: a path ending in .bt, .ot or .cmap.
         #[arg(value_name = "PATH")]
         path: PathBuf,
     },

@@ -10,7 +10,7 @@ use canopy_client::{MapClient, MapFormat, MapInfo};
 pub(crate) fn format_of(path: &Path) -> anyhow::Result<MapFormat> {
     MapFormat::from_path(path).with_context(|| {
         format!(
-            "{}: cannot tell the map format: the name must end in .bt or .ot",
+            "{}: cannot tell the map format: the name must end in .bt, .ot or .cmap",
             path.display()
         )
     })
@@ -109,6 +109,7 @@ mod tests {
     fn format_from_extension() {
         assert_eq!(format_of(Path::new("out/map.bt")).ok(), Some(MapFormat::Bt));
         assert_eq!(format_of(Path::new("MAP.OT")).ok(), Some(MapFormat::Ot));
+        assert_eq!(format_of(Path::new("m.cmap")).ok(), Some(MapFormat::Native));
         let err = format_of(Path::new("map.png")).expect_err("not a map format");
         assert!(err.to_string().contains("map.png"), "{err}");
         assert!(format_of(Path::new("map")).is_err());

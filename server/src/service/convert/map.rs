@@ -15,17 +15,20 @@ pub(crate) enum Format {
     Bt,
     /// `.ot`: full log-odds.
     Ot,
+    /// `.cmap`: Canopy's native map file.
+    Native,
 }
 
-/// A `MapFormat` given as prost's raw `i32`: BT or OT; unspecified and unknown values are
-/// rejected.
+/// A `MapFormat` given as prost's raw `i32`: BT, OT or NATIVE; unspecified and unknown
+/// values are rejected.
 pub(crate) fn format(v: i32, field: impl Display + Copy) -> Result<Format, Status> {
     match pb::MapFormat::try_from(v) {
         Ok(pb::MapFormat::Bt) => Ok(Format::Bt),
         Ok(pb::MapFormat::Ot) => Ok(Format::Ot),
+        Ok(pb::MapFormat::Native) => Ok(Format::Native),
         Ok(pb::MapFormat::Unspecified) => Err(invalid(
             field,
-            "MAP_FORMAT_UNSPECIFIED: choose MAP_FORMAT_BT or MAP_FORMAT_OT",
+            "MAP_FORMAT_UNSPECIFIED: choose MAP_FORMAT_BT, MAP_FORMAT_OT or MAP_FORMAT_NATIVE",
         )),
         Err(_) => Err(invalid(field, format_args!("unknown MapFormat value {v}"))),
     }
@@ -36,6 +39,7 @@ impl From<Format> for pb::MapFormat {
         match f {
             Format::Bt => pb::MapFormat::Bt,
             Format::Ot => pb::MapFormat::Ot,
+            Format::Native => pb::MapFormat::Native,
         }
     }
 }
