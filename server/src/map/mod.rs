@@ -222,7 +222,11 @@
 //!
 //! # File formats
 //!
-//! Both formats are OctoMap's, byte for byte; readers take `impl Read`, writers
+//! Canopy's own map file, [`native`] (`.cmap`), holds any map the engine holds (any depth)
+//! laid out like the engine's bricks, with per-block checksums; the service keeps its
+//! snapshots in it. For interchange with OctoMap there are `.ot` and `.bt`.
+//!
+//! Both OctoMap formats are OctoMap's, byte for byte; readers take `impl Read`, writers
 //! `impl Write`, and a truncated or corrupt file gives a [`FileError`] naming the byte offset.
 //! - Both start with a first line that names the format, a free comment line, `#`, then
 //!   `id OcTree`, `size N` (the nodes in the body, the root included), `res R` (printed like
