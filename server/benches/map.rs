@@ -2,7 +2,7 @@
 //!
 //! `cargo bench -p canopy-server --bench map` runs everything (a few minutes on 2 cores).
 //! Options after `--`: `--quick` (fewer repetitions), `--no-octomap`, `--only
-//! insert|saturate|cores|query|memory|walk`; `CANOPY_BENCH_RECORDING=name` limits the recordings.
+//! insert|saturate|cores|query|memory|walk|files`; `CANOPY_BENCH_RECORDING=name` limits the recordings.
 //!
 //! OctoMap's figures come from `octomap_bench.cpp` beside this file, compiled against
 //! Debian's `liboctomap-dev` and run in the same bench run, on the same data. Every figure
@@ -19,7 +19,9 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use canopy_client::recording::{self, Frame};
-use canopy_server::map::{BoxState, InsertMode, OccupancyMap, RayWalk, Scan, ScanWalker};
+use canopy_server::map::{
+    BoxState, InsertMode, NativeMeta, OccupancyMap, RayWalk, Scan, ScanWalker,
+};
 use canopy_server::plan::worlds::SplitMix64;
 
 struct Args {
@@ -392,6 +394,10 @@ fn main() {
         walk_bench(&all, reps, &mut out);
     }
 
+    if want("files") {
+        files_bench(&all, reps, &mut out);
+    }
+
     if want("query") {
         if let Some(scans) = all.iter().find(|s| s.name == "ouster_os1_128") {
             query_bench(scans, &bin, args.quick, &mut out);
@@ -485,6 +491,100 @@ fn walk_bench(all: &[Scans], reps: usize, out: &mut impl FnMut(String)) {
             row.push_str(&format!(" {} | {:.2}x |", ms(m), scalar / m));
         }
         out(row);
+    }
+    out(String::new());
+}
+
+/// Write and read times (medians of `reps`) and sizes of a map as a native `.cmap` file and
+/// as OctoMap's `.ot` (where it fits), in memory.
+fn file_row(name: &str, map: &OccupancyMap, reps: usize, out: &mut impl FnMut(String)) {
+    let meta = NativeMeta::default();
+    let time = |f: &mut dyn FnMut()| {
+        let t: Vec<f64> = (0..reps)
+            .map(|_| {
+                let s = Instant::now();
+                f();
+                s.elapsed().as_secs_f64()
+            })
+            .collect();
+        median(&t)
+    };
+    let mut native = Vec::new();
+    map.write_native(&mut native, meta).expect("write native");
+    let native_w = time(&mut || {
+        let mut b = Vec::with_capacity(native.len());
+        map.write_native(&mut b, meta).expect("write native");
+        std::hint::black_box(b);
+    });
+    let native_r = time(&mut || {
+        let m = OccupancyMap::read_native(native.as_slice()).expect("read native");
+        std::hint::black_box(m);
+    });
+    let ot = (map.depth() == 16).then(|| {
+        let mut ot = Vec::new();
+        map.write_ot(&mut ot).expect("write ot");
+        let w = time(&mut || {
+            let mut b = Vec::with_capacity(ot.len());
+            map.write_ot(&mut b).expect("write ot");
+            std::hint::black_box(b);
+        });
+        let r = time(&mut || {
+            let m = OccupancyMap::read_ot(ot.as_slice()).expect("read ot");
+            std::hint::black_box(m);
+        });
+        (ot.len(), w, r)
+    });
+    let (ot_size, ot_w, w_ratio, ot_r, r_ratio) = match ot {
+        Some((len, w, r)) => (
+            format!("{:.1} MB", len as f64 / 1e6),
+            ms(w),
+            format!("{:.1}x", w / native_w),
+            ms(r),
+            format!("{:.1}x", r / native_r),
+        ),
+        None => {
+            let none = || "-".to_owned();
+            ("too deep".into(), none(), none(), none(), none())
+        }
+    };
+    out(format!(
+        "| {name} | {} | {:.1} MB | {ot_size} | {} | {ot_w} | {w_ratio} | {} | {ot_r} | {r_ratio} |",
+        map.depth(),
+        native.len() as f64 / 1e6,
+        ms(native_w),
+        ms(native_r),
+    ));
+}
+
+/// Native map files against `.ot`: every recording's map, and a 45-scan map (the VLP-16
+/// rotation at 45 poses 2 m apart), also 5 km out (grown past 16 levels).
+fn files_bench(all: &[Scans], reps: usize, out: &mut impl FnMut(String)) {
+    out("### Map files: native `.cmap` against OctoMap's `.ot`, in memory\n".into());
+    out("| map | depth | native size | .ot size | native write | .ot write | .ot / native | native read | .ot read | .ot / native |".into());
+    out("|---|---|---|---|---|---|---|---|---|---|".into());
+    for scans in all {
+        file_row(scans.name, &build(scans), reps, out);
+    }
+    let Some(vlp) = all.iter().find(|s| s.name == "velodyne_vlp16") else {
+        out(String::new());
+        return;
+    };
+    for (name, base) in [
+        ("vlp16 at 45 poses", 0.0f32),
+        ("the same, 5 km out", 5000.0),
+    ] {
+        let mut map = OccupancyMap::new(0.1).expect("map");
+        for i in 0..45 {
+            let shift = [base + 2.0 * i as f32, 0.3 * i as f32, 0.0];
+            let moved = |p: [f32; 3]| [p[0] + shift[0], p[1] + shift[1], p[2] + shift[2]];
+            for scan in &vlp.frames {
+                let points = scan.points.iter().map(|&p| moved(p)).collect();
+                let scan = Scan::world(points, moved(scan.origin_world()));
+                map.insert_scan(&scan, InsertMode::fastest())
+                    .expect("insert");
+            }
+        }
+        file_row(name, &map, reps.min(5), out);
     }
     out(String::new());
 }

@@ -62,6 +62,22 @@ fn build_map_writes_octomaps_files_byte_for_byte() {
     ]);
     assert!(run.status.success());
     assert!(std::fs::read(&out).unwrap() == std::fs::read(dir.path().join("ref.bt.ot")).unwrap());
+
+    // Canopy's native file holds the same map, with the frames in its header.
+    let out = dir.path().join("map.cmap");
+    let run = build_map(&[
+        "--input",
+        graph.to_str().unwrap(),
+        "--output",
+        out.to_str().unwrap(),
+    ]);
+    assert!(run.status.success());
+    let bytes = std::fs::read(&out).unwrap();
+    let (native, meta) = canopy_server::map::OccupancyMap::read_native(bytes.as_slice()).unwrap();
+    assert_eq!(meta.frames, 1);
+    let reference = std::fs::read(dir.path().join("ref.bt.ot")).unwrap();
+    let theirs = canopy_server::map::OccupancyMap::read_ot(reference.as_slice()).unwrap();
+    assert_eq!(native.count_differing_voxels(&theirs), Some(0));
 }
 
 #[test]
@@ -70,7 +86,7 @@ fn build_map_refuses_bad_arguments_clearly() {
     let graph = data("velodyne_vlp16").join("scans.graph");
     let run = build_map(&["--input", graph.to_str().unwrap(), "--output", "map.png"]);
     assert!(!run.status.success());
-    assert!(String::from_utf8_lossy(&run.stderr).contains(".ot or .bt"));
+    assert!(String::from_utf8_lossy(&run.stderr).contains(".ot, .bt or .cmap"));
 
     let missing = dir.path().join("nothing.graph");
     let out = dir.path().join("m.ot");
