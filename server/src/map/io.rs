@@ -53,14 +53,14 @@ pub enum FileError {
     TooDeep { depth: u32 },
 }
 
-/// A reader that counts the bytes it has handed out.
-struct Counted<R> {
-    inner: R,
-    offset: u64,
+/// A reader that counts the bytes it has handed out (also the native file's).
+pub(super) struct Counted<R> {
+    pub(super) inner: R,
+    pub(super) offset: u64,
 }
 
-impl<R: BufRead> Counted<R> {
-    fn exact(&mut self, buf: &mut [u8], what: &'static str) -> Result<(), FileError> {
+impl<R: Read> Counted<R> {
+    pub(super) fn exact(&mut self, buf: &mut [u8], what: &'static str) -> Result<(), FileError> {
         match self.inner.read_exact(buf) {
             Ok(()) => {
                 self.offset += buf.len() as u64;
@@ -76,7 +76,9 @@ impl<R: BufRead> Counted<R> {
             }),
         }
     }
+}
 
+impl<R: BufRead> Counted<R> {
     /// One header line, without its end of line; `None` at end of stream.
     fn line(&mut self) -> Result<Option<String>, FileError> {
         let mut buf = Vec::new();

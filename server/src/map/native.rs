@@ -55,6 +55,7 @@
 
 use std::io::{self, Read, Write};
 
+use super::io::Counted;
 use super::key::{half_span, Key, MAX_DEPTH, OCTOMAP_DEPTH};
 use super::query::child_offset;
 use super::tree::{pack, Brick, Found, Octree, Slot, BRICK_SHIFT};
@@ -215,7 +216,7 @@ impl OccupancyMap {
     /// mismatch, an impossible record or trailing bytes; [`FileError::Io`] for the
     /// reader's errors. Each names the byte offset.
     pub fn read_native(r: impl Read) -> Result<(OccupancyMap, NativeMeta), FileError> {
-        let mut r = Input {
+        let mut r = Counted {
             inner: r,
             offset: 0,
         };
@@ -402,30 +403,7 @@ impl<W: Write> Output<W> {
     }
 }
 
-/// A reader that counts the bytes it has handed out.
-struct Input<R> {
-    inner: R,
-    offset: u64,
-}
-
-impl<R: Read> Input<R> {
-    fn exact(&mut self, buf: &mut [u8], what: &'static str) -> Result<(), FileError> {
-        match self.inner.read_exact(buf) {
-            Ok(()) => {
-                self.offset += buf.len() as u64;
-                Ok(())
-            }
-            Err(e) if e.kind() == io::ErrorKind::UnexpectedEof => Err(FileError::Truncated {
-                offset: self.offset,
-                what,
-            }),
-            Err(source) => Err(FileError::Io {
-                offset: self.offset,
-                source,
-            }),
-        }
-    }
-
+impl<R: Read> Counted<R> {
     /// Checks that the stream ends here.
     fn end(&mut self) -> Result<(), FileError> {
         let mut one = [0u8; 1];
@@ -464,7 +442,7 @@ const LEAVES: Section = Section {
 /// Reads blocks until `total` records were read, checking each block's checksum before
 /// `parse` sees its payload, record count and the payload's offset in the stream.
 fn read_blocks<R: Read>(
-    r: &mut Input<R>,
+    r: &mut Counted<R>,
     buf: &mut Vec<u8>,
     total: u64,
     section: &Section,
