@@ -121,7 +121,7 @@ impl LeafWalk {
             at = map
                 .visit_leaves_from(q.min_m, q.max_m, q.max_depth, at, budget, |l| {
                     walked += 1;
-                    if keeps(&q, model.is_occupied(l.logodds)) {
+                    if q.states.includes(model.is_occupied(l.logodds)) {
                         kept.push(*l);
                     }
                 })
@@ -185,11 +185,6 @@ impl LeafWalk {
         });
         Ok(holding(permit, ReceiverStream::new(rx)))
     }
-}
-
-/// Whether a leaf, occupied or not, passes the query's filter.
-fn keeps(q: &LeavesQuery, occupied: bool) -> bool {
-    q.states.includes(occupied)
 }
 
 /// The chunks of an `ExportMap` file: the map written in `format` on the blocking pool,

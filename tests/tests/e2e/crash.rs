@@ -184,6 +184,17 @@ pub(crate) async fn connect(url: &str) -> MapClient {
     }
 }
 
+/// Ingests `frames` and checks that every one was acknowledged.
+async fn ingest_all(client: &MapClient, frames: impl Iterator<Item = Frame>) {
+    let frames: Vec<Result<Frame, RecordingError>> = frames.map(Ok).collect();
+    let n = frames.len() as u64;
+    let summary = client
+        .ingest(frames, &IngestOptions::default(), |_| {})
+        .await
+        .unwrap();
+    assert_eq!(summary.frames, n);
+}
+
 /// The recovered frame count and map of a restarted server on `dir`.
 pub(crate) async fn recovered(dir: &Path, extra: &[&str]) -> (u64, Vec<u8>, Process) {
     let p = Process::start(dir, extra);
@@ -285,13 +296,7 @@ async fn a_torn_log_tail_is_reported_and_cut_off() {
         {
             let p = Process::start(dir.path(), &no_snapshots);
             let client = connect(&p.url).await;
-            let frames: Vec<Result<Frame, RecordingError>> =
-                (0..n).map(|j| Ok(stream_frame(&parts, j))).collect();
-            let summary = client
-                .ingest(frames, &IngestOptions::default(), |_| {})
-                .await
-                .unwrap();
-            assert_eq!(summary.frames, n);
+            ingest_all(&client, (0..n).map(|j| stream_frame(&parts, j))).await;
         }
         let segment = std::fs::read_dir(dir.path())
             .unwrap()
@@ -539,13 +544,7 @@ async fn grown_maps_are_snapshotted_and_survive_sigkill() {
         let dir = tempfile::tempdir().unwrap();
         let p = Process::start(dir.path(), &extra);
         let client = connect(&p.url).await;
-        let frames: Vec<Result<Frame, RecordingError>> =
-            (0..n).map(|j| Ok(far_frame(&parts, j))).collect();
-        let summary = client
-            .ingest(frames, &IngestOptions::default(), |_| {})
-            .await
-            .unwrap();
-        assert_eq!(summary.frames, n);
+        ingest_all(&client, (0..n).map(|j| far_frame(&parts, j))).await;
         let (log, snapshots) = log_bytes_and_snapshots(dir.path());
         let frame_bytes = POINTS_PER_FRAME as u64 * 12;
         println!(
