@@ -148,6 +148,7 @@ impl TryFrom<pb::MapInfo> for MapInfo {
             memory_bytes,
             frames_ingested,
             map_version,
+            replication: _,
         } = info;
         Ok(MapInfo {
             resolution_m,
@@ -380,6 +381,7 @@ impl MapClient {
     ) -> Result<Versioned<Vec<Occupancy>>> {
         const RPC: &str = "QueryBoxes";
         let request = pb::QueryBoxesRequest {
+            min_map_version: 0,
             boxes: boxes.iter().map(|&(lo, hi)| box_to_proto(lo, hi)).collect(),
         };
         let response = self
@@ -433,6 +435,7 @@ impl MapClient {
     ) -> Result<Versioned<Vec<VoxelState>>> {
         const RPC: &str = "QueryPoints";
         let request = pb::QueryPointsRequest {
+            min_map_version: 0,
             points_world_m: points_world_m.iter().copied().map(vec3_to_proto).collect(),
         };
         let response = self
@@ -477,6 +480,7 @@ impl MapClient {
     pub async fn cast_rays(&self, rays: &[Ray]) -> Result<Vec<RayResult>> {
         const RPC: &str = "CastRays";
         let request = pb::CastRaysRequest {
+            min_map_version: 0,
             rays: rays
                 .iter()
                 .map(|r| pb::Ray {
@@ -510,7 +514,7 @@ impl MapClient {
         const RPC: &str = "GetMapInfo";
         let response = self
             .raw()
-            .get_map_info(pb::GetMapInfoRequest {})
+            .get_map_info(pb::GetMapInfoRequest { min_map_version: 0 })
             .await
             .map_err(ClientError::rpc(RPC))?
             .into_inner();
@@ -572,6 +576,7 @@ impl MapClient {
     pub async fn export(&self, format: MapFormat) -> Result<Vec<u8>> {
         const RPC: &str = "ExportMap";
         let request = pb::ExportMapRequest {
+            min_map_version: 0,
             format: format.to_proto().into(),
         };
         let mut chunks = self
@@ -689,6 +694,7 @@ impl MapClient {
         } = filter;
         let (include_free, include_occupied) = states.to_proto();
         let request = pb::StreamLeavesRequest {
+            min_map_version: 0,
             r#box: Some(box_to_proto(box_world_m.0, box_world_m.1)),
             include_free,
             include_occupied,

@@ -183,6 +183,7 @@ impl PlanRequest {
             }
         };
         Ok(pb::PlanRequest {
+            min_map_version: 0,
             start: Some(start.to_proto()),
             goal: Some(goal.to_proto()),
             robot_radius_m: *robot_radius_m,

@@ -63,6 +63,7 @@ fn info(version: u64) -> pb::MapInfo {
         memory_bytes: 1234,
         frames_ingested: 7,
         map_version: version,
+        replication: None,
     }
 }
 

@@ -20,7 +20,7 @@ use super::convert::{self, Format, Item};
 use super::ingest::Walkers;
 use super::metrics::{Histogram, Metrics};
 use super::snapshots::Snapshots;
-use super::state::{blocking, MapLock, QuerySlots, Shared};
+use super::state::{blocking, version_wait, MapLock, QuerySlots, Shared};
 use super::status;
 use super::streams::{self, LeafWalk, StreamSlots};
 use super::IngestYield;
@@ -189,7 +189,12 @@ impl MapService for MapServer {
         &self,
         request: Request<pb::QueryBoxesRequest>,
     ) -> Result<Response<pb::QueryBoxesResponse>, Status> {
-        let pb::QueryBoxesRequest { boxes } = request.into_inner();
+        let wait = version_wait(request.metadata());
+        let pb::QueryBoxesRequest {
+            boxes,
+            min_map_version,
+        } = request.into_inner();
+        self.lock.reach(min_map_version, wait).await?;
         self.batched(
             "boxes",
             boxes,
@@ -209,7 +214,12 @@ impl MapService for MapServer {
         &self,
         request: Request<pb::QueryPointsRequest>,
     ) -> Result<Response<pb::QueryPointsResponse>, Status> {
-        let pb::QueryPointsRequest { points_world_m } = request.into_inner();
+        let wait = version_wait(request.metadata());
+        let pb::QueryPointsRequest {
+            points_world_m,
+            min_map_version,
+        } = request.into_inner();
+        self.lock.reach(min_map_version, wait).await?;
         self.batched(
             "points_world_m",
             points_world_m,
@@ -232,7 +242,12 @@ impl MapService for MapServer {
         &self,
         request: Request<pb::CastRaysRequest>,
     ) -> Result<Response<pb::CastRaysResponse>, Status> {
-        let pb::CastRaysRequest { rays } = request.into_inner();
+        let wait = version_wait(request.metadata());
+        let pb::CastRaysRequest {
+            rays,
+            min_map_version,
+        } = request.into_inner();
+        self.lock.reach(min_map_version, wait).await?;
         self.batched(
             "rays",
             rays,
@@ -255,7 +270,9 @@ impl MapService for MapServer {
         &self,
         request: Request<pb::GetMapInfoRequest>,
     ) -> Result<Response<pb::MapInfo>, Status> {
-        let pb::GetMapInfoRequest {} = request.into_inner();
+        let wait = version_wait(request.metadata());
+        let pb::GetMapInfoRequest { min_map_version } = request.into_inner();
+        self.lock.reach(min_map_version, wait).await?;
         let server = self.clone();
         blocking(move || {
             let shared = server.lock.read();
@@ -276,7 +293,10 @@ impl MapService for MapServer {
         &self,
         request: Request<pb::StreamLeavesRequest>,
     ) -> Result<Response<Self::StreamLeavesStream>, Status> {
-        let q = convert::leaves_query(request.into_inner())?;
+        let wait = version_wait(request.metadata());
+        let request = request.into_inner();
+        self.lock.reach(request.min_map_version, wait).await?;
+        let q = convert::leaves_query(request)?;
         let permit = self.streams.open("StreamLeaves")?;
         let batches = LeafWalk::new(q).stream(self.lock.clone(), permit).await?;
         Ok(Response::new(Box::pin(batches)))
@@ -290,7 +310,12 @@ impl MapService for MapServer {
         &self,
         request: Request<pb::ExportMapRequest>,
     ) -> Result<Response<Self::ExportMapStream>, Status> {
-        let pb::ExportMapRequest { format } = request.into_inner();
+        let wait = version_wait(request.metadata());
+        let pb::ExportMapRequest {
+            format,
+            min_map_version,
+        } = request.into_inner();
+        self.lock.reach(min_map_version, wait).await?;
         let format = convert::format(format, "format")?;
         let permit = self.streams.open("ExportMap")?;
         let chunks = streams::export(self.lock.clone(), format, permit).await?;
@@ -418,7 +443,10 @@ mod tests {
                 }),
             }];
             server
-                .query_boxes(Request::new(pb::QueryBoxesRequest { boxes }))
+                .query_boxes(Request::new(pb::QueryBoxesRequest {
+                    boxes,
+                    min_map_version: 0,
+                }))
                 .await
         };
         let in_flight = || server.queries.in_flight();

@@ -13,9 +13,9 @@
 use std::num::NonZeroUsize;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
-use tokio::sync::{RwLock, RwLockReadGuard, RwLockWriteGuard, Semaphore, SemaphorePermit};
+use tokio::sync::{watch, RwLock, RwLockReadGuard, RwLockWriteGuard, Semaphore, SemaphorePermit};
 use tonic::Status;
 
 use super::metrics::Metrics;
@@ -86,15 +86,46 @@ pub(super) struct MapLock {
     /// Taken before the write lock, so that at most one writer waits in the lock's queue:
     /// a reader then waits for one apply step, not for every writer queued before it.
     writer_gate: Arc<Mutex<()>>,
+    /// The map version, published whenever a write guard is dropped: reads with a minimum
+    /// version wait on it ([`MapLock::reach`]).
+    version: Arc<watch::Sender<u64>>,
     metrics: Arc<Metrics>,
 }
 
 impl MapLock {
     pub(super) fn new(shared: Shared, metrics: Arc<Metrics>) -> Self {
+        let version = Arc::new(watch::Sender::new(shared.version));
         Self {
             shared: Arc::new(RwLock::new(shared)),
             writer_gate: Arc::default(),
+            version,
             metrics,
+        }
+    }
+
+    /// The map version as last published (no lock taken).
+    pub(super) fn version(&self) -> u64 {
+        *self.version.borrow()
+    }
+
+    /// Waits until the map is at version `min` or later (read your writes: a client's own
+    /// frames may be applied on another replica first), at most `wait`. Errors:
+    /// `DeadlineExceeded` naming both versions.
+    pub(super) async fn reach(&self, min: u64, wait: Duration) -> Result<(), Status> {
+        if min == 0 || self.version() >= min {
+            return Ok(());
+        }
+        let mut rx = self.version.subscribe();
+        let reached = tokio::time::timeout(wait, rx.wait_for(|&v| v >= min))
+            .await
+            .is_ok_and(|r| r.is_ok());
+        match reached {
+            true => Ok(()),
+            false => Err(Status::deadline_exceeded(format!(
+                "min_map_version: the map is at version {}, not yet at {min}, after waiting \
+                 {wait:?}",
+                self.version()
+            ))),
         }
     }
 
@@ -130,6 +161,7 @@ impl MapLock {
             _gate: gate,
             acquired,
             metrics: &self.metrics,
+            published: &self.version,
         }
     }
 }
@@ -142,6 +174,7 @@ pub(super) struct WriteGuard<'a> {
     _gate: MutexGuard<'a, ()>,
     acquired: Instant,
     metrics: &'a Metrics,
+    published: &'a watch::Sender<u64>,
 }
 
 impl std::ops::Deref for WriteGuard<'_> {
@@ -159,6 +192,12 @@ impl std::ops::DerefMut for WriteGuard<'_> {
 
 impl Drop for WriteGuard<'_> {
     fn drop(&mut self) {
+        let version = self.guard.version;
+        self.published.send_if_modified(|v| {
+            let newer = version != *v;
+            *v = version;
+            newer
+        });
         self.metrics
             .write_lock_hold
             .observe(self.acquired.elapsed());
@@ -248,6 +287,38 @@ fn yield_to_queries(in_flight: &AtomicUsize) -> bool {
     true
 }
 
+/// How long a read waits for its `min_map_version` when the call gives no deadline.
+pub(super) const DEFAULT_VERSION_WAIT: Duration = Duration::from_secs(30);
+
+/// How long a read may wait for its `min_map_version`: nine tenths of the call's deadline
+/// (its `grpc-timeout`, so that the refusal, naming the versions, reaches the client before
+/// its own deadline does), else [`DEFAULT_VERSION_WAIT`].
+pub(super) fn version_wait(metadata: &tonic::metadata::MetadataMap) -> Duration {
+    metadata
+        .get("grpc-timeout")
+        .and_then(|v| v.to_str().ok())
+        .and_then(grpc_timeout)
+        .map_or(DEFAULT_VERSION_WAIT, |d| d.mul_f64(0.9))
+}
+
+/// A `grpc-timeout` value: at most 8 digits and a unit (H, M, S, m, u or n).
+fn grpc_timeout(value: &str) -> Option<Duration> {
+    let (digits, unit) = value.split_at(value.len().checked_sub(1)?);
+    if digits.is_empty() || digits.len() > 8 || !digits.bytes().all(|b| b.is_ascii_digit()) {
+        return None;
+    }
+    let n: u64 = digits.parse().ok()?;
+    Some(match unit {
+        "H" => Duration::from_secs(n * 3600),
+        "M" => Duration::from_secs(n * 60),
+        "S" => Duration::from_secs(n),
+        "m" => Duration::from_millis(n),
+        "u" => Duration::from_micros(n),
+        "n" => Duration::from_nanos(n),
+        _ => return None,
+    })
+}
+
 /// Runs CPU work on the blocking pool, never on the reactor.
 pub(super) async fn blocking<T: Send + 'static>(
     f: impl FnOnce() -> Result<T, Status> + Send + 'static,
@@ -309,6 +380,45 @@ mod tests {
         let waiting = tokio::time::timeout(Duration::from_millis(100), slots.turn()).await;
         assert!(waiting.is_err(), "no third slot");
         assert_eq!(slots.in_flight(), 2);
+    }
+
+    #[test]
+    fn grpc_timeouts_parse_by_unit_and_refuse_malformed_values() {
+        assert_eq!(grpc_timeout("250m"), Some(Duration::from_millis(250)));
+        assert_eq!(grpc_timeout("2S"), Some(Duration::from_secs(2)));
+        assert_eq!(grpc_timeout("1H"), Some(Duration::from_secs(3600)));
+        assert_eq!(grpc_timeout("7n"), Some(Duration::from_nanos(7)));
+        for bad in ["", "m", "123456789m", "12x", "-1S", "1.5S"] {
+            assert_eq!(grpc_timeout(bad), None, "{bad:?}");
+        }
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_read_waits_for_its_minimum_version_or_names_both_versions() {
+        let map = OccupancyMap::new(0.1).expect("a valid resolution");
+        let lock = MapLock::new(Shared::new(map, 0, 4), Arc::default());
+        lock.reach(4, Duration::ZERO).await.expect("already there");
+        let e = lock
+            .reach(6, Duration::from_millis(50))
+            .await
+            .expect_err("version 6 never comes");
+        assert_eq!(e.code(), tonic::Code::DeadlineExceeded);
+        assert!(
+            e.message().contains("version 4") && e.message().contains("at 6"),
+            "{e}"
+        );
+        let waiting = {
+            let lock = lock.clone();
+            tokio::spawn(async move { lock.reach(5, Duration::from_secs(10)).await })
+        };
+        let writer = lock.clone();
+        tokio::task::spawn_blocking(move || writer.write().version = 5)
+            .await
+            .expect("the writer ran");
+        waiting
+            .await
+            .expect("the reader ran")
+            .expect("version 5 is reached");
     }
 
     #[test]

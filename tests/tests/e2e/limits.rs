@@ -39,18 +39,21 @@ async fn batches_over_max_batch_are_resource_exhausted() {
         // At the limit: answered.
         client
             .query_boxes(pb::QueryBoxesRequest {
+                min_map_version: 0,
                 boxes: vec![a_box(); 3],
             })
             .await
             .unwrap();
         let r = client
             .query_boxes(pb::QueryBoxesRequest {
+                min_map_version: 0,
                 boxes: vec![a_box(); 4],
             })
             .await;
         expect_status(r.err(), Code::ResourceExhausted, &["boxes", "4", "3"]);
         let r = client
             .query_points(pb::QueryPointsRequest {
+                min_map_version: 0,
                 points_world_m: vec![v3([0.5; 3]); 4],
             })
             .await;
@@ -61,12 +64,14 @@ async fn batches_over_max_batch_are_resource_exhausted() {
         );
         client
             .cast_rays(pb::CastRaysRequest {
+                min_map_version: 0,
                 rays: vec![a_ray(); 3],
             })
             .await
             .unwrap();
         let r = client
             .cast_rays(pb::CastRaysRequest {
+                min_map_version: 0,
                 rays: vec![a_ray(); 4],
             })
             .await;
@@ -138,6 +143,7 @@ async fn a_leaf_or_export_stream_over_the_limit_is_refused_until_one_ends() {
         let (_, end) = ingest(&mut client, vec![world_frame("a", 1, [0.0; 3], &points)]).await;
         assert!(end.is_none());
         let leaves = |batch_size| pb::StreamLeavesRequest {
+            min_map_version: 0,
             r#box: Some(pb::Box {
                 min_m: Some(v3([-10.0; 3])),
                 max_m: Some(v3([10.0; 3])),
@@ -158,6 +164,7 @@ async fn a_leaf_or_export_stream_over_the_limit_is_refused_until_one_ends() {
         );
         let e = other
             .export_map(pb::ExportMapRequest {
+                min_map_version: 0,
                 format: pb::MapFormat::Bt.into(),
             })
             .await
@@ -172,6 +179,7 @@ async fn a_leaf_or_export_stream_over_the_limit_is_refused_until_one_ends() {
         for _ in 0..100 {
             match other
                 .export_map(pb::ExportMapRequest {
+                    min_map_version: 0,
                     format: pb::MapFormat::Bt.into(),
                 })
                 .await
@@ -201,6 +209,7 @@ fn plan_request(deadline_ms: u32) -> pb::PlanRequest {
         ..Default::default()
     };
     pb::PlanRequest {
+        min_map_version: 0,
         start: Some(state([0.0; 3])),
         goal: Some(state([1.0, 0.0, 0.0])),
         v_max_mps: 1.0,

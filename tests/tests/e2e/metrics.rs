@@ -50,12 +50,14 @@ async fn metrics_count_frames_points_and_queries() {
         assert_eq!(acks.len(), 1);
         client
             .query_points(pb::QueryPointsRequest {
+                min_map_version: 0,
                 points_world_m: vec![v3([2.0, 0.0, 0.5])],
             })
             .await
             .unwrap();
         client
             .query_boxes(pb::QueryBoxesRequest {
+                min_map_version: 0,
                 boxes: vec![pb::Box {
                     min_m: Some(v3([0.0; 3])),
                     max_m: Some(v3([1.0; 3])),

@@ -201,6 +201,7 @@ pub(crate) async fn ingest(
 async fn export(client: &mut MapServiceClient<Channel>, format: pb::MapFormat) -> Vec<u8> {
     let mut chunks = client
         .export_map(pb::ExportMapRequest {
+            min_map_version: 0,
             format: format.into(),
         })
         .await
@@ -227,7 +228,7 @@ fn bt(map: &OccupancyMap) -> Vec<u8> {
 
 async fn info(client: &mut MapServiceClient<Channel>) -> pb::MapInfo {
     client
-        .get_map_info(pb::GetMapInfoRequest {})
+        .get_map_info(pb::GetMapInfoRequest { min_map_version: 0 })
         .await
         .unwrap()
         .into_inner()
@@ -320,6 +321,7 @@ async fn serial_ingest_matches_engine() {
         let boxes: Vec<pb::Box> = (0..200).map(|_| rng.cube()).collect();
         let got = client
             .query_boxes(pb::QueryBoxesRequest {
+                min_map_version: 0,
                 boxes: boxes.clone(),
             })
             .await
@@ -344,6 +346,7 @@ async fn serial_ingest_matches_engine() {
         let probes: Vec<[f32; 3]> = rec.points_world().into_iter().step_by(97).collect();
         let got = client
             .query_points(pb::QueryPointsRequest {
+                min_map_version: 0,
                 points_world_m: probes.iter().map(|&p| v3f(p)).collect(),
             })
             .await
@@ -356,6 +359,7 @@ async fn serial_ingest_matches_engine() {
         }
         let rays = client
             .cast_rays(pb::CastRaysRequest {
+                min_map_version: 0,
                 rays: probes
                     .iter()
                     .map(|&p| pb::Ray {
@@ -388,6 +392,7 @@ async fn serial_ingest_matches_engine() {
         let whole_box = i.bounds_world.unwrap();
         let mut leaves = client
             .stream_leaves(pb::StreamLeavesRequest {
+                min_map_version: 0,
                 r#box: Some(whole_box),
                 include_free: false,
                 include_occupied: true,
@@ -492,7 +497,10 @@ async fn concurrent_ingest_matches_engine_in_ack_order() {
             loop {
                 let boxes: Vec<pb::Box> = (0..100).map(|_| rng.cube()).collect();
                 let r = cq
-                    .query_boxes(pb::QueryBoxesRequest { boxes })
+                    .query_boxes(pb::QueryBoxesRequest {
+                        min_map_version: 0,
+                        boxes,
+                    })
                     .await
                     .unwrap()
                     .into_inner();
@@ -653,6 +661,7 @@ async fn readers_never_see_a_partly_applied_frame() {
                     let finished = *done.borrow_and_update();
                     let r = c
                         .query_points(pb::QueryPointsRequest {
+                            min_map_version: 0,
                             points_world_m: all.clone(),
                         })
                         .await
@@ -847,6 +856,7 @@ async fn bad_input_is_rejected_naming_the_field() {
         };
         let e = bad
             .query_boxes(pb::QueryBoxesRequest {
+                min_map_version: 0,
                 boxes: vec![b([0.0; 3], [1.0; 3]), b([0.0, 1.0, 0.0], [1.0, 0.0, 1.0])],
             })
             .await
@@ -854,6 +864,7 @@ async fn bad_input_is_rejected_naming_the_field() {
         expect_status(e, Code::InvalidArgument, &["boxes[1]: inverted on axis y"]);
         let e = bad
             .query_boxes(pb::QueryBoxesRequest {
+                min_map_version: 0,
                 boxes: vec![pb::Box {
                     min_m: None,
                     max_m: Some(v3([1.0; 3])),
@@ -866,6 +877,7 @@ async fn bad_input_is_rejected_naming_the_field() {
         nan_probe[3].x = f64::NAN;
         let e = bad
             .query_points(pb::QueryPointsRequest {
+                min_map_version: 0,
                 points_world_m: nan_probe,
             })
             .await
@@ -877,6 +889,7 @@ async fn bad_input_is_rejected_naming_the_field() {
         );
         let e = bad
             .cast_rays(pb::CastRaysRequest {
+                min_map_version: 0,
                 rays: vec![pb::Ray {
                     origin_world_m: Some(v3([0.0; 3])),
                     direction_world: Some(v3([0.0; 3])),
@@ -895,7 +908,13 @@ async fn bad_input_is_rejected_naming_the_field() {
             (7, "format: unknown MapFormat value 7"),
             (0, "format: MAP_FORMAT_UNSPECIFIED"),
         ] {
-            let e = bad.export_map(pb::ExportMapRequest { format }).await.err();
+            let e = bad
+                .export_map(pb::ExportMapRequest {
+                    min_map_version: 0,
+                    format,
+                })
+                .await
+                .err();
             expect_status(e, Code::InvalidArgument, &[needle]);
         }
         let e = bad
@@ -912,6 +931,7 @@ async fn bad_input_is_rejected_naming_the_field() {
         );
         let e = bad
             .stream_leaves(pb::StreamLeavesRequest {
+                min_map_version: 0,
                 r#box: Some(b([0.0; 3], [1.0; 3])),
                 include_free: false,
                 include_occupied: false,
@@ -923,6 +943,7 @@ async fn bad_input_is_rejected_naming_the_field() {
         expect_status(e, Code::InvalidArgument, &["include_free"]);
         let e = bad
             .stream_leaves(pb::StreamLeavesRequest {
+                min_map_version: 0,
                 r#box: Some(b([0.0; 3], [1.0; 3])),
                 include_free: true,
                 include_occupied: true,

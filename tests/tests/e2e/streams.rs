@@ -109,6 +109,7 @@ fn ouster_map() -> OccupancyMap {
 
 fn whole_map_request(bounds: pb::Box) -> pb::StreamLeavesRequest {
     pb::StreamLeavesRequest {
+        min_map_version: 0,
         r#box: Some(bounds),
         include_free: true,
         include_occupied: true,
@@ -176,7 +177,7 @@ async fn measure(map: OccupancyMap, frames: Vec<pb::Frame>) {
     .await;
     let mut control = server.client().await;
     let info = control
-        .get_map_info(pb::GetMapInfoRequest {})
+        .get_map_info(pb::GetMapInfoRequest { min_map_version: 0 })
         .await
         .unwrap()
         .into_inner();
@@ -212,6 +213,7 @@ async fn measure(map: OccupancyMap, frames: Vec<pb::Frame>) {
     );
     let e = control
         .export_map(pb::ExportMapRequest {
+            min_map_version: 0,
             format: pb::MapFormat::Ot.into(),
         })
         .await
@@ -262,6 +264,7 @@ async fn measure(map: OccupancyMap, frames: Vec<pb::Frame>) {
             let t = Instant::now();
             let r = reader_client
                 .query_boxes(pb::QueryBoxesRequest {
+                    min_map_version: 0,
                     boxes: boxes.clone(),
                 })
                 .await

@@ -75,6 +75,7 @@ pub(crate) fn map_info(s: &MapStats, frames_ingested: u64, map_version: u64) -> 
         memory_bytes: s.memory_bytes,
         frames_ingested,
         map_version,
+        replication: None,
     }
 }
 

@@ -85,6 +85,8 @@ pub(crate) fn plan_request(r: pb::PlanRequest) -> Result<PlanRequest, Status> {
         objective,
         max_box_m,
         sample_interval_s,
+        // Waited for by the handler.
+        min_map_version: _,
     } = r;
     let start = kinematic_state(start, "start")?;
     let goal = kinematic_state(goal, "goal")?;

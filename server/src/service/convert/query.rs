@@ -96,6 +96,8 @@ pub(crate) fn leaves_query(r: pb::StreamLeavesRequest) -> Result<LeavesQuery, St
         include_occupied,
         max_depth,
         batch_size,
+        // Waited for by the handler.
+        min_map_version: _,
     } = r;
     let (min_m, max_m) = box_m(r#box, "box")?;
     let states = match (include_free, include_occupied) {
