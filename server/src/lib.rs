@@ -6,5 +6,6 @@
 
 pub mod map;
 pub mod plan;
+pub mod replica;
 pub mod service;
 pub mod store;

@@ -10,6 +10,7 @@ use std::time::Duration;
 
 use anyhow::{bail, Context, Result};
 use canopy_server::map::{OccupancyMap, RayWalk, SensorModel, NATIVE_EXTENSION};
+use canopy_server::replica::ReplicaConfig;
 use canopy_server::service::{
     self, BearerToken, IngestYield, ServiceConfig, TlsIdentity, TlsIdentityError,
 };
@@ -106,6 +107,30 @@ pub(crate) struct Args {
     /// Refuse plans asking for a longer deadline; plans that give none get this one.
     #[arg(long, value_name = "MS", default_value_t = 30_000)]
     max_plan_deadline_ms: u64,
+    /// Be a replica of a map whose log is a NATS JetStream stream, on these servers
+    /// (comma-separated nats:// URLs); excludes --data-dir.
+    #[arg(
+        long,
+        value_name = "URLS",
+        value_delimiter = ',',
+        conflicts_with = "data_dir"
+    )]
+    nats: Vec<String>,
+    /// The replicated map's name (names its stream and buckets); with --nats.
+    #[arg(
+        long,
+        value_name = "NAME",
+        default_value = "default",
+        requires = "nats"
+    )]
+    map: String,
+    /// JetStream replicas of the map's stream and buckets (3 on a 3-node cluster).
+    #[arg(long, value_name = "N", default_value_t = 1, requires = "nats")]
+    nats_replicas: usize,
+    /// Refuse a frame with Unavailable when JetStream has not acknowledged it (and this
+    /// replica applied it) within this time.
+    #[arg(long, value_name = "MS", default_value_t = 5000, requires = "nats")]
+    nats_ack_timeout_ms: u64,
 }
 
 /// `--ray-walk`.
@@ -163,6 +188,10 @@ fn config(args: Args) -> Result<(SocketAddr, ServiceConfig, Duration)> {
         no_ingest_yield,
         ray_walk,
         max_plan_deadline_ms,
+        nats,
+        map,
+        nats_replicas,
+        nats_ack_timeout_ms,
     } = args;
     let model = SensorModel::from_probabilities(
         prob_hit,
@@ -201,6 +230,16 @@ fn config(args: Args) -> Result<(SocketAddr, ServiceConfig, Duration)> {
                 .then(|| Duration::from_secs_f64(snapshot_every_s)),
         }),
     };
+    let replication = (!nats.is_empty()).then(|| ReplicaConfig {
+        urls: nats,
+        map,
+        stream_replicas: nats_replicas,
+        ack_timeout: Duration::from_millis(nats_ack_timeout_ms),
+        snapshot_every: snapshot_every_frames.max(1),
+    });
+    if let Some(r) = &replication {
+        r.validate().context("--nats, --map, --nats-replicas")?;
+    }
     let auth_token = auth_token_file
         .as_deref()
         .map(BearerToken::from_file)
@@ -228,6 +267,7 @@ fn config(args: Args) -> Result<(SocketAddr, ServiceConfig, Duration)> {
         max_points_per_frame,
         initial_map,
         store,
+        replication,
         auth_token,
         tls,
         max_batch,

@@ -9,7 +9,7 @@
 
 use std::sync::atomic::Ordering::Relaxed;
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use canopy_proto::v1 as pb;
 use tokio::sync::mpsc;
@@ -19,17 +19,28 @@ use tracing::Instrument;
 
 use super::convert;
 use super::map_service::MapServer;
+use super::replication::Published;
 use super::state::{blocking, Shared};
 use super::status;
 use super::IngestYield;
-use crate::map::{MapError, RayWalk, ScanUpdate, ScanWalker};
-use crate::store::{Store, StoreError, Ticket};
+use crate::map::{InsertStats, MapError, RayWalk, ScanUpdate, ScanWalker};
+use crate::store::{FrameRecord, Store, StoreError, Ticket};
 
 /// Acknowledgements queued per ingest stream before the server stops reading its frames.
 const ACK_QUEUE: usize = 16;
 
 /// A frame applied, and the ticket of its log record (`None`: not logged).
 type Applied = (pb::FrameAck, Option<Ticket>);
+
+/// What the first stage of an ingest stream hands the second, which acknowledges it.
+#[derive(Debug)]
+enum Staged {
+    /// Applied here (and, with a log, appended): acknowledged once synced.
+    Applied(Applied),
+    /// Published to the replicated log: acknowledged once JetStream has acked it and this
+    /// replica has applied it.
+    Published(Published),
+}
 
 impl MapServer {
     /// Applies a stream's frames in order, one acknowledgement each, sent once the frame's
@@ -50,15 +61,16 @@ impl MapServer {
                 ))
             })?;
         let (tx, rx) = mpsc::channel(ACK_QUEUE);
-        let (applied_tx, mut applied_rx) = mpsc::channel::<Result<Applied, Status>>(ACK_QUEUE);
+        let (applied_tx, mut applied_rx) = mpsc::channel::<Result<Staged, Status>>(ACK_QUEUE);
         let server = self.clone();
         let syncer = server.clone();
         let sync_task = async move {
             let _permit = permit;
             while let Some(item) = applied_rx.recv().await {
                 let result = match item {
-                    Ok((ack, None)) => Ok(ack),
-                    Ok((ack, ticket)) => {
+                    Ok(Staged::Applied((ack, None))) => Ok(ack),
+                    Ok(Staged::Published(p)) => syncer.acknowledge(p).await,
+                    Ok(Staged::Applied((ack, ticket))) => {
                         let s = syncer.clone();
                         let seq = ack.sequence;
                         blocking(move || s.sync(ticket))
@@ -103,9 +115,14 @@ impl MapServer {
                 };
                 let (sensor, seq) = (frame.sensor_id.clone(), frame.sequence);
                 let s = server.clone();
-                let result = blocking(move || s.apply_frame(frame)).await;
+                let result = match &server.replication {
+                    None => blocking(move || s.apply_frame(frame))
+                        .await
+                        .map(Staged::Applied),
+                    Some(_) => s.publish_frame(frame).await.map(Staged::Published),
+                };
                 let failed = match &result {
-                    Ok((ack, _)) => {
+                    Ok(Staged::Applied((ack, _))) => {
                         tracing::debug!(
                             sensor,
                             seq,
@@ -114,6 +131,10 @@ impl MapServer {
                             version = ack.map_version,
                             "frame applied"
                         );
+                        false
+                    }
+                    Ok(Staged::Published(_)) => {
+                        tracing::debug!(sensor, seq, "frame published to the log");
                         false
                     }
                     Err(e) => {
@@ -147,18 +168,59 @@ impl MapServer {
             limits.max_points_per_frame,
             limits.default_max_range_m,
         )?;
-        // Rays are walked and the update built without any lock (it does not depend on
-        // the map's contents); only applying it holds the write lock, so readers see a
-        // frame all or nothing and wait at most one apply step. The record is encoded
-        // here too; under the lock it only gets the map version and its checksum.
+        // The record is encoded before taking the lock; under it, it only gets the map
+        // version and its checksum.
+        let logged = self.store.as_ref().filter(|s| s.logs_frames());
+        let encoded = logged.map(|_| record.encode());
+        let (stats, apply_time, (version, ticket)) =
+            self.apply_record(&record, |shared, _, _| {
+                shared.version += 1;
+                shared.frames_ingested += 1;
+                let version = shared.version;
+                let ticket = match (logged, encoded) {
+                    (Some(store), Some(bytes)) => {
+                        let start = Instant::now();
+                        let appended = store
+                            .append(bytes, version)
+                            .map_err(|e| status::durability(&e));
+                        self.metrics.wal_append.observe(start.elapsed());
+                        appended?
+                    }
+                    _ => None,
+                };
+                Ok((version, ticket))
+            })?;
+        let ack = pb::FrameAck {
+            sensor_id: record.sensor_id,
+            sequence: record.sequence,
+            points_used: stats.points_used as u64,
+            points_skipped: (stats.points_nonfinite + stats.points_out_of_bounds) as u64,
+            apply_time_s: apply_time.as_secs_f64(),
+            map_version: version,
+        };
+        if let Some(snapshots) = &self.snapshots {
+            snapshots.if_due(version);
+        }
+        Ok((ack, ticket))
+    }
+
+    /// Applies a validated frame: its rays are walked and the update built without any
+    /// lock (it does not depend on the map's contents); only applying it holds the write
+    /// lock, so readers see a frame all or nothing and wait at most one apply step.
+    /// `commit` runs under that same hold after the apply, with its counts and time (it
+    /// numbers the change and logs it). Returns the insertion's counts, the apply time and what `commit` returned.
+    /// Blocking.
+    pub(super) fn apply_record<T>(
+        &self,
+        record: &FrameRecord,
+        commit: impl FnOnce(&mut Shared, &InsertStats, Duration) -> Result<T, Status>,
+    ) -> Result<(InsertStats, Duration, T), Status> {
         let mut walker = self.walkers.take()?;
         let mut compute = |grid: &crate::map::Grid, pause: &mut dyn FnMut()| {
             walker
                 .compute(grid, &record.scan, pause)
                 .map_err(|e| status::engine("frame", e))
         };
-        let logged = self.store.as_ref().filter(|s| s.logs_frames());
-        let encoded = logged.map(|_| record.encode());
         let grid = *self.lock.read().map.grid();
         let walk = Instant::now();
         let mut pause = || match self.limits.ingest_yield {
@@ -174,7 +236,7 @@ impl MapServer {
         update.set_aside_unchanged(|check| check(&self.lock.read_unrecorded().map));
         self.metrics.insert.observe(walk.elapsed());
         let mut shared = self.lock.write();
-        if let Some(store) = logged {
+        if let Some(store) = self.store.as_ref().filter(|s| s.logs_frames()) {
             if store.broken().is_some() {
                 heal(store, &shared)?;
             }
@@ -192,21 +254,8 @@ impl MapServer {
         .map_err(|e| status::engine("frame", e))?;
         let apply_time = start.elapsed();
         self.metrics.apply.observe(apply_time);
-        let apply_time_s = apply_time.as_secs_f64();
-        shared.version += 1;
-        shared.frames_ingested += 1;
+        let committed = commit(&mut shared, &stats, apply_time)?;
         let version = shared.version;
-        let ticket = match (logged, encoded) {
-            (Some(store), Some(bytes)) => {
-                let start = Instant::now();
-                let appended = store
-                    .append(bytes, version)
-                    .map_err(|e| status::durability(&e));
-                self.metrics.wal_append.observe(start.elapsed());
-                appended?
-            }
-            _ => None,
-        };
         drop(shared);
         let m = &self.metrics;
         m.frames_ingested.fetch_add(1, Relaxed);
@@ -222,18 +271,7 @@ impl MapServer {
         m.map_version.fetch_max(version, Relaxed);
         m.frames_walked(update.walk()).fetch_add(1, Relaxed);
         self.walkers.keep(walker, update);
-        if let Some(snapshots) = &self.snapshots {
-            snapshots.if_due(version);
-        }
-        let ack = pb::FrameAck {
-            sensor_id: record.sensor_id,
-            sequence: record.sequence,
-            points_used: stats.points_used as u64,
-            points_skipped: (stats.points_nonfinite + stats.points_out_of_bounds) as u64,
-            apply_time_s,
-            map_version: version,
-        };
-        Ok((ack, ticket))
+        Ok((stats, apply_time, committed))
     }
 
     /// Waits until the frame of `ticket` is on disk. Blocking.

@@ -19,6 +19,7 @@ use tonic::{Request, Response, Status, Streaming};
 use super::convert::{self, Format, Item};
 use super::ingest::Walkers;
 use super::metrics::{Histogram, Metrics};
+use super::replication::Replication;
 use super::snapshots::Snapshots;
 use super::state::{blocking, version_wait, MapLock, QuerySlots, Shared};
 use super::status;
@@ -69,6 +70,8 @@ pub(crate) struct MapServer {
     pub(super) walkers: Arc<Walkers>,
     /// One permit per open StreamLeaves or ExportMap call.
     pub(super) streams: StreamSlots,
+    /// The replicated log, when this server is a replica ([`super::replication`]).
+    pub(super) replication: Option<Arc<Replication>>,
 }
 
 impl MapServer {
@@ -79,6 +82,7 @@ impl MapServer {
         version: u64,
         limits: Limits,
         store: Option<Arc<Store>>,
+        replication: Option<Arc<Replication>>,
         metrics: Arc<Metrics>,
         max_ingest_streams: usize,
     ) -> Self {
@@ -104,6 +108,7 @@ impl MapServer {
             queries,
             walkers: Arc::new(Walkers::new(limits.ray_walk)),
             streams: StreamSlots::new(limits.max_streams),
+            replication,
         }
     }
 
@@ -277,7 +282,8 @@ impl MapService for MapServer {
         blocking(move || {
             let shared = server.lock.read();
             let stats = shared.stats(&server.metrics);
-            let info = convert::map_info(&stats, shared.frames_ingested, shared.version);
+            let mut info = convert::map_info(&stats, shared.frames_ingested, shared.version);
+            info.replication = server.replication.as_ref().map(|r| r.info(shared.version));
             Ok(Response::new(info))
         })
         .await
@@ -331,6 +337,9 @@ impl MapService for MapServer {
     ) -> Result<Response<pb::MapInfo>, Status> {
         let (format, bytes) =
             receive_file(request.into_inner(), self.limits.max_import_bytes).await?;
+        if self.replication.is_some() {
+            return self.import_logged(format, bytes).await.map(Response::new);
+        }
         let server = self.clone();
         let model = self.limits.model;
         blocking(move || {
@@ -352,6 +361,16 @@ impl MapService for MapServer {
         request: Request<pb::ResetMapRequest>,
     ) -> Result<Response<pb::MapInfo>, Status> {
         let resolution = convert::reset_resolution(request.into_inner())?;
+        if self.replication.is_some() {
+            let resolution_m = match resolution {
+                Some(r) => r,
+                None => {
+                    let lock = self.lock.clone();
+                    blocking(move || Ok(lock.read().map.resolution_m())).await?
+                }
+            };
+            return self.reset_logged(resolution_m).await.map(Response::new);
+        }
         let server = self.clone();
         let model = self.limits.model;
         blocking(move || {
@@ -421,7 +440,7 @@ mod tests {
             max_streams: 2,
         };
         let map = OccupancyMap::new(0.1).expect("a valid resolution");
-        MapServer::new(map, 0, 0, limits, None, Arc::default(), 4)
+        MapServer::new(map, 0, 0, limits, None, None, Arc::default(), 4)
     }
 
     /// With both query slots taken, a QueryBoxes call waits; it is answered as soon as one

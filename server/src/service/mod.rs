@@ -23,6 +23,7 @@ mod map_service;
 mod metrics;
 mod planner;
 mod ready;
+mod replication;
 mod snapshots;
 mod state;
 mod status;
@@ -48,6 +49,7 @@ pub use auth::{TlsIdentity, TlsIdentityError};
 pub use canopy_client::map_client::BearerToken;
 
 use crate::map::{MapError, OccupancyMap, RayWalk, SensorModel};
+use crate::replica::{Log, LogError, ReplicaConfig};
 use crate::store::{Store, StoreConfig, StoreError};
 
 /// The service's settings. [`Default`] gives a 0.1 m map with OctoMap's sensor model,
@@ -74,6 +76,10 @@ pub struct ServiceConfig {
     /// The data directory and what is kept there ([`crate::store`]); `None` (the default):
     /// nothing is kept, a restart starts from `initial_map`.
     pub store: Option<StoreConfig>,
+    /// Be a replica of a map whose log is a NATS JetStream stream ([`crate::replica`]):
+    /// its snapshots are in JetStream too, so `store` must be `None`. `None` (the default):
+    /// the map is this process's alone.
+    pub replication: Option<ReplicaConfig>,
     /// Calls to every Canopy service (map, planner, reflection) must carry
     /// `authorization: Bearer <token>`, else they fail with `Unauthenticated`; gRPC health
     /// stays open for load balancers and probes. `None` (the default): no check.
@@ -122,6 +128,7 @@ impl Default for ServiceConfig {
             max_message_bytes: 64 << 20,
             initial_map: None,
             store: None,
+            replication: None,
             auth_token: None,
             tls: None,
             max_batch: 100_000,
@@ -176,6 +183,9 @@ pub enum ServeError {
     /// The metrics listener could not be used.
     #[error("metrics listener: {0}")]
     Metrics(std::io::Error),
+    /// The replicated log could not be opened or bootstrapped from.
+    #[error("replicated log: {0}")]
+    Replication(LogError),
     /// The gRPC server failed.
     #[error(transparent)]
     Transport(#[from] tonic::transport::Error),
@@ -192,6 +202,12 @@ impl From<MapError> for ServeError {
 impl From<StoreError> for ServeError {
     fn from(e: StoreError) -> Self {
         ServeError::Store(e)
+    }
+}
+
+impl From<LogError> for ServeError {
+    fn from(e: LogError) -> Self {
+        ServeError::Replication(e)
     }
 }
 
@@ -231,6 +247,7 @@ pub async fn serve(
         max_message_bytes,
         initial_map,
         store,
+        replication,
         auth_token,
         tls,
         max_batch,
@@ -327,9 +344,24 @@ pub async fn serve(
             Some(map) => Ok(map),
             None => OccupancyMap::with_model(resolution_m, model),
         };
-        let (map, frames, version, store) = match store {
-            None => (initial()?, 0, 0, None),
-            Some(config) => {
+        let (map, frames, version, store, replica) = match (store, replication) {
+            (Some(_), Some(_)) => {
+                return Err(ServeError::Replication(LogError::Config(
+                    "a replica keeps its log and snapshots in JetStream: give no data \
+                     directory"
+                        .into(),
+                )))
+            }
+            (None, None) => (initial()?, 0, 0, None, None),
+            (None, Some(config)) => {
+                tracing::info!(urls = ?config.urls, map = %config.map, "opening the replicated log; health NOT_SERVING until caught up");
+                let log = Log::open(&config).await?;
+                let (map, frames, version) = replication::bootstrap(&log, initial).await?;
+                let last = log.last_sequence().await?;
+                let r = replication::Replication::new(log, config, last);
+                (map, frames, version, None, Some((Arc::new(r), last)))
+            }
+            (Some(config), None) => {
                 tracing::info!(dir = %config.dir.display(), "recovering the map; health NOT_SERVING until done");
                 let opened =
                     tokio::task::spawn_blocking(move || Store::open(config, model, initial))
@@ -344,7 +376,13 @@ pub async fn serve(
                     existed = r.existed,
                     "data directory opened"
                 );
-                (r.map, r.frames, r.version, Some(std::sync::Arc::new(store)))
+                (
+                    r.map,
+                    r.frames,
+                    r.version,
+                    Some(std::sync::Arc::new(store)),
+                    None,
+                )
             }
         };
         let limits = map_service::Limits {
@@ -365,9 +403,20 @@ pub async fn serve(
             version,
             limits,
             store,
+            replica.as_ref().map(|(r, _)| Arc::clone(r)),
             Arc::clone(&metrics),
             max_ingest_streams,
         );
+        if let Some((r, last)) = replica {
+            tokio::spawn(replication::follow(map_server.clone(), Arc::clone(&r)));
+            tokio::spawn(replication::snapshots(map_server.clone(), Arc::clone(&r)));
+            // Caught up with the log as it was at start before serving (health says
+            // NOT_SERVING meanwhile).
+            let lock = &map_server.lock;
+            while lock.reach(last, Duration::from_secs(5)).await.is_err() {
+                tracing::info!(version = lock.version(), last, "catching up with the log");
+            }
+        }
         planner_slot.install(
             PlannerServiceServer::new(planner::PlannerServer::new(map_server.clone()))
                 .max_decoding_message_size(max_message_bytes)

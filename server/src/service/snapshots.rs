@@ -110,7 +110,8 @@ impl MapServer {
                 .install_snapshot(tmp, shared.version + 1, 0)
                 .map_err(|e| status::durability(&e))?;
         }
-        let version = shared.replace(map, stats);
+        let version = shared.version + 1;
+        shared.replace(map, stats, version);
         self.metrics.set_stats(&stats);
         self.metrics
             .map_version

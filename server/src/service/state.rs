@@ -63,18 +63,16 @@ impl Shared {
         }
     }
 
-    /// Serves `map`, whose statistics are `stats`, from now on: no frames yet, the next
-    /// version, which it returns.
-    pub(super) fn replace(&mut self, map: OccupancyMap, stats: MapStats) -> u64 {
+    /// Serves `map`, whose statistics are `stats`, from now on, at `version` (later than
+    /// the current one): no frames yet.
+    pub(super) fn replace(&mut self, map: OccupancyMap, stats: MapStats, version: u64) {
         self.map = map;
         self.frames_ingested = 0;
-        self.version += 1;
-        let version = self.version;
+        self.version = version;
         *self
             .stats_cache
             .get_mut()
             .unwrap_or_else(PoisonError::into_inner) = Some((version, stats));
-        version
     }
 }
 

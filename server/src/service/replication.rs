@@ -1,0 +1,467 @@
+//! A replica's side of the replicated log ([`crate::replica`]): frames, resets and imports
+//! are published to JetStream and applied when they come back from the stream, in stream
+//! order, by the follower task; snapshots go to the object store while this replica holds
+//! the lease.
+//!
+//! A frame is acknowledged once JetStream has acked its publish (it is on a quorum) and
+//! this replica has applied that sequence; the acknowledgement's `map_version` is the
+//! sequence. No ack within `--nats-ack-timeout-ms`, or NATS unreachable: `Unavailable`,
+//! never an acknowledgement. A message that cannot be applied (a file that no longer
+//! parses, a frame the engine refuses) leaves the map as it was on every replica alike,
+//! and its sequence still becomes the map version, so replicas stay equal.
+
+use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering::Relaxed};
+use std::sync::{Arc, Mutex, PoisonError};
+use std::time::{Duration, Instant};
+
+use canopy_proto::v1 as pb;
+use tonic::Status;
+
+use super::convert::{self, Format};
+use super::map_service::MapServer;
+use super::state::blocking;
+use super::status;
+use crate::map::{InsertStats, NativeMeta, OccupancyMap};
+use crate::replica::{
+    Delivered, Entry, ImportFormat, Log, LogError, PendingAck, ReplicaConfig, KEEP_SNAPSHOTS,
+    LEASE_TTL,
+};
+use crate::store::FrameRecord;
+
+/// Counts of frames applied recently, kept for their acknowledgements.
+const KEPT_COUNTS: usize = 4096;
+
+/// The counts of one applied frame, for its acknowledgement.
+#[derive(Debug, Clone, Copy, Default)]
+pub(super) struct FrameCounts {
+    pub(super) points_used: u64,
+    pub(super) points_skipped: u64,
+    pub(super) apply_time_s: f64,
+}
+
+/// A replica's connection to its map's log, and what it knows of it.
+#[derive(Debug)]
+pub(crate) struct Replication {
+    pub(super) log: Log,
+    pub(super) config: ReplicaConfig,
+    /// Counts of recently applied frames, by sequence.
+    counts: Mutex<BTreeMap<u64, FrameCounts>>,
+    /// The last sequence known to be in the stream.
+    last_known: AtomicU64,
+    /// Whether this replica holds the snapshot lease.
+    lease_held: AtomicBool,
+    /// Blobs of applied messages, by sequence: deleted once the stream is purged past them.
+    blobs: Mutex<Vec<(u64, String)>>,
+}
+
+impl Replication {
+    pub(crate) fn new(log: Log, config: ReplicaConfig, last_known: u64) -> Self {
+        Self {
+            log,
+            config,
+            counts: Mutex::default(),
+            last_known: AtomicU64::new(last_known),
+            lease_held: AtomicBool::new(false),
+            blobs: Mutex::default(),
+        }
+    }
+
+    /// The replica's place in the log, for `GetMapInfo`.
+    pub(super) fn info(&self, version: u64) -> pb::Replication {
+        let last = self.last_known.load(Relaxed).max(version);
+        pb::Replication {
+            map: self.config.map.clone(),
+            stream: self.log.stream_name().to_owned(),
+            log_last_sequence: last,
+            lag: last - version,
+            snapshot_lease: self.lease_held.load(Relaxed),
+        }
+    }
+
+    fn keep_counts(&self, sequence: u64, stats: &InsertStats, apply_time: Duration) {
+        let mut counts = lock(&self.counts);
+        counts.insert(
+            sequence,
+            FrameCounts {
+                points_used: stats.points_used as u64,
+                points_skipped: (stats.points_nonfinite + stats.points_out_of_bounds) as u64,
+                apply_time_s: apply_time.as_secs_f64(),
+            },
+        );
+        while counts.len() > KEPT_COUNTS {
+            counts.pop_first();
+        }
+    }
+
+    fn counts(&self, sequence: u64) -> FrameCounts {
+        lock(&self.counts)
+            .get(&sequence)
+            .copied()
+            .unwrap_or_default()
+    }
+}
+
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(PoisonError::into_inner)
+}
+
+fn unavailable(what: &str, e: &LogError) -> Status {
+    Status::unavailable(format!("{what}: {e}"))
+}
+
+/// Loads the newest snapshot of the map's log (none: `initial`), for [`follow`] to
+/// continue from. Returns the map, its frame count and version (the snapshot's sequence).
+pub(crate) async fn bootstrap(
+    log: &Log,
+    initial: impl FnOnce() -> Result<OccupancyMap, crate::map::MapError>,
+) -> Result<(OccupancyMap, u64, u64), super::ServeError> {
+    match log.newest_snapshot().await? {
+        Some(snapshot) => {
+            let start = Instant::now();
+            let sequence = snapshot.sequence;
+            let (map, meta) = tokio::task::spawn_blocking(move || {
+                OccupancyMap::read_native(snapshot.bytes.as_slice())
+            })
+            .await
+            .map_err(super::ServeError::Worker)?
+            .map_err(|e| {
+                super::ServeError::Replication(LogError::BadMessage {
+                    stream: log.stream_name().to_owned(),
+                    sequence,
+                    reason: format!("snapshot: {e}"),
+                })
+            })?;
+            tracing::info!(
+                sequence,
+                frames = meta.frames,
+                load_s = start.elapsed().as_secs_f64(),
+                "loaded the newest snapshot of the log"
+            );
+            Ok((map, meta.frames, sequence))
+        }
+        None => {
+            let state = log.stream_state().await?;
+            if state.first_sequence > 1 {
+                return Err(super::ServeError::Replication(LogError::Gap {
+                    stream: log.stream_name().to_owned(),
+                    expected: 1,
+                    got: state.first_sequence,
+                }));
+            }
+            Ok((initial()?, 0, 0))
+        }
+    }
+}
+
+/// What the first stage of a replicated ingest stream hands the second: the publish whose
+/// ack to wait for.
+#[derive(Debug)]
+pub(super) struct Published {
+    pub(super) ack: PendingAck,
+    pub(super) sensor_id: String,
+    pub(super) sequence: u64,
+}
+
+impl MapServer {
+    fn replication(&self) -> Result<&Arc<Replication>, Status> {
+        self.replication
+            .as_ref()
+            .ok_or_else(|| Status::internal("not a replica"))
+    }
+
+    /// Validates a frame and publishes it to the log (first stage of ingest).
+    pub(super) async fn publish_frame(&self, frame: pb::Frame) -> Result<Published, Status> {
+        let r = Arc::clone(self.replication()?);
+        let limits = self.limits;
+        let record: FrameRecord = blocking(move || {
+            Ok(convert::frame_record(
+                frame,
+                limits.max_points_per_frame,
+                limits.default_max_range_m,
+            )?)
+        })
+        .await?;
+        let ack = r
+            .log
+            .publish_frame(&record)
+            .await
+            .map_err(|e| unavailable("frame not logged", &e))?;
+        Ok(Published {
+            ack,
+            sensor_id: record.sensor_id,
+            sequence: record.sequence,
+        })
+    }
+
+    /// Waits for a published frame's ack and for this replica to apply it (second stage).
+    pub(super) async fn acknowledge(&self, p: Published) -> Result<pb::FrameAck, Status> {
+        let r = self.replication()?;
+        let version = p
+            .ack
+            .wait()
+            .await
+            .map_err(|e| unavailable("frame not acknowledged by JetStream", &e))?;
+        self.reach_applied(version).await?;
+        let counts = r.counts(version);
+        Ok(pb::FrameAck {
+            sensor_id: p.sensor_id,
+            sequence: p.sequence,
+            points_used: counts.points_used,
+            points_skipped: counts.points_skipped,
+            apply_time_s: counts.apply_time_s,
+            map_version: version,
+        })
+    }
+
+    /// Waits until this replica has applied `version` (at most the ack timeout).
+    async fn reach_applied(&self, version: u64) -> Result<(), Status> {
+        let wait = self.replication()?.config.ack_timeout;
+        self.lock.reach(version, wait).await.map_err(|e| {
+            Status::unavailable(format!(
+                "stored in the log at sequence {version}, but not yet applied here: {}",
+                e.message()
+            ))
+        })
+    }
+
+    /// Logs an import of `bytes` (parsed first, so that only a valid file is logged), and
+    /// answers once it is applied here.
+    pub(super) async fn import_logged(
+        &self,
+        format: Format,
+        bytes: Vec<u8>,
+    ) -> Result<pb::MapInfo, Status> {
+        let r = Arc::clone(self.replication()?);
+        let model = self.limits.model;
+        let bytes = blocking(move || {
+            parse_import(import_format(format), &bytes, model)
+                .map_err(|e| status::engine("chunks.data", e))?;
+            Ok(bytes)
+        })
+        .await?;
+        let ack = r
+            .log
+            .publish_import(import_format(format), bytes)
+            .await
+            .map_err(|e| unavailable("import not logged", &e))?;
+        self.logged_change(ack).await
+    }
+
+    /// Logs a reset to `resolution_m`, and answers once it is applied here.
+    pub(super) async fn reset_logged(&self, resolution_m: f64) -> Result<pb::MapInfo, Status> {
+        OccupancyMap::with_model(resolution_m, self.limits.model)
+            .map_err(|e| status::engine("resolution_m", e))?;
+        let ack = self
+            .replication()?
+            .log
+            .publish_reset(resolution_m)
+            .await
+            .map_err(|e| unavailable("reset not logged", &e))?;
+        self.logged_change(ack).await
+    }
+
+    async fn logged_change(&self, ack: PendingAck) -> Result<pb::MapInfo, Status> {
+        let version = ack
+            .wait()
+            .await
+            .map_err(|e| unavailable("change not acknowledged by JetStream", &e))?;
+        self.reach_applied(version).await?;
+        let server = self.clone();
+        blocking(move || {
+            let shared = server.lock.read();
+            let stats = shared.stats(&server.metrics);
+            let mut info = convert::map_info(&stats, shared.frames_ingested, shared.version);
+            info.replication = server.replication.as_ref().map(|r| r.info(shared.version));
+            Ok(info)
+        })
+        .await
+    }
+
+    /// Applies one message of the log at its sequence. Blocking.
+    fn apply_logged(&self, r: &Replication, d: Delivered) {
+        let sequence = d.sequence;
+        if let Some(blob) = d.blob {
+            lock(&r.blobs).push((sequence, blob));
+        }
+        let applied = match d.entry {
+            Entry::Frame(record) => self
+                .apply_record(&record, |shared, stats, apply_time| {
+                    // Before the version is published: its acknowledgement reads them.
+                    r.keep_counts(sequence, stats, apply_time);
+                    shared.version = sequence;
+                    shared.frames_ingested += 1;
+                    Ok(())
+                })
+                .map(|_| ()),
+            Entry::Reset { resolution_m } => {
+                OccupancyMap::with_model(resolution_m, self.limits.model)
+                    .map_err(|e| status::engine("reset", e))
+                    .map(|map| self.replace_at(map, sequence))
+            }
+            Entry::Import { format, bytes } => parse_import(format, &bytes, self.limits.model)
+                .map_err(|e| status::engine("import", e))
+                .map(|map| self.replace_at(map, sequence)),
+        };
+        if let Err(e) = applied {
+            // Every replica refuses it alike: the map stays as it was, at this version.
+            tracing::error!(sequence, error = %e.message(), "log message not applied");
+            let mut shared = self.lock.write();
+            shared.version = sequence;
+        }
+        self.metrics.map_version.fetch_max(sequence, Relaxed);
+    }
+
+    fn replace_at(&self, map: OccupancyMap, sequence: u64) {
+        let stats = map.stats();
+        let mut shared = self.lock.write();
+        shared.replace(map, stats, sequence);
+        self.metrics.set_stats(&stats);
+    }
+}
+
+fn import_format(format: Format) -> ImportFormat {
+    match format {
+        Format::Bt => ImportFormat::Bt,
+        Format::Ot => ImportFormat::Ot,
+        Format::Native => ImportFormat::Native,
+    }
+}
+
+fn parse_import(
+    format: ImportFormat,
+    bytes: &[u8],
+    model: crate::map::SensorModel,
+) -> Result<OccupancyMap, crate::map::FileError> {
+    match format {
+        ImportFormat::Bt => OccupancyMap::read_bt_with_model(bytes, model),
+        ImportFormat::Ot => OccupancyMap::read_ot_with_model(bytes, model),
+        ImportFormat::Native => OccupancyMap::read_native(bytes).map(|(map, _)| map),
+    }
+}
+
+/// Follows the log from the map's version on, applying each message, for as long as the
+/// process runs. A lost connection is followed again from where it stopped; a message this
+/// build cannot read stops the replica's map at the version before it (logged as an error;
+/// ingest then times out with `Unavailable`).
+pub(crate) async fn follow(server: MapServer, r: Arc<Replication>) {
+    loop {
+        let from = server.lock.version() + 1;
+        let mut follower = match r.log.follow(from).await {
+            Ok(f) => f,
+            Err(e) => {
+                tracing::warn!(error = %e, "cannot follow the log; retrying");
+                tokio::time::sleep(Duration::from_millis(500)).await;
+                continue;
+            }
+        };
+        while let Some(item) = follower.next().await {
+            match item {
+                Ok(d) => {
+                    r.last_known.fetch_max(d.sequence + d.pending, Relaxed);
+                    let (s, r2) = (server.clone(), Arc::clone(&r));
+                    let applied = blocking(move || {
+                        s.apply_logged(&r2, d);
+                        Ok(())
+                    })
+                    .await;
+                    if let Err(e) = applied {
+                        tracing::error!(error = %e.message(), "applying a log message failed");
+                    }
+                }
+                Err(e @ LogError::Nats { .. }) => {
+                    tracing::warn!(error = %e, "following the log broke off; following again");
+                    break;
+                }
+                Err(e) => {
+                    tracing::error!(error = %e, "the log cannot be followed further");
+                    return;
+                }
+            }
+        }
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+}
+
+/// While this replica holds the snapshot lease (taken when free, renewed every third of
+/// [`LEASE_TTL`]), writes a snapshot to the object store every `snapshot_every` messages,
+/// then purges the stream below the oldest one kept and deletes the purged messages'
+/// blobs.
+pub(crate) async fn snapshots(server: MapServer, r: Arc<Replication>) {
+    let mut held: Option<u64> = None;
+    let mut last: Option<u64> = None;
+    loop {
+        tokio::time::sleep(LEASE_TTL / 3).await;
+        held = match r.log.lease(held).await {
+            Ok(h) => h,
+            Err(e) => {
+                tracing::warn!(error = %e, "snapshot lease");
+                None
+            }
+        };
+        r.lease_held.store(held.is_some(), Relaxed);
+        let Some(_) = held else { continue };
+        let newest = match last {
+            Some(v) => v,
+            None => match r.log.snapshot_sequences().await {
+                Ok(s) => *last.insert(s.last().copied().unwrap_or(0)),
+                Err(e) => {
+                    tracing::warn!(error = %e, "listing snapshots");
+                    continue;
+                }
+            },
+        };
+        let version = server.lock.version();
+        if version < newest + r.config.snapshot_every.max(1) {
+            continue;
+        }
+        let start = Instant::now();
+        let s = server.clone();
+        let written = blocking(move || {
+            let (map, version, frames) = {
+                let shared = s.lock.read_unrecorded();
+                (shared.map.clone(), shared.version, shared.frames_ingested)
+            };
+            let mut bytes = Vec::new();
+            let meta = NativeMeta {
+                map_version: version,
+                frames,
+            };
+            map.write_native(&mut bytes, meta)
+                .map_err(|e| status::engine("snapshot", e))?;
+            Ok((version, bytes))
+        })
+        .await;
+        let (version, bytes) = match written {
+            Ok(w) => w,
+            Err(e) => {
+                tracing::error!(error = %e.message(), "snapshot not written");
+                continue;
+            }
+        };
+        match r.log.put_snapshot(version, &bytes, KEEP_SNAPSHOTS).await {
+            Ok(first_kept) => {
+                last = Some(version);
+                server.metrics.snapshot_write.observe(start.elapsed());
+                tracing::info!(
+                    version,
+                    bytes = bytes.len(),
+                    first_kept,
+                    "snapshot stored; log purged below it"
+                );
+                let purged: Vec<String> = {
+                    let mut blobs = lock(&r.blobs);
+                    let (gone, kept) = blobs.drain(..).partition(|(seq, _)| *seq < first_kept);
+                    *blobs = kept;
+                    gone.into_iter().map(|(_, name)| name).collect()
+                };
+                for name in purged {
+                    if let Err(e) = r.log.delete_blob(&name).await {
+                        tracing::warn!(error = %e, "blob of a purged message not deleted");
+                    }
+                }
+            }
+            Err(e) => tracing::warn!(error = %e, "snapshot not stored"),
+        }
+    }
+}
