@@ -133,11 +133,17 @@ pub(super) fn read_header<R: std::io::Read>(
                 )),
             }
         };
-        let single = |what: &str| -> Result<u64, RecordingError> {
+        // One or more positive integers (`what` they are, for the error without any).
+        let positives = |what: &str| -> Result<Vec<u64>, RecordingError> {
+            need_values(what)?;
+            values.iter().map(|t| positive(t)).collect()
+        };
+        // Exactly one non-negative integer.
+        let count = || -> Result<u64, RecordingError> {
             match values.as_slice() {
                 [v] => v
                     .parse::<u64>()
-                    .map_err(|_| err(l, format!("{key}: {v:?} is not a {what}"))),
+                    .map_err(|_| err(l, format!("{key}: {v:?} is not a non-negative integer"))),
                 _ => Err(err(
                     l,
                     format!("{key} needs exactly one value, found {}", values.len()),
@@ -152,11 +158,7 @@ pub(super) fn read_header<R: std::io::Read>(
                 set_once(&mut h.fields, l, key, names, &err)?;
             }
             "SIZE" => {
-                need_values("byte sizes")?;
-                let sizes = values
-                    .iter()
-                    .map(|t| positive(t))
-                    .collect::<Result<_, _>>()?;
+                let sizes = positives("byte sizes")?;
                 set_once(&mut h.sizes, l, key, sizes, &err)?;
             }
             "TYPE" => {
@@ -171,25 +173,12 @@ pub(super) fn read_header<R: std::io::Read>(
                 set_once(&mut h.types, l, key, types, &err)?;
             }
             "COUNT" => {
-                need_values("element counts")?;
-                let counts = values
-                    .iter()
-                    .map(|t| positive(t))
-                    .collect::<Result<_, _>>()?;
+                let counts = positives("element counts")?;
                 set_once(&mut h.counts, l, key, counts, &err)?;
             }
-            "WIDTH" => {
-                let v = single("non-negative integer")?;
-                set_once(&mut h.width, l, key, v, &err)?;
-            }
-            "HEIGHT" => {
-                let v = single("non-negative integer")?;
-                set_once(&mut h.height, l, key, v, &err)?;
-            }
-            "POINTS" => {
-                let v = single("non-negative integer")?;
-                set_once(&mut h.points, l, key, v, &err)?;
-            }
+            "WIDTH" => set_once(&mut h.width, l, key, count()?, &err)?,
+            "HEIGHT" => set_once(&mut h.height, l, key, count()?, &err)?,
+            "POINTS" => set_once(&mut h.points, l, key, count()?, &err)?,
             "VIEWPOINT" => {
                 let ok = values.len() == 7 && values.iter().all(|v| v.parse::<f64>().is_ok());
                 if !ok {
