@@ -9,7 +9,7 @@ use crate::args::finite_f64;
 
 // Coordinates take `allow_hyphen_values` as well as the command's `allow_negative_numbers`:
 // clap's negative-number test does not know exponents (`-1e-3`).
-#[derive(Debug, Subcommand)]
+#[derive(Debug, PartialEq, Subcommand)]
 pub(crate) enum Query {
     /// Print `occupied`, `free` or `unknown` for the box [X0 Y0 Z0] - [X1 Y1 Z1] (metres).
     #[command(allow_negative_numbers = true)]
@@ -86,21 +86,18 @@ mod tests {
         let cli =
             parse(&["query", "box", "-1.5", "-2", "-.25", "1", "2e0", "-1e-1"]).expect("parses");
         assert_eq!(cli.server, DEFAULT_SERVER_URL);
-        let Command::Query(Query::Box {
-            x0,
-            y0,
-            z0,
-            x1,
-            y1,
-            z1,
-        }) = cli.command
-        else {
-            panic!("not a box query: {:?}", cli.command);
+        let Command::Query(query) = cli.command else {
+            panic!("not a query: {:?}", cli.command);
         };
-        assert_eq!(
-            [x0, y0, z0, x1, y1, z1],
-            [-1.5, -2.0, -0.25, 1.0, 2.0, -0.1]
-        );
+        let corners = Query::Box {
+            x0: -1.5,
+            y0: -2.0,
+            z0: -0.25,
+            x1: 1.0,
+            y1: 2.0,
+            z1: -0.1,
+        };
+        assert_eq!(query, corners);
     }
 
     #[test]
