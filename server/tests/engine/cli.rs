@@ -9,10 +9,15 @@ fn data(rec: &str) -> PathBuf {
         .join(rec)
 }
 
-fn build_map(args: &[&str]) -> std::process::Output {
+/// `canopy-server build-map --input INPUT --output OUTPUT EXTRA…`.
+fn build_map(input: &Path, output: &Path, extra: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_canopy-server"))
         .arg("build-map")
-        .args(args)
+        .arg("--input")
+        .arg(input)
+        .arg("--output")
+        .arg(output)
+        .args(extra)
         .output()
         .expect("run canopy-server")
 }
@@ -34,12 +39,7 @@ fn build_map_writes_octomaps_files_byte_for_byte() {
     assert!(status.status.success(), "graph2tree failed");
     for (ours, theirs) in [("map.ot", "ref.bt.ot"), ("map.bt", "ref.bt")] {
         let out = dir.path().join(ours);
-        let run = build_map(&[
-            "--input",
-            graph.to_str().unwrap(),
-            "--output",
-            out.to_str().unwrap(),
-        ]);
+        let run = build_map(&graph, &out, &[]);
         let stdout = String::from_utf8_lossy(&run.stdout);
         assert!(
             run.status.success(),
@@ -54,23 +54,13 @@ fn build_map_writes_octomaps_files_byte_for_byte() {
     }
     // The KITTI layout of the same recording gives the same map.
     let out = dir.path().join("kitti.ot");
-    let run = build_map(&[
-        "--input",
-        data("octomap_scan").to_str().unwrap(),
-        "--output",
-        out.to_str().unwrap(),
-    ]);
+    let run = build_map(&data("octomap_scan"), &out, &[]);
     assert!(run.status.success());
     assert!(std::fs::read(&out).unwrap() == std::fs::read(dir.path().join("ref.bt.ot")).unwrap());
 
     // Canopy's native file holds the same map, with the frames in its header.
     let out = dir.path().join("map.cmap");
-    let run = build_map(&[
-        "--input",
-        graph.to_str().unwrap(),
-        "--output",
-        out.to_str().unwrap(),
-    ]);
+    let run = build_map(&graph, &out, &[]);
     assert!(run.status.success());
     let bytes = std::fs::read(&out).unwrap();
     let (native, meta) = canopy_server::map::OccupancyMap::read_native(bytes.as_slice()).unwrap();
@@ -84,18 +74,13 @@ fn build_map_writes_octomaps_files_byte_for_byte() {
 fn build_map_refuses_bad_arguments_clearly() {
     let dir = tempfile::tempdir().unwrap();
     let graph = data("velodyne_vlp16").join("scans.graph");
-    let run = build_map(&["--input", graph.to_str().unwrap(), "--output", "map.png"]);
+    let run = build_map(&graph, Path::new("map.png"), &[]);
     assert!(!run.status.success());
     assert!(String::from_utf8_lossy(&run.stderr).contains(".ot, .bt or .cmap"));
 
     let missing = dir.path().join("nothing.graph");
     let out = dir.path().join("m.ot");
-    let run = build_map(&[
-        "--input",
-        missing.to_str().unwrap(),
-        "--output",
-        out.to_str().unwrap(),
-    ]);
+    let run = build_map(&missing, &out, &[]);
     assert!(!run.status.success());
     assert!(String::from_utf8_lossy(&run.stderr).contains("nothing.graph"));
 
@@ -103,34 +88,15 @@ fn build_map_refuses_bad_arguments_clearly() {
     let bytes = std::fs::read(&graph).unwrap();
     let cut = dir.path().join("cut.graph");
     std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
-    let run = build_map(&[
-        "--input",
-        cut.to_str().unwrap(),
-        "--output",
-        out.to_str().unwrap(),
-    ]);
+    let run = build_map(&cut, &out, &[]);
     assert!(!run.status.success());
     let err = String::from_utf8_lossy(&run.stderr);
     assert!(err.contains("offset") || err.contains("byte"), "{err}");
 
-    let run = build_map(&[
-        "--input",
-        graph.to_str().unwrap(),
-        "--output",
-        out.to_str().unwrap(),
-        "--resolution",
-        "-1",
-    ]);
+    let run = build_map(&graph, &out, &["--resolution", "-1"]);
     assert!(!run.status.success());
     assert!(String::from_utf8_lossy(&run.stderr).contains("resolution"));
-    let run = build_map(&[
-        "--input",
-        graph.to_str().unwrap(),
-        "--output",
-        out.to_str().unwrap(),
-        "--max-range",
-        "0",
-    ]);
+    let run = build_map(&graph, &out, &["--max-range", "0"]);
     assert!(!run.status.success());
     assert!(String::from_utf8_lossy(&run.stderr).contains("max_range"));
 }
