@@ -40,30 +40,28 @@ fn kinematic_state(
     })
 }
 
-/// A required limit: finite and > 0.
-fn positive(v: f64, field: impl Display + Copy) -> Result<f64, Status> {
+/// `v` if finite and > 0; else an error naming `field`, `or` saying what else it may be.
+fn finite_positive(v: f64, field: impl Display + Copy, or: &str) -> Result<f64, Status> {
     if v.is_finite() && v > 0.0 {
         Ok(v)
     } else {
         Err(invalid(
             field,
-            format_args!("must be finite and > 0, got {v}"),
+            format_args!("must be finite and > 0{or}, got {v}"),
         ))
     }
 }
 
+/// A required limit: finite and > 0.
+fn positive(v: f64, field: impl Display + Copy) -> Result<f64, Status> {
+    finite_positive(v, field, "")
+}
+
 /// A value whose 0 means the default (`None`); otherwise finite and > 0.
 fn positive_or_default(v: f64, field: impl Display + Copy) -> Result<Option<f64>, Status> {
-    if v == 0.0 {
-        Ok(None)
-    } else if v.is_finite() && v > 0.0 {
-        Ok(Some(v))
-    } else {
-        Err(invalid(
-            field,
-            format_args!("must be finite and > 0 (or 0 for the default), got {v}"),
-        ))
-    }
+    (v != 0.0)
+        .then(|| finite_positive(v, field, " (or 0 for the default)"))
+        .transpose()
 }
 
 /// Validates a `PlanRequest` into the engine's request. Absent or zero optional fields take
