@@ -310,23 +310,14 @@ async fn drive(
         ms(t.elapsed())
     )?;
 
-    // A point and a few rays.
-    let t = Instant::now();
-    let voxel = client.query_point(origin).await?;
-    writeln!(
-        out,
-        "query pt   {} -> {} logodds {:.3} ({:.2} ms)",
-        v3(origin),
-        voxel.state,
-        voxel.logodds,
-        ms(t.elapsed())
-    )?;
-    if let Some(&p) = targets.first() {
+    // The origin, a measured point and a few rays.
+    let measured = targets.first().map(|&p| (p, " (a measured point)"));
+    for (p, what) in std::iter::once((origin, "")).chain(measured) {
         let t = Instant::now();
         let voxel = client.query_point(p).await?;
         writeln!(
             out,
-            "query pt   {} (a measured point) -> {} logodds {:.3} ({:.2} ms)",
+            "query pt   {}{what} -> {} logodds {:.3} ({:.2} ms)",
             v3(p),
             voxel.state,
             voxel.logodds,
