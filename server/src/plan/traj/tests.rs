@@ -1,12 +1,13 @@
 //! [`fit`] against its contract on random corridors, against a naive feasible curve and a
 //! closed form, and on the boundary cases that need an extra segment.
 
+use std::fmt;
 use std::time::Instant;
 
 use super::verify::{CONTINUITY_TOL, CONTROL_POINT_TOL_M, LIMIT_REL_TOL};
 use super::*;
 use crate::plan::worlds::SplitMix64;
-use crate::plan::{bezier, Aabb, Objective, Segment, State};
+use crate::plan::{bezier, Aabb, Objective, Sample, Segment, State};
 
 /// The worlds' seeded generator, with the draws these tests need.
 struct Rng(SplitMix64);
@@ -72,6 +73,14 @@ fn wall_distance(p: [f64; 3], b: &Aabb) -> f64 {
     })
 }
 
+/// At `position_m`, moving at `velocity_mps` without acceleration.
+fn coasting(position_m: [f64; 3], velocity_mps: [f64; 3]) -> State {
+    State {
+        velocity_mps,
+        ..State::at_rest(position_m)
+    }
+}
+
 /// A moving state at `p` in `b` that can brake before any wall.
 fn moving_state(rng: &mut Rng, p: [f64; 3], b: &Aabb, v_max: f64, a_max: f64) -> State {
     let d = wall_distance(p, b);
@@ -101,6 +110,27 @@ fn request(boxes: &[Aabb], start: State, goal: State) -> TrajectoryRequest<'_> {
 
 fn close(x: [f64; 3], y: [f64; 3], tol: f64) -> bool {
     distance(x, y) <= tol
+}
+
+fn state_of(x: &Sample) -> State {
+    State {
+        position_m: x.position_m,
+        velocity_mps: x.velocity_mps,
+        acceleration_mps2: x.acceleration_mps2,
+    }
+}
+
+/// `a` and `b` agree: positions within [`CONTINUITY_TOL`], velocities within `tol_v` and
+/// accelerations within `tol_a`.
+fn assert_close_states(a: State, b: State, (tol_v, tol_a): (f64, f64), what: fmt::Arguments) {
+    let pairs = [
+        (a.position_m, b.position_m, CONTINUITY_TOL),
+        (a.velocity_mps, b.velocity_mps, tol_v),
+        (a.acceleration_mps2, b.acceleration_mps2, tol_a),
+    ];
+    for (x, y, tol) in pairs {
+        assert!(close(x, y, tol), "{what}: {a:?} vs {b:?}");
+    }
 }
 
 /// Every property the contract promises, checked on the control points and on dense
@@ -144,17 +174,11 @@ fn check(req: &TrajectoryRequest<'_>, traj: &Trajectory, stats: &TrajectoryStats
     for (s, w) in traj.segments.windows(2).enumerate() {
         let a = w[0].eval_local(w[0].duration_s);
         let b = w[1].eval_local(0.0);
-        assert!(
-            close(a.position_m, b.position_m, CONTINUITY_TOL),
-            "{label}: joint {s}"
-        );
-        assert!(
-            close(a.velocity_mps, b.velocity_mps, tol_v),
-            "{label}: joint {s}"
-        );
-        assert!(
-            close(a.acceleration_mps2, b.acceleration_mps2, tol_a),
-            "{label}: joint {s} {a:?} {b:?}"
+        assert_close_states(
+            state_of(&a),
+            state_of(&b),
+            (tol_v, tol_a),
+            format_args!("{label}: joint {s}"),
         );
     }
     let at = |t: f64| {
@@ -162,18 +186,12 @@ fn check(req: &TrajectoryRequest<'_>, traj: &Trajectory, stats: &TrajectoryStats
             .unwrap_or_else(|| panic!("{label}: empty trajectory"))
     };
     let (first, last) = (at(0.0), at(traj.duration_s()));
-    for (x, st, what) in [(first, &req.start, "start"), (last, &req.goal, "goal")] {
-        assert!(
-            close(x.position_m, st.position_m, CONTINUITY_TOL),
-            "{label}: {what}"
-        );
-        assert!(
-            close(x.velocity_mps, st.velocity_mps, tol_v),
-            "{label}: {what}"
-        );
-        assert!(
-            close(x.acceleration_mps2, st.acceleration_mps2, tol_a),
-            "{label}: {what}"
+    for (x, st, what) in [(first, req.start, "start"), (last, req.goal, "goal")] {
+        assert_close_states(
+            state_of(&x),
+            st,
+            (tol_v, tol_a),
+            format_args!("{label}: {what}"),
         );
     }
     for x in traj.samples(0.01) {
@@ -253,6 +271,31 @@ fn compare_with_naive(req: &TrajectoryRequest<'_>, label: &str) {
     );
 }
 
+/// Case `case` of a random corridor, fitted and [`check`]ed: the degree (5–7) and the
+/// objective cycle with the case number; `(v_max, a_max)` are the limits. Returns the
+/// request, the stats and the label that names the case.
+fn fit_random_case<'a>(
+    case: usize,
+    boxes: &'a [Aabb],
+    start: State,
+    goal: State,
+    (v_max, a_max): (f64, f64),
+) -> (TrajectoryRequest<'a>, TrajectoryStats, String) {
+    let mut req = request(boxes, start, goal);
+    req.degree = 5 + case % 3;
+    req.objective = if (case / 3).is_multiple_of(2) {
+        Objective::MinimumJerk
+    } else {
+        Objective::MinimumSnap
+    };
+    req.v_max_mps = v_max;
+    req.a_max_mps2 = a_max;
+    let label = format!("case {case}: {req:?}");
+    let (traj, stats) = fit(&req).unwrap_or_else(|e| panic!("{label}: {e}"));
+    check(&req, &traj, &stats, &label);
+    (req, stats, label)
+}
+
 #[test]
 fn random_corridors_rest_to_rest() {
     let mut rng = Rng(SplitMix64::new(7));
@@ -261,18 +304,8 @@ fn random_corridors_rest_to_rest() {
         let boxes = random_chain(&mut rng, count);
         let start = State::at_rest(point_in(&mut rng, &boxes[0]));
         let goal = State::at_rest(point_in(&mut rng, &boxes[count - 1]));
-        let mut req = request(&boxes, start, goal);
-        req.degree = 5 + case % 3;
-        req.objective = if (case / 3) % 2 == 0 {
-            Objective::MinimumJerk
-        } else {
-            Objective::MinimumSnap
-        };
-        req.v_max_mps = rng.uniform(1.0, 4.0);
-        req.a_max_mps2 = rng.uniform(1.0, 5.0);
-        let label = format!("case {case}: {req:?}");
-        let (traj, stats) = fit(&req).unwrap_or_else(|e| panic!("{label}: {e}"));
-        check(&req, &traj, &stats, &label);
+        let limits = (rng.uniform(1.0, 4.0), rng.uniform(1.0, 5.0));
+        let (req, stats, label) = fit_random_case(case, &boxes, start, goal, limits);
         assert!(
             !stats.added_start_segment && !stats.added_goal_segment,
             "{label}"
@@ -297,18 +330,7 @@ fn random_corridors_with_moving_start_and_goal() {
         } else {
             State::at_rest(pg)
         };
-        let mut req = request(&boxes, start, goal);
-        req.degree = 5 + case % 3;
-        req.objective = if (case / 3) % 2 == 0 {
-            Objective::MinimumJerk
-        } else {
-            Objective::MinimumSnap
-        };
-        req.v_max_mps = v_max;
-        req.a_max_mps2 = a_max;
-        let label = format!("case {case}: {req:?}");
-        let (traj, stats) = fit(&req).unwrap_or_else(|e| panic!("{label}: {e}"));
-        check(&req, &traj, &stats, &label);
+        let (_, stats, _) = fit_random_case(case, &boxes, start, goal, (v_max, a_max));
         added += usize::from(stats.added_start_segment || stats.added_goal_segment);
     }
     assert!(added > 0, "no case exercised an extra boundary segment");
@@ -321,11 +343,7 @@ fn wall_case() -> (Vec<Aabb>, State) {
         Aabb::new([-0.2, -0.2, -0.2], [0.3, 5.0, 0.2]),
         Aabb::new([-1.0, 4.5, -1.0], [1.0, 7.0, 1.0]),
     ];
-    let start = State {
-        position_m: [0.1, 0.0, 0.0],
-        velocity_mps: [0.5, 0.0, 0.0],
-        acceleration_mps2: [0.0; 3],
-    };
+    let start = coasting([0.1, 0.0, 0.0], [0.5, 0.0, 0.0]);
     (boxes, start)
 }
 
@@ -366,11 +384,7 @@ fn fast_start_along_an_axis_beyond_the_cube_bound_is_feasible() {
     // 0.9 v_max along x exceeds v_max/√3 on that axis; the first segment's inscribed box
     // is stretched to contain it.
     let boxes = vec![Aabb::new([-1.0, -1.0, -1.0], [30.0, 1.0, 1.0])];
-    let start = State {
-        position_m: [0.0; 3],
-        velocity_mps: [1.8, 0.0, 0.0],
-        acceleration_mps2: [0.0; 3],
-    };
+    let start = coasting([0.0; 3], [1.8, 0.0, 0.0]);
     let req = request(&boxes, start, State::at_rest([25.0, 0.0, 0.0]));
     let (traj, stats) = fit(&req).unwrap_or_else(|e| panic!("{e}"));
     check(&req, &traj, &stats, "fast start");
@@ -409,11 +423,7 @@ fn start_at_wall_with_tiny_acceleration_is_infeasible() {
         Aabb::new([-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]),
         Aabb::new([0.5, -1.0, -1.0], [3.0, 1.0, 1.0]),
     ];
-    let start = State {
-        position_m: [0.0, 0.99, 0.0],
-        velocity_mps: [0.0, 1.0, 0.0],
-        acceleration_mps2: [0.0; 3],
-    };
+    let start = coasting([0.0, 0.99, 0.0], [0.0, 1.0, 0.0]);
     let mut req = request(&boxes, start, State::at_rest([2.0, 0.0, 0.0]));
     req.a_max_mps2 = 0.01;
     req.max_attempts = 3;
