@@ -38,7 +38,7 @@ pub fn decompress(input: &[u8], out_len: usize) -> Result<Vec<u8>, LzfError> {
     while let Some(&ctrl) = input.get(ip) {
         let at = ip;
         ip += 1;
-        if ctrl < 32 {
+        let (len, source) = if ctrl < 32 {
             let len = usize::from(ctrl) + 1;
             let Some(lit) = input.get(ip..ip.saturating_add(len)) else {
                 return Err(fail(
@@ -49,14 +49,8 @@ pub fn decompress(input: &[u8], out_len: usize) -> Result<Vec<u8>, LzfError> {
                     ),
                 ));
             };
-            if len > out_len - out.len() {
-                return Err(fail(
-                    at,
-                    format!("output would exceed the declared {out_len} bytes"),
-                ));
-            }
-            out.extend_from_slice(lit);
             ip += len;
+            (len, Source::Literal(lit))
         } else {
             let mut len = usize::from(ctrl >> 5);
             if len == 7 {
@@ -81,19 +75,25 @@ pub fn decompress(input: &[u8], out_len: usize) -> Result<Vec<u8>, LzfError> {
                     ),
                 ));
             }
-            if len > out_len - out.len() {
-                return Err(fail(
-                    at,
-                    format!("output would exceed the declared {out_len} bytes"),
-                ));
-            }
-            let start = out.len() - distance;
-            for k in start..start + len {
-                // `k < out.len()` always holds: out grows by one byte per step.
-                let Some(&b) = out.get(k) else {
-                    return Err(fail(at, "back-reference outside the output".to_owned()));
-                };
-                out.push(b);
+            (len, Source::Back { distance })
+        };
+        if len > out_len - out.len() {
+            return Err(fail(
+                at,
+                format!("output would exceed the declared {out_len} bytes"),
+            ));
+        }
+        match source {
+            Source::Literal(lit) => out.extend_from_slice(lit),
+            Source::Back { distance } => {
+                let start = out.len() - distance;
+                for k in start..start + len {
+                    // `k < out.len()` always holds: out grows by one byte per step.
+                    let Some(&b) = out.get(k) else {
+                        return Err(fail(at, "back-reference outside the output".to_owned()));
+                    };
+                    out.push(b);
+                }
             }
         }
     }
@@ -107,6 +107,14 @@ pub fn decompress(input: &[u8], out_len: usize) -> Result<Vec<u8>, LzfError> {
         ));
     }
     Ok(out)
+}
+
+/// Where one instruction's `len` output bytes come from.
+enum Source<'a> {
+    /// These input bytes.
+    Literal(&'a [u8]),
+    /// The output `distance` bytes back from its end (overlapping copies repeat bytes).
+    Back { distance: usize },
 }
 
 #[cfg(test)]
