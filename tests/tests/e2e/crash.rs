@@ -204,6 +204,64 @@ pub(crate) async fn recovered(dir: &Path, extra: &[&str]) -> (u64, Vec<u8>, Proc
     (info.frames_ingested, ot, p)
 }
 
+/// When a cycle SIGKILLs its server.
+#[derive(Debug, Clone, Copy)]
+enum Kill {
+    /// From the acknowledgement callback when this many frames are acknowledged, so that
+    /// more are in flight.
+    AtAck(u64),
+    /// This long after the stream starts, perhaps before the first acknowledgement.
+    After(Duration),
+}
+
+/// Streams `frames` to a fresh server on `dir` (flags `extra`) and SIGKILLs it as `kill`
+/// says. Returns how many frames were acknowledged: all of them where the stream ended
+/// before the kill came.
+async fn stream_until_killed(
+    dir: &Path,
+    extra: &[&str],
+    frames: Vec<Frame>,
+    options: &IngestOptions,
+    kill: Kill,
+) -> u64 {
+    let n = frames.len() as u64;
+    let process = Arc::new(Mutex::new(Process::start(dir, extra)));
+    let url = process.lock().unwrap().url.clone();
+    let client = connect(&url).await;
+    let acked = Arc::new(AtomicU64::new(0));
+    let (a, p) = (Arc::clone(&acked), Arc::clone(&process));
+    let (at_ack, killer) = match kill {
+        Kill::AtAck(count) => (Some(count), None),
+        Kill::After(delay) => {
+            let p = Arc::clone(&process);
+            let killer = tokio::spawn(async move {
+                tokio::time::sleep(delay).await;
+                p.lock().unwrap().kill();
+            });
+            (None, Some(killer))
+        }
+    };
+    let frames: Vec<Result<Frame, RecordingError>> = frames.into_iter().map(Ok).collect();
+    let result = client
+        .ingest(frames, options, move |_ack| {
+            let count = a.fetch_add(1, Ordering::SeqCst) + 1;
+            if Some(count) == at_ack {
+                p.lock().unwrap().kill();
+            }
+        })
+        .await;
+    if let Some(k) = killer {
+        k.await.unwrap();
+    }
+    // The stream was cut by the kill (or ended first when the kill came late).
+    process.lock().unwrap().kill();
+    let acked = acked.load(Ordering::SeqCst);
+    if result.is_ok() {
+        assert_eq!(acked, n);
+    }
+    acked
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn acknowledged_frames_survive_sigkill_at_random_points() {
     bounded(async {
@@ -221,44 +279,19 @@ async fn acknowledged_frames_survive_sigkill_at_random_points() {
             let window = 1 + below(6) as usize;
             let dir = tempfile::tempdir().unwrap();
             let extra = ["--snapshot-every-frames", every.as_str()];
-            let process = Arc::new(Mutex::new(Process::start(dir.path(), &extra)));
-            let url = process.lock().unwrap().url.clone();
-            let client = connect(&url).await;
-            let acked = Arc::new(AtomicU64::new(0));
-            let frames: Vec<Result<Frame, RecordingError>> =
-                (0..n).map(|j| Ok(stream_frame(&parts, j))).collect();
+            let frames = (0..n).map(|j| stream_frame(&parts, j)).collect();
             let options = IngestOptions {
                 window,
                 ..IngestOptions::default()
             };
-            let (a, p) = (Arc::clone(&acked), Arc::clone(&process));
-            // Kill when the `kill_after`-th acknowledgement arrives (from the ack callback,
-            // so more frames are in flight), or after a random delay when it is 0.
+            // Kill when the `kill_after`-th acknowledgement arrives, or after a random delay
+            // when it is 0.
             let delay = Duration::from_millis(below(40));
-            let killer = (kill_after == 0).then(|| {
-                let p = Arc::clone(&process);
-                tokio::spawn(async move {
-                    tokio::time::sleep(delay).await;
-                    p.lock().unwrap().kill();
-                })
-            });
-            let result = client
-                .ingest(frames, &options, move |_ack| {
-                    let count = a.fetch_add(1, Ordering::SeqCst) + 1;
-                    if count == kill_after {
-                        p.lock().unwrap().kill();
-                    }
-                })
-                .await;
-            if let Some(k) = killer {
-                k.await.unwrap();
-            }
-            // The stream was cut by the kill (or ended first when the kill came late).
-            process.lock().unwrap().kill();
-            let acked = acked.load(Ordering::SeqCst);
-            if result.is_ok() {
-                assert_eq!(acked, n);
-            }
+            let kill = match kill_after {
+                0 => Kill::After(delay),
+                k => Kill::AtAck(k),
+            };
+            let acked = stream_until_killed(dir.path(), &extra, frames, &options, kill).await;
             let (k, ot, mut p) = recovered(dir.path(), &extra).await;
             assert!(
                 k >= acked,
@@ -484,26 +517,10 @@ async fn grown_maps_are_snapshotted_and_survive_sigkill() {
             let n = 8 + rng.next_u64() % 8;
             let kill_after = 1 + rng.next_u64() % n;
             let dir = tempfile::tempdir().unwrap();
-            let process = Arc::new(Mutex::new(Process::start(dir.path(), &extra)));
-            let url = process.lock().unwrap().url.clone();
-            let client = connect(&url).await;
-            let acked = Arc::new(AtomicU64::new(0));
-            let frames: Vec<Result<Frame, RecordingError>> =
-                (0..n).map(|j| Ok(far_frame(&parts, j))).collect();
-            let (a, p) = (Arc::clone(&acked), Arc::clone(&process));
-            let result = client
-                .ingest(frames, &IngestOptions::default(), move |_ack| {
-                    let count = a.fetch_add(1, Ordering::SeqCst) + 1;
-                    if count == kill_after {
-                        p.lock().unwrap().kill();
-                    }
-                })
-                .await;
-            process.lock().unwrap().kill();
-            let acked = acked.load(Ordering::SeqCst);
-            if result.is_ok() {
-                assert_eq!(acked, n);
-            }
+            let frames = (0..n).map(|j| far_frame(&parts, j)).collect();
+            let options = IngestOptions::default();
+            let kill = Kill::AtAck(kill_after);
+            let acked = stream_until_killed(dir.path(), &extra, frames, &options, kill).await;
             let p = Process::start(dir.path(), &extra);
             let client = connect(&p.url).await;
             let info = client.info().await.unwrap();
