@@ -18,7 +18,7 @@ use tokio::sync::{mpsc, oneshot};
 use tokio::task::JoinHandle;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::transport::Channel;
-use tonic::{Code, Status};
+use tonic::{Code, Response, Status, Streaming};
 
 /// No test may take longer (debug builds included).
 const TEST_LIMIT: Duration = Duration::from_secs(300);
@@ -73,6 +73,22 @@ impl Server {
         }
         self.task.await.unwrap().unwrap();
     }
+}
+
+/// Runs `test` within the time limit on a fresh in-process server, its configuration the
+/// default changed by `configure`, with a client of it; then stops the server.
+pub(crate) async fn on_server(
+    configure: impl FnOnce(&mut ServiceConfig),
+    test: impl AsyncFnOnce(&Server, MapServiceClient<Channel>),
+) {
+    bounded(async {
+        let mut config = ServiceConfig::default();
+        configure(&mut config);
+        let server = Server::start(config).await;
+        test(&server, server.client().await).await;
+        server.stop().await;
+    })
+    .await;
 }
 
 fn pack(points: &[[f32; 3]]) -> Vec<u8> {
@@ -176,6 +192,63 @@ pub(crate) fn recording_frames(name: &str, sensor: &str, parts: usize) -> Vec<pb
         }
     }
     out
+}
+
+/// QueryBoxes of `boxes`, answered.
+pub(crate) async fn query_boxes(
+    client: &mut MapServiceClient<Channel>,
+    boxes: Vec<pb::Box>,
+) -> pb::QueryBoxesResponse {
+    client
+        .query_boxes(pb::QueryBoxesRequest { boxes })
+        .await
+        .unwrap()
+        .into_inner()
+}
+
+/// Tries `attempt` up to 100 times, `pause` apart, until it is accepted (gives `Some`);
+/// fails the test with `failure` otherwise.
+pub(crate) async fn until_accepted<T>(
+    pause: Duration,
+    failure: &str,
+    mut attempt: impl AsyncFnMut() -> Option<T>,
+) -> T {
+    for _ in 0..100 {
+        if let Some(accepted) = attempt().await {
+            return accepted;
+        }
+        tokio::time::sleep(pause).await;
+    }
+    panic!("{failure}");
+}
+
+/// The first message of a stream call that may be refused for want of a slot: `None`
+/// where it was refused, which must be with `ResourceExhausted`.
+pub(crate) async fn first_if_accepted<T>(
+    call: Result<Response<Streaming<T>>, Status>,
+) -> Option<T> {
+    match call {
+        Ok(r) => Some(r.into_inner().message().await.unwrap().unwrap()),
+        Err(e) => {
+            assert_eq!(e.code(), Code::ResourceExhausted, "{e}");
+            None
+        }
+    }
+}
+
+/// An ingest stream left open: the sender of its frames (`queue` of them buffered) and its
+/// acknowledgements.
+pub(crate) async fn open_ingest(
+    client: &mut MapServiceClient<Channel>,
+    queue: usize,
+) -> (mpsc::Sender<pb::Frame>, Streaming<pb::FrameAck>) {
+    let (tx, rx) = mpsc::channel(queue);
+    let acks = client
+        .ingest_scans(ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    (tx, acks)
 }
 
 /// Streams the frames on one call; the acknowledgements, then the status that ended the
@@ -318,13 +391,7 @@ async fn serial_ingest_matches_engine() {
         // Queries answer as the engine does.
         let mut rng = Lcg(3);
         let boxes: Vec<pb::Box> = (0..200).map(|_| rng.cube()).collect();
-        let got = client
-            .query_boxes(pb::QueryBoxesRequest {
-                boxes: boxes.clone(),
-            })
-            .await
-            .unwrap()
-            .into_inner();
+        let got = query_boxes(&mut client, boxes.clone()).await;
         let want: Vec<i32> = boxes
             .iter()
             .map(|b| {
@@ -491,11 +558,7 @@ async fn concurrent_ingest_matches_engine_in_ack_order() {
             let mut reads = 0;
             loop {
                 let boxes: Vec<pb::Box> = (0..100).map(|_| rng.cube()).collect();
-                let r = cq
-                    .query_boxes(pb::QueryBoxesRequest { boxes })
-                    .await
-                    .unwrap()
-                    .into_inner();
+                let r = query_boxes(&mut cq, boxes).await;
                 assert_eq!(r.states.len(), 100);
                 assert!(r.map_version >= last, "versions never go back");
                 last = r.map_version;
@@ -724,12 +787,7 @@ async fn bad_input_is_rejected_naming_the_field() {
         .await;
         // A well-behaved client streaming alongside the bad ones, one frame per case.
         let mut good = server.client().await;
-        let (good_tx, good_rx) = mpsc::channel(1);
-        let mut good_acks = good
-            .ingest_scans(ReceiverStream::new(good_rx))
-            .await
-            .unwrap()
-            .into_inner();
+        let (good_tx, mut good_acks) = open_ingest(&mut good, 1).await;
         let (_, probes) = layer_frame(0, 640);
         let ok_points: Vec<[f32; 3]> = (0..100)
             .map(|i| [1.0 + i as f32 * 0.01, 0.5, 0.5])
@@ -1157,12 +1215,7 @@ async fn shutdown_finishes_frames_in_flight() {
         let mut server = Server::start(ServiceConfig::default()).await;
         let mut client = server.client().await;
         let frames = recording_frames("velodyne_vlp16", "vlp16", 4);
-        let (tx, rx) = mpsc::channel(8);
-        let mut acks = client
-            .ingest_scans(ReceiverStream::new(rx))
-            .await
-            .unwrap()
-            .into_inner();
+        let (tx, mut acks) = open_ingest(&mut client, 8).await;
         tx.send(frames[0].clone()).await.unwrap();
         assert!(acks.message().await.unwrap().is_some());
         let _ = server.stop.take().map(|s| s.send(()));

@@ -15,11 +15,12 @@ use canopy_proto::v1 as pb;
 use canopy_server::map::{InsertMode, OccupancyMap, Scan};
 use canopy_server::service::ServiceConfig;
 use canopy_tests::data_dir;
-use tokio::sync::mpsc;
-use tokio_stream::wrappers::ReceiverStream;
-use tonic::Code;
 
-use crate::service::{bounded, expect_status, recording_frames, v3, Server};
+use crate::limits::expect_streams_refused;
+use crate::service::{
+    bounded, first_if_accepted, open_ingest, query_boxes, recording_frames, until_accepted, v3,
+    Server,
+};
 
 /// Set in the environment of the process that runs the measured test.
 const CHILD: &str = "CANOPY_STREAMS_MEASURE";
@@ -204,30 +205,13 @@ async fn measure(map: OccupancyMap, frames: Vec<pb::Frame>) {
     let streams_alone = sample_peak(before, STREAMS_ALONE).await;
 
     // Over the limit: refused, naming the flag.
-    let e = control.stream_leaves(whole_map_request(bounds)).await.err();
-    expect_status(
-        e,
-        Code::ResourceExhausted,
-        &["StreamLeaves", "--max-streams"],
-    );
-    let e = control
-        .export_map(pb::ExportMapRequest {
-            format: pb::MapFormat::Ot.into(),
-        })
-        .await
-        .err();
-    expect_status(e, Code::ResourceExhausted, &["ExportMap", "--max-streams"]);
+    expect_streams_refused(&mut control, whole_map_request(bounds)).await;
 
     // A writer ingesting the recording's frames again, one stream, acknowledgements timed.
     let mut writer_client = server.client().await;
     let writer_stop = Arc::clone(&stop);
     let writer = tokio::spawn(async move {
-        let (tx, rx) = mpsc::channel(2);
-        let mut acks = writer_client
-            .ingest_scans(ReceiverStream::new(rx))
-            .await
-            .unwrap()
-            .into_inner();
+        let (tx, mut acks) = open_ingest(&mut writer_client, 2).await;
         let feed = tokio::spawn(async move {
             for (seq, mut f) in frames.into_iter().cycle().enumerate() {
                 f.sequence = seq as u64;
@@ -260,13 +244,7 @@ async fn measure(map: OccupancyMap, frames: Vec<pb::Frame>) {
         let (mut n, mut worst) = (0u64, Duration::ZERO);
         while !reader_stop.load(Ordering::Relaxed) {
             let t = Instant::now();
-            let r = reader_client
-                .query_boxes(pb::QueryBoxesRequest {
-                    boxes: boxes.clone(),
-                })
-                .await
-                .unwrap()
-                .into_inner();
+            let r = query_boxes(&mut reader_client, boxes.clone()).await;
             worst = worst.max(t.elapsed());
             assert_eq!(r.states.len(), boxes.len());
             n += 1;
@@ -341,20 +319,12 @@ async fn measure(map: OccupancyMap, frames: Vec<pb::Frame>) {
 
     // Once the streams have ended, their slots are free again.
     drop(clients);
-    let mut accepted = false;
-    for _ in 0..100 {
-        match control.stream_leaves(whole_map_request(bounds)).await {
-            Ok(r) => {
-                let mut batches = r.into_inner();
-                let first = batches.message().await.unwrap().unwrap();
-                assert!(first.map_version >= info.map_version);
-                accepted = true;
-                break;
-            }
-            Err(e) => assert_eq!(e.code(), Code::ResourceExhausted),
-        }
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
-    assert!(accepted, "the stream slots were not returned");
+    let first = until_accepted(
+        Duration::from_millis(20),
+        "the stream slots were not returned",
+        async || first_if_accepted(control.stream_leaves(whole_map_request(bounds)).await).await,
+    )
+    .await;
+    assert!(first.map_version >= info.map_version);
     server.stop().await;
 }
