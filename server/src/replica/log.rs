@@ -6,7 +6,6 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use async_nats::jetstream::{self, consumer, context::Context, kv, object_store, stream};
-use async_nats::HeaderMap;
 use bytes::Bytes;
 use futures_util::StreamExt as _;
 use tokio::io::AsyncReadExt as _;
@@ -497,7 +496,7 @@ impl Follower {
             sequence,
             reason,
         };
-        let headers = message.headers.clone().unwrap_or_else(HeaderMap::new);
+        let headers = message.headers.clone().unwrap_or_default();
         let header = |name: &str| headers.get(name).map(|v| v.as_str().to_owned());
         let format = header(FORMAT).and_then(|f| f.parse::<u32>().ok());
         if format != Some(RECORD_FORMAT) {

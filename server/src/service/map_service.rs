@@ -75,23 +75,22 @@ pub(crate) struct MapServer {
 }
 
 impl MapServer {
-    /// `frames` and `version`: where the recovered map's numbering continues.
+    /// `shared`: the recovered map, with the frame count and version its numbering
+    /// continues from.
     pub(crate) fn new(
-        map: OccupancyMap,
-        frames: u64,
-        version: u64,
+        shared: Shared,
         limits: Limits,
         store: Option<Arc<Store>>,
         replication: Option<Arc<Replication>>,
         metrics: Arc<Metrics>,
         max_ingest_streams: usize,
     ) -> Self {
-        metrics.set_stats(&map.stats());
+        metrics.set_stats(&shared.map.stats());
         let queries = QuerySlots::new(limits.max_concurrent_queries);
         metrics
             .map_version
-            .store(version, std::sync::atomic::Ordering::Relaxed);
-        let lock = MapLock::new(Shared::new(map, frames, version), Arc::clone(&metrics));
+            .store(shared.version, std::sync::atomic::Ordering::Relaxed);
+        let lock = MapLock::new(shared, Arc::clone(&metrics));
         let snapshots = store
             .as_ref()
             .map(|store| Snapshots::start(store, &lock, &metrics));
@@ -440,7 +439,14 @@ mod tests {
             max_streams: 2,
         };
         let map = OccupancyMap::new(0.1).expect("a valid resolution");
-        MapServer::new(map, 0, 0, limits, None, None, Arc::default(), 4)
+        MapServer::new(
+            Shared::new(map, 0, 0),
+            limits,
+            None,
+            None,
+            Arc::default(),
+            4,
+        )
     }
 
     /// With both query slots taken, a QueryBoxes call waits; it is answered as soon as one

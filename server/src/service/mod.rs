@@ -398,9 +398,7 @@ pub async fn serve(
             max_streams,
         };
         let map_server = map_service::MapServer::new(
-            map,
-            frames,
-            version,
+            state::Shared::new(map, frames, version),
             limits,
             store,
             replica.as_ref().map(|(r, _)| Arc::clone(r)),
