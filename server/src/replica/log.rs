@@ -24,6 +24,8 @@ const FORMAT: &str = "Canopy-Record-Format";
 const BLOB: &str = "Canopy-Blob";
 const LEASE_KEY: &str = "snapshots";
 const SNAPSHOT_PREFIX: &str = "snapshot-";
+/// How long [`Log::open`] retries.
+pub const OPEN_PATIENCE: Duration = Duration::from_secs(30);
 /// Room left in a NATS message for the headers.
 const HEADER_ROOM: usize = 4096;
 
@@ -136,9 +138,24 @@ impl std::fmt::Debug for Log {
 }
 
 impl Log {
-    /// Connects to NATS and makes (or finds) the map's stream and buckets.
+    /// Connects to NATS and makes (or finds) the map's stream and buckets, retrying for up
+    /// to [`OPEN_PATIENCE`] while NATS starts or its JetStream cluster elects a leader.
     pub async fn open(config: &ReplicaConfig) -> Result<Log, LogError> {
         config.validate()?;
+        let deadline = tokio::time::Instant::now() + OPEN_PATIENCE;
+        loop {
+            match Log::try_open(config).await {
+                Ok(log) => return Ok(log),
+                Err(e @ LogError::Nats { .. }) if tokio::time::Instant::now() < deadline => {
+                    tracing::info!(error = %e, "NATS JetStream not ready yet; retrying");
+                    tokio::time::sleep(Duration::from_millis(500)).await;
+                }
+                Err(e) => return Err(e),
+            }
+        }
+    }
+
+    async fn try_open(config: &ReplicaConfig) -> Result<Log, LogError> {
         let client = async_nats::ConnectOptions::new()
             .connection_timeout(Duration::from_secs(5))
             .name(format!("canopy-server {}", config.map))

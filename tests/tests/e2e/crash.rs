@@ -42,11 +42,18 @@ impl Process {
     /// Starts `serve --listen 127.0.0.1:0 --data-dir <dir> --durability wal <extra>` and
     /// waits for its `listening on ADDR` line.
     pub(crate) fn start(dir: &Path, extra: &[&str]) -> Process {
+        let mut args = vec!["--data-dir".to_owned(), dir.display().to_string()];
+        args.extend(["--durability", "wal"].map(String::from));
+        args.extend(extra.iter().map(|s| s.to_string()));
+        Process::serve(&args)
+    }
+
+    /// Starts `serve --listen 127.0.0.1:0 <args>` and waits for its `listening on ADDR`
+    /// line.
+    pub(crate) fn serve(args: &[String]) -> Process {
         let mut child = Command::new(server_binary())
-            .args(["serve", "--listen", "127.0.0.1:0", "--data-dir"])
-            .arg(dir)
-            .args(["--durability", "wal"])
-            .args(extra)
+            .args(["serve", "--listen", "127.0.0.1:0"])
+            .args(args)
             .env("RUST_LOG", "info")
             .env("NO_COLOR", "1")
             .stdin(Stdio::null())

@@ -1,0 +1,431 @@
+//! Replication over NATS JetStream: real `nats-server` processes (one node, or a 3-node
+//! cluster on loopback) and real `canopy-server serve --nats` replicas, killed with SIGKILL
+//! where the test says so. Every replica's map is compared, byte for byte as `.ot`, with the
+//! engine fed the frames in the stream's order (the acknowledged map versions are their
+//! stream sequences).
+//!
+//! Debian's `nats-server` (2.9) must be on the PATH (`.ci/run` installs it).
+
+use std::collections::BTreeMap;
+use std::net::TcpListener;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use canopy_client::recording::{Frame, RecordingError};
+use canopy_client::{IngestOptions, MapClient, MapFormat};
+use canopy_proto::v1 as pb;
+use canopy_server::map::{OccupancyMap, Scan, ScanWalker};
+use pb::map_service_client::MapServiceClient;
+use tonic::Code;
+
+use crate::crash::{connect, parts, stream_frame, Process};
+use crate::service::bounded;
+
+/// A NATS node: its process, client port and cluster port.
+struct Node {
+    child: Option<Child>,
+    name: String,
+    port: u16,
+    cluster_port: u16,
+    dir: std::path::PathBuf,
+    routes: Vec<u16>,
+}
+
+impl Node {
+    fn start(&mut self) {
+        let mut cmd = Command::new("nats-server");
+        cmd.args(["-js", "-a", "127.0.0.1", "-n", &self.name])
+            .args(["-p", &self.port.to_string(), "-sd"])
+            .arg(&self.dir)
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::null());
+        if !self.routes.is_empty() {
+            let routes: Vec<String> = self
+                .routes
+                .iter()
+                .map(|p| format!("nats://127.0.0.1:{p}"))
+                .collect();
+            cmd.args(["--cluster_name", "canopy-test", "--cluster"])
+                .arg(format!("nats://127.0.0.1:{}", self.cluster_port))
+                .args(["--routes", &routes.join(",")]);
+        }
+        self.child = Some(
+            cmd.spawn()
+                .expect("start nats-server (apt-get install nats-server)"),
+        );
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while std::net::TcpStream::connect(("127.0.0.1", self.port)).is_err() {
+            assert!(
+                Instant::now() < deadline,
+                "nats-server {} did not listen",
+                self.name
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+
+    /// SIGKILL.
+    fn kill(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+impl Drop for Node {
+    fn drop(&mut self) {
+        self.kill();
+    }
+}
+
+/// One NATS node or a cluster, with JetStream, on loopback.
+struct Nats {
+    nodes: Vec<Node>,
+    _dir: tempfile::TempDir,
+}
+
+impl Nats {
+    fn start(n: usize) -> Nats {
+        let dir = tempfile::tempdir().unwrap();
+        let ports: Vec<(u16, u16)> = (0..n).map(|_| (free_port(), free_port())).collect();
+        let mut nodes: Vec<Node> = (0..n)
+            .map(|i| Node {
+                child: None,
+                name: format!("n{i}"),
+                port: ports[i].0,
+                cluster_port: ports[i].1,
+                dir: dir.path().join(format!("n{i}")),
+                routes: if n > 1 {
+                    (0..n).filter(|&j| j != i).map(|j| ports[j].1).collect()
+                } else {
+                    Vec::new()
+                },
+            })
+            .collect();
+        for node in &mut nodes {
+            node.start();
+        }
+        Nats { nodes, _dir: dir }
+    }
+
+    fn urls(&self) -> String {
+        self.nodes
+            .iter()
+            .map(|n| format!("nats://127.0.0.1:{}", n.port))
+            .collect::<Vec<_>>()
+            .join(",")
+    }
+}
+
+fn free_port() -> u16 {
+    TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// A replica of map `map` on `nats`, with `extra` flags.
+fn replica(nats: &Nats, map: &str, extra: &[&str]) -> Process {
+    let mut args: Vec<String> = vec![
+        "--nats".into(),
+        nats.urls(),
+        "--map".into(),
+        map.into(),
+        "--nats-replicas".into(),
+        nats.nodes.len().to_string(),
+        "--nats-ack-timeout-ms".into(),
+        "3000".into(),
+    ];
+    args.extend(extra.iter().map(|s| s.to_string()));
+    Process::serve(&args)
+}
+
+/// Ingests `frames` as sensor `sensor` through `client`; returns each acknowledged
+/// frame's (map version, stream frame index).
+async fn ingest(client: &MapClient, sensor: &str, js: Vec<u64>) -> Vec<(u64, u64)> {
+    let all = parts();
+    let frames: Vec<Result<Frame, RecordingError>> =
+        js.iter().map(|&j| Ok(stream_frame(&all, j))).collect();
+    let options = IngestOptions {
+        sensor_id: sensor.into(),
+        ..IngestOptions::default()
+    };
+    let mut acked = Vec::new();
+    let summary = client
+        .ingest(frames, &options, |a| {
+            acked.push((a.map_version, a.sequence))
+        })
+        .await
+        .unwrap();
+    assert_eq!(summary.frames, js.len() as u64);
+    acked
+}
+
+/// The engine fed the frames in map-version order, as `.ot` bytes.
+fn engine_ot(order: &BTreeMap<u64, u64>) -> Vec<u8> {
+    let all = parts();
+    let mut map = OccupancyMap::new(0.1).unwrap();
+    for &j in order.values() {
+        let f = stream_frame(&all, j);
+        let scan = Scan::sensor(f.points_sensor, f.pose.translation_m, f.pose.rotation_wxyz);
+        let u = ScanWalker::best()
+            .compute(map.grid(), &scan, &mut || {})
+            .unwrap();
+        map.apply_update(&u).unwrap();
+    }
+    let mut ot = Vec::new();
+    map.write_ot(&mut ot).unwrap();
+    ot
+}
+
+/// Waits until the replica at `url` has applied `version`, then exports its map as `.ot`.
+async fn ot_at(url: &str, version: u64) -> Vec<u8> {
+    let client = connect(url).await;
+    let deadline = Instant::now() + Duration::from_secs(60);
+    loop {
+        let info = client.info().await.unwrap();
+        if info.map_version >= version {
+            return client.export(MapFormat::Ot).await.unwrap();
+        }
+        assert!(
+            Instant::now() < deadline,
+            "{url} stuck at version {}",
+            info.map_version
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+fn a_box() -> pb::Box {
+    let v = |x: f64| pb::Vec3 { x, y: x, z: x };
+    pb::Box {
+        min_m: Some(v(-1.0)),
+        max_m: Some(v(1.0)),
+    }
+}
+
+/// A QueryBoxes call with `min_map_version` and a deadline.
+async fn query_at(url: &str, min: u64, deadline: Duration) -> Result<u64, tonic::Status> {
+    let mut raw = MapServiceClient::connect(url.to_owned()).await.unwrap();
+    let mut request = tonic::Request::new(pb::QueryBoxesRequest {
+        boxes: vec![a_box()],
+        min_map_version: min,
+    });
+    request.set_timeout(deadline);
+    raw.query_boxes(request)
+        .await
+        .map(|r| r.into_inner().map_version)
+}
+
+/// Three replicas on a 3-node cluster; two writers ingest through different replicas at
+/// once. Every replica ends byte-identical to the engine fed the stream's order; a replica
+/// that took no write answers a read at a writer's acknowledged version.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn three_replicas_hold_the_engines_map_of_the_streams_order() {
+    bounded(async {
+        let nats = Nats::start(3);
+        let replicas: Vec<Process> = (0..3).map(|_| replica(&nats, "three", &[])).collect();
+        let (a, b) = (
+            connect(&replicas[0].url).await,
+            connect(&replicas[1].url).await,
+        );
+        let (acked_a, acked_b) = tokio::join!(
+            ingest(&a, "a", (0..12).collect()),
+            ingest(&b, "b", (100..112).collect())
+        );
+        let mut order = BTreeMap::new();
+        for (version, j) in acked_a.iter().chain(&acked_b) {
+            assert!(
+                order.insert(*version, *j).is_none(),
+                "two frames at version {version}"
+            );
+        }
+        let last = *order.keys().last().unwrap();
+        assert_eq!(
+            order.keys().copied().collect::<Vec<_>>(),
+            (1..=last).collect::<Vec<_>>(),
+            "the stream holds exactly the acknowledged frames"
+        );
+        // Read your writes on the replica that took none.
+        let (a_last, _) = *acked_a.last().unwrap();
+        let seen = query_at(&replicas[2].url, a_last, Duration::from_secs(10))
+            .await
+            .unwrap();
+        assert!(seen >= a_last, "answered at {seen}, asked for {a_last}");
+        let e = query_at(&replicas[2].url, last + 1000, Duration::from_millis(500))
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), Code::DeadlineExceeded, "{e}");
+        assert!(e.message().contains(&format!("{}", last + 1000)), "{e}");
+        let want = engine_ot(&order);
+        for r in &replicas {
+            assert!(
+                ot_at(&r.url, last).await == want,
+                "{} differs from the engine",
+                r.url
+            );
+        }
+        let info = connect(&replicas[2].url).await.info().await.unwrap();
+        assert_eq!(info.map_version, last);
+    })
+    .await;
+}
+
+/// A replica killed with SIGKILL mid-ingest and started afresh loads the newest snapshot
+/// from the object store, catches up, and holds the same bytes; every acknowledged frame is
+/// in, none twice. A frame retried (the same sensor and sequence, as after a lost ack) is
+/// stored and applied once.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_killed_replica_bootstraps_from_a_snapshot_and_retries_apply_once() {
+    bounded(async {
+        let nats = Nats::start(1);
+        let snap = ["--snapshot-every-frames", "4"];
+        let writer = replica(&nats, "boot", &snap);
+        let mut other = replica(&nats, "boot", &snap);
+        let client = connect(&writer.url).await;
+        let mut order = BTreeMap::new();
+        order.extend(ingest(&client, "w", (0..10).collect()).await);
+        other.kill();
+        order.extend(ingest(&client, "w", (10..20).collect()).await);
+        // The lease holder snapshots every 4 messages, checked every few seconds.
+        tokio::time::sleep(Duration::from_secs(5)).await;
+        order.extend(ingest(&client, "w", (20..24).collect()).await);
+        let last = *order.keys().last().unwrap();
+        // The same frames (sensor "w", sequences 20..24) again: duplicates.
+        let again = ingest(&client, "w", (20..24).collect()).await;
+        for (version, j) in &again {
+            assert_eq!(order.get(version), Some(j), "a retry was stored again");
+        }
+        let restarted = replica(&nats, "boot", &snap);
+        let want = engine_ot(&order);
+        assert!(
+            ot_at(&restarted.url, last).await == want,
+            "the restarted replica differs"
+        );
+        assert!(ot_at(&writer.url, last).await == want, "the writer differs");
+        let out = restarted.output();
+        assert!(
+            out.contains("loaded the newest snapshot"),
+            "the restarted replica did not bootstrap from a snapshot:\n{out}"
+        );
+        let info = connect(&restarted.url).await.info().await.unwrap();
+        assert_eq!((info.map_version, info.frames_ingested), (last, 24));
+    })
+    .await;
+}
+
+/// With one NATS node of three killed, frames are still acknowledged; with two, they are
+/// refused with `Unavailable` while queries are still answered; with the nodes back,
+/// ingest resumes.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn ingest_survives_one_nats_node_and_is_refused_without_a_quorum() {
+    bounded(async {
+        let mut nats = Nats::start(3);
+        let server = replica(&nats, "quorum", &[]);
+        let client = connect(&server.url).await;
+        let mut order = BTreeMap::new();
+        order.extend(ingest(&client, "q", vec![0, 1]).await);
+        nats.nodes[0].kill();
+        order.extend(until_accepted(&client, 2).await);
+        nats.nodes[1].kill();
+        let refused = try_ingest(&client, 3).await;
+        let e = refused.expect_err("a frame was acknowledged without a quorum");
+        assert!(
+            format!("{e}").contains("Unavailable") || format!("{e:?}").contains("Unavailable"),
+            "{e:?}"
+        );
+        let still = client.query_boxes(&[([-1.0; 3], [1.0; 3])]).await;
+        assert!(still.is_ok(), "queries stopped: {still:?}");
+        nats.nodes[0].start();
+        nats.nodes[1].start();
+        order.extend(until_accepted(&client, 4).await);
+        let last = *order.keys().last().unwrap();
+        // Frame 3 may have reached the stream before its ack timed out: it is then applied
+        // (at a version between), and the map is the stream's.
+        if !order.contains_key(&(last - 1)) && last >= 2 {
+            order.insert(last - 1, 3);
+        }
+        assert_eq!(order.len() as u64, last, "versions {order:?}");
+        assert!(ot_at(&server.url, last).await == engine_ot(&order));
+    })
+    .await;
+}
+
+async fn try_ingest(
+    client: &MapClient,
+    j: u64,
+) -> Result<Vec<(u64, u64)>, canopy_client::ClientError> {
+    let all = parts();
+    let options = IngestOptions {
+        sensor_id: "q".into(),
+        ..IngestOptions::default()
+    };
+    let mut acked = Vec::new();
+    client
+        .ingest(vec![Ok(stream_frame(&all, j))], &options, |a| {
+            acked.push((a.map_version, a.sequence))
+        })
+        .await?;
+    Ok(acked)
+}
+
+/// Retries frame `j` until acknowledged (at most 60 s).
+async fn until_accepted(client: &MapClient, j: u64) -> Vec<(u64, u64)> {
+    let deadline = Instant::now() + Duration::from_secs(60);
+    loop {
+        match try_ingest(client, j).await {
+            Ok(acked) => return acked,
+            Err(e) if Instant::now() < deadline => {
+                let _ = e;
+                tokio::time::sleep(Duration::from_millis(500)).await;
+            }
+            Err(e) => panic!("frame {j} never accepted: {e}"),
+        }
+    }
+}
+
+/// The snapshot lease is held by one replica at a time and passes to another when its
+/// holder dies.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_snapshot_lease_moves_when_its_holder_dies() {
+    bounded(async {
+        let nats = Nats::start(1);
+        let mut rs = vec![replica(&nats, "lease", &[]), replica(&nats, "lease", &[])];
+        let holder = wait_for_holder(&rs, Duration::from_secs(20)).await;
+        let others = rs.len() - 1;
+        rs[holder].kill();
+        rs.remove(holder);
+        assert_eq!(rs.len(), others);
+        wait_for_holder(&rs, Duration::from_secs(30)).await;
+    })
+    .await;
+}
+
+/// The index of the one replica holding the lease, once one does.
+async fn wait_for_holder(rs: &[Process], within: Duration) -> usize {
+    let deadline = Instant::now() + within;
+    loop {
+        let mut holders = Vec::new();
+        for (i, r) in rs.iter().enumerate() {
+            connect(&r.url).await; // serving: caught up with the log
+            let mut raw = MapServiceClient::connect(r.url.clone()).await.unwrap();
+            let info = raw
+                .get_map_info(pb::GetMapInfoRequest { min_map_version: 0 })
+                .await
+                .unwrap()
+                .into_inner();
+            if info.replication.is_some_and(|r| r.snapshot_lease) {
+                holders.push(i);
+            }
+        }
+        assert!(holders.len() <= 1, "two lease holders: {holders:?}");
+        if let [i] = holders[..] {
+            return i;
+        }
+        assert!(Instant::now() < deadline, "no replica took the lease");
+        tokio::time::sleep(Duration::from_millis(500)).await;
+    }
+}
