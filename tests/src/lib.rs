@@ -1,6 +1,7 @@
 //! Shared helpers for Canopy's end-to-end tests: where the real recordings are, and how to
 //! run OctoMap's own tools for parity checks.
 
+use std::ffi::OsStr;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -18,23 +19,38 @@ pub const RECORDINGS: [&str; 3] = ["velodyne_vlp16", "octomap_scan", "ouster_os1
 /// Panics with an install hint when `graph2tree` (Debian `octomap-tools`) is missing.
 pub fn graph2tree(graph: &Path, dir: &Path, resolution: f64) -> (PathBuf, PathBuf) {
     let bt = dir.join("ref.bt");
-    let out = Command::new("graph2tree")
-        .arg("-i")
-        .arg(graph)
-        .arg("-o")
-        .arg(&bt)
-        .arg("-res")
-        .arg(resolution.to_string())
-        .output()
-        .expect("graph2tree not found: apt-get install -y octomap-tools");
-    assert!(
-        out.status.success(),
-        "graph2tree failed: {}",
-        String::from_utf8_lossy(&out.stderr)
+    let res = resolution.to_string();
+    octomap_tool(
+        "graph2tree",
+        &[
+            "-i".as_ref(),
+            graph.as_ref(),
+            "-o".as_ref(),
+            bt.as_ref(),
+            "-res".as_ref(),
+            res.as_ref(),
+        ],
     );
     let ot = dir.join("ref.bt.ot");
     assert!(ot.exists(), "graph2tree wrote no {}", ot.display());
     (bt, ot)
+}
+
+/// Runs one of OctoMap's tools (Debian `octomap-tools`) with `args` and returns what it
+/// printed on stdout.
+///
+/// Panics with an install hint when the tool is missing, and with its stderr when it fails.
+pub fn octomap_tool(tool: &str, args: &[&OsStr]) -> String {
+    let out = Command::new(tool)
+        .args(args)
+        .output()
+        .unwrap_or_else(|e| panic!("{tool}: {e} (apt-get install -y octomap-tools)"));
+    assert!(
+        out.status.success(),
+        "{tool} {args:?} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
 /// A workspace binary built beside the running test executable (`target/<profile>/<name>`).

@@ -163,6 +163,20 @@ impl TryFrom<pb::MapInfo> for MapInfo {
     }
 }
 
+/// A window export ([`MapClient::export_window`]): the file and how it relates to the map.
+#[derive(Debug, Clone, PartialEq)]
+pub struct WindowExport {
+    /// The `.bt` or `.ot` file.
+    pub bytes: Vec<u8>,
+    /// Voxels added to every key, per axis: window key = map key + shift.
+    pub shift_voxels: [i64; 3],
+    /// The same shift in metres: window point = map point + `shift_m`.
+    pub shift_m: [f64; 3],
+    /// Known voxels of the map outside the window, not in the file (at the map's
+    /// resolution: a pruned leaf counts as every voxel it covers).
+    pub left_out_voxels: u64,
+}
+
 /// Which leaves [`MapClient::stream_leaves`] returns.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct LeafFilter {
@@ -564,15 +578,63 @@ impl MapClient {
         }
     }
 
-    /// The whole map as an OctoMap file in `format` (the bytes of a `.bt` or `.ot` file).
+    /// The whole map as a file in `format` (the bytes of a `.bt`, `.ot` or `.cmap` file).
     ///
     /// # Errors
     /// [`ClientError::Rpc`] (e.g. `FailedPrecondition` for a map grown past OctoMap's
-    /// bounds).
+    /// bounds, in `.bt`/`.ot`).
     pub async fn export(&self, format: MapFormat) -> Result<Vec<u8>> {
+        self.export_file(format, None).await.map(|(bytes, _)| bytes)
+    }
+
+    /// OctoMap's 16-level cube around `centre_world_m`, shifted near the origin by a whole
+    /// number of voxels, as a `.bt` or `.ot` file (`format`): a map of any depth can be
+    /// exported this way. The server picks the shift (a multiple of 1024 voxels per axis,
+    /// see `ExportMapRequest.window_centre_m` in the proto) and says it, and how many known
+    /// voxels lie outside the cube, in the reply and in the file's second (comment) line.
+    ///
+    /// # Errors
+    /// [`ClientError::Rpc`] (`InvalidArgument` for a non-finite centre, naming the axis, or
+    /// for [`MapFormat::Native`]); [`ClientError::BadResponse`] for a reply without the
+    /// window's description.
+    pub async fn export_window(
+        &self,
+        format: MapFormat,
+        centre_world_m: [f64; 3],
+    ) -> Result<WindowExport> {
+        let (bytes, window) = self.export_file(format, Some(centre_world_m)).await?;
+        let missing = |what: &str| {
+            ClientError::bad_response(
+                "ExportMap",
+                format!("the first chunk of a window export has no {what}"),
+            )
+        };
+        let pb::ExportWindow {
+            shift_voxels,
+            shift_m,
+            left_out_voxels,
+        } = window.ok_or_else(|| missing("window"))?;
+        let pb::VoxelOffset { x, y, z } =
+            shift_voxels.ok_or_else(|| missing("window.shift_voxels"))?;
+        let shift_m = shift_m.ok_or_else(|| missing("window.shift_m"))?;
+        Ok(WindowExport {
+            bytes,
+            shift_voxels: [x, y, z],
+            shift_m: vec3_from_proto(&shift_m),
+            left_out_voxels,
+        })
+    }
+
+    /// The file of one `ExportMap` call, and the window its first chunk describes.
+    async fn export_file(
+        &self,
+        format: MapFormat,
+        centre_world_m: Option<[f64; 3]>,
+    ) -> Result<(Vec<u8>, Option<pb::ExportWindow>)> {
         const RPC: &str = "ExportMap";
         let request = pb::ExportMapRequest {
             format: format.to_proto().into(),
+            window_centre_m: centre_world_m.map(vec3_to_proto),
         };
         let mut chunks = self
             .raw()
@@ -581,10 +643,16 @@ impl MapClient {
             .map_err(ClientError::rpc(RPC))?
             .into_inner();
         let mut out = Vec::new();
+        let mut window = None;
+        let mut first = true;
         while let Some(chunk) = chunks.next().await {
-            out.extend_from_slice(&chunk.map_err(ClientError::rpc(RPC))?.data);
+            let chunk = chunk.map_err(ClientError::rpc(RPC))?;
+            if std::mem::take(&mut first) {
+                window = chunk.window;
+            }
+            out.extend_from_slice(&chunk.data);
         }
-        Ok(out)
+        Ok((out, window))
     }
 
     /// Replaces the map with the OctoMap file `bytes` (`.bt` or `.ot` per `format`), sent
@@ -600,6 +668,7 @@ impl MapClient {
             .map(|data| pb::FileChunk {
                 format: pb::MapFormat::Unspecified.into(),
                 data: data.to_vec(),
+                window: None,
             })
             .collect();
         match chunks.first_mut() {
@@ -608,6 +677,7 @@ impl MapClient {
             None => chunks.push(pb::FileChunk {
                 format: format.to_proto().into(),
                 data: Vec::new(),
+                window: None,
             }),
         }
         let response = self

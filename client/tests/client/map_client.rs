@@ -268,6 +268,7 @@ impl MapService for Mock {
             Ok(pb::FileChunk {
                 format: 0,
                 data: vec![i; 5],
+                window: None,
             })
         });
         Ok(Response::new(Box::pin(tokio_stream::iter(chunks))))

@@ -243,7 +243,7 @@
 //!   conversion stops at the first level (from the deepest up) where it pruned nothing;
 //!   Canopy reproduces that quirk, so its `.bt` files match OctoMap's.
 //! - A map that has grown past 16 levels cannot be written in either format:
-//!   [`FileError::TooDeep`], never a silent truncation.
+//!   [`FileError::TooDeep`], never a silent truncation. A [`window`] of it can.
 //!
 //! # Growth past the 16-level cube
 //!
@@ -272,6 +272,7 @@ pub mod reference;
 mod scan;
 mod tree;
 mod update;
+pub mod window;
 
 pub use insert::{InsertMode, InsertStats};
 pub use io::FileError;
@@ -284,6 +285,7 @@ pub use native::{
 pub use query::{BoxState, LeafCursor, LeafInfo, MapStats, NodeInfo, RayHit, UnknownSpace};
 pub use scan::{Scan, ScanPose};
 pub use update::{RayWalk, ScanUpdate, ScanWalker, PAUSE_RAYS};
+pub use window::{MapWindow, WINDOW_SHIFT_STEP};
 
 use tree::Octree;
 

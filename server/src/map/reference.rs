@@ -5,9 +5,10 @@
 
 use std::collections::{HashMap, HashSet};
 
-use super::key::{Grid, Key};
+use super::key::{half_span, Grid, Key};
 use super::model::SensorModel;
 use super::query::BoxState;
+use super::{MapError, OccupancyMap};
 
 /// Voxel log-odds in a hash map; see the module docs.
 #[derive(Debug, Clone)]
@@ -85,6 +86,30 @@ impl ReferenceMap {
             grid: Grid::new(resolution_m)?,
             model: SensorModel::default(),
             voxels: HashMap::new(),
+        })
+    }
+
+    /// Every known voxel of `map`, each leaf expanded voxel by voxel (keep it small: a
+    /// pruned leaf of edge `e` gives `e^3` entries). Errors: none for a valid map (the
+    /// leaf walk's own).
+    pub fn from_map(map: &OccupancyMap) -> Result<Self, MapError> {
+        let reach = half_span(map.depth()) as f64 * map.resolution_m();
+        let mut voxels = HashMap::new();
+        map.visit_leaves([-reach; 3], [reach; 3], None, |leaf| {
+            let e = leaf.edge_voxels as i32;
+            let [x0, y0, z0] = leaf.key_min;
+            for z in z0..z0 + e {
+                for y in y0..y0 + e {
+                    for x in x0..x0 + e {
+                        voxels.insert([x, y, z], leaf.logodds);
+                    }
+                }
+            }
+        })?;
+        Ok(Self {
+            grid: *map.grid(),
+            model: *map.model(),
+            voxels,
         })
     }
 

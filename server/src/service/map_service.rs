@@ -284,16 +284,19 @@ impl MapService for MapServer {
 
     type ExportMapStream = BoxStream<pb::FileChunk>;
 
-    /// Streams the file as it is written, under the read lock ([`super::streams`]).
-    #[tracing::instrument(skip_all, fields(format = request.get_ref().format))]
+    /// Streams the file as it is written, under the read lock, or a window of the map,
+    /// built under the read lock and written after it ([`super::streams`]).
+    #[tracing::instrument(skip_all, fields(
+        format = request.get_ref().format,
+        window = request.get_ref().window_centre_m.is_some(),
+    ))]
     async fn export_map(
         &self,
         request: Request<pb::ExportMapRequest>,
     ) -> Result<Response<Self::ExportMapStream>, Status> {
-        let pb::ExportMapRequest { format } = request.into_inner();
-        let format = convert::format(format, "format")?;
+        let request = convert::export_request(request.into_inner())?;
         let permit = self.streams.open("ExportMap")?;
-        let chunks = streams::export(self.lock.clone(), format, permit).await?;
+        let chunks = streams::export(self.lock.clone(), request, permit).await?;
         Ok(Response::new(Box::pin(chunks)))
     }
 
@@ -351,7 +354,12 @@ async fn receive_file(
     let mut format = None;
     let mut bytes = Vec::new();
     let mut index = 0usize;
-    while let Some(pb::FileChunk { format: f, data }) = chunks.message().await? {
+    while let Some(pb::FileChunk {
+        format: f,
+        data,
+        window: _,
+    }) = chunks.message().await?
+    {
         match format {
             None => format = Some(convert::format(f, "chunks[0].format")?),
             Some(first) => {

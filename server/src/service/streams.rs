@@ -6,7 +6,8 @@
 //!   parts, so later batches may see a newer map (the engine's cursor stays valid).
 //! - `ExportMap` writes the file into a [`ChunkWriter`], which sends fixed-size chunks as
 //!   they fill. The map's read lock is held until the file is written: writers wait for
-//!   the export, and a client that reads slowly makes them wait longer.
+//!   the export, and a client that reads slowly makes them wait longer. A window export
+//!   holds it only while it copies the window out of the map.
 //!
 //! Each stream sends through a channel of a few messages, so a slow reader holds at most
 //! those in the server's memory (besides HTTP/2's flow-control window). At most
@@ -22,10 +23,10 @@ use tokio_stream::wrappers::ReceiverStream;
 use tokio_stream::{Stream, StreamExt};
 use tonic::Status;
 
-use super::convert::{self, Format, LeavesQuery};
+use super::convert::{self, ExportRequest, Format, LeavesQuery};
 use super::state::{blocking, MapLock};
 use super::status;
-use crate::map::{LeafCursor, LeafInfo, NativeMeta, OccupancyMap};
+use crate::map::{LeafCursor, LeafInfo, MapWindow, NativeMeta, OccupancyMap};
 
 /// Leaf batches queued per `StreamLeaves` call, besides the one being sent.
 const LEAF_QUEUE: usize = 2;
@@ -188,24 +189,35 @@ impl LeafWalk {
 }
 
 /// The chunks of an `ExportMap` file: the map written in `format` on the blocking pool,
-/// under the read lock, into a [`ChunkWriter`]. The first chunk, or the error met before
-/// it, is awaited here, so that an unwritable map fails the call itself. `permit` is held
-/// until the stream is dropped.
+/// under the read lock, into a [`ChunkWriter`]; or, with a window centre, the window built
+/// under the read lock and written after it, described in the first chunk. The first
+/// chunk, or the error met before it, is awaited here, so that an unwritable map fails the
+/// call itself. `permit` is held until the stream is dropped.
 pub(super) async fn export(
     lock: MapLock,
-    format: Format,
+    request: ExportRequest,
     permit: OwnedSemaphorePermit,
 ) -> Result<impl Stream<Item = Result<pb::FileChunk, Status>>, Status> {
     let (tx, mut rx) = mpsc::channel(EXPORT_QUEUE);
+    let format = request.format;
     tokio::task::spawn_blocking(move || {
         let mut out = ChunkWriter::new(tx.clone(), format);
-        let shared = lock.read();
-        let meta = NativeMeta {
-            map_version: shared.version,
-            frames: shared.frames_ingested,
+        let written = match request.window_centre_m {
+            None => {
+                let shared = lock.read();
+                let meta = NativeMeta {
+                    map_version: shared.version,
+                    frames: shared.frames_ingested,
+                };
+                write(&shared.map, format, meta, &mut out)
+            }
+            Some(centre) => {
+                let window = lock.read().map.window(centre);
+                window
+                    .map_err(|e| status::engine("window_centre_m", e))
+                    .and_then(|w| write_window(&w, format, &mut out))
+            }
         };
-        let written = write(&shared.map, format, meta, &mut out);
-        drop(shared);
         let sent =
             written.and_then(|()| out.finish().map_err(|e| Status::unavailable(e.to_string())));
         match sent {
@@ -250,6 +262,21 @@ fn write(
     .map_err(|e| status::engine("map", e))
 }
 
+/// Writes a window as a `format` file (`.bt` or `.ot`), described in the first chunk.
+fn write_window(w: &MapWindow, format: Format, out: &mut ChunkWriter) -> Result<(), Status> {
+    out.window = Some(convert::export_window(w));
+    match format {
+        Format::Bt => w.write_bt(out),
+        Format::Ot => w.write_ot(out),
+        Format::Native => {
+            return Err(Status::invalid_argument(
+                "window_centre_m: a native file holds any map whole",
+            ))
+        }
+    }
+    .map_err(|e| status::engine("map", e))
+}
+
 /// An `impl Write` that sends what is written as `ExportMap` chunks of
 /// [`EXPORT_CHUNK_BYTES`], blocking while the channel is full (use it on the blocking
 /// pool). The first chunk names the format. A write after the client went away fails with
@@ -259,6 +286,8 @@ pub(super) struct ChunkWriter {
     buf: Vec<u8>,
     /// Set until the first chunk is sent.
     format: Option<Format>,
+    /// A window export's description, for the first chunk.
+    window: Option<pb::ExportWindow>,
     /// Bytes sent so far.
     written: u64,
 }
@@ -269,6 +298,7 @@ impl ChunkWriter {
             tx,
             buf: Vec::with_capacity(EXPORT_CHUNK_BYTES),
             format: Some(format),
+            window: None,
             written: 0,
         }
     }
@@ -288,6 +318,7 @@ impl ChunkWriter {
         let chunk = pb::FileChunk {
             format: format.into(),
             data,
+            window: self.window.take(),
         };
         self.tx
             .blocking_send(Ok(chunk))

@@ -159,6 +159,7 @@ async fn a_leaf_or_export_stream_over_the_limit_is_refused_until_one_ends() {
         let e = other
             .export_map(pb::ExportMapRequest {
                 format: pb::MapFormat::Bt.into(),
+                window_centre_m: None,
             })
             .await
             .err();
@@ -173,6 +174,7 @@ async fn a_leaf_or_export_stream_over_the_limit_is_refused_until_one_ends() {
             match other
                 .export_map(pb::ExportMapRequest {
                     format: pb::MapFormat::Bt.into(),
+                    window_centre_m: None,
                 })
                 .await
             {

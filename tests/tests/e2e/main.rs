@@ -13,3 +13,4 @@ mod planner;
 mod security;
 mod service;
 mod streams;
+mod window;

@@ -202,6 +202,7 @@ async fn export(client: &mut MapServiceClient<Channel>, format: pb::MapFormat) -
     let mut chunks = client
         .export_map(pb::ExportMapRequest {
             format: format.into(),
+            window_centre_m: None,
         })
         .await
         .unwrap()
@@ -895,13 +896,18 @@ async fn bad_input_is_rejected_naming_the_field() {
             (7, "format: unknown MapFormat value 7"),
             (0, "format: MAP_FORMAT_UNSPECIFIED"),
         ] {
-            let e = bad.export_map(pb::ExportMapRequest { format }).await.err();
+            let request = pb::ExportMapRequest {
+                format,
+                window_centre_m: None,
+            };
+            let e = bad.export_map(request).await.err();
             expect_status(e, Code::InvalidArgument, &[needle]);
         }
         let e = bad
             .import_map(tokio_stream::iter(vec![pb::FileChunk {
                 format: 9,
                 data: vec![1, 2, 3],
+                window: None,
             }]))
             .await
             .err();
@@ -1010,6 +1016,7 @@ async fn import_export_round_trip_and_corrupt_import_keeps_the_map() {
                 .map(|(i, c)| pb::FileChunk {
                     format: if i == 0 { format.into() } else { 0 },
                     data: c.to_vec(),
+                    window: None,
                 })
                 .collect::<Vec<_>>()
         };

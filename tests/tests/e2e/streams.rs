@@ -213,6 +213,7 @@ async fn measure(map: OccupancyMap, frames: Vec<pb::Frame>) {
     let e = control
         .export_map(pb::ExportMapRequest {
             format: pb::MapFormat::Ot.into(),
+            window_centre_m: None,
         })
         .await
         .err();

@@ -6,7 +6,7 @@
 //! canopy [--server URL] query box X0 Y0 Z0 X1 Y1 Z1     # prints occupied, free or unknown
 //! canopy [--server URL] query point X Y Z               # prints the state and log-odds
 //! canopy [--server URL] info
-//! canopy [--server URL] export --out map.bt|map.ot|map.cmap
+//! canopy [--server URL] export --out map.bt|map.ot|map.cmap [--window-centre X,Y,Z]
 //! canopy [--server URL] import map.bt|map.ot|map.cmap
 //! canopy [--server URL] reset [--resolution R]
 //! canopy [--server URL] render --out map.png [--slice-z Z] [--pixel M] [--free] [--max-px N]
@@ -73,12 +73,8 @@ enum Command {
     /// Print the map's resolution, bounds, sizes and version.
     Info,
     /// Download the map as an OctoMap file (.bt, .ot) or Canopy's own (.cmap: any size), by
-    /// the extension.
-    Export {
-        /// Where to write the map: a path ending in .bt, .ot or .cmap.
-        #[arg(long, value_name = "PATH")]
-        out: PathBuf,
-    },
+    /// the extension; or, with --window-centre, the OctoMap window of a map of any size.
+    Export(map::ExportArgs),
     /// Replace the map with an OctoMap file (.bt, .ot) or Canopy's own (.cmap), by the
     /// extension.
     Import {
@@ -155,8 +151,8 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
     }
     // Check what can be checked before connecting.
     match &cli.command {
-        Command::Export { out } => {
-            map::format_of(out)?;
+        Command::Export(args) => {
+            map::format_of(&args.out)?;
         }
         Command::Import { path } => {
             map::format_of(path)?;
@@ -172,7 +168,7 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Ingest(args) => ingest::run(&client, &args, out).await,
         Command::Query(query) => query::run(&client, query, out).await,
         Command::Info => map::info(&client, out).await,
-        Command::Export { out: path } => map::export(&client, &path, out).await,
+        Command::Export(args) => map::export(&client, &args, out).await,
         Command::Import { path } => map::import(&client, &path, out).await,
         Command::Render(args) => render::run(&client, &args, out).await,
         Command::Plan(args) => plan::run(&client, &args, out).await,

@@ -1,10 +1,12 @@
 //! The commands on the whole map: `canopy info`, `export`, `import` and `reset`.
 
 use std::io::Write;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use anyhow::Context as _;
 use canopy_client::{MapClient, MapFormat, MapInfo};
+
+use crate::args::finite_f64;
 
 /// The format named by a map file's extension, or an error naming the path.
 pub(crate) fn format_of(path: &Path) -> anyhow::Result<MapFormat> {
@@ -23,22 +25,73 @@ pub(crate) async fn info(client: &MapClient, out: &mut impl Write) -> anyhow::Re
     Ok(())
 }
 
-/// Downloads the map into `path` (format from its extension).
+/// `canopy export`'s arguments.
+#[derive(Debug, clap::Args)]
+pub(crate) struct ExportArgs {
+    /// Where to write the map: a path ending in .bt, .ot or .cmap.
+    #[arg(long, value_name = "PATH")]
+    pub(crate) out: PathBuf,
+    /// Write only OctoMap's 16-level cube around this point (world metres), shifted near
+    /// the origin by a whole number of voxels (printed, and in the file's comment line):
+    /// a .bt or .ot file of a map of any size.
+    #[arg(long, value_name = "X,Y,Z", value_parser = point, allow_hyphen_values = true)]
+    pub(crate) window_centre: Option<[f64; 3]>,
+}
+
+/// A point written `X,Y,Z` (finite numbers).
+fn point(s: &str) -> Result<[f64; 3], String> {
+    let parts: Vec<&str> = s.split(',').collect();
+    let [x, y, z] = parts[..] else {
+        return Err(format!(
+            "{s:?} is not X,Y,Z (three numbers, comma-separated)"
+        ));
+    };
+    Ok([
+        finite_f64(x.trim())?,
+        finite_f64(y.trim())?,
+        finite_f64(z.trim())?,
+    ])
+}
+
+/// Downloads the map, or the window around `--window-centre`, into `--out` (format from
+/// its extension); for a window, prints its shift and the voxels it left out.
 pub(crate) async fn export(
     client: &MapClient,
-    path: &Path,
+    args: &ExportArgs,
     out: &mut impl Write,
 ) -> anyhow::Result<()> {
+    let path = args.out.as_path();
     let format = format_of(path)?;
-    let bytes = client.export(format).await?;
+    let (bytes, window) = match args.window_centre {
+        Some(centre) => {
+            let w = client.export_window(format, centre).await?;
+            (
+                w.bytes,
+                Some((w.shift_voxels, w.shift_m, w.left_out_voxels)),
+            )
+        }
+        None => (client.export(format).await?, None),
+    };
     std::fs::write(path, &bytes)
         .with_context(|| format!("{}: cannot write the map", path.display()))?;
+    let v3 = |v: [f64; 3]| format!("[{}, {}, {}]", v[0], v[1], v[2]);
     writeln!(
         out,
         "wrote {} ({} bytes, {format})",
         path.display(),
         bytes.len()
     )?;
+    if let Some(([x, y, z], shift_m, left_out)) = window {
+        writeln!(
+            out,
+            "window shift     [{x}, {y}, {z}] voxels = {} m (window point = map point + shift)",
+            v3(shift_m)
+        )?;
+        writeln!(
+            out,
+            "left out         {left_out} known voxels outside the window"
+        )?;
+    }
     Ok(())
 }
 
@@ -94,8 +147,23 @@ mod tests {
     #[test]
     fn export_import_reset() {
         let cli = parse(&["export", "--out", "map.ot"]).expect("parses");
-        assert!(matches!(&cli.command, Command::Export { out } if out == Path::new("map.ot")));
+        assert!(matches!(&cli.command,
+            Command::Export(a) if a.out == Path::new("map.ot") && a.window_centre.is_none()));
         assert!(parse(&["export"]).is_err());
+        let cli = parse(&[
+            "export",
+            "--out",
+            "w.bt",
+            "--window-centre",
+            "-5000.5, 2,0.25",
+        ])
+        .expect("parses");
+        assert!(matches!(&cli.command,
+            Command::Export(a) if a.window_centre == Some([-5000.5, 2.0, 0.25])));
+        for bad in ["1,2", "1,2,3,4", "1,nan,3", "1,x,3", "1,inf,3"] {
+            let e = parse(&["export", "--out", "w.ot", "--window-centre", bad]);
+            assert!(e.is_err(), "--window-centre {bad} was accepted");
+        }
         let cli = parse(&["import", "map.bt"]).expect("parses");
         assert!(matches!(&cli.command, Command::Import { path } if path == Path::new("map.bt")));
         let cli = parse(&["reset"]).expect("parses");

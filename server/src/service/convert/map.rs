@@ -5,8 +5,8 @@ use std::fmt::Display;
 use canopy_proto::v1 as pb;
 use tonic::Status;
 
-use super::{invalid, pb_vec3};
-use crate::map::MapStats;
+use super::{invalid, pb_vec3, vec3};
+use crate::map::{MapStats, MapWindow};
 
 /// An OctoMap file format.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -41,6 +41,49 @@ impl From<Format> for pb::MapFormat {
             Format::Ot => pb::MapFormat::Ot,
             Format::Native => pb::MapFormat::Native,
         }
+    }
+}
+
+/// What an `ExportMap` call asks for.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct ExportRequest {
+    pub(crate) format: Format,
+    /// A window export's centre, world metres (finite); only with [`Format::Bt`] and
+    /// [`Format::Ot`].
+    pub(crate) window_centre_m: Option<[f64; 3]>,
+}
+
+/// An `ExportMapRequest`: a known format, and a finite window centre (naming the axis
+/// otherwise) that is not asked of a native file, which holds any map whole.
+pub(crate) fn export_request(r: pb::ExportMapRequest) -> Result<ExportRequest, Status> {
+    let pb::ExportMapRequest {
+        format: f,
+        window_centre_m,
+    } = r;
+    let format = format(f, "format")?;
+    let window_centre_m = window_centre_m
+        .map(|c| vec3(Some(c), "window_centre_m"))
+        .transpose()?;
+    if window_centre_m.is_some() && format == Format::Native {
+        return Err(invalid(
+            "window_centre_m",
+            "a window is an OctoMap file (MAP_FORMAT_BT or MAP_FORMAT_OT); a native file \
+             holds any map whole, so leave the centre unset",
+        ));
+    }
+    Ok(ExportRequest {
+        format,
+        window_centre_m,
+    })
+}
+
+/// How a window export's file relates to the map, for its first chunk.
+pub(crate) fn export_window(w: &MapWindow) -> pb::ExportWindow {
+    let [x, y, z] = w.shift_voxels();
+    pb::ExportWindow {
+        shift_voxels: Some(pb::VoxelOffset { x, y, z }),
+        shift_m: Some(pb_vec3(w.shift_m())),
+        left_out_voxels: w.left_out_voxels(),
     }
 }
 
@@ -81,6 +124,39 @@ pub(crate) fn map_info(s: &MapStats, frames_ingested: u64, map_version: u64) -> 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn window_centres_are_finite_and_not_for_native_files() {
+        let request = |format: pb::MapFormat, c: Option<[f64; 3]>| pb::ExportMapRequest {
+            format: format.into(),
+            window_centre_m: c.map(pb_vec3),
+        };
+        let ok = export_request(request(pb::MapFormat::Bt, Some([5000.0, 1.0, -2.0])));
+        assert_eq!(
+            ok.ok(),
+            Some(ExportRequest {
+                format: Format::Bt,
+                window_centre_m: Some([5000.0, 1.0, -2.0])
+            })
+        );
+        let whole = export_request(request(pb::MapFormat::Native, None));
+        assert_eq!(whole.ok().and_then(|r| r.window_centre_m), None);
+        for (c, field) in [
+            ([f64::NAN, 0.0, 0.0], "window_centre_m.x"),
+            ([0.0, 0.0, f64::NEG_INFINITY], "window_centre_m.z"),
+        ] {
+            let e = export_request(request(pb::MapFormat::Ot, Some(c))).expect_err("not finite");
+            assert_eq!(e.code(), tonic::Code::InvalidArgument);
+            assert!(e.message().starts_with(field), "{}", e.message());
+        }
+        let e = export_request(request(pb::MapFormat::Native, Some([0.0; 3]))).expect_err("native");
+        assert_eq!(e.code(), tonic::Code::InvalidArgument);
+        assert!(
+            e.message().starts_with("window_centre_m:"),
+            "{}",
+            e.message()
+        );
+    }
 
     #[test]
     fn rejects_unspecified_and_unknown_formats() {

@@ -20,7 +20,9 @@ use canopy_proto::v1 as pb;
 use tonic::Status;
 
 pub(crate) use frame::frame_record;
-pub(crate) use map::{format, map_info, reset_resolution, Format};
+pub(crate) use map::{
+    export_request, export_window, format, map_info, reset_resolution, ExportRequest, Format,
+};
 pub(crate) use plan::{plan_request, plan_response};
 pub(crate) use query::{leaf, leaves_query, occupancy, point_state, ray, ray_result, LeavesQuery};
 
