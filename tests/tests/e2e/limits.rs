@@ -147,6 +147,7 @@ async fn a_leaf_or_export_stream_over_the_limit_is_refused_until_one_ends() {
                     first_if_accepted(
                         other
                             .export_map(pb::ExportMapRequest {
+                                window_centre_m: None,
                                 format,
                                 min_map_version: 0,
                             })
@@ -175,6 +176,7 @@ pub(crate) async fn expect_streams_refused(
     let format = pb::MapFormat::Bt.into();
     let e = client
         .export_map(pb::ExportMapRequest {
+            window_centre_m: None,
             format,
             min_map_version: 0,
         })

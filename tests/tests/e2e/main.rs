@@ -14,3 +14,4 @@ mod replication;
 mod security;
 mod service;
 mod streams;
+mod window;

@@ -277,6 +277,7 @@ pub(crate) async fn ingest(
 async fn export(client: &mut MapServiceClient<Channel>, format: pb::MapFormat) -> Vec<u8> {
     let mut chunks = client
         .export_map(pb::ExportMapRequest {
+            window_centre_m: None,
             min_map_version: 0,
             format: format.into(),
         })
@@ -967,6 +968,7 @@ async fn bad_input_is_rejected_naming_the_field() {
         ] {
             let e = bad
                 .export_map(pb::ExportMapRequest {
+                    window_centre_m: None,
                     format,
                     min_map_version: 0,
                 })
@@ -976,6 +978,7 @@ async fn bad_input_is_rejected_naming_the_field() {
         }
         let e = bad
             .import_map(tokio_stream::iter(vec![pb::FileChunk {
+                window: None,
                 format: 9,
                 data: vec![1, 2, 3],
             }]))
@@ -1086,6 +1089,7 @@ async fn import_export_round_trip_and_corrupt_import_keeps_the_map() {
                 .chunks(100_000)
                 .enumerate()
                 .map(|(i, c)| pb::FileChunk {
+                    window: None,
                     format: if i == 0 { format.into() } else { 0 },
                     data: c.to_vec(),
                 })
