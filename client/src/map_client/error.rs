@@ -34,6 +34,15 @@ pub enum ClientError {
         transport: tonic::transport::Error,
     },
 
+    /// None of several servers given to
+    /// [`MapClient::connect_any`](super::MapClient::connect_any) could be reached.
+    #[error("cannot connect to any of {} servers: {}", .failures.len(), join_errors(.failures))]
+    NoServerReachable {
+        /// Why each server could not be reached, in the order given (each a
+        /// [`ClientError::Connect`]).
+        failures: Vec<ClientError>,
+    },
+
     /// The server (or the transport under it) answered an RPC with an error status.
     #[error("{rpc}: {}", describe_status(.status))]
     Rpc {
@@ -114,6 +123,15 @@ impl ClientError {
             reason: reason.into(),
         }
     }
+}
+
+/// The messages of `errors`, joined with `; `.
+fn join_errors(errors: &[ClientError]) -> String {
+    errors
+        .iter()
+        .map(ToString::to_string)
+        .collect::<Vec<_>>()
+        .join("; ")
 }
 
 /// `Code: message`, plus the transport cause when the status carries one (tonic puts

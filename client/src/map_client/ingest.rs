@@ -1,22 +1,21 @@
 //! Streaming frames over `IngestScans` with a window of unacknowledged frames.
 //!
-//! Three stages run at once: a blocking thread reads and packs frames (file I/O and packing
-//! stay off the async reactor), a pump paces them and sends each once the window has room,
-//! and the acknowledgement loop matches each ack to its frame (acks come back in order),
-//! records its latency and reopens the window by one.
+//! A blocking thread reads and packs frames (file I/O and packing stay off the async
+//! reactor); one loop paces them, sends each once the window has room, and matches each ack
+//! to its frame (acks come back in order), recording its latency and reopening the window by
+//! one. After a failover it sends the frames still in flight to the next server first.
 
 use std::collections::VecDeque;
-use std::sync::Mutex;
 use std::time::{Duration, Instant, SystemTime};
 
 use canopy_proto::v1 as pb;
-use tokio::sync::{mpsc, Semaphore};
+use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tokio_stream::StreamExt as _;
 
 use super::convert::frame_to_proto;
 use super::error::{ClientError, Result};
-use super::MapClient;
+use super::{fails_over, MapClient};
 use crate::recording::{Frame, RecordingError};
 
 /// Frames in flight (sent, not yet acknowledged) by default.
@@ -165,33 +164,45 @@ struct InFlight {
     sequence: u64,
     points: u64,
     sent_at: Instant,
+    /// The frame as sent, kept to resend it to the next server after a failover (only when
+    /// the client has another server to fail over to).
+    copy: Option<pb::Frame>,
 }
 
-/// Why the pump stopped early.
+/// How the frame source ended.
 #[derive(Debug)]
-enum PumpEnd {
-    /// Every frame was sent.
+enum SourceEnd {
+    /// Every frame was read.
     Done,
-    /// The frame source failed after this many frames were sent.
+    /// The frame source failed after the frames before it.
     Recording(RecordingError),
-    /// The RPC went away (the ack loop reports why).
-    Closed,
 }
 
 const RPC: &str = "IngestScans";
 
 impl MapClient {
     /// Streams `frames` to the map over one `IngestScans` call and waits for every
-    /// acknowledgement; `on_ack` is called for each, in order, as it arrives.
+    /// acknowledgement; `on_ack` is called for each, in order, as it arrives. Each
+    /// acknowledgement raises the read floor ([`MapClient::read_floor`]) to its map version.
     ///
     /// At most `options.window` frames are unacknowledged at any time; frames are paced to
     /// `options.rate_hz` when given. Frames are read and packed on a blocking thread, one
     /// window ahead of the sends. Each frame is sent with `timestamp_s` set to the send time
     /// (seconds since the Unix epoch).
     ///
+    /// With several servers ([`MapClient::connect_any`]), a call failure that fails over
+    /// (`Unavailable`, a broken connection: see the module docs) starts a new `IngestScans`
+    /// call on the next server, which first gets the frames not yet acknowledged, in order,
+    /// then the rest; the server deduplicates frames by sensor id and sequence, so a frame
+    /// that was applied but whose acknowledgement was lost is applied once. Only an
+    /// acknowledgement from a server makes a frame acknowledged. Each server is tried at most
+    /// once between two acknowledgements; when none is left, the last failure is returned.
+    /// An acknowledgement's latency counts from the frame's first send.
+    ///
     /// # Errors
     /// - [`ClientError::InvalidArgument`] for invalid `options` (nothing is sent);
-    /// - [`ClientError::Rpc`] if the server fails the call (a rejected frame ends it);
+    /// - [`ClientError::Rpc`] if the server fails the call (a rejected frame ends it) and no
+    ///   other server takes over;
     /// - [`ClientError::BadResponse`] for an acknowledgement out of order, or the ack stream
     ///   ending before every frame is acknowledged;
     /// - [`ClientError::Recording`] if `frames` yields an error: the frames before it are
@@ -210,7 +221,7 @@ impl MapClient {
         let start = Instant::now();
         let window = options.window;
 
-        // Stage 1: read and pack on a blocking thread. It stops when the pump goes away.
+        // Read and pack on a blocking thread. It stops when this call goes away.
         let (read_tx, mut read_rx) = mpsc::channel(window);
         let frames = frames.into_iter();
         let sensor_id = options.sensor_id.clone();
@@ -228,146 +239,174 @@ impl MapClient {
             }
         });
 
-        // Stage 2: the pump. Each send takes a window permit; each ack gives one back.
-        let permits = Semaphore::new(window);
-        let in_flight: Mutex<VecDeque<InFlight>> = Mutex::new(VecDeque::with_capacity(window));
-        let (send_tx, send_rx) = mpsc::channel::<pb::Frame>(window);
-        let rate_hz = options.rate_hz;
-        let pump = async {
-            let send_tx = send_tx;
-            let mut sent = 0u64;
-            while let Some(item) = read_rx.recv().await {
-                let (mut msg, points) = match item {
-                    Ok(packed) => packed,
-                    Err(e) => return PumpEnd::Recording(e),
-                };
-                if let Some(rate) = rate_hz {
-                    #[allow(clippy::cast_precision_loss)]
-                    let due = Duration::try_from_secs_f64(sent as f64 / rate)
-                        .ok()
-                        .and_then(|d| start.checked_add(d));
-                    if let Some(due) = due {
-                        tokio::time::sleep_until(due.into()).await;
-                    }
-                }
-                match permits.acquire().await {
-                    Ok(permit) => permit.forget(),
-                    Err(_) => return PumpEnd::Closed,
-                }
-                msg.timestamp_s = SystemTime::now()
-                    .duration_since(SystemTime::UNIX_EPOCH)
-                    .map_or(0.0, |d| d.as_secs_f64());
-                lock(&in_flight).push_back(InFlight {
-                    sequence: msg.sequence,
-                    points,
-                    sent_at: Instant::now(),
-                });
-                // The channel holds `window` frames and at most `window` are unacknowledged,
-                // so this never waits on the transport; it fails only if the call is gone.
-                if send_tx.send(msg).await.is_err() {
-                    return PumpEnd::Closed;
-                }
-                sent += 1;
-            }
-            PumpEnd::Done
-        };
-        tokio::pin!(pump);
-
-        let mut client = self.raw();
-        // The pump must run while the call starts: a server may wait for the first frame
-        // before it answers with headers.
-        let call = client.ingest_scans(ReceiverStream::new(send_rx));
-        tokio::pin!(call);
-        let mut pump_end: Option<PumpEnd> = None;
-        let response = loop {
-            tokio::select! {
-                end = &mut pump, if pump_end.is_none() => pump_end = Some(end),
-                response = &mut call => break response.map_err(ClientError::rpc(RPC))?,
-            }
-        };
-        let mut acks = response.into_inner();
-
-        // Stage 3: acknowledgements, in order.
+        let servers = self.server_count();
+        let keep_copies = servers > 1;
+        let mut server = self.server(self.current_index()).0;
+        // Servers still to fail over to before the next acknowledgement.
+        let mut failovers_left = servers - 1;
+        let mut in_flight: VecDeque<InFlight> = VecDeque::with_capacity(window);
+        // The next frame, read and not yet sent.
+        let mut next: Option<(pb::Frame, u64)> = None;
+        let mut source_end: Option<SourceEnd> = None;
+        let mut sent = 0u64;
         let mut summary = IngestSummary::default();
-        loop {
-            let next = tokio::select! {
-                end = &mut pump, if pump_end.is_none() => {
-                    pump_end = Some(end);
-                    continue;
+
+        // One `IngestScans` call per server tried.
+        let failure = 'calls: loop {
+            // `window` places: the frames in flight, then new ones while fewer are in flight.
+            let (send_tx, send_rx) = mpsc::channel::<pb::Frame>(window);
+            for frame in &in_flight {
+                if let Some(copy) = &frame.copy {
+                    // Cannot fail: the channel is new, open and has room for a window.
+                    let _ = send_tx.try_send(copy.clone());
                 }
-                next = acks.next() => next,
-            };
-            let msg = match next {
-                Some(Ok(msg)) => msg,
-                Some(Err(status)) => return Err(ClientError::rpc(RPC)(status)),
-                None => break,
-            };
-            let Some(frame) = lock(&in_flight).pop_front() else {
-                return Err(ClientError::bad_response(
-                    RPC,
-                    format!(
-                        "acknowledgement for sequence {} with no frame in flight",
-                        msg.sequence
-                    ),
-                ));
-            };
-            if msg.sequence != frame.sequence {
-                return Err(ClientError::bad_response(
-                    RPC,
-                    format!(
-                        "acknowledgement for sequence {} while the oldest frame in flight is {}",
-                        msg.sequence, frame.sequence
-                    ),
-                ));
             }
-            permits.add_permits(1);
-            let ack = Ack {
-                sensor_id: msg.sensor_id,
-                sequence: msg.sequence,
-                points_sent: frame.points,
-                points_used: msg.points_used,
-                points_skipped: msg.points_skipped,
-                apply_time_s: msg.apply_time_s,
-                map_version: msg.map_version,
-                latency: frame.sent_at.elapsed(),
+            let mut send_tx = Some(send_tx);
+            let mut grpc = self.server(server).1.map.clone();
+            // The sends must go on while the call starts: a server may wait for the first
+            // frame before it answers with headers.
+            let mut call =
+                Box::pin(async move { grpc.ingest_scans(ReceiverStream::new(send_rx)).await });
+            let mut acks: Option<tonic::Streaming<pb::FrameAck>> = None;
+            let status = loop {
+                if source_end.is_some() && next.is_none() {
+                    // Everything is sent: end the request stream, so that the server ends
+                    // the ack stream once it has acknowledged it all.
+                    send_tx = None;
+                }
+                let due = match options.rate_hz {
+                    #[allow(clippy::cast_precision_loss)]
+                    Some(rate) => Duration::try_from_secs_f64(sent as f64 / rate)
+                        .ok()
+                        .and_then(|d| start.checked_add(d))
+                        .unwrap_or(start),
+                    None => start,
+                };
+                let can_send = next.is_some() && in_flight.len() < window;
+                tokio::select! {
+                    item = read_rx.recv(), if next.is_none() && source_end.is_none() => {
+                        match item {
+                            Some(Ok(packed)) => next = Some(packed),
+                            Some(Err(e)) => source_end = Some(SourceEnd::Recording(e)),
+                            None => source_end = Some(SourceEnd::Done),
+                        }
+                    }
+                    () = tokio::time::sleep_until(due.into()), if can_send => {
+                        if let Some((mut msg, points)) = next.take() {
+                            msg.timestamp_s = SystemTime::now()
+                                .duration_since(SystemTime::UNIX_EPOCH)
+                                .map_or(0.0, |d| d.as_secs_f64());
+                            in_flight.push_back(InFlight {
+                                sequence: msg.sequence,
+                                points,
+                                sent_at: Instant::now(),
+                                copy: keep_copies.then(|| msg.clone()),
+                            });
+                            // Never full (at most `window` frames are in flight); closed
+                            // only when the call is gone, and then its status comes below.
+                            if let Some(tx) = &send_tx {
+                                let _ = tx.try_send(msg);
+                            }
+                            sent += 1;
+                        }
+                    }
+                    response = &mut call, if acks.is_none() => match response {
+                        Ok(response) => acks = Some(response.into_inner()),
+                        Err(status) => break status,
+                    },
+                    msg = next_ack(&mut acks) => match msg {
+                        Some(Ok(msg)) => {
+                            let ack = match_ack(&mut in_flight, msg)?;
+                            failovers_left = servers - 1;
+                            self.raise_read_floor(ack.map_version);
+                            on_ack(&ack);
+                            summary.frames += 1;
+                            summary.points += ack.points_sent;
+                            summary.points_used += ack.points_used;
+                            summary.points_skipped += ack.points_skipped;
+                            summary.acks.push(ack);
+                        }
+                        Some(Err(status)) => break status,
+                        None => break 'calls None,
+                    },
+                }
             };
-            on_ack(&ack);
-            summary.frames += 1;
-            summary.points += ack.points_sent;
-            summary.points_used += ack.points_used;
-            summary.points_skipped += ack.points_skipped;
-            summary.acks.push(ack);
+            if failovers_left > 0 && fails_over(&status) {
+                failovers_left -= 1;
+                server = self.server(server + 1).0;
+                self.set_current(server);
+                continue;
+            }
+            break Some(status);
+        };
+        if let Some(status) = failure {
+            return Err(ClientError::rpc(RPC)(status));
         }
         summary.wall = start.elapsed();
 
-        let unacked = lock(&in_flight).len();
-        match pump_end {
-            Some(PumpEnd::Done) if unacked == 0 => Ok(summary),
-            Some(PumpEnd::Recording(error)) if unacked == 0 => Err(ClientError::Recording {
-                frames_sent: summary.frames,
-                error,
-            }),
+        let unacked = in_flight.len();
+        let all_sent = next.is_none() && source_end.is_some();
+        match source_end {
+            Some(SourceEnd::Done) if all_sent && unacked == 0 => Ok(summary),
+            Some(SourceEnd::Recording(error)) if all_sent && unacked == 0 => {
+                Err(ClientError::Recording {
+                    frames_sent: summary.frames,
+                    error,
+                })
+            }
             _ => Err(ClientError::bad_response(
                 RPC,
                 format!(
                     "the server ended the acknowledgement stream after {} frames, with {unacked} \
                      frames unacknowledged{}",
                     summary.frames,
-                    if pump_end.is_none() {
-                        " and more to send"
-                    } else {
-                        ""
-                    }
+                    if all_sent { "" } else { " and more to send" }
                 ),
             )),
         }
     }
 }
 
-/// Locks the in-flight queue; a poisoned lock (a panic elsewhere while it was held, which
-/// no code here can cause) still holds a consistent queue.
-fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
-    m.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+/// The next acknowledgement once the call has started; never ready before.
+async fn next_ack(
+    acks: &mut Option<tonic::Streaming<pb::FrameAck>>,
+) -> Option<std::result::Result<pb::FrameAck, tonic::Status>> {
+    match acks {
+        Some(acks) => acks.next().await,
+        None => std::future::pending().await,
+    }
+}
+
+/// Matches an acknowledgement to the oldest frame in flight (acks come in order).
+fn match_ack(in_flight: &mut VecDeque<InFlight>, msg: pb::FrameAck) -> Result<Ack> {
+    let Some(frame) = in_flight.pop_front() else {
+        return Err(ClientError::bad_response(
+            RPC,
+            format!(
+                "acknowledgement for sequence {} with no frame in flight",
+                msg.sequence
+            ),
+        ));
+    };
+    if msg.sequence != frame.sequence {
+        return Err(ClientError::bad_response(
+            RPC,
+            format!(
+                "acknowledgement for sequence {} while the oldest frame in flight is {}",
+                msg.sequence, frame.sequence
+            ),
+        ));
+    }
+    Ok(Ack {
+        sensor_id: msg.sensor_id,
+        sequence: msg.sequence,
+        points_sent: frame.points,
+        points_used: msg.points_used,
+        points_skipped: msg.points_skipped,
+        apply_time_s: msg.apply_time_s,
+        map_version: msg.map_version,
+        latency: frame.sent_at.elapsed(),
+    })
 }
 
 #[cfg(test)]

@@ -9,6 +9,44 @@
 //! and its `InvalidArgument` message, naming the field, comes back as [`ClientError::Rpc`].
 //! Answers are checked against the API's contract (counts, enum values, required fields) and
 //! a violation is a [`ClientError::BadResponse`].
+//!
+//! # Several servers: failover
+//!
+//! [`MapClient::connect_any`] takes the URLs of several servers of one map (replicas fed by
+//! one log). The client talks to one at a time, the *current* server ([`MapClient::url`]),
+//! starting with the first in the list that accepts a connection. A call that fails with
+//! `Unavailable` (connection refused, a server shutting down, a replica that cannot reach
+//! its log), or whose connection breaks under it (a status the transport made, whatever its
+//! code, other than `Cancelled` and `DeadlineExceeded`), is sent again to the next server in
+//! the list, wrapping round, each server at most once per call. The server that answers
+//! becomes the current one, for this client and its clones. When every server fails, the
+//! call returns the last server's error. Writes are safe to resend: a server deduplicates
+//! frames by sensor id and sequence, and a repeated import or reset leaves the same map.
+//! [`MapClient::ingest`] fails over in mid-stream: it reconnects to the next server and
+//! resends the frames not yet acknowledged (see there). A leaf stream fails over only
+//! before it starts ([`MapClient::stream_leaves_each`]); an export is retried whole. Calls
+//! on [`MapClient::raw`] do not fail over. [`MapClient::connect`] makes a client of one
+//! server, which never fails over.
+//!
+//! A broken connection fails over whatever its code because that is how a killed server
+//! shows: tonic reports `Unknown: h2 protocol error: error reading a body from connection`
+//! (test `ingest_goes_on_at_the_next_server_when_the_connection_breaks`).
+//!
+//! # Read your writes: the read floor
+//!
+//! A replica may not yet have applied a frame that another one acknowledged. So a client
+//! keeps a *read floor*: the highest map version acknowledged for its own writes (each
+//! frame's [`Ack::map_version`], the version [`MapClient::import`] and [`MapClient::reset`]
+//! return), shared by its clones. Every read ([`MapClient::query_boxes`],
+//! [`MapClient::query_points`], [`MapClient::cast_rays`], [`MapClient::stream_leaves`],
+//! [`MapClient::export`], [`MapClient::info`], [`MapClient::plan`] and their variants) sends
+//! it as `min_map_version`: the server answers from a map at that version or later, waiting
+//! for it if need be, or fails with `DeadlineExceeded` naming both versions. A new client's
+//! floor is 0 (no wait). [`MapClient::read_floor`] tells it; [`MapClient::raise_read_floor`]
+//! raises it to a version learnt elsewhere, e.g. by a planner process from the writer
+//! process whose frames it must see. The floor never goes down; a client that must read a
+//! map that started over at a lower version (a server with a wiped data folder) needs a new
+//! client.
 
 mod auth;
 mod convert;
@@ -16,6 +54,9 @@ mod error;
 mod ingest;
 mod plan;
 
+use std::future::Future;
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::Arc;
 use std::time::Duration;
 
 use canopy_proto::v1 as pb;
@@ -111,8 +152,56 @@ pub enum RayResult {
     },
 }
 
+/// Whether a replica holds its map's snapshot lease ([`Replication::snapshot_lease`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SnapshotLease {
+    /// This replica writes the map's snapshots.
+    Held,
+    /// Another replica (or none) writes them.
+    NotHeld,
+}
+
+/// A replica's place in its map's log ([`MapInfo::replication`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Replication {
+    /// The map's name (the server's `--map`).
+    pub map: String,
+    /// The JetStream stream that holds the map's log.
+    pub stream: String,
+    /// The last sequence this replica knows to be in the stream (its map version when it is
+    /// caught up).
+    pub log_last_sequence: u64,
+    /// Records in the stream this replica has not applied yet.
+    pub lag: u64,
+    /// Whether this replica writes the map's snapshots.
+    pub snapshot_lease: SnapshotLease,
+}
+
+impl From<pb::Replication> for Replication {
+    fn from(r: pb::Replication) -> Self {
+        let pb::Replication {
+            map,
+            stream,
+            log_last_sequence,
+            lag,
+            snapshot_lease,
+        } = r;
+        Replication {
+            map,
+            stream,
+            log_last_sequence,
+            lag,
+            snapshot_lease: if snapshot_lease {
+                SnapshotLease::Held
+            } else {
+                SnapshotLease::NotHeld
+            },
+        }
+    }
+}
+
 /// The map's description ([`MapClient::info`]).
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct MapInfo {
     /// Voxel edge length, metres.
     pub resolution_m: f64,
@@ -132,6 +221,9 @@ pub struct MapInfo {
     pub frames_ingested: u64,
     /// The map version.
     pub map_version: u64,
+    /// The replica's place in the map's log, from a server fed by a JetStream log (`serve
+    /// --nats`); `None` from a server with its own local log.
+    pub replication: Option<Replication>,
 }
 
 impl TryFrom<pb::MapInfo> for MapInfo {
@@ -148,7 +240,7 @@ impl TryFrom<pb::MapInfo> for MapInfo {
             memory_bytes,
             frames_ingested,
             map_version,
-            replication: _,
+            replication,
         } = info;
         Ok(MapInfo {
             resolution_m,
@@ -160,6 +252,7 @@ impl TryFrom<pb::MapInfo> for MapInfo {
             memory_bytes,
             frames_ingested,
             map_version,
+            replication: replication.map(Replication::from),
         })
     }
 }
@@ -202,14 +295,59 @@ pub struct Leaf {
 /// token (if any) attached to every request.
 pub type AuthChannel = InterceptedService<Channel, AttachToken>;
 
-/// A typed client for one Canopy server: its map and its planner. Cheap to clone; clones
-/// share the connection.
+/// A typed client for a Canopy server (or several servers of one map, see the module docs):
+/// its map and its planner. Cheap to clone; clones share the connections, the current
+/// server and the read floor.
 #[derive(Debug, Clone)]
 pub struct MapClient {
-    inner: MapServiceClient<AuthChannel>,
+    shared: Arc<Shared>,
+}
+
+/// What the clones of one [`MapClient`] share.
+#[derive(Debug)]
+struct Shared {
+    /// At least one.
+    servers: Vec<Server>,
+    /// Index of the current server.
+    current: AtomicUsize,
+    /// The highest map version acknowledged for this client's writes (or raised to).
+    read_floor: AtomicU64,
+}
+
+/// One server's generated clients, on one connection.
+#[derive(Debug, Clone)]
+struct Server {
+    url: String,
+    map: MapServiceClient<AuthChannel>,
     planner: PlannerServiceClient<AuthChannel>,
     health: HealthClient<AuthChannel>,
-    url: String,
+}
+
+impl Server {
+    fn new(channel: Channel, url: String, attach: &AttachToken) -> Self {
+        Server {
+            map: MapServiceClient::with_interceptor(channel.clone(), attach.clone())
+                .max_decoding_message_size(MAX_MESSAGE_BYTES)
+                .max_encoding_message_size(MAX_MESSAGE_BYTES),
+            planner: PlannerServiceClient::with_interceptor(channel.clone(), attach.clone())
+                .max_decoding_message_size(MAX_MESSAGE_BYTES)
+                .max_encoding_message_size(MAX_MESSAGE_BYTES),
+            health: HealthClient::with_interceptor(channel, attach.clone()),
+            url,
+        }
+    }
+}
+
+/// Whether a call that failed with `status` goes to the next server: `Unavailable`, or a
+/// status the transport made from a broken connection (it carries the cause as its source;
+/// a server's own statuses come without one), unless it is a deadline or a cancellation.
+fn fails_over(status: &tonic::Status) -> bool {
+    use std::error::Error as _;
+    match status.code() {
+        tonic::Code::Unavailable => true,
+        tonic::Code::Cancelled | tonic::Code::DeadlineExceeded => false,
+        _ => status.source().is_some(),
+    }
 }
 
 impl MapClient {
@@ -234,64 +372,67 @@ impl MapClient {
     /// encrypted); [`ClientError::Connect`] for a failed TLS handshake (e.g. a server
     /// certificate not signed by the CA, or not for the domain).
     pub async fn connect_with(url: &str, options: &ConnectOptions) -> Result<Self> {
-        let ConnectOptions {
-            token,
-            ca_cert_pem,
-            domain,
-        } = options;
-        let url = if url.contains("://") {
-            url.to_owned()
-        } else if ca_cert_pem.is_some() {
-            format!("https://{url}")
-        } else {
-            format!("http://{url}")
-        };
-        let mut endpoint = Endpoint::from_shared(url.clone())
-            .map_err(|e| ClientError::InvalidUrl {
-                url: url.clone(),
-                reason: error::error_chain(&e),
-            })?
-            .connect_timeout(CONNECT_TIMEOUT);
-        let https = endpoint.uri().scheme_str() == Some("https");
-        if https {
-            let mut tls = ClientTlsConfig::new();
-            if let Some(pem) = ca_cert_pem {
-                auth::check_certificates_pem(pem).map_err(|reason| {
-                    ClientError::InvalidArgument {
-                        field: "ca_cert_pem",
-                        reason,
-                    }
-                })?;
-                tls = tls.ca_certificate(Certificate::from_pem(pem));
-            }
-            if let Some(domain) = domain {
-                tls = tls.domain_name(domain.clone());
-            }
-            endpoint = endpoint
-                .tls_config(tls)
-                .map_err(|e| ClientError::InvalidArgument {
-                    field: "ca_cert_pem",
+        Self::connect_any(&[url], options).await
+    }
+
+    /// A client of several servers of one map, failing over from one to the next (see the
+    /// module docs). Each URL is read as by [`MapClient::connect_with`], with the same
+    /// `options`. Connects to the first server that accepts a connection, trying them in
+    /// order, and makes it current; the others are connected when a call first needs them.
+    /// With one URL this is [`MapClient::connect_with`].
+    ///
+    /// # Errors
+    /// [`ClientError::InvalidArgument`] (field `urls`) for an empty list, or as
+    /// [`MapClient::connect_with`] for a bad URL or TLS setting (nothing is connected);
+    /// [`ClientError::NoServerReachable`] when none of several servers accepts a connection
+    /// (with one URL, its [`ClientError::Connect`]).
+    pub async fn connect_any(urls: &[impl AsRef<str>], options: &ConnectOptions) -> Result<Self> {
+        if urls.is_empty() {
+            return Err(ClientError::InvalidArgument {
+                field: "urls",
+                reason: "no server URL given".to_owned(),
+            });
+        }
+        let endpoints = urls
+            .iter()
+            .map(|url| endpoint(url.as_ref(), options))
+            .collect::<Result<Vec<_>>>()?;
+        let mut failures = Vec::new();
+        let mut first = None;
+        for (i, (endpoint, url)) in endpoints.iter().enumerate() {
+            match endpoint.connect().await {
+                Ok(channel) => {
+                    first = Some((i, channel));
+                    break;
+                }
+                Err(e) => failures.push(ClientError::Connect {
+                    url: url.clone(),
                     reason: error::error_chain(&e),
-                })?;
-        } else {
-            let field = match (ca_cert_pem, domain) {
-                (Some(_), _) => Some("ca_cert_pem"),
-                (None, Some(_)) => Some("domain"),
-                (None, None) => None,
-            };
-            if let Some(field) = field {
-                return Err(ClientError::InvalidArgument {
-                    field,
-                    reason: format!("TLS settings with a plaintext URL {url}: use https://"),
-                });
+                    transport: e,
+                }),
             }
         }
-        let channel = endpoint.connect().await.map_err(|e| ClientError::Connect {
-            url: url.clone(),
-            reason: error::error_chain(&e),
-            transport: e,
-        })?;
-        Ok(Self::from_channel_with(channel, url, token.as_ref()))
+        let Some((current, channel)) = first else {
+            return Err(if failures.len() == 1 {
+                failures.remove(0)
+            } else {
+                ClientError::NoServerReachable { failures }
+            });
+        };
+        let mut channel = Some(channel);
+        let channels = endpoints
+            .into_iter()
+            .enumerate()
+            .map(|(i, (endpoint, url))| {
+                let ch = match channel.take_if(|_| i == current) {
+                    Some(ch) => ch,
+                    None => endpoint.connect_lazy(),
+                };
+                (ch, url)
+            });
+        let client = Self::from_channels(channels, options.token.as_ref())?;
+        client.shared.current.store(current, Ordering::Relaxed);
+        Ok(client)
     }
 
     /// A client on an existing channel (for example a lazily connecting one); `url` is used
@@ -309,35 +450,135 @@ impl MapClient {
         token: Option<&BearerToken>,
     ) -> Self {
         let attach = AttachToken::new(token);
+        Self::with_servers(vec![Server::new(channel, url.into(), &attach)])
+    }
+
+    /// A client of several servers on existing channels (for example lazily connecting
+    /// ones), each with its URL for [`MapClient::url`], failing over in the order given; the
+    /// first is current. Attaches `token` (if any) to every call.
+    ///
+    /// # Errors
+    /// [`ClientError::InvalidArgument`] (field `urls`) when `channels` is empty.
+    pub fn from_channels(
+        channels: impl IntoIterator<Item = (Channel, String)>,
+        token: Option<&BearerToken>,
+    ) -> Result<Self> {
+        let attach = AttachToken::new(token);
+        let servers: Vec<Server> = channels
+            .into_iter()
+            .map(|(channel, url)| Server::new(channel, url, &attach))
+            .collect();
+        if servers.is_empty() {
+            return Err(ClientError::InvalidArgument {
+                field: "urls",
+                reason: "no server given".to_owned(),
+            });
+        }
+        Ok(Self::with_servers(servers))
+    }
+
+    fn with_servers(servers: Vec<Server>) -> Self {
         MapClient {
-            inner: MapServiceClient::with_interceptor(channel.clone(), attach.clone())
-                .max_decoding_message_size(MAX_MESSAGE_BYTES)
-                .max_encoding_message_size(MAX_MESSAGE_BYTES),
-            planner: PlannerServiceClient::with_interceptor(channel.clone(), attach.clone())
-                .max_decoding_message_size(MAX_MESSAGE_BYTES)
-                .max_encoding_message_size(MAX_MESSAGE_BYTES),
-            health: HealthClient::with_interceptor(channel, attach),
-            url: url.into(),
+            shared: Arc::new(Shared {
+                servers,
+                current: AtomicUsize::new(0),
+                read_floor: AtomicU64::new(0),
+            }),
         }
     }
 
-    /// The server's URL.
+    /// The current server's URL: the one the next call goes to first.
     #[must_use]
     pub fn url(&self) -> &str {
-        &self.url
+        &self.current().url
     }
 
-    /// The generated tonic client on the same connection, for calls with hand-made
-    /// messages (e.g. deliberately invalid ones).
+    /// Every server's URL, in failover order.
+    #[must_use]
+    pub fn urls(&self) -> Vec<&str> {
+        self.shared.servers.iter().map(|s| s.url.as_str()).collect()
+    }
+
+    /// The read floor: the highest map version acknowledged for this client's writes (and
+    /// its clones'), or raised to with [`MapClient::raise_read_floor`]; every read sends it
+    /// as `min_map_version`. 0 for a new client.
+    #[must_use]
+    pub fn read_floor(&self) -> u64 {
+        self.shared.read_floor.load(Ordering::Acquire)
+    }
+
+    /// Raises the read floor to `map_version` (a version that holds writes made elsewhere,
+    /// e.g. [`Ack::map_version`] passed on by a writer process), so that later reads wait
+    /// for them. A lower version than the floor changes nothing. Returns the new floor.
+    pub fn raise_read_floor(&self, map_version: u64) -> u64 {
+        let old = self
+            .shared
+            .read_floor
+            .fetch_max(map_version, Ordering::AcqRel);
+        old.max(map_version)
+    }
+
+    fn current_index(&self) -> usize {
+        self.shared.current.load(Ordering::Relaxed) % self.shared.servers.len()
+    }
+
+    fn current(&self) -> &Server {
+        &self.shared.servers[self.current_index()]
+    }
+
+    /// How many servers this client fails over between.
+    fn server_count(&self) -> usize {
+        self.shared.servers.len()
+    }
+
+    /// The server at `index` (modulo the count), and its index.
+    fn server(&self, index: usize) -> (usize, &Server) {
+        let index = index % self.shared.servers.len();
+        (index, &self.shared.servers[index])
+    }
+
+    /// Makes the server at `index` current.
+    fn set_current(&self, index: usize) {
+        self.shared.current.store(index, Ordering::Relaxed);
+    }
+
+    /// Runs `call` on the current server and, while it fails over (see [`fails_over`]), on
+    /// the next ones, each once. The server that answers becomes current.
+    async fn failover<T, F, Fut>(&self, rpc: &'static str, mut call: F) -> Result<T>
+    where
+        F: FnMut(&Server) -> Fut,
+        Fut: Future<Output = std::result::Result<T, tonic::Status>>,
+    {
+        let start = self.current_index();
+        let n = self.server_count();
+        let mut tried = 0;
+        loop {
+            let (index, server) = self.server(start + tried);
+            tried += 1;
+            match call(server).await {
+                Err(status) if tried < n && fails_over(&status) => {}
+                Err(status) if fails_over(&status) => return Err(ClientError::rpc(rpc)(status)),
+                answer => {
+                    if index != start {
+                        self.set_current(index);
+                    }
+                    return answer.map_err(ClientError::rpc(rpc));
+                }
+            }
+        }
+    }
+
+    /// The generated tonic client of the current server, for calls with hand-made messages
+    /// (e.g. deliberately invalid ones). Calls on it do not fail over.
     #[must_use]
     pub fn raw(&self) -> MapServiceClient<AuthChannel> {
-        self.inner.clone()
+        self.current().map.clone()
     }
 
-    /// The generated `PlannerService` client on the same connection.
+    /// The generated `PlannerService` client of the current server.
     #[must_use]
     pub fn raw_planner(&self) -> PlannerServiceClient<AuthChannel> {
-        self.planner.clone()
+        self.current().planner.clone()
     }
 
     /// Plans a trajectory through the map's free space. A planning failure (start or goal
@@ -352,12 +593,16 @@ impl MapClient {
     /// bounds); [`ClientError::BadResponse`] for an answer that breaks the API's contract.
     pub async fn plan(&self, request: &PlanRequest) -> Result<PlanReply> {
         const RPC: &str = "Plan";
-        let message = request.to_proto()?;
+        let message = pb::PlanRequest {
+            min_map_version: self.read_floor(),
+            ..request.to_proto()?
+        };
         let response = self
-            .raw_planner()
-            .plan(message)
-            .await
-            .map_err(ClientError::rpc(RPC))?
+            .failover(RPC, |server| {
+                let mut planner = server.planner.clone();
+                async move { planner.plan(message).await }
+            })
+            .await?
             .into_inner();
         PlanReply::try_from(response).map_err(|e| bad(RPC, &e))
     }
@@ -381,14 +626,16 @@ impl MapClient {
     ) -> Result<Versioned<Vec<Occupancy>>> {
         const RPC: &str = "QueryBoxes";
         let request = pb::QueryBoxesRequest {
-            min_map_version: 0,
+            min_map_version: self.read_floor(),
             boxes: boxes.iter().map(|&(lo, hi)| box_to_proto(lo, hi)).collect(),
         };
         let response = self
-            .raw()
-            .query_boxes(request)
-            .await
-            .map_err(ClientError::rpc(RPC))?
+            .failover(RPC, |server| {
+                let mut map = server.map.clone();
+                let request = request.clone();
+                async move { map.query_boxes(request).await }
+            })
+            .await?
             .into_inner();
         check_count(RPC, "states", response.states.len(), boxes.len())?;
         let value = response
@@ -435,14 +682,16 @@ impl MapClient {
     ) -> Result<Versioned<Vec<VoxelState>>> {
         const RPC: &str = "QueryPoints";
         let request = pb::QueryPointsRequest {
-            min_map_version: 0,
+            min_map_version: self.read_floor(),
             points_world_m: points_world_m.iter().copied().map(vec3_to_proto).collect(),
         };
         let response = self
-            .raw()
-            .query_points(request)
-            .await
-            .map_err(ClientError::rpc(RPC))?
+            .failover(RPC, |server| {
+                let mut map = server.map.clone();
+                let request = request.clone();
+                async move { map.query_points(request).await }
+            })
+            .await?
             .into_inner();
         check_count(RPC, "points", response.points.len(), points_world_m.len())?;
         let value = response
@@ -480,7 +729,7 @@ impl MapClient {
     pub async fn cast_rays(&self, rays: &[Ray]) -> Result<Vec<RayResult>> {
         const RPC: &str = "CastRays";
         let request = pb::CastRaysRequest {
-            min_map_version: 0,
+            min_map_version: self.read_floor(),
             rays: rays
                 .iter()
                 .map(|r| pb::Ray {
@@ -492,10 +741,12 @@ impl MapClient {
                 .collect(),
         };
         let response = self
-            .raw()
-            .cast_rays(request)
-            .await
-            .map_err(ClientError::rpc(RPC))?
+            .failover(RPC, |server| {
+                let mut map = server.map.clone();
+                let request = request.clone();
+                async move { map.cast_rays(request).await }
+            })
+            .await?
             .into_inner();
         check_count(RPC, "results", response.results.len(), rays.len())?;
         response
@@ -512,18 +763,23 @@ impl MapClient {
     /// [`ClientError::Rpc`]; [`ClientError::BadResponse`] for bounds without a corner.
     pub async fn info(&self) -> Result<MapInfo> {
         const RPC: &str = "GetMapInfo";
+        let request = pb::GetMapInfoRequest {
+            min_map_version: self.read_floor(),
+        };
         let response = self
-            .raw()
-            .get_map_info(pb::GetMapInfoRequest { min_map_version: 0 })
-            .await
-            .map_err(ClientError::rpc(RPC))?
+            .failover(RPC, |server| {
+                let mut map = server.map.clone();
+                async move { map.get_map_info(request).await }
+            })
+            .await?
             .into_inner();
         MapInfo::try_from(response).map_err(|e| bad(RPC, &e))
     }
 
     /// Whether `canopy.v1.MapService` is ready (gRPC health `SERVING`). It is not while
     /// the server recovers its map at start, and from the start of a shutdown; map calls
-    /// then fail with `Unavailable`.
+    /// then fail with `Unavailable`. Asks the current server (failing over, like any call,
+    /// when it cannot be reached).
     ///
     /// # Errors
     /// [`ClientError::Rpc`] for a failed health call (e.g. `Unavailable` when the server
@@ -534,11 +790,12 @@ impl MapClient {
             service: MAP_SERVICE.to_owned(),
         };
         let response = self
-            .health
-            .clone()
-            .check(request)
-            .await
-            .map_err(ClientError::rpc(RPC))?
+            .failover(RPC, |server| {
+                let mut health = server.health.clone();
+                let request = request.clone();
+                async move { health.check(request).await }
+            })
+            .await?
             .into_inner();
         Ok(response.status == ServingStatus::Serving as i32)
     }
@@ -569,6 +826,7 @@ impl MapClient {
     }
 
     /// The whole map as an OctoMap file in `format` (the bytes of a `.bt` or `.ot` file).
+    /// An export that fails over in mid-stream starts again on the next server.
     ///
     /// # Errors
     /// [`ClientError::Rpc`] (e.g. `FailedPrecondition` for a map grown past OctoMap's
@@ -576,24 +834,26 @@ impl MapClient {
     pub async fn export(&self, format: MapFormat) -> Result<Vec<u8>> {
         const RPC: &str = "ExportMap";
         let request = pb::ExportMapRequest {
-            min_map_version: 0,
+            min_map_version: self.read_floor(),
             format: format.to_proto().into(),
         };
-        let mut chunks = self
-            .raw()
-            .export_map(request)
-            .await
-            .map_err(ClientError::rpc(RPC))?
-            .into_inner();
-        let mut out = Vec::new();
-        while let Some(chunk) = chunks.next().await {
-            out.extend_from_slice(&chunk.map_err(ClientError::rpc(RPC))?.data);
-        }
-        Ok(out)
+        self.failover(RPC, |server| {
+            let mut map = server.map.clone();
+            async move {
+                let mut chunks = map.export_map(request).await?.into_inner();
+                let mut out = Vec::new();
+                while let Some(chunk) = chunks.next().await {
+                    out.extend_from_slice(&chunk?.data);
+                }
+                Ok(out)
+            }
+        })
+        .await
     }
 
     /// Replaces the map with the OctoMap file `bytes` (`.bt` or `.ot` per `format`), sent
-    /// in [`IMPORT_CHUNK_BYTES`] chunks. Returns the new map's description.
+    /// in [`IMPORT_CHUNK_BYTES`] chunks. Returns the new map's description; its version
+    /// raises the read floor.
     ///
     /// # Errors
     /// [`ClientError::Rpc`] (e.g. `InvalidArgument` for a corrupt file, naming the byte
@@ -616,16 +876,19 @@ impl MapClient {
             }),
         }
         let response = self
-            .raw()
-            .import_map(tokio_stream::iter(chunks))
-            .await
-            .map_err(ClientError::rpc(RPC))?
+            .failover(RPC, |server| {
+                let mut map = server.map.clone();
+                let chunks = chunks.clone();
+                async move { map.import_map(tokio_stream::iter(chunks)).await }
+            })
+            .await?
             .into_inner();
+        self.raise_read_floor(response.map_version);
         MapInfo::try_from(response).map_err(|e| bad(RPC, &e))
     }
 
     /// Empties the map, at a new resolution (metres) if given, else at the current one.
-    /// Returns the new map's description.
+    /// Returns the new map's description; its version raises the read floor.
     ///
     /// # Errors
     /// [`ClientError::InvalidArgument`] for a resolution that is not positive and finite
@@ -646,11 +909,13 @@ impl MapClient {
             resolution_m: resolution_m.unwrap_or(0.0),
         };
         let response = self
-            .raw()
-            .reset_map(request)
-            .await
-            .map_err(ClientError::rpc(RPC))?
+            .failover(RPC, |server| {
+                let mut map = server.map.clone();
+                async move { map.reset_map(request).await }
+            })
+            .await?
             .into_inner();
+        self.raise_read_floor(response.map_version);
         MapInfo::try_from(response).map_err(|e| bad(RPC, &e))
     }
 
@@ -676,7 +941,8 @@ impl MapClient {
     /// too large to hold as one list), with the map version it was read at: the server
     /// reads each batch under its own short read lock, so versions never decrease from one
     /// batch to the next, and later batches may see frames applied since the earlier ones.
-    /// Returns the number of leaves.
+    /// Returns the number of leaves. The call fails over to another server only before the
+    /// stream starts: a failure after batches were handed out ends it.
     ///
     /// # Errors
     /// [`ClientError::Rpc`] (e.g. `InvalidArgument` for an inverted box or a depth beyond
@@ -694,7 +960,7 @@ impl MapClient {
         } = filter;
         let (include_free, include_occupied) = states.to_proto();
         let request = pb::StreamLeavesRequest {
-            min_map_version: 0,
+            min_map_version: self.read_floor(),
             r#box: Some(box_to_proto(box_world_m.0, box_world_m.1)),
             include_free,
             include_occupied,
@@ -703,10 +969,11 @@ impl MapClient {
             batch_size: 0,
         };
         let mut batches = self
-            .raw()
-            .stream_leaves(request)
-            .await
-            .map_err(ClientError::rpc(RPC))?
+            .failover(RPC, |server| {
+                let mut map = server.map.clone();
+                async move { map.stream_leaves(request).await }
+            })
+            .await?
             .into_inner();
         let mut count = 0u64;
         while let Some(batch) = batches.next().await {
@@ -791,4 +1058,60 @@ fn ray_result_from_proto(r: &pb::RayResult) -> Result<RayResult, ConvertError> {
             value: r.kind,
         }),
     }
+}
+
+/// The endpoint for `url` (a scheme added if it has none) with the limits and TLS of
+/// `options`, and the URL as completed.
+fn endpoint(url: &str, options: &ConnectOptions) -> Result<(Endpoint, String)> {
+    let ConnectOptions {
+        token: _,
+        ca_cert_pem,
+        domain,
+    } = options;
+    let url = if url.contains("://") {
+        url.to_owned()
+    } else if ca_cert_pem.is_some() {
+        format!("https://{url}")
+    } else {
+        format!("http://{url}")
+    };
+    let mut endpoint = Endpoint::from_shared(url.clone())
+        .map_err(|e| ClientError::InvalidUrl {
+            url: url.clone(),
+            reason: error::error_chain(&e),
+        })?
+        .connect_timeout(CONNECT_TIMEOUT);
+    let https = endpoint.uri().scheme_str() == Some("https");
+    if https {
+        let mut tls = ClientTlsConfig::new();
+        if let Some(pem) = ca_cert_pem {
+            auth::check_certificates_pem(pem).map_err(|reason| ClientError::InvalidArgument {
+                field: "ca_cert_pem",
+                reason,
+            })?;
+            tls = tls.ca_certificate(Certificate::from_pem(pem));
+        }
+        if let Some(domain) = domain {
+            tls = tls.domain_name(domain.clone());
+        }
+        endpoint = endpoint
+            .tls_config(tls)
+            .map_err(|e| ClientError::InvalidArgument {
+                field: "ca_cert_pem",
+                reason: error::error_chain(&e),
+            })?;
+    } else {
+        let field = match (ca_cert_pem, domain) {
+            (Some(_), _) => Some("ca_cert_pem"),
+            (None, Some(_)) => Some("domain"),
+            (None, None) => None,
+        };
+        if let Some(field) = field {
+            return Err(ClientError::InvalidArgument {
+                field,
+                reason: format!("TLS settings with a plaintext URL {url}: use https://"),
+            });
+        }
+    }
+    Ok((endpoint, url))
 }

@@ -7,14 +7,17 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use canopy_client::map_client::{frame_from_proto, frame_to_proto, MAX_MESSAGE_BYTES};
+use canopy_client::map_client::{
+    frame_from_proto, frame_to_proto, Replication, SnapshotLease, MAX_MESSAGE_BYTES,
+};
 use canopy_client::recording::{Frame, Pose, RecordingError};
 use canopy_client::{
-    ClientError, IngestOptions, LeafFilter, LeafStates, MapClient, MapFormat, Occupancy, Ray,
-    RayResult, UnknownSpace,
+    ClientError, ConnectOptions, IngestOptions, LeafFilter, LeafStates, MapClient, MapFormat,
+    Occupancy, PlanRequest, Ray, RayResult, UnknownSpace,
 };
 use canopy_proto::v1 as pb;
 use canopy_proto::v1::map_service_server::{MapService, MapServiceServer};
+use canopy_proto::v1::planner_service_server::{PlannerService, PlannerServiceServer};
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::{ReceiverStream, TcpListenerStream};
 use tokio_stream::{Stream, StreamExt as _};
@@ -36,6 +39,45 @@ struct State {
     max_in_flight: AtomicU64,
     frames: Mutex<Vec<pb::Frame>>,
     imported: Mutex<Option<(i32, Vec<u8>, usize)>>,
+    /// Refuse every call with Unavailable (a replica that cannot reach its log).
+    unavailable: bool,
+    /// After acknowledging this many frames, fail the ingest call with Unavailable.
+    unavailable_after_acks: Option<u64>,
+    /// Calls received, of any RPC.
+    calls: AtomicU64,
+    /// Each read's RPC and `min_map_version`, in order.
+    min_versions: Mutex<Vec<(&'static str, u64)>>,
+}
+
+impl State {
+    /// Counts the call; refuses it when the mock is unavailable.
+    fn gate(&self) -> Result<(), Status> {
+        self.calls.fetch_add(1, Ordering::SeqCst);
+        if self.unavailable {
+            return Err(Status::unavailable("replica: the log is unreachable"));
+        }
+        Ok(())
+    }
+
+    /// Counts a read and records its `min_map_version`.
+    fn read(&self, rpc: &'static str, min_map_version: u64) -> Result<(), Status> {
+        self.gate()?;
+        self.min_versions
+            .lock()
+            .unwrap()
+            .push((rpc, min_map_version));
+        Ok(())
+    }
+
+    /// The sequence numbers of the frames received, in order.
+    fn sequences(&self) -> Vec<u64> {
+        self.frames
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|f| f.sequence)
+            .collect()
+    }
 }
 
 #[derive(Debug, Clone)]
@@ -77,6 +119,7 @@ impl MapService for Mock {
         &self,
         request: Request<Streaming<pb::Frame>>,
     ) -> Result<Response<Self::IngestScansStream>, Status> {
+        self.0.gate()?;
         let mut frames = request.into_inner();
         let state = self.0.clone();
         // Read ahead eagerly (unbounded) so that the only limit on frames in flight is the
@@ -100,6 +143,14 @@ impl MapService for Mock {
         tokio::spawn(async move {
             while let Some(frame) = queue_rx.recv().await {
                 if state.ack_at_most == Some(state.acked.load(Ordering::SeqCst)) {
+                    return;
+                }
+                if state.unavailable_after_acks == Some(state.acked.load(Ordering::SeqCst)) {
+                    let _ = ack_tx
+                        .send(Err(Status::unavailable(
+                            "replica: JetStream publish timed out",
+                        )))
+                        .await;
                     return;
                 }
                 tokio::time::sleep(state.ack_delay).await;
@@ -134,7 +185,9 @@ impl MapService for Mock {
         &self,
         request: Request<pb::QueryBoxesRequest>,
     ) -> Result<Response<pb::QueryBoxesResponse>, Status> {
-        let boxes = request.into_inner().boxes;
+        let request = request.into_inner();
+        self.0.read("QueryBoxes", request.min_map_version)?;
+        let boxes = request.boxes;
         // x of the min corner picks the answer; 99 makes a bad (unspecified) answer.
         let states = boxes
             .iter()
@@ -155,8 +208,9 @@ impl MapService for Mock {
         &self,
         request: Request<pb::QueryPointsRequest>,
     ) -> Result<Response<pb::QueryPointsResponse>, Status> {
+        let request = request.into_inner();
+        self.0.read("QueryPoints", request.min_map_version)?;
         let mut points: Vec<pb::PointState> = request
-            .into_inner()
             .points_world_m
             .iter()
             .map(|p| pb::PointState {
@@ -182,8 +236,9 @@ impl MapService for Mock {
         &self,
         request: Request<pb::CastRaysRequest>,
     ) -> Result<Response<pb::CastRaysResponse>, Status> {
+        let request = request.into_inner();
+        self.0.read("CastRays", request.min_map_version)?;
         let results = request
-            .into_inner()
             .rays
             .iter()
             .map(|r| {
@@ -219,8 +274,10 @@ impl MapService for Mock {
 
     async fn get_map_info(
         &self,
-        _request: Request<pb::GetMapInfoRequest>,
+        request: Request<pb::GetMapInfoRequest>,
     ) -> Result<Response<pb::MapInfo>, Status> {
+        self.0
+            .read("GetMapInfo", request.into_inner().min_map_version)?;
         Ok(Response::new(info(45)))
     }
 
@@ -229,6 +286,7 @@ impl MapService for Mock {
         request: Request<pb::StreamLeavesRequest>,
     ) -> Result<Response<Self::StreamLeavesStream>, Status> {
         let req = request.into_inner();
+        self.0.read("StreamLeaves", req.min_map_version)?;
         let leaf = |i: u32| pb::Leaf {
             min_world_m: Some(pb::Vec3 {
                 x: f64::from(i) * 0.1,
@@ -261,7 +319,9 @@ impl MapService for Mock {
         &self,
         request: Request<pb::ExportMapRequest>,
     ) -> Result<Response<Self::ExportMapStream>, Status> {
-        let format = request.into_inner().format;
+        let request = request.into_inner();
+        self.0.read("ExportMap", request.min_map_version)?;
+        let format = request.format;
         if format != pb::MapFormat::Bt as i32 {
             return Err(Status::invalid_argument("format: only bt in this mock"));
         }
@@ -278,6 +338,7 @@ impl MapService for Mock {
         &self,
         request: Request<Streaming<pb::FileChunk>>,
     ) -> Result<Response<pb::MapInfo>, Status> {
+        self.0.gate()?;
         let mut chunks = request.into_inner();
         let mut format = None;
         let mut data = Vec::new();
@@ -296,6 +357,7 @@ impl MapService for Mock {
         &self,
         request: Request<pb::ResetMapRequest>,
     ) -> Result<Response<pb::MapInfo>, Status> {
+        self.0.gate()?;
         let r = request.into_inner().resolution_m;
         Ok(Response::new(pb::MapInfo {
             resolution_m: if r == 0.0 { 0.1 } else { r },
@@ -307,9 +369,20 @@ impl MapService for Mock {
     }
 }
 
-/// Starts the mock on 127.0.0.1:0 and connects a client to it.
-async fn start(state: State) -> (MapClient, Arc<State>) {
-    let state = Arc::new(state);
+#[tonic::async_trait]
+impl PlannerService for Mock {
+    async fn plan(
+        &self,
+        request: Request<pb::PlanRequest>,
+    ) -> Result<Response<pb::PlanResponse>, Status> {
+        self.0.read("Plan", request.into_inner().min_map_version)?;
+        // The mock plans nothing; the test only needs the request.
+        Err(Status::failed_precondition("mock: no planner"))
+    }
+}
+
+/// Starts the mock (map and planner) on 127.0.0.1:0; returns its URL.
+async fn serve(state: Arc<State>) -> String {
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = listener.local_addr().unwrap();
     let service = MapServiceServer::new(Mock(state.clone()))
@@ -318,10 +391,26 @@ async fn start(state: State) -> (MapClient, Arc<State>) {
     tokio::spawn(
         tonic::transport::Server::builder()
             .add_service(service)
+            .add_service(PlannerServiceServer::new(Mock(state)))
             .serve_with_incoming(TcpListenerStream::new(listener)),
     );
-    let client = MapClient::connect(&format!("http://{addr}")).await.unwrap();
+    format!("http://{addr}")
+}
+
+/// Starts the mock on 127.0.0.1:0 and connects a client to it.
+async fn start(state: State) -> (MapClient, Arc<State>) {
+    let state = Arc::new(state);
+    let url = serve(state.clone()).await;
+    let client = MapClient::connect(&url).await.unwrap();
     (client, state)
+}
+
+/// A URL nothing listens on: a port bound, then closed.
+fn closed_port() -> String {
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = listener.local_addr().unwrap();
+    drop(listener);
+    format!("http://{addr}")
 }
 
 fn frames(n: u64, points: usize) -> Vec<Frame> {
@@ -716,4 +805,426 @@ async fn ingest_can_be_spawned() {
             .await
     });
     assert_eq!(task.await.unwrap().unwrap().frames, 3);
+}
+
+fn state(f: impl FnOnce(&mut State)) -> Arc<State> {
+    let mut s = State::default();
+    f(&mut s);
+    Arc::new(s)
+}
+
+const BOX: ([f64; 3], [f64; 3]) = ([0.0; 3], [1.0; 3]);
+
+#[tokio::test]
+async fn a_unary_call_fails_over_from_an_unavailable_server_to_the_next() {
+    let down = state(|s| s.unavailable = true);
+    let up = Arc::new(State::default());
+    let urls = [serve(down.clone()).await, serve(up.clone()).await];
+    let client = MapClient::connect_any(&urls, &ConnectOptions::default())
+        .await
+        .unwrap();
+    // The unavailable replica accepts connections: it is current until a call fails there.
+    assert_eq!(client.url(), urls[0]);
+    assert_eq!(
+        client.urls(),
+        urls.iter().map(String::as_str).collect::<Vec<_>>()
+    );
+    assert_eq!(
+        client.query_box(BOX.0, BOX.1).await.unwrap(),
+        Occupancy::Free
+    );
+    assert_eq!(client.url(), urls[1], "the server that answered is current");
+    assert_eq!(down.calls.load(Ordering::SeqCst), 1);
+    assert_eq!(up.calls.load(Ordering::SeqCst), 1);
+    // Later calls, on clones too, go straight to it.
+    let clone = client.clone();
+    assert_eq!(clone.info().await.unwrap().map_version, 45);
+    assert_eq!(client.export(MapFormat::Bt).await.unwrap().len(), 15);
+    assert_eq!(down.calls.load(Ordering::SeqCst), 1);
+    assert_eq!(up.calls.load(Ordering::SeqCst), 3);
+    // An error that is not Unavailable is the answer: no other server is asked.
+    let ray = Ray {
+        origin_world_m: [0.0; 3],
+        direction_world: [1.0, 0.0, 0.0],
+        max_range_m: -1.0,
+        unknown_space: UnknownSpace::Blocked,
+    };
+    let err = client.cast_rays(&[ray]).await.unwrap_err();
+    assert_eq!(err.code(), Some(tonic::Code::InvalidArgument), "{err}");
+    assert_eq!(down.calls.load(Ordering::SeqCst), 1);
+    assert_eq!(up.calls.load(Ordering::SeqCst), 4);
+}
+
+#[tokio::test]
+async fn when_every_server_is_unavailable_each_is_asked_once() {
+    let a = state(|s| s.unavailable = true);
+    let b = state(|s| s.unavailable = true);
+    let urls = [serve(a.clone()).await, serve(b.clone()).await];
+    let client = MapClient::connect_any(&urls, &ConnectOptions::default())
+        .await
+        .unwrap();
+    let err = client.info().await.unwrap_err();
+    assert_eq!(err.code(), Some(tonic::Code::Unavailable), "{err}");
+    assert!(err.to_string().contains("the log is unreachable"), "{err}");
+    assert_eq!(a.calls.load(Ordering::SeqCst), 1);
+    assert_eq!(b.calls.load(Ordering::SeqCst), 1);
+    // Writes fail over the same way; a reset refused everywhere changes nothing.
+    let err = client.reset(None).await.unwrap_err();
+    assert_eq!(err.code(), Some(tonic::Code::Unavailable), "{err}");
+    assert_eq!(a.calls.load(Ordering::SeqCst), 2);
+    assert_eq!(b.calls.load(Ordering::SeqCst), 2);
+    assert_eq!(client.read_floor(), 0);
+}
+
+#[tokio::test]
+async fn a_closed_port_fails_over_to_the_next_server() {
+    let up = Arc::new(State::default());
+    let good = serve(up.clone()).await;
+    let closed = closed_port();
+
+    // connect_any skips a server it cannot connect to.
+    let client = MapClient::connect_any(
+        &[closed.as_str(), good.as_str()],
+        &ConnectOptions::default(),
+    )
+    .await
+    .unwrap();
+    assert_eq!(client.url(), good);
+
+    // A current server whose port is closed by the time of the call: the call fails over.
+    let lazy = tonic::transport::Endpoint::from_shared(closed.clone())
+        .unwrap()
+        .connect_lazy();
+    let eager = tonic::transport::Endpoint::from_shared(good.clone())
+        .unwrap()
+        .connect_lazy();
+    let client =
+        MapClient::from_channels([(lazy, closed.clone()), (eager, good.clone())], None).unwrap();
+    assert_eq!(client.url(), closed);
+    let leaves = client
+        .stream_leaves(BOX, LeafFilter::default())
+        .await
+        .unwrap();
+    assert_eq!(leaves.len(), 5);
+    assert_eq!(client.url(), good);
+    assert!(
+        client.serving().await.is_err(),
+        "the mock has no health service"
+    );
+
+    // None reachable: every URL with its cause.
+    let other = closed_port();
+    let err = MapClient::connect_any(
+        &[closed.as_str(), other.as_str()],
+        &ConnectOptions::default(),
+    )
+    .await
+    .unwrap_err();
+    assert!(matches!(err, ClientError::NoServerReachable { ref failures } if failures.len() == 2));
+    let text = err.to_string();
+    assert!(
+        text.starts_with("cannot connect to any of 2 servers: cannot connect to")
+            && text.contains(&closed)
+            && text.contains(&other)
+            && text.to_lowercase().contains("refused"),
+        "{text}"
+    );
+    // One URL: the error of connect_with, as before.
+    let err = MapClient::connect_any(&[closed.as_str()], &ConnectOptions::default())
+        .await
+        .unwrap_err();
+    assert!(matches!(err, ClientError::Connect { .. }), "{err:?}");
+    let no_urls: [&str; 0] = [];
+    let err = MapClient::connect_any(&no_urls, &ConnectOptions::default())
+        .await
+        .unwrap_err();
+    assert!(
+        matches!(err, ClientError::InvalidArgument { field: "urls", .. }),
+        "{err:?}"
+    );
+    // A bad URL anywhere in the list connects nothing.
+    let err = MapClient::connect_any(
+        &[good.as_str(), "http://bad host:1"],
+        &ConnectOptions::default(),
+    )
+    .await
+    .unwrap_err();
+    assert!(matches!(err, ClientError::InvalidUrl { .. }), "{err:?}");
+}
+
+#[tokio::test]
+async fn ingest_resends_the_unacknowledged_frames_to_the_next_server() {
+    for window in [1usize, 4] {
+        // The first replica acknowledges frames 0, 1 and 2, then loses its log.
+        let first = state(|s| s.unavailable_after_acks = Some(3));
+        let second = Arc::new(State::default());
+        let urls = [serve(first.clone()).await, serve(second.clone()).await];
+        let client = MapClient::connect_any(&urls, &ConnectOptions::default())
+            .await
+            .unwrap();
+        let options = IngestOptions {
+            window,
+            ..IngestOptions::default()
+        };
+        let mut seen = Vec::new();
+        let summary = client
+            .ingest(ok_frames(frames(20, 3)), &options, |ack| {
+                seen.push((ack.sequence, ack.map_version))
+            })
+            .await
+            .unwrap();
+        // Every frame reported acknowledged exactly once, in order: 0-2 by the first
+        // replica (versions 1-3), then 3-19 by the second (its own versions 1-17).
+        let expected: Vec<(u64, u64)> = (0..3)
+            .map(|s| (s, s + 1))
+            .chain((3..20).map(|s| (s, s - 2)))
+            .collect();
+        assert_eq!(seen, expected, "window {window}");
+        assert_eq!(summary.frames, 20);
+        assert_eq!(summary.points, 60);
+        // The first replica got frames 0-2 and up to a window more; the second got exactly
+        // those not acknowledged, from the first of them on, each once.
+        let got = first.sequences();
+        assert!(
+            got.len() >= 3
+                && got.len() <= 3 + window
+                && got == (0..got.len() as u64).collect::<Vec<_>>(),
+            "window {window}: first replica got {got:?}"
+        );
+        assert_eq!(
+            second.sequences(),
+            (3..20).collect::<Vec<_>>(),
+            "window {window}"
+        );
+        assert_eq!(client.url(), urls[1]);
+        assert!(second.max_in_flight.load(Ordering::SeqCst) <= window as u64);
+        // The frames resent are those sent, byte for byte.
+        let sent = frames(20, 3);
+        for msg in second.frames.lock().unwrap().iter() {
+            assert_eq!(frame_from_proto(msg).unwrap(), sent[msg.sequence as usize]);
+        }
+    }
+}
+
+#[tokio::test]
+async fn ingest_reports_no_frame_acknowledged_that_no_server_acknowledged() {
+    let first = state(|s| s.unavailable_after_acks = Some(2));
+    let second = state(|s| s.unavailable_after_acks = Some(3));
+    let urls = [serve(first.clone()).await, serve(second.clone()).await];
+    let client = MapClient::connect_any(&urls, &ConnectOptions::default())
+        .await
+        .unwrap();
+    let mut seen = Vec::new();
+    let err = client
+        .ingest(ok_frames(frames(20, 2)), &IngestOptions::default(), |ack| {
+            seen.push(ack.sequence)
+        })
+        .await
+        .unwrap_err();
+    // 0-1 on the first, 2-4 on the second; after the second's ack the first is tried
+    // again, and refuses at once (its ack budget is spent), which ends the call.
+    assert_eq!(err.code(), Some(tonic::Code::Unavailable), "{err}");
+    assert_eq!(seen, [0, 1, 2, 3, 4]);
+    assert_eq!(client.read_floor(), 3);
+
+    // One server: no failover, the status is the error, as before.
+    let only = state(|s| s.unavailable_after_acks = Some(2));
+    let client = MapClient::connect(&serve(only.clone()).await)
+        .await
+        .unwrap();
+    let mut seen = Vec::new();
+    let err = client
+        .ingest(ok_frames(frames(20, 2)), &IngestOptions::default(), |ack| {
+            seen.push(ack.sequence)
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Some(tonic::Code::Unavailable), "{err}");
+    assert_eq!(seen, [0, 1]);
+}
+
+#[tokio::test]
+async fn reads_send_the_highest_version_acknowledged_for_the_clients_writes() {
+    let mock = Arc::new(State::default());
+    let client = MapClient::connect(&serve(mock.clone()).await)
+        .await
+        .unwrap();
+    let reads = |client: MapClient| async move {
+        client.query_boxes(&[BOX]).await.unwrap();
+        client.query_points(&[[0.0; 3]]).await.unwrap();
+        let ray = Ray {
+            origin_world_m: [0.0; 3],
+            direction_world: [1.0, 0.0, 0.0],
+            max_range_m: 1.0,
+            unknown_space: UnknownSpace::Blocked,
+        };
+        client.cast_rays(&[ray]).await.unwrap();
+        client.info().await.unwrap();
+        client
+            .stream_leaves(BOX, LeafFilter::default())
+            .await
+            .unwrap();
+        client.export(MapFormat::Bt).await.unwrap();
+        let err = client
+            .plan(&PlanRequest::new([0.0; 3], [1.0; 3]))
+            .await
+            .unwrap_err();
+        assert_eq!(err.code(), Some(tonic::Code::FailedPrecondition), "{err}");
+    };
+    let taken = |mock: &State| std::mem::take(&mut *mock.min_versions.lock().unwrap());
+    let all = |v: u64| {
+        [
+            "QueryBoxes",
+            "QueryPoints",
+            "CastRays",
+            "GetMapInfo",
+            "StreamLeaves",
+            "ExportMap",
+            "Plan",
+        ]
+        .map(|rpc| (rpc, v))
+    };
+
+    // A new client waits for nothing.
+    assert_eq!(client.read_floor(), 0);
+    reads(client.clone()).await;
+    assert_eq!(taken(&mock), all(0));
+
+    // Each ack raises it (the mock's versions count its acks: 1..=5).
+    let mut floors = Vec::new();
+    let observer = client.clone();
+    client
+        .ingest(ok_frames(frames(5, 2)), &IngestOptions::default(), |ack| {
+            floors.push((ack.map_version, observer.read_floor()))
+        })
+        .await
+        .unwrap();
+    assert_eq!(floors, (1..=5).map(|v| (v, v)).collect::<Vec<_>>());
+    assert_eq!(client.read_floor(), 5);
+    reads(client.clone()).await;
+    assert_eq!(taken(&mock), all(5));
+
+    // Import and reset return the map's version; the floor takes it if higher (the mock's
+    // import is at 46, its reset at 0).
+    client.import(MapFormat::Bt, &[1, 2, 3]).await.unwrap();
+    assert_eq!(client.read_floor(), 46);
+    client.reset(None).await.unwrap();
+    assert_eq!(client.read_floor(), 46);
+
+    // A caller raises it with a version learnt elsewhere; it never goes down; clones share it.
+    let planner = client.clone();
+    assert_eq!(planner.raise_read_floor(100), 100);
+    assert_eq!(planner.raise_read_floor(50), 100);
+    assert_eq!(client.read_floor(), 100);
+    reads(client.clone()).await;
+    assert_eq!(taken(&mock), all(100));
+    // A client of its own does not share it.
+    let fresh = MapClient::connect(client.url()).await.unwrap();
+    assert_eq!(fresh.read_floor(), 0);
+}
+
+#[tokio::test]
+async fn info_carries_the_replication_state() {
+    let (client, _) = start(State::default()).await;
+    assert_eq!(client.info().await.unwrap().replication, None);
+    let info = canopy_client::MapInfo::try_from(pb::MapInfo {
+        replication: Some(pb::Replication {
+            map: "yard".into(),
+            stream: "CANOPY_yard".into(),
+            log_last_sequence: 9,
+            lag: 2,
+            snapshot_lease: true,
+        }),
+        ..info(7)
+    })
+    .unwrap();
+    assert_eq!(
+        info.replication,
+        Some(Replication {
+            map: "yard".into(),
+            stream: "CANOPY_yard".into(),
+            log_last_sequence: 9,
+            lag: 2,
+            snapshot_lease: SnapshotLease::Held,
+        })
+    );
+}
+
+/// A TCP proxy on 127.0.0.1:0 in front of `upstream`, whose connections `cut` drops at once
+/// (as a killed server's would go), refusing new ones from then on.
+struct Proxy {
+    url: String,
+    tasks: Arc<Mutex<Vec<tokio::task::JoinHandle<()>>>>,
+}
+
+impl Proxy {
+    async fn start(upstream: &str) -> Proxy {
+        let upstream = upstream.trim_start_matches("http://").to_owned();
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let url = format!("http://{}", listener.local_addr().unwrap());
+        let tasks: Arc<Mutex<Vec<tokio::task::JoinHandle<()>>>> = Arc::default();
+        let registry = tasks.clone();
+        let accept = tokio::spawn(async move {
+            while let Ok((mut inbound, _)) = listener.accept().await {
+                let upstream = upstream.clone();
+                let pipe = tokio::spawn(async move {
+                    if let Ok(mut outbound) = tokio::net::TcpStream::connect(upstream).await {
+                        let _ = tokio::io::copy_bidirectional(&mut inbound, &mut outbound).await;
+                    }
+                });
+                registry.lock().unwrap().push(pipe);
+            }
+        });
+        tasks.lock().unwrap().push(accept);
+        Proxy { url, tasks }
+    }
+
+    /// Drops every connection and the listener.
+    fn cut(&self) {
+        for task in self.tasks.lock().unwrap().drain(..) {
+            task.abort();
+        }
+    }
+}
+
+#[tokio::test]
+async fn ingest_goes_on_at_the_next_server_when_the_connection_breaks() {
+    let first = Arc::new(State {
+        ack_delay: Duration::from_millis(2),
+        ..State::default()
+    });
+    let second = Arc::new(State::default());
+    let proxy = Proxy::start(&serve(first.clone()).await).await;
+    let second_url = serve(second.clone()).await;
+    let client = MapClient::connect_any(
+        &[proxy.url.as_str(), &second_url],
+        &ConnectOptions::default(),
+    )
+    .await
+    .unwrap();
+    let observer = client.clone();
+    let mut seen = Vec::new();
+    let summary = client
+        .ingest(ok_frames(frames(30, 2)), &IngestOptions::default(), |ack| {
+            seen.push((ack.sequence, observer.url().to_owned()));
+            if ack.sequence == 9 {
+                // The first server "dies" with frames in flight and acks on the wire.
+                proxy.cut();
+            }
+        })
+        .await
+        .unwrap();
+    assert_eq!(summary.frames, 30);
+    let sequences: Vec<u64> = seen.iter().map(|(s, _)| *s).collect();
+    assert_eq!(
+        sequences,
+        (0..30).collect::<Vec<_>>(),
+        "each frame acked once"
+    );
+    // The frames acknowledged through the first server, then the rest through the second,
+    // which got exactly those, from the first one not acknowledged.
+    let k = seen.iter().take_while(|(_, url)| *url == proxy.url).count() as u64;
+    assert!(k >= 10, "{k}");
+    assert!(seen[k as usize..].iter().all(|(_, url)| *url == second_url));
+    assert_eq!(second.sequences(), (k..30).collect::<Vec<_>>());
 }
