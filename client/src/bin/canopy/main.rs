@@ -14,7 +14,8 @@
 //!        [--cell C] [--allow-unknown] [--deadline-ms MS] [--json] [--out plan.png]
 //! ```
 //!
-//! Global options: `--server URL`, `--token-file FILE` (a bearer token sent with every
+//! Global options: `--server URL` (or several servers of one map, comma-separated:
+//! `--server http://a:50051,http://b:50051`), `--token-file FILE` (a bearer token sent with every
 //! call), `--ca-cert PEM` (TLS: trust these authorities for an `https://` server) and
 //! `--tls-domain NAME`.
 //!
@@ -42,9 +43,17 @@ use clap::{Parser, Subcommand};
 #[derive(Debug, Parser)]
 #[command(name = "canopy", version)]
 struct Cli {
-    /// The server's URL (https://host:port for TLS, with --ca-cert).
-    #[arg(long, global = true, value_name = "URL", default_value = DEFAULT_SERVER_URL)]
-    server: String,
+    /// The server's URL (https://host:port for TLS, with --ca-cert); several servers of one
+    /// map (replicas) comma-separated: calls go to the first that answers and fail over to
+    /// the next.
+    #[arg(
+        long,
+        global = true,
+        value_name = "URL[,URL..]",
+        value_delimiter = ',',
+        default_value = DEFAULT_SERVER_URL
+    )]
+    server: Vec<String>,
 
     /// Send the bearer token in this file with every call (trailing whitespace dropped).
     #[arg(long, global = true, value_name = "FILE")]
@@ -151,7 +160,13 @@ fn connect_options(cli: &Cli) -> anyhow::Result<ConnectOptions> {
 async fn run(cli: Cli) -> anyhow::Result<()> {
     let connect = connect_options(&cli)?;
     if let Command::Load(args) = &cli.command {
-        return load::run(&cli.server, connect, args).await;
+        let [server] = cli.server.as_slice() else {
+            anyhow::bail!(
+                "canopy load: --server takes one URL (got {}): the load test measures one server",
+                cli.server.len()
+            );
+        };
+        return load::run(server, connect, args).await;
     }
     // Check what can be checked before connecting.
     match &cli.command {
@@ -163,7 +178,7 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
         }
         _ => {}
     }
-    let client = MapClient::connect_with(&cli.server, &connect).await?;
+    let client = MapClient::connect_any(&cli.server, &connect).await?;
     let mut stdout = std::io::stdout().lock();
     let out = &mut stdout;
     match cli.command {
@@ -222,5 +237,15 @@ mod tests {
             parse(&["--tls-domain", "x", "info"]).is_err(),
             "--tls-domain needs --ca-cert"
         );
+    }
+
+    #[test]
+    fn server_takes_one_url_or_several_comma_separated() {
+        let cli = parse(&["info"]).expect("parses");
+        assert_eq!(cli.server, [DEFAULT_SERVER_URL]);
+        let cli = parse(&["--server", "http://a:1", "info"]).expect("parses");
+        assert_eq!(cli.server, ["http://a:1"]);
+        let cli = parse(&["info", "--server", "http://a:1,b:2,http://c:3"]).expect("parses");
+        assert_eq!(cli.server, ["http://a:1", "b:2", "http://c:3"]);
     }
 }

@@ -4,6 +4,7 @@ use std::io::Write;
 use std::path::Path;
 
 use anyhow::Context as _;
+use canopy_client::map_client::SnapshotLease;
 use canopy_client::{MapClient, MapFormat, MapInfo};
 
 /// The format named by a map file's extension, or an error naming the path.
@@ -83,6 +84,16 @@ fn print_info(out: &mut impl Write, url: &str, info: &MapInfo) -> std::io::Resul
     writeln!(out, "memory_bytes     {}", info.memory_bytes)?;
     writeln!(out, "frames_ingested  {}", info.frames_ingested)?;
     writeln!(out, "map_version      {}", info.map_version)?;
+    if let Some(r) = &info.replication {
+        writeln!(out, "replica_of       {} (stream {})", r.map, r.stream)?;
+        writeln!(out, "log_last_sequence {}", r.log_last_sequence)?;
+        writeln!(out, "lag              {}", r.lag)?;
+        let lease = match r.snapshot_lease {
+            SnapshotLease::Held => "held (this replica writes the snapshots)",
+            SnapshotLease::NotHeld => "not held",
+        };
+        writeln!(out, "snapshot_lease   {lease}")?;
+    }
     Ok(())
 }
 
@@ -103,6 +114,55 @@ mod tests {
         let cli = parse(&["reset", "--resolution", "0.05"]).expect("parses");
         assert!(matches!(cli.command, Command::Reset { resolution: Some(r) } if r == 0.05));
         assert!(parse(&["reset", "--resolution", "0"]).is_err());
+    }
+
+    #[test]
+    fn info_shows_the_replica_only_for_a_replica() {
+        let mut info = MapInfo {
+            resolution_m: 0.1,
+            tree_depth: 16,
+            bounds_world_m: None,
+            nodes: 1,
+            leaves: 1,
+            occupied_leaves: 0,
+            memory_bytes: 64,
+            frames_ingested: 3,
+            map_version: 17,
+            replication: None,
+        };
+        let mut text = Vec::new();
+        print_info(&mut text, "http://a:1", &info).expect("prints");
+        let text = String::from_utf8(text).expect("utf-8");
+        assert!(text.contains("map_version      17\n"), "{text}");
+        assert!(
+            !text.contains("replica_of") && !text.contains("lag"),
+            "{text}"
+        );
+
+        info.replication = Some(canopy_client::map_client::Replication {
+            map: "yard".into(),
+            stream: "CANOPY_yard".into(),
+            log_last_sequence: 20,
+            lag: 3,
+            snapshot_lease: SnapshotLease::NotHeld,
+        });
+        let mut text = Vec::new();
+        print_info(&mut text, "http://a:1", &info).expect("prints");
+        let text = String::from_utf8(text).expect("utf-8");
+        let tail: Vec<&str> = text
+            .lines()
+            .skip_while(|l| !l.starts_with("map_version"))
+            .collect();
+        assert_eq!(
+            tail,
+            [
+                "map_version      17",
+                "replica_of       yard (stream CANOPY_yard)",
+                "log_last_sequence 20",
+                "lag              3",
+                "snapshot_lease   not held",
+            ]
+        );
     }
 
     #[test]

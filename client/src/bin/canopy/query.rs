@@ -85,7 +85,7 @@ mod tests {
     fn query_box_takes_negative_coordinates() {
         let cli =
             parse(&["query", "box", "-1.5", "-2", "-.25", "1", "2e0", "-1e-1"]).expect("parses");
-        assert_eq!(cli.server, DEFAULT_SERVER_URL);
+        assert_eq!(cli.server, [DEFAULT_SERVER_URL]);
         let Command::Query(Query::Box {
             x0,
             y0,
@@ -115,13 +115,13 @@ mod tests {
             "http://h:1",
         ])
         .expect("parses");
-        assert_eq!(cli.server, "http://h:1");
+        assert_eq!(cli.server, ["http://h:1"]);
         assert!(matches!(
             cli.command,
             Command::Query(Query::Point { x, y: _, z }) if x == -3.0 && z == -1e-3
         ));
         let cli = parse(&["--server", "10.0.0.2:50051", "info"]).expect("parses");
-        assert_eq!(cli.server, "10.0.0.2:50051");
+        assert_eq!(cli.server, ["10.0.0.2:50051"]);
         assert!(matches!(cli.command, Command::Info));
     }
 
