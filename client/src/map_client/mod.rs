@@ -556,8 +556,11 @@ impl MapClient {
             let (index, server) = self.server(start + tried);
             tried += 1;
             match call(server).await {
-                Err(status) if tried < n && fails_over(&status) => {}
-                Err(status) if fails_over(&status) => return Err(ClientError::rpc(rpc)(status)),
+                Err(status) if fails_over(&status) => {
+                    if tried == n {
+                        return Err(ClientError::rpc(rpc)(status));
+                    }
+                }
                 answer => {
                     if index != start {
                         self.set_current(index);

@@ -247,5 +247,13 @@ mod tests {
         assert_eq!(cli.server, ["http://a:1"]);
         let cli = parse(&["info", "--server", "http://a:1,b:2,http://c:3"]).expect("parses");
         assert_eq!(cli.server, ["http://a:1", "b:2", "http://c:3"]);
+        // The load test measures one server.
+        let cli = parse(&["--server", "a:1,b:2", "load", "x.graph"]).expect("parses");
+        let runtime = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .expect("runtime");
+        let e = format!("{:#}", runtime.block_on(run(cli)).expect_err("two servers"));
+        assert!(e.contains("--server takes one URL (got 2)"), "{e}");
     }
 }
