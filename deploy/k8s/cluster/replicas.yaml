@@ -132,7 +132,7 @@ spec:
 # Clients connect to canopy-replica:50051. gRPC keeps one long-lived connection per URL,
 # which kube-proxy puts on one ready replica; a client fails over only between the URLs it
 # was given, so give the Service's URL once per replica:
-#   canopy --server http://canopy-replica:50051,http://canopy-replica:50051,http://canopy-replica:50051
+#   S=http://canopy-replica:50051; canopy --server $S,$S,$S info
 # Each entry is its own connection; when a replica goes, the calls on its connections go to
 # the next entry, and the entry reconnects to a replica that is still ready.
 apiVersion: v1
