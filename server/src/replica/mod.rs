@@ -34,6 +34,8 @@
 //! the start.
 
 mod log;
+#[cfg(any(test, feature = "test-support"))]
+pub mod testing;
 
 pub use log::{
     Delivered, Entry, Follower, ImportFormat, Log, LogError, PendingAck, Snapshot,

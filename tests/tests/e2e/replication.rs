@@ -7,131 +7,24 @@
 //! Debian's `nats-server` (2.9) must be on the PATH (`.ci/run` installs it).
 
 use std::collections::BTreeMap;
-use std::net::TcpListener;
-use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use canopy_client::recording::{Frame, RecordingError};
 use canopy_client::{IngestOptions, MapClient, MapFormat};
 use canopy_proto::v1 as pb;
 use canopy_server::map::{OccupancyMap, Scan, ScanWalker};
+use canopy_server::replica::testing::Nats;
 use pb::map_service_client::MapServiceClient;
 use tonic::Code;
 
 use crate::crash::{connect, parts, stream_frame, Process};
 use crate::service::bounded;
 
-/// A NATS node: its process, client port and cluster port.
-struct Node {
-    child: Option<Child>,
-    name: String,
-    port: u16,
-    cluster_port: u16,
-    dir: std::path::PathBuf,
-    routes: Vec<u16>,
-}
-
-impl Node {
-    fn start(&mut self) {
-        let mut cmd = Command::new("nats-server");
-        cmd.args(["-js", "-a", "127.0.0.1", "-n", &self.name])
-            .args(["-p", &self.port.to_string(), "-sd"])
-            .arg(&self.dir)
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(Stdio::null());
-        if !self.routes.is_empty() {
-            let routes: Vec<String> = self
-                .routes
-                .iter()
-                .map(|p| format!("nats://127.0.0.1:{p}"))
-                .collect();
-            cmd.args(["--cluster_name", "canopy-test", "--cluster"])
-                .arg(format!("nats://127.0.0.1:{}", self.cluster_port))
-                .args(["--routes", &routes.join(",")]);
-        }
-        self.child = Some(
-            cmd.spawn()
-                .expect("start nats-server (apt-get install nats-server)"),
-        );
-        let deadline = Instant::now() + Duration::from_secs(10);
-        while std::net::TcpStream::connect(("127.0.0.1", self.port)).is_err() {
-            assert!(
-                Instant::now() < deadline,
-                "nats-server {} did not listen",
-                self.name
-            );
-            std::thread::sleep(Duration::from_millis(50));
-        }
-    }
-
-    /// SIGKILL.
-    fn kill(&mut self) {
-        if let Some(mut c) = self.child.take() {
-            let _ = c.kill();
-            let _ = c.wait();
-        }
-    }
-}
-
-impl Drop for Node {
-    fn drop(&mut self) {
-        self.kill();
-    }
-}
-
-/// One NATS node or a cluster, with JetStream, on loopback.
-struct Nats {
-    nodes: Vec<Node>,
-    _dir: tempfile::TempDir,
-}
-
-impl Nats {
-    fn start(n: usize) -> Nats {
-        let dir = tempfile::tempdir().unwrap();
-        let ports: Vec<(u16, u16)> = (0..n).map(|_| (free_port(), free_port())).collect();
-        let mut nodes: Vec<Node> = (0..n)
-            .map(|i| Node {
-                child: None,
-                name: format!("n{i}"),
-                port: ports[i].0,
-                cluster_port: ports[i].1,
-                dir: dir.path().join(format!("n{i}")),
-                routes: if n > 1 {
-                    (0..n).filter(|&j| j != i).map(|j| ports[j].1).collect()
-                } else {
-                    Vec::new()
-                },
-            })
-            .collect();
-        for node in &mut nodes {
-            node.start();
-        }
-        Nats { nodes, _dir: dir }
-    }
-
-    fn urls(&self) -> String {
-        self.nodes
-            .iter()
-            .map(|n| format!("nats://127.0.0.1:{}", n.port))
-            .collect::<Vec<_>>()
-            .join(",")
-    }
-}
-
-fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
 /// A replica of map `map` on `nats`, with `extra` flags.
 fn replica(nats: &Nats, map: &str, extra: &[&str]) -> Process {
     let mut args: Vec<String> = vec![
         "--nats".into(),
-        nats.urls(),
+        nats.urls().join(","),
         "--map".into(),
         map.into(),
         "--nats-replicas".into(),
