@@ -428,6 +428,14 @@ pub async fn serve(
         set_health(&health_reporter, ServingStatus::Serving, true).await;
         metrics.ready.store(1, Ordering::Relaxed);
         tracing::info!("map ready: health SERVING");
+        if let Some(r) = &map_server.replication {
+            tokio::spawn(watch_lag(
+                map_server.lock.clone(),
+                Arc::clone(r),
+                health_reporter.clone(),
+                Arc::clone(&metrics),
+            ));
+        }
         Ok::<_, ServeError>(map_server)
     };
     let closer = tokio::select! {
@@ -451,6 +459,43 @@ pub async fn serve(
     let _ = metrics_stop.send(());
     tracing::info!("stopped");
     Ok(())
+}
+
+/// A replica this many log messages behind says `NOT_SERVING`, until it is within a tenth
+/// of that again.
+pub const FAR_BEHIND: u64 = 1000;
+
+/// Keeps a replica's health in step with its lag behind the log (see [`FAR_BEHIND`]),
+/// until shutdown.
+async fn watch_lag(
+    lock: state::MapLock,
+    r: Arc<replication::Replication>,
+    health: HealthReporter,
+    metrics: Arc<metrics::Metrics>,
+) {
+    let mut serving = true;
+    loop {
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        if metrics.ready.load(Ordering::Relaxed) == 0 {
+            return;
+        }
+        let lag = r.info(lock.version()).lag;
+        let now = if serving {
+            lag <= FAR_BEHIND
+        } else {
+            lag <= FAR_BEHIND / 10
+        };
+        if now != serving {
+            serving = now;
+            let status = if now {
+                ServingStatus::Serving
+            } else {
+                ServingStatus::NotServing
+            };
+            tracing::info!(lag, ?status, "replica lag: health changed");
+            set_health(&health, status, false).await;
+        }
+    }
 }
 
 /// Half the CPU cores, at least one: the default number of batched queries answered at once.

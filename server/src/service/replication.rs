@@ -29,6 +29,9 @@ use crate::replica::{
 };
 use crate::store::FrameRecord;
 
+/// How long the follower waits for a message before asking the stream whether it is
+/// behind.
+const QUIET: Duration = Duration::from_secs(2);
 /// Counts of frames applied recently, kept for their acknowledgements.
 const KEPT_COUNTS: usize = 4096;
 
@@ -68,7 +71,7 @@ impl Replication {
     }
 
     /// The replica's place in the log, for `GetMapInfo`.
-    pub(super) fn info(&self, version: u64) -> pb::Replication {
+    pub(crate) fn info(&self, version: u64) -> pb::Replication {
         let last = self.last_known.load(Relaxed).max(version);
         pb::Replication {
             map: self.config.map.clone(),
@@ -355,7 +358,21 @@ pub(crate) async fn follow(server: MapServer, r: Arc<Replication>) {
                 continue;
             }
         };
-        while let Some(item) = follower.next().await {
+        loop {
+            // A consumer may go quiet rather than fail when the NATS node it was on went
+            // away: when nothing came for a while but the stream holds more, follow anew.
+            let item = match tokio::time::timeout(QUIET, follower.next()).await {
+                Ok(Some(item)) => item,
+                Ok(None) => break,
+                Err(_) => match r.log.last_sequence().await {
+                    Ok(last) if last > server.lock.version() => {
+                        r.last_known.fetch_max(last, Relaxed);
+                        tracing::info!(last, "the log's consumer went quiet; following again");
+                        break;
+                    }
+                    _ => continue,
+                },
+            };
             match item {
                 Ok(d) => {
                     r.last_known.fetch_max(d.sequence + d.pending, Relaxed);
