@@ -5,8 +5,10 @@
 //! spell the tree out node by node. A native file holds what the engine stores (the
 //! octree over 8×8×8 bricks of the [map docs](crate::map#the-tree-and-pruning)): the bricks,
 //! each with its known mask and the values of its known voxels only, then the pruned leaves
-//! above brick level. Reading places them with the engine's own tree building and
-//! recomputes every summary, as the `.ot` reader does.
+//! above brick level. Reading builds the tree bottom-up in one pass: the records come in the
+//! tree's depth-first order, so each inner node is made on the way down to its first record
+//! and summarized once the last record below it is placed (`Octree::build_sorted`);
+//! each brick's masks and summary are computed as it is read.
 //!
 //! All numbers are little-endian:
 //!
@@ -39,8 +41,9 @@
 //! ```
 //!
 //! A file is the 80-byte header, blocks of brick records until `B` bricks, blocks of leaf
-//! records until `L` leaves, then the end of the stream. Bricks and leaves follow the
-//! tree's depth-first child order, so one map always gives the same bytes. This writer
+//! records until `L` leaves, then the end of the stream. Bricks and leaves each follow the
+//! tree's depth-first child order, so one map always gives the same bytes; a reader refuses
+//! records out of that order. This writer
 //! writes a block once its payload reaches 64 KiB, so that it streams with a small buffer;
 //! a reader never holds more than one block (at most 1 MiB), whatever a length field says.
 //!
@@ -50,7 +53,7 @@
 //! naming the byte offset, never a different map: a wrong magic or an unknown version is
 //! [`FileError::BadHeader`] at byte 0 or 8, a short file [`FileError::Truncated`], a
 //! checksum mismatch, an impossible field (a key outside the tree, a misaligned leaf, a
-//! non-finite value, a record overlapping another) or bytes after the end
+//! non-finite value, a record overlapping another or out of order) or bytes after the end
 //! [`FileError::Corrupt`].
 
 use std::io::{self, Read, Write};
@@ -58,7 +61,7 @@ use std::io::{self, Read, Write};
 use super::io::Counted;
 use super::key::{half_span, Key, MAX_DEPTH, OCTOMAP_DEPTH};
 use super::query::child_offset;
-use super::tree::{pack, Brick, Found, Octree, Slot, BRICK_SHIFT};
+use super::tree::{extremes, Brick, Hot, Octree, Slot, Summary, BRICK_SHIFT};
 use super::{FileError, OccupancyMap, SensorModel};
 
 /// The first 8 bytes of a native map file.
@@ -129,8 +132,8 @@ pub fn set_native_meta(header: &mut [u8], meta: NativeMeta) -> Result<(), FileEr
     Ok(())
 }
 
-/// One leaf record: lowest voxel key, depth, value.
-type LeafRecord = (Key, u32, f32);
+/// A pruned leaf as the writer lists it: lowest voxel key, depth, value.
+type PrunedLeaf = (Key, u32, f32);
 
 impl OccupancyMap {
     /// Writes the map as a native Canopy map file (lossless, any depth; see the
@@ -213,93 +216,133 @@ impl OccupancyMap {
     /// Errors: [`FileError::BadHeader`] for a wrong magic (at byte 0), a format version
     /// this build does not read (at byte 8) or an invalid header field;
     /// [`FileError::Truncated`] for a short file; [`FileError::Corrupt`] for a checksum
-    /// mismatch, an impossible record or trailing bytes; [`FileError::Io`] for the
-    /// reader's errors. Each names the byte offset.
+    /// mismatch, an impossible record (also one overlapping another, or out of the
+    /// depth-first order) or trailing bytes; [`FileError::Io`] for the reader's errors.
+    /// Each names the byte offset.
     pub fn read_native(r: impl Read) -> Result<(OccupancyMap, NativeMeta), FileError> {
-        let mut r = Counted {
-            inner: r,
+        read_with::<Loader>(r)
+    }
+}
+
+/// Where a native file's records go, once checked field by field: [`Loader`] builds the
+/// tree bottom-up from them; the test reference (`reference::read_native_naive`) places
+/// them one at a time.
+pub(super) trait Place {
+    /// Takes the empty tree of the file's depth.
+    fn new(store: Octree, model: SensorModel) -> Self;
+    fn brick(&mut self, rec: BrickRecord) -> Result<(), FileError>;
+    fn leaf(&mut self, rec: LeafRecord) -> Result<(), FileError>;
+    /// The tree, every summary computed and everything prunable pruned.
+    fn finish(self) -> Octree;
+}
+
+/// A brick record whose fields are valid on their own.
+pub(super) struct BrickRecord {
+    /// The record's offset in the stream.
+    pub at: u64,
+    pub coord: Key,
+    pub known: [u64; 8],
+    /// As many finite values as `known` has ones.
+    pub values: Vec<f32>,
+    /// Their least and greatest ([`extremes`]).
+    pub extremes: (f32, f32),
+}
+
+/// A leaf record whose fields are valid on their own: the corner of a node of the tree at
+/// depth 0 to `D - 3`, a finite value.
+pub(super) struct LeafRecord {
+    /// The record's offset in the stream.
+    pub at: u64,
+    pub key: Key,
+    pub depth: u32,
+    pub value: f32,
+}
+
+/// Reads a native file ([`OccupancyMap::read_native`]), its records going to a `P`.
+pub(super) fn read_with<P: Place>(r: impl Read) -> Result<(OccupancyMap, NativeMeta), FileError> {
+    let mut r = Counted {
+        inner: r,
+        offset: 0,
+    };
+    let mut h = [0u8; HEADER_BYTES];
+    r.exact(&mut h[..12], "the magic and format version")?;
+    if h[..8] != NATIVE_MAGIC {
+        return Err(FileError::BadHeader {
             offset: 0,
-        };
-        let mut h = [0u8; HEADER_BYTES];
-        r.exact(&mut h[..12], "the magic and format version")?;
-        if h[..8] != NATIVE_MAGIC {
-            return Err(FileError::BadHeader {
-                offset: 0,
-                reason: format!(
-                    "not a Canopy map file: it starts with \"{}\", not the magic \"{}\"",
-                    h[..8].escape_ascii(),
-                    NATIVE_MAGIC.escape_ascii()
-                ),
-            });
-        }
-        let version = u32_at(&h, 8);
-        if version != NATIVE_VERSION {
-            return Err(FileError::BadHeader {
-                offset: 8,
-                reason: format!(
-                    "Canopy map format version {version}; this build reads version \
+            reason: format!(
+                "not a Canopy map file: it starts with \"{}\", not the magic \"{}\"",
+                h[..8].escape_ascii(),
+                NATIVE_MAGIC.escape_ascii()
+            ),
+        });
+    }
+    let version = u32_at(&h, 8);
+    if version != NATIVE_VERSION {
+        return Err(FileError::BadHeader {
+            offset: 8,
+            reason: format!(
+                "Canopy map format version {version}; this build reads version \
                      {NATIVE_VERSION}"
-                ),
-            });
-        }
-        r.exact(&mut h[12..], "the header")?;
-        check_crc(
-            &h[..HEADER_CRC_AT],
-            u32_at(&h, HEADER_CRC_AT),
-            0,
-            "the header",
-        )?;
-        let bad = |offset: u64, reason: String| FileError::BadHeader { offset, reason };
-        let depth = u32_at(&h, 12);
-        if !(OCTOMAP_DEPTH..=MAX_DEPTH).contains(&depth) {
+            ),
+        });
+    }
+    r.exact(&mut h[12..], "the header")?;
+    check_crc(
+        &h[..HEADER_CRC_AT],
+        u32_at(&h, HEADER_CRC_AT),
+        0,
+        "the header",
+    )?;
+    let bad = |offset: u64, reason: String| FileError::BadHeader { offset, reason };
+    let depth = u32_at(&h, 12);
+    if !(OCTOMAP_DEPTH..=MAX_DEPTH).contains(&depth) {
+        return Err(bad(
+            12,
+            format!("depth {depth} outside {OCTOMAP_DEPTH}..={MAX_DEPTH}"),
+        ));
+    }
+    let mut model = [0f32; 5];
+    for (i, v) in model.iter_mut().enumerate() {
+        let at = MODEL_AT + 4 * i;
+        *v = f32::from_bits(u32_at(&h, at));
+        if !v.is_finite() {
             return Err(bad(
-                12,
-                format!("depth {depth} outside {OCTOMAP_DEPTH}..={MAX_DEPTH}"),
+                at as u64,
+                format!("sensor model value {v} is not finite"),
             ));
         }
-        let mut model = [0f32; 5];
-        for (i, v) in model.iter_mut().enumerate() {
-            let at = MODEL_AT + 4 * i;
-            *v = f32::from_bits(u32_at(&h, at));
-            if !v.is_finite() {
-                return Err(bad(
-                    at as u64,
-                    format!("sensor model value {v} is not finite"),
-                ));
-            }
-        }
-        let [hit, miss, clamp_min, clamp_max, occupancy_threshold] = model;
-        let model = SensorModel {
-            hit,
-            miss,
-            clamp_min,
-            clamp_max,
-            occupancy_threshold,
-        };
-        let resolution_m = f64::from_le_bytes(bytes_at(&h, 16));
-        let mut map =
-            OccupancyMap::with_model(resolution_m, model).map_err(|e| bad(16, e.to_string()))?;
-        while map.store.depth < depth {
-            map.store.grow();
-        }
-        let meta = NativeMeta {
-            map_version: u64_at(&h, 24),
-            frames: u64_at(&h, 32),
-        };
-        let (bricks, leaves) = (u64_at(&h, 40), u64_at(&h, 48));
-
-        let mut buf = Vec::new();
-        let store = &mut map.store;
-        read_blocks(&mut r, &mut buf, bricks, &BRICKS, |payload, records, at| {
-            read_bricks(store, &model, payload, records, at)
-        })?;
-        read_blocks(&mut r, &mut buf, leaves, &LEAVES, |payload, records, at| {
-            read_leaves(store, &model, payload, records, at)
-        })?;
-        r.end()?;
-        map.store.rebuild_summaries(&model);
-        Ok((map, meta))
     }
+    let [hit, miss, clamp_min, clamp_max, occupancy_threshold] = model;
+    let model = SensorModel {
+        hit,
+        miss,
+        clamp_min,
+        clamp_max,
+        occupancy_threshold,
+    };
+    let resolution_m = f64::from_le_bytes(bytes_at(&h, 16));
+    let mut map =
+        OccupancyMap::with_model(resolution_m, model).map_err(|e| bad(16, e.to_string()))?;
+    while map.store.depth < depth {
+        map.store.grow();
+    }
+    let meta = NativeMeta {
+        map_version: u64_at(&h, 24),
+        frames: u64_at(&h, 32),
+    };
+    let (bricks, leaves) = (u64_at(&h, 40), u64_at(&h, 48));
+
+    let mut buf = Vec::new();
+    let mut place = P::new(std::mem::replace(&mut map.store, Octree::new(depth)), model);
+    read_blocks(&mut r, &mut buf, bricks, &BRICKS, |block| {
+        parse_bricks(block, depth, |rec| place.brick(rec))
+    })?;
+    read_blocks(&mut r, &mut buf, leaves, &LEAVES, |block| {
+        parse_leaves(block, depth, |rec| place.leaf(rec))
+    })?;
+    r.end()?;
+    map.store = place.finish();
+    Ok((map, meta))
 }
 
 /// Depth-first, in child order: the bricks' ids and the pruned leaves.
@@ -309,7 +352,7 @@ fn collect(
     t: u32,
     lo: Key,
     bricks: &mut Vec<u32>,
-    leaves: &mut Vec<LeafRecord>,
+    leaves: &mut Vec<PrunedLeaf>,
 ) {
     match slot {
         Slot::Empty => {}
@@ -361,7 +404,7 @@ impl Block {
         self.records += 1;
     }
 
-    fn add_leaf(&mut self, (key, t, v): LeafRecord) {
+    fn add_leaf(&mut self, (key, t, v): PrunedLeaf) {
         for c in key {
             self.buf.extend_from_slice(&c.to_le_bytes());
         }
@@ -439,14 +482,21 @@ const LEAVES: Section = Section {
     block: "a leaf block",
 };
 
+/// A block's payload, its checksum checked: `records` records from stream offset `at`.
+struct Payload<'a> {
+    bytes: &'a [u8],
+    records: u32,
+    at: u64,
+}
+
 /// Reads blocks until `total` records were read, checking each block's checksum before
-/// `parse` sees its payload, record count and the payload's offset in the stream.
+/// `parse` sees its payload.
 fn read_blocks<R: Read>(
     r: &mut Counted<R>,
     buf: &mut Vec<u8>,
     total: u64,
     section: &Section,
-    mut parse: impl FnMut(&[u8], u32, u64) -> Result<(), FileError>,
+    mut parse: impl FnMut(Payload<'_>) -> Result<(), FileError>,
 ) -> Result<(), FileError> {
     let mut done = 0u64;
     while done < total {
@@ -490,7 +540,11 @@ fn read_blocks<R: Read>(
                 ),
             });
         }
-        parse(&buf[..n], records, at + BLOCK_HEADER_BYTES as u64)?;
+        parse(Payload {
+            bytes: &buf[..n],
+            records,
+            at: at + BLOCK_HEADER_BYTES as u64,
+        })?;
         done += u64::from(records);
     }
     Ok(())
@@ -516,21 +570,20 @@ fn checksum_error(at: u64, end: u64, what: &str, stored: u32, computed: u32) -> 
     }
 }
 
-/// Places the bricks of one block (`at`: the payload's offset in the stream).
-fn read_bricks(
-    store: &mut Octree,
-    model: &SensorModel,
-    payload: &[u8],
-    records: u32,
-    at: u64,
+/// Checks the fields of one block's brick records and hands each to `place`.
+fn parse_bricks(
+    block: Payload<'_>,
+    depth: u32,
+    mut place: impl FnMut(BrickRecord) -> Result<(), FileError>,
 ) -> Result<(), FileError> {
+    let Payload { bytes, records, at } = block;
     // Brick coordinates lie in [-lim, lim).
-    let lim = half_span(store.depth) >> BRICK_SHIFT;
+    let lim = half_span(depth) >> BRICK_SHIFT;
+    let corrupt = |offset: u64, reason: String| FileError::Corrupt { offset, reason };
     let mut p = 0usize;
     for _ in 0..records {
         let rec = at + p as u64;
-        let corrupt = |offset: u64, reason: String| FileError::Corrupt { offset, reason };
-        let Some(fixed) = payload.get(p..p + BRICK_FIXED_BYTES) else {
+        let Some(fixed) = bytes.get(p..p + BRICK_FIXED_BYTES) else {
             return Err(corrupt(rec, "a brick record runs past its block".into()));
         };
         let coord: Key = [0, 1, 2].map(|a| u32_at(fixed, 4 * a) as i32);
@@ -541,7 +594,7 @@ fn read_bricks(
         {
             return Err(corrupt(
                 rec,
-                format!("brick {coord:?} lies outside a {}-level tree", store.depth),
+                format!("brick {coord:?} lies outside a {depth}-level tree"),
             ));
         }
         let k = known.iter().map(|w| w.count_ones() as usize).sum::<usize>();
@@ -549,60 +602,61 @@ fn read_bricks(
             return Err(corrupt(rec + 12, "a brick with no known voxel".into()));
         }
         let start = p + BRICK_FIXED_BYTES;
-        let Some(raw) = payload.get(start..start + 4 * k) else {
+        let Some(raw) = bytes.get(start..start + 4 * k) else {
             return Err(corrupt(rec, "a brick record runs past its block".into()));
         };
         let values: Vec<f32> = raw
-            .chunks_exact(4)
-            .map(|c| f32::from_le_bytes(bytes_at(c, 0)))
+            .as_chunks::<4>()
+            .0
+            .iter()
+            .map(|&c| f32::from_le_bytes(c))
             .collect();
-        if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+        let Some(extremes) = extremes(&values) else {
+            let i = values.iter().position(|v| !v.is_finite()).unwrap_or(0);
             return Err(corrupt(
                 at + (start + 4 * i) as u64,
                 format!("log-odds {} is not finite", values[i]),
             ));
-        }
-        if store.index.contains_key(&pack(coord)) {
-            return Err(corrupt(rec, format!("brick {coord:?} appears twice")));
-        }
-        let key = coord.map(|c| c << BRICK_SHIFT);
-        let b = store.materialize_absent(key, model);
-        let brick = store.brick_mut(b);
-        brick.values = values;
-        brick.known = known;
+        };
+        place(BrickRecord {
+            at: rec,
+            coord,
+            known,
+            values,
+            extremes,
+        })?;
         p = start + 4 * k;
     }
-    if p != payload.len() {
+    if p != bytes.len() {
         return Err(FileError::Corrupt {
             offset: at + p as u64,
-            reason: format!("{} bytes after the block's last brick", payload.len() - p),
+            reason: format!("{} bytes after the block's last brick", bytes.len() - p),
         });
     }
     Ok(())
 }
 
-/// Places the pruned leaves of one block (`at`: the payload's offset in the stream).
-fn read_leaves(
-    store: &mut Octree,
-    model: &SensorModel,
-    payload: &[u8],
-    records: u32,
-    at: u64,
+/// Checks the fields of one block's leaf records and hands each to `place`.
+fn parse_leaves(
+    block: Payload<'_>,
+    depth: u32,
+    mut place: impl FnMut(LeafRecord) -> Result<(), FileError>,
 ) -> Result<(), FileError> {
-    if payload.len() != records as usize * LEAF_BYTES {
+    let Payload { bytes, records, at } = block;
+    if bytes.len() != records as usize * LEAF_BYTES {
         return Err(FileError::Corrupt {
             offset: at,
             reason: format!(
                 "a leaf block of {} bytes for {records} leaves of {LEAF_BYTES} bytes",
-                payload.len()
+                bytes.len()
             ),
         });
     }
-    let h = half_span(store.depth);
-    let bd = store.brick_depth();
-    for (i, rec) in payload.chunks_exact(LEAF_BYTES).enumerate() {
+    let h = half_span(depth);
+    let bd = depth - BRICK_SHIFT;
+    let corrupt = |offset: u64, reason: String| FileError::Corrupt { offset, reason };
+    for (i, rec) in bytes.chunks_exact(LEAF_BYTES).enumerate() {
         let off = at + (i * LEAF_BYTES) as u64;
-        let corrupt = |offset: u64, reason: String| FileError::Corrupt { offset, reason };
         let key: Key = [0, 1, 2].map(|a| u32_at(rec, 4 * a) as i32);
         let t = u32_at(rec, 12);
         let value = f32::from_bits(u32_at(rec, 16));
@@ -612,7 +666,7 @@ fn read_leaves(
                 format!("a pruned leaf at depth {t}, below brick level {bd}"),
             ));
         }
-        let edge = 1i64 << (store.depth - t);
+        let edge = 1i64 << (depth - t);
         let placed = key.iter().all(|&c| {
             let u = i64::from(c) + h;
             (0..2 * h).contains(&u) && u % edge == 0
@@ -626,15 +680,162 @@ fn read_leaves(
         if !value.is_finite() {
             return Err(corrupt(off + 16, format!("log-odds {value} is not finite")));
         }
-        if !matches!(store.descend(key), Found::Empty { depth } if depth <= t) {
-            return Err(corrupt(
-                off,
-                format!("the depth-{t} leaf at {key:?} overlaps another leaf or a brick"),
-            ));
-        }
-        store.set_region(key, t, value, model);
+        place(LeafRecord {
+            at: off,
+            key,
+            depth: t,
+            value,
+        })?;
     }
     Ok(())
+}
+
+/// The reader's builder. The writer lists bricks and leaves each in the tree's depth-first
+/// child order, so their Morton codes ([`Octree::brick_morton`]) increase: the loader checks
+/// that (a record out of that order, or overlapping another, is [`FileError::Corrupt`] at
+/// its offset) and then builds the tree bottom-up in one pass over both lists
+/// ([`Octree::build_sorted`]), each brick's masks and summary computed as it is read.
+struct Loader {
+    store: Octree,
+    model: SensorModel,
+    /// Per brick record, in file order: its Morton code, its slot (a uniform brick
+    /// already pruned into a leaf) and the slot's summary.
+    bricks: Vec<(u64, Slot, Summary)>,
+    /// The walk masks of the bricks that have any.
+    masks: Vec<(u32, Hot)>,
+    /// Per leaf record: the Morton code of its lowest brick, its depth and value.
+    leaves: Vec<(u64, u32, f32)>,
+    /// The codes of the last leaf's bricks, `start..end`.
+    last_leaf: Option<(u64, u64)>,
+    /// The first brick not below the last leaf's codes.
+    next_brick: usize,
+}
+
+impl Place for Loader {
+    fn new(store: Octree, model: SensorModel) -> Loader {
+        Loader {
+            store,
+            model,
+            bricks: Vec::new(),
+            masks: Vec::new(),
+            leaves: Vec::new(),
+            last_leaf: None,
+            next_brick: 0,
+        }
+    }
+
+    fn brick(&mut self, rec: BrickRecord) -> Result<(), FileError> {
+        let m = self.store.brick_morton(rec.coord);
+        if let Some(&(last, ..)) = self.bricks.last() {
+            if m <= last {
+                let reason = if m == last {
+                    format!("brick {:?} appears twice", rec.coord)
+                } else {
+                    format!(
+                        "brick {:?} comes after a brick that follows it in the tree's \
+                         depth-first order",
+                        rec.coord
+                    )
+                };
+                return Err(FileError::Corrupt {
+                    offset: rec.at,
+                    reason,
+                });
+            }
+        }
+        let (brick, hot) =
+            Brick::loaded(rec.coord, rec.known, rec.values, rec.extremes, &self.model);
+        let mut s = brick.summary;
+        let slot = if s.full && s.min == s.max {
+            s = Summary::leaf(s.min);
+            Slot::Leaf(s.min)
+        } else {
+            let b = self.store.add_unplaced_brick(brick);
+            if let Some(hot) = hot {
+                self.masks.push((b, hot));
+            }
+            Slot::Brick(b)
+        };
+        self.bricks.push((m, slot, s));
+        Ok(())
+    }
+
+    fn leaf(&mut self, rec: LeafRecord) -> Result<(), FileError> {
+        let LeafRecord {
+            at,
+            key,
+            depth: t,
+            value,
+        } = rec;
+        let bd = self.store.brick_depth();
+        let start = self.store.brick_morton(key.map(|c| c >> BRICK_SHIFT));
+        let end = start + (1u64 << (3 * (bd - t.min(bd))));
+        let corrupt = |reason: String| FileError::Corrupt { offset: at, reason };
+        let overlaps = || {
+            corrupt(format!(
+                "the depth-{t} leaf at {key:?} overlaps another leaf or a brick"
+            ))
+        };
+        if let Some((last_start, last_end)) = self.last_leaf {
+            if start < last_end {
+                return Err(if end > last_start {
+                    overlaps()
+                } else {
+                    corrupt(format!(
+                        "the depth-{t} leaf at {key:?} comes after a leaf that follows it in \
+                         the tree's depth-first order"
+                    ))
+                });
+            }
+        }
+        while self
+            .bricks
+            .get(self.next_brick)
+            .is_some_and(|&(m, ..)| m < start)
+        {
+            self.next_brick += 1;
+        }
+        if self
+            .bricks
+            .get(self.next_brick)
+            .is_some_and(|&(m, ..)| m < end)
+        {
+            return Err(overlaps());
+        }
+        self.last_leaf = Some((start, end));
+        self.leaves.push((start, t, value));
+        Ok(())
+    }
+
+    fn finish(self) -> Octree {
+        let Loader {
+            mut store,
+            bricks,
+            masks,
+            leaves,
+            ..
+        } = self;
+        store.add_walk_state(masks);
+        let bd = store.brick_depth();
+        let mut bricks = bricks.into_iter().peekable();
+        let mut leaves = leaves.into_iter().peekable();
+        // The two lists merged by code: the tree's depth-first order.
+        let items = std::iter::from_fn(|| {
+            let brick_first = match (bricks.peek(), leaves.peek()) {
+                (Some(b), Some(l)) => b.0 < l.0,
+                (b, _) => b.is_some(),
+            };
+            if brick_first {
+                bricks.next().map(|(m, slot, s)| (m, bd, slot, s))
+            } else {
+                leaves
+                    .next()
+                    .map(|(m, t, v)| (m, t, Slot::Leaf(v), Summary::leaf(v)))
+            }
+        });
+        store.build_sorted(items);
+        store
+    }
 }
 
 fn bytes_at<const N: usize>(b: &[u8], at: usize) -> [u8; N] {

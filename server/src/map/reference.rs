@@ -2,12 +2,20 @@
 //! direct transcription of the [scan insertion](crate::map#scan-insertion) rules (ray keys into
 //! sets, then one update per voxel) and queried by brute force. It shares no code with the engine's
 //! fast paths except the key grid and the sensor model.
+//!
+//! Also the native file reader's first version ([`read_native_naive`]), the reference for its
+//! bottom-up build: it parses and checks the file with the reader's own code and differs only
+//! in how it places the records.
 
 use std::collections::{HashMap, HashSet};
+use std::io::Read;
 
 use super::key::{Grid, Key};
 use super::model::SensorModel;
+use super::native::{read_with, BrickRecord, LeafRecord, Place};
 use super::query::BoxState;
+use super::tree::{pack, Found, Octree, BRICK_SHIFT};
+use super::{FileError, NativeMeta, OccupancyMap};
 
 /// Voxel log-odds in a hash map; see the module docs.
 #[derive(Debug, Clone)]
@@ -142,5 +150,64 @@ impl ReferenceMap {
         } else {
             BoxState::Free
         }
+    }
+}
+
+/// [`OccupancyMap::read_native`] the first way it was written, as the reference for the
+/// reader's bottom-up build: each record is placed through the engine's generic tree
+/// building (walking down from the root; overlaps found by looking up what is already
+/// there), then every summary is recomputed (`Octree::rebuild_summaries`). It does not
+/// need the records in depth-first order: where the reader refuses a file for its order,
+/// this reads the map the records describe.
+///
+/// Errors: as [`OccupancyMap::read_native`]'s, except for records out of order.
+pub fn read_native_naive(r: impl Read) -> Result<(OccupancyMap, NativeMeta), FileError> {
+    read_with::<OneByOne>(r)
+}
+
+/// [`read_native_naive`]'s placement.
+struct OneByOne {
+    store: Octree,
+    model: SensorModel,
+}
+
+impl Place for OneByOne {
+    fn new(store: Octree, model: SensorModel) -> OneByOne {
+        OneByOne { store, model }
+    }
+
+    fn brick(&mut self, rec: BrickRecord) -> Result<(), FileError> {
+        if self.store.index.contains_key(&pack(rec.coord)) {
+            return Err(FileError::Corrupt {
+                offset: rec.at,
+                reason: format!("brick {:?} appears twice", rec.coord),
+            });
+        }
+        let key = rec.coord.map(|c| c << BRICK_SHIFT);
+        let b = self.store.materialize_absent(key, &self.model);
+        let brick = self.store.brick_mut(b);
+        brick.values = rec.values;
+        brick.known = rec.known;
+        Ok(())
+    }
+
+    fn leaf(&mut self, rec: LeafRecord) -> Result<(), FileError> {
+        let t = rec.depth;
+        if !matches!(self.store.descend(rec.key), Found::Empty { depth } if depth <= t) {
+            return Err(FileError::Corrupt {
+                offset: rec.at,
+                reason: format!(
+                    "the depth-{t} leaf at {:?} overlaps another leaf or a brick",
+                    rec.key
+                ),
+            });
+        }
+        self.store.set_region(rec.key, t, rec.value, &self.model);
+        Ok(())
+    }
+
+    fn finish(mut self) -> Octree {
+        self.store.rebuild_summaries(&self.model);
+        self.store
     }
 }

@@ -55,12 +55,38 @@ impl Summary {
         full: false,
     };
 
-    fn leaf(v: f32) -> Summary {
+    /// The summary of a pruned leaf of value `v`.
+    pub fn leaf(v: f32) -> Summary {
         Summary {
             min: v,
             max: v,
             full: true,
         }
+    }
+}
+
+/// The summaries of a node's children folded in child order, as [`Octree::refresh_inner`]
+/// folds them, with how many are full.
+#[derive(Clone, Copy)]
+struct Folded {
+    summary: Summary,
+    full: u8,
+}
+
+impl Default for Folded {
+    fn default() -> Folded {
+        Folded {
+            summary: Summary::NONE,
+            full: 0,
+        }
+    }
+}
+
+impl Folded {
+    fn add(&mut self, s: Summary) {
+        self.summary.min = self.summary.min.min(s.min);
+        self.summary.max = self.summary.max.max(s.max);
+        self.full += u8::from(s.full);
     }
 }
 
@@ -282,10 +308,106 @@ impl Brick {
         changed
     }
 
+    /// A brick read from a file: `values` are the log-odds of the voxels set in `known`, in
+    /// index order (as many as `known` has ones), and `(min, max)` their [`extremes`].
+    /// Computes the masks and the summary as [`Self::refresh`] does, without changing a
+    /// value; returns the brick, unplaced (`parent` [`ROOT`]), and its walk masks (the
+    /// saturated-free mask per slice) unless they are all zero.
+    pub fn loaded(
+        coord: Key,
+        known: [u64; 8],
+        values: Vec<f32>,
+        (min, max): (f32, f32),
+        model: &SensorModel,
+    ) -> (Brick, Option<Hot>) {
+        let mut hot = Hot::default();
+        let mut occ = [0u64; 8];
+        // Most voxels are neither occupied nor at clamp min: the masks need a pass over the
+        // bits only in slices that hold one that is.
+        let marked = |w: f32| w <= model.clamp_min || model.is_occupied(w);
+        let mut rest = if min <= model.clamp_min || model.is_occupied(max) {
+            values.as_slice()
+        } else {
+            &[]
+        };
+        for z in 0..8 {
+            let (here, next) = rest.split_at(rest.len().min(known[z].count_ones() as usize));
+            rest = next;
+            if !here.iter().any(|&w| marked(w)) {
+                continue;
+            }
+            let mut bits = known[z];
+            let (mut sat, mut occupied) = (0u64, 0u64);
+            for &w in here {
+                let b = bits.trailing_zeros();
+                bits &= bits.wrapping_sub(1);
+                sat |= u64::from(w <= model.clamp_min) << b;
+                occupied |= u64::from(model.is_occupied(w)) << b;
+            }
+            hot.words[z][0] = sat;
+            occ[z] = occupied;
+        }
+        let brick = Brick {
+            values,
+            known,
+            occ,
+            summary: Summary {
+                min,
+                max,
+                full: known == [u64::MAX; 8],
+            },
+            coord,
+            parent: ROOT,
+            pos: 0,
+        };
+        let saturated = min <= model.clamp_min;
+        (brick, saturated.then_some(hot))
+    }
+
     #[inline]
     pub fn is_known(&self, i: usize) -> bool {
         self.known[i >> 6] >> (i & 63) & 1 == 1
     }
+}
+
+/// The least and greatest of `values` (infinities for none), or `None` if one is not
+/// finite: one pass in eight lanes, and bit for bit what the sequential `f32::min` and
+/// `f32::max` fold of [`Brick::apply`] gives. (Equal values other than zeros have equal
+/// bits, so only a zero extreme, +0 or -0 by the order of the fold, needs the fold itself.)
+pub(crate) fn extremes(values: &[f32]) -> Option<(f32, f32)> {
+    let mut lo = [f32::INFINITY; 8];
+    let mut hi = [f32::NEG_INFINITY; 8];
+    // Bit 31 set once an exponent is all ones (an infinity or a NaN).
+    let mut odd = [0u32; 8];
+    let chunks = values.chunks_exact(8);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for i in 0..8 {
+            lo[i] = lo[i].min(c[i]);
+            hi[i] = hi[i].max(c[i]);
+            odd[i] |= (c[i].to_bits() & 0x7f80_0000) + 0x0080_0000;
+        }
+    }
+    for (i, &v) in rest.iter().enumerate() {
+        lo[i] = lo[i].min(v);
+        hi[i] = hi[i].max(v);
+        odd[i] |= (v.to_bits() & 0x7f80_0000) + 0x0080_0000;
+    }
+    if odd.iter().fold(0, |a, &o| a | o) >> 31 != 0 {
+        return None;
+    }
+    let min = lo.iter().fold(f32::INFINITY, |a, &v| a.min(v));
+    let max = hi.iter().fold(f32::NEG_INFINITY, |a, &v| a.max(v));
+    if min == 0.0 || max == 0.0 {
+        return Some(
+            values
+                .iter()
+                .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| {
+                    (a.min(v), b.max(v))
+                }),
+        );
+    }
+    Some((min, max))
 }
 
 /// What the ray walk touches of a brick, kept apart from its values so that it is dense
@@ -314,6 +436,18 @@ pub(crate) const NO_BRICK: u32 = u32::MAX;
 pub(crate) fn pack(c: Key) -> u64 {
     const M: u64 = (1 << 21) - 1;
     (c[0] as u64 & M) | (c[1] as u64 & M) << 21 | (c[2] as u64 & M) << 42
+}
+
+/// Bit `i` of `v` (below 2^21) at bit `3 i`.
+#[inline]
+fn spread(v: u64) -> u64 {
+    let mut v = v & 0x1f_ffff;
+    v = (v | v << 32) & 0x001f_0000_0000_ffff;
+    v = (v | v << 16) & 0x001f_0000_ff00_00ff;
+    v = (v | v << 8) & 0x100f_00f0_0f00_f00f;
+    v = (v | v << 4) & 0x10c3_0c30_c30c_30c3;
+    v = (v | v << 2) & 0x1249_2492_4924_9249;
+    v
 }
 
 /// Local index of a voxel key inside its brick.
@@ -798,6 +932,130 @@ impl Octree {
         }
     }
 
+    /// Adds a brick made by [`Brick::loaded`] to the arena and the hash index, not yet in
+    /// the tree ([`Self::build_sorted`] places it) and without its per-id walk state:
+    /// [`Self::add_walk_state`] adds that for every such brick at once.
+    pub fn add_unplaced_brick(&mut self, brick: Brick) -> u32 {
+        let b = self.bricks.len() as u32;
+        self.index.insert(pack(brick.coord), b);
+        self.bricks.push(Some(Box::new(brick)));
+        self.live_bricks += 1;
+        b
+    }
+
+    /// After [`Self::add_unplaced_brick`]: sizes the per-id walk state (masks, marks,
+    /// neighbours) to every brick, in one allocation each, and sets the walk masks of the
+    /// bricks in `masks` (those of the others are zero).
+    pub fn add_walk_state(&mut self, masks: impl IntoIterator<Item = (u32, Hot)>) {
+        let n = self.bricks.len();
+        if self.hot.len() < n {
+            self.hot.resize(n, Hot::default());
+            self.marks.resize(n, Marks::default());
+            self.nbr.resize(n, [NO_BRICK; 6]);
+        }
+        for (b, hot) in masks {
+            if let Some(h) = self.hot.get_mut(b as usize) {
+                *h = hot;
+            }
+        }
+    }
+
+    /// Morton code of a brick coordinate (which must lie inside the tree): three bits per
+    /// level below the root, the child index at depth `t` in bits `3 (B - 1 - t)` to
+    /// `3 (B - 1 - t) + 2`, `B` the brick depth ([`Self::child_index`]'s order). Codes
+    /// increase in the tree's depth-first child order.
+    pub fn brick_morton(&self, c: Key) -> u64 {
+        let lim = 1i64 << (self.brick_depth() - 1);
+        let [x, y, z] = c.map(|v| spread((i64::from(v) + lim) as u64));
+        x | y << 1 | z << 2
+    }
+
+    /// Builds the tree bottom-up from `items` in depth-first child order: each is a node's
+    /// Morton code (of its lowest brick, [`Self::brick_morton`]), its depth (1 to the brick
+    /// depth, or 0 for a root alone), what goes in its slot (a [`Slot::Leaf`], or at brick
+    /// depth a [`Slot::Brick`] from [`Self::add_unplaced_brick`]) and that slot's summary.
+    /// Inner nodes are made along the path to each item and summarized when the walk leaves
+    /// them, from their children's summaries in child order; one whose children are eight
+    /// equal leaves is pruned. The tree ends as [`Self::rebuild_summaries`] would leave it,
+    /// and no brick is read (they are cold in the cache by now).
+    ///
+    /// The tree must be empty, and the items' regions disjoint and increasing (the caller
+    /// checks): a violation gives a wrong tree, never a panic.
+    pub fn build_sorted(&mut self, items: impl IntoIterator<Item = (u64, u32, Slot, Summary)>) {
+        let bd = self.brick_depth();
+        let child = |m: u64, t: u32| (m >> (3 * (bd - 1 - t)) & 7) as u8;
+        // path[t]: the open node at depth t, and its children's summaries so far.
+        let mut path: Vec<(u32, Folded)> = Vec::with_capacity(bd as usize);
+        let mut prev: Option<u64> = None;
+        for (m, t, slot, summary) in items {
+            let t = t.min(bd);
+            // The nodes above the first level where this path leaves the previous one stay.
+            let keep = match prev.map(|p| p ^ m) {
+                None => 0,
+                Some(0) => path.len(),
+                Some(x) => bd.saturating_sub((63 - x.leading_zeros()) / 3) as usize,
+            };
+            while path.len() > keep.min(t as usize) {
+                self.close_last(&mut path);
+            }
+            while path.len() < t as usize {
+                let d = path.len() as u32;
+                let n = self.alloc_node([Slot::Empty; 8], Summary::NONE, d);
+                match path.last() {
+                    None => self.set_slot(ROOT, 0, Slot::Inner(n)),
+                    Some(&(p, _)) => self.set_slot(p, child(m, d - 1), Slot::Inner(n)),
+                }
+                path.push((n, Folded::default()));
+            }
+            match path.last_mut() {
+                Some((p, folded)) if t > 0 => {
+                    folded.add(summary);
+                    let p = *p;
+                    self.set_slot(p, child(m, t - 1), slot);
+                }
+                _ => self.set_slot(ROOT, 0, slot),
+            }
+            prev = Some(m);
+        }
+        while !path.is_empty() {
+            self.close_last(&mut path);
+        }
+    }
+
+    /// Closes the deepest open node of [`Self::build_sorted`]'s path: sets its summary as
+    /// [`Self::refresh_inner`] would, or prunes it into a leaf when its children are eight
+    /// equal leaves, and adds what stands in its slot to its parent's summary.
+    fn close_last(&mut self, path: &mut Vec<(u32, Folded)>) {
+        let Some((n, folded)) = path.pop() else {
+            return;
+        };
+        let node = &mut self.nodes[n as usize];
+        let mut s = folded.summary;
+        s.full = folded.full == 8;
+        let uniform = match node.children[0] {
+            Slot::Leaf(u)
+                if node
+                    .children
+                    .iter()
+                    .all(|&c| matches!(c, Slot::Leaf(v) if v == u)) =>
+            {
+                Some(u)
+            }
+            _ => None,
+        };
+        let (parent, pos) = (node.parent, node.pos);
+        if let Some(v) = uniform {
+            self.free_node(n);
+            self.set_slot(parent, pos, Slot::Leaf(v));
+            s = Summary::leaf(v);
+        } else {
+            node.summary = s;
+        }
+        if let Some((_, up)) = path.last_mut() {
+            up.add(s);
+        }
+    }
+
     /// Recomputes every summary and prunes everything prunable (after bulk loading).
     pub fn rebuild_summaries(&mut self, model: &SensorModel) {
         let root = self.rebuild(self.root, model);
@@ -839,6 +1097,45 @@ impl Octree {
                     }
                     None => slot,
                 }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The Morton code's child indices are those of [`Octree::child_index`] at every depth,
+    /// at the tree's corners and at random brick coordinates, for 16 to 24 levels.
+    #[test]
+    fn brick_codes_hold_the_child_indices() {
+        let mut s = 0x9e37_79b9_7f4a_7c15u64;
+        for depth in 16..=24 {
+            let tree = Octree::new(depth);
+            let bd = tree.brick_depth();
+            let lim = 1i64 << (bd - 1);
+            let mut coords = vec![[-lim as i32; 3], [(lim - 1) as i32; 3], [0; 3], [-1; 3]];
+            for _ in 0..200 {
+                coords.push(std::array::from_fn(|_| {
+                    s = s
+                        .wrapping_mul(6364136223846793005)
+                        .wrapping_add(1442695040888963407);
+                    ((s >> 11) % (2 * lim as u64)) as i64 as i32 - lim as i32
+                }));
+            }
+            for c in coords {
+                let m = tree.brick_morton(c);
+                let key = c.map(|v| v << BRICK_SHIFT);
+                for t in 0..bd {
+                    let child = (m >> (3 * (bd - 1 - t)) & 7) as usize;
+                    assert_eq!(
+                        child,
+                        tree.child_index(key, t),
+                        "{depth} levels, {c:?}, depth {t}"
+                    );
+                }
+                assert!(m >> (3 * bd) == 0, "{depth} levels, {c:?}: code {m:#x}");
             }
         }
     }

@@ -1,14 +1,19 @@
 //! The native map file: round trips of every kind of map (empty, small, pruned, grown past
-//! OctoMap's cube, a real recording's) give the same voxels, depth, model and `.ot` bytes;
-//! every prefix and every bit flip of a small file is an error naming its offset.
+//! OctoMap's cube, real recordings', random ones) give the same voxels, depth, model and `.ot`
+//! bytes, and the reader's bottom-up build the same map as its first, one-record-at-a-time
+//! version (`reference::read_native_naive`), also on crafted files that the writer would not
+//! write; every prefix and every bit flip of a small file, and records out of order, are
+//! errors naming their offset.
 
 use std::path::Path;
 use std::time::Instant;
 
+use canopy_server::map::reference::read_native_naive;
 use canopy_server::map::{
     FileError, InsertMode, NativeMeta, OccupancyMap, Scan, SensorModel, NATIVE_EXTENSION,
     NATIVE_MAGIC, NATIVE_VERSION,
 };
+use proptest::prelude::*;
 
 use super::{dense_scene, insert, small_map};
 
@@ -59,7 +64,53 @@ fn round_trip(map: &OccupancyMap, context: &str) -> Vec<u8> {
     if map.depth() == 16 {
         assert!(ot(&back) == ot(map), "{context}: .ot bytes changed");
     }
+    same_as_naive(&file, context);
     file
+}
+
+/// Reads `file` with the reader and with the naive reference and checks that both give the
+/// same map: voxels, node counts, native and (within 16 levels) `.ot` bytes. Returns the map.
+fn same_as_naive(file: &[u8], context: &str) -> OccupancyMap {
+    let (fast, meta) = OccupancyMap::read_native(file)
+        .unwrap_or_else(|e| panic!("{context}: the reader refuses the file: {e}"));
+    let (naive, naive_meta) = read_native_naive(file)
+        .unwrap_or_else(|e| panic!("{context}: the naive reader refuses the file: {e}"));
+    assert_eq!(meta, naive_meta, "{context}");
+    assert_eq!(fast.depth(), naive.depth(), "{context}");
+    assert_eq!(
+        fast.count_differing_voxels(&naive),
+        Some(0),
+        "{context}: the readers' voxels differ"
+    );
+    let (a, b) = (fast.stats(), naive.stats());
+    assert_eq!(
+        (
+            a.nodes,
+            a.leaves,
+            a.occupied_leaves,
+            a.stored_inner_nodes,
+            a.stored_bricks
+        ),
+        (
+            b.nodes,
+            b.leaves,
+            b.occupied_leaves,
+            b.stored_inner_nodes,
+            b.stored_bricks
+        ),
+        "{context}: the readers' trees differ"
+    );
+    assert!(
+        native(&fast, meta) == native(&naive, meta),
+        "{context}: the readers' maps write different native bytes"
+    );
+    if fast.depth() == 16 {
+        assert!(
+            ot(&fast) == ot(&naive),
+            "{context}: the readers' maps write different .ot bytes"
+        );
+    }
+    fast
 }
 
 #[test]
@@ -151,11 +202,12 @@ fn grown_maps_round_trip() {
     round_trip(&map, "300 km from the origin");
 }
 
-/// The VLP-16 recording's map; prints sizes and times against `.ot` (not asserted).
-#[test]
-fn recording_map_round_trips() {
-    let graph =
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/velodyne_vlp16/scans.graph");
+/// A recording's map at 0.1 m, and its frame count.
+fn recording_map(name: &str) -> (OccupancyMap, u64) {
+    let graph = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../shared/data")
+        .join(name)
+        .join("scans.graph");
     let mut map = OccupancyMap::new(0.1).unwrap();
     let mut frames = 0u64;
     for frame in canopy_client::recording::open(&graph).unwrap() {
@@ -164,6 +216,21 @@ fn recording_map_round_trips() {
         map.insert_scan(&scan, InsertMode::fastest()).unwrap();
         frames += 1;
     }
+    (map, frames)
+}
+
+/// The Ouster recording's map (74 thousand bricks), read by both readers.
+#[test]
+fn ouster_map_round_trips() {
+    let (map, _) = recording_map("ouster_os1_128");
+    assert!(map.stats().stored_bricks > 50_000, "{:?}", map.stats());
+    round_trip(&map, "Ouster");
+}
+
+/// The VLP-16 recording's map; prints sizes and times against `.ot` (not asserted).
+#[test]
+fn recording_map_round_trips() {
+    let (map, frames) = recording_map("velodyne_vlp16");
     let meta = NativeMeta {
         map_version: frames,
         frames,
@@ -518,4 +585,314 @@ fn resealed_damage_never_panics() {
         }
     }
     assert!(read > 0 && refused > 0, "{read} read, {refused} refused");
+}
+
+/// Swaps the records `[a, b)` and `[b, c)` of a file and reseals the block at `block`.
+fn swapped(file: &[u8], (a, b, c): (usize, usize, usize), block: usize) -> Vec<u8> {
+    let mut out = file.to_vec();
+    out[a..c].copy_from_slice(&[&file[b..c], &file[a..b]].concat());
+    reseal_block(&mut out, block);
+    out
+}
+
+/// Bytes of the brick record at `at` (76 fixed bytes and its values).
+fn brick_len(file: &[u8], at: usize) -> usize {
+    let known: u32 = (0..8)
+        .map(|z| {
+            let w = u64::from_le_bytes(file[at + 12 + 8 * z..at + 20 + 8 * z].try_into().unwrap());
+            w.count_ones()
+        })
+        .sum();
+    76 + 4 * known as usize
+}
+
+/// Records out of the tree's depth-first order: the reader refuses them at the offset of
+/// the first record out of place (its bottom-up build depends on the order), while the naive
+/// reference, which places records one at a time, reads the same map as from the file in
+/// order. So the order check is what stands between a shuffled file and a wrong map.
+#[test]
+fn records_out_of_order_are_refused() {
+    let file = small_file();
+    let (map, _) = OccupancyMap::read_native(&file[..]).unwrap();
+    let brick_block_len = u32::from_le_bytes(file[84..88].try_into().unwrap()) as usize;
+    let leaf_block = 80 + 12 + brick_block_len;
+    let first = 88;
+    let second = first + brick_len(&file, first);
+    let third = second + brick_len(&file, second);
+    let leaf = leaf_block + 8;
+    for (what, bad, at) in [
+        (
+            "two bricks",
+            swapped(&file, (first, second, third), 80),
+            first + (third - second),
+        ),
+        (
+            "two leaves",
+            swapped(&file, (leaf, leaf + 20, leaf + 40), leaf_block),
+            leaf + 20,
+        ),
+    ] {
+        let (offset, text) = corrupt_at(&bad);
+        assert_eq!(offset as usize, at, "{what}: {text}");
+        assert!(text.contains("depth-first order"), "{what}: {text}");
+        let (naive, _) = read_native_naive(&bad[..]).unwrap();
+        assert_eq!(naive.count_differing_voxels(&map), Some(0), "{what}");
+    }
+}
+
+/// A tiny xorshift generator for the crafted files.
+struct Rng(u64);
+
+impl Rng {
+    fn below(&mut self, n: u64) -> u64 {
+        self.0 ^= self.0 << 13;
+        self.0 ^= self.0 >> 7;
+        self.0 ^= self.0 << 17;
+        self.0 % n
+    }
+}
+
+/// What a crafted file holds, in the tree's depth-first order.
+#[derive(Default)]
+struct Records {
+    /// Brick coordinate, known mask, values.
+    bricks: Vec<([i32; 3], [u64; 8], Vec<f32>)>,
+    /// Lowest voxel key, depth, value.
+    leaves: Vec<([i32; 3], u32, f32)>,
+}
+
+const DEPTH: u32 = 16;
+const BRICK_DEPTH: u32 = DEPTH - 3;
+
+/// Random records below the node at depth `t` whose lowest offset key (key + 2^15) is `u`:
+/// values from a few, so that uniform bricks and eight equal sibling leaves (which the
+/// writer would have pruned) are common.
+fn craft(rng: &mut Rng, t: u32, u: [i64; 3], out: &mut Records) {
+    const VALUES: [f32; 3] = [-1.25, 0.5, 2.0];
+    let key = u.map(|c| (c - (1 << (DEPTH - 1))) as i32);
+    let value = |rng: &mut Rng| VALUES[rng.below(3) as usize];
+    let pick = rng.below(10);
+    if t == BRICK_DEPTH {
+        match pick {
+            0..=1 => {}
+            2..=3 => out.leaves.push((key, t, value(rng))),
+            _ => {
+                let full = rng.below(3) == 0;
+                let known: [u64; 8] = std::array::from_fn(|_| {
+                    if full {
+                        u64::MAX
+                    } else {
+                        rng.0 ^= rng.0 << 13;
+                        rng.0 ^= rng.0 >> 7;
+                        rng.0 ^= rng.0 << 17;
+                        rng.0 & rng.0.rotate_left(23)
+                    }
+                });
+                let n = known.iter().map(|w| w.count_ones()).sum::<u32>();
+                if n == 0 {
+                    return;
+                }
+                let one = value(rng);
+                let values = (0..n)
+                    .map(|_| if full { one } else { value(rng) })
+                    .collect();
+                out.bricks.push((key.map(|c| c >> 3), known, values));
+            }
+        }
+        return;
+    }
+    match pick {
+        0..=1 => {}
+        2 => out.leaves.push((key, t, value(rng))),
+        3 => {
+            let v = value(rng);
+            spelled_out(rng, t, u, v, out);
+        }
+        _ => {
+            let half = 1i64 << (DEPTH - t - 1);
+            for i in 0..8 {
+                let c = [0, 1, 2].map(|a| u[a] + ((i >> a) & 1) as i64 * half);
+                craft(rng, t + 1, c, out);
+            }
+        }
+    }
+}
+
+/// The node at depth `t` with lowest offset key `u`, all of it `v`, written as its eight
+/// children (each a leaf, spelled out in turn, or a whole brick): what a leaf of depth `t`
+/// would be after pruning.
+fn spelled_out(rng: &mut Rng, t: u32, u: [i64; 3], v: f32, out: &mut Records) {
+    let half = 1i64 << (DEPTH - t - 1);
+    for i in 0..8 {
+        let c = [0, 1, 2].map(|a| u[a] + ((i >> a) & 1) as i64 * half);
+        let key = c.map(|c| (c - (1 << (DEPTH - 1))) as i32);
+        match (t + 1 == BRICK_DEPTH, rng.below(2)) {
+            (true, 0) => out
+                .bricks
+                .push((key.map(|c| c >> 3), [u64::MAX; 8], vec![v; 512])),
+            (false, 0) => spelled_out(rng, t + 1, c, v, out),
+            _ => out.leaves.push((key, t + 1, v)),
+        }
+    }
+}
+
+/// A native file of `records` with a valid header and checksums (blocks of 50 records).
+fn encode(records: &Records) -> Vec<u8> {
+    let model = SensorModel::default();
+    let mut h = Vec::new();
+    h.extend_from_slice(&NATIVE_MAGIC);
+    h.extend_from_slice(&NATIVE_VERSION.to_le_bytes());
+    h.extend_from_slice(&DEPTH.to_le_bytes());
+    h.extend_from_slice(&0.1f64.to_le_bytes());
+    h.extend_from_slice(&7u64.to_le_bytes());
+    h.extend_from_slice(&3u64.to_le_bytes());
+    h.extend_from_slice(&(records.bricks.len() as u64).to_le_bytes());
+    h.extend_from_slice(&(records.leaves.len() as u64).to_le_bytes());
+    for v in [
+        model.hit,
+        model.miss,
+        model.clamp_min,
+        model.clamp_max,
+        model.occupancy_threshold,
+    ] {
+        h.extend_from_slice(&v.to_bits().to_le_bytes());
+    }
+    h.extend_from_slice(&[0; 4]);
+    reseal_header(&mut h);
+    let mut blocks = |payloads: Vec<Vec<u8>>| {
+        for chunk in payloads.chunks(50) {
+            let at = h.len();
+            let body = chunk.concat();
+            h.extend_from_slice(&(chunk.len() as u32).to_le_bytes());
+            h.extend_from_slice(&(body.len() as u32).to_le_bytes());
+            h.extend_from_slice(&body);
+            h.extend_from_slice(&[0; 4]);
+            reseal_block(&mut h, at);
+        }
+    };
+    blocks(
+        records
+            .bricks
+            .iter()
+            .map(|(c, known, values)| {
+                let mut r = Vec::new();
+                c.iter().for_each(|v| r.extend_from_slice(&v.to_le_bytes()));
+                known
+                    .iter()
+                    .for_each(|w| r.extend_from_slice(&w.to_le_bytes()));
+                values
+                    .iter()
+                    .for_each(|v| r.extend_from_slice(&v.to_le_bytes()));
+                r
+            })
+            .collect(),
+    );
+    blocks(
+        records
+            .leaves
+            .iter()
+            .map(|(k, t, v)| {
+                let mut r = Vec::new();
+                k.iter().for_each(|c| r.extend_from_slice(&c.to_le_bytes()));
+                r.extend_from_slice(&t.to_le_bytes());
+                r.extend_from_slice(&v.to_le_bytes());
+                r
+            })
+            .collect(),
+    );
+    h
+}
+
+/// Crafted files in the depth-first order but not canonical (uniform bricks, eight equal
+/// sibling leaves, pruned nodes up several levels): both readers prune them to the same
+/// map. Some of the subtrees sit at the tree's corners, some in the middle.
+#[test]
+fn crafted_files_read_as_the_naive_reader_reads_them() {
+    let mut rng = Rng(0x2545_f491_4f6c_dd1d);
+    let (mut pruned, mut leaves, mut bricks) = (0, 0, 0);
+    for case in 0..300 {
+        let mut records = Records::default();
+        // One or two subtrees 1 to 3 levels above the bricks, in increasing order.
+        let top = BRICK_DEPTH - 1 - rng.below(3) as u32;
+        let edge = 1i64 << (DEPTH - top);
+        let cells = 1i64 << top;
+        let mut starts: Vec<i64> = (0..1 + rng.below(2))
+            .map(|_| match rng.below(3) {
+                0 => 0,
+                1 => cells - 1,
+                _ => rng.below(cells as u64) as i64,
+            })
+            .collect();
+        starts.sort_unstable();
+        starts.dedup();
+        for s in starts {
+            // The same cell on every axis, so that the cells' order is their depth-first one.
+            craft(&mut rng, top, [s * edge; 3], &mut records);
+        }
+        let file = encode(&records);
+        let map = same_as_naive(&file, &format!("crafted file {case}"));
+        if native(
+            &map,
+            NativeMeta {
+                map_version: 7,
+                frames: 3,
+            },
+        ) != file
+        {
+            pruned += 1;
+        }
+        leaves += records.leaves.len();
+        bricks += records.bricks.len();
+    }
+    assert!(
+        pruned > 50 && leaves > 1000 && bricks > 1000,
+        "{pruned} files pruned, {leaves} leaves, {bricks} bricks"
+    );
+}
+
+#[derive(Debug, Clone)]
+struct Fill {
+    lo: [i32; 3],
+    size: [i32; 3],
+    value: f32,
+}
+
+fn fill() -> impl Strategy<Value = Fill> {
+    (
+        prop::array::uniform3(-40i32..40),
+        prop::array::uniform3(1i32..40),
+        prop_oneof![
+            Just(-2.0f32),
+            Just(-0.4),
+            Just(0.85),
+            Just(3.5),
+            -3.0f32..4.0
+        ],
+    )
+        .prop_map(|(lo, size, value)| Fill { lo, size, value })
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(40))]
+
+    /// Random maps (fills of a few values, so that bricks and nodes prune; rays; sometimes
+    /// grown to 17 levels or more by a fill far out) round-trip, and both readers read the
+    /// same map from their files.
+    #[test]
+    fn random_maps_read_as_the_naive_reader_reads_them(
+        fills in prop::collection::vec(fill(), 1..10),
+        rays in prop::collection::vec(prop::array::uniform3(-6.0f32..6.0), 0..200),
+        far in prop_oneof![Just(None), (1i32..400).prop_map(|k| Some(k * 1000))],
+    ) {
+        let mut map = OccupancyMap::new(0.1).unwrap();
+        for f in &fills {
+            let hi = std::array::from_fn(|i| f.lo[i] + f.size[i] - 1);
+            map.fill_keys(f.lo, hi, f.value).unwrap();
+        }
+        insert(&mut map, &rays, [0.3, -0.2, 0.1], None).unwrap();
+        if let Some(k) = far {
+            map.fill_keys([k, -k, 5], [k + 9, -k + 9, 20], -1.0).unwrap();
+        }
+        round_trip(&map, &format!("{} fills, {} rays, far {far:?}", fills.len(), rays.len()));
+    }
 }
