@@ -7,7 +7,7 @@
 //! 10 occupied leaf, 11 has children; child i in bits 2(i mod 4) and 2(i mod 4)+1 of byte
 //! i/4).
 
-use std::io::{self, BufRead, BufReader, Read, Write};
+use std::io::{self, BufRead, BufReader, BufWriter, Read, Write};
 
 use super::key::{half_span, Key, OCTOMAP_DEPTH};
 use super::query::{child_offset, NodeRef};
@@ -229,45 +229,56 @@ impl OccupancyMap {
 
     /// Writes the map as an OctoMap `.ot` file (lossless).
     ///
+    /// The header's node count comes before the body, so the tree is walked twice: once to
+    /// count, once to write through a 64 KiB buffer. The body is never held whole.
+    ///
     /// Errors: a map grown past 16 levels ([`FileError::TooDeep`]), or the writer's.
     pub fn write_ot(&self, mut w: impl Write) -> Result<(), FileError> {
         self.check_writable()?;
-        let mut body = Vec::new();
+        let root = (self.store.root != Slot::Empty).then_some(NodeRef::Slot(self.store.root));
         let mut count = 0u64;
-        if self.store.root != Slot::Empty {
-            write_ot_node(
-                &self.store,
-                NodeRef::Slot(self.store.root),
-                &mut body,
-                &mut count,
-            );
+        if let Some(root) = root {
+            write_ot_node(&self.store, root, &mut io::sink(), &mut count).map_err(io_err)?;
         }
         w.write_all(header_text(OT_MAGIC, count, self.resolution_m()).as_bytes())
-            .and_then(|()| w.write_all(&body))
-            .and_then(|()| w.flush())
-            .map_err(io_err)
+            .map_err(io_err)?;
+        let mut out = BufWriter::with_capacity(WRITE_BUFFER_BYTES, &mut w);
+        if let Some(root) = root {
+            write_ot_node(&self.store, root, &mut out, &mut 0).map_err(io_err)?;
+        }
+        out.flush().map_err(io_err)?;
+        drop(out);
+        w.flush().map_err(io_err)
     }
 
     /// Writes the map as an OctoMap `.bt` file: every leaf reduced to free or occupied,
     /// then pruned the way OctoMap's `writeBinary` prunes (see `ml_cutoff` in this file).
+    /// Like [`Self::write_ot`], it counts the nodes in a first walk and streams the body in
+    /// a second.
     pub fn write_bt(&self, mut w: impl Write) -> Result<(), FileError> {
         self.check_writable()?;
-        let mut body = Vec::new();
+        let root = (self.store.root != Slot::Empty).then_some(NodeRef::Slot(self.store.root));
+        let ctx = BtWriter {
+            store: &self.store,
+            model: &self.model,
+            cutoff: root.map_or(0, |_| ml_cutoff(&self.store, &self.model)),
+        };
+        // The root is not written as a node of its own, but counts as one.
         let mut count = 0u64;
-        if self.store.root != Slot::Empty {
-            let cutoff = ml_cutoff(&self.store, &self.model);
-            let ctx = BtWriter {
-                store: &self.store,
-                model: &self.model,
-                cutoff,
-            };
+        if let Some(root) = root {
             count = 1;
-            ctx.node(NodeRef::Slot(self.store.root), 0, &mut body, &mut count);
+            ctx.node(root, 0, &mut io::sink(), &mut count)
+                .map_err(io_err)?;
         }
         w.write_all(header_text(BT_MAGIC, count, self.resolution_m()).as_bytes())
-            .and_then(|()| w.write_all(&body))
-            .and_then(|()| w.flush())
-            .map_err(io_err)
+            .map_err(io_err)?;
+        let mut out = BufWriter::with_capacity(WRITE_BUFFER_BYTES, &mut w);
+        if let Some(root) = root {
+            ctx.node(root, 0, &mut out, &mut 0).map_err(io_err)?;
+        }
+        out.flush().map_err(io_err)?;
+        drop(out);
+        w.flush().map_err(io_err)
     }
 
     /// Reads an OctoMap `.ot` file (an `OcTree`) into a map with the default sensor model.
@@ -349,23 +360,26 @@ fn new_map(header: &Header, model: SensorModel, offset: u64) -> Result<Occupancy
     })
 }
 
-fn write_ot_node(store: &Octree, node: NodeRef, out: &mut Vec<u8>, count: &mut u64) {
+/// The buffer the `.ot` and `.bt` writers stream their bodies through.
+const WRITE_BUFFER_BYTES: usize = 1 << 16;
+
+/// Writes a node and its subtree in pre-order, counting the nodes.
+fn write_ot_node(
+    store: &Octree,
+    node: NodeRef,
+    out: &mut impl Write,
+    count: &mut u64,
+) -> io::Result<()> {
     *count += 1;
-    let value = store.node_summary(node).max;
-    out.extend_from_slice(&value.to_le_bytes());
-    match store.node_children(node) {
-        None => out.push(0),
-        Some(children) => {
-            let mut mask = 0u8;
-            for (i, c) in children.iter().enumerate() {
-                mask |= u8::from(c.is_some()) << i;
-            }
-            out.push(mask);
-            for c in children.iter().flatten() {
-                write_ot_node(store, *c, out, count);
-            }
-        }
+    let value = store.node_summary(node).max.to_le_bytes();
+    // A leaf has no children: mask 0.
+    let children = store.node_children(node).unwrap_or([None; 8]);
+    let mask = (0..8).fold(0u8, |m, i| m | u8::from(children[i].is_some()) << i);
+    out.write_all(&[value[0], value[1], value[2], value[3], mask])?;
+    for c in children.iter().flatten() {
+        write_ot_node(store, *c, out, count)?;
     }
+    Ok(())
 }
 
 /// Max-likelihood reduction of a subtree: `Some(occupied)` when all of it is known and on
@@ -419,7 +433,7 @@ struct BtWriter<'a> {
 
 impl BtWriter<'_> {
     /// Writes the child bytes of `node` (which has children in the ML tree), then recurses.
-    fn node(&self, node: NodeRef, t: u32, out: &mut Vec<u8>, count: &mut u64) {
+    fn node(&self, node: NodeRef, t: u32, out: &mut impl Write, count: &mut u64) -> io::Result<()> {
         let children = self.store.node_children(node).unwrap_or([None; 8]);
         let mut bytes = [0u8; 2];
         let mut inner = [None; 8];
@@ -443,10 +457,11 @@ impl BtWriter<'_> {
             };
             bytes[i / 4] |= bits << (2 * (i % 4));
         }
-        out.extend_from_slice(&bytes);
+        out.write_all(&bytes)?;
         for c in inner.iter().flatten() {
-            self.node(*c, t + 1, out, count);
+            self.node(*c, t + 1, out, count)?;
         }
+        Ok(())
     }
 }
 
