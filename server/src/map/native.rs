@@ -213,6 +213,10 @@ impl OccupancyMap {
     /// with its depth, resolution and sensor model, and the [`NativeMeta`] it was written
     /// with. The file must be the whole stream: bytes after its end are an error.
     ///
+    /// Besides the map and one block (at most [`MAX_BLOCK_BYTES`]), reading holds a list of
+    /// the records' places in the tree (32 bytes per brick, 16 per leaf) until the tree is
+    /// built from it.
+    ///
     /// Errors: [`FileError::BadHeader`] for a wrong magic (at byte 0), a format version
     /// this build does not read (at byte 8) or an invalid header field;
     /// [`FileError::Truncated`] for a short file; [`FileError::Corrupt`] for a checksum
@@ -335,10 +339,10 @@ pub(super) fn read_with<P: Place>(r: impl Read) -> Result<(OccupancyMap, NativeM
     let mut buf = Vec::new();
     let mut place = P::new(std::mem::replace(&mut map.store, Octree::new(depth)), model);
     read_blocks(&mut r, &mut buf, bricks, &BRICKS, |block| {
-        parse_bricks(block, depth, |rec| place.brick(rec))
+        block.bricks(depth, &mut place)
     })?;
     read_blocks(&mut r, &mut buf, leaves, &LEAVES, |block| {
-        parse_leaves(block, depth, |rec| place.leaf(rec))
+        block.leaves(depth, &mut place)
     })?;
     r.end()?;
     map.store = place.finish();
@@ -570,124 +574,120 @@ fn checksum_error(at: u64, end: u64, what: &str, stored: u32, computed: u32) -> 
     }
 }
 
-/// Checks the fields of one block's brick records and hands each to `place`.
-fn parse_bricks(
-    block: Payload<'_>,
-    depth: u32,
-    mut place: impl FnMut(BrickRecord) -> Result<(), FileError>,
-) -> Result<(), FileError> {
-    let Payload { bytes, records, at } = block;
-    // Brick coordinates lie in [-lim, lim).
-    let lim = half_span(depth) >> BRICK_SHIFT;
-    let corrupt = |offset: u64, reason: String| FileError::Corrupt { offset, reason };
-    let mut p = 0usize;
-    for _ in 0..records {
-        let rec = at + p as u64;
-        let Some(fixed) = bytes.get(p..p + BRICK_FIXED_BYTES) else {
-            return Err(corrupt(rec, "a brick record runs past its block".into()));
-        };
-        let coord: Key = [0, 1, 2].map(|a| u32_at(fixed, 4 * a) as i32);
-        let known: [u64; 8] = std::array::from_fn(|z| u64_at(fixed, 12 + 8 * z));
-        if coord
-            .iter()
-            .any(|&c| i64::from(c) < -lim || i64::from(c) >= lim)
-        {
-            return Err(corrupt(
-                rec,
-                format!("brick {coord:?} lies outside a {depth}-level tree"),
-            ));
+impl Payload<'_> {
+    /// Checks the fields of the block's brick records (of a `depth`-level tree) and hands each
+    /// to `place`.
+    fn bricks(self, depth: u32, place: &mut impl Place) -> Result<(), FileError> {
+        let Payload { bytes, records, at } = self;
+        // Brick coordinates lie in [-lim, lim).
+        let lim = half_span(depth) >> BRICK_SHIFT;
+        let corrupt = |offset: u64, reason: String| FileError::Corrupt { offset, reason };
+        let mut p = 0usize;
+        for _ in 0..records {
+            let rec = at + p as u64;
+            let Some(fixed) = bytes.get(p..p + BRICK_FIXED_BYTES) else {
+                return Err(corrupt(rec, "a brick record runs past its block".into()));
+            };
+            let coord: Key = [0, 1, 2].map(|a| u32_at(fixed, 4 * a) as i32);
+            let known: [u64; 8] = std::array::from_fn(|z| u64_at(fixed, 12 + 8 * z));
+            if coord
+                .iter()
+                .any(|&c| i64::from(c) < -lim || i64::from(c) >= lim)
+            {
+                return Err(corrupt(
+                    rec,
+                    format!("brick {coord:?} lies outside a {depth}-level tree"),
+                ));
+            }
+            let k = known.iter().map(|w| w.count_ones() as usize).sum::<usize>();
+            if k == 0 {
+                return Err(corrupt(rec + 12, "a brick with no known voxel".into()));
+            }
+            let start = p + BRICK_FIXED_BYTES;
+            let Some(raw) = bytes.get(start..start + 4 * k) else {
+                return Err(corrupt(rec, "a brick record runs past its block".into()));
+            };
+            let values: Vec<f32> = raw
+                .as_chunks::<4>()
+                .0
+                .iter()
+                .map(|&c| f32::from_le_bytes(c))
+                .collect();
+            let Some(extremes) = extremes(&values) else {
+                let i = values.iter().position(|v| !v.is_finite()).unwrap_or(0);
+                return Err(corrupt(
+                    at + (start + 4 * i) as u64,
+                    format!("log-odds {} is not finite", values[i]),
+                ));
+            };
+            place.brick(BrickRecord {
+                at: rec,
+                coord,
+                known,
+                values,
+                extremes,
+            })?;
+            p = start + 4 * k;
         }
-        let k = known.iter().map(|w| w.count_ones() as usize).sum::<usize>();
-        if k == 0 {
-            return Err(corrupt(rec + 12, "a brick with no known voxel".into()));
+        if p != bytes.len() {
+            return Err(FileError::Corrupt {
+                offset: at + p as u64,
+                reason: format!("{} bytes after the block's last brick", bytes.len() - p),
+            });
         }
-        let start = p + BRICK_FIXED_BYTES;
-        let Some(raw) = bytes.get(start..start + 4 * k) else {
-            return Err(corrupt(rec, "a brick record runs past its block".into()));
-        };
-        let values: Vec<f32> = raw
-            .as_chunks::<4>()
-            .0
-            .iter()
-            .map(|&c| f32::from_le_bytes(c))
-            .collect();
-        let Some(extremes) = extremes(&values) else {
-            let i = values.iter().position(|v| !v.is_finite()).unwrap_or(0);
-            return Err(corrupt(
-                at + (start + 4 * i) as u64,
-                format!("log-odds {} is not finite", values[i]),
-            ));
-        };
-        place(BrickRecord {
-            at: rec,
-            coord,
-            known,
-            values,
-            extremes,
-        })?;
-        p = start + 4 * k;
+        Ok(())
     }
-    if p != bytes.len() {
-        return Err(FileError::Corrupt {
-            offset: at + p as u64,
-            reason: format!("{} bytes after the block's last brick", bytes.len() - p),
-        });
-    }
-    Ok(())
-}
 
-/// Checks the fields of one block's leaf records and hands each to `place`.
-fn parse_leaves(
-    block: Payload<'_>,
-    depth: u32,
-    mut place: impl FnMut(LeafRecord) -> Result<(), FileError>,
-) -> Result<(), FileError> {
-    let Payload { bytes, records, at } = block;
-    if bytes.len() != records as usize * LEAF_BYTES {
-        return Err(FileError::Corrupt {
-            offset: at,
-            reason: format!(
-                "a leaf block of {} bytes for {records} leaves of {LEAF_BYTES} bytes",
-                bytes.len()
-            ),
-        });
+    /// Checks the fields of the block's leaf records (of a `depth`-level tree) and hands each
+    /// to `place`.
+    fn leaves(self, depth: u32, place: &mut impl Place) -> Result<(), FileError> {
+        let Payload { bytes, records, at } = self;
+        if bytes.len() != records as usize * LEAF_BYTES {
+            return Err(FileError::Corrupt {
+                offset: at,
+                reason: format!(
+                    "a leaf block of {} bytes for {records} leaves of {LEAF_BYTES} bytes",
+                    bytes.len()
+                ),
+            });
+        }
+        let h = half_span(depth);
+        let bd = depth - BRICK_SHIFT;
+        let corrupt = |offset: u64, reason: String| FileError::Corrupt { offset, reason };
+        for (i, rec) in bytes.chunks_exact(LEAF_BYTES).enumerate() {
+            let off = at + (i * LEAF_BYTES) as u64;
+            let key: Key = [0, 1, 2].map(|a| u32_at(rec, 4 * a) as i32);
+            let t = u32_at(rec, 12);
+            let value = f32::from_bits(u32_at(rec, 16));
+            if t > bd {
+                return Err(corrupt(
+                    off + 12,
+                    format!("a pruned leaf at depth {t}, below brick level {bd}"),
+                ));
+            }
+            let edge = 1i64 << (depth - t);
+            let placed = key.iter().all(|&c| {
+                let u = i64::from(c) + h;
+                (0..2 * h).contains(&u) && u % edge == 0
+            });
+            if !placed {
+                return Err(corrupt(
+                    off,
+                    format!("key {key:?} is not the corner of a depth-{t} node of the tree"),
+                ));
+            }
+            if !value.is_finite() {
+                return Err(corrupt(off + 16, format!("log-odds {value} is not finite")));
+            }
+            place.leaf(LeafRecord {
+                at: off,
+                key,
+                depth: t,
+                value,
+            })?;
+        }
+        Ok(())
     }
-    let h = half_span(depth);
-    let bd = depth - BRICK_SHIFT;
-    let corrupt = |offset: u64, reason: String| FileError::Corrupt { offset, reason };
-    for (i, rec) in bytes.chunks_exact(LEAF_BYTES).enumerate() {
-        let off = at + (i * LEAF_BYTES) as u64;
-        let key: Key = [0, 1, 2].map(|a| u32_at(rec, 4 * a) as i32);
-        let t = u32_at(rec, 12);
-        let value = f32::from_bits(u32_at(rec, 16));
-        if t > bd {
-            return Err(corrupt(
-                off + 12,
-                format!("a pruned leaf at depth {t}, below brick level {bd}"),
-            ));
-        }
-        let edge = 1i64 << (depth - t);
-        let placed = key.iter().all(|&c| {
-            let u = i64::from(c) + h;
-            (0..2 * h).contains(&u) && u % edge == 0
-        });
-        if !placed {
-            return Err(corrupt(
-                off,
-                format!("key {key:?} is not the corner of a depth-{t} node of the tree"),
-            ));
-        }
-        if !value.is_finite() {
-            return Err(corrupt(off + 16, format!("log-odds {value} is not finite")));
-        }
-        place(LeafRecord {
-            at: off,
-            key,
-            depth: t,
-            value,
-        })?;
-    }
-    Ok(())
 }
 
 /// The reader's builder. The writer lists bricks and leaves each in the tree's depth-first
