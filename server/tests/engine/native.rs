@@ -850,6 +850,23 @@ fn crafted_files_read_as_the_naive_reader_reads_them() {
     );
 }
 
+/// A root that is one leaf, written as such or as its eight children (which prune into it).
+#[test]
+fn a_root_leaf_reads_as_the_naive_reader_reads_it() {
+    let h = 1i32 << (DEPTH - 1);
+    let mut root = Records::default();
+    root.leaves.push(([-h; 3], 0, -1.25));
+    let mut children = Records::default();
+    for i in 0..8 {
+        let key = [0, 1, 2].map(|a| -h + ((i >> a) & 1) * h);
+        children.leaves.push((key, 1, -1.25));
+    }
+    let a = same_as_naive(&encode(&root), "a root leaf");
+    let b = same_as_naive(&encode(&children), "eight equal leaves under the root");
+    assert_eq!(a.count_differing_voxels(&b), Some(0));
+    assert_eq!((a.stats().nodes, b.stats().nodes), (1, 1));
+}
+
 #[derive(Debug, Clone)]
 struct Fill {
     lo: [i32; 3],
