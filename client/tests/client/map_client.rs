@@ -1007,6 +1007,19 @@ async fn ingest_resends_the_unacknowledged_frames_to_the_next_server() {
     }
 }
 
+/// Ingests 20 frames through `client`, which must be refused: the error and the sequences
+/// acknowledged before it.
+async fn ingest_until_refused(client: &MapClient) -> (ClientError, Vec<u64>) {
+    let mut seen = Vec::new();
+    let err = client
+        .ingest(ok_frames(frames(20, 2)), &IngestOptions::default(), |ack| {
+            seen.push(ack.sequence)
+        })
+        .await
+        .unwrap_err();
+    (err, seen)
+}
+
 #[tokio::test]
 async fn ingest_reports_no_frame_acknowledged_that_no_server_acknowledged() {
     let first = state(|s| s.unavailable_after_acks = Some(2));
@@ -1015,13 +1028,7 @@ async fn ingest_reports_no_frame_acknowledged_that_no_server_acknowledged() {
     let client = MapClient::connect_any(&urls, &ConnectOptions::default())
         .await
         .unwrap();
-    let mut seen = Vec::new();
-    let err = client
-        .ingest(ok_frames(frames(20, 2)), &IngestOptions::default(), |ack| {
-            seen.push(ack.sequence)
-        })
-        .await
-        .unwrap_err();
+    let (err, seen) = ingest_until_refused(&client).await;
     // 0-1 on the first, 2-4 on the second; after the second's ack the first is tried
     // again, and refuses at once (its ack budget is spent), which ends the call.
     assert_eq!(err.code(), Some(tonic::Code::Unavailable), "{err}");
@@ -1033,13 +1040,7 @@ async fn ingest_reports_no_frame_acknowledged_that_no_server_acknowledged() {
     let client = MapClient::connect(&serve(only.clone()).await)
         .await
         .unwrap();
-    let mut seen = Vec::new();
-    let err = client
-        .ingest(ok_frames(frames(20, 2)), &IngestOptions::default(), |ack| {
-            seen.push(ack.sequence)
-        })
-        .await
-        .unwrap_err();
+    let (err, seen) = ingest_until_refused(&client).await;
     assert_eq!(err.code(), Some(tonic::Code::Unavailable), "{err}");
     assert_eq!(seen, [0, 1]);
 }

@@ -113,28 +113,19 @@ pub struct Delivered {
 }
 
 /// A connection to one map's log; clones share it.
-#[derive(Clone)]
+#[derive(Clone, Debug)]
 pub struct Log {
     js: Context,
     stream_name: String,
     subject: String,
-    blobs: object_store::ObjectStore,
-    snapshots: object_store::ObjectStore,
+    blobs: Opaque<object_store::ObjectStore>,
+    snapshots: Opaque<object_store::ObjectStore>,
     lease: kv::Store,
     /// This replica's name in blob names and the lease: random per process.
     id: String,
     blob_counter: Arc<AtomicU64>,
     /// Largest payload sent inline in a message.
     max_inline: usize,
-}
-
-impl std::fmt::Debug for Log {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Log")
-            .field("stream", &self.stream_name)
-            .field("replica", &self.id)
-            .finish_non_exhaustive()
-    }
 }
 
 impl Log {
@@ -208,8 +199,8 @@ impl Log {
             js,
             stream_name,
             subject,
-            blobs,
-            snapshots,
+            blobs: Opaque(blobs),
+            snapshots: Opaque(snapshots),
             lease,
             id: replica_id(),
             blob_counter: Arc::default(),
@@ -320,23 +311,13 @@ impl Log {
             .map_err(|e| nats("follow the stream")(&e))?;
         Ok(Follower {
             log: self.clone(),
-            messages,
+            messages: Opaque(messages),
             next: from.max(1),
         })
     }
 
     async fn read_blob(&self, name: &str) -> Result<Vec<u8>, LogError> {
-        let mut object = self
-            .blobs
-            .get(name)
-            .await
-            .map_err(|e| nats("read a large record")(&e))?;
-        let mut bytes = Vec::new();
-        object
-            .read_to_end(&mut bytes)
-            .await
-            .map_err(|e| nats("read a large record")(&e))?;
-        Ok(bytes)
+        read_object(&self.blobs, name, "read a large record").await
     }
 
     /// Deletes a blob whose message was purged.
@@ -377,16 +358,8 @@ impl Log {
         let Some(&sequence) = self.snapshot_sequences().await?.last() else {
             return Ok(None);
         };
-        let mut object = self
-            .snapshots
-            .get(snapshot_name(sequence))
-            .await
-            .map_err(|e| nats("read a snapshot")(&e))?;
-        let mut bytes = Vec::new();
-        object
-            .read_to_end(&mut bytes)
-            .await
-            .map_err(|e| nats("read a snapshot")(&e))?;
+        let bytes =
+            read_object(&self.snapshots, &snapshot_name(sequence), "read a snapshot").await?;
         Ok(Some(Snapshot { sequence, bytes }))
     }
 
@@ -470,18 +443,33 @@ impl PendingAck {
 }
 
 /// The stream's messages in order ([`Log::follow`]).
+#[derive(Debug)]
 pub struct Follower {
     log: Log,
-    messages: consumer::pull::Ordered,
+    messages: Opaque<consumer::pull::Ordered>,
     next: u64,
 }
 
-impl std::fmt::Debug for Follower {
+/// A field whose type has no `Debug`: shown as `..`.
+#[derive(Clone)]
+struct Opaque<T>(T);
+
+impl<T> std::ops::Deref for Opaque<T> {
+    type Target = T;
+    fn deref(&self) -> &T {
+        &self.0
+    }
+}
+
+impl<T> std::ops::DerefMut for Opaque<T> {
+    fn deref_mut(&mut self) -> &mut T {
+        &mut self.0
+    }
+}
+
+impl<T> std::fmt::Debug for Opaque<T> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Follower")
-            .field("log", &self.log)
-            .field("next", &self.next)
-            .finish_non_exhaustive()
+        f.write_str("..")
     }
 }
 
@@ -576,6 +564,21 @@ async fn object_bucket(
     })
     .await
     .map_err(|e| nats("create an object store bucket")(&e))
+}
+
+/// The whole object `name` of `store`.
+async fn read_object(
+    store: &object_store::ObjectStore,
+    name: &str,
+    what: &'static str,
+) -> Result<Vec<u8>, LogError> {
+    let mut object = store.get(name).await.map_err(|e| nats(what)(&e))?;
+    let mut bytes = Vec::new();
+    object
+        .read_to_end(&mut bytes)
+        .await
+        .map_err(|e| nats(what)(&e))?;
+    Ok(bytes)
 }
 
 fn snapshot_name(sequence: u64) -> String {

@@ -158,6 +158,21 @@ impl MapServer {
     }
 }
 
+impl MapServer {
+    /// The map's description now (with the replica's place in the log, for a replica).
+    pub(super) async fn info(&self) -> Result<pb::MapInfo, Status> {
+        let server = self.clone();
+        blocking(move || {
+            let shared = server.lock.read();
+            let stats = shared.stats(&server.metrics);
+            let mut info = convert::map_info(&stats, shared.frames_ingested, shared.version);
+            info.replication = server.replication.as_ref().map(|r| r.info(shared.version));
+            Ok(info)
+        })
+        .await
+    }
+}
+
 /// Refuses a batch over `max` items with `ResourceExhausted` naming the field and limit.
 fn check_batch(field: &str, n: usize, max: usize) -> Result<(), Status> {
     if n > max {
@@ -277,15 +292,7 @@ impl MapService for MapServer {
         let wait = version_wait(request.metadata());
         let pb::GetMapInfoRequest { min_map_version } = request.into_inner();
         self.lock.reach(min_map_version, wait).await?;
-        let server = self.clone();
-        blocking(move || {
-            let shared = server.lock.read();
-            let stats = shared.stats(&server.metrics);
-            let mut info = convert::map_info(&stats, shared.frames_ingested, shared.version);
-            info.replication = server.replication.as_ref().map(|r| r.info(shared.version));
-            Ok(Response::new(info))
-        })
-        .await
+        self.info().await.map(Response::new)
     }
 
     type StreamLeavesStream = BoxStream<pb::LeafBatch>;

@@ -479,6 +479,10 @@ async fn watch_lag(
         if metrics.ready.load(Ordering::Relaxed) == 0 {
             return;
         }
+        // The follower learns the stream's end only from the messages it takes; ask.
+        if let Ok(last) = r.log.last_sequence().await {
+            r.saw_last(last);
+        }
         let lag = r.info(lock.version()).lag;
         let now = if serving {
             lag <= FAR_BEHIND

@@ -82,6 +82,11 @@ impl Replication {
         }
     }
 
+    /// The stream is known to hold messages up to `last`.
+    pub(crate) fn saw_last(&self, last: u64) {
+        self.last_known.fetch_max(last, Relaxed);
+    }
+
     fn keep_counts(&self, sequence: u64, stats: &InsertStats, apply_time: Duration) {
         let mut counts = lock(&self.counts);
         counts.insert(
@@ -270,15 +275,7 @@ impl MapServer {
             .await
             .map_err(|e| unavailable("change not acknowledged by JetStream", &e))?;
         self.reach_applied(version).await?;
-        let server = self.clone();
-        blocking(move || {
-            let shared = server.lock.read();
-            let stats = shared.stats(&server.metrics);
-            let mut info = convert::map_info(&stats, shared.frames_ingested, shared.version);
-            info.replication = server.replication.as_ref().map(|r| r.info(shared.version));
-            Ok(info)
-        })
-        .await
+        self.info().await
     }
 
     /// Applies one message of the log at its sequence. Blocking.
@@ -366,7 +363,7 @@ pub(crate) async fn follow(server: MapServer, r: Arc<Replication>) {
                 Ok(None) => break,
                 Err(_) => match r.log.last_sequence().await {
                     Ok(last) if last > server.lock.version() => {
-                        r.last_known.fetch_max(last, Relaxed);
+                        r.saw_last(last);
                         tracing::info!(last, "the log's consumer went quiet; following again");
                         break;
                     }
@@ -375,7 +372,7 @@ pub(crate) async fn follow(server: MapServer, r: Arc<Replication>) {
             };
             match item {
                 Ok(d) => {
-                    r.last_known.fetch_max(d.sequence + d.pending, Relaxed);
+                    r.saw_last(d.sequence + d.pending);
                     let (s, r2) = (server.clone(), Arc::clone(&r));
                     let applied = blocking(move || {
                         s.apply_logged(&r2, d);

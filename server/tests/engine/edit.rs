@@ -7,17 +7,20 @@ use proptest::prelude::*;
 
 use super::voxels;
 
+/// A box of voxel keys set to one value.
 #[derive(Debug, Clone)]
-struct Fill {
-    lo: [i32; 3],
-    size: [i32; 3],
-    value: f32,
+pub(crate) struct Fill {
+    pub(crate) lo: [i32; 3],
+    pub(crate) size: [i32; 3],
+    pub(crate) value: f32,
 }
 
-fn fill() -> impl Strategy<Value = Fill> {
+/// Fills starting within `extent` voxels of the origin, at most `max_size` on a side, of a
+/// few values (so that bricks and nodes prune) or any.
+pub(crate) fn fill_in(extent: i32, max_size: i32) -> impl Strategy<Value = Fill> {
     (
-        prop::array::uniform3(-24i32..24),
-        prop::array::uniform3(1i32..20),
+        prop::array::uniform3(-extent..extent),
+        prop::array::uniform3(1i32..max_size),
         prop_oneof![
             Just(-2.0f32),
             Just(-0.4),
@@ -35,7 +38,7 @@ proptest! {
     #![proptest_config(ProptestConfig::with_cases(48))]
 
     #[test]
-    fn fills_match_a_voxel_reference(fills in prop::collection::vec(fill(), 1..8),
+    fn fills_match_a_voxel_reference(fills in prop::collection::vec(fill_in(24, 20), 1..8),
                                      boxes in prop::collection::vec((prop::array::uniform3(-30i64..30), prop::array::uniform3(0i64..24)), 16)) {
         let mut map = OccupancyMap::new(0.1).unwrap();
         let mut reference = ReferenceMap::new(0.1).unwrap();

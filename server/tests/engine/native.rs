@@ -15,6 +15,7 @@ use canopy_server::map::{
 };
 use proptest::prelude::*;
 
+use super::edit::fill_in;
 use super::{dense_scene, insert, small_map};
 
 fn native(map: &OccupancyMap, meta: NativeMeta) -> Vec<u8> {
@@ -867,28 +868,6 @@ fn a_root_leaf_reads_as_the_naive_reader_reads_it() {
     assert_eq!((a.stats().nodes, b.stats().nodes), (1, 1));
 }
 
-#[derive(Debug, Clone)]
-struct Fill {
-    lo: [i32; 3],
-    size: [i32; 3],
-    value: f32,
-}
-
-fn fill() -> impl Strategy<Value = Fill> {
-    (
-        prop::array::uniform3(-40i32..40),
-        prop::array::uniform3(1i32..40),
-        prop_oneof![
-            Just(-2.0f32),
-            Just(-0.4),
-            Just(0.85),
-            Just(3.5),
-            -3.0f32..4.0
-        ],
-    )
-        .prop_map(|(lo, size, value)| Fill { lo, size, value })
-}
-
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(40))]
 
@@ -897,7 +876,7 @@ proptest! {
     /// same map from their files.
     #[test]
     fn random_maps_read_as_the_naive_reader_reads_them(
-        fills in prop::collection::vec(fill(), 1..10),
+        fills in prop::collection::vec(fill_in(40, 40), 1..10),
         rays in prop::collection::vec(prop::array::uniform3(-6.0f32..6.0), 0..200),
         far in prop_oneof![Just(None), (1i32..400).prop_map(|k| Some(k * 1000))],
     ) {

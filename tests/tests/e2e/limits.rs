@@ -10,7 +10,7 @@ use tonic::Code;
 
 use crate::service::{
     expect_status, first_if_accepted, ingest, on_server, open_ingest, query_boxes, until_accepted,
-    v3, world_frame,
+    v3, whole_map, world_frame,
 };
 
 fn a_box() -> pb::Box {
@@ -173,13 +173,8 @@ pub(crate) async fn expect_streams_refused(
     let e = client.stream_leaves(leaves).await.err();
     let needles = ["StreamLeaves", "limit (--max-streams)"];
     expect_status(e, Code::ResourceExhausted, &needles);
-    let format = pb::MapFormat::Bt.into();
     let e = client
-        .export_map(pb::ExportMapRequest {
-            window_centre_m: None,
-            format,
-            min_map_version: 0,
-        })
+        .export_map(whole_map(pb::MapFormat::Bt.into()))
         .await
         .err();
     let needles = ["ExportMap", "limit (--max-streams)"];

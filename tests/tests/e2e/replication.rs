@@ -12,12 +12,11 @@ use std::time::{Duration, Instant};
 use canopy_client::recording::{Frame, RecordingError};
 use canopy_client::{IngestOptions, MapClient, MapFormat};
 use canopy_proto::v1 as pb;
-use canopy_server::map::{OccupancyMap, Scan, ScanWalker};
 use canopy_server::replica::testing::Nats;
 use pb::map_service_client::MapServiceClient;
 use tonic::Code;
 
-use crate::crash::{connect, parts, stream_frame, Process};
+use crate::crash::{connect, engine_ot_of, parts, stream_frame, Process};
 use crate::service::bounded;
 
 /// A replica of map `map` on `nats`, with `extra` flags.
@@ -59,19 +58,7 @@ async fn ingest(client: &MapClient, sensor: &str, js: Vec<u64>) -> Vec<(u64, u64
 
 /// The engine fed the frames in map-version order, as `.ot` bytes.
 fn engine_ot(order: &BTreeMap<u64, u64>) -> Vec<u8> {
-    let all = parts();
-    let mut map = OccupancyMap::new(0.1).unwrap();
-    for &j in order.values() {
-        let f = stream_frame(&all, j);
-        let scan = Scan::sensor(f.points_sensor, f.pose.translation_m, f.pose.rotation_wxyz);
-        let u = ScanWalker::best()
-            .compute(map.grid(), &scan, &mut || {})
-            .unwrap();
-        map.apply_update(&u).unwrap();
-    }
-    let mut ot = Vec::new();
-    map.write_ot(&mut ot).unwrap();
-    ot
+    engine_ot_of(&parts(), order.values().copied())
 }
 
 /// Waits until the replica at `url` has applied `version`, then exports its map as `.ot`.

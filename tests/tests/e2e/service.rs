@@ -966,14 +966,7 @@ async fn bad_input_is_rejected_naming_the_field() {
             (7, "format: unknown MapFormat value 7"),
             (0, "format: MAP_FORMAT_UNSPECIFIED"),
         ] {
-            let e = bad
-                .export_map(pb::ExportMapRequest {
-                    window_centre_m: None,
-                    format,
-                    min_map_version: 0,
-                })
-                .await
-                .err();
+            let e = bad.export_map(whole_map(format)).await.err();
             expect_status(e, Code::InvalidArgument, &[needle]);
         }
         let e = bad
@@ -1256,4 +1249,13 @@ async fn shutdown_finishes_frames_in_flight() {
         server.task.await.unwrap().unwrap();
     })
     .await;
+}
+
+/// An `ExportMap` request for the whole map in `format` (a `MapFormat` value).
+pub(crate) fn whole_map(format: i32) -> pb::ExportMapRequest {
+    pb::ExportMapRequest {
+        format,
+        window_centre_m: None,
+        min_map_version: 0,
+    }
 }
