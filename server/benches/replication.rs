@@ -34,7 +34,7 @@
 
 mod common;
 
-use common::{median, Server};
+use common::{args, median, Server};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -63,34 +63,6 @@ const LAG_RATE_HZ: f64 = 2.5;
 const LAG_READERS: usize = 4;
 /// Snapshots in parts 1 and 2: none within the run (they are timed in part 3).
 const NO_SNAPSHOT_WITHIN_RUN: u64 = 1_000_000;
-
-struct Args {
-    quick: bool,
-    duration: Option<f64>,
-    only: Option<String>,
-    /// Overrides of the lag part's load (for diagnosis; the results file is then not
-    /// written).
-    writers: Option<usize>,
-    rate_hz: Option<f64>,
-    readers: Option<usize>,
-}
-
-fn args() -> Args {
-    let a: Vec<String> = std::env::args().collect();
-    let value = |name: &str| {
-        a.iter()
-            .position(|s| s == name)
-            .and_then(|i| a.get(i + 1).cloned())
-    };
-    Args {
-        quick: a.iter().any(|s| s == "--quick"),
-        duration: value("--duration").map(|s| s.parse().expect("--duration takes seconds")),
-        only: value("--only"),
-        writers: value("--writers").map(|s| s.parse().expect("--writers takes a count")),
-        rate_hz: value("--rate").map(|s| s.parse().expect("--rate takes Hz")),
-        readers: value("--readers").map(|s| s.parse().expect("--readers takes a count")),
-    }
-}
 
 fn data(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))

@@ -19,7 +19,7 @@
 
 mod common;
 
-use common::{median, Server};
+use common::{args, median, Args, Server};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -36,33 +36,6 @@ const INGEST_TARGET: f64 = 0.8;
 const QUERY_P99_TARGET: Duration = Duration::from_millis(10);
 /// Ack p99 target.
 const ACK_P99_TARGET: Duration = Duration::from_millis(100);
-
-struct Args {
-    quick: bool,
-    duration: Option<f64>,
-    only: Option<String>,
-    /// Overrides of the mixed load (for diagnosis; the results file is then not written).
-    writers: Option<usize>,
-    rate_hz: Option<f64>,
-    readers: Option<usize>,
-}
-
-fn args() -> Args {
-    let a: Vec<String> = std::env::args().collect();
-    let value = |name: &str| {
-        a.iter()
-            .position(|s| s == name)
-            .and_then(|i| a.get(i + 1).cloned())
-    };
-    Args {
-        quick: a.iter().any(|s| s == "--quick"),
-        duration: value("--duration").map(|s| s.parse().expect("--duration takes seconds")),
-        only: value("--only"),
-        writers: value("--writers").map(|s| s.parse().expect("--writers takes a count")),
-        rate_hz: value("--rate").map(|s| s.parse().expect("--rate takes Hz")),
-        readers: value("--readers").map(|s| s.parse().expect("--readers takes a count")),
-    }
-}
 
 fn recording_path() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/velodyne_vlp16/scans.graph")

@@ -6,6 +6,36 @@
 
 use canopy_server::service::{serve, ServiceConfig};
 
+/// The options of the benches that drive a load: `--quick`, `--duration S`, `--only PART`,
+/// and for diagnosis `--writers N --rate HZ --readers M` (overrides of the load; the
+/// results file is then not written).
+pub struct Args {
+    pub quick: bool,
+    pub duration: Option<f64>,
+    pub only: Option<String>,
+    pub writers: Option<usize>,
+    pub rate_hz: Option<f64>,
+    pub readers: Option<usize>,
+}
+
+/// [`Args`] from the command line.
+pub fn args() -> Args {
+    let a: Vec<String> = std::env::args().collect();
+    let value = |name: &str| {
+        a.iter()
+            .position(|s| s == name)
+            .and_then(|i| a.get(i + 1).cloned())
+    };
+    Args {
+        quick: a.iter().any(|s| s == "--quick"),
+        duration: value("--duration").map(|s| s.parse().expect("--duration takes seconds")),
+        only: value("--only"),
+        writers: value("--writers").map(|s| s.parse().expect("--writers takes a count")),
+        rate_hz: value("--rate").map(|s| s.parse().expect("--rate takes Hz")),
+        readers: value("--readers").map(|s| s.parse().expect("--readers takes a count")),
+    }
+}
+
 /// Median of the figures (NaN for none).
 pub fn median(v: &[f64]) -> f64 {
     let mut v = v.to_vec();
