@@ -511,8 +511,8 @@ fn half_the_cores() -> NonZeroUsize {
 }
 
 /// What map and planner calls get while the map is being recovered.
-const RECOVERING: &str = "the map is being recovered from the data directory: retry once \
-    grpc.health.v1 reports canopy.v1.MapService SERVING";
+const RECOVERING: &str = "the map is being recovered (from the data directory, or a replica's \
+    snapshot and log): retry once grpc.health.v1 reports canopy.v1.MapService SERVING";
 
 /// Sets the health of both Canopy services, and with `overall` also of the server as a
 /// whole (the empty service name). At shutdown the server as a whole stays SERVING: it is

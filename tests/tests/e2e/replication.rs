@@ -112,6 +112,8 @@ async fn three_replicas_hold_the_engines_map_of_the_streams_order() {
             connect(&replicas[0].url).await,
             connect(&replicas[1].url).await,
         );
+        // The third takes no write, but serves before the reads below.
+        connect(&replicas[2].url).await;
         let (acked_a, acked_b) = tokio::join!(
             ingest(&a, "a", (0..12).collect()),
             ingest(&b, "b", (100..112).collect())
