@@ -32,6 +32,9 @@ const ACK_QUEUE: usize = 16;
 /// A frame applied, and the ticket of its log record (`None`: not logged).
 type Applied = (pb::FrameAck, Option<Ticket>);
 
+/// A frame's rays walked: the walker (with its tables) and the update it made.
+pub(super) type Walked = (ScanWalker, ScanUpdate);
+
 /// What the first stage of an ingest stream hands the second, which acknowledges it.
 #[derive(Debug)]
 enum Staged {
@@ -173,7 +176,7 @@ impl MapServer {
         let logged = self.store.as_ref().filter(|s| s.logs_frames());
         let encoded = logged.map(|_| record.encode());
         let (stats, apply_time, (version, ticket)) =
-            self.apply_record(&record, |shared, _, _| {
+            self.apply_record(&record, None, |shared, _, _| {
                 shared.version += 1;
                 shared.frames_ingested += 1;
                 let version = shared.version;
@@ -213,23 +216,19 @@ impl MapServer {
     pub(super) fn apply_record<T>(
         &self,
         record: &FrameRecord,
+        walked: Option<Walked>,
         commit: impl FnOnce(&mut Shared, &InsertStats, Duration) -> Result<T, Status>,
     ) -> Result<(InsertStats, Duration, T), Status> {
-        let mut walker = self.walkers.take()?;
+        let walk = Instant::now();
+        let (mut walker, mut update) = match walked {
+            Some(w) => w,
+            None => self.walk(record)?,
+        };
         let mut compute = |grid: &crate::map::Grid, pause: &mut dyn FnMut()| {
             walker
                 .compute(grid, &record.scan, pause)
                 .map_err(|e| status::engine("frame", e))
         };
-        let grid = *self.lock.read().map.grid();
-        let walk = Instant::now();
-        let mut pause = || match self.limits.ingest_yield {
-            IngestYield::ToQueries => {
-                self.queries.yield_to_queries();
-            }
-            IngestYield::Never => {}
-        };
-        let mut update = compute(&grid, &mut pause)?;
         // Bricks the frame leaves as they are (space seen before) are found now, under
         // short read-lock holds, so the write lock is held only for the others; the apply
         // step still applies any of them changed since (see `ScanUpdate`).
@@ -272,6 +271,23 @@ impl MapServer {
         m.frames_walked(update.walk()).fetch_add(1, Relaxed);
         self.walkers.keep(walker, update);
         Ok((stats, apply_time, committed))
+    }
+
+    /// Walks a frame's rays into its update, with a walker of the pool (not under any lock:
+    /// the update depends on the map's grid only). Blocking.
+    pub(super) fn walk(&self, record: &FrameRecord) -> Result<Walked, Status> {
+        let mut walker = self.walkers.take()?;
+        let grid = *self.lock.read().map.grid();
+        let mut pause = || match self.limits.ingest_yield {
+            IngestYield::ToQueries => {
+                self.queries.yield_to_queries();
+            }
+            IngestYield::Never => {}
+        };
+        let update = walker
+            .compute(&grid, &record.scan, &mut pause)
+            .map_err(|e| status::engine("frame", e))?;
+        Ok((walker, update))
     }
 
     /// Waits until the frame of `ticket` is on disk. Blocking.

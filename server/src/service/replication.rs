@@ -19,6 +19,7 @@ use canopy_proto::v1 as pb;
 use tonic::Status;
 
 use super::convert::{self, Format};
+use super::ingest::Walked;
 use super::map_service::MapServer;
 use super::state::blocking;
 use super::status;
@@ -56,6 +57,75 @@ pub(crate) struct Replication {
     lease_held: AtomicBool,
     /// Blobs of applied messages, by sequence: deleted once the stream is purged past them.
     blobs: Mutex<Vec<(u64, String)>>,
+    /// Frames this replica published, walked while JetStream stores them.
+    walks: Walks,
+}
+
+/// Frames walked by their publisher while JetStream stores them, so that the follower,
+/// when the frame comes back from the stream, only applies the update. The update is a
+/// function of the grid and the frame alone, so it is the one the follower would make; a
+/// walk is used only for a frame equal to the one delivered, on the grid of the map, else
+/// the follower walks the frame itself.
+#[derive(Debug, Default)]
+struct Walks {
+    slots: Mutex<std::collections::VecDeque<WalkSlot>>,
+    done: std::sync::Condvar,
+}
+
+#[derive(Debug)]
+struct WalkSlot {
+    record: Arc<FrameRecord>,
+    /// `None` while the walk runs.
+    walked: Option<Option<Walked>>,
+}
+
+/// Walks kept at most (the oldest, never taken, are dropped first).
+const KEPT_WALKS: usize = 16;
+/// How long the follower waits for a walk in progress before walking the frame itself.
+const WALK_WAIT: Duration = Duration::from_secs(2);
+
+impl Walks {
+    /// Notes that `record` is being walked.
+    fn start(&self, record: Arc<FrameRecord>) {
+        let mut slots = lock(&self.slots);
+        slots.push_back(WalkSlot {
+            record,
+            walked: None,
+        });
+        while slots.len() > KEPT_WALKS {
+            slots.pop_front();
+        }
+    }
+
+    /// The walk of `record` (`None`: it failed).
+    fn finish(&self, record: &Arc<FrameRecord>, walked: Option<Walked>) {
+        let mut slots = lock(&self.slots);
+        if let Some(slot) = slots.iter_mut().find(|s| Arc::ptr_eq(&s.record, record)) {
+            slot.walked = Some(walked);
+        }
+        self.done.notify_all();
+    }
+
+    /// The walk of a frame equal to `record`, waiting for it while it runs; `None`: no
+    /// such walk.
+    fn take(&self, record: &FrameRecord) -> Option<Walked> {
+        let key = |r: &FrameRecord| (r.sensor_id.clone(), r.sequence);
+        let mut slots = lock(&self.slots);
+        let deadline = Instant::now() + WALK_WAIT;
+        loop {
+            let i = slots.iter().position(|s| key(&s.record) == key(record))?;
+            if slots[i].walked.is_some() {
+                let slot = slots.remove(i)?;
+                return slot.walked.flatten().filter(|_| *slot.record == *record);
+            }
+            let left = deadline.checked_duration_since(Instant::now())?;
+            slots = self
+                .done
+                .wait_timeout(slots, left)
+                .unwrap_or_else(PoisonError::into_inner)
+                .0;
+        }
+    }
 }
 
 impl Replication {
@@ -67,6 +137,7 @@ impl Replication {
             last_known: AtomicU64::new(last_known),
             lease_held: AtomicBool::new(false),
             blobs: Mutex::default(),
+            walks: Walks::default(),
         }
     }
 
@@ -190,11 +261,24 @@ impl MapServer {
             )?)
         })
         .await?;
-        let ack = r
-            .log
-            .publish_frame(&record)
-            .await
-            .map_err(|e| unavailable("frame not logged", &e))?;
+        let record = Arc::new(record);
+        r.walks.start(Arc::clone(&record));
+        let ack = match r.log.publish_frame(&record).await {
+            Ok(ack) => ack,
+            Err(e) => {
+                r.walks.finish(&record, None);
+                return Err(unavailable("frame not logged", &e));
+            }
+        };
+        // Walked while JetStream stores the frame and sends it back.
+        let (s, r2, walked) = (self.clone(), Arc::clone(&r), Arc::clone(&record));
+        blocking(move || {
+            let w = s.walk(&walked).ok();
+            r2.walks.finish(&walked, w);
+            Ok(())
+        })
+        .await?;
+        let record = Arc::unwrap_or_clone(record);
         Ok(Published {
             ack,
             sensor_id: record.sensor_id,
@@ -286,13 +370,17 @@ impl MapServer {
         }
         let applied = match d.entry {
             Entry::Frame(record) => self
-                .apply_record(&record, |shared, stats, apply_time| {
-                    // Before the version is published: its acknowledgement reads them.
-                    r.keep_counts(sequence, stats, apply_time);
-                    shared.version = sequence;
-                    shared.frames_ingested += 1;
-                    Ok(())
-                })
+                .apply_record(
+                    &record,
+                    r.walks.take(&record),
+                    |shared, stats, apply_time| {
+                        // Before the version is published: its acknowledgement reads them.
+                        r.keep_counts(sequence, stats, apply_time);
+                        shared.version = sequence;
+                        shared.frames_ingested += 1;
+                        Ok(())
+                    },
+                )
                 .map(|_| ()),
             Entry::Reset { resolution_m } => {
                 OccupancyMap::with_model(resolution_m, self.limits.model)
@@ -477,5 +565,52 @@ pub(crate) async fn snapshots(server: MapServer, r: Arc<Replication>) {
             }
             Err(e) => tracing::warn!(error = %e, "snapshot not stored"),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::map::ScanWalker;
+    use crate::store::record::tests::sample;
+
+    fn walked(record: &FrameRecord) -> Walked {
+        let map = OccupancyMap::new(0.1).expect("a valid resolution");
+        let mut walker = ScanWalker::best();
+        let update = walker
+            .compute(map.grid(), &record.scan, &mut || {})
+            .expect("a valid scan");
+        (walker, update)
+    }
+
+    /// A walk is handed over once, only for an equal frame; one in progress is waited for.
+    #[test]
+    fn a_publishers_walk_is_taken_once_and_only_for_the_same_frame() {
+        let walks = Walks::default();
+        let (a, b) = (Arc::new(sample(0)), Arc::new(sample(1)));
+        walks.start(Arc::clone(&a));
+        walks.finish(&a, Some(walked(&a)));
+        assert!(walks.take(&b).is_none(), "no walk of another frame");
+        assert!(walks.take(&a).is_some());
+        assert!(walks.take(&a).is_none(), "taken once");
+
+        // The same sensor and sequence with other points: not this walk.
+        let mut other = sample(0);
+        other.scan.points.push([9.0, 9.0, 9.0]);
+        walks.start(Arc::clone(&a));
+        walks.finish(&a, Some(walked(&a)));
+        assert!(walks.take(&other).is_none());
+
+        // A walk still running is waited for.
+        walks.start(Arc::clone(&b));
+        std::thread::scope(|scope| {
+            let taker = scope.spawn(|| walks.take(&b).is_some());
+            std::thread::sleep(Duration::from_millis(50));
+            walks.finish(&b, Some(walked(&b)));
+            assert!(
+                taker.join().expect("the taker ran"),
+                "the finished walk is taken"
+            );
+        });
     }
 }
