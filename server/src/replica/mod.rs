@@ -39,7 +39,7 @@ pub mod testing;
 
 pub use log::{
     Delivered, Entry, Follower, ImportFormat, Log, LogError, PendingAck, Snapshot,
-    DUPLICATE_WINDOW, RECORD_FORMAT,
+    DUPLICATE_WINDOW, OPEN_PATIENCE, RECORD_FORMAT,
 };
 
 use std::time::Duration;
