@@ -199,6 +199,70 @@ async fn a_killed_replica_bootstraps_from_a_snapshot_and_retries_apply_once() {
     .await;
 }
 
+/// The replica a client ingests through is killed with SIGKILL mid-stream: the client
+/// fails over to the other replica and resends what had no acknowledgement; every frame is
+/// acknowledged, each stands once in the stream (a resent frame that had reached it is
+/// deduplicated and acknowledged at its first version), and the surviving replica holds the
+/// engine's map of the stream.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_client_fails_over_when_its_replica_is_killed_mid_ingest() {
+    bounded(async {
+        let nats = Nats::start(1);
+        let first = replica(&nats, "failover", &[]);
+        let second = replica(&nats, "failover", &[]);
+        connect(&first.url).await;
+        connect(&second.url).await;
+        let client = MapClient::connect_any(
+            &[first.url.clone(), second.url.clone()],
+            &canopy_client::ConnectOptions::default(),
+        )
+        .await
+        .unwrap();
+        let acks = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+        let killer = {
+            let acks = std::sync::Arc::clone(&acks);
+            let mut first = first;
+            tokio::spawn(async move {
+                while acks.load(std::sync::atomic::Ordering::Relaxed) < 8 {
+                    tokio::time::sleep(Duration::from_millis(2)).await;
+                }
+                first.kill();
+            })
+        };
+        let all = parts();
+        let frames: Vec<Result<Frame, RecordingError>> =
+            (0..30).map(|j| Ok(stream_frame(&all, j))).collect();
+        let options = IngestOptions {
+            sensor_id: "f".into(),
+            ..IngestOptions::default()
+        };
+        let mut order = BTreeMap::new();
+        let summary = client
+            .ingest(frames, &options, |a| {
+                acks.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                assert!(
+                    order.insert(a.map_version, a.sequence).is_none(),
+                    "two frames acknowledged at version {}",
+                    a.map_version
+                );
+            })
+            .await
+            .unwrap();
+        killer.await.unwrap();
+        assert_eq!(summary.frames, 30);
+        assert_eq!(client.url(), second.url, "the client moved to the survivor");
+        let last = *order.keys().last().unwrap();
+        assert_eq!(
+            order.keys().copied().collect::<Vec<_>>(),
+            (1..=last).collect::<Vec<_>>(),
+            "every frame once in the stream"
+        );
+        assert_eq!(last, 30);
+        assert!(ot_at(&second.url, last).await == engine_ot(&order));
+    })
+    .await;
+}
+
 /// With one NATS node of three killed, frames are still acknowledged; with two, they are
 /// refused with `Unavailable` while queries are still answered; with the nodes back,
 /// ingest resumes.
