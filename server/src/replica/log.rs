@@ -220,13 +220,13 @@ impl Log {
 
     /// The first sequence still in the stream, and the last.
     pub async fn stream_state(&self) -> Result<stream::State, LogError> {
-        let mut stream = self
+        // Getting the stream fetches its info: one request.
+        let stream = self
             .js
             .get_stream(&self.stream_name)
             .await
             .map_err(|e| nats("stream info")(&e))?;
-        let info = stream.info().await.map_err(|e| nats("stream info")(&e))?;
-        Ok(info.state.clone())
+        Ok(stream.cached_info().state.clone())
     }
 
     /// Publishes a frame; its message id makes a retry within [`DUPLICATE_WINDOW`] a

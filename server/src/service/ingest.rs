@@ -219,7 +219,6 @@ impl MapServer {
         walked: Option<Walked>,
         commit: impl FnOnce(&mut Shared, &InsertStats, Duration) -> Result<T, Status>,
     ) -> Result<(InsertStats, Duration, T), Status> {
-        let walk = Instant::now();
         let (mut walker, mut update) = match walked {
             Some(w) => w,
             None => self.walk(record)?,
@@ -233,7 +232,6 @@ impl MapServer {
         // short read-lock holds, so the write lock is held only for the others; the apply
         // step still applies any of them changed since (see `ScanUpdate`).
         update.set_aside_unchanged(|check| check(&self.lock.read_unrecorded().map));
-        self.metrics.insert.observe(walk.elapsed());
         let mut shared = self.lock.write();
         if let Some(store) = self.store.as_ref().filter(|s| s.logs_frames()) {
             if store.broken().is_some() {
@@ -284,9 +282,11 @@ impl MapServer {
             }
             IngestYield::Never => {}
         };
+        let start = Instant::now();
         let update = walker
             .compute(&grid, &record.scan, &mut pause)
             .map_err(|e| status::engine("frame", e))?;
+        self.metrics.insert.observe(start.elapsed());
         Ok((walker, update))
     }
 

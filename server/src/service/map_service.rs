@@ -21,7 +21,7 @@ use super::ingest::Walkers;
 use super::metrics::{Histogram, Metrics};
 use super::replication::Replication;
 use super::snapshots::Snapshots;
-use super::state::{blocking, version_wait, MapLock, QuerySlots, Shared};
+use super::state::{blocking, MapLock, QuerySlots, Shared};
 use super::status;
 use super::streams::{self, LeafWalk, StreamSlots};
 use super::IngestYield;
@@ -208,12 +208,10 @@ impl MapService for MapServer {
         &self,
         request: Request<pb::QueryBoxesRequest>,
     ) -> Result<Response<pb::QueryBoxesResponse>, Status> {
-        let wait = version_wait(request.metadata());
         let pb::QueryBoxesRequest {
             boxes,
-            min_map_version,
-        } = request.into_inner();
-        self.lock.reach(min_map_version, wait).await?;
+            min_map_version: _,
+        } = self.lock.at_version(request).await?;
         self.batched(
             "boxes",
             boxes,
@@ -233,12 +231,10 @@ impl MapService for MapServer {
         &self,
         request: Request<pb::QueryPointsRequest>,
     ) -> Result<Response<pb::QueryPointsResponse>, Status> {
-        let wait = version_wait(request.metadata());
         let pb::QueryPointsRequest {
             points_world_m,
-            min_map_version,
-        } = request.into_inner();
-        self.lock.reach(min_map_version, wait).await?;
+            min_map_version: _,
+        } = self.lock.at_version(request).await?;
         self.batched(
             "points_world_m",
             points_world_m,
@@ -261,12 +257,10 @@ impl MapService for MapServer {
         &self,
         request: Request<pb::CastRaysRequest>,
     ) -> Result<Response<pb::CastRaysResponse>, Status> {
-        let wait = version_wait(request.metadata());
         let pb::CastRaysRequest {
             rays,
-            min_map_version,
-        } = request.into_inner();
-        self.lock.reach(min_map_version, wait).await?;
+            min_map_version: _,
+        } = self.lock.at_version(request).await?;
         self.batched(
             "rays",
             rays,
@@ -289,9 +283,7 @@ impl MapService for MapServer {
         &self,
         request: Request<pb::GetMapInfoRequest>,
     ) -> Result<Response<pb::MapInfo>, Status> {
-        let wait = version_wait(request.metadata());
-        let pb::GetMapInfoRequest { min_map_version } = request.into_inner();
-        self.lock.reach(min_map_version, wait).await?;
+        let pb::GetMapInfoRequest { min_map_version: _ } = self.lock.at_version(request).await?;
         self.info().await.map(Response::new)
     }
 
@@ -305,9 +297,7 @@ impl MapService for MapServer {
         &self,
         request: Request<pb::StreamLeavesRequest>,
     ) -> Result<Response<Self::StreamLeavesStream>, Status> {
-        let wait = version_wait(request.metadata());
-        let request = request.into_inner();
-        self.lock.reach(request.min_map_version, wait).await?;
+        let request = self.lock.at_version(request).await?;
         let q = convert::leaves_query(request)?;
         let permit = self.streams.open("StreamLeaves")?;
         let batches = LeafWalk::new(q).stream(self.lock.clone(), permit).await?;
@@ -326,9 +316,7 @@ impl MapService for MapServer {
         &self,
         request: Request<pb::ExportMapRequest>,
     ) -> Result<Response<Self::ExportMapStream>, Status> {
-        let wait = version_wait(request.metadata());
-        let request = request.into_inner();
-        self.lock.reach(request.min_map_version, wait).await?;
+        let request = self.lock.at_version(request).await?;
         let request = convert::export_request(request)?;
         let permit = self.streams.open("ExportMap")?;
         let chunks = streams::export(self.lock.clone(), request, permit).await?;

@@ -87,8 +87,10 @@ pub(crate) struct Metrics {
     /// Frames walked by each walk, in [`RayWalk::ALL`]'s order: the one configured, or the
     /// scalar walk for a frame too wide for its lanes.
     pub(crate) frames_walked: [AtomicU64; 3],
-    /// Walking a frame's rays and building its update (no lock held), then finding the
-    /// bricks it leaves unchanged (short read-lock holds).
+    /// Frames a replica applied with the walk made by the replica that published them
+    /// (while JetStream stored them), not walking them again.
+    pub(crate) frames_walked_by_publisher: AtomicU64,
+    /// Walking a frame's rays and building its update (no lock held).
     pub(crate) insert: Histogram,
     /// Applying an update to the map (under the write lock).
     pub(crate) apply: Histogram,
@@ -181,10 +183,16 @@ impl Metrics {
             let n = n.load(Ordering::Relaxed);
             let _ = writeln!(out, "canopy_frames_walked_total{{walk=\"{walk}\"}} {n}");
         }
+        counter(
+            &mut out,
+            "canopy_frames_walked_by_publisher_total",
+            "Frames a replica applied with the walk of the replica that published them.",
+            &self.frames_walked_by_publisher,
+        );
         histogram(
             &mut out,
             "canopy_insert_seconds",
-            "Ray walk, update build and the read-locked check for bricks it leaves unchanged, per frame, outside the write lock.",
+            "Ray walk and update build per frame, outside any lock.",
             &self.insert,
         );
         histogram(

@@ -14,7 +14,7 @@ use tonic::{Request, Response, Status};
 
 use super::convert;
 use super::map_service::MapServer;
-use super::state::{blocking, version_wait};
+use super::state::blocking;
 use crate::plan;
 
 /// The planner over the map of a [`MapServer`] (the same map, shared).
@@ -49,9 +49,7 @@ impl PlannerService for PlannerServer {
         request: Request<pb::PlanRequest>,
     ) -> Result<Response<pb::PlanResponse>, Status> {
         let start = Instant::now();
-        let wait = version_wait(request.metadata());
-        let request = request.into_inner();
-        self.map.lock.reach(request.min_map_version, wait).await?;
+        let request = self.map.lock.at_version(request).await?;
         let mut req = convert::plan_request(request)?;
         let cap = self.map.limits.max_plan_deadline;
         req.deadline = match req.deadline {

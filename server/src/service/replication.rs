@@ -369,19 +369,22 @@ impl MapServer {
             lock(&r.blobs).push((sequence, blob));
         }
         let applied = match d.entry {
-            Entry::Frame(record) => self
-                .apply_record(
-                    &record,
-                    r.walks.take(&record),
-                    |shared, stats, apply_time| {
-                        // Before the version is published: its acknowledgement reads them.
-                        r.keep_counts(sequence, stats, apply_time);
-                        shared.version = sequence;
-                        shared.frames_ingested += 1;
-                        Ok(())
-                    },
-                )
-                .map(|_| ()),
+            Entry::Frame(record) => {
+                let walked = r.walks.take(&record);
+                if walked.is_some() {
+                    self.metrics
+                        .frames_walked_by_publisher
+                        .fetch_add(1, Relaxed);
+                }
+                self.apply_record(&record, walked, |shared, stats, apply_time| {
+                    // Before the version is published: its acknowledgement reads them.
+                    r.keep_counts(sequence, stats, apply_time);
+                    shared.version = sequence;
+                    shared.frames_ingested += 1;
+                    Ok(())
+                })
+                .map(|_| ())
+            }
             Entry::Reset { resolution_m } => {
                 OccupancyMap::with_model(resolution_m, self.limits.model)
                     .map_err(|e| status::engine("reset", e))

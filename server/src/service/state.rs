@@ -15,6 +15,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
 use std::time::{Duration, Instant};
 
+use canopy_proto::v1 as pb;
 use tokio::sync::{watch, RwLock, RwLockReadGuard, RwLockWriteGuard, Semaphore, SemaphorePermit};
 use tonic::Status;
 
@@ -285,13 +286,53 @@ fn yield_to_queries(in_flight: &AtomicUsize) -> bool {
     true
 }
 
+/// A read request that may ask for a minimum map version.
+pub(super) trait ReadsAtVersion {
+    /// Its `min_map_version` (0: none).
+    fn min_map_version(&self) -> u64;
+}
+
+macro_rules! reads_at_version {
+    ($($t:ty),*) => {$(
+        impl ReadsAtVersion for $t {
+            fn min_map_version(&self) -> u64 {
+                self.min_map_version
+            }
+        }
+    )*};
+}
+
+reads_at_version!(
+    pb::QueryBoxesRequest,
+    pb::QueryPointsRequest,
+    pb::CastRaysRequest,
+    pb::GetMapInfoRequest,
+    pb::StreamLeavesRequest,
+    pb::ExportMapRequest,
+    pb::PlanRequest
+);
+
+impl MapLock {
+    /// The request, once the map has reached its `min_map_version` (waiting at most
+    /// [`version_wait`] of the call's deadline; see [`MapLock::reach`]).
+    pub(super) async fn at_version<T: ReadsAtVersion>(
+        &self,
+        request: tonic::Request<T>,
+    ) -> Result<T, Status> {
+        let wait = version_wait(request.metadata());
+        let request = request.into_inner();
+        self.reach(request.min_map_version(), wait).await?;
+        Ok(request)
+    }
+}
+
 /// How long a read waits for its `min_map_version` when the call gives no deadline.
 pub(super) const DEFAULT_VERSION_WAIT: Duration = Duration::from_secs(30);
 
 /// How long a read may wait for its `min_map_version`: nine tenths of the call's deadline
 /// (its `grpc-timeout`, so that the refusal, naming the versions, reaches the client before
 /// its own deadline does), else [`DEFAULT_VERSION_WAIT`].
-pub(super) fn version_wait(metadata: &tonic::metadata::MetadataMap) -> Duration {
+fn version_wait(metadata: &tonic::metadata::MetadataMap) -> Duration {
     metadata
         .get("grpc-timeout")
         .and_then(|v| v.to_str().ok())

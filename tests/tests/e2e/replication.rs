@@ -107,7 +107,8 @@ async fn query_at(url: &str, min: u64, deadline: Duration) -> Result<u64, tonic:
 async fn three_replicas_hold_the_engines_map_of_the_streams_order() {
     bounded(async {
         let nats = Nats::start(3);
-        let replicas: Vec<Process> = (0..3).map(|_| replica(&nats, "three", &[])).collect();
+        let metrics = ["--metrics-listen", "127.0.0.1:0"];
+        let replicas: Vec<Process> = (0..3).map(|_| replica(&nats, "three", &metrics)).collect();
         let (a, b) = (
             connect(&replicas[0].url).await,
             connect(&replicas[1].url).await,
@@ -152,8 +153,37 @@ async fn three_replicas_hold_the_engines_map_of_the_streams_order() {
         }
         let info = connect(&replicas[2].url).await.info().await.unwrap();
         assert_eq!(info.map_version, last);
+        // The replicas that took frames applied them with their own walks (made while
+        // JetStream stored them); the third walked every frame itself.
+        let by_publisher: Vec<f64> = {
+            let mut v = Vec::new();
+            for r in &replicas {
+                v.push(walked_by_publisher(r).await);
+            }
+            v
+        };
+        assert!(
+            by_publisher[0] > 0.0 && by_publisher[1] > 0.0,
+            "{by_publisher:?}"
+        );
+        assert_eq!(by_publisher[2], 0.0, "{by_publisher:?}");
     })
     .await;
+}
+
+/// `canopy_frames_walked_by_publisher_total` of a replica started with `--metrics-listen`.
+async fn walked_by_publisher(r: &Process) -> f64 {
+    let out = r.output();
+    let addr = out
+        .lines()
+        .find_map(|l| l.strip_prefix("metrics on "))
+        .expect("started with --metrics-listen")
+        .trim()
+        .parse()
+        .unwrap();
+    let (status, body) = crate::metrics::get(addr, "/metrics").await;
+    assert!(status.contains("200"), "{status}");
+    crate::metrics::samples(&body)["canopy_frames_walked_by_publisher_total"]
 }
 
 /// A replica killed with SIGKILL mid-ingest and started afresh loads the newest snapshot
