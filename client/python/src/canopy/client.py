@@ -294,6 +294,21 @@ class Client:
         """The generated `PlannerService` stub on this client's channel."""
         return self._planner
 
+    def raw(self, rpc: str, request, *, timeout_s: float | None = None):
+        """Calls `rpc` (a `MapService` or `PlannerService` method name, e.g. "QueryBoxes")
+        with a request message built by hand (an iterator of messages for a client
+        stream), past this client's checks; a failure is raised as the typed `RpcError`
+        with the server's message. Returns the response (a list for a server stream)."""
+        stub = self._planner if rpc == "Plan" else self._map
+        method = getattr(stub, rpc, None)
+        if method is None:
+            raise ArgumentError("rpc", f"{rpc!r} is not a canopy.v1 method")
+        try:
+            r = method(request, timeout=timeout_s if timeout_s is not None else self.timeout_s)
+            return list(r) if rpc in ("IngestScans", "StreamLeaves", "ExportMap") else r
+        except grpc.RpcError as e:
+            raise errors.from_grpc(rpc, e) from None
+
     @property
     def read_floor(self) -> int:
         """The map version every read asks for at least (see the class docs)."""
