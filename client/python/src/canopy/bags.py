@@ -280,11 +280,26 @@ class BagReader:
             raise BagError(f"{self.path}: cannot open as a ROS 2 bag: {e}") from None
         return reader
 
+    def _messages(self, reader, connections):
+        """`reader.messages`, its failures (a damaged chunk, a cut file) as `BagError`."""
+        messages = reader.messages(connections=connections)
+        count = 0
+        while True:
+            try:
+                item = next(messages)
+            except StopIteration:
+                return
+            except Exception as e:
+                topics = ", ".join(sorted({c.topic for c in connections}))
+                raise BagError(f"{self.path}: reading {topics} failed after {count} messages: {e}") from None
+            count += 1
+            yield item
+
     def _read_tf(self, reader) -> None:
         connections = [
             c for c in reader.connections if c.topic in self._tf_topics and c.msgtype == TF_MESSAGE
         ]
-        for i, (conn, _, raw) in enumerate(reader.messages(connections=connections)):
+        for i, (conn, _, raw) in enumerate(self._messages(reader, connections)):
             try:
                 msg = reader.deserialize(raw, conn.msgtype)
             except Exception as e:
@@ -309,7 +324,7 @@ class BagReader:
         reader = self._open()
         try:
             connections = [c for c in reader.connections if c.topic == self.topic]
-            for i, (conn, log_ns, raw) in enumerate(reader.messages(connections=connections)):
+            for i, (conn, log_ns, raw) in enumerate(self._messages(reader, connections)):
                 try:
                     msg = reader.deserialize(raw, conn.msgtype)
                 except Exception as e:
