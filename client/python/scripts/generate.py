@@ -36,7 +36,9 @@ SUFFIXES = ("_pb2.py", "_pb2.pyi", "_pb2_grpc.py")
 
 def protos() -> list[str]:
     """The proto files, relative to `proto/`, sorted."""
-    found = sorted(p.relative_to(PROTO_ROOT).as_posix() for p in PROTO_ROOT.glob("canopy/**/*.proto"))
+    found = sorted(
+        p.relative_to(PROTO_ROOT).as_posix() for p in PROTO_ROOT.glob("canopy/**/*.proto")
+    )
     if not found:
         sys.exit(f"generate.py: no .proto files under {PROTO_ROOT / 'canopy'}")
     return found
@@ -117,14 +119,20 @@ def main() -> int:
         fresh = generated_files(tmp_path)
         current = generated_files(OUT)
         if check:
-            stale = sorted(k for k in fresh.keys() | current.keys() if fresh.get(k) != current.get(k))
+            stale = sorted(
+                k for k in fresh.keys() | current.keys() if fresh.get(k) != current.get(k)
+            )
             if not stale:
-                print(f"generated code is current ({len(fresh)} files, grpcio-tools {GRPCIO_TOOLS})")
+                print(
+                    f"generated code is current ({len(fresh)} files, grpcio-tools {GRPCIO_TOOLS})"
+                )
                 return 0
             for name in stale:
                 old = current.get(name, b"").decode(errors="replace").splitlines(keepends=True)
                 new = fresh.get(name, b"").decode(errors="replace").splitlines(keepends=True)
-                diff = difflib.unified_diff(old, new, f"checked-in/{name}", f"generated/{name}", n=1)
+                diff = difflib.unified_diff(
+                    old, new, f"checked-in/{name}", f"generated/{name}", n=1
+                )
                 sys.stderr.writelines(list(diff)[:40])
             print(
                 f"generated code is stale: {', '.join(stale)}\n"

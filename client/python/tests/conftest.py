@@ -29,7 +29,9 @@ class Server:
 
     def __init__(self, *args: str) -> None:
         if not SERVER.exists():
-            raise RuntimeError(f"{SERVER} missing: cargo build --release -p canopy-server (or set CANOPY_SERVER)")
+            raise RuntimeError(
+                f"{SERVER} missing: cargo build --release -p canopy-server (or set CANOPY_SERVER)"
+            )
         self.process = subprocess.Popen(
             [str(SERVER), "serve", "--listen", "127.0.0.1:0", *args],
             stdout=subprocess.PIPE,
@@ -105,6 +107,8 @@ def kitti_frames(name: str) -> list[canopy.Frame]:
     poses = np.loadtxt(folder / "poses.txt").reshape(-1, 3, 4)
     frames = []
     for i, m in enumerate(poses):
-        points = np.fromfile(folder / "velodyne" / f"{i:06d}.bin", dtype="<f4").reshape(-1, 4)[:, :3]
+        points = np.fromfile(folder / "velodyne" / f"{i:06d}.bin", dtype="<f4").reshape(-1, 4)[
+            :, :3
+        ]
         frames.append(canopy.Frame(points, pose=canopy.Pose.from_matrix(m)))
     return frames

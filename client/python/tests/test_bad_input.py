@@ -29,7 +29,9 @@ def bad():
     client = server.client()
     client.wait_until_serving(timeout_s=10)
     # Something to lose: a wall, acknowledged.
-    wall = np.array([[5.0, -1 + 0.1 * i, 0.1 * j] for i in range(20) for j in range(20)], np.float32)
+    wall = np.array(
+        [[5.0, -1 + 0.1 * i, 0.1 * j] for i in range(20) for j in range(20)], np.float32
+    )
     client.ingest(wall, origin=(0.0, 0.0, 0.5))
     yield server, client
     client.close()
@@ -70,13 +72,23 @@ def raw_frame(**fields) -> pb.Frame:
 FRAME_CASES = [
     (
         "NaN point",
-        canopy.Frame(np.array([[0.0, np.nan, 0.0]], np.float32), origin=(0, 0, 0), sequence=1, sensor_id="bad"),
+        canopy.Frame(
+            np.array([[0.0, np.nan, 0.0]], np.float32),
+            origin=(0, 0, 0),
+            sequence=1,
+            sensor_id="bad",
+        ),
         canopy.InvalidArgument,
         "frame.points_xyz_f32: point 0 has a non-finite coordinate (y = NaN)",
     ),
     (
         "infinite point",
-        canopy.Frame(np.array([[1, 1, 1], [np.inf, 0, 0]], np.float32), origin=(0, 0, 0), sequence=1, sensor_id="bad"),
+        canopy.Frame(
+            np.array([[1, 1, 1], [np.inf, 0, 0]], np.float32),
+            origin=(0, 0, 0),
+            sequence=1,
+            sensor_id="bad",
+        ),
         canopy.InvalidArgument,
         "frame.points_xyz_f32: point 1 has a non-finite coordinate (x = inf)",
     ),
@@ -106,7 +118,9 @@ FRAME_CASES = [
     ),
     (
         "over the point cap",
-        canopy.Frame(np.ones((MAX_POINTS + 1, 3), np.float32), origin=(0, 0, 0), sequence=1, sensor_id="bad"),
+        canopy.Frame(
+            np.ones((MAX_POINTS + 1, 3), np.float32), origin=(0, 0, 0), sequence=1, sensor_id="bad"
+        ),
         canopy.ResourceExhausted,
         f"frame.points_xyz_f32: {MAX_POINTS + 1} points exceed the limit of {MAX_POINTS}",
     ),
@@ -175,7 +189,10 @@ def test_bad_unary_calls_are_refused_naming_the_field(bad):
         client.cast_rays([0, 0, 0], np.tile([1.0, 0, 0], (MAX_BATCH + 1, 1)), 5.0)
     expect(e, canopy.ResourceExhausted, "rays", f"limit of {MAX_BATCH}")
 
-    for value, needle in [(7, "format: unknown MapFormat value 7"), (0, "format: MAP_FORMAT_UNSPECIFIED")]:
+    for value, needle in [
+        (7, "format: unknown MapFormat value 7"),
+        (0, "format: MAP_FORMAT_UNSPECIFIED"),
+    ]:
         with pytest.raises(canopy.RpcError) as e:
             client.raw("ExportMap", pb.ExportMapRequest(format=value))
         expect(e, canopy.InvalidArgument, needle)
@@ -251,7 +268,13 @@ def test_truncated_and_corrupt_imports_keep_the_map(bad):
     header_end = ot.index(b"\ndata\n") + 1  # the header without its `data` line
     with pytest.raises(canopy.RpcError) as e:
         client.import_map(ot[:header_end], canopy.MapFormat.OT)
-    expect(e, canopy.InvalidArgument, "chunks.data", f"truncated at byte {header_end}", "no `data` line")
+    expect(
+        e,
+        canopy.InvalidArgument,
+        "chunks.data",
+        f"truncated at byte {header_end}",
+        "no `data` line",
+    )
     with pytest.raises(canopy.RpcError) as e:
         client.import_map(b"# not a map\n", canopy.MapFormat.BT)
     expect(e, canopy.InvalidArgument, "not an OctoMap")

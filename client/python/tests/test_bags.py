@@ -10,12 +10,16 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from conftest import DATA, kitti_frames
 
 import canopy
 from canopy.bags import BagError, BagReader, TfBuffer, TfError, decode_points, read_clouds, slerp
-from conftest import DATA, kitti_frames
 
-BAGS = [(name, store) for name in ("velodyne_vlp16", "ouster_os1_128") for store in ("bag_mcap", "bag_sqlite3")]
+BAGS = [
+    (name, store)
+    for name in ("velodyne_vlp16", "ouster_os1_128")
+    for store in ("bag_mcap", "bag_sqlite3")
+]
 
 
 @pytest.mark.parametrize("name, store", BAGS, ids=[f"{n}-{s}" for n, s in BAGS])
@@ -44,7 +48,9 @@ def test_bag_clouds_are_the_kitti_scans_with_their_poses(name, store):
     mount = list(read_clouds(DATA / name / "ros2" / store, fixed_frame="base_link"))[0].pose
     np.testing.assert_allclose(mount.translation_m, [0.2, 0.0, 0.5], atol=1e-12)
     yaw = np.radians(30)
-    np.testing.assert_allclose(mount.rotation_wxyz, [np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)], atol=1e-12)
+    np.testing.assert_allclose(
+        mount.rotation_wxyz, [np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)], atol=1e-12
+    )
 
 
 def test_a_cloud_without_a_transform_is_skipped_with_its_reason():
@@ -57,7 +63,9 @@ def test_a_cloud_without_a_transform_is_skipped_with_its_reason():
         BagReader(DATA / "ouster_os1_128" / "ros2" / "bag_mcap", topic="/scan")
 
 
-@pytest.mark.parametrize("store, file", [("bag_mcap", "bag_mcap.mcap"), ("bag_sqlite3", "bag_sqlite3.db3")])
+@pytest.mark.parametrize(
+    "store, file", [("bag_mcap", "bag_mcap.mcap"), ("bag_sqlite3", "bag_sqlite3.db3")]
+)
 def test_a_truncated_or_foreign_bag_is_a_bag_error(tmp_path, store, file):
     bag = tmp_path / store
     shutil.copytree(DATA / "ouster_os1_128" / "ros2" / store, bag)
@@ -82,10 +90,14 @@ def test_dynamic_transforms_are_interpolated_linearly_and_by_slerp():
         np.testing.assert_allclose(base.translation_m, f * np.array([2.0, -4.0, 1.0]), atol=1e-12)
         # Slerp about one axis turns at a constant rate: the yaw is f of the way.
         a = f * np.pi / 2
-        np.testing.assert_allclose(base.rotation_wxyz, [np.cos(a / 2), 0, 0, np.sin(a / 2)], atol=1e-12)
+        np.testing.assert_allclose(
+            base.rotation_wxyz, [np.cos(a / 2), 0, 0, np.sin(a / 2)], atol=1e-12
+        )
         # The chain: the lidar sits 1 m ahead of the base, along the base's heading.
         lidar = tf.lookup("/lidar", "odom", stamp)
-        np.testing.assert_allclose(lidar.translation_m, base.translation_m + [np.cos(a), np.sin(a), 0], atol=1e-12)
+        np.testing.assert_allclose(
+            lidar.translation_m, base.translation_m + [np.cos(a), np.sin(a), 0], atol=1e-12
+        )
     with pytest.raises(TfError, match="outside the recorded transforms"):
         tf.lookup("lidar", None, 3_001)
     with pytest.raises(TfError, match="no transform from lidar to map"):
@@ -129,9 +141,16 @@ def cloud_msg(points, *, big_endian, point_step, row_padding, datatype=7, height
             struct.pack_into(order + code, item, 2 * size + 2, p[1])
             row += item
         data += row + bytes(row_padding)
-    field = lambda name, offset: SimpleNamespace(name=name, offset=offset, datatype=datatype, count=1)
+    field = lambda name, offset: SimpleNamespace(
+        name=name, offset=offset, datatype=datatype, count=1
+    )
     return SimpleNamespace(
-        fields=[field("z", 0), field("intensity", size), field("x", size + 2), field("y", 2 * size + 2)],
+        fields=[
+            field("z", 0),
+            field("intensity", size),
+            field("x", size + 2),
+            field("y", 2 * size + 2),
+        ],
         height=height,
         width=width,
         is_bigendian=big_endian,
@@ -143,12 +162,21 @@ def cloud_msg(points, *, big_endian, point_step, row_padding, datatype=7, height
 
 @pytest.mark.parametrize("big_endian", [False, True])
 @pytest.mark.parametrize("datatype, point_step", [(7, 20), (8, 32)])
-def test_point_fields_are_decoded_by_name_offset_type_and_byte_order(big_endian, datatype, point_step):
+def test_point_fields_are_decoded_by_name_offset_type_and_byte_order(
+    big_endian, datatype, point_step
+):
     rng = np.random.default_rng(3)
     points = rng.uniform(-50, 50, size=(24, 3)).astype(np.float32)
     points[5] = [np.nan, 0, 0]
     points[17] = [0, 0, np.inf]
-    msg = cloud_msg(points.tolist(), big_endian=big_endian, point_step=point_step, row_padding=6, datatype=datatype, height=2)
+    msg = cloud_msg(
+        points.tolist(),
+        big_endian=big_endian,
+        point_step=point_step,
+        row_padding=6,
+        datatype=datatype,
+        height=2,
+    )
     xyz, dropped = decode_points(msg)
     keep = np.isfinite(points).all(axis=1)
     assert dropped == 2 and xyz.dtype == np.float32
@@ -168,7 +196,12 @@ def test_point_fields_that_disagree_with_the_data_are_refused():
     no_y = SimpleNamespace(**{**vars(msg), "fields": [f for f in msg.fields if f.name != "y"]})
     with pytest.raises(ValueError, match="no field y"):
         decode_points(no_y)
-    odd = SimpleNamespace(**{**vars(msg), "fields": [SimpleNamespace(**{**vars(f), "datatype": 9}) for f in msg.fields]})
+    odd = SimpleNamespace(
+        **{
+            **vars(msg),
+            "fields": [SimpleNamespace(**{**vars(f), "datatype": 9}) for f in msg.fields],
+        }
+    )
     with pytest.raises(ValueError, match="unknown datatype 9"):
         decode_points(odd)
 
@@ -176,7 +209,9 @@ def test_point_fields_that_disagree_with_the_data_are_refused():
 def test_a_bag_builds_the_same_map_as_its_kitti_folder(start_server):
     server = start_server()
     from_bag, from_kitti = server.client(), start_server().client()
-    acks = from_bag.ingest_frames(c.frame() for c in read_clouds(DATA / "ouster_os1_128" / "ros2" / "bag_sqlite3"))
+    acks = from_bag.ingest_frames(
+        c.frame() for c in read_clouds(DATA / "ouster_os1_128" / "ros2" / "bag_sqlite3")
+    )
     assert len(acks) == 3
     from_kitti.ingest_frames(kitti_frames("ouster_os1_128"))
     # Poses equal to 1e-11 m; the maps' voxels may differ only where a ray end sits on a

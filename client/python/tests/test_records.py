@@ -35,10 +35,14 @@ def test_quaternions_and_matrices_agree_with_rodrigues():
 def test_pose_matrices_compose_and_transform_points():
     rng = np.random.default_rng(5)
     a = canopy.Pose.from_matrix(np.hstack([rodrigues([0, 0, 1], 0.7), [[1.0], [2.0], [3.0]]]))
-    b = canopy.Pose.from_matrix(np.vstack([np.hstack([rodrigues([1, 1, 0], -2.0), [[-4.0], [0.5], [0.0]]]), [0, 0, 0, 1]]))
+    b = canopy.Pose.from_matrix(
+        np.vstack([np.hstack([rodrigues([1, 1, 0], -2.0), [[-4.0], [0.5], [0.0]]]), [0, 0, 0, 1]])
+    )
     np.testing.assert_allclose((a @ b).matrix(), a.matrix() @ b.matrix(), atol=1e-12)
     p = rng.normal(size=(10, 3))
-    np.testing.assert_allclose(a.transform(p), p @ a.matrix()[:3, :3].T + a.matrix()[:3, 3], atol=1e-12)
+    np.testing.assert_allclose(
+        a.transform(p), p @ a.matrix()[:3, :3].T + a.matrix()[:3, 3], atol=1e-12
+    )
     with pytest.raises(canopy.ArgumentError, match="matrix"):
         canopy.Pose.from_matrix(np.eye(3))
     with pytest.raises(canopy.ArgumentError, match="rotation_wxyz"):

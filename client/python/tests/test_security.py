@@ -52,7 +52,9 @@ def test_every_call_needs_the_token_but_health(start_server, token_file):
         expect_unauthenticated(lambda: client.plan((0, 0, 0.5), (3, 0, 0.5)), needle)
         expect_unauthenticated(lambda: client.export(canopy.MapFormat.BT), needle)
         # Raw stubs on the client's channel carry the client's token (here: none or wrong).
-        expect_unauthenticated(lambda: client.raw("GetMapInfo", canopy.v1.map_pb2.GetMapInfoRequest()), needle)
+        expect_unauthenticated(
+            lambda: client.raw("GetMapInfo", canopy.v1.map_pb2.GetMapInfoRequest()), needle
+        )
 
     right = server.client(token=canopy.read_token(token_file))
     assert right.info().frames_ingested == 0
@@ -67,7 +69,9 @@ def test_every_call_needs_the_token_but_health(start_server, token_file):
 
 def test_tls_with_the_servers_ca(start_server, tls_files, token_file):
     ca_pem, cert, key, other_ca = tls_files
-    server = start_server("--tls-cert", str(cert), "--tls-key", str(key), "--auth-token-file", str(token_file))
+    server = start_server(
+        "--tls-cert", str(cert), "--tls-key", str(key), "--auth-token-file", str(token_file)
+    )
     # By name (the certificate's DNS name), with a CA given as bytes; a bare host:port
     # with a CA means TLS.
     client = canopy.Client(f"localhost:{server.port}", ca_cert=ca_pem, token=TOKEN)
@@ -77,13 +81,19 @@ def test_tls_with_the_servers_ca(start_server, tls_files, token_file):
     # By IP with an https:// address and the CA as a file, the name checked explicitly.
     ca_path = cert.parent / "ca.pem"
     ca_path.write_bytes(ca_pem)
-    by_ip = canopy.Client(f"https://{server.addr}", ca_cert=ca_path, server_name="localhost", token=TOKEN)
+    by_ip = canopy.Client(
+        f"https://{server.addr}", ca_cert=ca_path, server_name="localhost", token=TOKEN
+    )
     assert by_ip.info().frames_ingested == 1
     # TLS and still the token: without it, refused.
-    expect_unauthenticated(canopy.Client(f"localhost:{server.port}", ca_cert=ca_pem).info, "missing bearer token")
+    expect_unauthenticated(
+        canopy.Client(f"localhost:{server.port}", ca_cert=ca_pem).info, "missing bearer token"
+    )
 
     # A CA that did not sign the server's certificate: no connection.
-    untrusted = canopy.Client(f"localhost:{server.port}", ca_cert=other_ca, token=TOKEN, timeout_s=5)
+    untrusted = canopy.Client(
+        f"localhost:{server.port}", ca_cert=other_ca, token=TOKEN, timeout_s=5
+    )
     with pytest.raises(canopy.Unavailable):
         untrusted.info()
     # Plaintext to a TLS server: no connection either.

@@ -8,9 +8,9 @@ import subprocess
 
 import numpy as np
 import pytest
+from conftest import DATA, SERVER, kitti_frames
 
 import canopy
-from conftest import DATA, SERVER, kitti_frames
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +63,11 @@ def test_box_and_point_queries_agree_with_the_voxels(ouster):
     states = client.query_boxes(boxes)
     np.testing.assert_array_equal(states, points.states)
     # All three states occur, and log-odds say the same as the states.
-    assert set(np.unique(states)) == {canopy.Occupancy.FREE, canopy.Occupancy.OCCUPIED, canopy.Occupancy.UNKNOWN}
+    assert set(np.unique(states)) == {
+        canopy.Occupancy.FREE,
+        canopy.Occupancy.OCCUPIED,
+        canopy.Occupancy.UNKNOWN,
+    }
     assert (points.logodds[states == canopy.Occupancy.OCCUPIED] > 0).all()
     assert (points.logodds[states == canopy.Occupancy.FREE] < 0).all()
     assert (points.logodds[states == canopy.Occupancy.UNKNOWN] == 0).all()
@@ -93,7 +97,9 @@ def test_rays_stop_at_the_first_occupied_voxel(ouster):
     # it are not occupied (sampled at a tenth of a voxel).
     hits = rays.voxel_centre_m[occupied]
     assert (client.query_points(hits).states == canopy.Occupancy.OCCUPIED).all()
-    np.testing.assert_allclose(np.linalg.norm(hits - origin, axis=1), rays.distance_m[occupied], rtol=1e-9)
+    np.testing.assert_allclose(
+        np.linalg.norm(hits - origin, axis=1), rays.distance_m[occupied], rtol=1e-9
+    )
     unit = directions / np.linalg.norm(directions, axis=1, keepdims=True)
     for d, dist in zip(unit[occupied][::9], rays.distance_m[occupied][::9]):
         steps = np.arange(0.0, dist - 0.1, 0.01)
@@ -101,7 +107,11 @@ def test_rays_stop_at_the_first_occupied_voxel(ouster):
         assert (before != canopy.Occupancy.OCCUPIED).all()
     # Blocked by unknown space: a ray from the same origin then stops earlier or as early.
     blocked = client.cast_rays(origin, directions, 60.0)
-    assert set(np.unique(blocked.kind)) <= {canopy.RayKind.OCCUPIED, canopy.RayKind.UNKNOWN, canopy.RayKind.CLEAR}
+    assert set(np.unique(blocked.kind)) <= {
+        canopy.RayKind.OCCUPIED,
+        canopy.RayKind.UNKNOWN,
+        canopy.RayKind.CLEAR,
+    }
     stopped = ~np.isnan(blocked.distance_m) & occupied
     assert (blocked.distance_m[stopped] <= rays.distance_m[stopped] + 1e-9).all()
 
@@ -110,7 +120,9 @@ def test_leaves_are_the_maps_voxels(ouster):
     _, client, frames, _, _ = ouster
     # A 2 m box around a measured endpoint of the last scan, 5 to 15 m from the sensor.
     last = frames[-1]
-    near = last.points[(np.linalg.norm(last.points, axis=1) > 5) & (np.linalg.norm(last.points, axis=1) < 15)]
+    near = last.points[
+        (np.linalg.norm(last.points, axis=1) > 5) & (np.linalg.norm(last.points, axis=1) < 15)
+    ]
     p = last.pose.transform(near[:1])[0]
     box = np.concatenate([p - 1.0, p + 1.0])
     leaves = client.leaves(box)
@@ -126,12 +138,19 @@ def test_leaves_are_the_maps_voxels(ouster):
 def test_a_plan_through_the_recording_stays_in_free_space(ouster):
     _, client, _, _, _ = ouster
     start, goal, radius = (2.0, -4.0, 0.5), (8.0, 4.0, 0.5), 0.2
-    plan = client.plan(start, goal, robot_radius_m=radius, v_max_mps=2.0, a_max_mps2=2.0, deadline_s=10)
+    plan = client.plan(
+        start, goal, robot_radius_m=radius, v_max_mps=2.0, a_max_mps2=2.0, deadline_s=10
+    )
     assert plan.succeeded, plan.message
     assert plan.status == canopy.PlanStatus.SUCCESS
     n = len(plan.t_s)
     assert n > 10
-    assert plan.positions_m.shape == plan.velocities_mps.shape == plan.accelerations_mps2.shape == (n, 3)
+    assert (
+        plan.positions_m.shape
+        == plan.velocities_mps.shape
+        == plan.accelerations_mps2.shape
+        == (n, 3)
+    )
     np.testing.assert_allclose(plan.positions_m[0], start, atol=1e-6)
     np.testing.assert_allclose(plan.positions_m[-1], goal, atol=1e-6)
     np.testing.assert_allclose(np.diff(plan.t_s)[:-1], 0.05, atol=1e-9)
@@ -149,13 +168,17 @@ def test_a_plan_through_the_recording_stays_in_free_space(ouster):
         for p in plan.positions_m
     ]
     assert all(inside)
-    assert client.query_boxes(plan.corridor).tolist() == [canopy.Occupancy.FREE] * len(plan.corridor)
+    assert client.query_boxes(plan.corridor).tolist() == [canopy.Occupancy.FREE] * len(
+        plan.corridor
+    )
     assert plan.map_version == client.info().map_version
     assert plan.stats["total_time_s"] > 0
     # A goal in space the scans never saw: a failed plan is an answer, not an error.
     blocked = client.plan(start, (150.0, 150.0, 50.0), robot_radius_m=radius)
     assert blocked.status == canopy.PlanStatus.GOAL_BLOCKED, blocked.message
-    assert "goal" in blocked.message and len(blocked.t_s) == 0 and blocked.positions_m.shape == (0, 3)
+    assert (
+        "goal" in blocked.message and len(blocked.t_s) == 0 and blocked.positions_m.shape == (0, 3)
+    )
 
 
 def test_export_import_and_reset_round_trip(start_server, tmp_path):
@@ -164,8 +187,13 @@ def test_export_import_and_reset_round_trip(start_server, tmp_path):
     frames = kitti_frames("velodyne_vlp16")
     ack = client.ingest(frames[0].points, pose=frames[0].pose)
     assert ack.map_version == 1 and ack.points_used == len(frames[0].points)
-    bt, ot, native = (client.export(f) for f in (canopy.MapFormat.BT, canopy.MapFormat.OT, canopy.MapFormat.NATIVE))
-    assert ot.startswith(b"# Octomap OcTree file") and bt.startswith(b"# Octomap OcTree binary file")
+    bt, ot, native = (
+        client.export(f)
+        for f in (canopy.MapFormat.BT, canopy.MapFormat.OT, canopy.MapFormat.NATIVE)
+    )
+    assert ot.startswith(b"# Octomap OcTree file") and bt.startswith(
+        b"# Octomap OcTree binary file"
+    )
     assert len(ot) > canopy.IMPORT_CHUNK_BYTES  # the import spans several chunks
     before = client.info()
 
@@ -177,7 +205,11 @@ def test_export_import_and_reset_round_trip(start_server, tmp_path):
 
     info = client.import_map(ot, canopy.MapFormat.OT)
     assert info.map_version == empty.map_version + 1
-    assert (info.nodes, info.leaves, info.occupied_leaves) == (before.nodes, before.leaves, before.occupied_leaves)
+    assert (info.nodes, info.leaves, info.occupied_leaves) == (
+        before.nodes,
+        before.leaves,
+        before.occupied_leaves,
+    )
     np.testing.assert_array_equal(info.bounds_m, before.bounds_m)
     assert client.export(canopy.MapFormat.OT) == ot
 
@@ -192,7 +224,11 @@ def test_export_import_and_reset_round_trip(start_server, tmp_path):
     assert client.info().resolution_m == 0.1
     # The native file gives the same map (its header holds the map version, which moves on).
     info = client.import_map(native, canopy.MapFormat.NATIVE)
-    assert (info.nodes, info.leaves, info.occupied_leaves) == (before.nodes, before.leaves, before.occupied_leaves)
+    assert (info.nodes, info.leaves, info.occupied_leaves) == (
+        before.nodes,
+        before.leaves,
+        before.occupied_leaves,
+    )
     assert client.export(canopy.MapFormat.OT) == ot
 
 

@@ -18,9 +18,9 @@ from __future__ import annotations
 
 import bisect
 import os
-from dataclasses import dataclass, field
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
@@ -83,7 +83,7 @@ def _stamp_ns(stamp) -> int:
 
 def _frame_id(name: str) -> str:
     # tf2 ignores a leading slash.
-    return name[1:] if name.startswith("/") else name
+    return name.removeprefix("/")
 
 
 def slerp(q0, q1, f: float) -> np.ndarray:
@@ -112,7 +112,9 @@ class TfBuffer:
         self.dynamic: dict[str, tuple[str, list[int], list[Pose]]] = {}
         self.rejected: list[str] = []
 
-    def add(self, parent: str, child: str, stamp_ns: int, translation, rotation_xyzw, *, static: bool) -> None:
+    def add(
+        self, parent: str, child: str, stamp_ns: int, translation, rotation_xyzw, *, static: bool
+    ) -> None:
         """Adds the pose of `child` in `parent` (ROS order: quaternion x, y, z, w)."""
         parent, child = _frame_id(parent), _frame_id(child)
         t = np.asarray(translation, dtype=np.float64)
@@ -213,18 +215,25 @@ def decode_points(msg) -> tuple[np.ndarray, int]:
         if int(f.count) < 1:
             raise ValueError(f"field {n}: count {f.count}")
         if int(f.offset) + size > point_step:
-            raise ValueError(f"field {n}: offset {f.offset} + {size} bytes exceeds point_step {point_step}")
+            raise ValueError(
+                f"field {n}: offset {f.offset} + {size} bytes exceeds point_step {point_step}"
+            )
         formats.append(order + code)
         offsets.append(int(f.offset))
     if width * point_step > row_step:
         raise ValueError(f"width {width} x point_step {point_step} exceeds row_step {row_step}")
     data = np.asarray(msg.data, dtype=np.uint8)
     if len(data) < height * row_step:
-        raise ValueError(f"data has {len(data)} bytes, height {height} x row_step {row_step} needs {height * row_step}")
+        raise ValueError(
+            f"data has {len(data)} bytes, height {height} x row_step {row_step}"
+            f" needs {height * row_step}"
+        )
     if height * width == 0:
         return np.zeros((0, 3), np.float32), 0
     rows = data[: height * row_step].reshape(height, row_step)[:, : width * point_step]
-    dtype = np.dtype({"names": list("xyz"), "formats": formats, "offsets": offsets, "itemsize": point_step})
+    dtype = np.dtype(
+        {"names": list("xyz"), "formats": formats, "offsets": offsets, "itemsize": point_step}
+    )
     records = np.ascontiguousarray(rows).reshape(-1).view(dtype)
     xyz = np.stack([records[n].astype(np.float32) for n in "xyz"], axis=1)
     finite = np.isfinite(xyz).all(axis=1)
@@ -248,7 +257,9 @@ class BagReader:
             from rosbags.highlevel import AnyReader
             from rosbags.typesys import Stores, get_typestore
         except ImportError as e:  # pragma: no cover - depends on the install
-            raise BagError(f"canopy.bags needs rosbags: pip install 'canopy-client[bags]' ({e})") from None
+            raise BagError(
+                f"canopy.bags needs rosbags: pip install 'canopy-client[bags]' ({e})"
+            ) from None
         self.path = Path(path)
         self.fixed_frame = fixed_frame
         self.skipped: list[Skipped] = []
@@ -262,11 +273,15 @@ class BagReader:
             if topic is None:
                 if len(clouds) != 1:
                     raise BagError(
-                        f"{self.path}: {len(clouds)} {POINT_CLOUD2} topics ({', '.join(clouds) or 'none'}); pass topic="
+                        f"{self.path}: {len(clouds)} {POINT_CLOUD2} topics"
+                        f" ({', '.join(clouds) or 'none'}); pass topic="
                     )
                 topic = clouds[0]
             elif topic not in clouds:
-                raise BagError(f"{self.path}: no {POINT_CLOUD2} topic {topic} (has: {', '.join(clouds) or 'none'})")
+                raise BagError(
+                    f"{self.path}: no {POINT_CLOUD2} topic {topic}"
+                    f" (has: {', '.join(clouds) or 'none'})"
+                )
             self.topic = topic
             self._read_tf(reader)
         finally:
@@ -291,7 +306,9 @@ class BagReader:
                 return
             except Exception as e:
                 topics = ", ".join(sorted({c.topic for c in connections}))
-                raise BagError(f"{self.path}: reading {topics} failed after {count} messages: {e}") from None
+                raise BagError(
+                    f"{self.path}: reading {topics} failed after {count} messages: {e}"
+                ) from None
             count += 1
             yield item
 
@@ -328,7 +345,9 @@ class BagReader:
                 try:
                     msg = reader.deserialize(raw, conn.msgtype)
                 except Exception as e:
-                    self.skipped.append(Skipped(self.topic, i, log_ns, f"cannot decode {conn.msgtype}: {e}"))
+                    self.skipped.append(
+                        Skipped(self.topic, i, log_ns, f"cannot decode {conn.msgtype}: {e}")
+                    )
                     continue
                 stamp = _stamp_ns(msg.header.stamp)
                 try:
@@ -341,7 +360,9 @@ class BagReader:
                 except TfError as e:
                     self.skipped.append(Skipped(self.topic, i, stamp, f"tf: {e}"))
                     continue
-                yield Cloud(points, pose, stamp, _frame_id(msg.header.frame_id), self.topic, i, dropped)
+                yield Cloud(
+                    points, pose, stamp, _frame_id(msg.header.frame_id), self.topic, i, dropped
+                )
         finally:
             reader.close()
 

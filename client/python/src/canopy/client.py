@@ -8,8 +8,9 @@ import os
 import re
 import threading
 import time
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
-from typing import Iterable, Iterator, Sequence
+from pathlib import Path
 
 import grpc
 import numpy as np
@@ -19,9 +20,9 @@ from . import errors
 from .errors import ArgumentError, BadResponse, NotServing
 from .records import (
     Ack,
+    Leaves,
     MapFormat,
     MapInfo,
-    Leaves,
     Objective,
     Occupancy,
     Plan,
@@ -35,9 +36,8 @@ from .records import (
     _vector,
 )
 from .v1 import map_pb2 as pb
-from .v1 import map_pb2_grpc
+from .v1 import map_pb2_grpc, planner_pb2_grpc
 from .v1 import planner_pb2 as plan_pb
-from .v1 import planner_pb2_grpc
 
 #: The address used when none is given.
 DEFAULT_ADDRESS = "127.0.0.1:50051"
@@ -77,7 +77,7 @@ class Frame:
 def read_token(path: str | os.PathLike) -> str:
     """A bearer token from a file, trailing whitespace dropped (what `serve
     --auth-token-file` reads)."""
-    return open(path, encoding="utf-8").read().rstrip()
+    return Path(path).read_text(encoding="utf-8").rstrip()
 
 
 def pack_points(points, argument: str = "points") -> bytes:
@@ -257,7 +257,7 @@ class Client:
         if tls:
             pem = None
             if ca_cert is not None:
-                pem = ca_cert if isinstance(ca_cert, bytes) else open(ca_cert, "rb").read()
+                pem = ca_cert if isinstance(ca_cert, bytes) else Path(ca_cert).read_bytes()
                 if b"-----BEGIN CERTIFICATE-----" not in pem:
                     raise ArgumentError("ca_cert", "no PEM certificate found")
             if server_name is not None:
@@ -395,7 +395,9 @@ class Client:
             raise
         return acks
 
-    def iter_ingest(self, frames: Iterable[Frame], *, window: int = DEFAULT_WINDOW) -> Iterator[Ack]:
+    def iter_ingest(
+        self, frames: Iterable[Frame], *, window: int = DEFAULT_WINDOW
+    ) -> Iterator[Ack]:
         """`ingest_frames`, yielding each acknowledgement as it arrives."""
         rpc = "IngestScans"
         if not (isinstance(window, int) and window >= 1):
@@ -429,12 +431,15 @@ class Client:
         try:
             for msg in responses:
                 if not in_flight:
-                    raise BadResponse(rpc, f"acknowledgement for sequence {msg.sequence} with no frame in flight")
+                    raise BadResponse(
+                        rpc, f"acknowledgement for sequence {msg.sequence} with no frame in flight"
+                    )
                 want = in_flight.popleft()
                 if msg.sequence != want:
                     raise BadResponse(
                         rpc,
-                        f"acknowledgement for sequence {msg.sequence} while the oldest frame in flight is {want}",
+                        f"acknowledgement for sequence {msg.sequence} while the oldest frame"
+                        f" in flight is {want}",
                     )
                 room.release()
                 self.raise_read_floor(msg.map_version)
@@ -536,7 +541,9 @@ class Client:
     def info(self) -> MapInfo:
         """The map's resolution, bounds, sizes, frames ingested and version."""
         rpc = "GetMapInfo"
-        r = self._call(rpc, self._map.GetMapInfo, pb.GetMapInfoRequest(min_map_version=self.read_floor))
+        r = self._call(
+            rpc, self._map.GetMapInfo, pb.GetMapInfoRequest(min_map_version=self.read_floor)
+        )
         return _map_info(rpc, r)
 
     def leaves(
@@ -569,7 +576,9 @@ class Client:
             for batch in self._map.StreamLeaves(request, timeout=self.timeout_s):
                 for leaf in batch.leaves:
                     m = leaf.min_world_m
-                    rows.append((m.x, m.y, m.z, leaf.size_m, leaf.depth, leaf.logodds, leaf.occupied))
+                    rows.append(
+                        (m.x, m.y, m.z, leaf.size_m, leaf.depth, leaf.logodds, leaf.occupied)
+                    )
         except grpc.RpcError as e:
             raise errors.from_grpc(rpc, e) from None
         a = np.array(rows, dtype=np.float64).reshape(-1, 7)
@@ -603,7 +612,9 @@ class Client:
         return len(data)
 
     def import_map(
-        self, source: bytes | bytearray | memoryview | str | os.PathLike, format: MapFormat | None = None
+        self,
+        source: bytes | bytearray | memoryview | str | os.PathLike,
+        format: MapFormat | None = None,
     ) -> MapInfo:
         """Replaces the map with an OctoMap `.bt`/`.ot` file (bytes, or a path whose
         extension gives the format unless `format` does). Returns the new map's
@@ -616,7 +627,7 @@ class Client:
         else:
             path = os.fspath(source)
             format = format if format is not None else MapFormat.from_path(path)
-            data = open(path, "rb").read()
+            data = Path(path).read_bytes()
         if not isinstance(format, MapFormat):
             raise ArgumentError("format", f"{format!r} is not a canopy.MapFormat")
         chunks = [
@@ -633,7 +644,9 @@ class Client:
         floor."""
         rpc = "ResetMap"
         if resolution_m is not None and resolution_m == 0:
-            raise ArgumentError("resolution_m", "0 means 'keep the current one' on the wire; use None")
+            raise ArgumentError(
+                "resolution_m", "0 means 'keep the current one' on the wire; use None"
+            )
         request = pb.ResetMapRequest(resolution_m=float(resolution_m or 0.0))
         r = self._call(rpc, self._map.ResetMap, request)
         self.raise_read_floor(r.map_version)
@@ -733,11 +746,14 @@ class Client:
         deadline = time.monotonic() + timeout_s
         while True:
             try:
-                if self._health.Check(
-                    health_pb2.HealthCheckRequest(service=MAP_SERVICE),
-                    timeout=max(0.05, min(1.0, deadline - time.monotonic())),
-                    wait_for_ready=True,
-                ).status == health_pb2.HealthCheckResponse.SERVING:
+                if (
+                    self._health.Check(
+                        health_pb2.HealthCheckRequest(service=MAP_SERVICE),
+                        timeout=max(0.05, min(1.0, deadline - time.monotonic())),
+                        wait_for_ready=True,
+                    ).status
+                    == health_pb2.HealthCheckResponse.SERVING
+                ):
                     return
                 last = "NOT_SERVING"
             except grpc.RpcError as e:

@@ -45,7 +45,9 @@ class MapFormat(enum.IntEnum):
         for ext, fmt in ((".bt", cls.BT), (".ot", cls.OT), (".cmap", cls.NATIVE)):
             if lower.endswith(ext):
                 return fmt
-        raise ArgumentError("path", f"{path}: extension must be .bt, .ot or .cmap (or pass format=)")
+        raise ArgumentError(
+            "path", f"{path}: extension must be .bt, .ot or .cmap (or pass format=)"
+        )
 
 
 class UnknownSpace(enum.Enum):
