@@ -159,6 +159,28 @@ def test_a_bad_frame_ends_the_stream_and_keeps_what_was_acknowledged(bad, name, 
     assert client.ingest(OK_POINTS, origin=(0, 0, 0)).map_version == version + 2
 
 
+def test_a_failing_frame_source_ends_the_stream_after_its_frames(bad):
+    from canopy.bags import BagError
+
+    _, client = bad
+    version, frames, states = snapshot(client)
+
+    def source():
+        yield ok(0)
+        yield ok(1)
+        raise BagError("recording.mcap: reading /points failed after 2 messages")
+
+    with pytest.raises(BagError, match="after 2 messages") as e:
+        client.ingest_frames(source())
+    assert [a.sequence for a in e.value.acks] == [0, 1]
+    assert snapshot(client) == (version + 2, frames + 2, states)
+    # A bad item in the middle: refused by the client, the frames before it applied.
+    with pytest.raises(canopy.ArgumentError, match="str is not a canopy.Frame") as e:
+        client.ingest_frames([ok(0), "frame", ok(2)])
+    assert len(e.value.acks) == 1
+    assert snapshot(client)[:2] == (version + 3, frames + 3)
+
+
 def test_bad_unary_calls_are_refused_naming_the_field(bad):
     _, client = bad
     before = snapshot(client)

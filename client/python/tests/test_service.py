@@ -254,3 +254,38 @@ def test_bad_response_is_detected_not_passed_on(ouster):
         _enum_array("QueryBoxes", "states", [1, 2], canopy.Occupancy, 3)
     with pytest.raises(canopy.BadResponse, match=r"states\[1\]: unknown Occupancy value 9"):
         _enum_array("QueryBoxes", "states", [1, 9], canopy.Occupancy, 2)
+
+
+def test_a_window_export_is_shifted_by_whole_bricks(start_server):
+    server = start_server()
+    client = server.client()
+    frame = kitti_frames("velodyne_vlp16")[0]
+    client.ingest(frame.points, pose=frame.pose)
+    whole = client.info()
+    # Around the origin: no shift, nothing left out, the same map.
+    near = client.export_window((1.0, -2.0, 0.0))
+    assert near.shift_voxels.tolist() == [0, 0, 0] and near.left_out_voxels == 0
+    assert near.data.splitlines()[1].startswith(b"# canopy window: shift_voxels 0 0 0")
+    # Far away: a multiple of 1024 voxels that brings the centre within 512 of the origin.
+    centre = np.array([3000.0, -1234.5, 20.0])
+    far = client.export_window(centre, canopy.MapFormat.BT)
+    assert (far.shift_voxels % 1024 == 0).all() and far.shift_voxels[0] < 0
+    assert (np.abs(np.floor(centre / 0.1) + far.shift_voxels) <= 512).all()
+    np.testing.assert_allclose(far.shift_m, far.shift_voxels * 0.1)
+    assert far.data.startswith(b"# Octomap OcTree binary file")
+    imported = client.import_map(near.data, canopy.MapFormat.OT)
+    assert (imported.nodes, imported.occupied_leaves) == (whole.nodes, whole.occupied_leaves)
+    with pytest.raises(canopy.InvalidArgument, match="window_centre_m"):
+        client.export_window((0.0, np.nan, 0.0))
+    with pytest.raises(canopy.InvalidArgument):
+        client.export_window((0.0, 0.0, 0.0), canopy.MapFormat.NATIVE)
+
+
+def test_a_400k_point_frame_goes_past_grpcs_default_4_mib(start_server):
+    client = start_server().client()
+    i = np.arange(400_000, dtype=np.float32)
+    a = i * 0.001
+    # Short rays: the test is about the message size (4.8 MB of points), not insertion.
+    points = np.stack([0.3 * np.cos(a), 0.3 * np.sin(a), (i % 7) * 0.05], axis=1)
+    ack = client.ingest(points, origin=(0.0, 0.0, 0.0))
+    assert ack.points_used == 400_000

@@ -61,6 +61,7 @@ from .records import (
     RayKind,
     Replication,
     UnknownSpace,
+    WindowExport,
 )
 
 __version__ = "0.1.0"

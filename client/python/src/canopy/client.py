@@ -33,6 +33,7 @@ from .records import (
     RayKind,
     Replication,
     UnknownSpace,
+    WindowExport,
     _vector,
 )
 from .v1 import map_pb2 as pb
@@ -383,14 +384,14 @@ class Client:
     def ingest_frames(self, frames: Iterable[Frame], *, window: int = DEFAULT_WINDOW) -> list[Ack]:
         """Streams `frames` (each a `Frame`, or a `canopy.v1.map_pb2.Frame` sent as it is)
         over one `IngestScans` call, keeping at most `window` of them unacknowledged, and
-        returns every acknowledgement in order. On failure the typed
-        error's `acks` holds the acknowledgements received before it: those frames stay
-        applied."""
+        returns every acknowledgement in order. When the server refuses a frame, or `frames`
+        itself raises (a reader's error, a bad `Frame`), the stream ends there and the error
+        is raised, after the acknowledgements of the frames sent before it; a `CanopyError`
+        then holds them in `acks`: those frames stay applied."""
         acks: list[Ack] = []
         try:
-            for ack in self.iter_ingest(frames, window=window):
-                acks.append(ack)
-        except errors.RpcError as e:
+            acks.extend(self.iter_ingest(frames, window=window))
+        except errors.CanopyError as e:
             e.acks = acks
             raise
         return acks
@@ -408,20 +409,26 @@ class Client:
         failure: list[BaseException] = []
 
         def requests():
-            for f in frames:
+            # Runs in gRPC's sending thread: whatever fails here (the frame source, a frame's
+            # conversion) ends the stream and is raised in the caller's thread.
+            source = iter(frames)
+            while True:
                 while not room.acquire(timeout=0.05):
                     if done.is_set():
                         return
                 if done.is_set():
                     return
                 try:
+                    f = next(source)
                     if isinstance(f, pb.Frame):  # built by hand: sent as it is
                         msg = f
                     elif isinstance(f, Frame):
                         msg = self._frame_msg(f)
                     else:
                         raise ArgumentError("frames", f"{type(f).__name__} is not a canopy.Frame")
-                except BaseException as e:  # handed to the caller's thread
+                except StopIteration:
+                    return
+                except BaseException as e:  # noqa: BLE001 - handed to the caller's thread
                     failure.append(e)
                     return
                 in_flight.append(msg.sequence)
@@ -602,6 +609,33 @@ class Client:
             return b"".join(c.data for c in self._map.ExportMap(request, timeout=self.timeout_s))
         except grpc.RpcError as e:
             raise errors.from_grpc(rpc, e) from None
+
+    def export_window(self, centre_m, format: MapFormat = MapFormat.OT) -> WindowExport:
+        """OctoMap's 16-level cube around `centre_m` (world metres), shifted near the origin
+        by a whole number of voxels, as a `.bt` or `.ot` file: how a map grown past
+        OctoMap's cube is written for OctoMap's tools (see `ExportMapRequest` in
+        map.proto)."""
+        rpc = "ExportMap"
+        if not isinstance(format, MapFormat):
+            raise ArgumentError("format", f"{format!r} is not a canopy.MapFormat")
+        request = pb.ExportMapRequest(
+            format=int(format),
+            window_centre_m=_v3(_vector(centre_m, 3, "centre_m")),
+            min_map_version=self.read_floor,
+        )
+        try:
+            chunks = list(self._map.ExportMap(request, timeout=self.timeout_s))
+        except grpc.RpcError as e:
+            raise errors.from_grpc(rpc, e) from None
+        if not chunks or not chunks[0].HasField("window"):
+            raise BadResponse(rpc, "the first chunk of a window export has no window")
+        w = chunks[0].window
+        return WindowExport(
+            data=b"".join(c.data for c in chunks),
+            shift_voxels=np.array([w.shift_voxels.x, w.shift_voxels.y, w.shift_voxels.z]),
+            shift_m=np.array([w.shift_m.x, w.shift_m.y, w.shift_m.z]),
+            left_out_voxels=w.left_out_voxels,
+        )
 
     def save(self, path: str | os.PathLike, format: MapFormat | None = None) -> int:
         """Exports the map into the file `path` (format from its extension unless given);

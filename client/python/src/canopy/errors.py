@@ -12,7 +12,10 @@ import grpc
 
 
 class CanopyError(Exception):
-    """Base of every error this package raises."""
+    """Base of every error this package raises. `acks`: for an error that ended
+    `Client.ingest_frames`, the acknowledgements received before it (else empty)."""
+
+    acks: tuple | list = ()
 
 
 class ArgumentError(CanopyError, ValueError):
@@ -61,7 +64,6 @@ class RpcError(CanopyError):
         super().__init__(f"{rpc}: {self.code.name}: {message}")
         self.rpc = rpc
         self.message = message
-        self.acks: list = []
 
 
 class Cancelled(RpcError):

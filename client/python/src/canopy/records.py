@@ -263,6 +263,19 @@ class Leaves:
 
 
 @dataclass(frozen=True)
+class WindowExport:
+    """`Client.export_window`: a `.bt`/`.ot` file of OctoMap's 16-level cube around a
+    point, and how it relates to the map: window key = map key + `shift_voxels` (int64,
+    multiples of 1024), window point = map point + `shift_m`; `left_out_voxels` known
+    voxels of the map lie outside the cube and are not in the file."""
+
+    data: bytes
+    shift_voxels: np.ndarray
+    shift_m: np.ndarray
+    left_out_voxels: int
+
+
+@dataclass(frozen=True)
 class Plan:
     """`Client.plan`'s answer. A failed plan (`status` other than `SUCCESS`, with
     `message` saying why) is an answer, not an error, and its arrays are empty.
