@@ -246,7 +246,7 @@ def test_health_and_waiting_for_a_server(start_server):
     assert e.value.rpc == "GetMapInfo"
 
 
-def test_bad_response_is_detected_not_passed_on(ouster):
+def test_bad_response_is_detected_not_passed_on():
     # A reply whose state count does not match the request breaks the contract.
     from canopy.client import _enum_array
 

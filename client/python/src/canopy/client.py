@@ -714,7 +714,8 @@ class Client:
         velocities and accelerations say otherwise) for a cube of half edge
         `robot_radius_m`. None: the server's default (bounds: start and goal's box grown;
         cell: two voxels; budget 500,000 cells; degree 5; largest box 6 m; samples every
-        0.05 s; no deadline). Planning failures are answers (`Plan.status`)."""
+        0.05 s; deadline: the server's cap, `serve --max-plan-deadline-ms`, 30 s by
+        default). Planning failures are answers (`Plan.status`)."""
         rpc = "Plan"
 
         def state(position, velocity, acceleration, name):
