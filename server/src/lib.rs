@@ -1,11 +1,12 @@
-//! Canopy's server crate: the OctoMap-exact map engine ([`map`]), its gRPC service
-//! ([`service`]), its durability ([`store`]) and the `canopy-server` binary.
+//! Canopy's server crate: the gRPC service ([`service`]) over the OctoMap-exact map engine
+//! ([`map`]) and its planner ([`plan`]), its durability ([`store`]), replication
+//! ([`replica`]) and the `canopy-server` binary.
 //!
-//! The engine is a library with no runtime, no sockets and no file paths: scans come in as
-//! slices, files go through `impl Read` / `impl Write`. The service wraps it in tonic.
+//! The engine is its own crate, `canopy-engine` (`server/engine`): a library with no runtime,
+//! no sockets and no file paths. It is re-exported here as [`map`] and [`plan`]. The service
+//! wraps it in tonic.
 
-pub mod map;
-pub mod plan;
+pub use canopy_engine::{map, plan};
 pub mod replica;
 pub mod service;
 pub mod store;

@@ -22,7 +22,6 @@ const MAX_HEADER_BYTES: u64 = 64 * 1024;
 
 /// A file that could not be read or written. Offsets count bytes from the start of the
 /// stream.
-#[non_exhaustive]
 #[derive(Debug, thiserror::Error)]
 pub enum FileError {
     #[error("I/O error at byte {offset}: {source}")]

@@ -12,7 +12,7 @@
 //! `impl Read` / `impl Write`.
 //!
 //! ```
-//! use canopy_server::map::{BoxState, InsertMode, OccupancyMap, Scan};
+//! use canopy_engine::map::{BoxState, InsertMode, OccupancyMap, Scan};
 //! let mut map = OccupancyMap::new(0.1).unwrap();
 //! // One ray from the origin to a wall 2 m ahead.
 //! let scan = Scan::world(vec![[2.0, 0.05, 0.05]], [0.0, 0.05, 0.05]);
@@ -290,7 +290,6 @@ pub use window::{MapWindow, WINDOW_SHIFT_STEP};
 use tree::Octree;
 
 /// Errors of the map engine. Each names the offending argument.
-#[non_exhaustive]
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum MapError {
     /// The resolution is not a finite positive number.

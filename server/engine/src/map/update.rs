@@ -119,7 +119,7 @@ const CHECK_CHUNK: usize = 4096;
 /// server's many threads. Hand each update back with [`Self::recycle`] once applied.
 ///
 /// ```
-/// use canopy_server::map::{OccupancyMap, RayWalk, Scan, ScanWalker};
+/// use canopy_engine::map::{OccupancyMap, RayWalk, Scan, ScanWalker};
 /// let mut map = OccupancyMap::new(0.1).unwrap();
 /// let mut walker = ScanWalker::new(RayWalk::Scalar).unwrap();
 /// let scan = Scan::world(vec![[2.0, 0.05, 0.05]], [0.0, 0.05, 0.05]);

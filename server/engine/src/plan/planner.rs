@@ -117,7 +117,6 @@ pub struct Plan {
 }
 
 /// Why no plan came back.
-#[non_exhaustive]
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum PlanError {
     #[error("{field} {reason}")]

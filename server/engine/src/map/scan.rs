@@ -19,7 +19,7 @@ pub enum ScanPose {
 /// One scan: its points, their frame and the range cut of its rays.
 ///
 /// ```
-/// use canopy_server::map::{Scan, ScanPose};
+/// use canopy_engine::map::{Scan, ScanPose};
 /// let scan = Scan::world(vec![[2.0, 0.0, 0.0]], [0.0, 0.0, 0.0]).with_max_range_m(Some(10.0));
 /// assert_eq!(scan.pose, ScanPose::World { origin_m: [0.0; 3] });
 /// assert_eq!(scan.origin_world(), [0.0; 3]);

@@ -8,8 +8,8 @@
 //! Pure engine code: no async, no sockets, no files.
 //!
 //! ```
-//! use canopy_server::map::OccupancyMap;
-//! use canopy_server::plan::{plan, PlanRequest};
+//! use canopy_engine::map::OccupancyMap;
+//! use canopy_engine::plan::{plan, PlanRequest};
 //! let mut map = OccupancyMap::new(0.1).unwrap();
 //! // A known, free 10 m x 4 m x 3 m room with a 1 m thick wall that has a door.
 //! map.fill_box([0.0, 0.0, 0.0], [10.0, 4.0, 3.0], -2.0).unwrap();
