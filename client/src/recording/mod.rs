@@ -1,5 +1,5 @@
-//! Readers for recorded LiDAR scans: OctoMap `.graph` files, KITTI odometry folders and
-//! folders of PCD files.
+//! Readers for recorded LiDAR scans: OctoMap `.graph` files, KITTI odometry folders,
+//! folders of PCD files and (with the `rosbag` feature) ROS 2 bags.
 //!
 //! Every reader streams [`Frame`]s one at a time (a frame's points are read only when the
 //! frame is requested) and reports problems as a [`RecordingError`] that names the file and
@@ -7,12 +7,17 @@
 //! panic or allocate much more memory than the input really holds.
 //!
 //! All readers are fused on error: after an iterator yields `Some(Err(_))` it yields `None`.
+//! A reader that leaves out single messages without stopping (ROS 2 bags: a cloud without a
+//! transform, ..) counts them in [`Recording::skips`].
 
 mod folder;
 pub mod graph;
 pub mod kitti;
 pub mod lzf;
 pub mod pcd;
+#[cfg(feature = "rosbag")]
+pub mod rosbag;
+mod skips;
 mod stream;
 
 use std::fs::{self, File};
@@ -24,6 +29,9 @@ pub use folder::{FolderLayout, FolderReader};
 pub use graph::{write_graph, GraphReader};
 pub use kitti::KittiReader;
 pub use pcd::PcdFolderReader;
+#[cfg(feature = "rosbag")]
+pub use rosbag::BagReader;
+pub use skips::{SkipCount, SkipReason, SkipSummary, Skips};
 
 use stream::Counted;
 
@@ -181,7 +189,8 @@ impl Default for Pose {
 #[derive(Debug, Clone, PartialEq)]
 pub struct Frame {
     /// Sequence number: the node id stored in a `.graph` file (OctoMap writes 0, 1, 2, ..),
-    /// or the zero-based index of the scan file (in name order) for KITTI and PCD folders.
+    /// the zero-based index of the scan file (in name order) for KITTI and PCD folders, or
+    /// the zero-based index of the message on the points topic for ROS 2 bags.
     pub seq: u64,
     /// Sensor-to-world pose of the scan.
     pub pose: Pose,
@@ -354,6 +363,37 @@ pub enum RecordingError {
         reason: String,
     },
 
+    /// A ROS 2 bag cannot be read as a recording: its `metadata.yaml`, its topics (no
+    /// usable points topic), or its transforms (none, or no fixed frame).
+    #[error("{}: ROS 2 bag: {reason}", path.display())]
+    Bag {
+        /// The bag folder or file (or its `metadata.yaml`).
+        path: PathBuf,
+        /// What is wrong.
+        reason: String,
+    },
+
+    /// An MCAP file is corrupt or truncated.
+    #[error("{}: MCAP: before byte offset {offset}: {reason}", path.display())]
+    Mcap {
+        /// The MCAP file.
+        path: PathBuf,
+        /// Bytes read from the file when the problem was found (it lies before).
+        offset: u64,
+        /// What the MCAP reader found.
+        reason: String,
+    },
+
+    /// A rosbag2 SQLite3 file cannot be read (not a database, corrupt, truncated, or without
+    /// rosbag2's tables).
+    #[error("{}: SQLite: {reason}", path.display())]
+    Sqlite {
+        /// The `.db3` file.
+        path: PathBuf,
+        /// SQLite's message, with what was being read.
+        reason: String,
+    },
+
     /// [`open`] found nothing it recognises at the path.
     #[error("{}: not a recording: {reason}", path.display())]
     NotARecording {
@@ -383,6 +423,22 @@ pub enum RecordingKind {
     Kitti,
     /// A folder of `*.pcd` files + `poses.txt`.
     PcdFolder,
+    /// A ROS 2 bag: a rosbag2 folder, or one `.mcap` or `.db3` file.
+    RosBag,
+}
+
+/// How [`open_with`] reads a ROS 2 bag (other layouts ignore it). The defaults pick the
+/// only `PointCloud2` topic and the tf tree's root; the `rosbag` module's docs give the
+/// semantics.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct BagOptions {
+    /// The `sensor_msgs/msg/PointCloud2` topic (default: the bag's only one).
+    pub points_topic: Option<String>,
+    /// The frame the poses are given in (default: the root of the tf tree).
+    pub fixed_frame: Option<String>,
+    /// Take the dynamic transform from this `nav_msgs/msg/Odometry` topic instead of `/tf`
+    /// (`/tf_static` still links its `child_frame_id` to the clouds' frame).
+    pub odom_topic: Option<String>,
 }
 
 #[derive(Debug)]
@@ -390,6 +446,8 @@ enum Inner {
     Graph(GraphReader<File>),
     Kitti(KittiReader),
     Pcd(PcdFolderReader),
+    #[cfg(feature = "rosbag")]
+    Bag(BagReader),
 }
 
 /// A recording opened by [`open`]: an iterator over its frames, read one at a time.
@@ -409,6 +467,20 @@ impl Recording {
             Inner::Graph(r) => r.len_hint(),
             Inner::Kitti(r) => r.len_hint(),
             Inner::Pcd(r) => r.len_hint(),
+            #[cfg(feature = "rosbag")]
+            Inner::Bag(r) => r.len_hint(),
+        }
+    }
+
+    /// What the reader left out so far without stopping, a handle that keeps growing as
+    /// the recording is iterated: take it before handing the recording on. Only ROS 2 bags
+    /// skip (clouds without a pose, ..); for the other layouts it stays empty.
+    #[must_use]
+    pub fn skips(&self) -> Skips {
+        match &self.inner {
+            #[cfg(feature = "rosbag")]
+            Inner::Bag(r) => r.skips(),
+            _ => Skips::default(),
         }
     }
 
@@ -419,6 +491,8 @@ impl Recording {
             Inner::Graph(_) => RecordingKind::Graph,
             Inner::Kitti(_) => RecordingKind::Kitti,
             Inner::Pcd(_) => RecordingKind::PcdFolder,
+            #[cfg(feature = "rosbag")]
+            Inner::Bag(_) => RecordingKind::RosBag,
         }
     }
 }
@@ -431,6 +505,8 @@ impl Iterator for Recording {
             Inner::Graph(r) => r.next(),
             Inner::Kitti(r) => r.next(),
             Inner::Pcd(r) => r.next(),
+            #[cfg(feature = "rosbag")]
+            Inner::Bag(r) => r.next(),
         }
     }
 
@@ -439,6 +515,8 @@ impl Iterator for Recording {
             Inner::Graph(r) => r.size_hint(),
             Inner::Kitti(r) => r.size_hint(),
             Inner::Pcd(r) => r.size_hint(),
+            #[cfg(feature = "rosbag")]
+            Inner::Bag(r) => r.size_hint(),
         }
     }
 }
@@ -469,32 +547,61 @@ impl From<PcdFolderReader> for Recording {
     }
 }
 
+#[cfg(feature = "rosbag")]
+impl From<BagReader> for Recording {
+    fn from(r: BagReader) -> Self {
+        Recording {
+            inner: Inner::Bag(r),
+        }
+    }
+}
+
 /// Opens a recording, detecting its layout:
 /// - a file whose name ends in `.graph` (any case): an OctoMap scan graph ([`GraphReader`]);
 /// - a directory containing a `velodyne/` directory and a `poses.txt` file: KITTI odometry
 ///   layout ([`KittiReader`]);
 /// - a directory containing at least one `*.pcd` file and a `poses.txt` file: a PCD folder
-///   ([`PcdFolderReader`]).
+///   ([`PcdFolderReader`]);
+/// - a directory containing `metadata.yaml`, or a file whose name ends in `.mcap` or `.db3`:
+///   a ROS 2 bag (`BagReader`, with the `rosbag` feature), read with the default
+///   [`BagOptions`].
 ///
-/// Only headers and file lists are read here; points are read as frames are requested.
+/// Only headers and file lists are read here (and a bag's transforms); points are read as
+/// frames are requested.
 ///
 /// # Errors
 /// [`RecordingError::NotARecording`] if the path matches none of the layouts, or any error
 /// of the chosen reader's `open`.
 pub fn open(path: &Path) -> Result<Recording, RecordingError> {
+    open_with(path, &BagOptions::default())
+}
+
+/// [`open`], reading a ROS 2 bag with `bag` options.
+///
+/// # Errors
+/// As [`open`].
+pub fn open_with(path: &Path, bag: &BagOptions) -> Result<Recording, RecordingError> {
     let meta = fs::metadata(path).map_err(|e| RecordingError::io(path, e))?;
     let not_a_recording = |reason: &str| RecordingError::NotARecording {
         path: path.to_path_buf(),
         reason: reason.to_owned(),
     };
+    let has_ext = |e: &str| path.extension().is_some_and(|x| x.eq_ignore_ascii_case(e));
+    let is_bag = if meta.is_file() {
+        has_ext("mcap") || has_ext("db3")
+    } else {
+        meta.is_dir() && path.join("metadata.yaml").is_file()
+    };
+    if is_bag {
+        return open_bag(path, bag);
+    }
     if meta.is_file() {
-        let is_graph = path
-            .extension()
-            .is_some_and(|e| e.eq_ignore_ascii_case("graph"));
-        if is_graph {
+        if has_ext("graph") {
             return Ok(GraphReader::open(path)?.into());
         }
-        return Err(not_a_recording("a file whose name does not end in .graph"));
+        return Err(not_a_recording(
+            "a file whose name ends in none of .graph, .mcap and .db3",
+        ));
     }
     if !meta.is_dir() {
         return Err(not_a_recording("neither a file nor a directory"));
@@ -515,9 +622,25 @@ pub fn open(path: &Path) -> Result<Recording, RecordingError> {
             "a directory with .pcd files but no poses.txt",
         )),
         _ => Err(not_a_recording(
-            "a directory with neither velodyne/ + poses.txt nor *.pcd + poses.txt",
+            "a directory with neither velodyne/ + poses.txt, *.pcd + poses.txt nor a ROS 2 \
+             bag's metadata.yaml",
         )),
     }
+}
+
+#[cfg(feature = "rosbag")]
+fn open_bag(path: &Path, options: &BagOptions) -> Result<Recording, RecordingError> {
+    Ok(BagReader::open(path, options)?.into())
+}
+
+#[cfg(not(feature = "rosbag"))]
+fn open_bag(path: &Path, _options: &BagOptions) -> Result<Recording, RecordingError> {
+    Err(RecordingError::NotARecording {
+        path: path.to_path_buf(),
+        reason: "a ROS 2 bag, which this build cannot read (canopy-client's `rosbag` \
+                 feature is off)"
+            .to_owned(),
+    })
 }
 
 /// File name of the pose list in KITTI and PCD folders.
