@@ -51,7 +51,7 @@ use std::time::{Duration, Instant};
 use crate::map_client::{
     error_chain, quantile_sorted, ClientError, ConnectOptions, IngestOptions, MapClient, Occupancy,
 };
-use crate::recording::{self, Frame, RecordingError};
+use crate::recording::{self, BagOptions, Frame, RecordingError};
 
 /// Most writers, and most readers, one run may have.
 pub const MAX_WORKERS: usize = 256;
@@ -85,7 +85,8 @@ const MAX_BATCHES_PER_READER: usize = 10_000_000;
 /// What a load test does. [`LoadOptions::new`] gives the defaults.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LoadOptions {
-    /// The recording the writers replay (any layout [`recording::open`] reads).
+    /// The recording the writers replay (any layout [`recording::open`] reads; a ROS 2 bag
+    /// as [`LoadOptions::bag`] says).
     pub recording: PathBuf,
     /// Concurrent writers, each its own sensor and `IngestScans` stream (default 1).
     pub writers: usize,
@@ -103,6 +104,9 @@ pub struct LoadOptions {
     pub seed: u64,
     /// How every connection is made: token, TLS (default: neither).
     pub connect: ConnectOptions,
+    /// How a ROS 2 bag recording is read (default: its only point-cloud topic, posed in the
+    /// root of its tf tree); clouds it skips are not replayed.
+    pub bag: BagOptions,
 }
 
 impl LoadOptions {
@@ -119,6 +123,7 @@ impl LoadOptions {
             box_edge_m: 2.0,
             seed: 0x5eed,
             connect: ConnectOptions::default(),
+            bag: BagOptions::default(),
         }
     }
 
@@ -446,7 +451,7 @@ struct ReaderResult {
 /// [`GRACE`] after the duration.
 pub async fn run(url: &str, options: &LoadOptions) -> Result<LoadReport, LoadError> {
     options.validate()?;
-    let frames: Vec<Frame> = recording::open(&options.recording)
+    let frames: Vec<Frame> = recording::open_with(&options.recording, &options.bag)
         .map_err(LoadError::Recording)?
         .collect::<Result<_, _>>()
         .map_err(LoadError::Recording)?;

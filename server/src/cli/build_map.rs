@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use canopy_client::recording;
+use canopy_client::recording::{self, BagOptions};
 use canopy_server::map::{InsertMode, InsertStats, NativeMeta, OccupancyMap, Scan};
 
 use super::{format_of, Format};
@@ -15,9 +15,20 @@ use super::{format_of, Format};
 // No doc comment: clap would take it for the subcommand's, which `Command::BuildMap` gives.
 #[derive(clap::Args, Debug)]
 pub(crate) struct Args {
-    /// A `.graph` file, a KITTI folder (velodyne/ + poses.txt) or a PCD folder.
+    /// A `.graph` file, a KITTI folder (velodyne/ + poses.txt), a PCD folder, or a ROS 2
+    /// bag (a rosbag2 folder with metadata.yaml, or a .mcap or .db3 file).
     #[arg(long)]
     input: PathBuf,
+    /// ROS 2 bags: the sensor_msgs/msg/PointCloud2 topic (default: the bag's only one).
+    #[arg(long, value_name = "TOPIC")]
+    points_topic: Option<String>,
+    /// ROS 2 bags: the frame poses are given in (default: the root of the tf tree).
+    #[arg(long, value_name = "FRAME")]
+    fixed_frame: Option<String>,
+    /// ROS 2 bags: take the moving transform from this nav_msgs/msg/Odometry topic instead
+    /// of /tf (/tf_static still links it to the clouds' frame).
+    #[arg(long, value_name = "TOPIC")]
+    odom_topic: Option<String>,
     /// Output map; the format follows the extension (.ot, .bt or .cmap: Canopy's native
     /// file, which holds maps of any size).
     #[arg(long)]
@@ -34,10 +45,18 @@ pub(crate) struct Args {
 pub(crate) fn run(args: Args) -> Result<()> {
     let Args {
         input,
+        points_topic,
+        fixed_frame,
+        odom_topic,
         output,
         resolution,
         max_range,
     } = args;
+    let bag = BagOptions {
+        points_topic,
+        fixed_frame,
+        odom_topic,
+    };
     let (input, output) = (input.as_path(), output.as_path());
     let format = format_of(output)?;
     let mut map = OccupancyMap::new(resolution).context("--resolution")?;
@@ -46,7 +65,9 @@ pub(crate) fn run(args: Args) -> Result<()> {
             bail!("--max-range: max_range must be > 0, got {r}");
         }
     }
-    let frames = recording::open(input).with_context(|| format!("--input {}", input.display()))?;
+    let frames = recording::open_with(input, &bag)
+        .with_context(|| format!("--input {}", input.display()))?;
+    let skips = frames.skips();
     let mut total = InsertStats::default();
     let mut insert_s = 0.0;
     let mut count = 0usize;
@@ -75,6 +96,13 @@ pub(crate) fn run(args: Args) -> Result<()> {
         total.points_out_of_bounds,
         total.rays_truncated
     );
+    let skips = skips.summary();
+    if !skips.is_empty() {
+        println!("{skips}");
+    }
+    if count == 0 && !skips.is_empty() {
+        bail!("--input {}: no frame could be read", input.display());
+    }
     let st = map.stats();
     println!(
         "map: {} nodes ({} leaves, {} occupied), depth {}, {:.1} MB in memory ({} bricks, {} inner nodes stored)",

@@ -6,6 +6,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context as _};
 use canopy_client::map_client::{DEFAULT_SENSOR_ID, DEFAULT_WINDOW};
+use canopy_client::recording::{BagOptions, SkipSummary};
 use canopy_client::{recording, Ack, IngestOptions, IngestSummary, MapClient};
 
 use crate::args::positive_f64;
@@ -13,10 +14,12 @@ use crate::ms;
 
 #[derive(Debug, clap::Args)]
 pub(crate) struct IngestArgs {
-    /// The recording: an OctoMap .graph file, a KITTI odometry folder or a folder of PCD
-    /// files with poses.txt.
+    /// The recording: an OctoMap .graph file, a KITTI odometry folder, a folder of PCD
+    /// files with poses.txt, or a ROS 2 bag (a rosbag2 folder, or a .mcap or .db3 file).
     #[arg(value_name = "RECORDING")]
     pub(crate) recording: PathBuf,
+    #[command(flatten)]
+    pub(crate) bag: BagArgs,
     /// Send frames at this rate, frames per second (default: as fast as the server acks).
     #[arg(long, value_name = "HZ", value_parser = positive_f64)]
     pub(crate) rate: Option<f64>,
@@ -31,21 +34,53 @@ pub(crate) struct IngestArgs {
     pub(crate) window: u64,
 }
 
+/// How a ROS 2 bag is read (ignored for the other layouts).
+#[derive(Debug, Clone, Default, clap::Args)]
+pub(crate) struct BagArgs {
+    /// ROS 2 bags: the sensor_msgs/msg/PointCloud2 topic (default: the bag's only one).
+    #[arg(long, value_name = "TOPIC")]
+    pub(crate) points_topic: Option<String>,
+    /// ROS 2 bags: the frame poses are given in (default: the root of the tf tree).
+    #[arg(long, value_name = "FRAME")]
+    pub(crate) fixed_frame: Option<String>,
+    /// ROS 2 bags: take the moving transform from this nav_msgs/msg/Odometry topic instead
+    /// of /tf (/tf_static still links it to the clouds' frame).
+    #[arg(long, value_name = "TOPIC")]
+    pub(crate) odom_topic: Option<String>,
+}
+
+impl BagArgs {
+    pub(crate) fn options(&self) -> BagOptions {
+        BagOptions {
+            points_topic: self.points_topic.clone(),
+            fixed_frame: self.fixed_frame.clone(),
+            odom_topic: self.odom_topic.clone(),
+        }
+    }
+}
+
 /// Replays the recording and prints the summary.
 pub(crate) async fn run(
     client: &MapClient,
     args: &IngestArgs,
     out: &mut impl Write,
 ) -> anyhow::Result<()> {
-    let summary = ingest(client, args).await?;
+    let (summary, skips) = ingest(client, args).await?;
     print_summary(out, &summary)?;
+    if !skips.is_empty() {
+        writeln!(out, "{skips}")?;
+    }
     Ok(())
 }
 
 /// Replays the recording with a progress bar (a line every second when stderr is not a
 /// terminal).
-async fn ingest(client: &MapClient, args: &IngestArgs) -> anyhow::Result<IngestSummary> {
-    let frames = recording::open(&args.recording)?;
+async fn ingest(
+    client: &MapClient,
+    args: &IngestArgs,
+) -> anyhow::Result<(IngestSummary, SkipSummary)> {
+    let frames = recording::open_with(&args.recording, &args.bag.options())?;
+    let skips = frames.skips();
     let total = frames.len_hint();
     let options = IngestOptions {
         rate_hz: args.rate,
@@ -59,10 +94,17 @@ async fn ingest(client: &MapClient, args: &IngestArgs) -> anyhow::Result<IngestS
         .await;
     progress.finish();
     let summary = result?;
+    let skips = skips.summary();
     if summary.frames == 0 {
-        bail!("{}: the recording has no frames", args.recording.display());
+        if skips.is_empty() {
+            bail!("{}: the recording has no frames", args.recording.display());
+        }
+        bail!(
+            "{}: the recording has no frames that could be read: {skips}",
+            args.recording.display()
+        );
     }
-    Ok(summary)
+    Ok((summary, skips))
 }
 
 /// Ingest progress: frames, points/s and ack latency.
@@ -226,6 +268,30 @@ mod tests {
         assert_eq!(args.sensor_id, "vlp16");
         assert_eq!(args.max_range, Some(30.5));
         assert_eq!(args.window, 8);
+        assert_eq!(args.bag.options(), BagOptions::default());
+
+        let cli = parse(&[
+            "ingest",
+            "bag/",
+            "--points-topic",
+            "/lidar",
+            "--fixed-frame",
+            "map",
+            "--odom-topic",
+            "/odom",
+        ])
+        .expect("parses");
+        let Command::Ingest(args) = cli.command else {
+            panic!("not ingest");
+        };
+        assert_eq!(
+            args.bag.options(),
+            BagOptions {
+                points_topic: Some("/lidar".into()),
+                fixed_frame: Some("map".into()),
+                odom_topic: Some("/odom".into()),
+            }
+        );
 
         for bad in [
             &["ingest"][..],

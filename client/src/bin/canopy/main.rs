@@ -2,7 +2,7 @@
 //!
 //! ```text
 //! canopy [--server URL] ingest <RECORDING> [--rate HZ] [--sensor-id ID] [--max-range M]
-//!        [--window N]
+//!        [--window N] [--points-topic TOPIC] [--fixed-frame FRAME] [--odom-topic TOPIC]
 //! canopy [--server URL] query box X0 Y0 Z0 X1 Y1 Z1     # prints occupied, free or unknown
 //! canopy [--server URL] query point X Y Z               # prints the state and log-odds
 //! canopy [--server URL] info
@@ -74,7 +74,7 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
-    /// Replay a recording (.graph file, KITTI folder or PCD folder) into the map.
+    /// Replay a recording (.graph file, KITTI folder, PCD folder or ROS 2 bag) into the map.
     Ingest(ingest::IngestArgs),
     /// Ask the map about a box or a point.
     #[command(subcommand)]
