@@ -447,7 +447,7 @@ enum Inner {
     Kitti(KittiReader),
     Pcd(PcdFolderReader),
     #[cfg(feature = "rosbag")]
-    Bag(BagReader),
+    Bag(Box<BagReader>),
 }
 
 /// A recording opened by [`open`]: an iterator over its frames, read one at a time.
@@ -551,7 +551,7 @@ impl From<PcdFolderReader> for Recording {
 impl From<BagReader> for Recording {
     fn from(r: BagReader) -> Self {
         Recording {
-            inner: Inner::Bag(r),
+            inner: Inner::Bag(Box::new(r)),
         }
     }
 }

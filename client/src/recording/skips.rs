@@ -123,6 +123,7 @@ impl Skips {
 
     /// Counts one message left out for `reason`; `example` describes it (kept for the first
     /// of each reason).
+    #[cfg_attr(not(feature = "rosbag"), allow(dead_code))]
     pub(crate) fn record(&self, reason: SkipReason, example: impl FnOnce() -> String) {
         let mut s = self.0.lock().unwrap_or_else(PoisonError::into_inner);
         match s.counts.iter_mut().find(|c| c.reason == reason) {
@@ -139,6 +140,7 @@ impl Skips {
     }
 
     /// Counts `n` points left out for a non-finite coordinate.
+    #[cfg_attr(not(feature = "rosbag"), allow(dead_code))]
     pub(crate) fn nonfinite(&self, n: u64) {
         if n > 0 {
             self.0

@@ -255,7 +255,8 @@ enum Stream {
     Mcap {
         files: Vec<McapSource>,
         next_file: usize,
-        cursor: Option<McapCursor>,
+        // Boxed: the MCAP reader's state is large.
+        cursor: Option<Box<McapCursor>>,
     },
     Sqlite {
         files: Vec<SqliteFile>,
@@ -549,7 +550,7 @@ impl BagReader {
                     return Ok(None);
                 };
                 *next_file += 1;
-                *cursor = Some(McapCursor::open(source)?);
+                *cursor = Some(Box::new(McapCursor::open(source)?));
             },
             Stream::Sqlite {
                 files,

@@ -118,7 +118,10 @@ fn transform(t: [f64; 3], q_wxyz: [f64; 4]) -> msg::Transform {
     }
 }
 
-fn tf_msg(links: &[(&str, &str, i64, [f64; 3], [f64; 4])]) -> Vec<u8> {
+/// One transform: parent, child, stamp (ns), translation, rotation (w, x, y, z).
+type Link<'a> = (&'a str, &'a str, i64, [f64; 3], [f64; 4]);
+
+fn tf_msg(links: &[Link<'_>]) -> Vec<u8> {
     let m = msg::TfMessage {
         transforms: links
             .iter()
