@@ -1,6 +1,7 @@
 //! Writes the seed corpora for the fuzz targets under `tests/fuzz/corpus/<target>/`: tiny
 //! `.bt`/`.ot` maps made with the engine, tiny `.graph` streams, PCD files in each data
-//! layout, KITTI scans and poses, and encoded `canopy.v1` messages.
+//! layout, KITTI scans and poses, encoded `canopy.v1` messages, and the VLP-16 ROS 2 bags of
+//! `shared/data` (MCAP, SQLite3, and the PointCloud2 message alone).
 //!
 //! Run from the repository root:
 //! `cargo +nightly run --manifest-path tests/fuzz/Cargo.toml --example make_seeds`
@@ -14,6 +15,7 @@ use std::path::{Path, PathBuf};
 
 use canopy_client::map_client::{box_to_proto, frame_to_proto, vec3_to_proto};
 use canopy_client::recording::pcd::read_pcd;
+use canopy_client::recording::rosbag::decode_point_cloud;
 use canopy_client::recording::{write_graph, Frame, GraphReader, Pose};
 use canopy_proto::v1 as pb;
 use canopy_server::map::{InsertMode, OccupancyMap, Scan};
@@ -60,8 +62,17 @@ fn maps() -> Vec<(&'static str, OccupancyMap)> {
         insert(&mut fan, &pts, [0.0; 3]);
     }
     let mut coarse = OccupancyMap::new(0.25).unwrap();
-    insert(&mut coarse, &[[1.0, -1.0, 0.5], [-0.7, 0.3, 0.2]], [0.1, 0.1, 0.1]);
-    vec![("empty", empty), ("one_ray", one), ("fan", fan), ("coarse", coarse)]
+    insert(
+        &mut coarse,
+        &[[1.0, -1.0, 0.5], [-0.7, 0.3, 0.2]],
+        [0.1, 0.1, 0.1],
+    );
+    vec![
+        ("empty", empty),
+        ("one_ray", one),
+        ("fan", fan),
+        ("coarse", coarse),
+    ]
 }
 
 fn frames() -> Vec<Vec<Frame>> {
@@ -80,7 +91,11 @@ fn frames() -> Vec<Vec<Frame>> {
         vec![
             f(0, Pose::IDENTITY, &[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]),
             f(1, turned, &[]),
-            f(2, turned, &[[0.5, 0.5, 0.5], [-1.0, 0.0, 2.0], [3.0, 3.0, 3.0]]),
+            f(
+                2,
+                turned,
+                &[[0.5, 0.5, 0.5], [-1.0, 0.0, 2.0], [3.0, 3.0, 3.0]],
+            ),
         ],
     ]
 }
@@ -106,12 +121,26 @@ fn lzf_literals(raw: &[u8]) -> Vec<u8> {
 fn pcds(dir: &Path) {
     let pts = [[1.0f32, 2.0, 3.0], [-0.5, 0.25, 8.0], [f32::NAN, 0.0, 0.0]];
     // ascii, xyz + intensity
-    let mut s = pcd_header("x y z intensity", "4 4 4 4", "F F F F", "1 1 1 1", 3, "ascii");
+    let mut s = pcd_header(
+        "x y z intensity",
+        "4 4 4 4",
+        "F F F F",
+        "1 1 1 1",
+        3,
+        "ascii",
+    );
     s.push_str("1 2 3 10\n-0.5 0.25 8 11\nnan 0 0 12\n");
     put(dir, "ascii.pcd", s.as_bytes());
     // binary, xyz f32 + a padding field + rgb u32
-    let mut b = pcd_header("x y z _ rgb", "4 4 4 1 4", "F F F U U", "1 1 1 4 1", 3, "binary")
-        .into_bytes();
+    let mut b = pcd_header(
+        "x y z _ rgb",
+        "4 4 4 1 4",
+        "F F F U U",
+        "1 1 1 4 1",
+        3,
+        "binary",
+    )
+    .into_bytes();
     for p in &pts {
         for c in p {
             b.extend_from_slice(&c.to_le_bytes());
@@ -202,6 +231,7 @@ fn messages(dir: &Path) {
             memory_bytes: 1000,
             frames_ingested: 3,
             map_version: 4,
+            replication: None,
         }
         .encode(b)
         .unwrap()
@@ -263,12 +293,10 @@ fn messages(dir: &Path) {
     for (i, frame) in frames().into_iter().flatten().enumerate() {
         let msg = frame_to_proto(&frame, "lidar", Some(30.0));
         seed(&format!("frame_{i}"), 5, &|b| msg.encode(b).unwrap());
-        seed(&format!("pose_{i}"), 6, &|b| {
-            match msg.frame {
-                Some(pb::frame::Frame::SensorToWorld(p)) => p.encode(b).unwrap(),
-                Some(pb::frame::Frame::OriginWorldM(v)) => v.encode(b).unwrap(),
-                None => {}
-            }
+        seed(&format!("pose_{i}"), 6, &|b| match msg.frame {
+            Some(pb::frame::Frame::SensorToWorld(p)) => p.encode(b).unwrap(),
+            Some(pb::frame::Frame::OriginWorldM(v)) => v.encode(b).unwrap(),
+            None => {}
         });
     }
     seed("box", 7, &|b| bx.encode(b).unwrap());
@@ -295,6 +323,44 @@ fn messages(dir: &Path) {
         .encode(b)
         .unwrap()
     });
+}
+
+/// The rosbag target's seeds: selector byte, then the real VLP-16 bag's MCAP file, its
+/// SQLite3 file, and its one PointCloud2 message (cut from the MCAP file's uncompressed
+/// chunk), each checked to read.
+fn rosbag_seeds(dir: &Path) {
+    let bags =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/velodyne_vlp16/ros2");
+    let mcap = fs::read(bags.join("bag_mcap/bag_mcap.mcap")).unwrap();
+    let db3 = fs::read(bags.join("bag_sqlite3/bag_sqlite3.db3")).unwrap();
+    let seed = |selector: u8, bytes: &[u8]| {
+        let mut v = vec![selector];
+        v.extend_from_slice(bytes);
+        v
+    };
+    put(dir, "mcap.bin", &seed(1, &mcap));
+    put(dir, "db3.bin", &seed(2, &db3));
+    // The cloud's CDR: encapsulation, stamp 1700000000.1 s, frame "velodyne"; its Message
+    // record (opcode 5, length, channel, sequence, two times) starts 31 bytes before.
+    let mut pattern = vec![0u8, 1, 0, 0];
+    pattern.extend(1_700_000_000u32.to_le_bytes());
+    pattern.extend(100_000_000u32.to_le_bytes());
+    pattern.extend(9u32.to_le_bytes());
+    pattern.extend(b"velodyne\0");
+    let at = mcap
+        .windows(pattern.len())
+        .position(|w| w == pattern)
+        .unwrap();
+    let record = at - 31;
+    assert_eq!(mcap[record], 0x05, "a Message record");
+    let len = u64::from_le_bytes(mcap[record + 1..record + 9].try_into().unwrap()) as usize;
+    let cloud = &mcap[at..record + 9 + len];
+    let (frame, _, points) = decode_point_cloud(cloud).unwrap();
+    assert_eq!(
+        (frame.as_str(), points.points_sensor.len()),
+        ("velodyne", 22_591)
+    );
+    put(dir, "cloud.bin", &seed(0, cloud));
 }
 
 fn main() {
@@ -326,6 +392,7 @@ fn main() {
     }
     pcds(&root.join("pcd"));
     check_pcds(&root.join("pcd"));
+    rosbag_seeds(&root.join("rosbag"));
     let kitti = root.join("kitti");
     let mut scan = Vec::new();
     for p in [[1.0f32, 2.0, 3.0, 0.5], [-4.0, 0.0, 1.5, 0.1]] {

@@ -47,8 +47,7 @@ fuzz_target!(|data: &[u8]| {
         }
         1 => {
             let name = Path::new("fuzz.mcap");
-            if let Ok(r) = BagReader::from_mcap_bytes(name, rest.to_vec(), &BagOptions::default())
-            {
+            if let Ok(r) = BagReader::from_mcap_bytes(name, rest.to_vec(), &BagOptions::default()) {
                 iterate(r, rest.len());
             }
         }
