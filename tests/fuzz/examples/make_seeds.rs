@@ -62,17 +62,8 @@ fn maps() -> Vec<(&'static str, OccupancyMap)> {
         insert(&mut fan, &pts, [0.0; 3]);
     }
     let mut coarse = OccupancyMap::new(0.25).unwrap();
-    insert(
-        &mut coarse,
-        &[[1.0, -1.0, 0.5], [-0.7, 0.3, 0.2]],
-        [0.1, 0.1, 0.1],
-    );
-    vec![
-        ("empty", empty),
-        ("one_ray", one),
-        ("fan", fan),
-        ("coarse", coarse),
-    ]
+    insert(&mut coarse, &[[1.0, -1.0, 0.5], [-0.7, 0.3, 0.2]], [0.1, 0.1, 0.1]);
+    vec![("empty", empty), ("one_ray", one), ("fan", fan), ("coarse", coarse)]
 }
 
 fn frames() -> Vec<Vec<Frame>> {
@@ -91,11 +82,7 @@ fn frames() -> Vec<Vec<Frame>> {
         vec![
             f(0, Pose::IDENTITY, &[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]),
             f(1, turned, &[]),
-            f(
-                2,
-                turned,
-                &[[0.5, 0.5, 0.5], [-1.0, 0.0, 2.0], [3.0, 3.0, 3.0]],
-            ),
+            f(2, turned, &[[0.5, 0.5, 0.5], [-1.0, 0.0, 2.0], [3.0, 3.0, 3.0]]),
         ],
     ]
 }
@@ -121,26 +108,12 @@ fn lzf_literals(raw: &[u8]) -> Vec<u8> {
 fn pcds(dir: &Path) {
     let pts = [[1.0f32, 2.0, 3.0], [-0.5, 0.25, 8.0], [f32::NAN, 0.0, 0.0]];
     // ascii, xyz + intensity
-    let mut s = pcd_header(
-        "x y z intensity",
-        "4 4 4 4",
-        "F F F F",
-        "1 1 1 1",
-        3,
-        "ascii",
-    );
+    let mut s = pcd_header("x y z intensity", "4 4 4 4", "F F F F", "1 1 1 1", 3, "ascii");
     s.push_str("1 2 3 10\n-0.5 0.25 8 11\nnan 0 0 12\n");
     put(dir, "ascii.pcd", s.as_bytes());
     // binary, xyz f32 + a padding field + rgb u32
-    let mut b = pcd_header(
-        "x y z _ rgb",
-        "4 4 4 1 4",
-        "F F F U U",
-        "1 1 1 4 1",
-        3,
-        "binary",
-    )
-    .into_bytes();
+    let mut b = pcd_header("x y z _ rgb", "4 4 4 1 4", "F F F U U", "1 1 1 4 1", 3, "binary")
+        .into_bytes();
     for p in &pts {
         for c in p {
             b.extend_from_slice(&c.to_le_bytes());
@@ -293,10 +266,12 @@ fn messages(dir: &Path) {
     for (i, frame) in frames().into_iter().flatten().enumerate() {
         let msg = frame_to_proto(&frame, "lidar", Some(30.0));
         seed(&format!("frame_{i}"), 5, &|b| msg.encode(b).unwrap());
-        seed(&format!("pose_{i}"), 6, &|b| match msg.frame {
-            Some(pb::frame::Frame::SensorToWorld(p)) => p.encode(b).unwrap(),
-            Some(pb::frame::Frame::OriginWorldM(v)) => v.encode(b).unwrap(),
-            None => {}
+        seed(&format!("pose_{i}"), 6, &|b| {
+            match msg.frame {
+                Some(pb::frame::Frame::SensorToWorld(p)) => p.encode(b).unwrap(),
+                Some(pb::frame::Frame::OriginWorldM(v)) => v.encode(b).unwrap(),
+                None => {}
+            }
         });
     }
     seed("box", 7, &|b| bx.encode(b).unwrap());
