@@ -17,11 +17,13 @@
 //! ```
 //!
 //! The [`recording`] readers stream recorded LiDAR scans as [`recording::Frame`]s (sensor
-//! pose plus points in the sensor frame) from three layouts:
+//! pose plus points in the sensor frame) from four layouts:
 //!
 //! - OctoMap scan graphs (`*.graph`), bit-compatible with OctoMap's `ScanGraph::readBinary`;
 //! - KITTI odometry folders (`velodyne/NNNNNN.bin` + `poses.txt`);
-//! - folders of PCD files (`*.pcd` + `poses.txt`; ascii, binary and binary_compressed).
+//! - folders of PCD files (`*.pcd` + `poses.txt`; ascii, binary and binary_compressed);
+//! - ROS 2 bags (rosbag2 folders, `.mcap` and `.db3` files: `sensor_msgs/msg/PointCloud2`
+//!   posed through `/tf`), with the `rosbag` feature (on with `cli`, the default).
 //!
 //! [`recording::open`] detects the layout. Frames are read one at a time, every error names
 //! the file and the byte offset or line at fault, and no input makes a reader panic.

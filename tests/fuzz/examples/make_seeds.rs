@@ -330,11 +330,9 @@ fn rosbag_seeds(dir: &Path) {
     assert_eq!(mcap[record], 0x05, "a Message record");
     let len = u64::from_le_bytes(mcap[record + 1..record + 9].try_into().unwrap()) as usize;
     let cloud = &mcap[at..record + 9 + len];
-    let (frame, _, points) = decode_point_cloud(cloud).unwrap();
-    assert_eq!(
-        (frame.as_str(), points.points_sensor.len()),
-        ("velodyne", 22_591)
-    );
+    let decoded = decode_point_cloud(cloud).unwrap();
+    let n = decoded.points.points_sensor.len();
+    assert_eq!((decoded.frame_id.as_str(), n), ("velodyne", 22_591));
     put(dir, "cloud.bin", &seed(0, cloud));
 }
 

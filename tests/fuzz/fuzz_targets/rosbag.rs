@@ -40,9 +40,10 @@ fuzz_target!(|data: &[u8]| {
     };
     match selector % 3 {
         0 => {
-            if let Ok((_, _, cloud)) = decode_point_cloud(rest) {
-                assert!(cloud.points_sensor.len() <= rest.len());
-                assert!(cloud.points_sensor.iter().flatten().all(|c| c.is_finite()));
+            if let Ok(cloud) = decode_point_cloud(rest) {
+                let points = &cloud.points.points_sensor;
+                assert!(points.len() <= rest.len());
+                assert!(points.iter().flatten().all(|c| c.is_finite()));
             }
         }
         1 => {

@@ -74,17 +74,31 @@ const MAX_METADATA: u64 = 16 << 20;
 #[error("{0}")]
 pub struct MessageError(String);
 
+/// A decoded `sensor_msgs/msg/PointCloud2`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DecodedCloud {
+    /// `header.frame_id`: the frame of the points.
+    pub frame_id: String,
+    /// `header.stamp`, nanoseconds since the epoch.
+    pub stamp_ns: i64,
+    /// Its x, y, z points.
+    pub points: CloudPoints,
+}
+
 /// Decodes one serialized `sensor_msgs/msg/PointCloud2` message (CDR with its encapsulation
-/// header, as stored in a bag) to its frame id, stamp (nanoseconds) and finite x, y, z
-/// points.
+/// header, as stored in a bag) as the bag reader does.
 ///
 /// # Errors
 /// [`MessageError`] saying what is wrong: the CDR, or fields and steps that disagree with
 /// the data length.
-pub fn decode_point_cloud(message: &[u8]) -> Result<(String, i64, CloudPoints), MessageError> {
+pub fn decode_point_cloud(message: &[u8]) -> Result<DecodedCloud, MessageError> {
     let cloud: msg::PointCloud2<'_> = msg::decode(message).map_err(MessageError)?;
     let points = cloud::decode_points(&cloud).map_err(MessageError)?;
-    Ok((cloud.header.frame_id, cloud.header.stamp.as_nanos(), points))
+    Ok(DecodedCloud {
+        frame_id: cloud.header.frame_id,
+        stamp_ns: cloud.header.stamp.as_nanos(),
+        points,
+    })
 }
 
 /// The storage files of a bag path: a folder with `metadata.yaml`, or one `.mcap` or `.db3`
