@@ -35,9 +35,9 @@
 //!
 //! tf messages may come after the clouds they pose (a recorder writes the transform at and
 //! after a scan's stamp), so the reader makes **two passes**: at open, one pass over the
-//! whole bag reads every tf (or odometry) message into memory (a few hundred bytes per
-//! transform) and counts the clouds; then each frame is read from the storage as it is
-//! requested (one cloud in memory at a time).
+//! whole bag reads every tf (or odometry) message into memory (88 bytes per transform
+//! sample, as a unit test checks) and counts the clouds; then each frame is read from the
+//! storage as it is requested (one cloud in memory at a time).
 //!
 //! # Problems
 //! A storage the crates refuse (a truncated file, a corrupt chunk, a broken database) is a

@@ -396,6 +396,12 @@ mod tests {
     }
 
     #[test]
+    fn a_sample_is_88_bytes() {
+        // The module docs' memory figure: stamp, translation, quaternion, origin.
+        assert_eq!(std::mem::size_of::<Sample>(), 88);
+    }
+
+    #[test]
     fn slerp_follows_the_arc_and_the_shorter_way() {
         let a = yaw(10.0);
         let b = yaw(70.0);
