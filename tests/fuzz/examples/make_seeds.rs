@@ -1,6 +1,7 @@
 //! Writes the seed corpora for the fuzz targets under `tests/fuzz/corpus/<target>/`: tiny
 //! `.bt`/`.ot` maps made with the engine, tiny `.graph` streams, PCD files in each data
-//! layout, KITTI scans and poses, and encoded `canopy.v1` messages.
+//! layout, KITTI scans and poses, encoded `canopy.v1` messages, and the VLP-16 ROS 2 bags of
+//! `shared/data` (MCAP, SQLite3, and the PointCloud2 message alone).
 //!
 //! Run from the repository root:
 //! `cargo +nightly run --manifest-path tests/fuzz/Cargo.toml --example make_seeds`
@@ -14,6 +15,7 @@ use std::path::{Path, PathBuf};
 
 use canopy_client::map_client::{box_to_proto, frame_to_proto, vec3_to_proto};
 use canopy_client::recording::pcd::read_pcd;
+use canopy_client::recording::rosbag::decode_point_cloud;
 use canopy_client::recording::{write_graph, Frame, GraphReader, Pose};
 use canopy_proto::v1 as pb;
 use canopy_server::map::{InsertMode, OccupancyMap, Scan};
@@ -202,6 +204,7 @@ fn messages(dir: &Path) {
             memory_bytes: 1000,
             frames_ingested: 3,
             map_version: 4,
+            replication: None,
         }
         .encode(b)
         .unwrap()
@@ -297,6 +300,42 @@ fn messages(dir: &Path) {
     });
 }
 
+/// The rosbag target's seeds: selector byte, then the real VLP-16 bag's MCAP file, its
+/// SQLite3 file, and its one PointCloud2 message (cut from the MCAP file's uncompressed
+/// chunk), each checked to read.
+fn rosbag_seeds(dir: &Path) {
+    let bags =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/velodyne_vlp16/ros2");
+    let mcap = fs::read(bags.join("bag_mcap/bag_mcap.mcap")).unwrap();
+    let db3 = fs::read(bags.join("bag_sqlite3/bag_sqlite3.db3")).unwrap();
+    let seed = |selector: u8, bytes: &[u8]| {
+        let mut v = vec![selector];
+        v.extend_from_slice(bytes);
+        v
+    };
+    put(dir, "mcap.bin", &seed(1, &mcap));
+    put(dir, "db3.bin", &seed(2, &db3));
+    // The cloud's CDR: encapsulation, stamp 1700000000.1 s, frame "velodyne"; its Message
+    // record (opcode 5, length, channel, sequence, two times) starts 31 bytes before.
+    let mut pattern = vec![0u8, 1, 0, 0];
+    pattern.extend(1_700_000_000u32.to_le_bytes());
+    pattern.extend(100_000_000u32.to_le_bytes());
+    pattern.extend(9u32.to_le_bytes());
+    pattern.extend(b"velodyne\0");
+    let at = mcap
+        .windows(pattern.len())
+        .position(|w| w == pattern)
+        .unwrap();
+    let record = at - 31;
+    assert_eq!(mcap[record], 0x05, "a Message record");
+    let len = u64::from_le_bytes(mcap[record + 1..record + 9].try_into().unwrap()) as usize;
+    let cloud = &mcap[at..record + 9 + len];
+    let decoded = decode_point_cloud(cloud).unwrap();
+    let n = decoded.points.points_sensor.len();
+    assert_eq!((decoded.frame_id.as_str(), n), ("velodyne", 22_591));
+    put(dir, "cloud.bin", &seed(0, cloud));
+}
+
 fn main() {
     let root = std::env::args()
         .nth(1)
@@ -326,6 +365,7 @@ fn main() {
     }
     pcds(&root.join("pcd"));
     check_pcds(&root.join("pcd"));
+    rosbag_seeds(&root.join("rosbag"));
     let kitti = root.join("kitti");
     let mut scan = Vec::new();
     for p in [[1.0f32, 2.0, 3.0, 0.5], [-4.0, 0.0, 1.5, 0.1]] {
