@@ -220,6 +220,13 @@
 //!   optionally cut at a depth; [`OccupancyMap::visit_leaves_from`] walks them in parts, each
 //!   resumed from a [`LeafCursor`] that stays valid while the map changes.
 //!
+//! ## Edits: clearing a box, projecting a band
+//!
+//! - [`OccupancyMap::clear_box`]: every voxel of a box made free (at clamp min) or unknown,
+//!   octomap_server's `clear_bbx`; the tree stays canonical ([`clear`]).
+//! - [`OccupancyMap::project`]: the 2-D occupancy grid of a height band, octomap_server's
+//!   `projected_map` ([`project`]).
+//!
 //! # File formats
 //!
 //! Canopy's own map file, [`native`] (`.cmap`), holds any map the engine holds (any depth)
@@ -256,6 +263,7 @@
 //! OctoMap's. [`OccupancyMap::depth`] says how deep a map is.
 
 mod changes;
+pub mod clear;
 mod compare;
 mod edit;
 mod insert;
@@ -265,6 +273,7 @@ mod key;
 mod lanes;
 mod model;
 pub mod native;
+pub mod project;
 mod query;
 #[cfg(any(test, feature = "test-support"))]
 #[doc(hidden)]
@@ -274,6 +283,7 @@ mod tree;
 mod update;
 pub mod window;
 
+pub use clear::{ClearMode, MAX_CLEAR_VOXELS};
 pub use insert::{InsertMode, InsertStats};
 pub use io::FileError;
 pub use key::{Grid, Key, MAX_DEPTH, OCTOMAP_DEPTH};
@@ -282,6 +292,7 @@ pub use native::{
     set_native_meta, NativeMeta, NATIVE_EXTENSION, NATIVE_HEADER_BYTES, NATIVE_MAGIC,
     NATIVE_VERSION,
 };
+pub use project::{Projection, CELL_FREE, CELL_OCCUPIED, CELL_UNKNOWN, MAX_PROJECTION_CELLS};
 pub use query::{BoxState, LeafCursor, LeafInfo, MapStats, NodeInfo, RayHit, UnknownSpace};
 pub use scan::{Scan, ScanPose};
 pub use update::{RayWalk, ScanUpdate, ScanWalker, PAUSE_RAYS};
@@ -323,6 +334,12 @@ pub enum MapError {
     /// A depth beyond the tree's.
     #[error("depth {depth} exceeds the tree depth {tree_depth}")]
     InvalidDepth { depth: u32, tree_depth: u32 },
+    /// A box selecting more voxels than the operation allows ([`MAX_CLEAR_VOXELS`]).
+    #[error("the box selects {voxels} voxels, more than the limit of {limit}")]
+    BoxTooLarge { voxels: u128, limit: u64 },
+    /// A 2-D projection of more cells than allowed ([`MAX_PROJECTION_CELLS`]).
+    #[error("the projection would have {cells} cells, more than the limit of {limit}")]
+    ProjectionTooLarge { cells: u64, limit: u64 },
     /// A ray walk this CPU cannot run.
     #[error("the {0} ray walk needs CPU features this machine lacks (see RayWalk::available)")]
     WalkUnavailable(RayWalk),

@@ -10,9 +10,11 @@
 use std::collections::{HashMap, HashSet};
 use std::io::Read;
 
+use super::clear::ClearMode;
 use super::key::{half_span, Grid, Key};
 use super::model::SensorModel;
 use super::native::{read_with, BrickRecord, LeafRecord, Place};
+use super::project::{Projection, CELL_FREE, CELL_OCCUPIED, CELL_UNKNOWN};
 use super::query::BoxState;
 use super::tree::{pack, Found, Octree, BRICK_SHIFT};
 use super::{FileError, MapError, NativeMeta, OccupancyMap};
@@ -174,6 +176,80 @@ impl ReferenceMap {
         } else {
             BoxState::Free
         }
+    }
+}
+
+impl ReferenceMap {
+    /// [`OccupancyMap::clear_box`] over the inclusive key range `[lo, hi]`, voxel by voxel:
+    /// each voxel of the range set to clamp min ([`ClearMode::Free`]), or each known voxel
+    /// in it removed ([`ClearMode::Unknown`]).
+    pub fn clear_keys(&mut self, lo: [i64; 3], hi: [i64; 3], mode: ClearMode) {
+        let inside = |k: &Key| (0..3).all(|i| (lo[i]..=hi[i]).contains(&i64::from(k[i])));
+        match mode {
+            ClearMode::Unknown => self.voxels.retain(|k, _| !inside(k)),
+            ClearMode::Free => {
+                for x in lo[0]..=hi[0] {
+                    for y in lo[1]..=hi[1] {
+                        for z in lo[2]..=hi[2] {
+                            let k = [x as i32, y as i32, z as i32];
+                            self.voxels.insert(k, self.model.clamp_min);
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// [`OccupancyMap::project`] by brute force over the voxels: the x-y bounds of every
+    /// known voxel; each voxel with its z key in `[z_lo, z_hi]` marks its cell occupied, or
+    /// free where the cell is not occupied.
+    pub fn project_keys(&self, z_lo: i64, z_hi: i64) -> Projection {
+        let mut lo = [i64::MAX; 2];
+        let mut hi = [i64::MIN; 2];
+        for k in self.voxels.keys() {
+            for i in 0..2 {
+                lo[i] = lo[i].min(i64::from(k[i]));
+                hi[i] = hi[i].max(i64::from(k[i]) + 1);
+            }
+        }
+        if self.voxels.is_empty() {
+            return Projection {
+                width: 0,
+                height: 0,
+                key_min: [0; 2],
+                cells: Vec::new(),
+            };
+        }
+        let (width, height) = ((hi[0] - lo[0]) as usize, (hi[1] - lo[1]) as usize);
+        let mut cells = vec![CELL_UNKNOWN; width * height];
+        for (k, &v) in &self.voxels {
+            if !(z_lo..=z_hi).contains(&i64::from(k[2])) {
+                continue;
+            }
+            let at =
+                (i64::from(k[1]) - lo[1]) as usize * width + (i64::from(k[0]) - lo[0]) as usize;
+            if self.model.is_occupied(v) {
+                cells[at] = CELL_OCCUPIED;
+            } else if cells[at] == CELL_UNKNOWN {
+                cells[at] = CELL_FREE;
+            }
+        }
+        Projection {
+            width,
+            height,
+            key_min: lo,
+            cells,
+        }
+    }
+
+    /// An engine map holding exactly these voxels, written one by one
+    /// ([`OccupancyMap::fill_keys`], which keeps the tree canonical after each).
+    pub fn to_map(&self) -> Result<OccupancyMap, MapError> {
+        let mut map = OccupancyMap::with_model(self.grid.resolution_m(), self.model)?;
+        for (k, &v) in &self.voxels {
+            map.fill_keys(*k, *k, v)?;
+        }
+        Ok(map)
     }
 }
 

@@ -126,7 +126,7 @@ pub(crate) struct BrickUpdate<'a> {
 }
 
 impl Brick {
-    fn new(coord: Key, parent: u32, pos: u8) -> Brick {
+    pub(super) fn new(coord: Key, parent: u32, pos: u8) -> Brick {
         Brick {
             values: Vec::new(),
             known: [0; 8],
@@ -586,7 +586,7 @@ impl Octree {
         }
     }
 
-    fn set_slot(&mut self, parent: u32, pos: u8, slot: Slot) {
+    pub(super) fn set_slot(&mut self, parent: u32, pos: u8, slot: Slot) {
         if parent == ROOT {
             self.root = slot;
         } else {
@@ -607,7 +607,7 @@ impl Octree {
         }
     }
 
-    fn alloc_node(&mut self, children: [Slot; 8], summary: Summary, depth: u32) -> u32 {
+    pub(super) fn alloc_node(&mut self, children: [Slot; 8], summary: Summary, depth: u32) -> u32 {
         let node = Inner {
             children,
             summary,
@@ -626,13 +626,13 @@ impl Octree {
         }
     }
 
-    fn free_node(&mut self, n: u32) {
+    pub(super) fn free_node(&mut self, n: u32) {
         self.live_nodes -= 1;
         self.nodes[n as usize].children = [Slot::Empty; 8];
         self.free_nodes.push(n);
     }
 
-    fn alloc_brick(&mut self, brick: Brick) -> u32 {
+    pub(super) fn alloc_brick(&mut self, brick: Brick) -> u32 {
         self.live_bricks += 1;
         let coord = brick.coord;
         let b = if let Some(b) = self.free_bricks.pop() {
@@ -667,7 +667,7 @@ impl Octree {
         brick.refresh(model, &mut self.hot[b as usize]);
     }
 
-    fn free_brick(&mut self, b: u32) {
+    pub(super) fn free_brick(&mut self, b: u32) {
         if let Some(brick) = self.bricks[b as usize].take() {
             for (face, n) in self.nbr[b as usize].into_iter().enumerate() {
                 if n != NO_BRICK {
@@ -812,7 +812,7 @@ impl Octree {
     }
 
     /// Recomputes an inner node's summary; returns the value when it must be pruned.
-    fn refresh_inner(&mut self, n: u32) -> Option<f32> {
+    pub(super) fn refresh_inner(&mut self, n: u32) -> Option<f32> {
         let children = self.nodes[n as usize].children;
         let mut s = Summary {
             full: true,
@@ -918,7 +918,7 @@ impl Octree {
         self.set_slot(parent, pos, Slot::Leaf(value));
     }
 
-    fn drop_subtree(&mut self, slot: Slot) {
+    pub(super) fn drop_subtree(&mut self, slot: Slot) {
         match slot {
             Slot::Inner(n) => {
                 let children = self.nodes[n as usize].children;

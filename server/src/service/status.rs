@@ -31,8 +31,11 @@ fn code(e: &EngineError) -> Code {
             | MapError::InvalidMaxRange(_)
             | MapError::OutOfBounds { .. }
             | MapError::ZeroDirection
-            | MapError::InvalidDepth { .. },
+            | MapError::InvalidDepth { .. }
+            | MapError::BoxTooLarge { .. },
         ) => Code::InvalidArgument,
+        // The map's extent, not the request, makes the grid too large.
+        EngineError::Map(MapError::ProjectionTooLarge { .. }) => Code::ResourceExhausted,
         EngineError::File(
             FileError::BadMagic { .. }
             | FileError::BadHeader { .. }
