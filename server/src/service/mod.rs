@@ -218,7 +218,7 @@ impl From<tonic_reflection::server::Error> for ServeError {
 }
 
 /// Serves `MapService`, `PlannerService` (planning over the same map), gRPC health and
-/// reflection (v1) on `listener` until `shutdown` completes; then stops accepting
+/// reflection (v1 and v1alpha) on `listener` until `shutdown` completes; then stops accepting
 /// connections and returns once the open ones have finished (frames in flight are applied
 /// and acknowledged). With `config.auth_token`, every service but health requires the
 /// token; with `config.tls`, connections are TLS only.
@@ -299,11 +299,21 @@ pub async fn serve(
 
     let (health_reporter, health) = tonic_health::server::health_reporter();
     set_health(&health_reporter, ServingStatus::NotServing, true).await;
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(canopy_proto::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1()?;
-    let reflection = InterceptedService::new(reflection, check);
+    // Reflection in both versions, v1 and v1alpha (Python's reflection client, older
+    // grpcurl, grpc_cli, Evans and Postman speak only v1alpha), each listing the same
+    // services: both reflection services included.
+    let reflection_builder = || {
+        tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(canopy_proto::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_reflection::pb::v1::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(
+                tonic_reflection::pb::v1alpha::FILE_DESCRIPTOR_SET,
+            )
+            .include_reflection_service(false)
+    };
+    let reflection = InterceptedService::new(reflection_builder().build_v1()?, check.clone());
+    let reflection_alpha = InterceptedService::new(reflection_builder().build_v1alpha()?, check);
 
     let local = listener.local_addr().ok();
     // Nagle's algorithm would hold small acknowledgements back for a delayed ACK.
@@ -327,6 +337,7 @@ pub async fn serve(
     let router = builder
         .add_service(health)
         .add_service(reflection)
+        .add_service(reflection_alpha)
         .add_service(service)
         .add_service(planner);
     let ready = Arc::clone(&metrics);

@@ -1,8 +1,8 @@
 //! Services that are routed from the start but installed only once the map is ready.
 //!
-//! The server answers gRPC health (and reflection) while it recovers its map, so that probes
-//! see `NOT_SERVING` rather than a closed port. A [`Deferred`] service stands in for the map
-//! and planner services meanwhile: every call fails with `Unavailable` until
+//! The server answers gRPC health (and reflection, v1 and v1alpha) while it recovers its map,
+//! so that probes see `NOT_SERVING` rather than a closed port. A [`Deferred`] service stands
+//! in for the map and planner services meanwhile: every call fails with `Unavailable` until
 //! [`Deferred::install`] gives it the real service.
 
 use std::convert::Infallible;
