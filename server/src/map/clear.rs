@@ -54,27 +54,10 @@ impl OccupancyMap {
         max_m: [f64; 3],
         mode: ClearMode,
     ) -> Result<u64, MapError> {
+        let voxels = self.check_clear_box(min_m, max_m, mode)?;
         let (lo, hi) = self.box_keys(min_m, max_m)?;
-        let voxels = (0..3)
-            .map(|i| (hi[i] - lo[i] + 1) as u128)
-            .product::<u128>();
-        if voxels > u128::from(MAX_CLEAR_VOXELS) {
-            return Err(MapError::BoxTooLarge {
-                voxels,
-                limit: MAX_CLEAR_VOXELS,
-            });
-        }
         let (lo, hi) = match mode {
             ClearMode::Free => {
-                let limit = half_span(MAX_DEPTH);
-                for (field, k) in [("min", lo), ("max", hi)] {
-                    if k.iter().any(|&c| c < -limit || c >= limit) {
-                        return Err(MapError::OutOfBounds {
-                            field,
-                            limit_m: limit as f64 * self.resolution_m(),
-                        });
-                    }
-                }
                 while !(fits(lo, self.store.depth) && fits(hi, self.store.depth)) {
                     self.store.grow();
                 }
@@ -83,7 +66,7 @@ impl OccupancyMap {
             ClearMode::Unknown => {
                 let h = half_span(self.store.depth);
                 if (0..3).any(|i| hi[i] < -h || lo[i] >= h) {
-                    return Ok(voxels as u64);
+                    return Ok(voxels);
                 }
                 (lo.map(|c| c.max(-h)), hi.map(|c| c.min(h - 1)))
             }
@@ -102,6 +85,41 @@ impl OccupancyMap {
         };
         edit.slot(ROOT, 0, 0, [-h; 3]);
         self.changes.record_all();
+        Ok(voxels)
+    }
+}
+
+impl OccupancyMap {
+    /// What [`Self::clear_box`] checks before changing anything: the number of voxels the
+    /// box selects, or the error `clear_box` would give. It depends on the resolution
+    /// alone, so a clear checked here is applied by every map of that resolution.
+    pub fn check_clear_box(
+        &self,
+        min_m: [f64; 3],
+        max_m: [f64; 3],
+        mode: ClearMode,
+    ) -> Result<u64, MapError> {
+        let (lo, hi) = self.box_keys(min_m, max_m)?;
+        let voxels = (0..3)
+            .map(|i| (hi[i] - lo[i] + 1) as u128)
+            .product::<u128>();
+        if voxels > u128::from(MAX_CLEAR_VOXELS) {
+            return Err(MapError::BoxTooLarge {
+                voxels,
+                limit: MAX_CLEAR_VOXELS,
+            });
+        }
+        if mode == ClearMode::Free {
+            let limit = half_span(MAX_DEPTH);
+            for (field, k) in [("min", lo), ("max", hi)] {
+                if k.iter().any(|&c| c < -limit || c >= limit) {
+                    return Err(MapError::OutOfBounds {
+                        field,
+                        limit_m: limit as f64 * self.resolution_m(),
+                    });
+                }
+            }
+        }
         Ok(voxels as u64)
     }
 }

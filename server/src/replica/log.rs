@@ -11,7 +11,7 @@ use futures_util::StreamExt as _;
 use tokio::io::AsyncReadExt as _;
 
 use super::ReplicaConfig;
-use crate::store::record::{self, FrameRecord};
+use crate::store::record::{self, ClearRecord, FrameRecord, Record};
 
 /// The message format this build writes and reads (header `Canopy-Record-Format`).
 pub const RECORD_FORMAT: u32 = 1;
@@ -85,6 +85,8 @@ impl ImportFormat {
 pub enum Entry {
     /// A frame, exactly as the service accepted it.
     Frame(FrameRecord),
+    /// A box cleared ([`crate::map::clear`]), validated by its publisher.
+    Clear(ClearRecord),
     /// The map emptied, at this resolution.
     Reset { resolution_m: f64 },
     /// The map replaced by this file (checked by its publisher before it was logged).
@@ -241,6 +243,15 @@ impl Log {
             frame.sequence
         );
         self.publish("frame", Bytes::from(bytes), id).await
+    }
+
+    /// Publishes a box cleared (header kind `clear-box`, the write-ahead log's record as
+    /// payload).
+    pub async fn publish_clear(&self, clear: &ClearRecord) -> Result<PendingAck, LogError> {
+        let mut bytes = clear.encode();
+        record::seal(&mut bytes, 0);
+        let id = format!("clear-{}", self.unique());
+        self.publish("clear-box", Bytes::from(bytes), id).await
     }
 
     /// Publishes a reset to `resolution_m`.
@@ -516,9 +527,13 @@ impl Follower {
         };
         let kind = header(RECORD).unwrap_or_default();
         let entry = match kind.as_str() {
-            "frame" => {
-                let decoded = record::decode(&payload).map_err(|e| bad(format!("frame: {e}")))?;
-                Entry::Frame(decoded.frame)
+            "frame" | "clear-box" => {
+                let decoded = record::decode(&payload).map_err(|e| bad(format!("{kind}: {e}")))?;
+                match (kind.as_str(), decoded.record) {
+                    ("frame", Record::Frame(frame)) => Entry::Frame(frame),
+                    ("clear-box", Record::Clear(clear)) => Entry::Clear(clear),
+                    (kind, _) => return Err(bad(format!("{kind}: holds another record kind"))),
+                }
             }
             "reset" => {
                 let b: [u8; 8] = payload

@@ -3,17 +3,18 @@
 //! `canopy-server serve --nats URLS --map NAME` keeps no log of its own. Its map's log is
 //! the JetStream stream `CANOPY_<NAME>` (subject `canopy.<NAME>.log`), replicated on
 //! `--nats-replicas` servers of the NATS cluster. Every change is one message in it: a
-//! frame (the write-ahead log's own record, [`crate::store::record`]), a reset, or an
-//! imported file. The stream sequence orders them all, and the map version of a replica is
+//! frame or a box cleared (the write-ahead log's own record, [`crate::store::record`]), a
+//! reset, or an imported file. The stream sequence orders them all, and the map version of a replica is
 //! the sequence of the last message it applied. Every replica applies every message in
 //! sequence order through the engine's one scan-update and apply path, so replicas at the
 //! same version hold byte-identical maps ([`Entry`]).
 //!
 //! # Messages
 //!
-//! Each message carries the header `Canopy-Record` (`frame`, `reset`, `import-bt`,
-//! `import-ot` or `import-cmap`), the header `Canopy-Record-Format` ([`RECORD_FORMAT`]:
-//! a replica refuses a newer one rather than skip it), and JetStream's `Nats-Msg-Id`. A
+//! Each message carries the header `Canopy-Record` (`frame`, `clear-box`, `reset`,
+//! `import-bt`, `import-ot` or `import-cmap`), the header `Canopy-Record-Format`
+//! ([`RECORD_FORMAT`]: a replica refuses a newer one rather than skip it, and a build that
+//! predates a record kind stops at it, never skips it), and JetStream's `Nats-Msg-Id`. A
 //! frame's id is its sensor id (hex) and sequence, so a frame retried within the stream's
 //! duplicate window ([`DUPLICATE_WINDOW`]) is stored once, and its publisher is answered
 //! with the first copy's sequence. A payload too large for one NATS message (the server's

@@ -76,7 +76,7 @@ impl MapServer {
                     Ok(Staged::Applied((ack, ticket))) => {
                         let s = syncer.clone();
                         let seq = ack.sequence;
-                        blocking(move || s.sync(ticket))
+                        blocking(move || s.sync_ticket(ticket))
                             .await
                             .map(|()| ack)
                             .map_err(|e| {
@@ -290,8 +290,8 @@ impl MapServer {
         Ok((walker, update))
     }
 
-    /// Waits until the frame of `ticket` is on disk. Blocking.
-    fn sync(&self, ticket: Option<Ticket>) -> Result<(), Status> {
+    /// Waits until the change (frame or clear) of `ticket` is on disk. Blocking.
+    pub(super) fn sync_ticket(&self, ticket: Option<Ticket>) -> Result<(), Status> {
         match (&self.store, ticket) {
             (Some(store), Some(t)) => {
                 let start = Instant::now();
@@ -351,7 +351,7 @@ impl Walkers {
 
 /// After a failed write or sync of the log: snapshots the map as it is (frames applied
 /// but not logged included) and starts a new segment. Called under the write lock.
-fn heal(store: &Store, shared: &Shared) -> Result<(), Status> {
+pub(super) fn heal(store: &Store, shared: &Shared) -> Result<(), Status> {
     tracing::info!("write-ahead log failed earlier: taking a snapshot to recover");
     let tmp = store
         .prepare_snapshot(&shared.map)

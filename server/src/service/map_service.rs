@@ -1,8 +1,9 @@
 //! The `MapService` handlers: each validates and converts its request ([`super::convert`]),
 //! calls the engine under the map's lock on the blocking pool ([`super::state`]), and
 //! converts the answer back. Frames go through the ingest pipeline ([`super::ingest`]);
-//! imports and resets are made durable by a snapshot ([`super::snapshots`]); leaves and
-//! exported files are streamed in bounded memory ([`super::streams`]).
+//! imports and resets are made durable by a snapshot ([`super::snapshots`]); boxes cleared
+//! are logged like frames ([`super::edits`]); leaves and exported files are streamed in
+//! bounded memory ([`super::streams`]).
 
 use std::num::NonZeroUsize;
 use std::pin::Pin;
@@ -48,6 +49,8 @@ pub(crate) struct Limits {
     pub ray_walk: RayWalk,
     /// StreamLeaves and ExportMap calls open at once; the next is refused.
     pub max_streams: usize,
+    /// Largest gRPC message encoded (a ProjectMap grid larger is refused).
+    pub max_message_bytes: usize,
 }
 
 /// The service: one shared map (also read by [`super::planner::PlannerServer`]).
@@ -379,6 +382,40 @@ impl MapService for MapServer {
         })
         .await
     }
+
+    /// Checks the box against the map, then applies and logs it ([`super::edits`]), or
+    /// publishes it to the replicated log and answers once it is applied here.
+    #[tracing::instrument(skip_all, fields(mode = request.get_ref().mode))]
+    async fn clear_box(
+        &self,
+        request: Request<pb::ClearBoxRequest>,
+    ) -> Result<Response<pb::ClearBoxResponse>, Status> {
+        let record = convert::clear_request(request.into_inner())?;
+        let voxels = self.check_clear(record).await?;
+        let response = if self.replication.is_some() {
+            self.clear_logged(record, voxels).await?
+        } else {
+            self.clear_local(record, voxels).await?
+        };
+        Ok(Response::new(response))
+    }
+
+    /// Projects the band under the read lock, after a batched query's turn (it walks the
+    /// whole map).
+    #[tracing::instrument(skip_all)]
+    async fn project_map(
+        &self,
+        request: Request<pb::ProjectMapRequest>,
+    ) -> Result<Response<pb::ProjectMapResponse>, Status> {
+        let request = self.lock.at_version(request).await?;
+        let (min_z, max_z) = convert::project_band(&request)?;
+        let _turn = self.queries.turn().await?;
+        let server = self.clone();
+        let max = self.limits.max_message_bytes;
+        blocking(move || server.project(min_z, max_z, max))
+            .await
+            .map(Response::new)
+    }
 }
 
 /// The file of an `ImportMap` stream: the format of its first chunk (each later chunk
@@ -438,6 +475,7 @@ mod tests {
             ingest_yield: IngestYield::ToQueries,
             ray_walk: RayWalk::best(),
             max_streams: 2,
+            max_message_bytes: 1 << 20,
         };
         let map = OccupancyMap::new(0.1).expect("a valid resolution");
         MapServer::new(

@@ -18,6 +18,7 @@
 
 mod auth;
 mod convert;
+mod edits;
 mod ingest;
 mod map_service;
 mod metrics;
@@ -407,6 +408,7 @@ pub async fn serve(
             ingest_yield,
             ray_walk,
             max_streams,
+            max_message_bytes,
         };
         let map_server = map_service::MapServer::new(
             state::Shared::new(map, frames, version),

@@ -1,7 +1,7 @@
-//! A replica's side of the replicated log ([`crate::replica`]): frames, resets and imports
-//! are published to JetStream and applied when they come back from the stream, in stream
-//! order, by the follower task; snapshots go to the object store while this replica holds
-//! the lease.
+//! A replica's side of the replicated log ([`crate::replica`]): frames, boxes cleared,
+//! resets and imports are published to JetStream and applied when they come back from the
+//! stream, in stream order, by the follower task; snapshots go to the object store while
+//! this replica holds the lease.
 //!
 //! A frame is acknowledged once JetStream has acked its publish (it is on a quorum) and
 //! this replica has applied that sequence; the acknowledgement's `map_version` is the
@@ -28,7 +28,7 @@ use crate::replica::{
     Delivered, Entry, ImportFormat, Log, LogError, PendingAck, ReplicaConfig, KEEP_SNAPSHOTS,
     LEASE_TTL,
 };
-use crate::store::FrameRecord;
+use crate::store::{ClearRecord, FrameRecord};
 
 /// How long the follower waits for a message before asking the stream whether it is
 /// behind.
@@ -340,6 +340,30 @@ impl MapServer {
         self.logged_change(ack).await
     }
 
+    /// Logs a box cleared (checked against the map first), and answers once it is applied
+    /// here.
+    pub(super) async fn clear_logged(
+        &self,
+        record: ClearRecord,
+        voxels: u64,
+    ) -> Result<pb::ClearBoxResponse, Status> {
+        let ack = self
+            .replication()?
+            .log
+            .publish_clear(&record)
+            .await
+            .map_err(|e| unavailable("clear not logged", &e))?;
+        let map_version = ack
+            .wait()
+            .await
+            .map_err(|e| unavailable("clear not acknowledged by JetStream", &e))?;
+        self.reach_applied(map_version).await?;
+        Ok(pb::ClearBoxResponse {
+            map_version,
+            voxels,
+        })
+    }
+
     /// Logs a reset to `resolution_m`, and answers once it is applied here.
     pub(super) async fn reset_logged(&self, resolution_m: f64) -> Result<pb::MapInfo, Status> {
         OccupancyMap::with_model(resolution_m, self.limits.model)
@@ -385,6 +409,10 @@ impl MapServer {
                 })
                 .map(|_| ())
             }
+            Entry::Clear(record) => self.apply_clear(&record, |shared| {
+                shared.version = sequence;
+                Ok(())
+            }),
             Entry::Reset { resolution_m } => {
                 OccupancyMap::with_model(resolution_m, self.limits.model)
                     .map_err(|e| status::engine("reset", e))

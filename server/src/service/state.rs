@@ -28,7 +28,8 @@ pub(super) struct Shared {
     pub(super) map: OccupancyMap,
     /// Frames applied to this map since it was created, loaded, imported or reset.
     pub(super) frames_ingested: u64,
-    /// Incremented by every change (an applied frame, an import, a reset); never goes back.
+    /// Incremented by every change (an applied frame, a box cleared, an import, a reset);
+    /// never goes back.
     pub(super) version: u64,
     /// The map's statistics at a version: `stats()` walks the whole tree, so repeated
     /// `GetMapInfo` calls on an unchanged map reuse them.
@@ -309,6 +310,7 @@ reads_at_version!(
     pb::GetMapInfoRequest,
     pb::StreamLeavesRequest,
     pb::ExportMapRequest,
+    pb::ProjectMapRequest,
     pb::PlanRequest
 );
 

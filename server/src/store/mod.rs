@@ -8,8 +8,8 @@
 //!   `snapshot-<V>-<F>.ot` files of older builds;
 //!   written to `<name>.tmp`, synced, renamed and the directory synced, so a file with the
 //!   final name is always complete;
-//! - `wal-<V>.log`: the frames applied after map version V, one record each, in apply order
-//!   (the format: [`record`]).
+//! - `wal-<V>.log`: the changes applied after map version V (frames and boxes cleared), one
+//!   record each, in apply order (the format: [`record`]).
 //!
 //! Recovery ([`Store::open`]) loads the newest snapshot, then replays every record after its
 //! version in order. A torn or corrupt record at the end of the last segment (a crash while
@@ -37,7 +37,7 @@ use crate::map::{
     NATIVE_EXTENSION, NATIVE_HEADER_BYTES,
 };
 use record::SEGMENT_HEADER_BYTES;
-pub use record::{FrameRecord, RecordError};
+pub use record::{ClearRecord, FrameRecord, Record, RecordError};
 
 /// What is written to the data directory.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -443,8 +443,9 @@ impl Store {
             .and_then(|w| lock(&w.state).broken.clone())
     }
 
-    /// Appends a record from [`FrameRecord::encode`] for the frame that made `map_version`
-    /// (buffered; call under the map's write lock). `None` when frames are not logged.
+    /// Appends a record from [`Record::encode`] for the change (a frame, a box cleared) that
+    /// made `map_version` (buffered; call under the map's write lock). `None` when changes
+    /// are not logged.
     pub fn append(
         &self,
         mut record: Vec<u8>,
@@ -796,13 +797,20 @@ fn replay_segment(
             offset,
             source,
         };
-        let update = walker
-            .compute(map.grid(), &d.frame.scan, &mut || {})
-            .map_err(replay)?;
-        map.apply_update(&update).map_err(replay)?;
-        walker.recycle(update);
+        match &d.record {
+            Record::Frame(frame) => {
+                let update = walker
+                    .compute(map.grid(), &frame.scan, &mut || {})
+                    .map_err(replay)?;
+                map.apply_update(&update).map_err(replay)?;
+                walker.recycle(update);
+                *frames += 1;
+            }
+            Record::Clear(c) => {
+                map.clear_box(c.min_m, c.max_m, c.mode).map_err(replay)?;
+            }
+        }
         *version += 1;
-        *frames += 1;
         applied += 1;
     }
     if let Some((offset, reason)) = scan.torn {

@@ -1,4 +1,5 @@
-//! The write-ahead log's on-disk format: segment headers and frame records.
+//! The write-ahead log's on-disk format: segment headers and records (frames, boxes
+//! cleared).
 //!
 //! A segment file `wal-<V>.log` (V: the map version it starts after, 20 digits) is a
 //! 16-byte header followed by records, all little-endian:
@@ -24,10 +25,27 @@
 //!          .  [f32; 3 * m] points, metres, in the frame the kind names
 //! ```
 //!
+//! Payload format 2 adds a record kind, a box cleared ([`ClearRecord`]; byte 1 is the
+//! record kind, and kinds 1 and 2 are frames laid out as in format 1):
+//!
+//! ```text
+//! payload  0  u8       payload format version (2)
+//!          1  u8       record kind 3: a box cleared
+//!          2  u8       mode: 1 free, 2 unknown
+//!          3  u8       0 (reserved)
+//!          4  u64      the map version after applying this clear
+//!         12  [f64; 3] the box's min corner x, y, z, world metres
+//!         36  [f64; 3] its max corner
+//! ```
+//!
+//! Each record is written in the oldest format that holds it: frames in format 1, so a log
+//! without clears stays readable by builds that know only format 1, and one with a clear is
+//! refused by them as a newer format ([`newer_format`]), never taken for a torn tail.
+//!
 //! A record holds exactly what the service applied (the effective max range included), so
 //! replaying it gives a bit-identical map.
 
-use crate::map::{Scan, ScanPose};
+use crate::map::{ClearMode, Scan, ScanPose};
 
 /// Segment magic; the trailing digit is the segment format version.
 pub const SEGMENT_MAGIC: &[u8; 8] = b"CNPYWAL1";
@@ -35,15 +53,22 @@ pub const SEGMENT_MAGIC: &[u8; 8] = b"CNPYWAL1";
 pub const SEGMENT_HEADER_BYTES: usize = 16;
 /// Bytes before a record's payload (length, CRC).
 pub const RECORD_HEADER_BYTES: usize = 8;
-/// The payload format written.
-pub const PAYLOAD_VERSION: u8 = 1;
+/// The newest payload format this build reads (and writes, for clears).
+pub const PAYLOAD_VERSION: u8 = 2;
+/// The payload format frames are written in.
+pub const FRAME_PAYLOAD_VERSION: u8 = 1;
 /// Offset of the map version inside a record (record header + payload offset 4).
 const VERSION_AT: usize = RECORD_HEADER_BYTES + 4;
 /// Payload bytes before the pose.
 const FIXED_BYTES: usize = 36;
+/// Payload bytes of a clear.
+const CLEAR_BYTES: usize = 60;
 
 const KIND_WORLD: u8 = 1;
 const KIND_SENSOR: u8 = 2;
+const KIND_CLEAR: u8 = 3;
+const MODE_FREE: u8 = 1;
+const MODE_UNKNOWN: u8 = 2;
 
 /// Why bytes are not a whole, valid segment header or record.
 #[non_exhaustive]
@@ -63,14 +88,87 @@ pub enum RecordError {
     ShortPayload(usize),
     #[error("unknown payload version {0}")]
     UnknownVersion(u8),
-    #[error("unknown pose kind {0}")]
+    #[error("unknown record kind {0}")]
     UnknownPoseKind(u8),
+    #[error("unknown clear mode {0}")]
+    UnknownClearMode(u8),
     #[error("bad flag bytes")]
     BadFlags,
     #[error("payload of {actual} bytes, but its fields describe {described}")]
     LengthMismatch { actual: usize, described: u64 },
     #[error("sensor id is not UTF-8: {0}")]
     SensorId(std::str::Utf8Error),
+}
+
+/// One logged change: a frame, or a box cleared.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Record {
+    Frame(FrameRecord),
+    Clear(ClearRecord),
+}
+
+impl Record {
+    /// [`FrameRecord::encode`] or [`ClearRecord::encode`].
+    pub fn encode(&self) -> Vec<u8> {
+        match self {
+            Record::Frame(f) => f.encode(),
+            Record::Clear(c) => c.encode(),
+        }
+    }
+}
+
+/// A box cleared ([`crate::map::clear`]), as logged: the validated box and the mode.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ClearRecord {
+    pub min_m: [f64; 3],
+    pub max_m: [f64; 3],
+    pub mode: ClearMode,
+}
+
+impl ClearRecord {
+    /// The whole record with map version 0 and no checksum yet ([`seal`] fills both in).
+    pub fn encode(&self) -> Vec<u8> {
+        let mut b = Vec::with_capacity(RECORD_HEADER_BYTES + CLEAR_BYTES);
+        b.extend_from_slice(&(CLEAR_BYTES as u32).to_le_bytes());
+        b.extend_from_slice(&0u32.to_le_bytes());
+        b.push(2);
+        b.push(KIND_CLEAR);
+        b.push(match self.mode {
+            ClearMode::Free => MODE_FREE,
+            ClearMode::Unknown => MODE_UNKNOWN,
+        });
+        b.push(0);
+        b.extend_from_slice(&0u64.to_le_bytes());
+        for v in self.min_m.iter().chain(&self.max_m) {
+            b.extend_from_slice(&v.to_le_bytes());
+        }
+        debug_assert_eq!(b.len(), RECORD_HEADER_BYTES + CLEAR_BYTES);
+        b
+    }
+
+    /// The clear of a whole payload of format 2 and kind 3 (checksum already checked).
+    fn decode(payload: &[u8]) -> Result<ClearRecord, RecordError> {
+        if payload.len() != CLEAR_BYTES {
+            return Err(RecordError::LengthMismatch {
+                actual: payload.len(),
+                described: CLEAR_BYTES as u64,
+            });
+        }
+        let mode = match payload[2] {
+            MODE_FREE => ClearMode::Free,
+            MODE_UNKNOWN => ClearMode::Unknown,
+            other => return Err(RecordError::UnknownClearMode(other)),
+        };
+        if payload[3] != 0 {
+            return Err(RecordError::BadFlags);
+        }
+        let f = |i: usize| f64::from_bits(u64_at(payload, 12 + 8 * i));
+        Ok(ClearRecord {
+            min_m: [f(0), f(1), f(2)],
+            max_m: [f(3), f(4), f(5)],
+            mode,
+        })
+    }
 }
 
 /// One accepted frame, as logged: enough to apply it again exactly.
@@ -93,7 +191,7 @@ impl FrameRecord {
         let mut b = Vec::with_capacity(RECORD_HEADER_BYTES + n);
         b.extend_from_slice(&(n as u32).to_le_bytes());
         b.extend_from_slice(&0u32.to_le_bytes());
-        b.push(PAYLOAD_VERSION);
+        b.push(FRAME_PAYLOAD_VERSION);
         b.push(self.pose_kind());
         b.push(u8::from(scan.max_range_m.is_some()));
         b.push(0);
@@ -134,7 +232,8 @@ impl FrameRecord {
     }
 }
 
-/// Writes the map version into a record from [`FrameRecord::encode`] and checksums it.
+/// Writes the map version into a record from [`FrameRecord::encode`] or
+/// [`ClearRecord::encode`] and checksums it.
 pub fn seal(record: &mut [u8], map_version: u64) {
     record[VERSION_AT..VERSION_AT + 8].copy_from_slice(&map_version.to_le_bytes());
     let crc = crc32fast::hash(&record[RECORD_HEADER_BYTES..]);
@@ -189,10 +288,10 @@ fn f32_at(b: &[u8], at: usize) -> f32 {
     f32::from_bits(u32_at(b, at))
 }
 
-/// A decoded record: the frame, the map version after it, its total length in bytes.
+/// A decoded record: the change, the map version after it, its total length in bytes.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Decoded {
-    pub frame: FrameRecord,
+    pub record: Record,
     pub map_version: u64,
     pub len: usize,
 }
@@ -218,7 +317,15 @@ pub fn decode(bytes: &[u8]) -> Result<Decoded, RecordError> {
     if stored != computed {
         return Err(RecordError::Checksum { stored, computed });
     }
-    let (kind, has_range, s, m) = p;
+    let map_version = u64_at(payload, 4);
+    let len = RECORD_HEADER_BYTES + n;
+    let Some((kind, has_range, s, m)) = p else {
+        return Ok(Decoded {
+            record: Record::Clear(ClearRecord::decode(payload)?),
+            map_version,
+            len,
+        });
+    };
     let pose_at = FIXED_BYTES;
     let f = |i: usize| f32_at(payload, pose_at + 4 * i);
     let pose = if kind == KIND_WORLD {
@@ -248,7 +355,7 @@ pub fn decode(bytes: &[u8]) -> Result<Decoded, RecordError> {
         .collect();
     let range = f64::from_bits(u64_at(payload, 20));
     Ok(Decoded {
-        frame: FrameRecord {
+        record: Record::Frame(FrameRecord {
             sensor_id,
             sequence: u64_at(payload, 12),
             scan: Scan {
@@ -256,9 +363,9 @@ pub fn decode(bytes: &[u8]) -> Result<Decoded, RecordError> {
                 pose,
                 max_range_m: has_range.then_some(range),
             },
-        },
-        map_version: u64_at(payload, 4),
-        len: RECORD_HEADER_BYTES + n,
+        }),
+        map_version,
+        len,
     })
 }
 
@@ -272,16 +379,28 @@ pub fn newer_format(bytes: &[u8]) -> Option<u8> {
     (version > PAYLOAD_VERSION && u32_at(bytes, 4) == crc32fast::hash(payload)).then_some(version)
 }
 
-/// The payload's kind, max-range flag, sensor id length and point count, if its fixed
-/// fields are consistent with its length.
-fn shape(payload: &[u8]) -> Result<(u8, bool, usize, usize), RecordError> {
+/// A frame payload's kind, max-range flag, sensor id length and point count, if its fixed
+/// fields are consistent with its length; `None` for a clear of the right length.
+type Shape = Option<(u8, bool, usize, usize)>;
+
+fn shape(payload: &[u8]) -> Result<Shape, RecordError> {
     if payload.len() < FIXED_BYTES {
         return Err(RecordError::ShortPayload(payload.len()));
     }
-    if payload[0] != PAYLOAD_VERSION {
-        return Err(RecordError::UnknownVersion(payload[0]));
+    let version = payload[0];
+    if !(FRAME_PAYLOAD_VERSION..=PAYLOAD_VERSION).contains(&version) {
+        return Err(RecordError::UnknownVersion(version));
     }
     let kind = payload[1];
+    if version >= 2 && kind == KIND_CLEAR {
+        if payload.len() != CLEAR_BYTES {
+            return Err(RecordError::LengthMismatch {
+                actual: payload.len(),
+                described: CLEAR_BYTES as u64,
+            });
+        }
+        return Ok(None);
+    }
     if kind != KIND_WORLD && kind != KIND_SENSOR {
         return Err(RecordError::UnknownPoseKind(kind));
     }
@@ -297,7 +416,7 @@ fn shape(payload: &[u8]) -> Result<(u8, bool, usize, usize), RecordError> {
             described,
         });
     }
-    Ok((kind, payload[2] == 1, s, m))
+    Ok(Some((kind, payload[2] == 1, s, m)))
 }
 
 /// Whether any valid record starts in `bytes` at an offset after 0 (used to tell a torn
@@ -335,7 +454,7 @@ pub(crate) mod tests {
             let mut b = f.encode();
             seal(&mut b, 40 + i);
             let d = decode(&b).unwrap();
-            assert_eq!(d.frame, f);
+            assert_eq!(d.record, Record::Frame(f));
             assert_eq!(d.map_version, 40 + i);
             assert_eq!(d.len, b.len());
         }
@@ -367,6 +486,64 @@ pub(crate) mod tests {
         b[last] ^= 1;
         assert_eq!(newer_format(&b), None);
         assert_eq!(newer_format(&b[..3]), None);
+    }
+
+    pub(crate) fn clear_sample(i: u64) -> ClearRecord {
+        ClearRecord {
+            min_m: [-1.25, 0.5 * i as f64, -0.05],
+            max_m: [2.0, 0.5 * i as f64 + 3.0, 1.5],
+            mode: if i.is_multiple_of(2) {
+                ClearMode::Free
+            } else {
+                ClearMode::Unknown
+            },
+        }
+    }
+
+    /// A clear round-trips in payload format 2; frames are still written in format 1, and
+    /// a frame in format 2 (kind byte 1 or 2) reads as the same frame.
+    #[test]
+    fn a_clear_round_trips_and_frames_keep_format_1() {
+        for i in 0..4 {
+            let c = clear_sample(i);
+            let mut b = Record::Clear(c).encode();
+            seal(&mut b, 9 + i);
+            assert_eq!(b[RECORD_HEADER_BYTES], 2);
+            let d = decode(&b).unwrap();
+            assert_eq!(d.record, Record::Clear(c));
+            assert_eq!((d.map_version, d.len), (9 + i, b.len()));
+            assert_eq!(newer_format(&b), None);
+        }
+        let f = sample(1);
+        let mut b = f.encode();
+        assert_eq!(b[RECORD_HEADER_BYTES], FRAME_PAYLOAD_VERSION);
+        b[RECORD_HEADER_BYTES] = 2;
+        seal(&mut b, 4);
+        assert_eq!(decode(&b).unwrap().record, Record::Frame(f));
+        // A clear in format 1 does not exist.
+        let mut c = Record::Clear(clear_sample(0)).encode();
+        c[RECORD_HEADER_BYTES] = 1;
+        seal(&mut c, 1);
+        assert_eq!(decode(&c), Err(RecordError::UnknownPoseKind(KIND_CLEAR)));
+        // An unknown mode is named.
+        let mut c = Record::Clear(clear_sample(0)).encode();
+        c[RECORD_HEADER_BYTES + 2] = 7;
+        seal(&mut c, 1);
+        assert_eq!(decode(&c), Err(RecordError::UnknownClearMode(7)));
+    }
+
+    #[test]
+    fn every_bit_flip_and_truncation_of_a_clear_is_detected() {
+        let mut b = Record::Clear(clear_sample(1)).encode();
+        seal(&mut b, 3);
+        for bit in 0..b.len() * 8 {
+            let mut c = b.clone();
+            c[bit / 8] ^= 1 << (bit % 8);
+            assert!(decode(&c).is_err(), "flip of bit {bit} went unnoticed");
+        }
+        for n in 0..b.len() {
+            assert!(decode(&b[..n]).is_err(), "prefix of {n} bytes accepted");
+        }
     }
 
     #[test]

@@ -6,9 +6,10 @@
 //! field's path, e.g. `frame.points_xyz_f32: length 13 is not a multiple of 12`.
 //!
 //! By concept: [`frame`] (a frame of `IngestScans`), [`query`] (the batched queries and
-//! `StreamLeaves`), [`map`] (map files, `ResetMap`, `MapInfo`) and [`plan`] (the
-//! planner); the shared field checks are here.
+//! `StreamLeaves`), [`map`] (map files, `ResetMap`, `MapInfo`), [`edit`] (`ClearBox`,
+//! `ProjectMap`) and [`plan`] (the planner); the shared field checks are here.
 
+mod edit;
 mod frame;
 mod map;
 mod plan;
@@ -19,6 +20,7 @@ use std::fmt::{self, Display};
 use canopy_proto::v1 as pb;
 use tonic::Status;
 
+pub(crate) use edit::{clear_request, project_band, projection};
 pub(crate) use frame::frame_record;
 pub(crate) use map::{
     export_request, export_window, format, map_info, reset_resolution, ExportRequest, Format,
