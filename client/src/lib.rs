@@ -1,6 +1,7 @@
 //! Canopy's client library: [`MapClient`], a typed async client for the `canopy.v1` mapping
-//! and planning services, the [`recording`] readers that feed it, and [`render`]ed pictures
-//! of maps and plans. It links no map engine.
+//! and planning services, the [`recording`] readers that feed it, [`render`]ed pictures
+//! of maps and plans, and [`nav_map`] files (ROS `map_server`'s PGM and YAML) of 2-D grids.
+//! It links no map engine.
 //!
 //! ```no_run
 //! use canopy_client::{recording, IngestOptions, MapClient, Occupancy};
@@ -54,6 +55,7 @@
 
 pub mod load;
 pub mod map_client;
+pub mod nav_map;
 pub mod recording;
 pub mod render;
 

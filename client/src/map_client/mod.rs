@@ -36,12 +36,13 @@
 //!
 //! A replica may not yet have applied a frame that another one acknowledged. So a client
 //! keeps a *read floor*: the highest map version acknowledged for its own writes (each
-//! frame's [`Ack::map_version`], the version [`MapClient::import`] and [`MapClient::reset`]
-//! return), shared by its clones. Every read ([`MapClient::query_boxes`],
-//! [`MapClient::query_points`], [`MapClient::cast_rays`], [`MapClient::stream_leaves`],
-//! [`MapClient::export`], [`MapClient::info`], [`MapClient::plan`] and their variants) sends
-//! it as `min_map_version`: the server answers from a map at that version or later, waiting
-//! for it if need be, or fails with `DeadlineExceeded` naming both versions. A new client's
+//! frame's [`Ack::map_version`], the version [`MapClient::import`], [`MapClient::reset`] and
+//! [`MapClient::clear_box`] return), shared by its clones. Every read
+//! ([`MapClient::query_boxes`], [`MapClient::query_points`], [`MapClient::cast_rays`],
+//! [`MapClient::stream_leaves`], [`MapClient::export`], [`MapClient::info`],
+//! [`MapClient::plan`], [`MapClient::project`] and their variants) sends it as
+//! `min_map_version`: the server answers from a map at that version or later, waiting for
+//! it if need be, or fails with `DeadlineExceeded` naming both versions. A new client's
 //! floor is 0 (no wait). [`MapClient::read_floor`] tells it; [`MapClient::raise_read_floor`]
 //! raises it to a version learnt elsewhere, e.g. by a planner process from the writer
 //! process whose frames it must see. The floor never goes down; a client that must read a
@@ -50,6 +51,7 @@
 
 mod auth;
 mod convert;
+mod edits;
 mod error;
 mod ingest;
 mod plan;
@@ -77,6 +79,7 @@ pub use convert::{
     pose_to_proto, unpack_points, vec3_from_proto, vec3_to_proto, ConvertError, LeafStates,
     MapFormat, Occupancy, UnknownSpace, BYTES_PER_POINT,
 };
+pub use edits::{ClearTo, OccupancyGrid, GRID_FREE, GRID_OCCUPIED, GRID_UNKNOWN};
 pub use error::{error_chain, ClientError, Result};
 pub use ingest::{
     quantile_sorted, Ack, IngestOptions, IngestSummary, DEFAULT_SENSOR_ID, DEFAULT_WINDOW,

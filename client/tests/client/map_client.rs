@@ -368,6 +368,33 @@ impl MapService for Mock {
             ..pb::MapInfo::default()
         }))
     }
+
+    async fn clear_box(
+        &self,
+        _request: Request<pb::ClearBoxRequest>,
+    ) -> Result<Response<pb::ClearBoxResponse>, Status> {
+        self.0.gate()?;
+        Ok(Response::new(pb::ClearBoxResponse {
+            map_version: 47,
+            voxels: 8,
+        }))
+    }
+
+    /// A grid whose second cell is not a grid value.
+    async fn project_map(
+        &self,
+        request: Request<pb::ProjectMapRequest>,
+    ) -> Result<Response<pb::ProjectMapResponse>, Status> {
+        self.0
+            .read("ProjectMap", request.into_inner().min_map_version)?;
+        Ok(Response::new(pb::ProjectMapResponse {
+            width: 2,
+            height: 1,
+            resolution_m: 0.1,
+            cells: vec![0, 7],
+            ..pb::ProjectMapResponse::default()
+        }))
+    }
 }
 
 #[tonic::async_trait]
@@ -1229,4 +1256,30 @@ async fn ingest_goes_on_at_the_next_server_when_the_connection_breaks() {
     assert!(k >= 10, "{k}");
     assert!(seen[k as usize..].iter().all(|(_, url)| *url == second_url));
     assert_eq!(second.sequences(), (k..30).collect::<Vec<_>>());
+}
+
+/// A clear raises the read floor to its version; a projection reads at the floor, and a
+/// grid value other than -1, 0 or 100 is a bad response naming the cell.
+#[tokio::test]
+async fn clear_box_raises_the_floor_and_a_bad_grid_is_refused() {
+    let (client, mock) = start(State::default()).await;
+    let cleared = client
+        .clear_box(
+            [0.0; 3],
+            [1.0; 3],
+            canopy_client::map_client::ClearTo::Unknown,
+        )
+        .await
+        .unwrap();
+    assert_eq!((cleared.value, cleared.map_version), (8, 47));
+    assert_eq!(client.read_floor(), 47);
+    let e = client.project(0.0, 1.0).await.unwrap_err();
+    assert!(
+        matches!(&e, ClientError::BadResponse { rpc: "ProjectMap", reason } if reason.contains("cells[1] is 7")),
+        "{e}"
+    );
+    assert_eq!(
+        mock.min_versions.lock().unwrap().last(),
+        Some(&("ProjectMap", 47))
+    );
 }

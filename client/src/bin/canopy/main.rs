@@ -9,6 +9,8 @@
 //! canopy [--server URL] export --out map.bt|map.ot|map.cmap [--window-centre X,Y,Z]
 //! canopy [--server URL] import map.bt|map.ot|map.cmap
 //! canopy [--server URL] reset [--resolution R]
+//! canopy [--server URL] clear-box --min X Y Z --max X Y Z [--to free|unknown]
+//! canopy [--server URL] project --min-z Z --max-z Z --out map.yaml  # map.yaml + map.pgm
 //! canopy [--server URL] render --out map.png [--slice-z Z] [--pixel M] [--free] [--max-px N]
 //! canopy [--server URL] plan --from X Y Z --to X Y Z [--radius R] [--vmax V] [--amax A]
 //!        [--cell C] [--allow-unknown] [--deadline-ms MS] [--json] [--out plan.png]
@@ -23,6 +25,7 @@
 //! plan that does not succeed (blocked, no path, ..) is an error with the server's message.
 
 mod args;
+mod edits;
 mod ingest;
 mod load;
 mod map;
@@ -99,6 +102,12 @@ enum Command {
     /// Plan a trajectory from one point to another through the map's free space; prints a
     /// summary (or the whole reply as JSON) and draws it over the map (top and side view).
     Plan(plan::PlanArgs),
+    /// Make every voxel of a box free (known, also where it was unknown) or unknown
+    /// (octomap_server's clear_bbx).
+    ClearBox(edits::ClearBoxArgs),
+    /// Write the 2-D occupancy grid of a height band as a ROS map_server / nav2 map: the
+    /// YAML at --out and its PGM image beside it (octomap_server's projected_map).
+    Project(edits::ProjectArgs),
     /// Empty the map.
     Reset {
         /// New voxel size, metres (default: keep the current one).
@@ -188,6 +197,8 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Render(args) => render::run(&client, &args, out).await,
         Command::Plan(args) => plan::run(&client, &args, out).await,
         Command::Reset { resolution } => map::reset(&client, resolution, out).await,
+        Command::ClearBox(args) => edits::clear_box(&client, &args, out).await,
+        Command::Project(args) => edits::project(&client, &args, out).await,
     }
 }
 
