@@ -8,6 +8,7 @@ mod crash;
 mod faults;
 mod limits;
 mod metrics;
+mod octomap_services;
 mod parity;
 mod planner;
 mod replication;

@@ -229,6 +229,55 @@ async fn a_killed_replica_bootstraps_from_a_snapshot_and_retries_apply_once() {
     .await;
 }
 
+/// A box cleared through one replica reaches the other through the log: the clear is
+/// acknowledged at the next stream sequence, the other replica answers the box FREE at
+/// that version, and both hold the engine's map of the frames and then the clear.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_box_cleared_on_one_replica_reaches_the_other() {
+    use canopy_client::map_client::ClearTo;
+    use canopy_client::Occupancy;
+    use canopy_server::map::ClearMode;
+
+    bounded(async {
+        let nats = Nats::start(1);
+        let writer = replica(&nats, "clear", &[]);
+        let other = replica(&nats, "clear", &[]);
+        let client = connect(&writer.url).await;
+        let order: BTreeMap<u64, u64> = ingest(&client, "w", (0..6).collect())
+            .await
+            .into_iter()
+            .collect();
+        let last = *order.keys().last().unwrap();
+        let (min, max) = ([-2.5, -1.5, -1.0], [3.0, 2.5, 1.5]);
+        let cleared = client.clear_box(min, max, ClearTo::Free).await.unwrap();
+        assert_eq!(cleared.map_version, last + 1);
+        let all = parts();
+        let frames: Vec<Frame> = order.values().map(|&j| stream_frame(&all, j)).collect();
+        let mut engine = crate::octomap_services::engine_map(&frames);
+        let before = engine.query_box(min, max).unwrap();
+        assert_ne!(
+            before,
+            canopy_server::map::BoxState::Free,
+            "nothing to clear"
+        );
+        engine.clear_box(min, max, ClearMode::Free).unwrap();
+        let mut want = Vec::new();
+        engine.write_ot(&mut want).unwrap();
+        let reader = connect(&other.url).await;
+        reader.raise_read_floor(cleared.map_version);
+        assert_eq!(reader.query_box(min, max).await.unwrap(), Occupancy::Free);
+        assert!(
+            ot_at(&other.url, last + 1).await == want,
+            "the other replica differs"
+        );
+        assert!(
+            ot_at(&writer.url, last + 1).await == want,
+            "the writer differs"
+        );
+    })
+    .await;
+}
+
 /// The replica a client ingests through is killed with SIGKILL mid-stream: the client
 /// fails over to the other replica and resends what had no acknowledgement; every frame is
 /// acknowledged, each stands once in the stream (a resent frame that had reached it is

@@ -140,7 +140,7 @@ async fn token_is_required_on_map_and_planner_but_not_on_health() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn reflection_requires_the_token() {
+async fn reflection_v1_and_v1alpha_require_the_token() {
     use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
     use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
     use tonic_reflection::pb::v1::ServerReflectionRequest;
@@ -165,6 +165,35 @@ async fn reflection_requires_the_token() {
             ServerReflectionClient::with_interceptor(server.channel().await, attach);
         let mut answers = reflection
             .server_reflection_info(request())
+            .await
+            .unwrap()
+            .into_inner();
+        assert!(answers.message().await.unwrap().is_some());
+
+        // v1alpha is behind the same check.
+        use tonic_reflection::pb::v1alpha;
+        let alpha_request = || {
+            tokio_stream::iter([v1alpha::ServerReflectionRequest {
+                host: String::new(),
+                message_request: Some(
+                    v1alpha::server_reflection_request::MessageRequest::ListServices(String::new()),
+                ),
+            }])
+        };
+        let mut alpha =
+            v1alpha::server_reflection_client::ServerReflectionClient::new(server.channel().await);
+        let e = alpha
+            .server_reflection_info(alpha_request())
+            .await
+            .expect_err("no token");
+        assert_eq!(e.code(), Code::Unauthenticated, "{e}");
+        let attach = canopy_client::map_client::AttachToken::new(Some(&token(TOKEN)));
+        let mut alpha = v1alpha::server_reflection_client::ServerReflectionClient::with_interceptor(
+            server.channel().await,
+            attach,
+        );
+        let mut answers = alpha
+            .server_reflection_info(alpha_request())
             .await
             .unwrap()
             .into_inner();
