@@ -107,7 +107,8 @@ impl OccupancyGrid {
                 format!("{} cells for a grid of {width} by {height}", cells.len()),
             ));
         }
-        if !(resolution_m.is_finite() && resolution_m > 0.0) && !cells.is_empty() {
+        let positive = resolution_m.is_finite() && resolution_m > 0.0;
+        if !positive && !cells.is_empty() {
             return Err(ClientError::bad_response(
                 RPC,
                 format!("resolution_m {resolution_m} is not positive and finite"),
@@ -160,7 +161,6 @@ impl MapClient {
         let response = self
             .failover(RPC, |server| {
                 let mut map = server.map.clone();
-                let request = request.clone();
                 async move { map.clear_box(request).await }
             })
             .await?

@@ -23,7 +23,12 @@ pub(crate) fn clear_request(r: pb::ClearBoxRequest) -> Result<ClearRecord, Statu
                 "CLEAR_MODE_UNSPECIFIED: choose CLEAR_MODE_FREE or CLEAR_MODE_UNKNOWN",
             ))
         }
-        Err(_) => return Err(invalid("mode", format_args!("unknown ClearMode value {mode}"))),
+        Err(_) => {
+            return Err(invalid(
+                "mode",
+                format_args!("unknown ClearMode value {mode}"),
+            ))
+        }
     };
     Ok(ClearRecord { min_m, max_m, mode })
 }
