@@ -4,10 +4,10 @@
 //! the JetStream stream `CANOPY_<NAME>` (subject `canopy.<NAME>.log`), replicated on
 //! `--nats-replicas` servers of the NATS cluster. Every change is one message in it: a
 //! frame or a box cleared (the write-ahead log's own record, [`crate::store::record`]), a
-//! reset, or an imported file. The stream sequence orders them all, and the map version of a replica is
-//! the sequence of the last message it applied. Every replica applies every message in
-//! sequence order through the engine's one scan-update and apply path, so replicas at the
-//! same version hold byte-identical maps ([`Entry`]).
+//! reset, or an imported file. The stream sequence orders them all, and the map version of
+//! a replica is the sequence of the last message it applied. Every replica applies every
+//! message in sequence order through the engine's one scan-update and apply path (and one
+//! clear path), so replicas at the same version hold byte-identical maps ([`Entry`]).
 //!
 //! # Messages
 //!
