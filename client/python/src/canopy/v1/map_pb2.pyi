@@ -20,6 +20,12 @@ class MapFormat(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     MAP_FORMAT_BT: _ClassVar[MapFormat]
     MAP_FORMAT_OT: _ClassVar[MapFormat]
     MAP_FORMAT_NATIVE: _ClassVar[MapFormat]
+
+class ClearMode(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    CLEAR_MODE_UNSPECIFIED: _ClassVar[ClearMode]
+    CLEAR_MODE_FREE: _ClassVar[ClearMode]
+    CLEAR_MODE_UNKNOWN: _ClassVar[ClearMode]
 OCCUPANCY_UNSPECIFIED: Occupancy
 OCCUPANCY_FREE: Occupancy
 OCCUPANCY_OCCUPIED: Occupancy
@@ -28,6 +34,9 @@ MAP_FORMAT_UNSPECIFIED: MapFormat
 MAP_FORMAT_BT: MapFormat
 MAP_FORMAT_OT: MapFormat
 MAP_FORMAT_NATIVE: MapFormat
+CLEAR_MODE_UNSPECIFIED: ClearMode
+CLEAR_MODE_FREE: ClearMode
+CLEAR_MODE_UNKNOWN: ClearMode
 
 class Vec3(_message.Message):
     __slots__ = ("x", "y", "z")
@@ -316,3 +325,47 @@ class ResetMapRequest(_message.Message):
     RESOLUTION_M_FIELD_NUMBER: _ClassVar[int]
     resolution_m: float
     def __init__(self, resolution_m: _Optional[float] = ...) -> None: ...
+
+class ClearBoxRequest(_message.Message):
+    __slots__ = ("box", "mode")
+    BOX_FIELD_NUMBER: _ClassVar[int]
+    MODE_FIELD_NUMBER: _ClassVar[int]
+    box: Box
+    mode: ClearMode
+    def __init__(self, box: _Optional[_Union[Box, _Mapping]] = ..., mode: _Optional[_Union[ClearMode, str]] = ...) -> None: ...
+
+class ClearBoxResponse(_message.Message):
+    __slots__ = ("map_version", "voxels")
+    MAP_VERSION_FIELD_NUMBER: _ClassVar[int]
+    VOXELS_FIELD_NUMBER: _ClassVar[int]
+    map_version: int
+    voxels: int
+    def __init__(self, map_version: _Optional[int] = ..., voxels: _Optional[int] = ...) -> None: ...
+
+class ProjectMapRequest(_message.Message):
+    __slots__ = ("min_z_m", "max_z_m", "min_map_version")
+    MIN_Z_M_FIELD_NUMBER: _ClassVar[int]
+    MAX_Z_M_FIELD_NUMBER: _ClassVar[int]
+    MIN_MAP_VERSION_FIELD_NUMBER: _ClassVar[int]
+    min_z_m: float
+    max_z_m: float
+    min_map_version: int
+    def __init__(self, min_z_m: _Optional[float] = ..., max_z_m: _Optional[float] = ..., min_map_version: _Optional[int] = ...) -> None: ...
+
+class ProjectMapResponse(_message.Message):
+    __slots__ = ("width", "height", "resolution_m", "origin_x_m", "origin_y_m", "cells", "map_version")
+    WIDTH_FIELD_NUMBER: _ClassVar[int]
+    HEIGHT_FIELD_NUMBER: _ClassVar[int]
+    RESOLUTION_M_FIELD_NUMBER: _ClassVar[int]
+    ORIGIN_X_M_FIELD_NUMBER: _ClassVar[int]
+    ORIGIN_Y_M_FIELD_NUMBER: _ClassVar[int]
+    CELLS_FIELD_NUMBER: _ClassVar[int]
+    MAP_VERSION_FIELD_NUMBER: _ClassVar[int]
+    width: int
+    height: int
+    resolution_m: float
+    origin_x_m: float
+    origin_y_m: float
+    cells: bytes
+    map_version: int
+    def __init__(self, width: _Optional[int] = ..., height: _Optional[int] = ..., resolution_m: _Optional[float] = ..., origin_x_m: _Optional[float] = ..., origin_y_m: _Optional[float] = ..., cells: _Optional[bytes] = ..., map_version: _Optional[int] = ...) -> None: ...

@@ -80,6 +80,16 @@ class MapServiceStub:
                 request_serializer=canopy_dot_v1_dot_map__pb2.ResetMapRequest.SerializeToString,
                 response_deserializer=canopy_dot_v1_dot_map__pb2.MapInfo.FromString,
                 _registered_method=True)
+        self.ClearBox = channel.unary_unary(
+                '/canopy.v1.MapService/ClearBox',
+                request_serializer=canopy_dot_v1_dot_map__pb2.ClearBoxRequest.SerializeToString,
+                response_deserializer=canopy_dot_v1_dot_map__pb2.ClearBoxResponse.FromString,
+                _registered_method=True)
+        self.ProjectMap = channel.unary_unary(
+                '/canopy.v1.MapService/ProjectMap',
+                request_serializer=canopy_dot_v1_dot_map__pb2.ProjectMapRequest.SerializeToString,
+                response_deserializer=canopy_dot_v1_dot_map__pb2.ProjectMapResponse.FromString,
+                _registered_method=True)
 
 
 class MapServiceServicer:
@@ -151,6 +161,21 @@ class MapServiceServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def ClearBox(self, request, context):
+        """Makes every voxel of a box free, or unknown (octomap_server's clear_bbx), as one change
+        of the map, logged and acknowledged with its map version like a frame.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def ProjectMap(self, request, context):
+        """The 2-D occupancy grid of a height band (octomap_server's projected_map).
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_MapServiceServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -198,6 +223,16 @@ def add_MapServiceServicer_to_server(servicer, server):
                     servicer.ResetMap,
                     request_deserializer=canopy_dot_v1_dot_map__pb2.ResetMapRequest.FromString,
                     response_serializer=canopy_dot_v1_dot_map__pb2.MapInfo.SerializeToString,
+            ),
+            'ClearBox': grpc.unary_unary_rpc_method_handler(
+                    servicer.ClearBox,
+                    request_deserializer=canopy_dot_v1_dot_map__pb2.ClearBoxRequest.FromString,
+                    response_serializer=canopy_dot_v1_dot_map__pb2.ClearBoxResponse.SerializeToString,
+            ),
+            'ProjectMap': grpc.unary_unary_rpc_method_handler(
+                    servicer.ProjectMap,
+                    request_deserializer=canopy_dot_v1_dot_map__pb2.ProjectMapRequest.FromString,
+                    response_serializer=canopy_dot_v1_dot_map__pb2.ProjectMapResponse.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -444,6 +479,60 @@ class MapService:
             '/canopy.v1.MapService/ResetMap',
             canopy_dot_v1_dot_map__pb2.ResetMapRequest.SerializeToString,
             canopy_dot_v1_dot_map__pb2.MapInfo.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def ClearBox(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/canopy.v1.MapService/ClearBox',
+            canopy_dot_v1_dot_map__pb2.ClearBoxRequest.SerializeToString,
+            canopy_dot_v1_dot_map__pb2.ClearBoxResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def ProjectMap(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/canopy.v1.MapService/ProjectMap',
+            canopy_dot_v1_dot_map__pb2.ProjectMapRequest.SerializeToString,
+            canopy_dot_v1_dot_map__pb2.ProjectMapResponse.FromString,
             options,
             channel_credentials,
             insecure,
