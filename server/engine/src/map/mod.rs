@@ -255,6 +255,7 @@
 //! all data lies inside OctoMap's cube the tree stays at 16 levels and every result is
 //! OctoMap's. [`OccupancyMap::depth`] says how deep a map is.
 
+mod bricks;
 mod changes;
 mod compare;
 mod edit;
@@ -277,6 +278,7 @@ pub mod window;
 pub use insert::{InsertMode, InsertStats};
 pub use io::FileError;
 pub use key::{Grid, Key, MAX_DEPTH, OCTOMAP_DEPTH};
+pub use bricks::{BrickContent, BrickCoord, BrickError, BrickRegion, ChangeStamp};
 pub use model::{logodds, probability, SensorModel};
 pub use native::{
     set_native_meta, NativeMeta, NATIVE_EXTENSION, NATIVE_HEADER_BYTES, NATIVE_MAGIC,
