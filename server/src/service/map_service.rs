@@ -323,6 +323,19 @@ impl MapService for MapServer {
         Ok(Response::new(Box::pin(chunks)))
     }
 
+    type SubscribeChangesStream = ReceiverStream<Result<pb::MapChange, Status>>;
+
+    /// The changes inside a box, as exact brick values per map version ([`super::changes`]).
+    #[tracing::instrument(skip_all, fields(peer = ?request.remote_addr()))]
+    async fn subscribe_changes(
+        &self,
+        request: Request<pb::SubscribeChangesRequest>,
+    ) -> Result<Response<Self::SubscribeChangesStream>, Status> {
+        self.open_subscription(request.into_inner())
+            .await
+            .map(Response::new)
+    }
+
     /// Reads the whole file (up to the import cap), parses it outside the lock, and swaps
     /// it in; on any error the current map is kept.
     #[tracing::instrument(skip_all, fields(peer = ?request.remote_addr()))]

@@ -17,6 +17,7 @@
 //! ```
 
 mod auth;
+mod changes;
 mod convert;
 mod ingest;
 mod map_service;
@@ -331,8 +332,14 @@ pub async fn serve(
         .add_service(planner);
     let ready = Arc::clone(&metrics);
     let shutdown_health = health_reporter.clone();
+    // Change streams never end by themselves: ended at shutdown, so that serving can stop.
+    let hub_slot = Arc::new(std::sync::OnceLock::<Arc<changes::ChangeHub>>::new());
+    let hub_at_shutdown = Arc::clone(&hub_slot);
     let shutdown = async move {
         shutdown.await;
+        if let Some(hub) = hub_at_shutdown.get() {
+            hub.close();
+        }
         ready.ready.store(0, Ordering::Relaxed);
         tracing::info!("shutting down: no new connections; open streams finish");
         set_health(&shutdown_health, ServingStatus::NotServing, false).await;
@@ -405,6 +412,7 @@ pub async fn serve(
             Arc::clone(&metrics),
             max_ingest_streams,
         );
+        let _ = hub_slot.set(map_server.lock.changes());
         if let Some((r, last)) = replica {
             tokio::spawn(replication::follow(map_server.clone(), Arc::clone(&r)));
             tokio::spawn(replication::snapshots(map_server.clone(), Arc::clone(&r)));

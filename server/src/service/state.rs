@@ -19,8 +19,9 @@ use canopy_proto::v1 as pb;
 use tokio::sync::{watch, RwLock, RwLockReadGuard, RwLockWriteGuard, Semaphore, SemaphorePermit};
 use tonic::Status;
 
+use super::changes::ChangeHub;
 use super::metrics::Metrics;
-use crate::map::{MapStats, OccupancyMap};
+use crate::map::{ChangeStamp, MapStats, OccupancyMap};
 
 /// The map and its counters, under one lock so that every answer sees them together.
 #[derive(Debug)]
@@ -89,6 +90,8 @@ pub(super) struct MapLock {
     /// version wait on it ([`MapLock::reach`]).
     version: Arc<watch::Sender<u64>>,
     metrics: Arc<Metrics>,
+    /// The change streams, fed when a write guard that changed the version is dropped.
+    changes: Arc<ChangeHub>,
 }
 
 impl MapLock {
@@ -99,7 +102,13 @@ impl MapLock {
             writer_gate: Arc::default(),
             version,
             metrics,
+            changes: Arc::default(),
         }
+    }
+
+    /// The change streams' subscribers ([`super::changes`]).
+    pub(crate) fn changes(&self) -> Arc<ChangeHub> {
+        Arc::clone(&self.changes)
     }
 
     /// The map version as last published (no lock taken).
@@ -156,7 +165,10 @@ impl MapLock {
             .write_lock_wait
             .observe(acquired.duration_since(start));
         WriteGuard {
+            stamp: guard.map.change_stamp(),
+            version_before: guard.version,
             guard,
+            changes: &self.changes,
             _gate: gate,
             acquired,
             metrics: &self.metrics,
@@ -174,6 +186,10 @@ pub(super) struct WriteGuard<'a> {
     acquired: Instant,
     metrics: &'a Metrics,
     published: &'a watch::Sender<u64>,
+    changes: &'a ChangeHub,
+    /// The map's change stamp and version when the hold began.
+    stamp: ChangeStamp,
+    version_before: u64,
 }
 
 impl std::ops::Deref for WriteGuard<'_> {
@@ -192,6 +208,9 @@ impl std::ops::DerefMut for WriteGuard<'_> {
 impl Drop for WriteGuard<'_> {
     fn drop(&mut self) {
         let version = self.guard.version;
+        if version != self.version_before {
+            self.changes.publish(&self.guard.map, self.stamp, version);
+        }
         self.published.send_if_modified(|v| {
             let newer = version != *v;
             *v = version;
