@@ -1,6 +1,7 @@
 //! Canopy's client library: [`MapClient`], a typed async client for the `canopy.v1` mapping
 //! and planning services, the [`recording`] readers that feed it, and [`render`]ed pictures
-//! of maps and plans. It links no map engine.
+//! of maps and plans. It links no map engine, unless the opt-in feature `mirror` adds
+//! [`mirror::MapMirror`], a local copy of a box of the map kept current by the server.
 //!
 //! ```no_run
 //! use canopy_client::{recording, IngestOptions, MapClient, Occupancy};
@@ -54,6 +55,8 @@
 
 pub mod load;
 pub mod map_client;
+#[cfg(feature = "mirror")]
+pub mod mirror;
 pub mod recording;
 pub mod render;
 

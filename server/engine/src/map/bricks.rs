@@ -80,7 +80,8 @@ pub enum BrickError {
 /// Brick coordinates are voxel keys of a [`MAX_DEPTH`]-level tree shifted by 3.
 fn brick_in_range(c: BrickCoord) -> bool {
     let half = 1i64 << (MAX_DEPTH - 1 - BRICK_SHIFT);
-    c.iter().all(|&v| i64::from(v) >= -half && i64::from(v) < half)
+    c.iter()
+        .all(|&v| i64::from(v) >= -half && i64::from(v) < half)
 }
 
 fn first_key(c: BrickCoord) -> Key {
@@ -143,8 +144,7 @@ impl OccupancyMap {
                 values: values.len(),
             });
         }
-        if let Some((index, &value)) = values.iter().enumerate().find(|(_, v)| !v.is_finite())
-        {
+        if let Some((index, &value)) = values.iter().enumerate().find(|(_, v)| !v.is_finite()) {
             return Err(BrickError::NonFinite {
                 coord,
                 index,
@@ -325,7 +325,8 @@ mod tests {
         let before = map.change_stamp();
         let probe = [5, -3, 1];
         map.set_brick(probe, &BrickContent::Uniform(-1.5)).unwrap();
-        map.set_brick([-7, 2, 0], &BrickContent::Uniform(2.0)).unwrap();
+        map.set_brick([-7, 2, 0], &BrickContent::Uniform(2.0))
+            .unwrap();
         let listed = map.bricks_changed_since(before).unwrap();
         assert_eq!(listed.len(), 2);
         assert!(listed.contains(&probe) && listed.contains(&[-7, 2, 0]));
@@ -344,7 +345,11 @@ mod tests {
         };
         assert!(matches!(
             map.set_brick(c, &bad),
-            Err(BrickError::ValueCount { known: 1, values: 0, .. })
+            Err(BrickError::ValueCount {
+                known: 1,
+                values: 0,
+                ..
+            })
         ));
         let nan = BrickContent::Voxels {
             known: [3, 0, 0, 0, 0, 0, 0, 0],

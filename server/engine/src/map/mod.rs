@@ -275,10 +275,10 @@ mod tree;
 mod update;
 pub mod window;
 
+pub use bricks::{BrickContent, BrickCoord, BrickError, BrickRegion, ChangeStamp};
 pub use insert::{InsertMode, InsertStats};
 pub use io::FileError;
 pub use key::{Grid, Key, MAX_DEPTH, OCTOMAP_DEPTH};
-pub use bricks::{BrickContent, BrickCoord, BrickError, BrickRegion, ChangeStamp};
 pub use model::{logodds, probability, SensorModel};
 pub use native::{
     set_native_meta, NativeMeta, NATIVE_EXTENSION, NATIVE_HEADER_BYTES, NATIVE_MAGIC,
