@@ -207,7 +207,7 @@ async fn subscribe(
 ) -> Result<Streaming<pb::MapChange>, ClientError> {
     client
         .raw()
-        .subscribe_changes(request.clone())
+        .subscribe_changes(*request)
         .await
         .map(tonic::Response::into_inner)
         .map_err(ClientError::rpc(RPC))
@@ -314,7 +314,7 @@ fn brick_coord(c: Option<&pb::BrickCoord>, field: &str) -> Result<BrickCoord, Cl
 }
 
 fn voxels(v: &pb::BrickVoxels) -> Result<BrickContent, ClientError> {
-    if v.known_mask.len() != 64 || v.logodds_f32.len() % 4 != 0 {
+    if v.known_mask.len() != 64 || !v.logodds_f32.len().is_multiple_of(4) {
         return Err(bad(format!(
             "bricks.voxels: {} mask bytes (64 expected) and {} log-odds bytes (a multiple of 4)",
             v.known_mask.len(),

@@ -114,6 +114,14 @@ impl MapService for Mock {
     type IngestScansStream = BoxStream<pb::FrameAck>;
     type StreamLeavesStream = BoxStream<pb::LeafBatch>;
     type ExportMapStream = BoxStream<pb::FileChunk>;
+    type SubscribeChangesStream = BoxStream<pb::MapChange>;
+
+    async fn subscribe_changes(
+        &self,
+        _: Request<pb::SubscribeChangesRequest>,
+    ) -> Result<Response<Self::SubscribeChangesStream>, Status> {
+        Err(Status::unimplemented("the mock has no change stream"))
+    }
 
     async fn ingest_scans(
         &self,

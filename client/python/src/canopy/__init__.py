@@ -8,6 +8,7 @@
     plan = client.plan((0, 0, 1), (5, 0, 1))           # plan.positions_m: (N, 3)
 
 `canopy.bags` (extra `bags`) reads PointCloud2 clouds and their tf poses from ROS 2 bags.
+`canopy.MapMirror` keeps a local copy of a box of the map, fed by `SubscribeChanges`.
 The generated gRPC code is `canopy.v1`.
 """
 
@@ -46,6 +47,7 @@ from .errors import (
     Unimplemented,
     Unknown,
 )
+from .mirror import MapMirror
 from .records import (
     Ack,
     Leaves,

@@ -316,3 +316,93 @@ class ResetMapRequest(_message.Message):
     RESOLUTION_M_FIELD_NUMBER: _ClassVar[int]
     resolution_m: float
     def __init__(self, resolution_m: _Optional[float] = ...) -> None: ...
+
+class FullState(_message.Message):
+    __slots__ = ()
+    def __init__(self) -> None: ...
+
+class SubscribeChangesRequest(_message.Message):
+    __slots__ = ("box", "full_state", "after_version", "max_bricks_per_message")
+    BOX_FIELD_NUMBER: _ClassVar[int]
+    FULL_STATE_FIELD_NUMBER: _ClassVar[int]
+    AFTER_VERSION_FIELD_NUMBER: _ClassVar[int]
+    MAX_BRICKS_PER_MESSAGE_FIELD_NUMBER: _ClassVar[int]
+    box: Box
+    full_state: FullState
+    after_version: int
+    max_bricks_per_message: int
+    def __init__(self, box: _Optional[_Union[Box, _Mapping]] = ..., full_state: _Optional[_Union[FullState, _Mapping]] = ..., after_version: _Optional[int] = ..., max_bricks_per_message: _Optional[int] = ...) -> None: ...
+
+class BrickCoord(_message.Message):
+    __slots__ = ("x", "y", "z")
+    X_FIELD_NUMBER: _ClassVar[int]
+    Y_FIELD_NUMBER: _ClassVar[int]
+    Z_FIELD_NUMBER: _ClassVar[int]
+    x: int
+    y: int
+    z: int
+    def __init__(self, x: _Optional[int] = ..., y: _Optional[int] = ..., z: _Optional[int] = ...) -> None: ...
+
+class BrickVoxels(_message.Message):
+    __slots__ = ("known_mask", "logodds_f32")
+    KNOWN_MASK_FIELD_NUMBER: _ClassVar[int]
+    LOGODDS_F32_FIELD_NUMBER: _ClassVar[int]
+    known_mask: bytes
+    logodds_f32: bytes
+    def __init__(self, known_mask: _Optional[bytes] = ..., logodds_f32: _Optional[bytes] = ...) -> None: ...
+
+class VoxelBrick(_message.Message):
+    __slots__ = ("coord", "uniform_logodds", "voxels")
+    COORD_FIELD_NUMBER: _ClassVar[int]
+    UNIFORM_LOGODDS_FIELD_NUMBER: _ClassVar[int]
+    VOXELS_FIELD_NUMBER: _ClassVar[int]
+    coord: BrickCoord
+    uniform_logodds: float
+    voxels: BrickVoxels
+    def __init__(self, coord: _Optional[_Union[BrickCoord, _Mapping]] = ..., uniform_logodds: _Optional[float] = ..., voxels: _Optional[_Union[BrickVoxels, _Mapping]] = ...) -> None: ...
+
+class UniformBlock(_message.Message):
+    __slots__ = ("min", "max", "logodds")
+    MIN_FIELD_NUMBER: _ClassVar[int]
+    MAX_FIELD_NUMBER: _ClassVar[int]
+    LOGODDS_FIELD_NUMBER: _ClassVar[int]
+    min: BrickCoord
+    max: BrickCoord
+    logodds: float
+    def __init__(self, min: _Optional[_Union[BrickCoord, _Mapping]] = ..., max: _Optional[_Union[BrickCoord, _Mapping]] = ..., logodds: _Optional[float] = ...) -> None: ...
+
+class FullStateStart(_message.Message):
+    __slots__ = ("resolution_m", "tree_depth", "hit_logodds", "miss_logodds", "clamp_min_logodds", "clamp_max_logodds", "occupancy_threshold_logodds", "min_brick", "max_brick")
+    RESOLUTION_M_FIELD_NUMBER: _ClassVar[int]
+    TREE_DEPTH_FIELD_NUMBER: _ClassVar[int]
+    HIT_LOGODDS_FIELD_NUMBER: _ClassVar[int]
+    MISS_LOGODDS_FIELD_NUMBER: _ClassVar[int]
+    CLAMP_MIN_LOGODDS_FIELD_NUMBER: _ClassVar[int]
+    CLAMP_MAX_LOGODDS_FIELD_NUMBER: _ClassVar[int]
+    OCCUPANCY_THRESHOLD_LOGODDS_FIELD_NUMBER: _ClassVar[int]
+    MIN_BRICK_FIELD_NUMBER: _ClassVar[int]
+    MAX_BRICK_FIELD_NUMBER: _ClassVar[int]
+    resolution_m: float
+    tree_depth: int
+    hit_logodds: float
+    miss_logodds: float
+    clamp_min_logodds: float
+    clamp_max_logodds: float
+    occupancy_threshold_logodds: float
+    min_brick: BrickCoord
+    max_brick: BrickCoord
+    def __init__(self, resolution_m: _Optional[float] = ..., tree_depth: _Optional[int] = ..., hit_logodds: _Optional[float] = ..., miss_logodds: _Optional[float] = ..., clamp_min_logodds: _Optional[float] = ..., clamp_max_logodds: _Optional[float] = ..., occupancy_threshold_logodds: _Optional[float] = ..., min_brick: _Optional[_Union[BrickCoord, _Mapping]] = ..., max_brick: _Optional[_Union[BrickCoord, _Mapping]] = ...) -> None: ...
+
+class MapChange(_message.Message):
+    __slots__ = ("map_version", "full_state", "bricks", "blocks", "more")
+    MAP_VERSION_FIELD_NUMBER: _ClassVar[int]
+    FULL_STATE_FIELD_NUMBER: _ClassVar[int]
+    BRICKS_FIELD_NUMBER: _ClassVar[int]
+    BLOCKS_FIELD_NUMBER: _ClassVar[int]
+    MORE_FIELD_NUMBER: _ClassVar[int]
+    map_version: int
+    full_state: FullStateStart
+    bricks: _containers.RepeatedCompositeFieldContainer[VoxelBrick]
+    blocks: _containers.RepeatedCompositeFieldContainer[UniformBlock]
+    more: bool
+    def __init__(self, map_version: _Optional[int] = ..., full_state: _Optional[_Union[FullStateStart, _Mapping]] = ..., bricks: _Optional[_Iterable[_Union[VoxelBrick, _Mapping]]] = ..., blocks: _Optional[_Iterable[_Union[UniformBlock, _Mapping]]] = ..., more: _Optional[bool] = ...) -> None: ...

@@ -80,6 +80,11 @@ class MapServiceStub:
                 request_serializer=canopy_dot_v1_dot_map__pb2.ResetMapRequest.SerializeToString,
                 response_deserializer=canopy_dot_v1_dot_map__pb2.MapInfo.FromString,
                 _registered_method=True)
+        self.SubscribeChanges = channel.unary_stream(
+                '/canopy.v1.MapService/SubscribeChanges',
+                request_serializer=canopy_dot_v1_dot_map__pb2.SubscribeChangesRequest.SerializeToString,
+                response_deserializer=canopy_dot_v1_dot_map__pb2.MapChange.FromString,
+                _registered_method=True)
 
 
 class MapServiceServicer:
@@ -151,6 +156,15 @@ class MapServiceServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def SubscribeChanges(self, request, context):
+        """Streams the changes of the map inside a box: per applied change, the bricks (8x8x8
+        voxels) it altered there, with their exact values, tagged with the map version; or the
+        box's full state first. See SubscribeChangesRequest and MapChange.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_MapServiceServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -198,6 +212,11 @@ def add_MapServiceServicer_to_server(servicer, server):
                     servicer.ResetMap,
                     request_deserializer=canopy_dot_v1_dot_map__pb2.ResetMapRequest.FromString,
                     response_serializer=canopy_dot_v1_dot_map__pb2.MapInfo.SerializeToString,
+            ),
+            'SubscribeChanges': grpc.unary_stream_rpc_method_handler(
+                    servicer.SubscribeChanges,
+                    request_deserializer=canopy_dot_v1_dot_map__pb2.SubscribeChangesRequest.FromString,
+                    response_serializer=canopy_dot_v1_dot_map__pb2.MapChange.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -444,6 +463,33 @@ class MapService:
             '/canopy.v1.MapService/ResetMap',
             canopy_dot_v1_dot_map__pb2.ResetMapRequest.SerializeToString,
             canopy_dot_v1_dot_map__pb2.MapInfo.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def SubscribeChanges(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_stream(
+            request,
+            target,
+            '/canopy.v1.MapService/SubscribeChanges',
+            canopy_dot_v1_dot_map__pb2.SubscribeChangesRequest.SerializeToString,
+            canopy_dot_v1_dot_map__pb2.MapChange.FromString,
             options,
             channel_credentials,
             insecure,
