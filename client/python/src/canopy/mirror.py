@@ -275,7 +275,9 @@ class MapMirror:
             for i, row in enumerate(b):
                 lo = [math.floor(s.inv * row[a]) for a in range(3)]
                 hi = [
-                    lo[a] if row[a] == row[a + 3] else max(math.ceil(s.inv * row[a + 3]) - 1, lo[a])
+                    lo[a]
+                    if row[a] == row[a + 3]
+                    else max(math.ceil(s.inv * row[a + 3]) - 1, lo[a])
                     for a in range(3)
                 ]
                 out[i] = s.box(lo, hi)
