@@ -143,7 +143,7 @@ fn main() {
             median(&ot) / 1e3,
             ot.last().copied().unwrap_or(0.0) / 1e3
         );
-        println!("| messages | {:.0} | {:.0} (64 KiB chunks) |", median(&messages), (median(&ot) / 65536.0).ceil());
+        println!("| messages | {:.0} | {:.0} (1 MiB chunks) |", median(&messages), (median(&ot) / 1_048_576.0).ceil());
         println!("| bricks | {:.0} | |\n", median(&bricks));
     });
     drop(server);
@@ -256,12 +256,13 @@ fn main() {
             report.query_batch_latency.p99.as_secs_f64() * 1e3,
             lags.len()
         );
-        println!("| p50 | p99 | max |\n|---|---|---|");
+        println!("| p50 | p99 | max | mirror resubscriptions |\n|---|---|---|---|");
         println!(
-            "| {:.2} ms | {:.2} ms | {:.2} ms |\n",
+            "| {:.2} ms | {:.2} ms | {:.2} ms | {} |\n",
             quantile(&lags, 0.5),
             quantile(&lags, 0.99),
-            lags.last().copied().unwrap_or(f64::NAN)
+            lags.last().copied().unwrap_or(f64::NAN),
+            mirror.resyncs()
         );
 
         // 4. Boxes of 1 m around the probe's path (mapped space), quiescent now.
