@@ -4,6 +4,7 @@
 #![allow(clippy::unwrap_used)]
 
 mod bags;
+mod changes;
 mod cli;
 mod crash;
 mod faults;

@@ -262,6 +262,7 @@
 //! all data lies inside OctoMap's cube the tree stays at 16 levels and every result is
 //! OctoMap's. [`OccupancyMap::depth`] says how deep a map is.
 
+mod bricks;
 mod changes;
 pub mod clear;
 mod compare;
@@ -284,6 +285,7 @@ mod update;
 pub mod window;
 
 pub use clear::{ClearMode, MAX_CLEAR_VOXELS};
+pub use bricks::{BrickContent, BrickCoord, BrickError, BrickRegion, ChangeStamp};
 pub use insert::{InsertMode, InsertStats};
 pub use io::FileError;
 pub use key::{Grid, Key, MAX_DEPTH, OCTOMAP_DEPTH};
