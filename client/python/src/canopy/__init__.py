@@ -50,11 +50,13 @@ from .errors import (
 from .mirror import MapMirror
 from .records import (
     Ack,
+    ClearMode,
     Leaves,
     MapFormat,
     MapInfo,
     Objective,
     Occupancy,
+    OccupancyGrid,
     Plan,
     PlanStatus,
     PointStates,

@@ -20,11 +20,13 @@ from . import errors
 from .errors import ArgumentError, BadResponse, NotServing
 from .records import (
     Ack,
+    ClearMode,
     Leaves,
     MapFormat,
     MapInfo,
     Objective,
     Occupancy,
+    OccupancyGrid,
     Plan,
     PlanStatus,
     PointStates,
@@ -685,6 +687,38 @@ class Client:
         r = self._call(rpc, self._map.ResetMap, request)
         self.raise_read_floor(r.map_version)
         return _map_info(rpc, r)
+
+    def clear_box(self, box, mode: ClearMode = ClearMode.FREE) -> int:
+        """Makes every voxel of `box` (6 numbers, the voxels `query_boxes` takes) free (at
+        the clamping minimum, known or not before) or unknown, as one logged change of the
+        map (octomap_server's `clear_bbx`). Returns its map version, which raises the read
+        floor."""
+        rpc = "ClearBox"
+        b = _array(box, 6, "box", "[min_x, min_y, min_z, max_x, max_y, max_z]")
+        if len(b) != 1:
+            raise ArgumentError("box", f"{len(b)} boxes, expected one")
+        request = pb.ClearBoxRequest(box=_box(b[0]), mode=int(ClearMode(mode)))
+        r = self._call(rpc, self._map.ClearBox, request)
+        self.raise_read_floor(r.map_version)
+        return r.map_version
+
+    def project_map(self, min_z_m: float, max_z_m: float) -> OccupancyGrid:
+        """The 2-D occupancy grid of the height band [min_z_m, max_z_m]
+        (octomap_server's `projected_map`): occupied where an occupied leaf in the band
+        covers the cell, else free where a free one does, else unknown."""
+        rpc = "ProjectMap"
+        request = pb.ProjectMapRequest(
+            min_z_m=float(min_z_m), max_z_m=float(max_z_m), min_map_version=self.read_floor
+        )
+        r = self._call(rpc, self._map.ProjectMap, request)
+        if len(r.cells) != r.width * r.height:
+            raise BadResponse(
+                rpc, f"cells: {len(r.cells)} bytes for a {r.width} x {r.height} grid"
+            )
+        cells = np.frombuffer(r.cells, dtype=np.int8).reshape(r.height, r.width).copy()
+        return OccupancyGrid(
+            cells, r.resolution_m, (r.origin_x_m, r.origin_y_m), r.map_version
+        )
 
     # -- planner ---------------------------------------------------------------------
 

@@ -262,6 +262,26 @@ class Leaves:
         return len(self.size_m)
 
 
+class ClearMode(enum.IntEnum):
+    """What `Client.clear_box` makes of every voxel of its box (the wire's `ClearMode`)."""
+
+    FREE = 1
+    UNKNOWN = 2
+
+
+@dataclass(frozen=True)
+class OccupancyGrid:
+    """`Client.project_map`: a ROS `nav_msgs/OccupancyGrid` of a height band. `cells` is an
+    int8 (height, width) array, row 0 at the lowest y, column 0 at the lowest x: 100
+    occupied, 0 free, -1 unknown. `origin_m` is the world (x, y) of the lower-left corner of
+    cell [0, 0]."""
+
+    cells: np.ndarray
+    resolution_m: float
+    origin_m: tuple[float, float]
+    map_version: int
+
+
 @dataclass(frozen=True)
 class WindowExport:
     """`Client.export_window`: a `.bt`/`.ot` file of OctoMap's 16-level cube around a
