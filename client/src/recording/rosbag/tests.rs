@@ -553,3 +553,26 @@ fn bags_without_a_usable_topic_or_tree_are_errors() {
         }
     }
 }
+
+/// A record inside an uncompressed chunk that claims more bytes than the chunk holds (found
+/// by the `rosbag` fuzz target): an error. mcap 0.26's reader subtracts the record length
+/// from the chunk's remaining bytes unchecked (`sans_io/linear_reader.rs`, line 745), so with
+/// overflow checks on (debug builds, `cargo fuzz -a`) that subtraction panics inside the
+/// crate; release builds wrap and end in an error, as this test checks.
+#[test]
+#[cfg_attr(
+    debug_assertions,
+    ignore = "mcap 0.26 overflows a subtraction on this input when overflow checks are on"
+)]
+fn a_record_overrunning_its_chunk_is_an_error() {
+    let mut bytes = std::fs::read(data("velodyne_vlp16/ros2/bag_mcap/bag_mcap.mcap")).unwrap();
+    // Magic, Header record (9 + 26), chunk at 43: its first record at 43 + 49.
+    assert_eq!(bytes[43], 0x06);
+    let first = 43 + 49;
+    let len = u64::from_le_bytes(bytes[first + 1..first + 9].try_into().unwrap());
+    let longer = len + 400_000;
+    bytes[first + 1..first + 9].copy_from_slice(&longer.to_le_bytes());
+    let e =
+        BagReader::from_mcap_bytes(Path::new("x.mcap"), bytes, &BagOptions::default()).unwrap_err();
+    assert!(matches!(e, RecordingError::Mcap { .. }), "{e}");
+}
