@@ -71,7 +71,7 @@ impl Image {
     }
 
     /// Sets pixel (`column`, `row`) to palette index `index`; pixels outside are ignored.
-    fn set(&mut self, column: i64, row: i64, index: u8) {
+    pub(super) fn set(&mut self, column: i64, row: i64, index: u8) {
         if (0..i64::from(self.width)).contains(&column)
             && (0..i64::from(self.height)).contains(&row)
         {
@@ -84,8 +84,9 @@ impl Image {
     }
 
     /// Draws the outline of the box `(min, max)` (world metres, projected onto
-    /// [`Image::axes`]) one pixel wide, clipped to the image.
-    pub(super) fn draw_box_outline(&mut self, b: ([f64; 3], [f64; 3]), index: u8) {
+    /// [`Image::axes`]) `width_px` pixels wide (at least 1; the outermost pixels of the
+    /// box, then inwards), clipped to the image.
+    pub(super) fn draw_box_outline(&mut self, b: ([f64; 3], [f64; 3]), width_px: u32, index: u8) {
         // A box that ends on a pixel boundary ends in the pixel before it.
         let last = b.1.map(|v| v - 1e-9 * self.pixel_m);
         let (Some((c0, r0)), Some((c1, r1))) = (self.pixel_coords(b.0), self.pixel_coords(last))
@@ -96,45 +97,66 @@ impl Image {
         let (r0, r1) = (r0.min(r1), r0.max(r1));
         let w = i64::from(self.width);
         let h = i64::from(self.height);
-        for c in c0.max(-1)..=c1.min(w) {
-            self.set(c, r0, index);
-            self.set(c, r1, index);
-        }
-        for r in r0.max(-1)..=r1.min(h) {
-            self.set(c0, r, index);
-            self.set(c1, r, index);
+        for k in 0..i64::from(width_px.max(1)) {
+            let (c0, c1, r0, r1) = (c0 + k, c1 - k, r0 + k, r1 - k);
+            if c0 > c1 || r0 > r1 {
+                break;
+            }
+            for c in c0.max(-1)..=c1.min(w) {
+                self.set(c, r0, index);
+                self.set(c, r1, index);
+            }
+            for r in r0.max(-1)..=r1.min(h) {
+                self.set(c0, r, index);
+                self.set(c1, r, index);
+            }
         }
     }
 
     /// Draws straight lines through `points_m` (world metres, projected onto
-    /// [`Image::axes`]), clipped to the image; non-finite points break the line.
-    pub(super) fn draw_polyline(&mut self, points_m: &[[f64; 3]], index: u8) {
+    /// [`Image::axes`]), clipped to the image; non-finite points break the line. Each
+    /// pixel of the line is a square of `width_px` pixels (at least 1) around it.
+    pub(super) fn draw_polyline(&mut self, points_m: &[[f64; 3]], width_px: u32, index: u8) {
         for w in points_m.windows(2) {
             if let (Some(a), Some(b)) = (self.pixel_coords(w[0]), self.pixel_coords(w[1])) {
-                self.draw_line(a, b, index);
+                self.draw_line(a, b, width_px, index);
             }
         }
         if let [p] = points_m {
             if let Some((c, r)) = self.pixel_coords(*p) {
-                self.set(c, r, index);
+                self.set_square(c, r, width_px, index);
+            }
+        }
+    }
+
+    /// Sets the square of `width_px` pixels (at least 1) whose centre (or, for an even
+    /// width, the pixel right of and below its centre) is (`column`, `row`).
+    fn set_square(&mut self, column: i64, row: i64, width_px: u32, index: u8) {
+        let w = i64::from(width_px.max(1));
+        for dr in 0..w {
+            for dc in 0..w {
+                self.set(column + dc - w / 2, row + dr - w / 2, index);
             }
         }
     }
 
     /// Bresenham's line from pixel `a` to pixel `b`, both ends included; only the part
     /// inside the image is walked.
-    fn draw_line(&mut self, a: (i64, i64), b: (i64, i64), index: u8) {
+    fn draw_line(&mut self, a: (i64, i64), b: (i64, i64), width_px: u32, index: u8) {
         let (mut c, mut r) = a;
         let (dc, dr) = ((b.0 - a.0).abs(), -(b.1 - a.1).abs());
         let (sc, sr) = ((b.0 - a.0).signum(), (b.1 - a.1).signum());
         let mut err = dc + dr;
         let (w, h) = (i64::from(self.width), i64::from(self.height));
-        // A line that never enters the image is skipped whole.
-        if (a.0.max(b.0) < 0 || a.0.min(b.0) >= w) || (a.1.max(b.1) < 0 || a.1.min(b.1) >= h) {
+        // A line that never enters the image (nor its brush) is skipped whole.
+        let m = i64::from(width_px);
+        if (a.0.max(b.0) < -m || a.0.min(b.0) >= w + m)
+            || (a.1.max(b.1) < -m || a.1.min(b.1) >= h + m)
+        {
             return;
         }
         loop {
-            self.set(c, r, index);
+            self.set_square(c, r, width_px, index);
             if (c, r) == b {
                 break;
             }

@@ -1,6 +1,7 @@
 //! Pictures of a map on a server: the pixel edge and the tree depth to stream its leaves at,
 //! and [`render_map`], which fetches them and draws the top view.
 
+use super::figure::{compose, Figure, Panel};
 use super::{render_top_view, FreeSpace, Image, RenderOptions};
 use crate::map_client::Result;
 use crate::{Leaf, LeafFilter, LeafStates, MapClient, MapInfo};
@@ -34,6 +35,64 @@ pub fn pixel_size(bounds: ([f64; 3], [f64; 3]), resolution_m: f64, options: &Ren
     } else {
         asked
     }
+}
+
+/// Longest side, pixels, of the view in a figure of a map when no pixel edge is asked for
+/// ([`figure_pixel_m`]).
+pub const FIGURE_VIEW_PX: u32 = 1200;
+
+/// The pixel edge, metres, for pixels of at least `ideal_m`: the resolution divided by the
+/// largest whole number that keeps the pixel at least `ideal_m` (so that each voxel is a
+/// square of whole pixels), or `ideal_m` itself where that is coarser than the resolution.
+/// A value that is not finite and positive stands for the resolution.
+#[must_use]
+pub fn fit_pixel_m(ideal_m: f64, resolution_m: f64) -> f64 {
+    let res = if resolution_m.is_finite() && resolution_m > 0.0 {
+        resolution_m
+    } else {
+        0.1
+    };
+    if !(ideal_m.is_finite() && ideal_m > 0.0) {
+        return res;
+    }
+    if ideal_m >= res {
+        return ideal_m;
+    }
+    let k = (res / ideal_m + 1e-9).floor().max(1.0);
+    res / k
+}
+
+/// The pixel edge, metres, that makes the longest side of a picture of `bounds` (x and y)
+/// about [`FIGURE_VIEW_PX`] pixels; see [`fit_pixel_m`].
+#[must_use]
+pub fn figure_pixel_m(bounds: ([f64; 3], [f64; 3]), resolution_m: f64) -> f64 {
+    let (lo, hi) = bounds;
+    let longest = (hi[0] - lo[0]).max(hi[1] - lo[1]);
+    fit_pixel_m(longest / f64::from(FIGURE_VIEW_PX), resolution_m)
+}
+
+/// A [`Figure`] of what [`render_map`] drew with `options`: `title` (one line, large),
+/// then a line with the map's resolution, version, occupied leaves and the pixel edge, the
+/// view with axes in metres, a legend and a scale bar.
+#[must_use]
+pub fn map_figure(rendered: &RenderedMap, options: &RenderOptions, title: &str) -> Figure {
+    let info = &rendered.info;
+    let what = match options.slice_z_m {
+        Some(z) => format!("Slice at z = {z} m"),
+        None => "Top view, x-y: the highest occupied voxel".to_owned(),
+    };
+    let lines = [
+        title.to_owned(),
+        format!(
+            "{} m voxels, map version {}, {} occupied leaves; {:.3} m per pixel",
+            info.resolution_m, info.map_version, info.occupied_leaves, rendered.image.pixel_m
+        ),
+    ];
+    let panel = Panel {
+        view: &rendered.image,
+        caption: &what,
+    };
+    compose(&lines, &[panel])
 }
 
 /// The coarsest depth to stream leaves at for a `pixel_m` picture: the depth whose node

@@ -13,9 +13,13 @@
 //! from the side (x or y to the right, z up), and [`plan`] draws a planned corridor and
 //! trajectory over both views. [`encode_png`] writes the picture as an 8-bit palette PNG.
 //!
+//! [`figure`] frames views for people: a title, axes in metres, a legend for the colours
+//! and a scale bar, with text in a small built-in bitmap [`font`] ([`map_figure`],
+//! [`plan::PlanPicture::figure`]).
+//!
 //! The parts: [`Image`] and its drawing primitives (`image`), the colours (`palette`), the
 //! views (`view`), pictures of a map on a server ([`render_map`], `map`), PNG output
-//! (`encode`) and plans ([`plan`]).
+//! (`encode`), plans ([`plan`]) and figures ([`figure`], [`font`]).
 //!
 //! ```
 //! use canopy_client::render::{encode_png, render_top_view, RenderOptions};
@@ -36,6 +40,8 @@
 //! # Ok::<(), std::io::Error>(())
 //! ```
 
+pub mod figure;
+pub mod font;
 pub mod plan;
 
 mod encode;
@@ -46,10 +52,13 @@ mod view;
 
 pub use encode::encode_png;
 pub use image::Image;
-pub use map::{coarsest_depth_for, pixel_size, render_map, RenderedMap};
+pub use map::{
+    coarsest_depth_for, figure_pixel_m, fit_pixel_m, map_figure, pixel_size, render_map,
+    RenderedMap, FIGURE_VIEW_PX,
+};
 pub use palette::{
-    ramp_colour, CORRIDOR_RGB, FREE_RGB, GOAL_RGB, RAMP_HIGH_QUANTILE, RAMP_LOW_QUANTILE,
-    SLICE_OCCUPIED_RGB, START_RGB, TRAJECTORY_RGB, UNKNOWN_RGB,
+    ramp_colour, CORRIDOR_RGB, FREE_RGB, GOAL_RGB, GRID_RGB, INK_RGB, RAMP_HIGH_QUANTILE,
+    RAMP_LOW_QUANTILE, SLICE_OCCUPIED_RGB, START_RGB, TRAJECTORY_RGB, UNKNOWN_RGB,
 };
 pub use view::{render_side_view, render_top_view};
 

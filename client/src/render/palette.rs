@@ -15,6 +15,11 @@ pub const TRAJECTORY_RGB: [u8; 3] = [220, 0, 0];
 pub const START_RGB: [u8; 3] = [0, 0, 255];
 /// Magenta: the goal marker ([`plan`](super::plan)).
 pub const GOAL_RGB: [u8; 3] = [255, 0, 255];
+/// Black: text, axes, frames and the scale bar of a [`figure`](super::figure).
+pub const INK_RGB: [u8; 3] = [0, 0, 0];
+/// Pale blue-grey: the dotted grid of a [`figure`](super::figure), drawn on unknown space
+/// only.
+pub const GRID_RGB: [u8; 3] = [170, 190, 230];
 
 /// Palette index of [`UNKNOWN_RGB`].
 pub(super) const UNKNOWN: u8 = 0;
@@ -30,8 +35,12 @@ pub(super) const TRAJECTORY: u8 = 4;
 pub(super) const START: u8 = 5;
 /// Palette index of [`GOAL_RGB`].
 pub(super) const GOAL: u8 = 6;
+/// Palette index of [`INK_RGB`].
+pub(super) const INK: u8 = 7;
+/// Palette index of [`GRID_RGB`].
+pub(super) const GRID: u8 = 8;
 /// First palette index of the height ramp.
-pub(super) const RAMP_FIRST: u8 = 7;
+pub(super) const RAMP_FIRST: u8 = 9;
 /// Number of ramp entries (indices `RAMP_FIRST..=255`; odd, so that the ramp has a middle).
 pub(super) const RAMP_LEN: usize = 256 - RAMP_FIRST as usize;
 
@@ -76,8 +85,8 @@ pub fn ramp_colour(t: f64) -> [u8; 3] {
     out
 }
 
-/// The 256-entry palette: unknown, free, slice-occupied, the plan overlays, then the
-/// height ramp.
+/// The 256-entry palette: unknown, free, slice-occupied, the plan overlays, ink and grid,
+/// then the height ramp.
 pub(super) fn palette() -> Vec<[u8; 3]> {
     let mut p = vec![
         UNKNOWN_RGB,
@@ -87,6 +96,8 @@ pub(super) fn palette() -> Vec<[u8; 3]> {
         TRAJECTORY_RGB,
         START_RGB,
         GOAL_RGB,
+        INK_RGB,
+        GRID_RGB,
     ];
     p.extend((0..RAMP_LEN).map(|i| ramp_colour(i as f64 / (RAMP_LEN - 1) as f64)));
     p

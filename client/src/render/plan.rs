@@ -22,19 +22,27 @@
 //! # Ok::<(), std::io::Error>(())
 //! ```
 
+use super::figure::{compose, Figure, Panel};
 use super::map::fetch_leaves;
-use super::palette::{palette, CORRIDOR, GOAL, START, TRAJECTORY, UNKNOWN};
-use super::{pixel_size, render_side_view, render_top_view, Image, RenderOptions};
+use super::palette::{palette, CORRIDOR, GOAL, INK, START, TRAJECTORY, UNKNOWN};
+use super::{fit_pixel_m, pixel_size, render_side_view, render_top_view, Image, RenderOptions};
 use crate::map_client::BoxM;
 use crate::map_client::Result;
 use crate::{Leaf, MapClient, MapInfo, PlanReply, PlanRequest};
 
 /// White columns between the two views.
 pub const GAP_PX: u32 = 8;
-/// Half edge of the start and goal markers, pixels.
+/// Least half edge of the start and goal markers, pixels (they are 0.1 m across where
+/// that is more, up to [`MARKER_MAX_HALF_PX`]).
 pub const MARKER_HALF_PX: u32 = 2;
+/// Most half edge of the start and goal markers, pixels.
+pub const MARKER_MAX_HALF_PX: u32 = 7;
 /// Least margin around the plan, metres.
 pub const MARGIN_M: f64 = 2.0;
+/// With no pixel edge asked for, the two views together are about this wide (pixels)...
+pub const FIGURE_VIEWS_WIDTH_PX: u32 = 1100;
+/// ...and at most this high.
+pub const FIGURE_VIEWS_HEIGHT_PX: u32 = 800;
 
 /// What is drawn over the map.
 #[derive(Debug, Clone, PartialEq)]
@@ -139,6 +147,38 @@ impl PlanPicture {
     pub fn side_column(&self) -> u32 {
         self.top.width + GAP_PX
     }
+
+    /// Both views as a [`Figure`]: under `title` (its first line large), each with axes in
+    /// metres and a caption, a legend for the colours drawn and a scale bar.
+    #[must_use]
+    pub fn figure(&self, title: &[String]) -> Figure {
+        let side = match self.side_axis {
+            1 => "Side view, y-z (looking along -x)",
+            _ => "Side view, x-z (looking along +y)",
+        };
+        let panels = [
+            Panel {
+                view: &self.top,
+                caption: "Top view, x-y",
+            },
+            Panel {
+                view: &self.side,
+                caption: side,
+            },
+        ];
+        compose(title, &panels)
+    }
+}
+
+/// The pixel edge, metres, that makes a picture of the views of `bounds` about
+/// [`FIGURE_VIEWS_WIDTH_PX`] wide (top and side view together, the side view along
+/// `side_axis`) and at most [`FIGURE_VIEWS_HEIGHT_PX`] high; see [`fit_pixel_m`].
+#[must_use]
+pub fn figure_pixel_m(bounds: BoxM, side_axis: usize, resolution_m: f64) -> f64 {
+    let e = |i: usize| (bounds.1[i] - bounds.0[i]).max(0.0);
+    let wide = (e(0) + e(side_axis.min(1))) / f64::from(FIGURE_VIEWS_WIDTH_PX);
+    let high = e(1).max(e(2)) / f64::from(FIGURE_VIEWS_HEIGHT_PX);
+    fit_pixel_m(wide.max(high), resolution_m)
 }
 
 /// The area a plan picture shows: the overlay's extent (the map's bounds when the overlay
@@ -157,8 +197,11 @@ pub fn view_bounds(overlay: &PlanOverlay, map_bounds: Option<BoxM>) -> BoxM {
 
 /// Draws the plan over `leaves` (see the [module docs](self)), over
 /// [`view_bounds`]`(overlay, map_bounds)`. Both views get the pixel edge
-/// [`super::pixel_size`] gives for the top view's area (the smallest leaf's edge, or 0.1 m,
-/// when `options.pixel_m` is `None`). `options.slice_z_m` is ignored.
+/// [`super::pixel_size`] gives for the top view's area (when `options.pixel_m` is `None`,
+/// [`figure_pixel_m`] for the smallest leaf's edge, or 0.1 m, as the resolution).
+/// `options.slice_z_m` is ignored. The trajectory is drawn about 3 cm wide and the
+/// corridor outlines 2 cm (at least a pixel), the markers 0.1 m across (at least
+/// `2 * MARKER_HALF_PX + 1` pixels), with a black rim.
 #[must_use]
 pub fn render_plan_views(
     leaves: &[Leaf],
@@ -173,22 +216,41 @@ pub fn render_plan_views(
         .filter(|s| s.is_finite() && *s > 0.0)
         .fold(f64::INFINITY, f64::min);
     let fallback = if smallest.is_finite() { smallest } else { 0.1 };
+    let side_axis = overlay.side_axis();
     let options = RenderOptions {
-        pixel_m: Some(pixel_size(bounds, fallback, options)),
+        pixel_m: Some(pixel_size(
+            bounds,
+            fallback,
+            &RenderOptions {
+                pixel_m: options
+                    .pixel_m
+                    .or_else(|| Some(figure_pixel_m(bounds, side_axis, fallback))),
+                ..*options
+            },
+        )),
         slice_z_m: None,
         ..*options
     };
-    let side_axis = overlay.side_axis();
     let mut top = render_top_view(leaves, bounds, &options);
     let mut side = render_side_view(leaves, bounds, side_axis, &options);
     for view in [&mut top, &mut side] {
+        let p = view.pixel_m;
+        let width = |m: f64| {
+            #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+            let w = (m / p).round().clamp(1.0, 16.0) as u32;
+            w
+        };
         for b in &overlay.corridor {
-            view.draw_box_outline(*b, CORRIDOR);
+            view.draw_box_outline(*b, width(0.02), CORRIDOR);
         }
-        view.draw_polyline(&overlay.trajectory_m, TRAJECTORY);
-        let half = i64::from(MARKER_HALF_PX);
-        view.draw_marker(overlay.start_m, half, START);
-        view.draw_marker(overlay.goal_m, half, GOAL);
+        view.draw_polyline(&overlay.trajectory_m, width(0.03), TRAJECTORY);
+        #[allow(clippy::cast_possible_truncation)]
+        let half = ((0.05 / p).round() as i64)
+            .clamp(i64::from(MARKER_HALF_PX), i64::from(MARKER_MAX_HALF_PX));
+        for (at, index) in [(overlay.start_m, START), (overlay.goal_m, GOAL)] {
+            view.draw_marker(at, half + 1, INK);
+            view.draw_marker(at, half, index);
+        }
     }
     PlanPicture {
         top,
@@ -221,7 +283,17 @@ pub async fn render_plan(
 ) -> Result<RenderedPlan> {
     let info = client.info().await?;
     let bounds = view_bounds(overlay, info.bounds_world_m);
-    let pixel_m = pixel_size(bounds, info.resolution_m, options);
+    let asked = RenderOptions {
+        pixel_m: options.pixel_m.or_else(|| {
+            Some(figure_pixel_m(
+                bounds,
+                overlay.side_axis(),
+                info.resolution_m,
+            ))
+        }),
+        ..*options
+    };
+    let pixel_m = pixel_size(bounds, info.resolution_m, &asked);
     // Only where the map has leaves: a box beyond the map's key range is refused.
     let area = info.bounds_world_m.and_then(|(lo, hi)| {
         let a: BoxM = (

@@ -14,9 +14,10 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context as _, Result};
 use canopy_client::render::plan::{render_plan, PlanOverlay};
-use canopy_client::render::{self, FreeSpace, RenderOptions};
+use canopy_client::render::{self, FreeSpace, Image, RenderOptions};
 use canopy_client::{
-    recording, IngestOptions, MapClient, MapFormat, PlanRequest, Ray, RayResult, UnknownSpace,
+    recording, IngestOptions, MapClient, MapFormat, Occupancy, PlanRequest, Ray, RayResult,
+    UnknownSpace,
 };
 
 use canopy_server::service::{self, ServiceConfig};
@@ -99,10 +100,16 @@ pub struct DemoReport {
     pub png_path: PathBuf,
     /// Its size, bytes.
     pub png_bytes: usize,
+    /// The picture as written to `map.png`.
+    pub map_image: Image,
     /// The planned trajectory's length, metres (`None`: no plan succeeded).
     pub plan_length_m: Option<f64>,
+    /// How the plan drawn treated unknown space (`None`: no plan succeeded).
+    pub plan_unknown_space: Option<UnknownSpace>,
     /// The plan picture (`<out_dir>/plan.png`), when a plan succeeded.
     pub plan_png_path: Option<PathBuf>,
+    /// The picture as written to `plan.png`, when a plan succeeded.
+    pub plan_image: Option<Image>,
 }
 
 /// Runs the demo on a fresh two-thread tokio runtime, printing its progress to `out`.
@@ -405,11 +412,16 @@ async fn drive(
     let t = Instant::now();
     let render_options = RenderOptions {
         free_space: FreeSpace::Shown,
+        pixel_m: info
+            .bounds_world_m
+            .map(|b| render::figure_pixel_m(b, info.resolution_m)),
         ..RenderOptions::default()
     };
     let rendered = render::render_map(&client, &render_options).await?;
+    let title = format!("Canopy map of {}", file_name(&options.input));
+    let figure = render::map_figure(&rendered, &render_options, &title);
     let mut png = Vec::new();
-    render::encode_png(&rendered.image, &mut png).context("encoding map.png")?;
+    render::encode_png(&figure.image, &mut png).context("encoding map.png")?;
     write_file(&png_path, &png)?;
     let image = &rendered.image;
     let colours = image.z_range_m.map_or_else(String::new, |(lo, hi)| {
@@ -417,9 +429,11 @@ async fn drive(
     });
     writeln!(
         out,
-        "render     {} ({} bytes, {} x {} px at {:.2} m/px from {} leaves, {:.1} ms{colours})",
+        "render     {} ({} bytes, {} x {} px: top view {} x {} px at {:.3} m/px from {} leaves, axes, legend, {:.1} ms{colours})",
         png_path.display(),
         png.len(),
+        figure.image.width,
+        figure.image.height,
         image.width,
         image.height,
         image.pixel_m,
@@ -427,7 +441,7 @@ async fn drive(
         ms(t.elapsed())
     )?;
 
-    let (plan_length_m, plan_png_path) = plan(&client, options, origin, targets, out).await?;
+    let planned = plan(&client, options, origin, targets, out).await?;
 
     Ok(DemoReport {
         frames: summary.frames,
@@ -436,108 +450,325 @@ async fn drive(
         bt_bytes: bt.len(),
         png_path,
         png_bytes: png.len(),
-        plan_length_m,
-        plan_png_path,
+        map_image: figure.image,
+        plan_length_m: planned.length_m,
+        plan_unknown_space: planned.unknown_space,
+        plan_png_path: planned.png_path,
+        plan_image: planned.image,
     })
 }
 
-/// Plans from the sensor towards measured points, at the sensor's height and at most
-/// 8 m away, first through known free space only, then (one rotation leaves unknown gaps
-/// between its rings) letting the robot use unknown space. Draws the first success.
+/// The polar grid the demo's start and goal are chosen on, round the sensor at its height:
+/// radii from `.0` to `.1` metres every `.2` metres.
+const GRID_RADII_M: (f64, f64, f64) = (1.0, 4.0, 0.25);
+/// Its angular step, degrees (a divisor of 360).
+const GRID_STEP_DEG: u32 = 5;
+/// The A* cell edge of the demo's plan through known free space, in voxels: one, so that
+/// the search cells grown by the robot radius fit the free space a single rotation shows.
+const PLAN_CELL_VOXELS: f64 = 1.0;
+
+/// The demo plan's start and goal, and how they were found.
+#[derive(Debug, Clone, PartialEq)]
+struct Ends {
+    start_m: [f64; 3],
+    goal_m: [f64; 3],
+    /// Grid points whose robot box is known free.
+    free_points: usize,
+    /// Of them, those joined to the start through known free space.
+    group: usize,
+    /// Box queries asked.
+    queries: usize,
+}
+
+/// A start and a goal the robot can reach through known free space, found with box
+/// queries alone: the points of a polar grid round the sensor at its height
+/// ([`GRID_RADII_M`], every [`GRID_STEP_DEG`] degrees) whose box of half edge `half_m` is
+/// known free, joined to their radial and angular neighbours where the box
+/// spanning both boxes is known free too (so the straight move between them is
+/// free); of the largest group so joined, the two points furthest apart (the first pair
+/// found, so the choice is the same every run). `None` if no two points are joined.
+async fn free_ends(client: &MapClient, origin: [f64; 3], half_m: f64) -> Result<Option<Ends>> {
+    let (r0, r1, dr) = GRID_RADII_M;
+    let rings = ((r1 - r0) / dr).round() as usize + 1;
+    let spokes = (360 / GRID_STEP_DEG) as usize;
+    let point = |ring: usize, spoke: usize| {
+        let r = r0 + dr * ring as f64;
+        let a = f64::from(GRID_STEP_DEG) * spoke as f64;
+        let (sin, cos) = a.to_radians().sin_cos();
+        [origin[0] + r * cos, origin[1] + r * sin, origin[2]]
+    };
+    let points: Vec<[f64; 3]> = (0..rings)
+        .flat_map(|ring| (0..spokes).map(move |spoke| (ring, spoke)))
+        .map(|(ring, spoke)| point(ring, spoke))
+        .collect();
+    let robot = |p: [f64; 3]| (p.map(|v| v - half_m), p.map(|v| v + half_m));
+    let boxes: Vec<_> = points.iter().map(|&p| robot(p)).collect();
+    let free: Vec<bool> = client
+        .query_boxes(&boxes)
+        .await?
+        .into_iter()
+        .map(|s| s == Occupancy::Free)
+        .collect();
+    let mut queries = boxes.len();
+    // Neighbour pairs of free points; a pair is joined if the box spanning both robot
+    // boxes is free.
+    let id = |ring: usize, spoke: usize| ring * spokes + spoke % spokes;
+    let pairs: Vec<(usize, usize)> = (0..rings)
+        .flat_map(|ring| (0..spokes).map(move |spoke| (ring, spoke)))
+        .flat_map(|(ring, spoke)| {
+            let a = id(ring, spoke);
+            let outward = (ring + 1 < rings).then(|| (a, id(ring + 1, spoke)));
+            [outward, Some((a, id(ring, spoke + 1)))]
+        })
+        .flatten()
+        .filter(|&(a, b)| free[a] && free[b])
+        .collect();
+    let spans: Vec<_> = pairs
+        .iter()
+        .map(|&(a, b)| {
+            let (lo_a, hi_a) = boxes[a];
+            let (lo_b, hi_b) = boxes[b];
+            (
+                std::array::from_fn(|i| lo_a[i].min(lo_b[i])),
+                std::array::from_fn(|i| hi_a[i].max(hi_b[i])),
+            )
+        })
+        .collect();
+    let joined = client.query_boxes(&spans).await?;
+    queries += spans.len();
+    let mut neighbours = vec![Vec::new(); points.len()];
+    for (&(a, b), state) in pairs.iter().zip(&joined) {
+        if *state == Occupancy::Free {
+            neighbours[a].push(b);
+            neighbours[b].push(a);
+        }
+    }
+    // The groups, by breadth-first search; the largest (the first of equals) wins.
+    let mut group_of = vec![usize::MAX; points.len()];
+    let mut best: Vec<usize> = Vec::new();
+    for seed in (0..points.len()).filter(|&i| free[i]) {
+        if group_of[seed] != usize::MAX {
+            continue;
+        }
+        let mut members = vec![seed];
+        group_of[seed] = seed;
+        let mut k = 0;
+        while let Some(&p) = members.get(k) {
+            k += 1;
+            for &q in &neighbours[p] {
+                if group_of[q] == usize::MAX {
+                    group_of[q] = seed;
+                    members.push(q);
+                }
+            }
+        }
+        if members.len() > best.len() {
+            best = members;
+        }
+    }
+    let dist = |a: usize, b: usize| {
+        let (p, q) = (points[a], points[b]);
+        (p[0] - q[0]).hypot(p[1] - q[1])
+    };
+    let mut far: Option<(usize, usize, f64)> = None;
+    let mut sorted = best.clone();
+    sorted.sort_unstable();
+    for (i, &a) in sorted.iter().enumerate() {
+        for &b in &sorted[i + 1..] {
+            let d = dist(a, b);
+            if far.is_none_or(|f| d > f.2 + 1e-9) {
+                far = Some((a, b, d));
+            }
+        }
+    }
+    Ok(far.map(|(a, b, _)| Ends {
+        start_m: points[a],
+        goal_m: points[b],
+        free_points: free.iter().filter(|f| **f).count(),
+        group: best.len(),
+        queries,
+    }))
+}
+
+/// Plans through known free space between two points chosen by [`free_ends`]; if there
+/// are none, or that plan fails, says why and plans from the sensor towards measured
+/// points (at its height, at most 8 m away), letting the robot use unknown space (one
+/// rotation leaves unknown gaps between its rings). Draws the first success.
 async fn plan(
     client: &MapClient,
     options: &DemoOptions,
     origin: [f64; 3],
     targets: &[[f64; 3]],
     out: &mut impl Write,
-) -> Result<(Option<f64>, Option<PathBuf>)> {
-    let goals: Vec<[f64; 3]> = targets
-        .iter()
-        .filter_map(|p| {
-            let d = [p[0] - origin[0], p[1] - origin[1]];
-            let range = d[0].hypot(d[1]);
-            let s = (8.0f64).min(0.6 * range) / range;
-            (range > 3.0).then(|| [origin[0] + d[0] * s, origin[1] + d[1] * s, origin[2]])
-        })
-        .collect();
-    for unknown_space in [UnknownSpace::Blocked, UnknownSpace::Traversable] {
-        for goal in &goals {
-            let req = PlanRequest {
-                unknown_space,
-                deadline: Some(Duration::from_secs(2)),
-                ..PlanRequest::new(origin, *goal)
-            };
-            let t = Instant::now();
-            let reply = client.plan(&req).await?;
-            let rpc_ms = ms(t.elapsed());
-            let space = match unknown_space {
-                UnknownSpace::Blocked => "known free space",
-                UnknownSpace::Traversable => "known and unknown space",
-            };
-            if !reply.is_success() {
-                if goal != &goals[0] {
-                    continue;
-                }
-                writeln!(
-                    out,
-                    "plan       {} -> {} through {space}: {} ({rpc_ms:.1} ms)",
-                    v3(origin),
-                    v3(*goal),
-                    reply.message
-                )?;
-                continue;
-            }
-            let s = &reply.stats;
+) -> Result<PlanOutcome> {
+    let radius_m = PlanRequest::new(origin, origin).robot_radius_m;
+    let cell_m = PLAN_CELL_VOXELS * options.resolution_m;
+    // The planner checks the search cell holding each end grown by the robot radius; an
+    // end may lie anywhere in its cell, so the boxes checked here are one cell larger.
+    let half_m = radius_m + cell_m;
+    let t = Instant::now();
+    let ends = free_ends(client, origin, half_m).await?;
+    let mut requests = Vec::new();
+    match &ends {
+        Some(e) => {
             writeln!(
                 out,
-                "plan       {} -> {} through {space}: {:.2} m in {:.2} s, {} corridor boxes, {} segments",
-                v3(origin),
-                v3(*goal),
+                "plan       start and goal: of {} grid points round the sensor at its height, {} have a known free {:.1} m cube round them (the robot's {:.1} m and a {cell_m} m search cell), {} are joined through known free space; the two furthest apart ({} box queries, {:.1} ms)",
+                (((GRID_RADII_M.1 - GRID_RADII_M.0) / GRID_RADII_M.2).round() as u32 + 1)
+                    * (360 / GRID_STEP_DEG),
+                e.free_points,
+                2.0 * half_m,
+                2.0 * radius_m,
+                e.group,
+                e.queries,
+                ms(t.elapsed())
+            )?;
+            requests.push(PlanRequest {
+                deadline: Some(Duration::from_secs(2)),
+                cell_size_m: Some(cell_m),
+                ..PlanRequest::new(e.start_m, e.goal_m)
+            });
+        }
+        None => writeln!(
+            out,
+            "plan       no two points round the sensor are joined through known free space ({:.1} ms)",
+            ms(t.elapsed())
+        )?,
+    }
+    // The fallback: from the sensor through unknown space.
+    requests.extend(targets.iter().filter_map(|p| {
+        let d = [p[0] - origin[0], p[1] - origin[1]];
+        let range = d[0].hypot(d[1]);
+        let s = (8.0f64).min(0.6 * range) / range;
+        (range > 3.0).then(|| PlanRequest {
+            unknown_space: UnknownSpace::Traversable,
+            deadline: Some(Duration::from_secs(2)),
+            ..PlanRequest::new(
+                origin,
+                [origin[0] + d[0] * s, origin[1] + d[1] * s, origin[2]],
+            )
+        })
+    }));
+    for (k, req) in requests.iter().enumerate() {
+        let t = Instant::now();
+        let reply = client.plan(req).await?;
+        let rpc_ms = ms(t.elapsed());
+        let space = match req.unknown_space {
+            UnknownSpace::Blocked => "known free space",
+            UnknownSpace::Traversable => "known and unknown space",
+        };
+        let (start, goal) = (req.start.position_m, req.goal.position_m);
+        if !reply.is_success() {
+            // Say why the first plan of each kind failed; skip the rest quietly.
+            let first_of_kind = requests[..k]
+                .iter()
+                .all(|r| r.unknown_space != req.unknown_space);
+            if first_of_kind {
+                writeln!(
+                    out,
+                    "plan       {} -> {} through {space}: failed: {} ({rpc_ms:.1} ms)",
+                    v3(start),
+                    v3(goal),
+                    reply.message
+                )?;
+            }
+            continue;
+        }
+        let s = &reply.stats;
+        writeln!(
+            out,
+            "plan       {} -> {} through {space}: {:.2} m in {:.2} s, {} corridor boxes, {} segments",
+            v3(start),
+            v3(goal),
+            reply.length_m,
+            reply.duration_s,
+            reply.corridor.len(),
+            reply.segments.len()
+        )?;
+        writeln!(
+            out,
+            "plan       {:.1} ms (A* {:.1}, corridor {:.1}, QP {:.1}, check {:.1}; RPC {rpc_ms:.1}), {} box queries (A* {}, corridor {}, check {})",
+            s.total_time_s * 1e3,
+            s.path_time_s * 1e3,
+            s.corridor_time_s * 1e3,
+            s.qp_time_s * 1e3,
+            s.check_time_s * 1e3,
+            s.range_queries(),
+            s.path_queries,
+            s.corridor_queries,
+            s.check_queries
+        )?;
+        let t = Instant::now();
+        let render_options = RenderOptions {
+            free_space: FreeSpace::Shown,
+            ..RenderOptions::default()
+        };
+        let rendered = render_plan(client, &PlanOverlay::new(req, &reply), &render_options).await?;
+        let info = &rendered.info;
+        let title = [
+            format!("Canopy plan through {space}"),
+            format!(
+                "{} -> {}: {:.2} m in {:.2} s, {} corridor boxes; robot a {:.1} m cube",
+                v3(start),
+                v3(goal),
                 reply.length_m,
                 reply.duration_s,
                 reply.corridor.len(),
-                reply.segments.len()
-            )?;
-            writeln!(
-                out,
-                "plan       {:.1} ms (A* {:.1}, corridor {:.1}, QP {:.1}, check {:.1}; RPC {rpc_ms:.1}), {} box queries (A* {}, corridor {}, check {})",
-                s.total_time_s * 1e3,
-                s.path_time_s * 1e3,
-                s.corridor_time_s * 1e3,
-                s.qp_time_s * 1e3,
-                s.check_time_s * 1e3,
-                s.range_queries(),
-                s.path_queries,
-                s.corridor_queries,
-                s.check_queries
-            )?;
-            let t = Instant::now();
-            let rendered = render_plan(
-                client,
-                &PlanOverlay::new(&req, &reply),
-                &RenderOptions::default(),
-            )
-            .await?;
-            let image = rendered.picture.side_by_side();
-            let mut png = Vec::new();
-            render::encode_png(&image, &mut png).context("encoding plan.png")?;
-            let path = options.out_dir.join("plan.png");
-            write_file(&path, &png)?;
-            writeln!(
-                out,
-                "render     {} ({} bytes, top and side views, {:.1} ms)",
-                path.display(),
-                png.len(),
-                ms(t.elapsed())
-            )?;
-            return Ok((Some(reply.length_m), Some(path)));
-        }
+                2.0 * req.robot_radius_m
+            ),
+            format!(
+                "Map of {}: {} m voxels, version {}; {:.3} m per pixel",
+                file_name(&options.input),
+                info.resolution_m,
+                info.map_version,
+                rendered.picture.top.pixel_m
+            ),
+        ];
+        let figure = rendered.picture.figure(&title);
+        let mut png = Vec::new();
+        render::encode_png(&figure.image, &mut png).context("encoding plan.png")?;
+        let path = options.out_dir.join("plan.png");
+        write_file(&path, &png)?;
+        writeln!(
+            out,
+            "render     {} ({} bytes, {} x {} px: top and side views at {:.3} m/px, {:.1} ms)",
+            path.display(),
+            png.len(),
+            figure.image.width,
+            figure.image.height,
+            rendered.picture.top.pixel_m,
+            ms(t.elapsed())
+        )?;
+        return Ok(PlanOutcome {
+            length_m: Some(reply.length_m),
+            unknown_space: Some(req.unknown_space),
+            png_path: Some(path),
+            image: Some(figure.image),
+        });
     }
-    writeln!(
-        out,
-        "plan       no trajectory found towards the measured points"
-    )?;
-    Ok((None, None))
+    writeln!(out, "plan       no trajectory found; no plan.png")?;
+    Ok(PlanOutcome {
+        length_m: None,
+        unknown_space: None,
+        png_path: None,
+        image: None,
+    })
+}
+
+/// What [`plan`] did.
+struct PlanOutcome {
+    length_m: Option<f64>,
+    unknown_space: Option<UnknownSpace>,
+    png_path: Option<PathBuf>,
+    image: Option<Image>,
+}
+
+/// The last component of `path`, or the whole path.
+fn file_name(path: &Path) -> String {
+    path.file_name().map_or_else(
+        || path.display().to_string(),
+        |n| n.to_string_lossy().into_owned(),
+    )
 }
 
 fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
