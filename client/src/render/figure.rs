@@ -401,11 +401,12 @@ fn outline(image: &mut Image, x: i64, y: i64, w: i64, h: i64, index: u8) {
     }
 }
 
-/// The figure column (or row, counted from the view's start) of the pixel holding
-/// `value_m` along an axis that starts at `origin_m`, for pixels of `pixel_m`.
+/// The column (or row, counted from the south) in a view of the pixel holding `value_m`
+/// along an axis that starts at `origin_m`, for pixels of `pixel_m`: the same sum as
+/// [`Image::pixel_of`] does.
 fn pixel_index(value_m: f64, origin_m: f64, pixel_m: f64) -> i64 {
     #[allow(clippy::cast_possible_truncation)]
-    let i = ((value_m - origin_m) / pixel_m + 1e-9).floor() as i64;
+    let i = ((value_m - origin_m) / pixel_m).floor() as i64;
     i
 }
 
@@ -626,5 +627,220 @@ fn grid_dot(image: &mut Image, column: i64, row: i64) {
         if image.pixels.get(i) == Some(&UNKNOWN) {
             image.set(column, row, GRID);
         }
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+    use crate::render::view::tests::leaf;
+    use crate::render::{
+        render_top_view, FreeSpace, RenderOptions, FREE_RGB, INK_RGB, TRAJECTORY_RGB, UNKNOWN_RGB,
+    };
+
+    /// A 20 x 15 m view from (-3.33, 1.72) at 0.05 m pixels (400 x 300), free space in
+    /// the western half, one occupied voxel. No round value falls on a pixel edge, where
+    /// rounding could put it either side.
+    fn view() -> Image {
+        let mut leaves = vec![leaf([4.0, 8.0, 0.0], 0.1, true)];
+        for i in 0..10 {
+            for j in 0..15 {
+                leaves.push(leaf(
+                    [-3.33 + f64::from(i), 1.72 + f64::from(j), 0.0],
+                    1.0,
+                    false,
+                ));
+            }
+        }
+        let options = RenderOptions {
+            pixel_m: Some(0.05),
+            free_space: FreeSpace::Shown,
+            ..RenderOptions::default()
+        };
+        render_top_view(&leaves, ([-3.33, 1.72, 0.0], [16.67, 16.72, 1.0]), &options)
+    }
+
+    fn figure(view: &Image) -> Figure {
+        compose(
+            &["A title".into(), "and a second line".into()],
+            &[Panel {
+                view,
+                caption: "caption",
+            }],
+        )
+    }
+
+    fn is_ink(image: &Image, c: i64, r: i64) -> bool {
+        let (Ok(c), Ok(r)) = (u32::try_from(c), u32::try_from(r)) else {
+            return false;
+        };
+        image.rgb(c, r) == Some(INK_RGB)
+    }
+
+    #[test]
+    fn round_values() {
+        for (x, least, most) in [
+            (4.5, 5.0, 2.0),
+            (1.0, 1.0, 1.0),
+            (0.013, 0.02, 0.01),
+            (7.0, 10.0, 5.0),
+            (250.0, 500.0, 200.0),
+        ] {
+            assert!((nice_at_least(x) - least).abs() < 1e-12, "{x}");
+            assert!((nice_at_most(x) - most).abs() < 1e-12, "{x}");
+        }
+        assert_eq!(nice_at_least(f64::NAN), 1.0);
+        assert_eq!(nice_at_most(-1.0), 1.0);
+        assert_eq!(ticks_m(-3.3, 16.7, 5.0), vec![0.0, 5.0, 10.0, 15.0]);
+        assert_eq!(ticks_m(-10.0, -10.0, 5.0), vec![-10.0]);
+        assert!(ticks_m(0.0, 1e12, 1e-6).is_empty());
+        assert!(ticks_m(1.0, 0.0, 1.0).is_empty());
+        assert_eq!(tick_label(-10.0, 5.0), "-10");
+        assert_eq!(tick_label(-0.0, 1.0), "0");
+        assert_eq!(tick_label(2.5, 0.5), "2.5");
+        assert_eq!(tick_label(-0.05, 0.05), "-0.05");
+        assert_eq!(tick_label(0.0, 0.2), "0.0");
+        assert_eq!(metres(20.0), "20 m");
+        assert_eq!(metres(-2.55), "-2.55 m");
+    }
+
+    #[test]
+    fn ticks_mark_round_metres_where_the_view_shows_them() {
+        let view = view();
+        let fig = figure(&view);
+        let place = &fig.panels[0];
+        assert_eq!((place.width, place.height), (400, 300));
+        // 90 px at 0.05 m is 4.5 m: ticks every 5 m.
+        assert_eq!(place.ticks_m[0], vec![0.0, 5.0, 10.0, 15.0]);
+        assert_eq!(place.ticks_m[1], vec![5.0, 10.0, 15.0]);
+        let (x0, y0) = (i64::from(place.column), i64::from(place.row));
+        let (w, h) = (i64::from(place.width), i64::from(place.height));
+        let image = &fig.image;
+        for &v in &place.ticks_m[0] {
+            // The figure's geometry finds the tick's pixel as the view does.
+            let (c, _) = image.pixel_of([v, 9.0, 0.0]).unwrap();
+            let (vc, _) = view.pixel_of([v, 9.0, 0.0]).unwrap();
+            assert_eq!(i64::from(c), x0 + i64::from(vc), "x = {v}");
+            let c = i64::from(c);
+            for k in 0..i64::from(TICK_PX) {
+                assert!(is_ink(image, c, y0 + h + 1 + k), "x tick {v}, row {k}");
+                assert!(!is_ink(image, c - 1, y0 + h + 1 + k), "x tick {v} is 1 px");
+                assert!(!is_ink(image, c + 1, y0 + h + 1 + k), "x tick {v} is 1 px");
+            }
+            assert!(!is_ink(image, c, y0 + h + 1 + i64::from(TICK_PX)));
+        }
+        for &v in &place.ticks_m[1] {
+            let (_, r) = image.pixel_of([0.0, v, 0.0]).unwrap();
+            let (_, vr) = view.pixel_of([0.0, v, 0.0]).unwrap();
+            assert_eq!(i64::from(r), y0 + i64::from(vr), "y = {v}");
+            let r = i64::from(r);
+            for k in 0..i64::from(TICK_PX) {
+                assert!(is_ink(image, x0 - 2 - k, r), "y tick {v}");
+                assert!(!is_ink(image, x0 - 2 - k, r - 1), "y tick {v} is 1 px");
+            }
+        }
+        // The frame round the view, and the view itself inside it.
+        for c in x0 - 1..=x0 + w {
+            assert!(is_ink(image, c, y0 - 1) && is_ink(image, c, y0 + h));
+        }
+        for r in 0..view.height {
+            for c in 0..view.width {
+                let inside = image.rgb(place.column + c, place.row + r);
+                let shown = view.rgb(c, r);
+                // Grid dots are drawn on unknown space only.
+                if shown != Some(UNKNOWN_RGB) {
+                    assert_eq!(inside, shown, "view pixel ({c}, {r})");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn tick_labels_are_drawn_centred_under_their_ticks() {
+        let view = view();
+        let fig = figure(&view);
+        let place = &fig.panels[0];
+        let image = &fig.image;
+        let (c, _) = image.pixel_of([10.0, 9.0, 0.0]).unwrap();
+        let (w, h) = text_size("10", TEXT_SCALE);
+        let left = i64::from(c) - i64::from(w) / 2;
+        let top = i64::from(place.row + place.height) + 1 + i64::from(TICK_PX) + 6;
+        // The label, drawn alone on a blank image one pixel larger all round.
+        let mut alone = Image {
+            width: w + 2,
+            height: h + 2,
+            pixels: vec![UNKNOWN; ((w + 2) * (h + 2)) as usize],
+            ..image.clone()
+        };
+        alone.draw_text(1, 1, "10", TEXT_SCALE, Direction::Right, INK);
+        for r in 0..h + 2 {
+            for col in 0..w + 2 {
+                let (fc, fr) = (left - 1 + i64::from(col), top - 1 + i64::from(r));
+                assert_eq!(
+                    is_ink(image, fc, fr),
+                    alone.rgb(col, r) == Some(INK_RGB),
+                    "label pixel ({col}, {r})"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn the_scale_bar_is_as_long_as_it_says() {
+        for pixel_m in [0.05, 0.0125, 0.175, 1.0] {
+            let view = render_top_view(
+                &[],
+                ([0.0; 3], [30.0, 5.0, 1.0]),
+                &RenderOptions {
+                    pixel_m: Some(pixel_m),
+                    max_px: 100_000,
+                    ..RenderOptions::default()
+                },
+            );
+            let fig = figure(&view);
+            let bar = fig.scale_bar.unwrap();
+            let width_m = f64::from(view.width) * pixel_m;
+            assert!(bar.length_m <= width_m / 4.0 + 1e-9, "{pixel_m}");
+            assert!((nice_at_most(bar.length_m) - bar.length_m).abs() < 1e-12);
+            assert_eq!(f64::from(bar.length_px), (bar.length_m / pixel_m).round());
+            // The thick part of the bar is a run of exactly length_px ink pixels.
+            let row = i64::from(bar.row) + 8;
+            let c0 = i64::from(bar.column);
+            let run = (c0..).take_while(|&c| is_ink(&fig.image, c, row)).count();
+            assert_eq!(run, bar.length_px as usize, "{pixel_m}");
+            assert!(!is_ink(&fig.image, c0 - 1, row));
+            assert_eq!(fig.scale_bar.unwrap().column, fig.panels[0].column);
+        }
+    }
+
+    #[test]
+    fn the_legend_lists_the_colours_drawn() {
+        let view = view();
+        let count = |image: &Image, rgb: [u8; 3]| {
+            (0..image.height)
+                .flat_map(|r| (0..image.width).map(move |c| (c, r)))
+                .filter(|&(c, r)| image.rgb(c, r) == Some(rgb))
+                .count()
+        };
+        let fig = figure(&view);
+        // A free swatch in the legend; no trajectory anywhere.
+        assert!(count(&fig.image, FREE_RGB) > count(&view, FREE_RGB));
+        assert_eq!(count(&fig.image, TRAJECTORY_RGB), 0);
+        let mut with_line = view.clone();
+        with_line.draw_polyline(&[[0.0, 5.0, 0.0], [10.0, 5.0, 0.0]], 1, TRAJECTORY);
+        let fig = figure(&with_line);
+        assert!(count(&fig.image, TRAJECTORY_RGB) > count(&with_line, TRAJECTORY_RGB));
+        // The height ramp's ends are labelled.
+        assert_eq!(fig.image.z_range_m, view.z_range_m);
+        assert!(fig.image.width >= 400 + 2 * MARGIN_PX && fig.image.height > 300);
+    }
+
+    #[test]
+    fn no_panels_gives_just_the_title() {
+        let fig = compose(&["only a title".into()], &[]);
+        assert!(fig.scale_bar.is_none() && fig.panels.is_empty());
+        assert!(fig.image.pixels.contains(&INK));
+        assert!(crate::render::encode_png(&fig.image, Vec::new()).is_ok());
     }
 }

@@ -192,4 +192,23 @@ mod tests {
         };
         assert!((pixel_size(bounds, 0.1, &coarse) - 2.0).abs() < 1e-12);
     }
+
+    #[test]
+    fn figure_pixels_fit_whole_voxels() {
+        // Finer than a voxel: the resolution over a whole number, never finer than asked.
+        assert!((fit_pixel_m(0.013, 0.1) - 0.1 / 7.0).abs() < 1e-15);
+        assert!((fit_pixel_m(0.05, 0.1) - 0.05).abs() < 1e-15);
+        assert!((fit_pixel_m(0.1, 0.1) - 0.1).abs() < 1e-15);
+        // Coarser: as asked.
+        assert!((fit_pixel_m(0.175, 0.1) - 0.175).abs() < 1e-15);
+        assert!((fit_pixel_m(f64::NAN, 0.2) - 0.2).abs() < 1e-15);
+        assert!((fit_pixel_m(0.01, 0.0) - 0.01).abs() < 1e-15);
+        // The VLP-16 map's bounds: its 209.5 m long side is 1200 pixels.
+        let bounds = ([-43.8, -102.2, -3.6], [104.9, 107.3, 12.2]);
+        let p = figure_pixel_m(bounds, 0.1);
+        assert!((209.5 / p - f64::from(FIGURE_VIEW_PX)).abs() < 1e-9);
+        // A 12 m room at 0.05 m voxels: 0.01 m pixels (5 per voxel), at most 1200 of them.
+        let p = figure_pixel_m(([0.0; 3], [12.0, 8.0, 3.0]), 0.05);
+        assert!((p - 0.01).abs() < 1e-15 && 12.0 / p <= 1200.0 + 1e-9);
+    }
 }

@@ -159,7 +159,7 @@ impl PlanPicture {
         let panels = [
             Panel {
                 view: &self.top,
-                caption: "Top view, x-y",
+                caption: "Top view, x-y: the highest occupied voxel",
             },
             Panel {
                 view: &self.side,
@@ -201,7 +201,8 @@ pub fn view_bounds(overlay: &PlanOverlay, map_bounds: Option<BoxM>) -> BoxM {
 /// [`figure_pixel_m`] for the smallest leaf's edge, or 0.1 m, as the resolution).
 /// `options.slice_z_m` is ignored. The trajectory is drawn about 3 cm wide and the
 /// corridor outlines 2 cm (at least a pixel), the markers 0.1 m across (at least
-/// `2 * MARKER_HALF_PX + 1` pixels), with a black rim.
+/// `2 * MARKER_HALF_PX + 1` pixels), with a black rim where they are at least 9 pixels
+/// across.
 #[must_use]
 pub fn render_plan_views(
     leaves: &[Leaf],
@@ -248,7 +249,10 @@ pub fn render_plan_views(
         let half = ((0.05 / p).round() as i64)
             .clamp(i64::from(MARKER_HALF_PX), i64::from(MARKER_MAX_HALF_PX));
         for (at, index) in [(overlay.start_m, START), (overlay.goal_m, GOAL)] {
-            view.draw_marker(at, half + 1, INK);
+            // A rim where the marker is large enough to show one.
+            if half >= 4 {
+                view.draw_marker(at, half + 1, INK);
+            }
             view.draw_marker(at, half, index);
         }
     }
@@ -441,6 +445,32 @@ mod tests {
         let mut png = Vec::new();
         assert!(encode_png(&image, &mut png).is_ok());
         assert!(png.len() > 60);
+    }
+
+    #[test]
+    fn the_figure_frames_both_views() {
+        let p = picture();
+        let fig = p.figure(&["A plan".into()]);
+        assert_eq!(fig.panels.len(), 2);
+        let (top, side) = (&fig.panels[0], &fig.panels[1]);
+        assert_eq!((top.width, top.height), (p.top.width, p.top.height));
+        assert_eq!((side.width, side.height), (p.side.width, p.side.height));
+        assert_eq!(top.row, side.row, "top-aligned");
+        assert!(side.column > top.column + top.width);
+        // Both views are copied whole (grid dots only on unknown space).
+        for (place, view) in [(top, &p.top), (side, &p.side)] {
+            for r in 0..view.height {
+                for c in 0..view.width {
+                    let shown = view.rgb(c, r);
+                    if shown != Some(UNKNOWN_RGB) {
+                        assert_eq!(fig.image.rgb(place.column + c, place.row + r), shown);
+                    }
+                }
+            }
+        }
+        // The figure finds world points where its top view shows them.
+        assert_eq!(at(&fig.image, [9.5, 0.5, 1.5]), Some(GOAL_RGB));
+        assert_eq!(at(&fig.image, [5.5, 2.5, 0.0]), Some(ramp_colour(1.0)));
     }
 
     #[test]

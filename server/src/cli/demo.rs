@@ -460,9 +460,12 @@ async fn drive(
 
 /// The polar grid the demo's start and goal are chosen on, round the sensor at its height:
 /// radii from `.0` to `.1` metres every `.2` metres.
-const GRID_RADII_M: (f64, f64, f64) = (1.0, 4.0, 0.25);
+const GRID_RADII_M: (f64, f64, f64) = (1.0, 4.0, 0.125);
 /// Its angular step, degrees (a divisor of 360).
-const GRID_STEP_DEG: u32 = 5;
+const GRID_STEP_DEG: u32 = 2;
+/// The robot's half edge in the demo's plan through known free space, metres (a 0.5 m
+/// cube: one rotation of a VLP-16 shows little free space that a larger robot fits in).
+const PLAN_ROBOT_RADIUS_M: f64 = 0.25;
 /// The A* cell edge of the demo's plan through known free space, in voxels: one, so that
 /// the search cells grown by the robot radius fit the free space a single rotation shows.
 const PLAN_CELL_VOXELS: f64 = 1.0;
@@ -601,7 +604,7 @@ async fn plan(
     targets: &[[f64; 3]],
     out: &mut impl Write,
 ) -> Result<PlanOutcome> {
-    let radius_m = PlanRequest::new(origin, origin).robot_radius_m;
+    let radius_m = PLAN_ROBOT_RADIUS_M;
     let cell_m = PLAN_CELL_VOXELS * options.resolution_m;
     // The planner checks the search cell holding each end grown by the robot radius; an
     // end may lie anywhere in its cell, so the boxes checked here are one cell larger.
@@ -626,6 +629,7 @@ async fn plan(
             requests.push(PlanRequest {
                 deadline: Some(Duration::from_secs(2)),
                 cell_size_m: Some(cell_m),
+                robot_radius_m: radius_m,
                 ..PlanRequest::new(e.start_m, e.goal_m)
             });
         }
@@ -780,6 +784,21 @@ fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
 mod tests {
     use super::*;
 
+    /// The width and height a PNG's header gives.
+    fn png_size(png: &[u8]) -> (u32, u32) {
+        assert!(png.starts_with(b"\x89PNG\r\n\x1a\n") && &png[12..16] == b"IHDR");
+        let be = |i: usize| u32::from_be_bytes([png[i], png[i + 1], png[i + 2], png[i + 3]]);
+        (be(16), be(20))
+    }
+
+    /// Pixels of colour `rgb` in `image`.
+    fn count(image: &Image, rgb: [u8; 3]) -> usize {
+        (0..image.height)
+            .flat_map(|r| (0..image.width).map(move |c| (c, r)))
+            .filter(|&(c, r)| image.rgb(c, r) == Some(rgb))
+            .count()
+    }
+
     #[test]
     fn demo_writes_the_map_and_the_picture() {
         let dir = tempfile::tempdir().unwrap();
@@ -794,14 +813,56 @@ mod tests {
         let bt = std::fs::read(&report.bt_path).unwrap();
         assert_eq!(bt.len(), report.bt_bytes);
         assert!(bt.starts_with(b"# Octomap OcTree binary file"), "{log}");
+        assert!(log.contains("stopped gracefully"), "{log}");
+
+        // map.png: a readable figure of the map, not blank.
         let png = std::fs::read(&report.png_path).unwrap();
         assert_eq!(png.len(), report.png_bytes);
-        assert!(png.starts_with(b"\x89PNG\r\n\x1a\n"), "{log}");
+        let map = &report.map_image;
+        assert_eq!(png_size(&png), (map.width, map.height), "{log}");
+        assert!(map.width >= 1000 && map.height >= 1000, "{log}");
+        assert!(count(map, render::FREE_RGB) > 50_000, "free space drawn");
+        assert!(count(map, render::INK_RGB) > 5_000, "text and axes drawn");
+        let ramp_ends = [render::ramp_colour(0.0), render::ramp_colour(1.0)];
+        assert!(
+            ramp_ends.iter().all(|&c| count(map, c) > 0),
+            "heights drawn"
+        );
+
+        // The first plan goes through known free space and succeeds.
+        let plans: Vec<&str> = log
+            .lines()
+            .filter(|l| l.starts_with("plan ") && l.contains(" -> "))
+            .collect();
+        assert!(
+            plans
+                .first()
+                .is_some_and(|l| l.contains("through known free space: ") && !l.contains("failed")),
+            "{log}"
+        );
+        assert_eq!(
+            report.plan_unknown_space,
+            Some(UnknownSpace::Blocked),
+            "{log}"
+        );
         let length = report.plan_length_m.expect("the demo plans a trajectory");
         assert!(length > 2.0, "{log}");
+
+        // plan.png: both views, readable, with the corridor, the trajectory and its ends.
         let plan_png = std::fs::read(report.plan_png_path.unwrap()).unwrap();
-        assert!(plan_png.starts_with(b"\x89PNG\r\n\x1a\n"), "{log}");
-        assert!(log.contains("stopped gracefully"), "{log}");
+        let plan = report.plan_image.unwrap();
+        assert_eq!(png_size(&plan_png), (plan.width, plan.height), "{log}");
+        assert!(plan.width >= 1000 && plan.height >= 500, "{log}");
+        for (rgb, least) in [
+            (render::TRAJECTORY_RGB, 500),
+            (render::CORRIDOR_RGB, 500),
+            (render::START_RGB, 50),
+            (render::GOAL_RGB, 50),
+            (render::FREE_RGB, 10_000),
+            (render::INK_RGB, 5_000),
+        ] {
+            assert!(count(&plan, rgb) >= least, "{rgb:?}: {log}");
+        }
     }
 
     #[test]
