@@ -45,6 +45,9 @@ pub(crate) struct PlanArgs {
     /// Where to draw the plan (PNG).
     #[arg(long, value_name = "PATH", default_value = "plan.png")]
     pub(crate) out: PathBuf,
+    /// Draw the two views alone, side by side: no title, axes, legend or scale bar.
+    #[arg(long)]
+    pub(crate) plain: bool,
 }
 
 /// Longest side of each view of `canopy plan`'s picture, pixels.
@@ -89,7 +92,36 @@ pub(crate) async fn run(
         ..RenderOptions::default()
     };
     let rendered = render_plan(client, &PlanOverlay::new(&request, &reply), &options).await?;
-    let image = rendered.picture.side_by_side();
+    let image = if args.plain {
+        rendered.picture.side_by_side()
+    } else {
+        let (s, g) = (request.start.position_m, request.goal.position_m);
+        let summary = if reply.is_success() {
+            format!(
+                "{:.2} m in {:.2} s, {} corridor boxes",
+                reply.length_m,
+                reply.duration_s,
+                reply.corridor.len()
+            )
+        } else {
+            format!("{}: {}", reply.status, reply.message)
+        };
+        let title = [
+            format!("Canopy plan on {}", client.url()),
+            format!(
+                "[{:.2}, {:.2}, {:.2}] -> [{:.2}, {:.2}, {:.2}]: {summary}",
+                s[0], s[1], s[2], g[0], g[1], g[2]
+            ),
+            format!(
+                "{} m voxels, map version {}; robot a {} m cube; {:.3} m per pixel",
+                rendered.info.resolution_m,
+                rendered.info.map_version,
+                2.0 * request.robot_radius_m,
+                rendered.picture.top.pixel_m
+            ),
+        ];
+        rendered.picture.figure(&title).image
+    };
     let mut png = Vec::new();
     render::encode_png(&image, &mut png).context("encoding the PNG")?;
     std::fs::write(&args.out, &png)
@@ -100,11 +132,11 @@ pub(crate) async fn run(
         "x"
     };
     let note = format!(
-        "wrote {} ({} x {} px at {:.3} m/px, {} bytes): top view x-y, side view {axis}-z",
+        "wrote {} ({} x {} px, views at {:.3} m/px, {} bytes): top view x-y, side view {axis}-z",
         args.out.display(),
         image.width,
         image.height,
-        image.pixel_m,
+        rendered.picture.top.pixel_m,
         png.len()
     );
     // With --json, stdout holds the JSON alone.
@@ -182,7 +214,7 @@ mod tests {
         assert_eq!(args.to, vec![3.0, -4.0, 1.0]);
         assert_eq!((args.radius, args.vmax, args.amax), (0.3, 2.0, 2.0));
         assert_eq!((args.cell, args.deadline_ms), (None, None));
-        assert!(!args.json && !args.allow_unknown);
+        assert!(!args.json && !args.allow_unknown && !args.plain);
         assert_eq!(args.out, PathBuf::from("plan.png"));
         let cli = parse(&[
             "plan",
@@ -208,6 +240,7 @@ mod tests {
             "--json",
             "--out",
             "p.png",
+            "--plain",
         ])
         .expect("parses");
         let Command::Plan(args) = cli.command else {
@@ -215,7 +248,7 @@ mod tests {
         };
         assert_eq!((args.radius, args.vmax, args.amax), (0.0, 1.5, 3.0));
         assert_eq!((args.cell, args.deadline_ms), (Some(0.2), Some(50)));
-        assert!(args.json && args.allow_unknown);
+        assert!(args.json && args.allow_unknown && args.plain);
         for bad in [
             &["plan", "--from", "0", "0", "--to", "1", "1", "1"][..],
             &["plan", "--from", "0", "0", "0"],
