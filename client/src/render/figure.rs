@@ -11,7 +11,8 @@
 //!     pixel_m: Some(0.05),
 //!     ..RenderOptions::default()
 //! });
-//! let figure = compose(&["An empty map".into()], &[Panel { view: &view, caption: "From above".into() }]);
+//! let panel = Panel { view: &view, caption: "From above" };
+//! let figure = compose(&["An empty map".into()], &[panel]);
 //! assert!(figure.image.width > view.width && figure.image.height > view.height);
 //! let bar = figure.scale_bar.expect("a scale bar");
 //! assert_eq!(f64::from(bar.length_px), (bar.length_m / 0.05).round());
