@@ -82,6 +82,11 @@ pub(crate) struct Args {
     /// Serve Prometheus metrics (plain HTTP, GET /metrics) on this address (default: off).
     #[arg(long, value_name = "ADDR")]
     metrics_listen: Option<SocketAddr>,
+    /// Serve the web viewer at / and Prometheus metrics at /metrics (plain HTTP) on this
+    /// address (default: off); with --auth-token-file the viewer's data needs the token
+    /// (open /?token=TOKEN).
+    #[arg(long, value_name = "ADDR")]
+    http_listen: Option<SocketAddr>,
     /// Refuse QueryBoxes, QueryPoints and CastRays calls with more items than this.
     #[arg(long, default_value_t = 100_000)]
     max_batch: usize,
@@ -181,6 +186,7 @@ fn config(args: Args) -> Result<(SocketAddr, ServiceConfig, Duration)> {
         tls_cert,
         tls_key,
         metrics_listen,
+        http_listen,
         max_batch,
         max_ingest_streams,
         max_streams,
@@ -250,16 +256,20 @@ fn config(args: Args) -> Result<(SocketAddr, ServiceConfig, Duration)> {
         (None, None) => None,
         _ => bail!("--tls-cert and --tls-key go together"),
     };
-    let metrics_listener = metrics_listen
-        .map(|addr| {
-            let l = std::net::TcpListener::bind(addr)
-                .with_context(|| format!("--metrics-listen {addr}"))?;
-            let bound = l.local_addr().context("the bound metrics address")?;
+    let bind = |flag: &str, what: &str, addr: Option<SocketAddr>| {
+        addr.map(|addr| {
+            let l = std::net::TcpListener::bind(addr).with_context(|| format!("{flag} {addr}"))?;
+            let bound = l
+                .local_addr()
+                .with_context(|| format!("the bound {what} address"))?;
             // For scripts and tests that listen on port 0.
-            println!("metrics on {bound}");
+            println!("{what} on {bound}");
             anyhow::Ok(std::sync::Arc::new(l))
         })
-        .transpose()?;
+        .transpose()
+    };
+    let metrics_listener = bind("--metrics-listen", "metrics", metrics_listen)?;
+    let http_listener = bind("--http-listen", "viewer", http_listen)?;
     let config = ServiceConfig {
         resolution_m: resolution,
         model,
@@ -282,6 +292,7 @@ fn config(args: Args) -> Result<(SocketAddr, ServiceConfig, Duration)> {
         ray_walk: ray_walk.walk(),
         max_plan_deadline: Duration::from_millis(max_plan_deadline_ms),
         metrics_listener,
+        http_listener,
         ..ServiceConfig::default()
     };
 

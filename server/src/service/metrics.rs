@@ -1,6 +1,6 @@
 //! Prometheus metrics: a registry of atomics shared by the handlers, and an HTTP/1.1
 //! endpoint (`GET /metrics`, text exposition format 0.0.4; served by hyper) on its own
-//! listener.
+//! listener, which with `--http-listen` also serves the web viewer ([`super::viewer`]).
 //!
 //! Counters and histograms are lock-free atomics updated on the request paths. Latency
 //! histograms keep fixed buckets (seconds), a sum (nanoseconds, exposed as seconds) and a
@@ -24,6 +24,7 @@ use hyper::{Method, Request, Response, StatusCode};
 use hyper_util::rt::{TokioIo, TokioTimer};
 use tokio::net::TcpListener;
 
+use super::viewer::{RecentPlans, Viewer};
 use crate::map::{MapStats, RayWalk};
 
 /// Upper bounds of the latency buckets, seconds (`+Inf` is implied).
@@ -110,6 +111,8 @@ pub(crate) struct Metrics {
     /// 1 once the map is recovered and the services report `SERVING`; 0 before and while
     /// shutting down.
     pub(crate) ready: AtomicU64,
+    /// The last plans made, for the viewer (not exported as metrics).
+    pub(crate) plans: RecentPlans,
 }
 
 impl Metrics {
@@ -294,12 +297,13 @@ const METRICS_PATH: &str = "/metrics";
 /// Content type of the text exposition format.
 const EXPOSITION_TYPE: &str = "text/plain; version=0.0.4; charset=utf-8";
 
-/// Serves `GET /metrics` (and `HEAD`) over HTTP/1.1 on `listener` until `shutdown`
-/// completes; one request per connection (`Connection: close`). Other paths get 404, other
-/// methods 405.
+/// Serves `GET /metrics` (and `HEAD`), with `viewer` also the viewer's routes, over
+/// HTTP/1.1 on `listener` until `shutdown` completes; one request per connection
+/// (`Connection: close`). Other paths get 404, other methods 405.
 pub(crate) async fn serve_http(
     listener: TcpListener,
     metrics: Arc<Metrics>,
+    viewer: Option<Viewer>,
     shutdown: impl std::future::Future<Output = ()>,
 ) {
     tokio::pin!(shutdown);
@@ -322,9 +326,11 @@ pub(crate) async fn serve_http(
             },
         };
         let metrics = Arc::clone(&metrics);
+        let viewer = viewer.clone();
         let service = service_fn(move |request: Request<Incoming>| {
-            let response = answer(&request, &metrics);
-            async move { Ok::<_, Infallible>(response) }
+            let metrics = Arc::clone(&metrics);
+            let viewer = viewer.clone();
+            async move { Ok::<_, Infallible>(answer(&request, &metrics, viewer.as_ref()).await) }
         });
         let connection = http.serve_connection(TokioIo::new(stream), service);
         tokio::spawn(async move {
@@ -338,7 +344,11 @@ pub(crate) async fn serve_http(
 }
 
 /// The answer to one request (hyper leaves the body out for `HEAD`).
-fn answer(request: &Request<Incoming>, metrics: &Metrics) -> Response<Full<Bytes>> {
+async fn answer(
+    request: &Request<Incoming>,
+    metrics: &Metrics,
+    viewer: Option<&Viewer>,
+) -> Response<Full<Bytes>> {
     let plain = |status: StatusCode, body: &'static str| {
         let mut response = Response::new(Full::new(Bytes::from_static(body.as_bytes())));
         *response.status_mut() = status;
@@ -347,7 +357,9 @@ fn answer(request: &Request<Incoming>, metrics: &Metrics) -> Response<Full<Bytes
             .insert(CONTENT_TYPE, HeaderValue::from_static("text/plain"));
         response
     };
-    if request.uri().path() != METRICS_PATH {
+    let path = request.uri().path();
+    let viewed = viewer.filter(|_| Viewer::routes(path));
+    if path != METRICS_PATH && viewed.is_none() {
         return plain(StatusCode::NOT_FOUND, "not found\n");
     }
     if request.method() != Method::GET && request.method() != Method::HEAD {
@@ -356,6 +368,9 @@ fn answer(request: &Request<Incoming>, metrics: &Metrics) -> Response<Full<Bytes
             .headers_mut()
             .insert(ALLOW, HeaderValue::from_static("GET, HEAD"));
         return response;
+    }
+    if let Some(viewer) = viewed {
+        return viewer.answer(request.uri(), request.headers()).await;
     }
     let mut response = Response::new(Full::new(Bytes::from(metrics.render())));
     response
@@ -379,6 +394,7 @@ mod tests {
         let server = tokio::spawn(serve_http(
             listener,
             Arc::new(Metrics::default()),
+            None,
             async move {
                 let _ = stopped.await;
             },

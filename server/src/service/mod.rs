@@ -28,6 +28,7 @@ mod snapshots;
 mod state;
 mod status;
 mod streams;
+mod viewer;
 
 use std::future::Future;
 use std::num::NonZeroUsize;
@@ -115,6 +116,11 @@ pub struct ServiceConfig {
     /// metrics endpoint. An `Arc` so that the configuration stays `Clone`; [`serve`] uses
     /// a duplicate of the socket.
     pub metrics_listener: Option<Arc<std::net::TcpListener>>,
+    /// Serve the web viewer (`/`, its script and its data, [`viewer`]) and `/metrics` on
+    /// this listener, plain HTTP/1.1; the data needs `auth_token` when one is set. `None`
+    /// (the default): no viewer. Independent of `metrics_listener`: either, both or
+    /// neither may be given.
+    pub http_listener: Option<Arc<std::net::TcpListener>>,
 }
 
 impl Default for ServiceConfig {
@@ -139,6 +145,7 @@ impl Default for ServiceConfig {
             ray_walk: RayWalk::best(),
             max_plan_deadline: Duration::from_secs(30),
             metrics_listener: None,
+            http_listener: None,
         }
     }
 }
@@ -180,8 +187,8 @@ pub enum ServeError {
     /// error".
     #[error("TLS certificate and key: {}", error_chain(.0))]
     Tls(tonic::transport::Error),
-    /// The metrics listener could not be used.
-    #[error("metrics listener: {0}")]
+    /// The metrics or HTTP (viewer) listener could not be used.
+    #[error("metrics or HTTP listener: {0}")]
     Metrics(std::io::Error),
     /// The replicated log could not be opened or bootstrapped from.
     #[error("replicated log: {0}")]
@@ -258,6 +265,7 @@ pub async fn serve(
         ray_walk,
         max_plan_deadline,
         metrics_listener,
+        http_listener,
     } = config;
     if let Some(r) = default_max_range_m {
         if !(r.is_finite() && r > 0.0) {
@@ -269,8 +277,13 @@ pub async fn serve(
     }
     let metrics = Arc::new(metrics::Metrics::default());
     // Started first, so that a scrape during recovery sees `canopy_ready 0`.
-    let (metrics_stop, metrics_stopped) = tokio::sync::oneshot::channel::<()>();
-    if let Some(listener) = metrics_listener {
+    let (metrics_stop, metrics_stopped) = tokio::sync::watch::channel(());
+    let viewer = viewer::Viewer::new(auth_token.clone());
+    for (listener, viewer) in [
+        (metrics_listener, None),
+        (http_listener, Some(viewer.clone())),
+    ] {
+        let Some(listener) = listener else { continue };
         let listener = listener
             .try_clone()
             .and_then(|l| {
@@ -278,12 +291,19 @@ pub async fn serve(
                 tokio::net::TcpListener::from_std(l)
             })
             .map_err(ServeError::Metrics)?;
-        tracing::info!(addr = ?listener.local_addr().ok(), "serving metrics on /metrics");
+        let what = if viewer.is_some() {
+            "the viewer on / and metrics"
+        } else {
+            "metrics"
+        };
+        tracing::info!(addr = ?listener.local_addr().ok(), "serving {what} on /metrics");
+        let mut stopped = metrics_stopped.clone();
         tokio::spawn(metrics::serve_http(
             listener,
             Arc::clone(&metrics),
+            viewer,
             async move {
-                let _ = metrics_stopped.await;
+                let _ = stopped.changed().await;
             },
         ));
     }
@@ -425,6 +445,7 @@ pub async fn serve(
                 .max_decoding_message_size(max_message_bytes)
                 .max_encoding_message_size(max_message_bytes),
         );
+        viewer.install(map_server.clone());
         set_health(&health_reporter, ServingStatus::Serving, true).await;
         metrics.ready.store(1, Ordering::Relaxed);
         tracing::info!("map ready: health SERVING");
