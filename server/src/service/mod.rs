@@ -235,7 +235,8 @@ impl From<tonic_reflection::server::Error> for ServeError {
 /// `NOT_SERVING` for `canopy.v1.MapService`, `canopy.v1.PlannerService` and the server as a
 /// whole (`""`), their calls fail with `Unavailable`, and `canopy_ready` is 0. Once the map
 /// is ready all three turn `SERVING` and `canopy_ready` 1. At shutdown the two services turn
-/// `NOT_SERVING` again. The metrics endpoint (`config.metrics_listener`) answers throughout.
+/// `NOT_SERVING` again. The metrics endpoint (`config.metrics_listener`) answers throughout,
+/// as does the viewer's (`config.http_listener`), whose map data answers 503 until then.
 ///
 /// Errors: an invalid `config` ([`ServeError::Tls`] for a key that does not fit its
 /// certificate, before serving; resolution, model or a data directory that cannot be

@@ -15,4 +15,5 @@ mod replication;
 mod security;
 mod service;
 mod streams;
+mod viewer;
 mod window;
