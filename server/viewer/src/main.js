@@ -259,9 +259,13 @@ function showInfo(info) {
 let drawnVersion = null;
 
 async function refreshMap() {
-  const [buf, info] = await Promise.all([api('/api/voxels?state=occupied', true), api('/api/info')]);
+  const start = performance.now();
+  const buf = await api('/api/voxels?state=occupied', true);
+  const fetched = performance.now();
   const v = decodeVoxels(buf);
   occupied = replace(occupied, leafMesh(v, occupiedMaterial, true));
+  // The last refresh: fetching the voxels, and building the mesh, milliseconds.
+  body.dataset.refreshMs = `${(fetched - start).toFixed(0)}+${(performance.now() - fetched).toFixed(0)}`;
   if (!framed && occupied.count > 0) {
     frame(occupied);
     framed = true;
@@ -272,7 +276,6 @@ async function refreshMap() {
       $('slice-hi').value = Math.round((1000 * (initialSlice[1] - lo)) / span);
     }
   }
-  showInfo(info);
   // A walk that saw frames arrive is drawn, and fetched again at the next poll.
   drawnVersion = v.versionFirst;
   $('i-drawn').textContent =
@@ -282,6 +285,9 @@ async function refreshMap() {
   body.dataset.mapVersion = v.versionLast;
   body.dataset.voxels = occupied.count;
   document.title = `Canopy map v${v.versionLast}: ${occupied.count} occupied voxels`;
+  requestRender();
+  // The info after the voxels: its statistics walk the whole tree again.
+  showInfo(await api('/api/info'));
   if ($('show-free').checked) await refreshFree();
   slice();
 }

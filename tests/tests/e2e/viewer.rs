@@ -466,6 +466,11 @@ fn load_and_check(http: SocketAddr, info: &pb::MapInfo, shot: &str) -> (Browser,
     // The token went from the address bar to the tab's storage.
     assert_eq!(page.eval("location.search"), "", "{s}");
     let paint = number(&s, "firstPaintMs").unwrap();
+    println!(
+        "{shot}: first paint {paint:.0} ms after navigation start, of which fetching the \
+         voxels + building the mesh {} ms",
+        s["refreshMs"]
+    );
     let png_bytes = page.screenshot();
     save(&png_bytes, shot);
     let (spread, colours) = canvas_spread(&png_bytes);
@@ -548,21 +553,26 @@ async fn viewer_draws_the_vlp16_map_follows_frames_and_shows_plans() {
         assert!(end.is_none(), "{end:?}");
         let acked = Instant::now();
         let version = acks.last().unwrap().map_version;
-        let after = map_info(&mut client).await;
-        assert_eq!(after.map_version, version, "no other writer");
-        assert_ne!(
-            after.occupied_leaves, info.occupied_leaves,
-            "the frame changed the map"
-        );
         let s = tokio::task::block_in_place(|| {
             page.until(Duration::from_secs(1), "the new frame shown", |s| {
                 number(s, "mapVersion") == Some(version as f64)
             })
         });
         let shown = acked.elapsed();
+        assert!(
+            shown < Duration::from_secs(1),
+            "shown {shown:?} after the ack"
+        );
         println!(
-            "new frame shown {:.0} ms after its ack",
-            shown.as_secs_f64() * 1e3
+            "new frame shown {:.0} ms after its ack (the page's voxel fetch + mesh build: {} ms)",
+            shown.as_secs_f64() * 1e3,
+            s["refreshMs"]
+        );
+        let after = map_info(&mut client).await;
+        assert_eq!(after.map_version, version, "no other writer");
+        assert_ne!(
+            after.occupied_leaves, info.occupied_leaves,
+            "the frame changed the map"
         );
         assert_eq!(
             number(&s, "voxels"),
