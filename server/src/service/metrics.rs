@@ -388,13 +388,18 @@ mod tests {
     /// Sends `request` to a fresh endpoint and returns the whole answer (the endpoint
     /// closes the connection after it).
     async fn exchange(request: &[u8]) -> String {
+        exchange_with(request, None).await
+    }
+
+    /// [`exchange`] with an endpoint that also serves `viewer`.
+    async fn exchange_with(request: &[u8], viewer: Option<Viewer>) -> String {
         let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
         let addr = listener.local_addr().expect("address");
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
         let server = tokio::spawn(serve_http(
             listener,
             Arc::new(Metrics::default()),
-            None,
+            viewer,
             async move {
                 let _ = stopped.await;
             },
@@ -442,6 +447,42 @@ mod tests {
         assert!(
             big.starts_with("HTTP/1.1 431 Request Header Fields Too Large\r\n"),
             "{big}"
+        );
+    }
+
+    #[tokio::test]
+    async fn the_viewer_is_served_only_where_asked_and_its_data_needs_the_token() {
+        let page = exchange(b"GET / HTTP/1.1\r\nHost: h\r\n\r\n").await;
+        assert!(page.starts_with("HTTP/1.1 404 Not Found\r\n"), "{page}");
+        let token = crate::service::BearerToken::new("s3cret").expect("valid");
+        let viewer = || Some(Viewer::new(Some(token.clone())));
+        let page = exchange_with(b"GET / HTTP/1.1\r\nHost: h\r\n\r\n", viewer()).await;
+        assert!(page.starts_with("HTTP/1.1 200 OK\r\n"), "{page}");
+        assert!(page.contains("<script src=\"viewer.js\">"), "{page}");
+        let script = exchange_with(b"GET /viewer.js HTTP/1.1\r\nHost: h\r\n\r\n", viewer()).await;
+        assert!(script.contains("text/javascript"), "{}", &script[..200]);
+        let info = b"GET /api/info HTTP/1.1\r\nHost: h\r\n\r\n";
+        let refused = exchange_with(info, viewer()).await;
+        assert!(
+            refused.starts_with("HTTP/1.1 401 Unauthorized\r\n"),
+            "{refused}"
+        );
+        assert!(!refused.contains("s3cret"), "{refused}");
+        let authed = b"GET /api/info HTTP/1.1\r\nHost: h\r\nAuthorization: Bearer s3cret\r\n\r\n";
+        let early = exchange_with(authed, viewer()).await;
+        assert!(
+            early.starts_with("HTTP/1.1 503 Service Unavailable\r\n"),
+            "{early}"
+        );
+        let post = exchange_with(b"POST / HTTP/1.1\r\nHost: h\r\n\r\n", viewer()).await;
+        assert!(
+            post.starts_with("HTTP/1.1 405 Method Not Allowed\r\n"),
+            "{post}"
+        );
+        let metrics = exchange_with(b"GET /metrics HTTP/1.1\r\nHost: h\r\n\r\n", viewer()).await;
+        assert!(
+            metrics.starts_with("HTTP/1.1 200 OK\r\n"),
+            "open: {metrics}"
         );
     }
 

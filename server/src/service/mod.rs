@@ -116,7 +116,7 @@ pub struct ServiceConfig {
     /// metrics endpoint. An `Arc` so that the configuration stays `Clone`; [`serve`] uses
     /// a duplicate of the socket.
     pub metrics_listener: Option<Arc<std::net::TcpListener>>,
-    /// Serve the web viewer (`/`, its script and its data, [`viewer`]) and `/metrics` on
+    /// Serve the web viewer (`/`, its script and its data) and `/metrics` on
     /// this listener, plain HTTP/1.1; the data needs `auth_token` when one is set. `None`
     /// (the default): no viewer. Independent of `metrics_listener`: either, both or
     /// neither may be given.
