@@ -30,6 +30,7 @@ mod snapshots;
 mod state;
 mod status;
 mod streams;
+mod viewer;
 
 use std::future::Future;
 use std::num::NonZeroUsize;
@@ -117,6 +118,11 @@ pub struct ServiceConfig {
     /// metrics endpoint. An `Arc` so that the configuration stays `Clone`; [`serve`] uses
     /// a duplicate of the socket.
     pub metrics_listener: Option<Arc<std::net::TcpListener>>,
+    /// Serve the web viewer (`/`, its script and its data) and `/metrics` on
+    /// this listener, plain HTTP/1.1; the data needs `auth_token` when one is set. `None`
+    /// (the default): no viewer. Independent of `metrics_listener`: either, both or
+    /// neither may be given.
+    pub http_listener: Option<Arc<std::net::TcpListener>>,
 }
 
 impl Default for ServiceConfig {
@@ -141,6 +147,7 @@ impl Default for ServiceConfig {
             ray_walk: RayWalk::best(),
             max_plan_deadline: Duration::from_secs(30),
             metrics_listener: None,
+            http_listener: None,
         }
     }
 }
@@ -182,8 +189,8 @@ pub enum ServeError {
     /// error".
     #[error("TLS certificate and key: {}", error_chain(.0))]
     Tls(tonic::transport::Error),
-    /// The metrics listener could not be used.
-    #[error("metrics listener: {0}")]
+    /// The metrics or HTTP (viewer) listener could not be used.
+    #[error("metrics or HTTP listener: {0}")]
     Metrics(std::io::Error),
     /// The replicated log could not be opened or bootstrapped from.
     #[error("replicated log: {0}")]
@@ -230,7 +237,8 @@ impl From<tonic_reflection::server::Error> for ServeError {
 /// `NOT_SERVING` for `canopy.v1.MapService`, `canopy.v1.PlannerService` and the server as a
 /// whole (`""`), their calls fail with `Unavailable`, and `canopy_ready` is 0. Once the map
 /// is ready all three turn `SERVING` and `canopy_ready` 1. At shutdown the two services turn
-/// `NOT_SERVING` again. The metrics endpoint (`config.metrics_listener`) answers throughout.
+/// `NOT_SERVING` again. The metrics endpoint (`config.metrics_listener`) answers throughout,
+/// as does the viewer's (`config.http_listener`), whose map data answers 503 until then.
 ///
 /// Errors: an invalid `config` ([`ServeError::Tls`] for a key that does not fit its
 /// certificate, before serving; resolution, model or a data directory that cannot be
@@ -260,6 +268,7 @@ pub async fn serve(
         ray_walk,
         max_plan_deadline,
         metrics_listener,
+        http_listener,
     } = config;
     if let Some(r) = default_max_range_m {
         if !(r.is_finite() && r > 0.0) {
@@ -271,8 +280,13 @@ pub async fn serve(
     }
     let metrics = Arc::new(metrics::Metrics::default());
     // Started first, so that a scrape during recovery sees `canopy_ready 0`.
-    let (metrics_stop, metrics_stopped) = tokio::sync::oneshot::channel::<()>();
-    if let Some(listener) = metrics_listener {
+    let (metrics_stop, metrics_stopped) = tokio::sync::watch::channel(());
+    let viewer = viewer::Viewer::new(auth_token.clone());
+    for (listener, viewer) in [
+        (metrics_listener, None),
+        (http_listener, Some(viewer.clone())),
+    ] {
+        let Some(listener) = listener else { continue };
         let listener = listener
             .try_clone()
             .and_then(|l| {
@@ -280,12 +294,19 @@ pub async fn serve(
                 tokio::net::TcpListener::from_std(l)
             })
             .map_err(ServeError::Metrics)?;
-        tracing::info!(addr = ?listener.local_addr().ok(), "serving metrics on /metrics");
+        let what = if viewer.is_some() {
+            "the viewer on / and metrics"
+        } else {
+            "metrics"
+        };
+        tracing::info!(addr = ?listener.local_addr().ok(), "serving {what} on /metrics");
+        let mut stopped = metrics_stopped.clone();
         tokio::spawn(metrics::serve_http(
             listener,
             Arc::clone(&metrics),
+            viewer,
             async move {
-                let _ = metrics_stopped.await;
+                let _ = stopped.changed().await;
             },
         ));
     }
@@ -446,6 +467,7 @@ pub async fn serve(
                 .max_decoding_message_size(max_message_bytes)
                 .max_encoding_message_size(max_message_bytes),
         );
+        viewer.install(map_server.clone());
         set_health(&health_reporter, ServingStatus::Serving, true).await;
         metrics.ready.store(1, Ordering::Relaxed);
         tracing::info!("map ready: health SERVING");
