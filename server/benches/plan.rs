@@ -30,7 +30,7 @@ use std::time::Duration;
 use canopy_client::recording::{self, Frame};
 use canopy_server::map::{InsertMode, OccupancyMap, Scan};
 use canopy_server::plan::worlds::{forest, forest_is_solvable, free_points};
-use canopy_server::plan::{plan, Aabb, PlanRequest, PlanStats};
+use canopy_server::plan::{plan, Aabb, PathSearch, PlanRequest, PlanStats};
 use common::{machine, median};
 
 fn p95(v: &[f64]) -> f64 {
@@ -130,6 +130,16 @@ impl Tally {
                 .fold((0u64, Duration::ZERO), |a, b| (a.0 + b.0, a.1 + b.1));
             t.as_secs_f64() * 1e9 / n.max(1) as f64
         };
+        let count = |k: PathSearch| self.stats.iter().filter(|s| s.path_search == k).count();
+        let _ = writeln!(
+            out,
+            "\npaths found by: the coarse grid {}, a fine tube {}, the whole fine grid {}, \
+             one grid (cell size given) {}",
+            count(PathSearch::Coarse),
+            count(PathSearch::Tube),
+            count(PathSearch::Whole),
+            count(PathSearch::Single),
+        );
         let _ = writeln!(
             out,
             "\nmean box-query cost: inside A* {:.0} ns, inside inflation {:.0} ns",

@@ -82,8 +82,8 @@ pub use ingest::{
     quantile_sorted, Ack, IngestOptions, IngestSummary, DEFAULT_SENSOR_ID, DEFAULT_WINDOW,
 };
 pub use plan::{
-    BezierSegment, BoxM, KinematicState, Objective, PlanReply, PlanRequest, PlanStatistics,
-    PlanStatus, TrajectorySample,
+    BezierSegment, BoxM, CorridorReuse, KinematicState, Objective, PlanOutput, PlanReply,
+    PlanRequest, PlanStatistics, PlanStatus, ReuseOutcome, TrajectorySample,
 };
 
 /// The server URL used when none is given.

@@ -103,6 +103,122 @@ pub struct PlanRequest {
     pub max_box_m: Option<f64>,
     /// Time between the returned samples, seconds; `None`: the server's (0.05).
     pub sample_interval_s: Option<f64>,
+    /// Replanning: the [`PlanReply::plan_id`] of an earlier plan, whose corridor the server
+    /// reuses where it is still free; `None`: plan from scratch.
+    pub previous_plan_id: Option<u64>,
+    /// What to compute. Default [`PlanOutput::Trajectory`].
+    pub output: PlanOutput,
+}
+
+/// What a plan computes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub enum PlanOutput {
+    /// Path, corridor and the checked trajectory. The default.
+    #[default]
+    Trajectory,
+    /// Path and corridor only (no QP, no check): for clients that fit their own
+    /// trajectory.
+    Corridor,
+}
+
+impl PlanOutput {
+    /// The wire value.
+    #[must_use]
+    pub fn to_proto(self) -> pb::PlanOutput {
+        match self {
+            PlanOutput::Trajectory => pb::PlanOutput::Trajectory,
+            PlanOutput::Corridor => pb::PlanOutput::Corridor,
+        }
+    }
+
+    /// `TRAJECTORY` or `CORRIDOR`.
+    #[must_use]
+    pub fn as_str(self) -> &'static str {
+        match self {
+            PlanOutput::Trajectory => "TRAJECTORY",
+            PlanOutput::Corridor => "CORRIDOR",
+        }
+    }
+}
+
+/// What became of the previous plan's corridor ([`PlanRequest::previous_plan_id`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum ReuseOutcome {
+    /// The server no longer keeps that plan: planned from scratch.
+    UnknownPlan,
+    /// The start lies in none of its boxes: planned from scratch.
+    StartOutside,
+    /// The box holding the start is no longer free: planned from scratch.
+    Blocked,
+    /// Its first boxes were kept and the rest planned from the last of them.
+    Partial,
+    /// Reused up to the box holding the goal, with no path search.
+    Whole,
+    /// Boxes were kept but no path went on from them: planned from scratch.
+    Abandoned,
+}
+
+impl ReuseOutcome {
+    /// `UNKNOWN_PLAN`, `START_OUTSIDE`, `BLOCKED`, `PARTIAL`, `WHOLE` or `ABANDONED`.
+    #[must_use]
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ReuseOutcome::UnknownPlan => "UNKNOWN_PLAN",
+            ReuseOutcome::StartOutside => "START_OUTSIDE",
+            ReuseOutcome::Blocked => "BLOCKED",
+            ReuseOutcome::Partial => "PARTIAL",
+            ReuseOutcome::Whole => "WHOLE",
+            ReuseOutcome::Abandoned => "ABANDONED",
+        }
+    }
+}
+
+/// What a plan reused of the previous one's corridor.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct CorridorReuse {
+    /// What became of it.
+    pub outcome: ReuseOutcome,
+    /// Its boxes reused (the first ones of the new corridor).
+    pub boxes_reused: u32,
+    /// Its boxes from the one holding the start on.
+    pub boxes_offered: u32,
+    /// Box queries spent re-checking them.
+    pub queries: u64,
+}
+
+impl TryFrom<pb::CorridorReuse> for CorridorReuse {
+    type Error = ConvertError;
+
+    /// # Errors
+    /// [`ConvertError::UnknownEnum`] for an unspecified or unknown outcome.
+    fn try_from(r: pb::CorridorReuse) -> Result<Self, ConvertError> {
+        let pb::CorridorReuse {
+            outcome,
+            boxes_reused,
+            boxes_offered,
+            queries,
+        } = r;
+        let outcome = match pb::ReuseOutcome::try_from(outcome) {
+            Ok(pb::ReuseOutcome::UnknownPlan) => ReuseOutcome::UnknownPlan,
+            Ok(pb::ReuseOutcome::StartOutside) => ReuseOutcome::StartOutside,
+            Ok(pb::ReuseOutcome::Blocked) => ReuseOutcome::Blocked,
+            Ok(pb::ReuseOutcome::Partial) => ReuseOutcome::Partial,
+            Ok(pb::ReuseOutcome::Whole) => ReuseOutcome::Whole,
+            Ok(pb::ReuseOutcome::Abandoned) => ReuseOutcome::Abandoned,
+            Ok(pb::ReuseOutcome::Unspecified) | Err(_) => {
+                return Err(ConvertError::UnknownEnum {
+                    field: "reuse.outcome",
+                    value: outcome,
+                })
+            }
+        };
+        Ok(CorridorReuse {
+            outcome,
+            boxes_reused,
+            boxes_offered,
+            queries,
+        })
+    }
 }
 
 impl PlanRequest {
@@ -124,6 +240,8 @@ impl PlanRequest {
             objective: Objective::MinimumJerk,
             max_box_m: None,
             sample_interval_s: None,
+            previous_plan_id: None,
+            output: PlanOutput::Trajectory,
         }
     }
 
@@ -149,6 +267,8 @@ impl PlanRequest {
             objective,
             max_box_m,
             sample_interval_s,
+            previous_plan_id,
+            output,
         } = self;
         fn not_zero<T: PartialEq + Default + fmt::Display + Copy>(
             v: Option<T>,
@@ -198,6 +318,8 @@ impl PlanRequest {
             objective: objective.to_proto().into(),
             max_box_m: not_zero(*max_box_m, "max_box_m")?,
             sample_interval_s: not_zero(*sample_interval_s, "sample_interval_s")?,
+            previous_plan_id: *previous_plan_id,
+            output: output.to_proto().into(),
         })
     }
 }
@@ -461,6 +583,13 @@ pub struct PlanReply {
     pub map_version: u64,
     /// Counts and times.
     pub stats: PlanStatistics,
+    /// The id to pass as [`PlanRequest::previous_plan_id`] when replanning (success only).
+    pub plan_id: Option<u64>,
+    /// What was reused of the previous plan; `None` when the request named none.
+    pub reuse: Option<CorridorReuse>,
+    /// What was computed (success only): with [`PlanOutput::Corridor`] the segments and
+    /// samples are empty.
+    pub output: Option<PlanOutput>,
 }
 
 fn required_vec3(v: Option<&pb::Vec3>, field: &'static str) -> Result<[f64; 3], ConvertError> {
@@ -488,8 +617,22 @@ impl TryFrom<pb::PlanResponse> for PlanReply {
             duration_s,
             map_version,
             stats,
+            plan_id,
+            reuse,
+            output,
         } = r;
         let status = PlanStatus::from_proto(status, "status")?;
+        let output = match pb::PlanOutput::try_from(output) {
+            Ok(pb::PlanOutput::Trajectory) => Some(PlanOutput::Trajectory),
+            Ok(pb::PlanOutput::Corridor) => Some(PlanOutput::Corridor),
+            Ok(pb::PlanOutput::Unspecified) if status != PlanStatus::Success => None,
+            Ok(pb::PlanOutput::Unspecified) | Err(_) => {
+                return Err(ConvertError::UnknownEnum {
+                    field: "output",
+                    value: output,
+                })
+            }
+        };
         let boxes = |b: &[pb::Box]| b.iter().map(box_from_proto).collect::<Result<Vec<_>, _>>();
         let segments = segments
             .into_iter()
@@ -531,8 +674,22 @@ impl TryFrom<pb::PlanResponse> for PlanReply {
             stats: stats
                 .ok_or(ConvertError::Missing { field: "stats" })?
                 .into(),
+            plan_id,
+            reuse: reuse.map(CorridorReuse::try_from).transpose()?,
+            output,
         };
-        if reply.status == PlanStatus::Success {
+        if reply.output == Some(PlanOutput::Corridor) {
+            if reply.corridor.is_empty() || !reply.segments.is_empty() {
+                return Err(ConvertError::Inconsistent {
+                    field: "corridor",
+                    reason: format!(
+                        "a corridor-only plan with {} boxes and {} segments",
+                        reply.corridor.len(),
+                        reply.segments.len()
+                    ),
+                });
+            }
+        } else if reply.status == PlanStatus::Success {
             if reply.segments.is_empty() {
                 return Err(ConvertError::Inconsistent {
                     field: "segments",
@@ -607,6 +764,14 @@ impl PlanReply {
             "status": self.status.as_str(),
             "message": self.message,
             "map_version": self.map_version,
+            "plan_id": self.plan_id,
+            "output": self.output.map(PlanOutput::as_str),
+            "reuse": self.reuse.map(|u| json!({
+                "outcome": u.outcome.as_str(),
+                "boxes_reused": u.boxes_reused,
+                "boxes_offered": u.boxes_offered,
+                "queries": u.queries,
+            })),
             "length_m": self.length_m,
             "duration_s": self.duration_s,
             "path_cells": self.path_cells.iter().map(box_json).collect::<Vec<_>>(),
@@ -688,6 +853,9 @@ mod tests {
             duration_s: 4.0,
             map_version: 0,
             stats: PlanStatistics::default(),
+            plan_id: None,
+            reuse: None,
+            output: Some(PlanOutput::Trajectory),
         };
         assert!(close(
             reply.eval(3.0, 0).unwrap_or_default(),
@@ -756,6 +924,14 @@ mod tests {
                 path_queries: 3,
                 ..Default::default()
             }),
+            plan_id: Some(4),
+            reuse: Some(pb::CorridorReuse {
+                outcome: pb::ReuseOutcome::Partial.into(),
+                boxes_reused: 2,
+                boxes_offered: 5,
+                queries: 3,
+            }),
+            output: pb::PlanOutput::Trajectory.into(),
         };
         let reply = PlanReply::try_from(ok.clone()).expect("valid");
         assert!(reply.is_success());
@@ -770,6 +946,34 @@ mod tests {
             json!([1.0, 1.0, 1.0])
         );
         assert_eq!(j["stats"]["path_queries"], 3);
+        assert_eq!(
+            (j["plan_id"].as_u64(), j["output"].as_str()),
+            (Some(4), Some("TRAJECTORY"))
+        );
+        assert_eq!(j["reuse"]["outcome"], "PARTIAL");
+        assert_eq!(reply.reuse.map(|u| u.boxes_reused), Some(2));
+
+        // A corridor-only plan has boxes and no segments; one with segments is refused.
+        let mut corridor = ok.clone();
+        corridor.output = pb::PlanOutput::Corridor.into();
+        corridor.segments.clear();
+        corridor.samples.clear();
+        let reply = PlanReply::try_from(corridor.clone()).expect("valid");
+        assert_eq!(reply.output, Some(PlanOutput::Corridor));
+        let mut bad = corridor.clone();
+        bad.segments = ok.segments.clone();
+        assert!(PlanReply::try_from(bad).is_err());
+        let mut bad = ok.clone();
+        bad.output = 0;
+        assert!(
+            PlanReply::try_from(bad).is_err(),
+            "a success says what it computed"
+        );
+        let mut bad = ok.clone();
+        if let Some(r) = bad.reuse.as_mut() {
+            r.outcome = 0;
+        }
+        assert!(PlanReply::try_from(bad).is_err());
 
         let mut bad = ok.clone();
         bad.corridor.push(box_to_proto([0.0; 3], [1.0; 3]));

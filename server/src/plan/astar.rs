@@ -1,20 +1,21 @@
-//! A* over grid cells: the planner's first phase (see [the planner's design](super)).
+//! A* over grid cells: the planner's path search (see [the planner's design](super)).
 //!
-//! Cells are cubes of edge `cell_m`, laid out so that the start lies at the centre of cell
-//! `[0, 0, 0]`. A cell is traversable when the cell grown by the robot radius is free (one
-//! box query, cached). Moves go to the 26 neighbours; a diagonal move also needs every
-//! cell of the 2×2(×2) block it cuts through, so the robot's swept box of every move is
-//! free and neighbouring corridor boxes can share volume. Step costs are Euclidean; the
-//! heuristic is the 3-D octile distance, exact on an empty grid and so admissible and
-//! consistent.
-
+//! The search knows cells only by index; what a cell is (traversable, traversable at a
+//! higher cost, or blocked) the caller answers, once per cell. Moves go to the 26
+//! neighbours. With [`Moves::Swept`] a diagonal move also needs every cell of the 2×2(×2)
+//! block it cuts through, so the robot's swept box of every move is free and neighbouring
+//! corridor boxes can share volume; with [`Moves::Any`] it needs the target cell alone
+//! (the relaxed coarse graph of [`super::path`]). Step costs are Euclidean (times
+//! [`MIXED_COST`] into a [`Pass::Mixed`] cell); the heuristic is the 3-D octile distance,
+//! exact on an empty grid and so admissible and consistent. With a weight `w > 1` on the
+//! heuristic the search is weighted A* without reopening: the path it returns costs at
+//! most `w` times the cheapest one on the same graph.
 use std::cmp::Ordering;
 use std::collections::BinaryHeap;
 use std::time::Instant;
 
 use rustc_hash::FxHashMap;
 
-use super::probe::Probe;
 use super::types::Aabb;
 
 /// A cell index, relative to the start's cell.
@@ -72,14 +73,41 @@ impl CellGrid {
     }
 }
 
-/// Limits of one search.
+/// What a cell is to the search (the caller's answer, asked once per cell).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Pass {
+    /// Traversable.
+    Free,
+    /// Traversable, each step into it costing [`MIXED_COST`] times its length.
+    Mixed,
+    /// Traversable, each step into it costing [`WEAK_COST`] times its length.
+    Weak,
+    Blocked,
+}
+
+/// The cost factor of a step into a [`Pass::Mixed`] cell.
+pub(crate) const MIXED_COST: f64 = 2.0;
+/// The cost factor of a step into a [`Pass::Weak`] cell.
+pub(crate) const WEAK_COST: f64 = 6.0;
+
+/// Which moves the search makes between traversable cells.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Moves {
+    /// A move needs every cell of the block it cuts through (the swept box is free).
+    Swept,
+    /// A move needs its target cell only.
+    Any,
+}
+
+/// Limits and settings of one search.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct SearchLimits {
-    /// Cells whose centre lies outside are never entered.
-    pub bounds: Aabb,
     /// Most cells expanded.
     pub node_budget: usize,
     pub deadline: Option<Instant>,
+    /// Weight of the heuristic, >= 1 (1: plain A*, the cheapest path).
+    pub weight: f64,
+    pub moves: Moves,
 }
 
 /// Why a search found no path.
@@ -156,7 +184,7 @@ impl Ord for Open {
 struct Node {
     /// Cost from the start, in cell edges; infinite until reached.
     g: f64,
-    /// `UNASKED`, `PASSABLE` or `BLOCKED`.
+    /// `UNASKED`, `PASSABLE`, `MIXED`, `WEAK` or `BLOCKED`.
     passable: u8,
     /// Index (see [`OFFSET`]) of the step that reached this cell from its parent.
     step: u8,
@@ -166,6 +194,8 @@ struct Node {
 const UNASKED: u8 = 0;
 const PASSABLE: u8 = 1;
 const BLOCKED: u8 = 2;
+const MIXED: u8 = 3;
+const WEAK: u8 = 4;
 /// The index of `[0, 0, 0]` in [`OFFSET`]: no step (the start).
 const NO_STEP: u8 = 13;
 
@@ -336,16 +366,15 @@ const BLOCK: [u32; 27] = {
     m
 };
 
-/// The A* search (see the module docs). Each cell's traversability (the cell grown by
-/// the robot radius is free, and its centre is inside the bounds) is asked at most once.
+/// The A* search (see the module docs) from cell `start` to cell `goal`. `space` says what
+/// each cell is; it is asked at most once per cell, and never for `start` (traversable).
 pub(crate) fn search(
-    grid: &CellGrid,
     start: Cell,
     goal: Cell,
     limits: &SearchLimits,
-    robot_radius_m: f64,
-    probe: &mut Probe<'_>,
+    space: &mut impl FnMut(Cell) -> Pass,
 ) -> Result<CellPath, SearchFailure> {
+    let w = limits.weight;
     let step_cost: [f64; 27] = std::array::from_fn(|k| {
         let d = OFFSET[k];
         f64::from(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt()
@@ -361,7 +390,7 @@ pub(crate) fn search(
         closed: false,
     };
     let mut open = BinaryHeap::new();
-    open.push(Open::new(octile(start, goal), 0.0, start_id));
+    open.push(Open::new(w * octile(start, goal), 0.0, start_id));
     let mut expanded = 0usize;
     let mut around = [0u32; 27];
     while let Some(Open { g, id, .. }) = open.pop() {
@@ -402,32 +431,57 @@ pub(crate) fn search(
         // Traversability of the whole neighbourhood, once, as bits by `OFFSET` index.
         nodes.neighbourhood(id, &mut around);
         let mut free = 1u32 << NO_STEP;
+        let mut mixed = 0u32;
+        let mut weak = 0u32;
         for (k, &slot) in around.iter().enumerate() {
             let n = &mut nodes.slots[slot as usize];
             if n.passable == UNASKED {
                 let d = OFFSET[k];
                 let c: Cell = std::array::from_fn(|i| cell[i] + d[i]);
-                let ok = limits.bounds.contains_point(grid.centre(c), 0.0)
-                    && probe.is_free(&grid.cell_box(c).inflated(robot_radius_m));
-                n.passable = if ok { PASSABLE } else { BLOCKED };
+                n.passable = match space(c) {
+                    Pass::Free => PASSABLE,
+                    Pass::Mixed => MIXED,
+                    Pass::Weak => WEAK,
+                    Pass::Blocked => BLOCKED,
+                };
             }
-            if n.passable == PASSABLE {
-                free |= 1 << k;
+            match n.passable {
+                PASSABLE => free |= 1 << k,
+                MIXED => {
+                    free |= 1 << k;
+                    mixed |= 1 << k;
+                }
+                WEAK => {
+                    free |= 1 << k;
+                    weak |= 1 << k;
+                }
+                _ => {}
             }
         }
         // The moves in `OFFSET` order (the order they are pushed in decides ties in the heap).
         for (k, &slot) in around.iter().enumerate() {
-            if BLOCK[k] & !free != 0 || k == usize::from(NO_STEP) {
+            let needs = match limits.moves {
+                Moves::Swept => BLOCK[k],
+                Moves::Any => 1 << k,
+            };
+            if needs & !free != 0 || k == usize::from(NO_STEP) {
                 continue;
             }
             let rec = &mut nodes.slots[slot as usize];
-            let ng = g + step_cost[k];
+            let factor = if mixed & 1 << k != 0 {
+                MIXED_COST
+            } else if weak & 1 << k != 0 {
+                WEAK_COST
+            } else {
+                1.0
+            };
+            let ng = g + step_cost[k] * factor;
             if !rec.closed && ng < rec.g {
                 rec.g = ng;
                 rec.step = k as u8;
                 let d = OFFSET[k];
                 let n: Cell = std::array::from_fn(|i| cell[i] + d[i]);
-                open.push(Open::new(ng + octile(n, goal), ng, slot));
+                open.push(Open::new(ng + w * octile(n, goal), ng, slot));
             }
         }
     }
@@ -442,6 +496,7 @@ mod tests {
 
     use super::*;
     use crate::map::OccupancyMap;
+    use crate::plan::probe::Probe;
     use crate::plan::worlds::SplitMix64;
     use crate::plan::UnknownSpace;
 
@@ -539,13 +594,52 @@ mod tests {
             let grid = CellGrid::centred_on(start, 0.3);
             let (s, g) = (grid.cell_of(start).unwrap(), grid.cell_of(goal).unwrap());
             let limits = SearchLimits {
-                bounds: volume,
                 node_budget: 1_000_000,
                 deadline: None,
+                weight: 1.0,
+                moves: Moves::Swept,
             };
             let mut probe = Probe::new(&map, UnknownSpace::Blocked);
-            let found = search(&grid, s, g, &limits, 0.1, &mut probe);
+            let mut space = |c: Cell| {
+                let ok = volume.contains_point(grid.centre(c), 0.0)
+                    && probe.is_free(&grid.cell_box(c).inflated(0.1));
+                if ok {
+                    Pass::Free
+                } else {
+                    Pass::Blocked
+                }
+            };
+            let found = search(s, g, &limits, &mut space);
+            let weighted = search(
+                s,
+                g,
+                &SearchLimits {
+                    weight: 2.0,
+                    ..limits
+                },
+                &mut space,
+            );
             let reference = dijkstra(&grid, s, g, &volume, 0.1, &mut probe);
+            let cost = |p: &CellPath| -> f64 {
+                p.cells
+                    .windows(2)
+                    .map(|w| {
+                        let d: [i32; 3] = std::array::from_fn(|i| w[1][i] - w[0][i]);
+                        f64::from(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt()
+                    })
+                    .sum()
+            };
+            match (&weighted, reference) {
+                (Ok(p), Some(best)) => {
+                    let c = cost(p);
+                    assert!(
+                        c <= 2.0 * best + 1e-9,
+                        "seed {seed}: weighted {c} vs {best}"
+                    );
+                }
+                (Err(SearchFailure::Exhausted { .. }), None) => {}
+                (a, b) => panic!("seed {seed}: weighted A* {a:?}, Dijkstra {b:?}"),
+            }
             match (found, reference) {
                 (Ok(p), Some(best)) => {
                     let cost: f64 = p

@@ -23,6 +23,9 @@ pub(crate) struct CorridorLimits {
     pub bounds: Aabb,
     /// Binary searches stop at this resolution, metres (the map's voxel edge).
     pub step_m: f64,
+    /// A box is dropped when the centre regions of the boxes before and after it share a
+    /// cube of this edge, metres (the fine search cell).
+    pub min_overlap_m: f64,
     pub deadline: Option<Instant>,
 }
 
@@ -61,7 +64,7 @@ pub(crate) fn inflate(
         prev = Some(c);
     }
     drop_contained(&mut boxes);
-    Ok(boxes)
+    Ok(drop_bridged(boxes, robot_radius_m, limits.min_overlap_m))
 }
 
 /// Removes boxes that lie inside the box before or after them. Overlaps of what remains
@@ -78,6 +81,31 @@ fn drop_contained(boxes: &mut Vec<Aabb>) {
             i += 1;
         }
     }
+}
+
+/// [`drop_contained`], then [`drop_bridged`]: for a corridor joined from pieces.
+pub(crate) fn simplify(mut boxes: Vec<Aabb>, r: f64, min_overlap_m: f64) -> Vec<Aabb> {
+    drop_contained(&mut boxes);
+    drop_bridged(boxes, r, min_overlap_m)
+}
+
+/// Drops every box whose neighbours' centre regions (the boxes shrunk by the radius) share
+/// a cube of edge `min_overlap_m`: the trajectory can go from one neighbour straight into the
+/// other. Greedy from the start; the first and last boxes stay.
+fn drop_bridged(boxes: Vec<Aabb>, r: f64, min_overlap_m: f64) -> Vec<Aabb> {
+    let bridged = |a: &Aabb, b: &Aabb| {
+        a.inflated(-r)
+            .intersection(&b.inflated(-r))
+            .is_some_and(|o| o.size().iter().all(|&e| e >= min_overlap_m))
+    };
+    let mut kept: Vec<Aabb> = Vec::with_capacity(boxes.len());
+    for b in boxes {
+        while kept.len() >= 2 && bridged(&kept[kept.len() - 2], &b) {
+            kept.pop();
+        }
+        kept.push(b);
+    }
+    kept
 }
 
 /// Grows a free box face by face: two rounds over the six faces; in the first round a
@@ -165,5 +193,28 @@ mod tests {
         let mut one = vec![cube(0.0, 1.0), cube(0.0, 1.0)];
         drop_contained(&mut one);
         assert_eq!(one.len(), 1);
+    }
+
+    #[test]
+    fn a_box_is_dropped_when_its_neighbours_overlap_enough() {
+        // Centre regions (shrunk by 0.5): [0.5, 3.5], [2.5, 5.5], [3.0, 7.5]: the first and
+        // third share [3.0, 3.5], a 0.5 m cube.
+        let boxes = vec![
+            cube(0.0, 4.0),
+            cube(2.0, 6.0),
+            cube(2.5, 8.0),
+            cube(7.0, 9.0),
+        ];
+        let kept = drop_bridged(boxes.clone(), 0.5, 0.5);
+        assert_eq!(kept, vec![cube(0.0, 4.0), cube(2.5, 8.0), cube(7.0, 9.0)]);
+        // With a larger overlap asked, all stay.
+        assert_eq!(drop_bridged(boxes.clone(), 0.5, 0.6), boxes);
+        // Consecutive kept boxes still overlap by the amount asked (or as before).
+        for w in kept.windows(2) {
+            assert!(w[0]
+                .inflated(-0.5)
+                .intersection(&w[1].inflated(-0.5))
+                .is_some());
+        }
     }
 }

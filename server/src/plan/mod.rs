@@ -41,10 +41,13 @@
 //!   2×2×2) block it cuts through, so the robot's swept box of every move is free, and
 //!   consecutive corridor boxes can share volume.
 //! - Step costs are Euclidean; the heuristic is the 3-D octile distance, exact on an empty
-//!   grid, hence admissible and consistent.
-//! - The default cell is two voxels. With it, a grid of cells three times larger (about 27
-//!   times fewer cells in open space) is searched first, and the fine grid only where the
-//!   coarse one finds no way (a door narrower than a coarse cell and the robot).
+//!   grid, hence admissible and consistent. The search weighs it by 2 (weighted A*): a path
+//!   costs at most twice the cheapest on its grid, for far fewer cells expanded.
+//! - The default cell is two voxels. With it, a relaxed grid of cells three times larger
+//!   (about 27 times fewer cells in open space) is searched first, and the fine grid only
+//!   in a tube around the coarse path where that path is not itself safe (a door narrower
+//!   than a coarse cell and the robot): see `path.rs` for the steps, the repairs and why a
+//!   coarse `NoPath` is exact.
 //! - The search is bounded: a region (by default the box around start and goal grown by
 //!   half their distance, at least 5 m, on every side), a node budget (default 500,000
 //!   cells expanded) and an optional deadline. Running out of them is `NoPath`,
@@ -61,7 +64,9 @@
 //! - the box grows face by face, each face's offset found by binary search with box queries,
 //!   down to the map's voxel edge;
 //! - boxes inside the box before or after them are dropped; the overlaps of what remains
-//!   still chain.
+//!   still chain;
+//! - then, from the start on, a box is dropped when the centre regions of the boxes before
+//!   and after it share a cube of a fine cell's edge (fewer boxes, a smaller QP).
 //!
 //! # Trajectory
 //!
@@ -127,8 +132,10 @@ mod astar;
 pub mod bezier;
 mod check;
 mod corridor;
+mod path;
 mod planner;
 mod probe;
+mod reuse;
 pub mod traj;
 mod types;
 #[cfg(any(test, feature = "test-support"))]
@@ -136,7 +143,10 @@ mod types;
 pub mod worlds;
 
 pub use crate::map::UnknownSpace;
+pub use path::PathSearch;
 pub use planner::{
-    plan, Blocked, BlockedRegion, Obstruction, Plan, PlanError, PlanFailure, PlanRequest, PlanStats,
+    plan, Blocked, BlockedRegion, Obstruction, Plan, PlanError, PlanFailure, PlanOutput,
+    PlanRequest, PlanStats,
 };
+pub use reuse::{Reuse, ReuseOutcome};
 pub use types::{Aabb, Objective, Sample, Segment, State, Trajectory};

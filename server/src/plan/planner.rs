@@ -4,10 +4,12 @@ use std::time::{Duration, Instant};
 
 use crate::map::{BoxState, OccupancyMap};
 
-use super::astar::{self, CellGrid, SearchFailure, SearchLimits};
+use super::astar::{self, CellGrid, SearchFailure};
 use super::check::{self, CheckSpec};
 use super::corridor::{self, CorridorLimits};
+use super::path::{self, PathFailure, PathSearch};
 use super::probe::Probe;
+use super::reuse::{self, Kept, Reuse, ReuseOutcome};
 use super::traj::{self, TrajectoryError, TrajectoryRequest};
 use super::types::{Aabb, Objective, Sample, State, Trajectory};
 use crate::map::UnknownSpace;
@@ -51,6 +53,22 @@ pub struct PlanRequest {
     /// Duration stretches (x1.3) tried when the QP is infeasible or its solution fails
     /// verification. Default 8.
     pub max_qp_attempts: u32,
+    /// What to compute. Default [`PlanOutput::Trajectory`].
+    pub output: PlanOutput,
+    /// Replanning: the corridor of an earlier plan, whose part from the start on that is
+    /// still free is reused (see [the design](crate::plan), section *Replanning*).
+    pub previous_corridor: Option<Vec<Aabb>>,
+}
+
+/// What a plan computes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum PlanOutput {
+    /// Path, corridor, trajectory and check.
+    #[default]
+    Trajectory,
+    /// Path and corridor only: no QP and no check; the plan's trajectory and samples are
+    /// empty, its length and duration 0.
+    Corridor,
 }
 
 impl PlanRequest {
@@ -72,6 +90,8 @@ impl PlanRequest {
             max_box_m: 6.0,
             sample_interval_s: 0.05,
             max_qp_attempts: 8,
+            output: PlanOutput::Trajectory,
+            previous_corridor: None,
         }
     }
 }
@@ -86,6 +106,10 @@ pub struct PlanStats {
     pub cells_expanded: u64,
     /// Edge of the A* cells that found the path (or were searched last), metres.
     pub path_cell_m: f64,
+    /// Which searches found the path.
+    pub path_search: PathSearch,
+    /// Time re-checking the previous corridor (its queries are in [`Plan::reuse`]).
+    pub reuse_time: Duration,
     pub corridor_queries: u64,
     pub corridor_query_time: Duration,
     pub check_queries: u64,
@@ -102,7 +126,8 @@ pub struct PlanStats {
 /// A checked plan.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Plan {
-    /// The A* cells, start's first.
+    /// The A* cells, start's first (from where the reused boxes end, when some were
+    /// reused; none when the corridor was reused whole).
     pub path_cells: Vec<Aabb>,
     /// The corridor: free boxes, one per trajectory segment (the first or the last box
     /// repeats when an extra start or goal segment was needed).
@@ -113,6 +138,10 @@ pub struct Plan {
     /// Length of the sampled trajectory, metres.
     pub length_m: f64,
     pub duration_s: f64,
+    /// What was computed (the request's output).
+    pub output: PlanOutput,
+    /// What was reused of the previous corridor; `None` when the request gave none.
+    pub reuse: Option<Reuse>,
     pub stats: PlanStats,
 }
 
@@ -331,20 +360,16 @@ fn blocked(is_start: bool, b: Blocked) -> PlanError {
     }
 }
 
-/// One A* pass on cells of edge `cell_m`: the start's and goal's cells must be free, then
-/// the search. Errors carry the cells expanded.
-fn search_cells(
+/// The fine cells of the start and the goal, which must be traversable.
+fn end_cells(
     req: &PlanRequest,
-    cell_m: f64,
-    bounds: Aabb,
-    budget: usize,
-    deadline: Option<Instant>,
+    from: [f64; 3],
+    grid: &CellGrid,
     probe: &mut Probe<'_>,
-) -> Result<(CellGrid, astar::CellPath), (PlanError, usize)> {
+) -> Result<[astar::Cell; 2], PlanError> {
     let r = req.robot_radius_m;
-    let grid = CellGrid::centred_on(req.start.position_m, cell_m);
     let mut cells = [[0; 3]; 2];
-    for (k, (is_start, p)) in [(true, req.start.position_m), (false, req.goal.position_m)]
+    for (k, (is_start, p)) in [(true, from), (false, req.goal.position_m)]
         .into_iter()
         .enumerate()
     {
@@ -353,40 +378,106 @@ fn search_cells(
         } else {
             "goal.position_m"
         };
-        let c = grid.cell_of(p).ok_or_else(|| {
-            let reason = "is too far from the start for the cell grid".to_owned();
-            (PlanError::InvalidRequest { field, reason }, 0)
+        let c = grid.cell_of(p).ok_or_else(|| PlanError::InvalidRequest {
+            field,
+            reason: "is too far from the start for the cell grid".to_owned(),
         })?;
         let cs = probe.state(&grid.cell_box(c).inflated(r));
         if let Some(by) = Obstruction::of(cs, req.unknown_space) {
-            let region = BlockedRegion::SearchCell { cell_m };
-            return Err((blocked(is_start, Blocked { region, by }), 0));
+            let region = BlockedRegion::SearchCell {
+                cell_m: grid.cell_m,
+            };
+            return Err(blocked(is_start, Blocked { region, by }));
         }
         cells[k] = c;
     }
-    let limits = SearchLimits {
-        bounds,
-        node_budget: budget,
+    Ok(cells)
+}
+
+/// The path and corridor phases from `from` to the goal: the corridor boxes and the path
+/// cells. Adds to `stats`.
+#[allow(clippy::too_many_arguments)]
+fn route(
+    map: &OccupancyMap,
+    req: &PlanRequest,
+    from: [f64; 3],
+    cell_m: f64,
+    bounds: Aabb,
+    deadline: Option<Instant>,
+    probe: &mut Probe<'_>,
+    stats: &mut PlanStats,
+) -> Result<(Vec<Aabb>, Vec<Aabb>), PlanError> {
+    let r = req.robot_radius_m;
+    // 1. Path (see `path`: with the default cell size, a relaxed coarse grid first, the
+    // fine grid only around the coarse path's blocked parts).
+    let t = Instant::now();
+    let fine = CellGrid::centred_on(from, cell_m);
+    let taken = |probe: &mut Probe<'_>, stats: &mut PlanStats| {
+        let (q, qt) = probe.take();
+        stats.path_queries += q;
+        stats.path_query_time += qt;
+        stats.path_time += t.elapsed();
+    };
+    let spec = match end_cells(req, from, &fine, probe) {
+        Ok([_, goal_cell]) => path::PathSpec {
+            start_m: from,
+            goal_cell,
+            cell_m,
+            hierarchical: req.cell_size_m.is_none(),
+            bounds,
+            robot_radius_m: r,
+            node_budget: req
+                .node_budget
+                .saturating_sub(stats.cells_expanded as usize)
+                .max(1),
+            deadline,
+        },
+        Err(e) => {
+            stats.path_cell_m = cell_m;
+            taken(probe, stats);
+            return Err(e);
+        }
+    };
+    let found = path::find(&spec, probe);
+    taken(probe, stats);
+    let path = match found {
+        Ok(p) => p,
+        Err(PathFailure { failure, expanded }) => {
+            stats.cells_expanded += expanded as u64;
+            stats.path_cell_m = cell_m;
+            return Err(match failure {
+                SearchFailure::Exhausted { .. } => PlanError::NoPath {
+                    expanded: stats.cells_expanded,
+                },
+                SearchFailure::Budget { .. } => PlanError::BudgetExhausted {
+                    budget: req.node_budget as u64,
+                },
+                SearchFailure::Deadline { .. } => PlanError::DeadlineExceeded { phase: "path" },
+            });
+        }
+    };
+    stats.cells_expanded += path.expanded as u64;
+    stats.path_cell_m = path.grid.cell_m;
+    stats.path_search = path.found;
+    let grid = path.grid;
+
+    // 2. Corridor.
+    let t = Instant::now();
+    let climits = CorridorLimits {
+        max_box_m: req.max_box_m,
+        bounds: bounds.inflated(r),
+        step_m: map.resolution_m(),
+        min_overlap_m: cell_m,
         deadline,
     };
-    match astar::search(&grid, cells[0], cells[1], &limits, r, probe) {
-        Ok(p) => Ok((grid, p)),
-        Err(SearchFailure::Exhausted { expanded }) => Err((
-            PlanError::NoPath {
-                expanded: expanded as u64,
-            },
-            expanded,
-        )),
-        Err(SearchFailure::Budget { expanded }) => Err((
-            PlanError::BudgetExhausted {
-                budget: budget as u64,
-            },
-            expanded,
-        )),
-        Err(SearchFailure::Deadline { expanded }) => {
-            Err((PlanError::DeadlineExceeded { phase: "path" }, expanded))
-        }
-    }
+    let grown = corridor::inflate(&grid, &path.cells, r, &climits, probe);
+    let (q, qt) = probe.take();
+    stats.corridor_queries += q;
+    stats.corridor_query_time += qt;
+    stats.corridor_time += t.elapsed();
+    let boxes = grown.map_err(|_| PlanError::DeadlineExceeded { phase: "corridor" })?;
+    let cells = path.cells.iter().map(|&c| grid.cell_box(c)).collect();
+    Ok((boxes, cells))
 }
 
 /// Plans a trajectory from `req.start` to `req.goal` through the free space of `map` (see
@@ -415,76 +506,92 @@ pub fn plan(map: &OccupancyMap, req: &PlanRequest) -> Result<Plan, PlanFailure> 
         }
     }
 
-    // 1. Path. With the default cell size, a coarse grid (three cells' edge) is searched
-    // first: in open space it has ~27 times fewer cells. Where it has no way (a door
-    // narrower than a coarse cell and the robot), the fine grid is searched.
-    let t = Instant::now();
-    let passes: &[f64] = if req.cell_size_m.is_none() {
-        &[3.0 * cell_m, cell_m]
-    } else {
-        &[cell_m]
-    };
-    let mut budget = req.node_budget;
-    let mut found = None;
-    for (k, &c) in passes.iter().enumerate() {
-        let last = k + 1 == passes.len();
-        stats.path_cell_m = c;
-        match search_cells(req, c, bounds, budget, deadline, &mut probe) {
-            Ok(x) => {
-                stats.cells_expanded += x.1.expanded as u64;
-                found = Some(x);
-                break;
-            }
-            Err((e, expanded)) => {
-                stats.cells_expanded += expanded as u64;
-                budget = budget.saturating_sub(expanded);
-                let retry = matches!(
-                    e,
-                    PlanError::NoPath { .. }
-                        | PlanError::StartBlocked(_)
-                        | PlanError::GoalBlocked(_)
-                );
-                if last || !retry || budget == 0 {
-                    (stats.path_queries, stats.path_query_time) = probe.take();
-                    stats.path_time = t.elapsed();
-                    let e = match e {
-                        PlanError::NoPath { .. } => PlanError::NoPath {
-                            expanded: stats.cells_expanded,
-                        },
-                        PlanError::BudgetExhausted { .. } => PlanError::BudgetExhausted {
-                            budget: req.node_budget as u64,
-                        },
-                        other => other,
-                    };
-                    return Err(fail(e, stats));
+    // Replanning: what of the previous corridor is still free (see `reuse`).
+    let mut reuse = None;
+    let mut kept = None;
+    if let Some(previous) = &req.previous_corridor {
+        let t = Instant::now();
+        let (u, k) = reuse::reuse(
+            previous,
+            req.start.position_m,
+            req.goal.position_m,
+            r,
+            cell_m,
+            &bounds.inflated(r),
+            &mut probe,
+        );
+        probe.take();
+        stats.reuse_time = t.elapsed();
+        reuse = Some(u);
+        kept = Some(k);
+    }
+
+    // 1. Path and 2. corridor, from the start or from where the kept boxes end.
+    let (boxes, path_cells) = match (reuse.as_mut(), kept) {
+        (Some(u), Some(k)) if u.outcome == ReuseOutcome::Whole => {
+            stats.path_search = PathSearch::Reused;
+            (k.boxes, Vec::new())
+        }
+        (
+            Some(u),
+            Some(Kept {
+                boxes: kept,
+                junction: Some(from),
+            }),
+        ) => {
+            let mut partial = stats;
+            match route(
+                map,
+                req,
+                from,
+                cell_m,
+                bounds,
+                deadline,
+                &mut probe,
+                &mut partial,
+            ) {
+                Ok((grown, cells)) => {
+                    stats = partial;
+                    let mut boxes = kept;
+                    boxes.extend(grown);
+                    (corridor::simplify(boxes, r, cell_m), cells)
+                }
+                Err(e @ PlanError::DeadlineExceeded { .. }) => return Err(fail(e, partial)),
+                // The kept boxes lead nowhere (the way on from them is blocked): from scratch.
+                Err(_) => {
+                    stats = partial;
+                    u.outcome = ReuseOutcome::Abandoned;
+                    u.boxes_reused = 0;
+                    let start = req.start.position_m;
+                    route(
+                        map, req, start, cell_m, bounds, deadline, &mut probe, &mut stats,
+                    )
+                    .map_err(|e| fail(e, stats))?
                 }
             }
         }
-    }
-    (stats.path_queries, stats.path_query_time) = probe.take();
-    stats.path_time = t.elapsed();
-    let Some((grid, path)) = found else {
-        return Err(fail(
-            PlanError::NoPath {
-                expanded: stats.cells_expanded,
-            },
+        _ => {
+            let start = req.start.position_m;
+            route(
+                map, req, start, cell_m, bounds, deadline, &mut probe, &mut stats,
+            )
+            .map_err(|e| fail(e, stats))?
+        }
+    };
+    if req.output == PlanOutput::Corridor {
+        stats.total_time = t_start.elapsed();
+        return Ok(Plan {
+            path_cells,
+            corridor: boxes,
+            trajectory: Trajectory::default(),
+            samples: Vec::new(),
+            length_m: 0.0,
+            duration_s: 0.0,
+            output: PlanOutput::Corridor,
+            reuse,
             stats,
-        ));
-    };
-
-    // 2. Corridor.
-    let t = Instant::now();
-    let climits = CorridorLimits {
-        max_box_m: req.max_box_m,
-        bounds: bounds.inflated(r),
-        step_m: map.resolution_m(),
-        deadline,
-    };
-    let grown = corridor::inflate(&grid, &path.cells, r, &climits, &mut probe);
-    (stats.corridor_queries, stats.corridor_query_time) = probe.take();
-    stats.corridor_time = t.elapsed();
-    let boxes =
-        grown.map_err(|_| fail(PlanError::DeadlineExceeded { phase: "corridor" }, stats))?;
+        });
+    }
 
     // 3. Trajectory. The QP keeps the centre a hair inside each shrunk box, so that the
     // solver's tolerance cannot push the robot's box onto an occupied voxel.
@@ -562,8 +669,10 @@ pub fn plan(map: &OccupancyMap, req: &PlanRequest) -> Result<Plan, PlanFailure> 
         .sum();
     stats.total_time = t_start.elapsed();
     Ok(Plan {
-        path_cells: path.cells.iter().map(|&c| grid.cell_box(c)).collect(),
+        path_cells,
         corridor: seg_boxes,
+        output: PlanOutput::Trajectory,
+        reuse,
         duration_s: trajectory.duration_s(),
         trajectory,
         samples,

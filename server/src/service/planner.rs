@@ -5,7 +5,16 @@
 //! map version throughout; a frame waiting to be applied waits for it (at most the
 //! request's deadline, or its node budget's worth of search). Every plan has a deadline:
 //! at most the configured cap, which is also the deadline of a request that gives none.
+//!
+//! Replanning: every successful plan gets an id (counting up from 1 in this process) and
+//! its corridor is kept, the last [`KEPT_PLANS`] plans' only (older ones are dropped
+//! first). A request naming one as `previous_plan_id` hands its corridor to the engine,
+//! which reuses what is still free at the version it plans on; an id not kept is
+//! `REUSE_OUTCOME_UNKNOWN_PLAN`, and the plan is made from scratch.
 
+use std::collections::VecDeque;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use canopy_proto::v1 as pb;
@@ -17,15 +26,52 @@ use super::map_service::MapServer;
 use super::state::blocking;
 use crate::plan;
 
+/// Plans whose corridors are kept for replanning.
+pub(crate) const KEPT_PLANS: usize = 64;
+
+/// The corridors of the last [`KEPT_PLANS`] plans, by id, oldest first.
+#[derive(Debug, Default)]
+struct Corridors {
+    next_id: AtomicU64,
+    kept: Mutex<VecDeque<(u64, Arc<Vec<plan::Aabb>>)>>,
+}
+
+impl Corridors {
+    fn get(&self, id: u64) -> Option<Arc<Vec<plan::Aabb>>> {
+        let kept = self.kept.lock().unwrap_or_else(|e| e.into_inner());
+        kept.iter()
+            .find(|(i, _)| *i == id)
+            .map(|(_, c)| Arc::clone(c))
+    }
+
+    /// A new id for a plan with this corridor (a box repeated for an extra segment kept
+    /// once).
+    fn keep(&self, corridor: &[plan::Aabb]) -> u64 {
+        let id = self.next_id.fetch_add(1, Ordering::Relaxed) + 1;
+        let mut boxes = corridor.to_vec();
+        boxes.dedup();
+        let mut kept = self.kept.lock().unwrap_or_else(|e| e.into_inner());
+        if kept.len() >= KEPT_PLANS {
+            kept.pop_front();
+        }
+        kept.push_back((id, Arc::new(boxes)));
+        id
+    }
+}
+
 /// The planner over the map of a [`MapServer`] (the same map, shared).
 #[derive(Debug, Clone)]
 pub(crate) struct PlannerServer {
     map: MapServer,
+    corridors: Arc<Corridors>,
 }
 
 impl PlannerServer {
     pub(crate) fn new(map: MapServer) -> Self {
-        Self { map }
+        Self {
+            map,
+            corridors: Arc::default(),
+        }
     }
 }
 
@@ -50,7 +96,12 @@ impl PlannerService for PlannerServer {
     ) -> Result<Response<pb::PlanResponse>, Status> {
         let start = Instant::now();
         let request = self.map.lock.at_version(request).await?;
+        let previous_id = request.previous_plan_id;
         let mut req = convert::plan_request(request)?;
+        let previous = previous_id.map(|id| self.corridors.get(id));
+        if let Some(Some(c)) = &previous {
+            req.previous_corridor = Some(c.to_vec());
+        }
         let cap = self.map.limits.max_plan_deadline;
         req.deadline = match req.deadline {
             None => Some(cap),
@@ -64,12 +115,24 @@ impl PlannerService for PlannerServer {
             }
         };
         let server = self.map.clone();
+        let corridors = Arc::clone(&self.corridors);
         let response = blocking(move || {
             let shared = server.lock.read();
             let result = plan::plan(&shared.map, &req);
             let version = shared.version;
             drop(shared);
-            convert::plan_response(result, version)
+            let id = match &result {
+                Ok(p) => corridors.keep(&p.corridor),
+                Err(_) => 0,
+            };
+            let mut response = convert::plan_response(result, version, id)?;
+            if let Some(None) = previous {
+                response.reuse = Some(pb::CorridorReuse {
+                    outcome: pb::ReuseOutcome::UnknownPlan.into(),
+                    ..Default::default()
+                });
+            }
+            Ok(response)
         })
         .await;
         self.map.metrics.plan.observe(start.elapsed());

@@ -256,6 +256,9 @@ fn messages(dir: &Path) {
             duration_s: 1.0,
             map_version: 5,
             stats: Some(pb::PlanStatistics::default()),
+            plan_id: Some(1),
+            reuse: None,
+            output: pb::PlanOutput::Trajectory.into(),
         }
         .encode(b)
         .unwrap()

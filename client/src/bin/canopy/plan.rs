@@ -5,6 +5,7 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context as _};
+use canopy_client::map_client::PlanOutput;
 use canopy_client::render::plan::{render_plan, PlanOverlay};
 use canopy_client::render::{self, RenderOptions};
 use canopy_client::{MapClient, PlanReply, PlanRequest, UnknownSpace};
@@ -42,6 +43,10 @@ pub(crate) struct PlanArgs {
     /// Print the whole reply as JSON instead of the summary.
     #[arg(long)]
     pub(crate) json: bool,
+    /// Ask for the path and the corridor only (no trajectory), and print the corridor's
+    /// boxes.
+    #[arg(long)]
+    pub(crate) corridor_only: bool,
     /// Where to draw the plan (PNG).
     #[arg(long, value_name = "PATH", default_value = "plan.png")]
     pub(crate) out: PathBuf,
@@ -76,6 +81,10 @@ pub(crate) async fn run(
         true => UnknownSpace::Traversable,
     };
     request.deadline = args.deadline_ms.map(Duration::from_millis);
+    request.output = match args.corridor_only {
+        false => PlanOutput::Trajectory,
+        true => PlanOutput::Corridor,
+    };
     let start = Instant::now();
     let reply = client.plan(&request).await?;
     let rpc_time = start.elapsed();
@@ -123,7 +132,7 @@ fn print_plan(out: &mut impl Write, r: &PlanReply, rpc_time: Duration) -> std::i
     let s = &r.stats;
     writeln!(out, "status        {}", r.status)?;
     writeln!(out, "message       {}", r.message)?;
-    if r.is_success() {
+    if r.is_success() && r.output != Some(PlanOutput::Corridor) {
         writeln!(out, "length        {:.2} m", r.length_m)?;
         writeln!(out, "duration      {:.2} s", r.duration_s)?;
         writeln!(
@@ -134,6 +143,20 @@ fn print_plan(out: &mut impl Write, r: &PlanReply, rpc_time: Duration) -> std::i
             r.path_cells.len(),
             r.samples.len()
         )?;
+    }
+    if r.output == Some(PlanOutput::Corridor) {
+        writeln!(
+            out,
+            "corridor      {} boxes (min x y z .. max x y z, m):",
+            r.corridor.len()
+        )?;
+        for (i, (lo, hi)) in r.corridor.iter().enumerate() {
+            writeln!(
+                out,
+                "  {i:>4}  {:.3} {:.3} {:.3} .. {:.3} {:.3} {:.3}",
+                lo[0], lo[1], lo[2], hi[0], hi[1], hi[2]
+            )?;
+        }
     }
     writeln!(
         out,
@@ -182,7 +205,7 @@ mod tests {
         assert_eq!(args.to, vec![3.0, -4.0, 1.0]);
         assert_eq!((args.radius, args.vmax, args.amax), (0.3, 2.0, 2.0));
         assert_eq!((args.cell, args.deadline_ms), (None, None));
-        assert!(!args.json && !args.allow_unknown);
+        assert!(!args.json && !args.allow_unknown && !args.corridor_only);
         assert_eq!(args.out, PathBuf::from("plan.png"));
         let cli = parse(&[
             "plan",
@@ -206,6 +229,7 @@ mod tests {
             "--deadline-ms",
             "50",
             "--json",
+            "--corridor-only",
             "--out",
             "p.png",
         ])
@@ -215,7 +239,7 @@ mod tests {
         };
         assert_eq!((args.radius, args.vmax, args.amax), (0.0, 1.5, 3.0));
         assert_eq!((args.cell, args.deadline_ms), (Some(0.2), Some(50)));
-        assert!(args.json && args.allow_unknown);
+        assert!(args.json && args.allow_unknown && args.corridor_only);
         for bad in [
             &["plan", "--from", "0", "0", "--to", "1", "1", "1"][..],
             &["plan", "--from", "0", "0", "0"],

@@ -9,8 +9,8 @@ use tonic::Status;
 
 use super::{box_m, invalid, pb_vec3, required, vec3, Member};
 use crate::plan::{
-    Aabb, Objective, Plan, PlanFailure, PlanRequest, PlanStats, Sample, Segment, State, Trajectory,
-    UnknownSpace,
+    Aabb, Objective, Plan, PlanFailure, PlanOutput, PlanRequest, PlanStats, Reuse, ReuseOutcome,
+    Sample, Segment, State, Trajectory, UnknownSpace,
 };
 use crate::service::status;
 
@@ -85,6 +85,9 @@ pub(crate) fn plan_request(r: pb::PlanRequest) -> Result<PlanRequest, Status> {
         sample_interval_s,
         // Waited for by the handler.
         min_map_version: _,
+        // Looked up by the handler (its corridor store).
+        previous_plan_id: _,
+        output,
     } = r;
     let start = kinematic_state(start, "start")?;
     let goal = kinematic_state(goal, "goal")?;
@@ -141,6 +144,16 @@ pub(crate) fn plan_request(r: pb::PlanRequest) -> Result<PlanRequest, Status> {
             ))
         }
     };
+    let output = match pb::PlanOutput::try_from(output) {
+        Ok(pb::PlanOutput::Unspecified | pb::PlanOutput::Trajectory) => PlanOutput::Trajectory,
+        Ok(pb::PlanOutput::Corridor) => PlanOutput::Corridor,
+        Err(_) => {
+            return Err(invalid(
+                "output",
+                format_args!("unknown PlanOutput value {output}"),
+            ))
+        }
+    };
     let unknown_space = match allow_unknown {
         false => UnknownSpace::Blocked,
         true => UnknownSpace::Traversable,
@@ -161,6 +174,8 @@ pub(crate) fn plan_request(r: pb::PlanRequest) -> Result<PlanRequest, Status> {
         max_box_m: positive_or_default(max_box_m, "max_box_m")?.unwrap_or(defaults.max_box_m),
         sample_interval_s,
         max_qp_attempts: defaults.max_qp_attempts,
+        output,
+        previous_corridor: None,
     })
 }
 
@@ -186,6 +201,8 @@ pub(crate) fn plan_statistics(s: &PlanStats) -> pb::PlanStatistics {
         path_query_time,
         cells_expanded,
         path_cell_m,
+        path_search: _,
+        reuse_time: _,
         corridor_queries,
         corridor_query_time,
         check_queries,
@@ -243,12 +260,44 @@ fn trajectory_sample(s: &Sample) -> pb::TrajectorySample {
     }
 }
 
-/// The answer to a plan made on map version `map_version`: a success, or a planning
-/// failure as its status and message (with the statistics gathered until then). A request
-/// the engine found invalid is `InvalidArgument` ([`status::plan_status`]).
+fn pb_output(o: PlanOutput) -> pb::PlanOutput {
+    match o {
+        PlanOutput::Trajectory => pb::PlanOutput::Trajectory,
+        PlanOutput::Corridor => pb::PlanOutput::Corridor,
+    }
+}
+
+/// The wire form of what a plan reused.
+pub(crate) fn corridor_reuse(u: &Reuse) -> pb::CorridorReuse {
+    let Reuse {
+        outcome,
+        boxes_reused,
+        boxes_offered,
+        queries,
+    } = *u;
+    let outcome = match outcome {
+        ReuseOutcome::StartOutside => pb::ReuseOutcome::StartOutside,
+        ReuseOutcome::Blocked => pb::ReuseOutcome::Blocked,
+        ReuseOutcome::Partial => pb::ReuseOutcome::Partial,
+        ReuseOutcome::Whole => pb::ReuseOutcome::Whole,
+        ReuseOutcome::Abandoned => pb::ReuseOutcome::Abandoned,
+    };
+    let count = |n: usize| u32::try_from(n).unwrap_or(u32::MAX);
+    pb::CorridorReuse {
+        outcome: outcome.into(),
+        boxes_reused: count(boxes_reused),
+        boxes_offered: count(boxes_offered),
+        queries,
+    }
+}
+
+/// The answer to a plan made on map version `map_version`: a success (with its id), or a
+/// planning failure as its status and message (with the statistics gathered until then).
+/// A request the engine found invalid is `InvalidArgument` ([`status::plan_status`]).
 pub(crate) fn plan_response(
     result: Result<Plan, PlanFailure>,
     map_version: u64,
+    plan_id: u64,
 ) -> Result<pb::PlanResponse, Status> {
     match result {
         Ok(plan) => {
@@ -259,16 +308,29 @@ pub(crate) fn plan_response(
                 samples,
                 length_m,
                 duration_s,
+                output,
+                reuse,
                 stats,
             } = plan;
             let Trajectory { segments } = trajectory;
-            Ok(pb::PlanResponse {
-                status: pb::PlanStatus::Success.into(),
-                message: format!(
+            let message = match output {
+                PlanOutput::Trajectory => format!(
                     "checked trajectory of {} segments through {} corridor boxes: {length_m:.2} m in {duration_s:.2} s",
                     segments.len(),
                     corridor.len()
                 ),
+                PlanOutput::Corridor => format!(
+                    "corridor of {} boxes along {} path cells (no trajectory asked)",
+                    corridor.len(),
+                    path_cells.len()
+                ),
+            };
+            Ok(pb::PlanResponse {
+                status: pb::PlanStatus::Success.into(),
+                message,
+                plan_id: Some(plan_id),
+                reuse: reuse.as_ref().map(corridor_reuse),
+                output: pb_output(output).into(),
                 path_cells: path_cells.iter().map(pb_box).collect(),
                 corridor: corridor.iter().map(pb_box).collect(),
                 segments: segments.into_iter().map(bezier_segment).collect(),
@@ -290,6 +352,9 @@ pub(crate) fn plan_response(
             duration_s: 0.0,
             map_version,
             stats: Some(plan_statistics(&stats)),
+            plan_id: None,
+            reuse: None,
+            output: pb::PlanOutput::Unspecified.into(),
         }),
     }
 }
@@ -403,6 +468,7 @@ mod tests {
         let r = plan_response(
             Err(failure(crate::plan::PlanError::NoPath { expanded: 9 })),
             3,
+            1,
         )
         .unwrap_or_else(|e| panic!("{e}"));
         assert_eq!(r.status, pb::PlanStatus::NoPath as i32);
@@ -417,6 +483,7 @@ mod tests {
                 reason: "must be finite".into(),
             })),
             3,
+            1,
         )
         .err()
         .map(|s| (s.code(), s.message().to_owned()));
