@@ -17,6 +17,8 @@
 //!    robot's 0.3 m plus half a 0.2 m search cell, what the planner needs at its ends), are
 //!    planned with the same defaults.
 //!
+//! 3. **Replanning** on the Ouster recording as it streams in (see `replanning`).
+//!
 //! Reported: success, median and p95 of the total and of each phase, the mean cost of a
 //! box query inside A* and inside inflation, query counts, trajectory lengths and
 //! durations. Raw results with a note on the machine go to `benches/results/plan.md`.
@@ -155,6 +157,165 @@ impl Tally {
     }
 }
 
+fn quantile(v: &[f64], q: f64) -> f64 {
+    let mut v = v.to_vec();
+    v.sort_by(f64::total_cmp);
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v[((v.len() as f64 * q).ceil() as usize).clamp(1, v.len()) - 1]
+}
+
+/// 3. Replanning: the Ouster recording's scans, four frames each, inserted one frame per
+/// 100 ms of simulated time (the first scan before, then the rest and two whole replays);
+/// after each frame the robot replans toward a fixed goal from the state on its last
+/// trajectory at that time, once with its last corridor (`previous_corridor`) and once
+/// from scratch, on the same map and state. The e2e test `replan.rs` does the same over
+/// gRPC with the frames streaming in concurrently.
+fn replanning(out: &mut String) {
+    const PARTS: usize = 4;
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/ouster_os1_128");
+    let scans: Vec<Frame> = recording::open(&dir)
+        .expect("open recording")
+        .collect::<Result<_, _>>()
+        .expect("read recording");
+    let mut frames = Vec::new();
+    for s in &scans {
+        let n = s.points_sensor.len().div_ceil(PARTS);
+        for chunk in s.points_sensor.chunks(n) {
+            frames.push(Scan::sensor(
+                chunk.to_vec(),
+                s.pose.translation_m,
+                s.pose.rotation_wxyz,
+            ));
+        }
+    }
+    let mut map = OccupancyMap::new(0.1).expect("map");
+    for f in &frames[..PARTS] {
+        map.insert_scan(f, InsertMode::fastest()).expect("insert");
+    }
+    let o = scans[0].origin_world().map(f64::from);
+    let region = Aabb::new(
+        [o[0] - 20.0, o[1] - 20.0, o[2] - 1.5],
+        [o[0] + 20.0, o[1] + 20.0, o[2] + 1.5],
+    );
+    let points = free_points(&map, &region, 0.4, 200, 3);
+    let mut pair = None;
+    'find: for s in &points {
+        for g in &points {
+            let d = (0..3).map(|k| (s[k] - g[k]).powi(2)).sum::<f64>().sqrt();
+            if (10.0..=20.0).contains(&d) && plan(&map, &PlanRequest::new(*s, *g)).is_ok() {
+                pair = Some((*s, *g));
+                break 'find;
+            }
+        }
+    }
+    let Some((start, goal)) = pair else {
+        let _ = writeln!(out, "\n### Replanning\n\nno plannable start/goal pair");
+        return;
+    };
+    let mut replay: Vec<&Scan> = frames[PARTS..].iter().collect();
+    for _ in 0..2 {
+        replay.extend(frames.iter());
+    }
+    let mut req = PlanRequest::new(start, goal);
+    req.deadline = Some(Duration::from_millis(100));
+    let mut last: Option<(canopy_server::plan::Plan, f64)> = None;
+    let (mut with, mut scratch) = (Vec::new(), Vec::new());
+    let mut outcomes: Vec<String> = Vec::new();
+    let mut failures = 0;
+    for (step, frame) in replay.iter().enumerate() {
+        map.insert_scan(frame, InsertMode::fastest())
+            .expect("insert");
+        let now = 0.1 * (step + 1) as f64;
+        if let Some((p, at)) = &last {
+            let t = (now - at).min(p.duration_s);
+            if let Some(s) = p.trajectory.eval(t) {
+                let within = |v: [f64; 3], l: f64| {
+                    let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+                    if n > l {
+                        v.map(|c| c * l / n)
+                    } else {
+                        v
+                    }
+                };
+                req.start.position_m = s.position_m;
+                req.start.velocity_mps = within(s.velocity_mps, req.v_max_mps);
+                req.start.acceleration_mps2 = within(s.acceleration_mps2, req.a_max_mps2);
+            }
+            let mut c = p.corridor.clone();
+            c.dedup();
+            req.previous_corridor = Some(c);
+        }
+        let scratch_req = PlanRequest {
+            previous_corridor: None,
+            ..req.clone()
+        };
+        match plan(&map, &scratch_req) {
+            Ok(p) => scratch.push(p.stats),
+            Err(f) => scratch.push(*f.stats),
+        }
+        match plan(&map, &req) {
+            Ok(p) => {
+                with.push(p.stats);
+                if let Some(u) = p.reuse {
+                    outcomes.push(format!("{:?}", u.outcome));
+                }
+                last = Some((p, now));
+            }
+            Err(f) => {
+                failures += 1;
+                with.push(*f.stats);
+            }
+        }
+    }
+    let reused = outcomes
+        .iter()
+        .filter(|o| *o == "Whole" || *o == "Partial")
+        .count();
+    let whole = outcomes.iter().filter(|o| *o == "Whole").count();
+    let _ = writeln!(
+        out,
+        "\n### Replanning: ouster_os1_128, a frame (a quarter scan) inserted every 100 ms, \
+         a replan after each\n\n{} replans toward a goal {:.1} m away, {failures} failed; \
+         corridor reused in {reused} of {} (whole {whole})\n",
+        replay.len(),
+        (0..3)
+            .map(|k| (start[k] - goal[k]).powi(2))
+            .sum::<f64>()
+            .sqrt(),
+        outcomes.len()
+    );
+    let _ = writeln!(
+        out,
+        "| figure | with the last corridor: p50 | p99 | from scratch: p50 | p99 |\n\
+         |---|---:|---:|---:|---:|"
+    );
+    let rows: [(&str, &dyn Fn(&PlanStats) -> f64); 7] = [
+        ("total, ms", &|s| ms(s.total_time)),
+        ("path (A*), ms", &|s| ms(s.path_time)),
+        ("corridor, ms", &|s| ms(s.corridor_time)),
+        ("QP, ms", &|s| ms(s.qp_time)),
+        ("check, ms", &|s| ms(s.check_time)),
+        ("A* cells expanded", &|s| s.cells_expanded as f64),
+        ("path + corridor box queries", &|s| {
+            (s.path_queries + s.corridor_queries) as f64
+        }),
+    ];
+    for (name, f) in rows {
+        let a: Vec<f64> = with.iter().map(f).collect();
+        let b: Vec<f64> = scratch.iter().map(f).collect();
+        let _ = writeln!(
+            out,
+            "| {name} | {:.2} | {:.2} | {:.2} | {:.2} |",
+            quantile(&a, 0.5),
+            quantile(&a, 0.99),
+            quantile(&b, 0.5),
+            quantile(&b, 0.99)
+        );
+    }
+}
+
 fn arg(name: &str, default: usize) -> usize {
     let args: Vec<String> = std::env::args().collect();
     args.iter()
@@ -230,6 +391,7 @@ fn main() {
         ),
         &mut out,
     );
+    replanning(&mut out);
     print!("{out}");
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("benches/results/plan.md");
     if let Err(e) = std::fs::write(&path, &out) {

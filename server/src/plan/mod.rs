@@ -109,6 +109,31 @@
 //! `CheckFailed`, never a success: the QP's constraints imply the check, so a failure is a
 //! bug guard.
 //!
+//! # Replanning
+//!
+//! A robot replanning in flight passes its current state as the start, a deadline as its
+//! time budget, and the corridor of its last plan as `previous_corridor` (the service keeps
+//! the corridors of its last plans by id: `previous_plan_id`). From the last box whose
+//! centre region holds the start, the boxes are asked again, in order, with box queries;
+//! the free ones up to the first that is not (and up to the one whose centre region holds
+//! the goal) are kept ([`Reuse`], `reuse.rs`):
+//! - **whole**: the kept boxes reach the goal: no path search, no inflation, only the
+//!   trajectory and the check;
+//! - **partial**: the path search and the corridor start from a point inside the last kept
+//!   box (nearest the goal, a cell inside its centre region's walls where it is wide
+//!   enough), and the new boxes follow the kept ones; bridged boxes are dropped again;
+//! - **from scratch** when the start lies in no box, the box holding it is no longer free,
+//!   or no path goes on from the kept boxes.
+//!
+//! Kept boxes are free in the current map, chain as when they were grown, and the start is
+//! in the first: everything the trajectory and the check need. The check runs as always.
+//!
+//! # Corridor output
+//!
+//! With [`PlanOutput::Corridor`] the plan stops after the corridor: path cells and boxes
+//! (free by their box queries, chained as above), no QP and no check, an empty trajectory.
+//! For clients that fit their own trajectory.
+//!
 //! # Outcomes
 //!
 //! [`plan`] returns a [`Plan`] (path cells, corridor boxes, the trajectory, samples and

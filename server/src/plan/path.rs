@@ -240,6 +240,8 @@ pub(crate) fn find(spec: &PathSpec, probe: &mut Probe<'_>) -> Result<FoundPath, 
     };
     let goal = spec.goal_cell;
     let fine_search = |space: &mut Space<'_, '_>,
+                       from: Cell,
+                       to: Cell,
                        tube: &FxHashSet<Cell>,
                        touched: &mut FxHashSet<Cell>,
                        before: usize| {
@@ -255,7 +257,7 @@ pub(crate) fn find(spec: &PathSpec, probe: &mut Probe<'_>) -> Result<FoundPath, 
                 Pass::Blocked
             }
         };
-        astar::search([0; 3], goal, &limits(before, Moves::Swept), &mut ask)
+        astar::search(from, to, &limits(before, Moves::Swept), &mut ask)
     };
     if !spec.hierarchical {
         let mut ask = |f: Cell| {
@@ -307,33 +309,75 @@ pub(crate) fn find(spec: &PathSpec, probe: &mut Probe<'_>) -> Result<FoundPath, 
             });
         }
 
-        // 3. Refined in the tube around it.
-        let mut tube = FxHashSet::default();
-        for c in &cp.cells {
-            for dz in -1..=1 {
-                for dy in -1..=1 {
-                    for dx in -1..=1 {
-                        tube.insert([c[0] + dx, c[1] + dy, c[2] + dz]);
+        // 3. Refined where it is not safe: each run of moves that are not strict is searched
+        // on the fine grid, in a tube around the run, between the fine cells at its ends;
+        // strict moves become three fine steps each.
+        let cells = &cp.cells;
+        let n = cells.len();
+        let strict: Vec<bool> = (0..n.saturating_sub(1))
+            .map(|i| space.strict(&cells[i..i + 2]))
+            .collect();
+        let centre = |c: Cell| c.map(|v| v * COARSE_FACTOR);
+        let mut path: Vec<Cell> = vec![[0; 3]];
+        let mut stuck = None;
+        let mut i = 0;
+        while i + 1 < n || (n == 1 && path.len() == 1 && path[0] != goal) {
+            if i + 1 < n && strict[i] {
+                let (a, b) = (centre(cells[i]), centre(cells[i + 1]));
+                let d: Cell = std::array::from_fn(|k| (b[k] - a[k]) / COARSE_FACTOR);
+                for step in 1..=COARSE_FACTOR {
+                    path.push(std::array::from_fn(|k| a[k] + step * d[k]));
+                }
+                i += 1;
+                continue;
+            }
+            let mut j = i + 1;
+            while j + 1 < n && !strict[j] {
+                j += 1;
+            }
+            let j = j.min(n - 1);
+            let to = if j == n - 1 { goal } else { centre(cells[j]) };
+            let from = path[path.len() - 1];
+            let mut tube = FxHashSet::default();
+            for c in &cells[i..=j] {
+                for dz in -1..=1 {
+                    for dy in -1..=1 {
+                        for dx in -1..=1 {
+                            tube.insert([c[0] + dx, c[1] + dy, c[2] + dz]);
+                        }
                     }
                 }
             }
-        }
-        let mut touched: FxHashSet<Cell> = FxHashSet::default();
-        match fine_search(&mut space, &tube, &mut touched, expanded) {
-            Ok(p) => {
-                return Ok(FoundPath {
-                    grid: fine,
-                    cells: p.cells,
-                    expanded: expanded + p.expanded,
-                    found: PathSearch::Tube,
-                })
+            let mut touched: FxHashSet<Cell> = FxHashSet::default();
+            match fine_search(&mut space, from, to, &tube, &mut touched, expanded) {
+                Ok(p) => {
+                    expanded += p.expanded;
+                    path.extend_from_slice(&p.cells[1..]);
+                }
+                Err(SearchFailure::Exhausted { expanded: m }) => {
+                    expanded += m;
+                    let k = (i..=j).find(|&k| !touched.contains(&cells[k])).unwrap_or(j);
+                    stuck = Some((k, touched));
+                    break;
+                }
+                Err(f) => return Err(fail(f, expanded)),
             }
-            Err(SearchFailure::Exhausted { expanded: n }) => expanded += n,
-            Err(f) => return Err(fail(f, expanded)),
+            i = j;
         }
-        // The fine search stopped before the first coarse path cell it never reached.
-        let Some(i) = cp.cells.iter().position(|c| !touched.contains(c)) else {
-            break;
+        let Some((i, touched)) = stuck else {
+            // The goal's fine cell, in steps inside the goal's coarse cell (free, when the
+            // last move was strict; a searched run ends at the goal itself).
+            let mut cur = path[path.len() - 1];
+            while cur != goal {
+                cur = std::array::from_fn(|k| cur[k] + (goal[k] - cur[k]).signum());
+                path.push(cur);
+            }
+            return Ok(FoundPath {
+                grid: fine,
+                cells: path,
+                expanded,
+                found: PathSearch::Tube,
+            });
         };
         // Every mixed or weak cell near there that the fine search did not reach.
         let (first, last) = (cp.cells[0], coarse_goal);

@@ -10,6 +10,7 @@ mod limits;
 mod metrics;
 mod parity;
 mod planner;
+mod replan;
 mod replication;
 mod security;
 mod service;
