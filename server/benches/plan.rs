@@ -291,7 +291,7 @@ fn replanning(out: &mut String) {
         "| figure | with the last corridor: p50 | p99 | from scratch: p50 | p99 |\n\
          |---|---:|---:|---:|---:|"
     );
-    let rows: [(&str, &dyn Fn(&PlanStats) -> f64); 7] = [
+    let rows: [(&str, &dyn Fn(&PlanStats) -> f64); 9] = [
         ("total, ms", &|s| ms(s.total_time)),
         ("path (A*), ms", &|s| ms(s.path_time)),
         ("corridor, ms", &|s| ms(s.corridor_time)),
@@ -301,6 +301,8 @@ fn replanning(out: &mut String) {
         ("path + corridor box queries", &|s| {
             (s.path_queries + s.corridor_queries) as f64
         }),
+        ("QP solves", &|s| f64::from(s.qp_solves)),
+        ("QP time scale", &|s| s.time_scale),
     ];
     for (name, f) in rows {
         let a: Vec<f64> = with.iter().map(f).collect();

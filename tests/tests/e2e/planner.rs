@@ -6,6 +6,7 @@
 
 use std::time::{Duration, Instant};
 
+use canopy_client::map_client::{PlanOutput, ReuseOutcome};
 use canopy_client::recording::{Frame, Pose};
 use canopy_client::render::plan::{render_plan, PlanOverlay};
 use canopy_client::render::{self, RenderOptions};
@@ -60,7 +61,12 @@ async fn assert_valid_plan(client: &MapClient, req: &PlanRequest, p: &PlanReply,
     let segs = &p.segments;
     assert!(!segs.is_empty(), "{what}: no segments");
     assert_eq!(segs.len(), p.corridor.len(), "{what}: one box per segment");
-    assert!(!p.path_cells.is_empty(), "{what}: no path cells");
+    // A corridor reused whole needs no path search.
+    let searched = p.reuse.is_none_or(|u| u.outcome != ReuseOutcome::Whole);
+    assert!(
+        !searched || !p.path_cells.is_empty(),
+        "{what}: no path cells"
+    );
 
     // Control points inside their boxes shrunk by the radius (the convex hull property then
     // keeps the curve inside); the corridor boxes are free in the server's map.
@@ -196,7 +202,8 @@ async fn assert_valid_plan(client: &MapClient, req: &PlanRequest, p: &PlanReply,
         );
     }
     let stats = &p.stats;
-    assert!(stats.path_queries > 0 && stats.corridor_queries > 0 && stats.check_queries > 0);
+    assert!(!searched || (stats.path_queries > 0 && stats.corridor_queries > 0));
+    assert!(stats.check_queries > 0, "{what}: {stats:?}");
     assert!(
         stats.qp_solves >= 1 && stats.time_scale >= 1.0,
         "{what}: {stats:?}"
@@ -544,6 +551,66 @@ async fn a_plan_with_a_deadline_answers_in_time() {
             other => panic!("{other}: {}", reply.message),
         }
         assert!(started.elapsed() < Duration::from_secs(5));
+        server.stop().await;
+    })
+    .await;
+}
+
+/// Corridor-only output: path and free boxes, no trajectory; a replan naming that plan
+/// reuses its corridor; an id the server never gave is `UnknownPlan`, planned from scratch.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn corridor_only_plans_and_replans_by_id() {
+    bounded(async {
+        let world = walls_with_doors(1, RES, 2).unwrap();
+        let (server, client) = serve_world(&world).await;
+        let mut req = PlanRequest::new(world.start_m, world.goal_m);
+        req.output = PlanOutput::Corridor;
+        let reply = client.plan(&req).await.unwrap();
+        assert_eq!(reply.status, PlanStatus::Success, "{}", reply.message);
+        assert_eq!(reply.output, Some(PlanOutput::Corridor));
+        assert!(reply.segments.is_empty() && reply.samples.is_empty());
+        assert!(!reply.corridor.is_empty() && !reply.path_cells.is_empty());
+        assert_eq!((reply.stats.qp_solves, reply.stats.check_queries), (0, 0));
+        let states = client.query_boxes(&reply.corridor).await.unwrap();
+        assert!(states.iter().all(|s| *s == Occupancy::Free), "{states:?}");
+        // The robot fits at both ends of the chain, and consecutive boxes' centre regions
+        // overlap.
+        let r = req.robot_radius_m;
+        assert!(inside(world.start_m, &reply.corridor[0], r));
+        assert!(inside(
+            world.goal_m,
+            &reply.corridor[reply.corridor.len() - 1],
+            r
+        ));
+        for w in reply.corridor.windows(2) {
+            assert!(
+                (0..3).all(|i| w[0].0[i].max(w[1].0[i]) + r <= w[0].1[i].min(w[1].1[i]) - r),
+                "{w:?}"
+            );
+        }
+        assert!(reply.to_json()["output"] == "CORRIDOR");
+
+        // Replanning from the same start with that plan's id: the corridor is reused whole
+        // (the map has not changed), and the trajectory is valid.
+        let mut again = PlanRequest::new(world.start_m, world.goal_m);
+        again.previous_plan_id = reply.plan_id;
+        let replan = client.plan(&again).await.unwrap();
+        assert_valid_plan(&client, &again, &replan, "replan").await;
+        let reuse = replan.reuse.expect("a replan says what it reused");
+        assert_eq!(reuse.outcome, ReuseOutcome::Whole, "{reuse:?}");
+        assert_eq!(reuse.boxes_reused as usize, reply.corridor.len());
+        assert_eq!(replan.stats.cells_expanded, 0, "no path search");
+        assert_ne!(replan.plan_id, reply.plan_id);
+
+        // An id never given.
+        again.previous_plan_id = Some(u64::MAX);
+        let fresh = client.plan(&again).await.unwrap();
+        assert_valid_plan(&client, &again, &fresh, "unknown id").await;
+        assert_eq!(
+            fresh.reuse.map(|u| u.outcome),
+            Some(ReuseOutcome::UnknownPlan)
+        );
+        assert!(fresh.stats.cells_expanded > 0);
         server.stop().await;
     })
     .await;
