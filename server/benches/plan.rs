@@ -157,6 +157,9 @@ impl Tally {
     }
 }
 
+/// A row of a table: its name and the figure of one plan's statistics.
+type Figure<'a> = (&'a str, &'a dyn Fn(&PlanStats) -> f64);
+
 fn quantile(v: &[f64], q: f64) -> f64 {
     let mut v = v.to_vec();
     v.sort_by(f64::total_cmp);
@@ -166,7 +169,7 @@ fn quantile(v: &[f64], q: f64) -> f64 {
     v[((v.len() as f64 * q).ceil() as usize).clamp(1, v.len()) - 1]
 }
 
-/// 3. Replanning: the Ouster recording's scans, four frames each, inserted one frame per
+/// The third scenario, replanning: the Ouster recording's scans, four frames each, inserted one frame per
 /// 100 ms of simulated time (the first scan before, then the rest and two whole replays);
 /// after each frame the robot replans toward a fixed goal from the state on its last
 /// trajectory at that time, once with its last corridor (`previous_corridor`) and once
@@ -291,7 +294,7 @@ fn replanning(out: &mut String) {
         "| figure | with the last corridor: p50 | p99 | from scratch: p50 | p99 |\n\
          |---|---:|---:|---:|---:|"
     );
-    let rows: [(&str, &dyn Fn(&PlanStats) -> f64); 9] = [
+    let rows: [Figure<'_>; 9] = [
         ("total, ms", &|s| ms(s.total_time)),
         ("path (A*), ms", &|s| ms(s.path_time)),
         ("corridor, ms", &|s| ms(s.corridor_time)),

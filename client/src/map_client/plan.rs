@@ -585,7 +585,8 @@ pub struct PlanReply {
     pub stats: PlanStatistics,
     /// The id to pass as [`PlanRequest::previous_plan_id`] when replanning (success only).
     pub plan_id: Option<u64>,
-    /// What was reused of the previous plan; `None` when the request named none.
+    /// What was reused of the previous plan; `None` when the request named none, and on a
+    /// failure (except [`ReuseOutcome::UnknownPlan`], which is said either way).
     pub reuse: Option<CorridorReuse>,
     /// What was computed (success only): with [`PlanOutput::Corridor`] the segments and
     /// samples are empty.

@@ -240,12 +240,12 @@ async fn replanning_at_10_hz_while_the_ouster_recording_streams_in() {
             let reply = planner.plan(&req).await.unwrap();
             latencies.push(sent_at.elapsed().as_secs_f64() * 1e3);
             *statuses.entry(reply.status.to_string()).or_default() += 1;
-            assert_eq!(
-                reply.reuse.is_some(),
-                req.previous_plan_id.is_some(),
-                "a replan says what it reused"
-            );
             if reply.is_success() {
+                assert_eq!(
+                    reply.reuse.is_some(),
+                    req.previous_plan_id.is_some(),
+                    "a replan says what it reused"
+                );
                 assert!(reply.plan_id.is_some(), "a success has an id");
                 plans.push((req.clone(), reply.clone()));
                 last = Some((reply, sent_at));
