@@ -169,11 +169,11 @@ fn quantile(v: &[f64], q: f64) -> f64 {
     v[((v.len() as f64 * q).ceil() as usize).clamp(1, v.len()) - 1]
 }
 
-/// The third scenario, replanning: the Ouster recording's scans, four frames each, inserted one frame per
-/// 100 ms of simulated time (the first scan before, then the rest and two whole replays);
-/// after each frame the robot replans toward a fixed goal from the state on its last
-/// trajectory at that time, once with its last corridor (`previous_corridor`) and once
-/// from scratch, on the same map and state. The e2e test `replan.rs` does the same over
+/// The third scenario, replanning: the Ouster recording's scans, four frames each, inserted
+/// one frame per 100 ms of simulated time (the first scan before, then the rest and two
+/// whole replays); after each frame the robot replans toward a fixed goal from the state on
+/// its last trajectory at that time, once with its last corridor (`previous_corridor`) and
+/// once from scratch, on the same map and state. The e2e test `replan.rs` does the same over
 /// gRPC with the frames streaming in concurrently.
 fn replanning(out: &mut String) {
     const PARTS: usize = 4;
