@@ -14,6 +14,7 @@ mod octomap_services;
 mod parity;
 mod planner;
 mod python;
+mod replan;
 mod replication;
 mod security;
 mod service;
