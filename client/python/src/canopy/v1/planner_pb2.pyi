@@ -14,6 +14,22 @@ class Objective(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     OBJECTIVE_MINIMUM_JERK: _ClassVar[Objective]
     OBJECTIVE_MINIMUM_SNAP: _ClassVar[Objective]
 
+class PlanOutput(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    PLAN_OUTPUT_UNSPECIFIED: _ClassVar[PlanOutput]
+    PLAN_OUTPUT_TRAJECTORY: _ClassVar[PlanOutput]
+    PLAN_OUTPUT_CORRIDOR: _ClassVar[PlanOutput]
+
+class ReuseOutcome(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    REUSE_OUTCOME_UNSPECIFIED: _ClassVar[ReuseOutcome]
+    REUSE_OUTCOME_UNKNOWN_PLAN: _ClassVar[ReuseOutcome]
+    REUSE_OUTCOME_START_OUTSIDE: _ClassVar[ReuseOutcome]
+    REUSE_OUTCOME_BLOCKED: _ClassVar[ReuseOutcome]
+    REUSE_OUTCOME_PARTIAL: _ClassVar[ReuseOutcome]
+    REUSE_OUTCOME_WHOLE: _ClassVar[ReuseOutcome]
+    REUSE_OUTCOME_ABANDONED: _ClassVar[ReuseOutcome]
+
 class PlanStatus(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     __slots__ = ()
     PLAN_STATUS_UNSPECIFIED: _ClassVar[PlanStatus]
@@ -28,6 +44,16 @@ class PlanStatus(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
 OBJECTIVE_UNSPECIFIED: Objective
 OBJECTIVE_MINIMUM_JERK: Objective
 OBJECTIVE_MINIMUM_SNAP: Objective
+PLAN_OUTPUT_UNSPECIFIED: PlanOutput
+PLAN_OUTPUT_TRAJECTORY: PlanOutput
+PLAN_OUTPUT_CORRIDOR: PlanOutput
+REUSE_OUTCOME_UNSPECIFIED: ReuseOutcome
+REUSE_OUTCOME_UNKNOWN_PLAN: ReuseOutcome
+REUSE_OUTCOME_START_OUTSIDE: ReuseOutcome
+REUSE_OUTCOME_BLOCKED: ReuseOutcome
+REUSE_OUTCOME_PARTIAL: ReuseOutcome
+REUSE_OUTCOME_WHOLE: ReuseOutcome
+REUSE_OUTCOME_ABANDONED: ReuseOutcome
 PLAN_STATUS_UNSPECIFIED: PlanStatus
 PLAN_STATUS_SUCCESS: PlanStatus
 PLAN_STATUS_START_BLOCKED: PlanStatus
@@ -49,7 +75,7 @@ class KinematicState(_message.Message):
     def __init__(self, position_m: _Optional[_Union[_map_pb2.Vec3, _Mapping]] = ..., velocity_mps: _Optional[_Union[_map_pb2.Vec3, _Mapping]] = ..., acceleration_mps2: _Optional[_Union[_map_pb2.Vec3, _Mapping]] = ...) -> None: ...
 
 class PlanRequest(_message.Message):
-    __slots__ = ("start", "goal", "robot_radius_m", "v_max_mps", "a_max_mps2", "cell_size_m", "allow_unknown", "bounds_world", "node_budget", "deadline_ms", "degree", "objective", "max_box_m", "sample_interval_s", "min_map_version")
+    __slots__ = ("start", "goal", "robot_radius_m", "v_max_mps", "a_max_mps2", "cell_size_m", "allow_unknown", "bounds_world", "node_budget", "deadline_ms", "degree", "objective", "max_box_m", "sample_interval_s", "min_map_version", "previous_plan_id", "output")
     START_FIELD_NUMBER: _ClassVar[int]
     GOAL_FIELD_NUMBER: _ClassVar[int]
     ROBOT_RADIUS_M_FIELD_NUMBER: _ClassVar[int]
@@ -65,6 +91,8 @@ class PlanRequest(_message.Message):
     MAX_BOX_M_FIELD_NUMBER: _ClassVar[int]
     SAMPLE_INTERVAL_S_FIELD_NUMBER: _ClassVar[int]
     MIN_MAP_VERSION_FIELD_NUMBER: _ClassVar[int]
+    PREVIOUS_PLAN_ID_FIELD_NUMBER: _ClassVar[int]
+    OUTPUT_FIELD_NUMBER: _ClassVar[int]
     start: KinematicState
     goal: KinematicState
     robot_radius_m: float
@@ -80,7 +108,21 @@ class PlanRequest(_message.Message):
     max_box_m: float
     sample_interval_s: float
     min_map_version: int
-    def __init__(self, start: _Optional[_Union[KinematicState, _Mapping]] = ..., goal: _Optional[_Union[KinematicState, _Mapping]] = ..., robot_radius_m: _Optional[float] = ..., v_max_mps: _Optional[float] = ..., a_max_mps2: _Optional[float] = ..., cell_size_m: _Optional[float] = ..., allow_unknown: _Optional[bool] = ..., bounds_world: _Optional[_Union[_map_pb2.Box, _Mapping]] = ..., node_budget: _Optional[int] = ..., deadline_ms: _Optional[int] = ..., degree: _Optional[int] = ..., objective: _Optional[_Union[Objective, str]] = ..., max_box_m: _Optional[float] = ..., sample_interval_s: _Optional[float] = ..., min_map_version: _Optional[int] = ...) -> None: ...
+    previous_plan_id: int
+    output: PlanOutput
+    def __init__(self, start: _Optional[_Union[KinematicState, _Mapping]] = ..., goal: _Optional[_Union[KinematicState, _Mapping]] = ..., robot_radius_m: _Optional[float] = ..., v_max_mps: _Optional[float] = ..., a_max_mps2: _Optional[float] = ..., cell_size_m: _Optional[float] = ..., allow_unknown: _Optional[bool] = ..., bounds_world: _Optional[_Union[_map_pb2.Box, _Mapping]] = ..., node_budget: _Optional[int] = ..., deadline_ms: _Optional[int] = ..., degree: _Optional[int] = ..., objective: _Optional[_Union[Objective, str]] = ..., max_box_m: _Optional[float] = ..., sample_interval_s: _Optional[float] = ..., min_map_version: _Optional[int] = ..., previous_plan_id: _Optional[int] = ..., output: _Optional[_Union[PlanOutput, str]] = ...) -> None: ...
+
+class CorridorReuse(_message.Message):
+    __slots__ = ("outcome", "boxes_reused", "boxes_offered", "queries")
+    OUTCOME_FIELD_NUMBER: _ClassVar[int]
+    BOXES_REUSED_FIELD_NUMBER: _ClassVar[int]
+    BOXES_OFFERED_FIELD_NUMBER: _ClassVar[int]
+    QUERIES_FIELD_NUMBER: _ClassVar[int]
+    outcome: ReuseOutcome
+    boxes_reused: int
+    boxes_offered: int
+    queries: int
+    def __init__(self, outcome: _Optional[_Union[ReuseOutcome, str]] = ..., boxes_reused: _Optional[int] = ..., boxes_offered: _Optional[int] = ..., queries: _Optional[int] = ...) -> None: ...
 
 class BezierSegment(_message.Message):
     __slots__ = ("duration_s", "control_points_m")
@@ -139,7 +181,7 @@ class PlanStatistics(_message.Message):
     def __init__(self, path_queries: _Optional[int] = ..., corridor_queries: _Optional[int] = ..., check_queries: _Optional[int] = ..., cells_expanded: _Optional[int] = ..., qp_solves: _Optional[int] = ..., time_scale: _Optional[float] = ..., path_time_s: _Optional[float] = ..., corridor_time_s: _Optional[float] = ..., qp_time_s: _Optional[float] = ..., check_time_s: _Optional[float] = ..., total_time_s: _Optional[float] = ..., path_query_time_s: _Optional[float] = ..., corridor_query_time_s: _Optional[float] = ..., mean_path_query_ns: _Optional[float] = ..., mean_corridor_query_ns: _Optional[float] = ..., path_cell_m: _Optional[float] = ...) -> None: ...
 
 class PlanResponse(_message.Message):
-    __slots__ = ("status", "message", "path_cells", "corridor", "segments", "samples", "length_m", "duration_s", "map_version", "stats")
+    __slots__ = ("status", "message", "path_cells", "corridor", "segments", "samples", "length_m", "duration_s", "map_version", "stats", "plan_id", "reuse", "output")
     STATUS_FIELD_NUMBER: _ClassVar[int]
     MESSAGE_FIELD_NUMBER: _ClassVar[int]
     PATH_CELLS_FIELD_NUMBER: _ClassVar[int]
@@ -150,6 +192,9 @@ class PlanResponse(_message.Message):
     DURATION_S_FIELD_NUMBER: _ClassVar[int]
     MAP_VERSION_FIELD_NUMBER: _ClassVar[int]
     STATS_FIELD_NUMBER: _ClassVar[int]
+    PLAN_ID_FIELD_NUMBER: _ClassVar[int]
+    REUSE_FIELD_NUMBER: _ClassVar[int]
+    OUTPUT_FIELD_NUMBER: _ClassVar[int]
     status: PlanStatus
     message: str
     path_cells: _containers.RepeatedCompositeFieldContainer[_map_pb2.Box]
@@ -160,4 +205,7 @@ class PlanResponse(_message.Message):
     duration_s: float
     map_version: int
     stats: PlanStatistics
-    def __init__(self, status: _Optional[_Union[PlanStatus, str]] = ..., message: _Optional[str] = ..., path_cells: _Optional[_Iterable[_Union[_map_pb2.Box, _Mapping]]] = ..., corridor: _Optional[_Iterable[_Union[_map_pb2.Box, _Mapping]]] = ..., segments: _Optional[_Iterable[_Union[BezierSegment, _Mapping]]] = ..., samples: _Optional[_Iterable[_Union[TrajectorySample, _Mapping]]] = ..., length_m: _Optional[float] = ..., duration_s: _Optional[float] = ..., map_version: _Optional[int] = ..., stats: _Optional[_Union[PlanStatistics, _Mapping]] = ...) -> None: ...
+    plan_id: int
+    reuse: CorridorReuse
+    output: PlanOutput
+    def __init__(self, status: _Optional[_Union[PlanStatus, str]] = ..., message: _Optional[str] = ..., path_cells: _Optional[_Iterable[_Union[_map_pb2.Box, _Mapping]]] = ..., corridor: _Optional[_Iterable[_Union[_map_pb2.Box, _Mapping]]] = ..., segments: _Optional[_Iterable[_Union[BezierSegment, _Mapping]]] = ..., samples: _Optional[_Iterable[_Union[TrajectorySample, _Mapping]]] = ..., length_m: _Optional[float] = ..., duration_s: _Optional[float] = ..., map_version: _Optional[int] = ..., stats: _Optional[_Union[PlanStatistics, _Mapping]] = ..., plan_id: _Optional[int] = ..., reuse: _Optional[_Union[CorridorReuse, _Mapping]] = ..., output: _Optional[_Union[PlanOutput, str]] = ...) -> None: ...
