@@ -13,6 +13,8 @@ pub(crate) struct LoadArgs {
     /// The recording the writers replay (cycled).
     #[arg(value_name = "RECORDING")]
     pub(crate) recording: PathBuf,
+    #[command(flatten)]
+    pub(crate) bag: crate::ingest::BagArgs,
     /// Concurrent writers, each its own sensor and stream.
     #[arg(long, value_name = "N", default_value_t = 1)]
     pub(crate) writers: usize,
@@ -42,6 +44,7 @@ pub(crate) async fn run(
     options.readers = args.readers;
     options.duration = Duration::from_secs_f64(args.duration);
     options.boxes_per_batch = args.boxes;
+    options.bag = args.bag.options();
     options.connect = connect;
     let report = load::run(server, &options).await?;
     println!("{report}");

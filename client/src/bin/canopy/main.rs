@@ -263,4 +263,26 @@ mod tests {
         let e = format!("{:#}", runtime.block_on(run(cli)).expect_err("two servers"));
         assert!(e.contains("--server takes one URL (got 2)"), "{e}");
     }
+
+    #[test]
+    fn load_takes_the_bag_flags() {
+        let cli = parse(&[
+            "load",
+            "bag_mcap",
+            "--points-topic",
+            "/points",
+            "--fixed-frame",
+            "odom",
+            "--odom-topic",
+            "/odom",
+        ])
+        .expect("parses");
+        let Command::Load(args) = cli.command else {
+            panic!("not load");
+        };
+        let o = args.bag.options();
+        assert_eq!(o.points_topic.as_deref(), Some("/points"));
+        assert_eq!(o.fixed_frame.as_deref(), Some("odom"));
+        assert_eq!(o.odom_topic.as_deref(), Some("/odom"));
+    }
 }
