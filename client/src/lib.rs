@@ -58,9 +58,9 @@
 
 pub mod load;
 pub mod map_client;
-pub mod nav_map;
 #[cfg(feature = "mirror")]
 pub mod mirror;
+pub mod nav_map;
 pub mod recording;
 pub mod render;
 

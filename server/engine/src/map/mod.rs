@@ -284,8 +284,8 @@ mod tree;
 mod update;
 pub mod window;
 
-pub use clear::{ClearMode, MAX_CLEAR_VOXELS};
 pub use bricks::{BrickContent, BrickCoord, BrickError, BrickRegion, ChangeStamp};
+pub use clear::{ClearMode, MAX_CLEAR_VOXELS};
 pub use insert::{InsertMode, InsertStats};
 pub use io::FileError;
 pub use key::{Grid, Key, MAX_DEPTH, OCTOMAP_DEPTH};
