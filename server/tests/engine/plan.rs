@@ -53,6 +53,12 @@ fn assert_valid(map: &OccupancyMap, req: &PlanRequest, p: &Plan, context: &str) 
             box_free_brute(map, b),
             "{context}: corridor box {i} {b:?} not free"
         );
+        // And free as a client asking for the same corners gets it.
+        assert_eq!(
+            map.query_box(b.min_m, b.max_m),
+            Ok(BoxState::Free),
+            "{context}: query_box of corridor box {i} {b:?}"
+        );
         if i > 0 {
             let o = p.corridor[i - 1].inflated(-r).intersection(&b.inflated(-r));
             assert!(

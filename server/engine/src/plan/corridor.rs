@@ -64,7 +64,27 @@ pub(crate) fn inflate(
         prev = Some(c);
     }
     drop_contained(&mut boxes);
-    Ok(drop_bridged(boxes, robot_radius_m, limits.min_overlap_m))
+    Ok(settle(drop_bridged(
+        boxes,
+        robot_radius_m,
+        limits.min_overlap_m,
+    )))
+}
+
+/// How far [`settle`] moves every face of a corridor box inward, metres.
+pub(crate) const SETTLE_M: f64 = 1e-9;
+
+/// The boxes moved [`SETTLE_M`] inward on every face. A box is grown from a seed that the
+/// search certified inside a larger free box, and face by face from slabs; where a face lies
+/// on a voxel boundary, the f64 sum that made it may round to just below the boundary, and
+/// a client asking for that box again would get the voxel beyond the face as well (say
+/// `UNKNOWN`). Moved inward by far more than that rounding and far less than anything a
+/// robot can tell, every returned box is free by the map's own `query_box` of its corners.
+fn settle(boxes: Vec<Aabb>) -> Vec<Aabb> {
+    boxes
+        .into_iter()
+        .map(|b| Aabb::new(b.min_m.map(|v| v + SETTLE_M), b.max_m.map(|v| v - SETTLE_M)))
+        .collect()
 }
 
 /// Removes boxes that lie inside the box before or after them. Overlaps of what remains
@@ -86,7 +106,7 @@ fn drop_contained(boxes: &mut Vec<Aabb>) {
 /// [`drop_contained`], then [`drop_bridged`]: for a corridor joined from pieces.
 pub(crate) fn simplify(mut boxes: Vec<Aabb>, r: f64, min_overlap_m: f64) -> Vec<Aabb> {
     drop_contained(&mut boxes);
-    drop_bridged(boxes, r, min_overlap_m)
+    settle(drop_bridged(boxes, r, min_overlap_m))
 }
 
 /// Drops every box whose neighbours' centre regions (the boxes shrunk by the radius) share
