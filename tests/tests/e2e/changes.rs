@@ -20,18 +20,12 @@ use canopy_tests::workspace_binary;
 use tonic::Code;
 
 use crate::crash::{connect, parts, stream_frame};
-use crate::service::{bounded, v3, Server};
+use crate::service::{bounded, ot, v3, Server};
 
 /// A box holding everything the stream frames reach.
 const ALL_MIN: [f64; 3] = [-400.0, -400.0, -60.0];
 const ALL_MAX: [f64; 3] = [400.0, 400.0, 60.0];
 const WAIT: Duration = Duration::from_secs(60);
-
-fn ot(map: &OccupancyMap) -> Vec<u8> {
-    let mut out = Vec::new();
-    map.write_ot(&mut out).unwrap();
-    out
-}
 
 fn mirror_ot(mirror: &MapMirror) -> (u64, Vec<u8>) {
     mirror.with_map(|map, version| (version, ot(map)))

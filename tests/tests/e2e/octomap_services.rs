@@ -17,7 +17,7 @@ use canopy_tests::{data_dir, workspace_binary};
 use tonic::Code;
 
 use crate::crash::{connect, Process};
-use crate::service::{bounded, expect_status, v3, Server};
+use crate::service::{bounded, bt, expect_status, ot, v3, Server};
 
 /// The VLP-16 recording's frames, as recorded (sensor frame and pose).
 fn vlp16_frames() -> Vec<Frame> {
@@ -43,18 +43,6 @@ pub(crate) fn engine_map(frames: &[Frame]) -> OccupancyMap {
         map.apply_update(&u).unwrap();
     }
     map
-}
-
-fn ot(map: &OccupancyMap) -> Vec<u8> {
-    let mut b = Vec::new();
-    map.write_ot(&mut b).unwrap();
-    b
-}
-
-fn bt(map: &OccupancyMap) -> Vec<u8> {
-    let mut b = Vec::new();
-    map.write_bt(&mut b).unwrap();
-    b
 }
 
 async fn ingest(client: &MapClient, frames: &[Frame]) -> u64 {

@@ -291,13 +291,15 @@ async fn export(client: &mut MapServiceClient<Channel>, format: pb::MapFormat) -
     bytes
 }
 
-fn ot(map: &OccupancyMap) -> Vec<u8> {
+/// The map as OctoMap's `.ot` bytes (shared by the e2e modules).
+pub(crate) fn ot(map: &OccupancyMap) -> Vec<u8> {
     let mut b = Vec::new();
     map.write_ot(&mut b).unwrap();
     b
 }
 
-fn bt(map: &OccupancyMap) -> Vec<u8> {
+/// The map as OctoMap's `.bt` bytes.
+pub(crate) fn bt(map: &OccupancyMap) -> Vec<u8> {
     let mut b = Vec::new();
     map.write_bt(&mut b).unwrap();
     b
