@@ -1,18 +1,24 @@
 //! The map engine's benchmark, side by side with OctoMap on the same recordings.
 //!
 //! `cargo bench -p canopy-server --bench map` runs everything (a few minutes on 2 cores).
-//! Options after `--`: `--quick` (fewer repetitions), `--no-octomap`, `--only
+//! Options after `--`: `--quick` (fewer repetitions), `--no-octomap`, `--no-peers`, `--only
 //! insert|saturate|cores|query|memory|walk|files`; `CANOPY_BENCH_RECORDING=name` limits the
 //! recordings.
 //!
 //! OctoMap's figures come from `octomap_bench.cpp` beside this file, compiled against
-//! Debian's `liboctomap-dev` and run in the same bench run, on the same data. Every figure
-//! is a median over repetitions and ratios compare medians. The report is printed as
-//! markdown and kept, with a note on the machine, in `benches/results/latest.md`.
+//! Debian's `liboctomap-dev` and run in the same bench run, on the same data. The peers'
+//! figures (Bonxai and DUFOMap, in the insertion and saturation tables) come from their
+//! harnesses in `../shared/peers`, built there into `target/` and never copied into the
+//! project (`peers.rs`). Every figure is a median over repetitions, the engines taking turns
+//! repetition by repetition, and ratios compare medians. Beside them is the walk's floor:
+//! the voxel steps of the recording's rays times the best nanoseconds per step any walk
+//! reached in the same run. The report is printed as markdown and kept, with a note on the
+//! machine, in `benches/results/latest.md`.
 
 mod common;
 
 mod octomap;
+mod peers;
 
 use common::median;
 use std::fmt::Write as _;
@@ -20,7 +26,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use canopy_client::recording::{self, Frame};
-use canopy_server::map::reference::read_native_naive;
+use canopy_server::map::reference::{self, read_native_naive};
 use canopy_server::map::{
     BoxState, InsertMode, NativeMeta, OccupancyMap, RayWalk, Scan, ScanWalker,
 };
@@ -30,6 +36,7 @@ use canopy_server::store::{Durability, Store, StoreConfig};
 struct Args {
     quick: bool,
     octomap: bool,
+    peers: bool,
     only: Option<String>,
 }
 
@@ -42,6 +49,7 @@ fn args() -> Args {
     Args {
         quick: a.iter().any(|s| s == "--quick"),
         octomap: !a.iter().any(|s| s == "--no-octomap"),
+        peers: !a.iter().any(|s| s == "--no-peers"),
         only,
     }
 }
@@ -233,86 +241,232 @@ fn main() {
         report.push('\n');
     };
     out(format!("Machine: {}.\n", machine_note()));
-    let bonxai = |name: &str| match name {
-        "velodyne_vlp16" => Some(0.093),
-        "octomap_scan" => Some(0.066),
-        "ouster_os1_128" => Some(1.53),
-        _ => None,
-    };
     let mut octo_memory: Vec<(&str, u64, u64)> = Vec::new();
+    let peers = if args.peers && (want("insert") || want("saturate")) {
+        peers::Peers::prepare()
+    } else {
+        peers::Peers::off()
+    };
+    let floors = if want("insert") || want("saturate") {
+        walk_floors(&all, reps)
+    } else {
+        Vec::new()
+    };
+    let best_ns = floors
+        .iter()
+        .min_by(|a, b| a.ns_per_step.total_cmp(&b.ns_per_step));
+    let floor_s = |name: &str| {
+        let best = best_ns?;
+        let f = floors.iter().find(|f| f.name == name)?;
+        Some(f.steps as f64 * best.ns_per_step * 1e-9)
+    };
+    let med = |t: &[f64]| (!t.is_empty()).then(|| median(t));
+    let peer_notes = |out: &mut dyn FnMut(String)| {
+        for why in peers.skipped() {
+            out(format!("{why}.\n"));
+        }
+    };
 
     if want("insert") {
         out("### Insertion at 0.1 m, single-threaded, map built from empty\n".into());
-        out("| recording | points | Canopy | OctoMap | OctoMap / Canopy | Bonxai (data README) | Bonxai / Canopy |".into());
-        out("|---|---|---|---|---|---|---|".into());
+        let best = best_ns.map_or("the best ns per step".into(), |b| {
+            format!(
+                "{:.2} ns per step (the {} walk on {}, the best per step in this run)",
+                b.ns_per_step, b.walk, b.name
+            )
+        });
+        out(format!(
+            "The engines take turns, repetition by repetition; OctoMap and the peers run as \
+             processes of their own. Bonxai and DUFOMap: their harnesses from \
+             `../shared/peers`, timing only their insertion call (`insert_s`). Walk floor: \
+             the recording's voxel steps times {best}.\n"
+        ));
+        let mut head = String::from("| recording | points | Canopy | OctoMap | OctoMap / Canopy |");
+        let mut rule = String::from("|---|---|---|---|---|");
+        for p in peers::ALL {
+            head.push_str(&format!(" {0} | {0} / Canopy |", p.name()));
+            rule.push_str("---|---|");
+        }
+        head.push_str(" walk floor | Canopy / floor |");
+        rule.push_str("---|---|");
+        out(head);
+        out(rule);
         for scans in &all {
             let big = scans.name == "ouster_os1_128";
             let r = if big { reps.min(3) } else { reps };
-            let ours = median(&time_insert(scans, r));
-            let octo = bin.as_ref().and_then(|b| {
-                let r = if big { 1 } else { reps.min(5) };
-                match octomap::insert(b, &scans.graph, 0.1, 1, r) {
-                    Ok(res) => {
-                        octo_memory.push((scans.name, res.memory_bytes, res.nodes));
-                        let firsts: Vec<f64> = res.pass_seconds.iter().map(|p| p[0]).collect();
-                        Some(median(&firsts))
-                    }
-                    Err(e) => {
-                        eprintln!("OctoMap insert failed: {e}");
-                        None
+            let octo_r = if bin.is_none() {
+                0
+            } else if big {
+                1
+            } else {
+                reps.min(5)
+            };
+            let kitti = data_dir().join(scans.name);
+            let (mut ours, mut octo) = (Vec::new(), Vec::new());
+            let mut theirs = vec![Vec::new(); peers::ALL.len()];
+            for i in 0..r.max(octo_r) {
+                if i < r {
+                    ours.extend(time_insert(scans, 1));
+                }
+                if let (true, Some(b)) = (i < octo_r, &bin) {
+                    match octomap::insert(b, &scans.graph, 0.1, 1, 1) {
+                        Ok(res) => {
+                            if i == 0 {
+                                octo_memory.push((scans.name, res.memory_bytes, res.nodes));
+                            }
+                            octo.extend(res.pass_seconds.first().and_then(|p| p.first()));
+                        }
+                        Err(e) => eprintln!("OctoMap insert failed: {e}"),
                     }
                 }
-            });
-            let b = bonxai(scans.name);
-            out(format!(
-                "| {} | {} | {} | {} | {} | {} | {} |",
+                if i < r {
+                    peers.each(&mut theirs, |p| peers.insert(p, &kitti));
+                }
+            }
+            let ours = median(&ours);
+            let octo = med(&octo);
+            let mut row = format!(
+                "| {} | {} | {} | {} | {} |",
                 scans.name,
                 scans.points,
                 ms(ours),
                 octo.map_or("-".into(), ms),
                 octo.map_or("-".into(), |o| format!("{:.1}x", o / ours)),
-                b.map_or("-".into(), ms),
-                b.map_or("-".into(), |b| format!("{:.2}x", b / ours)),
+            );
+            for t in &theirs {
+                let m = med(t);
+                row.push_str(&format!(
+                    " {} | {} |",
+                    m.map_or("-".into(), ms),
+                    m.map_or("-".into(), |m| format!("{:.2}x", m / ours))
+                ));
+            }
+            let floor = floor_s(scans.name);
+            row.push_str(&format!(
+                " {} | {} |",
+                floor.map_or("-".into(), ms),
+                floor.map_or("-".into(), |f| format!("{:.1}x", ours / f))
+            ));
+            out(row);
+        }
+        out(String::new());
+        peer_notes(&mut out);
+        out(
+            "Voxel steps: the voxels each ray's exact walk steps into (`reference::ray_keys`, \
+             OctoMap's DDA), summed over the recording's rays. ns per step: the fastest walk's \
+             best repetition computing the recording's scan updates apart from the map \
+             (nothing applied), over its steps.\n"
+                .into(),
+        );
+        out("| recording | scans | voxel steps | steps per scan | fastest walk | its ns per step | floor (steps x best ns per step) |".into());
+        out("|---|---|---|---|---|---|---|".into());
+        for f in &floors {
+            out(format!(
+                "| {} | {} | {} | {} | {} | {:.2} | {} |",
+                f.name,
+                f.scans,
+                f.steps,
+                f.steps / f.scans.max(1) as u64,
+                f.walk,
+                f.ns_per_step,
+                floor_s(f.name).map_or("-".into(), ms),
             ));
         }
         out(String::new());
     }
 
     if want("saturate") {
-        if let Some(scans) = all.iter().find(|s| s.name == "velodyne_vlp16") {
-            out(
-                "### Re-inserting saturated space (VLP-16 rotation, six passes into one map)\n"
-                    .into(),
-            );
-            let (first, sixth) = time_saturate(scans, reps.min(5));
-            let (a, b) = (median(&first), median(&sixth));
-            out("| | first pass | sixth pass | first / sixth |".into());
-            out("|---|---|---|---|".into());
-            out(format!(
-                "| Canopy | {} | {} | {:.2}x |",
-                ms(a),
-                ms(b),
-                a / b
-            ));
-            if let Some(bin) = &bin {
-                match octomap::insert(bin, &scans.graph, 0.1, 6, reps.min(3)) {
-                    Ok(res) => {
-                        let f: Vec<f64> = res.pass_seconds.iter().map(|p| p[0]).collect();
-                        let s: Vec<f64> = res.pass_seconds.iter().map(|p| p[5]).collect();
-                        let (fa, sb) = (median(&f), median(&s));
-                        out(format!(
-                            "| OctoMap | {} | {} | {:.2}x |",
-                            ms(fa),
-                            ms(sb),
-                            fa / sb
-                        ));
-                        out(format!("\nSixth pass, OctoMap / Canopy: {:.1}x.", sb / b));
+        out("### Re-inserting saturated space (each recording, six passes into one map)\n".into());
+        out(
+            "Canopy and OctoMap time each pass. The peers' harnesses time a whole run, so each \
+             inserts the recording 1, 5 and 10 times over into one map (KITTI folders listing \
+             the same scans again) and its sixth pass is (10 passes - 5 passes) / 5, the mean \
+             of passes 6-10, all in saturated space. OctoMap skips the Ouster recording (six \
+             passes take minutes).\n"
+                .into(),
+        );
+        out("| recording | engine | first pass | sixth pass | first / sixth | sixth / Canopy's sixth | walk floor | sixth / floor |".into());
+        out("|---|---|---|---|---|---|---|---|".into());
+        for scans in &all {
+            let big = scans.name == "ouster_os1_128";
+            let kitti = data_dir().join(scans.name);
+            let folders: Option<[peers::Repeated; 2]> = if !peers::ALL.iter().any(|p| peers.has(*p))
+            {
+                None
+            } else {
+                match (
+                    peers::Repeated::new(&kitti, scans.name, 5),
+                    peers::Repeated::new(&kitti, scans.name, 10),
+                ) {
+                    (Ok(a), Ok(b)) => Some([a, b]),
+                    (Err(e), _) | (_, Err(e)) => {
+                        eprintln!("peers' saturation skipped: {e}");
+                        None
                     }
-                    Err(e) => eprintln!("OctoMap saturation run failed: {e}"),
+                }
+            };
+            let (r, octo_r) = (
+                reps.min(5),
+                if big || bin.is_none() { 0 } else { reps.min(3) },
+            );
+            let peer_r = if folders.is_some() { reps.min(3) } else { 0 };
+            let (mut first, mut sixth) = (Vec::new(), Vec::new());
+            let (mut octo_first, mut octo_sixth) = (Vec::new(), Vec::new());
+            let n = peers::ALL.len();
+            let (mut p1, mut p6) = (vec![Vec::new(); n], vec![Vec::new(); n]);
+            for i in 0..r.max(octo_r).max(peer_r) {
+                if i < r {
+                    let (f, s) = time_saturate(scans, 1);
+                    first.extend(f);
+                    sixth.extend(s);
+                }
+                if let (true, Some(b)) = (i < octo_r, &bin) {
+                    match octomap::insert(b, &scans.graph, 0.1, 6, 1) {
+                        Ok(res) => {
+                            if let Some(p) = res.pass_seconds.first() {
+                                octo_first.extend(p.first());
+                                octo_sixth.extend(p.get(5));
+                            }
+                        }
+                        Err(e) => eprintln!("OctoMap saturation run failed: {e}"),
+                    }
+                }
+                if let (true, Some([x5, x10])) = (i < peer_r, &folders) {
+                    peers.each(&mut p1, |p| peers.insert(p, &kitti));
+                    peers.each(&mut p6, |p| peers.sixth_pass(p, x5, x10));
                 }
             }
-            out(String::new());
+            let ours = median(&sixth);
+            let floor = floor_s(scans.name);
+            let mut row = |engine: &str, f: Option<f64>, s: Option<f64>| {
+                let cell = |v: Option<f64>| v.map_or("-".to_owned(), ms);
+                let ratio = |a: Option<f64>, b: Option<f64>, digits: usize| match (a, b) {
+                    (Some(a), Some(b)) => format!("{:.*}x", digits, a / b),
+                    _ => "-".to_owned(),
+                };
+                out(format!(
+                    "| {} | {engine} | {} | {} | {} | {} | {} | {} |",
+                    scans.name,
+                    cell(f),
+                    cell(s),
+                    ratio(f, s, 2),
+                    ratio(s, Some(ours), 2),
+                    cell(floor),
+                    ratio(s, floor, 1),
+                ));
+            };
+            row("Canopy", med(&first), Some(ours));
+            if octo_r > 0 {
+                row("OctoMap", med(&octo_first), med(&octo_sixth));
+            }
+            for (i, p) in peers::ALL.iter().enumerate() {
+                if peers.has(*p) && peer_r > 0 {
+                    row(&p.name(), med(&p1[i]), med(&p6[i]));
+                }
+            }
         }
+        out(String::new());
+        peer_notes(&mut out);
     }
 
     if want("cores") {
@@ -498,6 +652,70 @@ fn walk_bench(all: &[Scans], reps: usize, out: &mut impl FnMut(String)) {
         out(row);
     }
     out(String::new());
+}
+
+/// A recording's voxel steps and its fastest walk's time per step.
+struct Floor {
+    name: &'static str,
+    scans: usize,
+    steps: u64,
+    walk: RayWalk,
+    ns_per_step: f64,
+}
+
+/// The voxel steps of the recording's rays: each ray's exact walk steps from voxel to voxel,
+/// from the origin's to the end's. `reference::ray_keys` (the naive walk) lists the
+/// origin's voxel and each one stepped into before the end's: as many keys as steps.
+fn voxel_steps(scans: &Scans) -> u64 {
+    let grid = *OccupancyMap::new(0.1).expect("map").grid();
+    scans
+        .frames
+        .iter()
+        .map(|f| {
+            let o = f.origin_world();
+            f.points
+                .iter()
+                .map(|p| reference::ray_keys(&grid, o, *p).len() as u64)
+                .sum::<u64>()
+        })
+        .sum()
+}
+
+/// Per recording, its voxel steps and the best nanoseconds per step measured: the fastest
+/// repetition of the fastest walk, the walks this CPU has alternating, repetition by
+/// repetition (as in the walk section). The best, not the median: a floor is what the walk
+/// can reach, and this machine's noise only ever adds time.
+fn walk_floors(all: &[Scans], reps: usize) -> Vec<Floor> {
+    let walks: Vec<RayWalk> = RayWalk::ALL.into_iter().filter(|w| w.available()).collect();
+    all.iter()
+        .map(|scans| {
+            let steps = voxel_steps(scans);
+            let r = if scans.name == "ouster_os1_128" {
+                reps.min(3)
+            } else {
+                reps
+            };
+            let mut times = vec![Vec::new(); walks.len()];
+            for _ in 0..r {
+                for (t, w) in times.iter_mut().zip(&walks) {
+                    t.push(time_updates(scans, *w));
+                }
+            }
+            let (walk, secs) = walks
+                .iter()
+                .zip(&times)
+                .map(|(w, t)| (*w, t.iter().copied().fold(f64::INFINITY, f64::min)))
+                .min_by(|a, b| a.1.total_cmp(&b.1))
+                .unwrap_or((RayWalk::Scalar, f64::NAN));
+            Floor {
+                name: scans.name,
+                scans: scans.frames.len(),
+                steps,
+                walk,
+                ns_per_step: secs * 1e9 / steps.max(1) as f64,
+            }
+        })
+        .collect()
 }
 
 /// Seconds `f` takes; what it returns is dropped after the clock stops.
