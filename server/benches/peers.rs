@@ -109,10 +109,12 @@ fn tail(bytes: &[u8], lines: usize) -> String {
     all[all.len().saturating_sub(lines)..].join("\n")
 }
 
-fn run_tool(cmd: &mut Command, what: &str) -> Result<(), String> {
+/// Runs a build step; `what` names it in errors, `missing` says what to install when its
+/// program is not found.
+fn run_tool(cmd: &mut Command, what: &str, missing: &str) -> Result<(), String> {
     let out = cmd.stdin(Stdio::null()).output().map_err(|e| {
         if e.kind() == ErrorKind::NotFound {
-            format!("{what}: not found")
+            format!("{what}: {:?} not found ({missing})", cmd.get_program())
         } else {
             format!("{what}: cannot run it: {e}")
         }
@@ -185,7 +187,7 @@ fn build_bonxai(shared: &Path) -> Result<PathBuf, String> {
         cmd.arg(format!("-I{}", inc.display()));
     }
     cmd.arg(&harness).arg(&map_src).arg("-o").arg(&tmp);
-    if let Err(e) = run_tool(&mut cmd, "g++") {
+    if let Err(e) = run_tool(&mut cmd, "g++", "install g++") {
         let _ = fs::remove_file(&tmp);
         return Err(e);
     }
@@ -215,16 +217,19 @@ fn prepare_dufomap(shared: &Path) -> Result<PathBuf, String> {
     run_tool(
         Command::new("python3").arg("-m").arg("venv").arg(&venv),
         "python3 -m venv",
+        "install python3 and its venv module",
     )?;
     run_tool(
         Command::new(venv.join("bin/pip"))
             .args(["install", "--quiet"])
             .arg(format!("dufomap=={DUFOMAP_VERSION}")),
-        &format!("pip could not install dufomap=={DUFOMAP_VERSION}"),
+        &format!("pip install dufomap=={DUFOMAP_VERSION}"),
+        "the venv has no pip",
     )?;
     run_tool(
         Command::new(&python).args(["-c", "from dufomap import dufomap"]),
         "importing dufomap in the venv",
+        "the venv has no python",
     )?;
     fs::write(&ready, DUFOMAP_VERSION)
         .map_err(|e| format!("cannot write {}: {e}", ready.display()))?;
