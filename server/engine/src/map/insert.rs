@@ -271,6 +271,7 @@ impl OccupancyMap {
                 Some(w) if w.walk() == walk => w,
                 _ => ScanWalker::new(walk)?,
             };
+            walker.set_threads(self.insert_threads);
             let inserted = self.insert_by_update(&mut walker, scan);
             self.walker = Some(walker);
             return inserted;

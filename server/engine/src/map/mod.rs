@@ -297,7 +297,7 @@ pub use native::{
 pub use project::{Projection, CELL_FREE, CELL_OCCUPIED, CELL_UNKNOWN, MAX_PROJECTION_CELLS};
 pub use query::{BoxState, LeafCursor, LeafInfo, MapStats, NodeInfo, RayHit, UnknownSpace};
 pub use scan::{Scan, ScanPose};
-pub use update::{RayWalk, ScanUpdate, ScanWalker, PAUSE_RAYS};
+pub use update::{RayWalk, ScanUpdate, ScanWalker, MIN_SHARE_RAYS, PAUSE_RAYS};
 pub use window::{MapWindow, WINDOW_SHIFT_STEP};
 
 use tree::Octree;
@@ -357,6 +357,8 @@ pub struct OccupancyMap {
     changes: changes::Changes,
     /// The tables of the last [`InsertMode::Update`] insertion, for the next.
     walker: Option<ScanWalker>,
+    /// Threads an [`InsertMode::Update`] insertion may walk a scan's rays on.
+    insert_threads: usize,
 }
 
 impl OccupancyMap {
@@ -375,6 +377,7 @@ impl OccupancyMap {
             scratch: insert::Scratch::default(),
             changes: changes::Changes::default(),
             walker: None,
+            insert_threads: 1,
         })
     }
 
@@ -401,6 +404,19 @@ impl OccupancyMap {
     /// Whether nothing is known.
     pub fn is_empty(&self) -> bool {
         self.store.root == tree::Slot::Empty
+    }
+
+    /// Lets [`InsertMode::Update`] insertions walk each scan's rays on up to `threads`
+    /// threads (0 counts as 1; see [`ScanWalker::set_threads`]): the map is the same, only
+    /// sooner on several cores. The default is 1, so that a library user's threads are
+    /// its own to give; the other modes read the map as they walk and use one thread.
+    pub fn set_insert_threads(&mut self, threads: usize) {
+        self.insert_threads = threads.max(1);
+    }
+
+    /// The threads an [`InsertMode::Update`] insertion may use.
+    pub fn insert_threads(&self) -> usize {
+        self.insert_threads
     }
 
     /// Forgets everything (keeps resolution and model).

@@ -16,6 +16,36 @@
 //! beforehand, under a read lock in the service, and the apply step then only looks up in
 //! the map's change log which bricks changed since that check: those few are applied
 //! after all, so the result stays exact.
+//!
+//! # One scan on several threads
+//!
+//! Since the walk reads nothing but the key grid, a scan's rays can be walked on several
+//! threads at once ([`ScanWalker::set_threads`]). Pass 1 (`scan_ends`: end points, keys,
+//! counts and key bounds) runs once on the calling thread; its rays are then cut into
+//! contiguous shares, one per thread, the calling thread walking the first and scoped
+//! threads the others, each into brick tables of its own with the same walk. The shares
+//! are then merged into the first one's tables by OR, brick by brick.
+//!
+//! The merge is exact because an update is nothing but two sets per brick, the voxels some
+//! ray marks free and the voxels some ray ends in, and which ray marks a voxel does not
+//! matter: the one-thread walk ORs each ray's marks into the same bits, so the union of the
+//! shares' sets is the one-thread update's, bit for bit. "Hit wins" is not decided while
+//! walking but when the update is applied (free marks are `free & !occupied` there), so a
+//! hit in one share cancels a miss of the same voxel in another. The set of bricks with an
+//! entry is the union too (a brick gets one when some ray marks it), so applying the merged
+//! update materializes the bricks the one-thread update would, and the set-aside check sees
+//! each brick's complete marks. (Applying the shares one after the other instead would not
+//! be exact: each apply would let only its own hits win, and a brick set aside in one share
+//! might still hold the hit that must cancel another share's miss.) Key bounds and counts
+//! come from pass 1, which is not split. So the merged update is `==` the one-thread update
+//! and makes the same map; the engine tests check both for 1 to 8 threads.
+//!
+//! A thread is started only for a share of at least [`MIN_SHARE_RAYS`] rays, so a small
+//! scan is walked on the calling thread alone and never pays for a thread start.
+//! [`ScanWalker::compute_shared`] takes a pause hook every walking thread calls after each
+//! [`PAUSE_RAYS`] rays of its share, so that all of them give their cores to waiting
+//! queries; [`ScanWalker::compute`]'s hook, which need not be `Sync`, is called by the
+//! calling thread alone.
 
 use rustc_hash::FxHashMap;
 
@@ -109,6 +139,11 @@ impl std::fmt::Display for RayWalk {
 /// millisecond on one core (a VLP-16 rotation is 22,591 rays).
 pub const PAUSE_RAYS: usize = 1024;
 
+/// The fewest rays a [`ScanWalker`] starts a thread for (by default): about 4 ms of walking
+/// on one core, against tens of microseconds to start a scoped thread and merge its tables.
+/// A scan of a few hundred points is walked on the calling thread alone.
+pub const MIN_SHARE_RAYS: usize = 4096;
+
 /// Bricks checked per loan of the map in [`ScanUpdate::set_aside_unchanged`]: about half
 /// a millisecond of read-lock hold.
 const CHECK_CHUNK: usize = 4096;
@@ -131,7 +166,13 @@ const CHECK_CHUNK: usize = 4096;
 #[derive(Debug)]
 pub struct ScanWalker {
     walk: RayWalk,
+    /// Threads a scan's rays may be split across (at least 1).
+    threads: usize,
+    /// The fewest rays worth a thread of their own.
+    min_share: usize,
     work: Work,
+    /// The tables of the helper threads' shares, kept from scan to scan.
+    helpers: Vec<Helper>,
     /// Emptied brick tables of recycled updates, at most [`SPARE_SETS`].
     spare: Vec<Bricks>,
 }
@@ -145,7 +186,10 @@ impl Clone for ScanWalker {
     fn clone(&self) -> Self {
         ScanWalker {
             walk: self.walk,
+            threads: self.threads,
+            min_share: self.min_share,
             work: Work::default(),
+            helpers: Vec::new(),
             spare: Vec::new(),
         }
     }
@@ -159,7 +203,10 @@ impl ScanWalker {
         }
         Ok(ScanWalker {
             walk,
+            threads: 1,
+            min_share: MIN_SHARE_RAYS,
             work: Work::default(),
+            helpers: Vec::new(),
             spare: Vec::new(),
         })
     }
@@ -168,7 +215,10 @@ impl ScanWalker {
     pub fn best() -> ScanWalker {
         ScanWalker {
             walk: RayWalk::best(),
+            threads: 1,
+            min_share: MIN_SHARE_RAYS,
             work: Work::default(),
+            helpers: Vec::new(),
             spare: Vec::new(),
         }
     }
@@ -179,20 +229,74 @@ impl ScanWalker {
         self.walk
     }
 
+    /// The walker with up to `threads` threads per scan (0 counts as 1; see
+    /// [`Self::set_threads`]).
+    pub fn with_threads(mut self, threads: usize) -> ScanWalker {
+        self.set_threads(threads);
+        self
+    }
+
+    /// Lets each scan's rays be split across up to `threads` threads (0 counts as 1): the
+    /// calling thread walks the first share, scoped threads the others, each into tables of
+    /// its own, which are then merged (see the module docs). A scan gets no more threads
+    /// than it has shares of [`MIN_SHARE_RAYS`] rays, so a small scan is walked on the
+    /// calling thread alone. The update is the same whatever the thread count.
+    pub fn set_threads(&mut self, threads: usize) {
+        self.threads = threads.max(1);
+    }
+
+    /// The most threads a scan is split across.
+    pub fn threads(&self) -> usize {
+        self.threads
+    }
+
+    /// Sets the fewest rays a thread is started for (default [`MIN_SHARE_RAYS`]; 0 counts
+    /// as 1). Tests set 1, to split scans of a handful of rays.
+    pub fn set_min_share(&mut self, rays: usize) {
+        self.min_share = rays.max(1);
+    }
+
+    /// Threads a scan of `rays` usable rays is walked on.
+    pub fn threads_for(&self, rays: usize) -> usize {
+        shares(self.threads, self.min_share, rays)
+    }
+
     /// Computes the update of `scan` for a map on `grid` (the same errors as
     /// [`OccupancyMap::insert_scan`], but none for the walk), calling `pause` after every
-    /// [`PAUSE_RAYS`] rays: a point where the caller may give the core away (the service
-    /// yields to waiting queries there).
+    /// [`PAUSE_RAYS`] rays the calling thread walks: a point where the caller may give the
+    /// core away. With [`Self::set_threads`] above 1 the helper threads do not pause; use
+    /// [`Self::compute_shared`] for a hook every thread calls.
     pub fn compute(
         &mut self,
         grid: &Grid,
         scan: &Scan,
         pause: &mut dyn FnMut(),
     ) -> Result<ScanUpdate, MapError> {
+        self.compute_in(grid, scan, pause, &|| {})
+    }
+
+    /// [`Self::compute`] with a pause hook that every thread walking a share calls, after
+    /// every [`PAUSE_RAYS`] rays of its share (the service yields to waiting queries there).
+    pub fn compute_shared(
+        &mut self,
+        grid: &Grid,
+        scan: &Scan,
+        pause: &(dyn Fn() + Sync),
+    ) -> Result<ScanUpdate, MapError> {
+        self.compute_in(grid, scan, &mut || pause(), pause)
+    }
+
+    fn compute_in(
+        &mut self,
+        grid: &Grid,
+        scan: &Scan,
+        pause: &mut dyn FnMut(),
+        helper_pause: &(dyn Fn() + Sync),
+    ) -> Result<ScanUpdate, MapError> {
         let mut stats = InsertStats::default();
-        let work = &mut self.work;
         let mut bricks = self.spare.pop().unwrap_or_default();
         let origin_world = scan.origin_world();
+        let work = &mut self.work;
         let mut world = std::mem::take(&mut work.world);
         let ends = scan_ends(
             grid,
@@ -206,24 +310,50 @@ impl ScanWalker {
         );
         work.world = world;
         let (ko, lo, hi) = ends?;
-        // Sized up front: a LiDAR scan touches about one brick per point (21,637 for the
-        // 22,591 returns of the VLP-16 rotation), and regrowing copies every entry.
-        let guess = work.ends.len().clamp(64, 1 << 20);
-        bricks.reserve(guess);
-        work.links.reserve(guess);
         let from = (grid.resolution_m(), origin_world, ko);
-        let walk = match lanes_for(self.walk, ko, lo, hi) {
-            Some((walk, lanes)) => {
-                walk_in_lanes(work, from, &mut bricks, lanes, pause);
-                walk
+        let lanes = lanes_for(self.walk, ko, lo, hi);
+        let walk = lanes.map_or(RayWalk::Scalar, |(walk, _)| walk);
+        // One share's walk into its own tables (sized up front: a LiDAR scan touches about
+        // one brick per point, 21,637 for the 22,591 returns of the VLP-16 rotation, and
+        // regrowing copies every entry).
+        let run = |ends: &[End], part: &mut Part, bricks: &mut Bricks, pause: &mut dyn FnMut()| {
+            let guess = ends.len().clamp(64, 1 << 20);
+            bricks.reserve(guess);
+            part.links.reserve(guess);
+            match lanes {
+                Some((_, lanes)) => walk_in_lanes(ends, part, from, bricks, lanes, pause),
+                None => walk_one_by_one(ends, part, from, bricks, pause),
             }
-            None => {
-                walk_one_by_one(work, from, &mut bricks, pause);
-                RayWalk::Scalar
-            }
+            part.clear();
         };
+        let n = work.ends.len();
+        let threads = shares(self.threads, self.min_share, n);
+        if threads == 1 {
+            run(&work.ends, &mut work.main, &mut bricks, pause);
+        } else {
+            // Contiguous shares: a LiDAR scan's rays come in azimuth order, so each share
+            // is a sector and the shares have few bricks in common to merge.
+            let share = n.div_ceil(threads);
+            self.helpers.resize_with(threads - 1, Helper::default);
+            let (mine, rest) = work.ends.split_at(share);
+            let (run, main) = (&run, &mut work.main);
+            std::thread::scope(|sc| {
+                for (ends, h) in rest.chunks(share).zip(self.helpers.iter_mut()) {
+                    sc.spawn(move || run(ends, &mut h.part, &mut h.bricks, &mut || helper_pause()));
+                }
+                run(mine, main, &mut bricks, pause);
+            });
+            for h in &mut self.helpers {
+                merge(&mut bricks, &h.bricks);
+                if h.bricks.coords.capacity() > SPARE_MAX_ENTRIES {
+                    h.bricks = Bricks::default();
+                } else {
+                    h.bricks.clear();
+                }
+            }
+        }
         stats.walk = Some(walk);
-        work.clear();
+        work.ends.clear();
         Ok(ScanUpdate {
             resolution_m: grid.resolution_m(),
             lo,
@@ -329,15 +459,33 @@ impl PartialEq for ScanUpdate {
     }
 }
 
+/// A usable ray: its end point, its key and whether it is a hit.
+type End = ([f32; 3], Key, bool);
+
 /// The tables only `compute` uses.
 #[derive(Debug, Default)]
 struct Work {
-    ends: Vec<([f32; 3], Key, bool)>,
+    ends: Vec<End>,
     /// A sensor-frame scan's points in the world frame.
     world: Vec<[f32; 3]>,
+    /// The calling thread's walk tables.
+    main: Part,
+}
+
+/// The tables of one thread's walk of its share of the rays.
+#[derive(Debug, Default)]
+struct Part {
+    /// Per brick entry: the entries of its six face neighbours, where known.
     links: Vec<[u32; 6]>,
     #[cfg(target_arch = "x86_64")]
     lanes: LaneWork,
+}
+
+/// A helper thread's walk tables and the bricks it marked, kept from scan to scan.
+#[derive(Debug, Default)]
+struct Helper {
+    part: Part,
+    bricks: Bricks,
 }
 
 /// The tables only the lane walk uses.
@@ -350,9 +498,8 @@ struct LaneWork {
     cache: Vec<(u64, u32)>,
 }
 
-impl Work {
+impl Part {
     fn clear(&mut self) {
-        self.ends.clear();
         self.links.clear();
         #[cfg(target_arch = "x86_64")]
         self.lanes.rays.clear();
@@ -403,6 +550,34 @@ impl Bricks {
     }
 }
 
+/// The shares a scan of `rays` rays is split into: one per thread, each of at least
+/// `min_share` rays, and at least one.
+fn shares(threads: usize, min_share: usize, rays: usize) -> usize {
+    threads.min(rays / min_share).max(1)
+}
+
+/// ORs the marks of `from` into `into`, entry by entry (a brick new to `into` is appended).
+/// The marks of a voxel are bits, so the merged tables mark what one walk of both shares'
+/// rays marks, in whatever order the shares ran.
+fn merge(into: &mut Bricks, from: &Bricks) {
+    into.reserve(from.coords.len());
+    for (i, &coord) in from.coords.iter().enumerate() {
+        let next = into.coords.len() as u32;
+        let b = *into.index.entry(pack(coord)).or_insert(next);
+        if b == next {
+            into.coords.push(coord);
+            into.free.push(from.free[i]);
+            into.occupied.push(from.occupied[i]);
+        } else {
+            let b = b as usize;
+            for z in 0..8 {
+                into.free[b].0[z] |= from.free[i].0[z];
+                into.occupied[b].0[z] |= from.occupied[i].0[z];
+            }
+        }
+    }
+}
+
 /// The update's entry for a brick, created when new.
 fn slot(bricks: &mut Bricks, links: &mut Vec<[u32; 6]>, coord: Key) -> usize {
     let next = bricks.coords.len() as u32;
@@ -421,9 +596,15 @@ type RayStart = (f64, [f32; 3], Key);
 
 /// The scalar walk: each ray brick by brick, with the marks of a brick's z-slice in a
 /// register, and each hit marked as its ray ends.
-fn walk_one_by_one(work: &mut Work, from: RayStart, bricks: &mut Bricks, pause: &mut dyn FnMut()) {
+fn walk_one_by_one(
+    ends: &[End],
+    part: &mut Part,
+    from: RayStart,
+    bricks: &mut Bricks,
+    pause: &mut dyn FnMut(),
+) {
     let (res, origin_world, ko) = from;
-    let Work { ends, links, .. } = work;
+    let links = &mut part.links;
     let mut first = None;
     for (n, &(end, ke, hit)) in ends.iter().enumerate() {
         if n % PAUSE_RAYS == PAUSE_RAYS - 1 {
@@ -508,16 +689,15 @@ const CACHE_BITS: u32 = 13;
 /// entry; the hits last.
 #[cfg(target_arch = "x86_64")]
 fn walk_in_lanes(
-    work: &mut Work,
+    ends: &[End],
+    part: &mut Part,
     from: RayStart,
     bricks: &mut Bricks,
     walk: LaneWalk,
     pause: &mut dyn FnMut(),
 ) {
     let (res, origin_world, ko) = from;
-    let Work {
-        ends, links, lanes, ..
-    } = work;
+    let Part { links, lanes } = part;
     let LaneWork { rays, log, cache } = lanes;
     cache.clear();
     cache.resize(1 << CACHE_BITS, (u64::MAX, 0));
@@ -545,7 +725,7 @@ fn walk_in_lanes(
         );
         walk(rays, ko, log, &mut take);
     }
-    if ends.len() % PAUSE_RAYS == 0 && !ends.is_empty() {
+    if ends.len().is_multiple_of(PAUSE_RAYS) && !ends.is_empty() {
         pause();
     }
     for &(_, ke, hit) in ends.iter() {
@@ -558,13 +738,14 @@ fn walk_in_lanes(
 
 #[cfg(not(target_arch = "x86_64"))]
 fn walk_in_lanes(
-    work: &mut Work,
+    ends: &[End],
+    part: &mut Part,
     from: RayStart,
     bricks: &mut Bricks,
     _: LaneWalk,
     pause: &mut dyn FnMut(),
 ) {
-    walk_one_by_one(work, from, bricks, pause);
+    walk_one_by_one(ends, part, from, bricks, pause);
 }
 
 impl OccupancyMap {
