@@ -90,16 +90,34 @@ fn build(scans: &Scans) -> OccupancyMap {
     map
 }
 
-/// Seconds to build the map of a recording from empty, one figure per repetition.
-fn time_insert(scans: &Scans, reps: usize) -> Vec<f64> {
+/// Seconds to build the map of a recording from empty, one figure per repetition, each
+/// scan's rays walked on up to `threads` threads.
+fn time_insert(scans: &Scans, reps: usize, threads: usize) -> Vec<f64> {
     (0..reps)
         .map(|_| {
             let mut map = OccupancyMap::new(0.1).expect("map");
+            map.set_insert_threads(threads);
             let s = Instant::now();
             insert_all(&mut map, scans);
             s.elapsed().as_secs_f64()
         })
         .collect()
+}
+
+/// The cores here (the threads an all-core insertion uses).
+fn cores() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
+/// Medians of building the map on one thread and on `threads`, the two interleaved
+/// repetition by repetition so that a loaded machine slows both alike.
+fn time_insert_both(scans: &Scans, reps: usize, threads: usize) -> (f64, f64) {
+    let (mut one, mut all) = (Vec::new(), Vec::new());
+    for _ in 0..reps {
+        one.extend(time_insert(scans, 1, 1));
+        all.extend(time_insert(scans, 1, threads));
+    }
+    (median(&one), median(&all))
 }
 
 /// (first pass, sixth pass) seconds inserting the same scans six times over.
@@ -242,13 +260,16 @@ fn main() {
     let mut octo_memory: Vec<(&str, u64, u64)> = Vec::new();
 
     if want("insert") {
-        out("### Insertion at 0.1 m, single-threaded, map built from empty\n".into());
-        out("| recording | points | Canopy | OctoMap | OctoMap / Canopy | Bonxai (data README) | Bonxai / Canopy |".into());
-        out("|---|---|---|---|---|---|---|".into());
+        let n = cores();
+        out(format!(
+            "### Insertion at 0.1 m, map built from empty: one core, and all {n} (each scan's rays split across threads)\n"
+        ));
+        out(format!("| recording | points | Canopy, 1 core | Canopy, {n} cores | {n} cores / 1 | OctoMap | OctoMap / Canopy {n} cores | Bonxai (data README) | Bonxai / Canopy {n} cores |"));
+        out("|---|---|---|---|---|---|---|---|---|".into());
         for scans in &all {
             let big = scans.name == "ouster_os1_128";
             let r = if big { reps.min(3) } else { reps };
-            let ours = median(&time_insert(scans, r));
+            let (one, ours) = time_insert_both(scans, r, n);
             let octo = bin.as_ref().and_then(|b| {
                 let r = if big { 1 } else { reps.min(5) };
                 match octomap::insert(b, &scans.graph, 0.1, 1, r) {
@@ -265,10 +286,12 @@ fn main() {
             });
             let b = bonxai(scans.name);
             out(format!(
-                "| {} | {} | {} | {} | {} | {} | {} |",
+                "| {} | {} | {} | {} | {:.2}x | {} | {} | {} | {} |",
                 scans.name,
                 scans.points,
+                ms(one),
                 ms(ours),
+                one / ours,
                 octo.map_or("-".into(), ms),
                 octo.map_or("-".into(), |o| format!("{:.1}x", o / ours)),
                 b.map_or("-".into(), ms),
@@ -316,19 +339,19 @@ fn main() {
     }
 
     if want("cores") {
-        out("### Both cores: two maps built at once, one per thread\n".into());
-        out(
-            "| recording | one map, one thread | two maps, two threads (wall) | throughput gain |"
-                .into(),
-        );
-        out("|---|---|---|---|".into());
+        let n = cores();
+        out(format!("### All {n} cores: one map with each scan split across threads, or one map per thread\n"));
+        out(format!(
+            "| recording | one map, one thread | one map, {n} threads per scan | gain | two maps, two threads (wall) | throughput gain |"
+        ));
+        out("|---|---|---|---|---|---|".into());
         for scans in &all {
             let r = if scans.name == "ouster_os1_128" {
                 1
             } else {
                 reps.min(5)
             };
-            let one = median(&time_insert(scans, r));
+            let (one, split) = time_insert_both(scans, r, n);
             let two: Vec<f64> = (0..r)
                 .map(|_| {
                     let s = Instant::now();
@@ -344,9 +367,11 @@ fn main() {
                 .collect();
             let two = median(&two);
             out(format!(
-                "| {} | {} | {} | {:.2}x |",
+                "| {} | {} | {} | {:.2}x | {} | {:.2}x |",
                 scans.name,
                 ms(one),
+                ms(split),
+                one / split,
                 ms(two),
                 2.0 * one / two
             ));

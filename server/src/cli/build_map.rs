@@ -39,6 +39,10 @@ pub(crate) struct Args {
     /// Cut rays at this range in metres (default: unlimited).
     #[arg(long, allow_negative_numbers = true)]
     max_range: Option<f64>,
+    /// Threads each frame's rays are walked on (default: every core; the map is the same
+    /// for any count).
+    #[arg(long, value_name = "N")]
+    threads: Option<usize>,
 }
 
 /// Inserts every frame of the recording into a new map and writes it.
@@ -51,6 +55,7 @@ pub(crate) fn run(args: Args) -> Result<()> {
         output,
         resolution,
         max_range,
+        threads,
     } = args;
     let bag = BagOptions {
         points_topic,
@@ -60,6 +65,12 @@ pub(crate) fn run(args: Args) -> Result<()> {
     let (input, output) = (input.as_path(), output.as_path());
     let format = format_of(output)?;
     let mut map = OccupancyMap::new(resolution).context("--resolution")?;
+    let threads = match threads {
+        Some(0) => bail!("--threads: must be at least 1"),
+        Some(n) => n,
+        None => std::thread::available_parallelism().map_or(1, |n| n.get()),
+    };
+    map.set_insert_threads(threads);
     if let Some(r) = max_range {
         if r.is_nan() || r <= 0.0 {
             bail!("--max-range: max_range must be > 0, got {r}");
