@@ -3,7 +3,9 @@
 //! `cargo bench -p canopy-server --bench service` runs both parts (about half a minute on
 //! 2 cores). Options after `--`: `--quick` (fewer repetitions, a 5 s load),
 //! `--duration S` (the mixed load's length), `--only ingest|load`, and for diagnosis
-//! `--writers N --rate HZ --readers M` (then the results file is not written).
+//! `--writers N --rate HZ --readers M` or `--walk-threads N` (the server's
+//! `ServiceConfig::walk_threads`, and the threads of the engine's insertion it is compared
+//! with; then the results file is not written).
 //!
 //! 1. **Ingest throughput.** The VLP-16 rotation (`../shared/data/velodyne_vlp16`) is sent
 //!    over `IngestScans` into a freshly reset map, and inserted by the engine in-process
@@ -21,6 +23,7 @@ mod common;
 
 use common::{args, median, Args, Server};
 use std::fmt::Write as _;
+use std::num::NonZeroUsize;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
@@ -36,6 +39,30 @@ const INGEST_TARGET: f64 = 0.8;
 const QUERY_P99_TARGET: Duration = Duration::from_millis(10);
 /// Ack p99 target.
 const ACK_P99_TARGET: Duration = Duration::from_millis(100);
+
+/// `--walk-threads N`, if given.
+fn walk_threads() -> Option<NonZeroUsize> {
+    let a: Vec<String> = std::env::args().collect();
+    let i = a.iter().position(|s| s == "--walk-threads")?;
+    let n = a.get(i + 1).and_then(|v| v.parse().ok());
+    Some(
+        n.and_then(NonZeroUsize::new)
+            .expect("--walk-threads: a count of at least 1"),
+    )
+}
+
+/// The server's configuration: the default, with `--walk-threads` if given.
+fn config() -> ServiceConfig {
+    ServiceConfig {
+        walk_threads: walk_threads(),
+        ..ServiceConfig::default()
+    }
+}
+
+/// The walk threads the server uses.
+fn server_walk_threads() -> NonZeroUsize {
+    walk_threads().unwrap_or_else(canopy_server::service::default_walk_threads)
+}
 
 fn recording_path() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/velodyne_vlp16/scans.graph")
@@ -72,7 +99,7 @@ impl IngestResult {
 /// gRPC ingest of the recording into a reset map vs the engine into a fresh map,
 /// alternating, `reps` times each after one warm-up of each.
 fn bench_ingest(rt: &tokio::runtime::Runtime, frames: &[Frame], reps: usize) -> IngestResult {
-    let server = Server::start(ServiceConfig::default());
+    let server = Server::start(config());
     let points: usize = frames.iter().map(|f| f.points_sensor.len()).sum();
     #[allow(clippy::cast_precision_loss)]
     let pts = points as f64;
@@ -92,6 +119,7 @@ fn bench_ingest(rt: &tokio::runtime::Runtime, frames: &[Frame], reps: usize) -> 
             assert_eq!(summary.points as usize, points);
 
             let mut map = OccupancyMap::new(0.1).expect("map");
+            map.set_insert_threads(server_walk_threads().get());
             let scans: Vec<Scan> = frames
                 .iter()
                 .map(|f| {
@@ -131,7 +159,7 @@ fn bench_ingest(rt: &tokio::runtime::Runtime, frames: &[Frame], reps: usize) -> 
 }
 
 fn bench_load(rt: &tokio::runtime::Runtime, args: &Args, duration: Duration) -> LoadReport {
-    let server = Server::start(ServiceConfig::default());
+    let server = Server::start(config());
     let options = LoadOptions {
         writers: args.writers.unwrap_or(4),
         rate_hz: args.rate_hz.unwrap_or(10.0),
@@ -176,6 +204,10 @@ fn main() {
     };
     out("# Canopy service benchmark\n".into());
     out(format!("Machine: {}.\n", machine_note()));
+    out(format!(
+        "Frames walked on {} thread(s) each (`ServiceConfig::walk_threads`).\n",
+        server_walk_threads()
+    ));
 
     if want("ingest") {
         let r = bench_ingest(&rt, &frames, reps);
@@ -268,7 +300,11 @@ fn main() {
         out(t);
     }
 
-    if args.writers.is_some() || args.rate_hz.is_some() || args.readers.is_some() {
+    if args.writers.is_some()
+        || args.rate_hz.is_some()
+        || args.readers.is_some()
+        || walk_threads().is_some()
+    {
         println!("(load overridden: results file not written)");
         return;
     }

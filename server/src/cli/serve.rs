@@ -109,6 +109,10 @@ pub(crate) struct Args {
     /// one the CPU lacks is an error.
     #[arg(long, value_enum, default_value_t = WalkArg::Auto)]
     ray_walk: WalkArg,
+    /// Walk each frame's rays on up to this many threads (0: the default, see
+    /// `ServiceConfig::walk_threads`). Every count gives the same map.
+    #[arg(long, value_name = "N", default_value_t = 0)]
+    walk_threads: usize,
     /// Refuse plans asking for a longer deadline; plans that give none get this one.
     #[arg(long, value_name = "MS", default_value_t = 30_000)]
     max_plan_deadline_ms: u64,
@@ -193,6 +197,7 @@ fn config(args: Args) -> Result<(SocketAddr, ServiceConfig, Duration)> {
         max_concurrent_queries,
         no_ingest_yield,
         ray_walk,
+        walk_threads,
         max_plan_deadline_ms,
         nats,
         map,
@@ -290,6 +295,7 @@ fn config(args: Args) -> Result<(SocketAddr, ServiceConfig, Duration)> {
             IngestYield::ToQueries
         },
         ray_walk: ray_walk.walk(),
+        walk_threads: NonZeroUsize::new(walk_threads),
         max_plan_deadline: Duration::from_millis(max_plan_deadline_ms),
         metrics_listener,
         http_listener,

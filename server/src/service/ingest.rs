@@ -276,15 +276,24 @@ impl MapServer {
     pub(super) fn walk(&self, record: &FrameRecord) -> Result<Walked, Status> {
         let mut walker = self.walkers.take()?;
         let grid = *self.lock.read().map.grid();
-        let mut pause = || match self.limits.ingest_yield {
+        // Frames give the cores to batched queries: while one is in flight a frame is
+        // walked on one thread (the other frames' walks and the queries share the rest),
+        // and every thread walking a share of the frame yields at its pause points.
+        let (ingest_yield, queries) = (self.limits.ingest_yield, &self.queries);
+        let threads = match ingest_yield {
+            IngestYield::ToQueries if queries.busy() => 1,
+            _ => self.walkers.threads.load(Relaxed),
+        };
+        walker.set_threads(threads);
+        let pause = || match ingest_yield {
             IngestYield::ToQueries => {
-                self.queries.yield_to_queries();
+                queries.yield_to_queries();
             }
             IngestYield::Never => {}
         };
         let start = Instant::now();
         let update = walker
-            .compute(&grid, &record.scan, &mut pause)
+            .compute_shared(&grid, &record.scan, &pause)
             .map_err(|e| status::engine("frame", e))?;
         self.metrics.insert.observe(start.elapsed());
         Ok((walker, update))
@@ -305,21 +314,31 @@ impl MapServer {
 }
 
 /// Ray walkers kept from frame to frame with their tables (a VLP-16 rotation's are 3 MB):
-/// one per frame being walked, up to [`Walkers::KEPT`] kept.
+/// one per frame being walked, up to [`Walkers::KEPT`] kept. A frame is walked on up to
+/// [`Walkers::set_threads`] threads (`serve --walk-threads`; see
+/// [`super::ServiceConfig::walk_threads`]), on one while a batched query is in flight.
 #[derive(Debug)]
 pub(crate) struct Walkers {
     walk: RayWalk,
+    threads: std::sync::atomic::AtomicUsize,
     kept: std::sync::Mutex<Vec<ScanWalker>>,
 }
 
 impl Walkers {
     const KEPT: usize = 4;
 
+    /// Walkers of `walk`, one thread per frame until [`Self::set_threads`].
     pub(crate) fn new(walk: RayWalk) -> Walkers {
         Walkers {
             walk,
+            threads: std::sync::atomic::AtomicUsize::new(1),
             kept: std::sync::Mutex::new(Vec::new()),
         }
+    }
+
+    /// Lets each frame's rays be walked on up to `threads` threads (from the next frame).
+    pub(crate) fn set_threads(&self, threads: usize) {
+        self.threads.store(threads.max(1), Relaxed);
     }
 
     /// A kept walker, else a new one. Errors: a walk this CPU lacks (`serve` refuses such

@@ -110,6 +110,12 @@ pub struct ServiceConfig {
     /// How frames' rays are walked. Default [`RayWalk::best`]; every walk gives the same
     /// map. A walk the CPU lacks makes [`serve`] fail with [`ServeError::Config`].
     pub ray_walk: RayWalk,
+    /// Threads one frame's rays are walked on (its shares merged exactly: the map is the
+    /// same for any count). With [`IngestYield::ToQueries`], a frame is walked on one
+    /// thread while a batched query is in flight, so that frames never take the query
+    /// cores from queries (the mixed-load bench measured query p99 worse with two threads
+    /// per frame under queries). `None` (the default): [`default_walk_threads`].
+    pub walk_threads: Option<NonZeroUsize>,
     /// Longest plan deadline: a request asking for more is `InvalidArgument`, one that gives
     /// none gets this. Default 30 s.
     pub max_plan_deadline: Duration,
@@ -145,6 +151,7 @@ impl Default for ServiceConfig {
             max_concurrent_queries: None,
             ingest_yield: IngestYield::ToQueries,
             ray_walk: RayWalk::best(),
+            walk_threads: None,
             max_plan_deadline: Duration::from_secs(30),
             metrics_listener: None,
             http_listener: None,
@@ -158,8 +165,9 @@ impl Default for ServiceConfig {
 pub enum IngestYield {
     /// While a batched query is in flight, each frame's walk yields its core about once a
     /// millisecond (every [`crate::map::PAUSE_RAYS`] rays), so that the query runs then
-    /// instead of after the scheduler's time slice. With no query in flight, frames do not
-    /// yield.
+    /// instead of after the scheduler's time slice, and a frame that starts then is walked
+    /// on one thread only ([`ServiceConfig::walk_threads`]). With no query in flight,
+    /// frames do not yield.
     #[default]
     ToQueries,
     /// Frames never yield: a query woken behind a frame being walked may wait for the
@@ -266,6 +274,7 @@ pub async fn serve(
         max_concurrent_queries,
         ingest_yield,
         ray_walk,
+        walk_threads,
         max_plan_deadline,
         metrics_listener,
         http_listener,
@@ -446,6 +455,9 @@ pub async fn serve(
             Arc::clone(&metrics),
             max_ingest_streams,
         );
+        map_server
+            .walkers
+            .set_threads(walk_threads.unwrap_or_else(default_walk_threads).get());
         let _ = hub_slot.set(map_server.lock.changes());
         if let Some((r, last)) = replica {
             tokio::spawn(replication::follow(map_server.clone(), Arc::clone(&r)));
@@ -546,6 +558,13 @@ async fn watch_lag(
 }
 
 /// Half the CPU cores, at least one: the default number of batched queries answered at once.
+/// The default of [`ServiceConfig::walk_threads`]: every core, so that a frame that
+/// arrives while no query is in flight is acknowledged sooner (frames of several streams
+/// still walk side by side, and under queries a frame takes one thread).
+pub fn default_walk_threads() -> NonZeroUsize {
+    std::thread::available_parallelism().unwrap_or(NonZeroUsize::MIN)
+}
+
 fn half_the_cores() -> NonZeroUsize {
     std::thread::available_parallelism()
         .ok()

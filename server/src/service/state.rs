@@ -260,6 +260,11 @@ impl QuerySlots {
         yield_to_queries(&self.in_flight)
     }
 
+    /// Whether a batched query is waiting for a turn or being answered.
+    pub(super) fn busy(&self) -> bool {
+        self.in_flight.load(Ordering::Relaxed) > 0
+    }
+
     /// Batched queries waiting for a turn or being answered.
     #[cfg(test)]
     pub(super) fn in_flight(&self) -> usize {
