@@ -77,6 +77,8 @@ pub(crate) struct Scratch {
     changed: Vec<u32>,
     /// A brick's new values while it is rewritten.
     values: Vec<f32>,
+    /// The touched bricks in id order, for an apply step on several threads.
+    order: Vec<u32>,
     jumps: usize,
 }
 
@@ -349,38 +351,89 @@ impl OccupancyMap {
         let mut changed = std::mem::take(&mut scratch.changed);
         let mut values = std::mem::take(&mut scratch.values);
         let mut logged = Vec::new();
-        for &b in &scratch.touched {
-            let hot = &mut self.store.hot[b as usize];
-            let marks = &mut self.store.marks[b as usize];
-            let brick = self.store.bricks[b as usize]
-                .as_deref_mut()
-                .expect("touched bricks are live");
-            let occ = marks.occ;
-            let free: [u64; 8] = std::array::from_fn(|z| hot.words[z][1] & !occ[z]);
-            for w in hot.words.iter_mut() {
-                w[1] = 0;
+        let threads = self
+            .insert_threads
+            .min(scratch.touched.len() / MIN_APPLY_SHARE)
+            .max(1);
+        if threads == 1 {
+            for &b in &scratch.touched {
+                let b = b as usize;
+                let brick = self.store.bricks[b]
+                    .as_deref_mut()
+                    .expect("touched bricks are live");
+                let hot = &mut self.store.hot[b];
+                let marks = &mut self.store.marks[b];
+                let (n, prune) = apply_brick(brick, hot, marks, &model, &mut values);
+                stats.voxels_updated += n;
+                if n > 0 {
+                    logged.push(super::tree::pack(brick.coord));
+                }
+                if prune {
+                    changed.push(b as u32);
+                }
             }
-            *marks = Default::default();
-            let up = BrickUpdate {
-                free: &free,
-                occ: &occ,
+        } else {
+            // The bricks in id order, cut into contiguous id ranges, one per thread, so
+            // that each thread owns its part of the brick tables; the results are then
+            // read in the touched order, as the one-thread loop gives them.
+            let mut order = std::mem::take(&mut scratch.order);
+            order.clear();
+            order.extend_from_slice(&scratch.touched);
+            order.sort_unstable();
+            let mut results = vec![(0usize, false, [0i32; 3]); order.len()];
+            let share = order.len().div_ceil(threads);
+            let store = &mut self.store;
+            let (mut bricks, mut hot, mut marks) = (
+                &mut store.bricks[..],
+                &mut store.hot[..],
+                &mut store.marks[..],
+            );
+            let mut parts = Vec::with_capacity(threads);
+            let mut base = 0usize;
+            for (ids, res) in order.chunks(share).zip(results.chunks_mut(share)) {
+                let cut = *ids.last().expect("chunks are not empty") as usize + 1 - base;
+                let (b, rest) = std::mem::take(&mut bricks).split_at_mut(cut);
+                bricks = rest;
+                let (h, rest) = std::mem::take(&mut hot).split_at_mut(cut);
+                hot = rest;
+                let (m, rest) = std::mem::take(&mut marks).split_at_mut(cut);
+                marks = rest;
+                parts.push((ids, res, b, h, m, base));
+                base += cut;
+            }
+            let run = |(ids, res, bricks, hot, marks, base): ApplyPart<'_>,
+                       values: &mut Vec<f32>| {
+                for (&b, r) in ids.iter().zip(res) {
+                    let i = b as usize - base;
+                    let brick = bricks[i].as_deref_mut().expect("touched bricks are live");
+                    let (n, prune) = apply_brick(brick, &mut hot[i], &mut marks[i], &model, values);
+                    *r = (n, prune, brick.coord);
+                }
             };
-            // Saturated voxels only (a re-scan of mapped space): nothing to rewrite.
-            let n = if brick.unchanged_by(up, &model, hot) {
-                0
-            } else {
-                brick.apply(up, &model, hot, &mut values)
-            };
-            stats.voxels_updated += n;
-            if n > 0 {
-                logged.push(super::tree::pack(brick.coord));
+            let mut parts = parts.into_iter();
+            let first = parts.next();
+            std::thread::scope(|sc| {
+                for part in parts {
+                    sc.spawn(move || run(part, &mut Vec::new()));
+                }
+                if let Some(part) = first {
+                    run(part, &mut values);
+                }
+            });
+            for &b in &scratch.touched {
+                let Ok(j) = order.binary_search(&b) else {
+                    continue;
+                };
+                let (n, prune, coord) = results[j];
+                stats.voxels_updated += n;
+                if n > 0 {
+                    logged.push(super::tree::pack(coord));
+                }
+                if prune {
+                    changed.push(b);
+                }
             }
-            // A brick expanded from a pruned leaf and left unchanged is still uniform: it
-            // (and the nodes expanded above it) must be pruned again.
-            let s = brick.summary;
-            if n > 0 || (s.full && s.min == s.max) {
-                changed.push(b);
-            }
+            scratch.order = order;
         }
         scratch.values = values;
         scratch.touched.clear();
@@ -520,6 +573,53 @@ impl OccupancyMap {
         }
         marks.occ[i >> 6] |= 1 << (i & 63);
     }
+}
+
+/// Touched bricks a thread of the apply step is started for, at least (with
+/// [`OccupancyMap::set_insert_threads`]): about a millisecond of applying.
+const MIN_APPLY_SHARE: usize = 4096;
+
+/// One thread's part of the apply step: its touched brick ids (sorted), their results,
+/// and the brick tables from id `base` on that hold them.
+type ApplyPart<'a> = (
+    &'a [u32],
+    &'a mut [(usize, bool, Key)],
+    &'a mut [Option<Box<super::tree::Brick>>],
+    &'a mut [Hot],
+    &'a mut [super::tree::Marks],
+    usize,
+);
+
+/// Applies one touched brick's marks (hits winning over misses) and clears them. Returns
+/// the voxels updated and whether the brick must go to `finish_update` (a value changed,
+/// or it is uniform and must be pruned again).
+fn apply_brick(
+    brick: &mut super::tree::Brick,
+    hot: &mut Hot,
+    marks: &mut super::tree::Marks,
+    model: &super::SensorModel,
+    values: &mut Vec<f32>,
+) -> (usize, bool) {
+    let occ = marks.occ;
+    let free: [u64; 8] = std::array::from_fn(|z| hot.words[z][1] & !occ[z]);
+    for w in hot.words.iter_mut() {
+        w[1] = 0;
+    }
+    *marks = Default::default();
+    let up = BrickUpdate {
+        free: &free,
+        occ: &occ,
+    };
+    // Saturated voxels only (a re-scan of mapped space): nothing to rewrite.
+    let n = if brick.unchanged_by(up, model, hot) {
+        0
+    } else {
+        brick.apply(up, model, hot, values)
+    };
+    // A brick expanded from a pruned leaf and left unchanged is still uniform: it (and the
+    // nodes expanded above it) must be pruned again.
+    let s = brick.summary;
+    (n, n > 0 || (s.full && s.min == s.max))
 }
 
 /// A scan's world-frame points, origin and max range, as pass 1 takes them.

@@ -407,9 +407,12 @@ impl OccupancyMap {
     }
 
     /// Lets [`InsertMode::Update`] insertions walk each scan's rays on up to `threads`
-    /// threads (0 counts as 1; see [`ScanWalker::set_threads`]): the map is the same, only
-    /// sooner on several cores. The default is 1, so that a library user's threads are
-    /// its own to give; the other modes read the map as they walk and use one thread.
+    /// threads (0 counts as 1; see [`ScanWalker::set_threads`]), and every insertion or
+    /// applied update of a scan touching many bricks apply them on as many (each thread
+    /// rewrites the touched bricks of one range of brick ids; summaries and pruning stay
+    /// on the calling thread): the map is the same, only sooner on several cores. The
+    /// default is 1, so that a library user's threads are its own to give; the other modes
+    /// read the map as they walk, so their walk uses one thread.
     pub fn set_insert_threads(&mut self, threads: usize) {
         self.insert_threads = threads.max(1);
     }
