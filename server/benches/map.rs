@@ -98,11 +98,13 @@ fn build(scans: &Scans) -> OccupancyMap {
     map
 }
 
-/// Seconds to build the map of a recording from empty, one figure per repetition.
-fn time_insert(scans: &Scans, reps: usize) -> Vec<f64> {
+/// Seconds to build the map of a recording from empty, one figure per repetition, each
+/// scan's rays walked on up to `threads` threads.
+fn time_insert(scans: &Scans, reps: usize, threads: usize) -> Vec<f64> {
     (0..reps)
         .map(|_| {
             let mut map = OccupancyMap::new(0.1).expect("map");
+            map.set_insert_threads(threads);
             let s = Instant::now();
             insert_all(&mut map, scans);
             s.elapsed().as_secs_f64()
@@ -110,11 +112,28 @@ fn time_insert(scans: &Scans, reps: usize) -> Vec<f64> {
         .collect()
 }
 
+/// The cores here (the threads an all-core insertion uses).
+fn cores() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
+/// Medians of building the map on one thread and on `threads`, the two interleaved
+/// repetition by repetition so that a loaded machine slows both alike.
+fn time_insert_both(scans: &Scans, reps: usize, threads: usize) -> (f64, f64) {
+    let (mut one, mut all) = (Vec::new(), Vec::new());
+    for _ in 0..reps {
+        one.extend(time_insert(scans, 1, 1));
+        all.extend(time_insert(scans, 1, threads));
+    }
+    (median(&one), median(&all))
+}
+
 /// (first pass, sixth pass) seconds inserting the same scans six times over.
-fn time_saturate(scans: &Scans, reps: usize) -> (Vec<f64>, Vec<f64>) {
+fn time_saturate(scans: &Scans, reps: usize, threads: usize) -> (Vec<f64>, Vec<f64>) {
     let (mut first, mut sixth) = (Vec::new(), Vec::new());
     for _ in 0..reps {
         let mut map = OccupancyMap::new(0.1).expect("map");
+        map.set_insert_threads(threads);
         for pass in 0..6 {
             let s = Instant::now();
             insert_all(&mut map, scans);
@@ -268,7 +287,10 @@ fn main() {
     };
 
     if want("insert") {
-        out("### Insertion at 0.1 m, single-threaded, map built from empty\n".into());
+        let n = cores();
+        out(format!(
+            "### Insertion at 0.1 m, map built from empty: one core, and all {n} (each scan's rays and apply step split across threads)\n"
+        ));
         let best = best_ns.map_or("the best ns per step".into(), |b| {
             format!(
                 "{:.2} ns per step (the {} walk on {}, the best per step in this run)",
@@ -281,8 +303,10 @@ fn main() {
              `../shared/peers`, timing only their insertion call (`insert_s`). Walk floor: \
              the recording's voxel steps times {best}.\n"
         ));
-        let mut head = String::from("| recording | points | Canopy | OctoMap | OctoMap / Canopy |");
-        let mut rule = String::from("|---|---|---|---|---|");
+        let mut head = format!(
+            "| recording | points | Canopy, 1 core | Canopy, {n} cores | {n} cores / 1 | OctoMap | OctoMap / Canopy {n} cores |"
+        );
+        let mut rule = String::from("|---|---|---|---|---|---|---|");
         for p in peers::ALL {
             head.push_str(&format!(" {0} | {0} / Canopy |", p.name()));
             rule.push_str("---|---|");
@@ -302,11 +326,12 @@ fn main() {
                 reps.min(5)
             };
             let kitti = data_dir().join(scans.name);
-            let (mut ours, mut octo) = (Vec::new(), Vec::new());
+            let (mut one, mut ours, mut octo) = (Vec::new(), Vec::new(), Vec::new());
             let mut theirs = vec![Vec::new(); peers::ALL.len()];
             for i in 0..r.max(octo_r) {
                 if i < r {
-                    ours.extend(time_insert(scans, 1));
+                    one.extend(time_insert(scans, 1, 1));
+                    ours.extend(time_insert(scans, 1, n));
                 }
                 if let (true, Some(b)) = (i < octo_r, &bin) {
                     match octomap::insert(b, &scans.graph, 0.1, 1, 1) {
@@ -323,13 +348,15 @@ fn main() {
                     peers.each(&mut theirs, |p| peers.insert(p, &kitti));
                 }
             }
-            let ours = median(&ours);
+            let (one, ours) = (median(&one), median(&ours));
             let octo = med(&octo);
             let mut row = format!(
-                "| {} | {} | {} | {} | {} |",
+                "| {} | {} | {} | {} | {:.2}x | {} | {} |",
                 scans.name,
                 scans.points,
+                ms(one),
                 ms(ours),
+                one / ours,
                 octo.map_or("-".into(), ms),
                 octo.map_or("-".into(), |o| format!("{:.1}x", o / ours)),
             );
@@ -376,7 +403,10 @@ fn main() {
     }
 
     if want("saturate") {
-        out("### Re-inserting saturated space (each recording, six passes into one map)\n".into());
+        out(format!(
+            "### Re-inserting saturated space (each recording, six passes into one map; Canopy on all {} cores)\n",
+            cores()
+        ));
         out(
             "Canopy and OctoMap time each pass. The peers' harnesses time a whole run, so each \
              inserts the recording 1, 5 and 10 times over into one map (KITTI folders listing \
@@ -416,7 +446,7 @@ fn main() {
             let (mut p1, mut p6) = (vec![Vec::new(); n], vec![Vec::new(); n]);
             for i in 0..r.max(octo_r).max(peer_r) {
                 if i < r {
-                    let (f, s) = time_saturate(scans, 1);
+                    let (f, s) = time_saturate(scans, 1, cores());
                     first.extend(f);
                     sixth.extend(s);
                 }
@@ -470,19 +500,19 @@ fn main() {
     }
 
     if want("cores") {
-        out("### Both cores: two maps built at once, one per thread\n".into());
-        out(
-            "| recording | one map, one thread | two maps, two threads (wall) | throughput gain |"
-                .into(),
-        );
-        out("|---|---|---|---|".into());
+        let n = cores();
+        out(format!("### All {n} cores: one map with each scan split across threads, or one map per thread\n"));
+        out(format!(
+            "| recording | one map, one thread | one map, {n} threads per scan | gain | two maps, two threads (wall) | throughput gain |"
+        ));
+        out("|---|---|---|---|---|---|".into());
         for scans in &all {
             let r = if scans.name == "ouster_os1_128" {
                 1
             } else {
                 reps.min(5)
             };
-            let one = median(&time_insert(scans, r));
+            let (one, split) = time_insert_both(scans, r, n);
             let two: Vec<f64> = (0..r)
                 .map(|_| {
                     let s = Instant::now();
@@ -498,9 +528,11 @@ fn main() {
                 .collect();
             let two = median(&two);
             out(format!(
-                "| {} | {} | {} | {:.2}x |",
+                "| {} | {} | {} | {:.2}x | {} | {:.2}x |",
                 scans.name,
                 ms(one),
+                ms(split),
+                one / split,
                 ms(two),
                 2.0 * one / two
             ));
