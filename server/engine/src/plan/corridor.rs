@@ -6,7 +6,9 @@
 //! anywhere inside one, so its centre may be anywhere in the box shrunk by `r`. A new box
 //! is seeded with the block of the previous path cell and the new one (free, since A* only
 //! makes moves whose block is free), so the centre regions of consecutive boxes share at
-//! least a whole cell.
+//! least a whole cell. The seed then takes in as many later path cells as one box query of
+//! their hull (grown by `r`) allows, so that each box covers a longer run of the path:
+//! fewer boxes to grow, fewer queries.
 
 use std::time::Instant;
 
@@ -44,24 +46,25 @@ pub(crate) fn inflate(
 ) -> Result<Vec<Aabb>, DeadlinePassed> {
     let r = robot_radius_m;
     let mut boxes: Vec<Aabb> = Vec::new();
-    let mut prev: Option<Cell> = None;
-    for &c in cells {
+    let mut prev: Option<usize> = None;
+    let mut k = 0;
+    while k < cells.len() {
         if let Some(last) = boxes.last() {
-            if last.inflated(-r).contains(&grid.cell_box(c)) {
-                prev = Some(c);
+            if last.inflated(-r).contains(&grid.cell_box(cells[k])) {
+                prev = Some(k);
+                k += 1;
                 continue;
             }
         }
         if limits.deadline.is_some_and(|d| Instant::now() >= d) {
             return Err(DeadlinePassed);
         }
-        let seed = match prev {
-            Some(p) => grid.hull(p, c),
-            None => grid.cell_box(c),
-        }
-        .inflated(r);
+        let from = prev.unwrap_or(k);
+        let to = longest_run(grid, cells, from, k, r, limits, probe);
+        let seed = run_hull(grid, &cells[from..=to]).inflated(r);
         boxes.push(grow(seed, limits, probe));
-        prev = Some(c);
+        prev = Some(to);
+        k = to + 1;
     }
     drop_contained(&mut boxes);
     Ok(settle(drop_bridged(
@@ -69,6 +72,67 @@ pub(crate) fn inflate(
         robot_radius_m,
         limits.min_overlap_m,
     )))
+}
+
+/// Path cells a seed may reach ahead of the first cell it must hold.
+const MAX_RUN: usize = 48;
+
+/// The smallest box holding every cell of a (non-empty) run.
+fn run_hull(grid: &CellGrid, run: &[Cell]) -> Aabb {
+    let mut lo = run[0];
+    let mut hi = run[0];
+    for c in run {
+        for i in 0..3 {
+            lo[i] = lo[i].min(c[i]);
+            hi[i] = hi[i].max(c[i]);
+        }
+    }
+    grid.hull(lo, hi)
+}
+
+/// The last index `j >= k` (at most [`MAX_RUN`] cells on) such that the hull of
+/// `cells[from..=j]` grown by the robot radius is free and within the edge limit: the seed
+/// of the next box. `j = k` needs no query: `cells[from]` and `cells[k]` are the same or
+/// consecutive path cells, whose block A* certified. The hulls grow with `j`, so freedom
+/// is monotone in it: a galloping search (1, 2, 4, ... cells on), then bisection.
+fn longest_run(
+    grid: &CellGrid,
+    cells: &[Cell],
+    from: usize,
+    k: usize,
+    r: f64,
+    limits: &CorridorLimits,
+    probe: &mut Probe<'_>,
+) -> usize {
+    let end = (cells.len() - 1).min(k + MAX_RUN);
+    let fits = |j: usize, probe: &mut Probe<'_>| {
+        let seed = run_hull(grid, &cells[from..=j]).inflated(r);
+        seed.size().iter().all(|&e| e <= limits.max_box_m) && probe.is_free(&seed)
+    };
+    let mut lo = k;
+    let mut hi = None;
+    let mut step = 1;
+    while lo < end {
+        let j = (k + step).min(end);
+        if fits(j, probe) {
+            lo = j;
+            step *= 2;
+        } else {
+            hi = Some(j);
+            break;
+        }
+    }
+    if let Some(mut hi) = hi {
+        while hi - lo > 1 {
+            let mid = lo + (hi - lo) / 2;
+            if fits(mid, probe) {
+                lo = mid;
+            } else {
+                hi = mid;
+            }
+        }
+    }
+    lo
 }
 
 /// How far [`settle`] moves every face of a corridor box inward, metres.
@@ -133,8 +197,14 @@ fn drop_bridged(boxes: Vec<Aabb>, r: f64, min_overlap_m: f64) -> Vec<Aabb> {
 /// its share.
 fn grow(seed: Aabb, limits: &CorridorLimits, probe: &mut Probe<'_>) -> Aabb {
     let mut b = seed;
+    // A face stopped by the map in the first round (its bit set) stays stopped: the box only widens on
+    // the other axes, so the slab beyond the face only grows.
+    let mut blocked = 0u8;
     for round in 0..2 {
         for face in 0..6 {
+            if round == 1 && blocked & (1 << face) != 0 {
+                continue;
+            }
             let axis = face / 2;
             let upper = face % 2 == 1;
             let edge = b.max_m[axis] - b.min_m[axis];
@@ -173,6 +243,7 @@ fn grow(seed: Aabb, limits: &CorridorLimits, probe: &mut Probe<'_>) -> Aabb {
             let d = if probe.is_free(&slab(room)) {
                 room
             } else {
+                blocked |= 1 << face;
                 let (mut lo, mut hi) = (0.0, room);
                 while hi - lo > limits.step_m {
                     let mid = 0.5 * (lo + hi);
@@ -195,6 +266,118 @@ fn grow(seed: Aabb, limits: &CorridorLimits, probe: &mut Probe<'_>) -> Aabb {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::map::{BoxState, OccupancyMap};
+    use crate::plan::worlds::{forest, SplitMix64};
+    use crate::plan::UnknownSpace;
+
+    fn limits(w: &crate::plan::worlds::World) -> CorridorLimits {
+        CorridorLimits {
+            max_box_m: 6.0,
+            bounds: w.volume,
+            step_m: 0.1,
+            min_overlap_m: 0.2,
+            deadline: None,
+        }
+    }
+
+    fn free(map: &OccupancyMap, b: &Aabb) -> bool {
+        map.query_box(b.min_m, b.max_m) == Ok(BoxState::Free)
+    }
+
+    /// The grown box is free, holds its seed, and every face is stopped by the map (one
+    /// more voxel edge beyond it is not free), the edge limit or the bounds: skipping the
+    /// second round for faces stopped in the first loses nothing.
+    #[test]
+    fn grown_boxes_are_free_and_stopped_on_every_face() {
+        let mut grown = 0;
+        for seed in 0..4 {
+            let w = forest(seed, 0.1, 120, 40).expect("world");
+            let lim = limits(&w);
+            let mut rng = SplitMix64::new(seed);
+            let mut probe = Probe::new(&w.map, UnknownSpace::Blocked);
+            for _ in 0..200 {
+                let c: [f64; 3] = std::array::from_fn(|i| {
+                    rng.uniform(w.volume.min_m[i] + 1.0, w.volume.max_m[i] - 1.0)
+                });
+                let seed_box = Aabb::around(c, 0.4);
+                if !free(&w.map, &seed_box) {
+                    continue;
+                }
+                let b = grow(seed_box, &lim, &mut probe);
+                grown += 1;
+                assert!(free(&w.map, &b), "{b:?} from {seed_box:?}");
+                assert!(b.contains(&seed_box));
+                for face in 0..6 {
+                    let (axis, upper) = (face / 2, face % 2 == 1);
+                    let edge = b.max_m[axis] - b.min_m[axis];
+                    let to_bound = if upper {
+                        lim.bounds.max_m[axis] - b.max_m[axis]
+                    } else {
+                        b.min_m[axis] - lim.bounds.min_m[axis]
+                    };
+                    let mut slab = b;
+                    if upper {
+                        slab.min_m[axis] = b.max_m[axis];
+                        slab.max_m[axis] = b.max_m[axis] + lim.step_m;
+                    } else {
+                        slab.max_m[axis] = b.min_m[axis];
+                        slab.min_m[axis] = b.min_m[axis] - lim.step_m;
+                    }
+                    let stopped = !free(&w.map, &slab)
+                        || edge > lim.max_box_m - lim.step_m
+                        || to_bound < lim.step_m;
+                    assert!(stopped, "face {face} of {b:?} could grow");
+                }
+            }
+        }
+        assert!(grown > 100, "{grown} boxes grown");
+    }
+
+    /// The galloping search for a seed's run finds what a scan of every run length finds.
+    #[test]
+    fn the_longest_run_matches_a_linear_scan() {
+        let w = forest(7, 0.1, 120, 40).expect("world");
+        let lim = limits(&w);
+        let grid = CellGrid::centred_on(w.start_m, 0.2);
+        let mut rng = SplitMix64::new(3);
+        let mut probe = Probe::new(&w.map, UnknownSpace::Blocked);
+        let r = 0.3;
+        let mut lengths = Vec::new();
+        for _ in 0..100 {
+            // A random walk of neighbouring cells, drifting along x.
+            let mut c = grid.cell_of(w.start_m).expect("cell");
+            let mut cells = vec![c];
+            for _ in 0..80 {
+                let d: [i32; 3] = std::array::from_fn(|i| {
+                    let u = rng.uniform(0.0, 1.0);
+                    if i == 0 {
+                        i32::from(u < 0.8)
+                    } else {
+                        (u * 3.0) as i32 - 1
+                    }
+                });
+                c = std::array::from_fn(|i| c[i] + d[i]);
+                cells.push(c);
+            }
+            for k in [1, 5, 20] {
+                let from = k - 1;
+                let got = longest_run(&grid, &cells, from, k, r, &lim, &mut probe);
+                let fits = |j: usize| {
+                    let s = run_hull(&grid, &cells[from..=j]).inflated(r);
+                    s.size().iter().all(|&e| e <= lim.max_box_m) && free(&w.map, &s)
+                };
+                let end = (cells.len() - 1).min(k + MAX_RUN);
+                let mut want = k;
+                while want < end && fits(want + 1) {
+                    want += 1;
+                }
+                assert_eq!(got, want, "walk from cell {k}");
+                lengths.push(got - k);
+            }
+        }
+        assert!(lengths.iter().any(|&l| l > 3), "no long runs: {lengths:?}");
+        assert!(lengths.contains(&0), "no short runs: {lengths:?}");
+    }
 
     fn cube(lo: f64, hi: f64) -> Aabb {
         Aabb::new([lo; 3], [hi; 3])

@@ -41,8 +41,10 @@
 //!   2×2×2) block it cuts through, so the robot's swept box of every move is free, and
 //!   consecutive corridor boxes can share volume.
 //! - Step costs are Euclidean; the heuristic is the 3-D octile distance, exact on an empty
-//!   grid, hence admissible and consistent. The search weighs it by 2 (weighted A*): a path
-//!   costs at most twice the cheapest on its grid, for far fewer cells expanded.
+//!   grid, hence admissible and consistent. The search weighs it by 2: it is **weighted A\***,
+//!   bounded-suboptimal, not optimal. A path it returns costs at most twice the cheapest on
+//!   its grid (and the hierarchy's coarse pass and tubes add their own detours), in exchange
+//!   for far fewer cells expanded; do not read a plan's length as the shortest way.
 //! - The default cell is two voxels. With it, a relaxed grid of cells three times larger
 //!   (about 27 times fewer cells in open space) is searched first, and the fine grid only
 //!   in a tube around the coarse path where that path is not itself safe (a door narrower
@@ -60,9 +62,14 @@
 //! default 6 m):
 //! - the seed is the block of the previous path cell and the new one, grown by the robot
 //!   radius (free, since A* moved through it), so the centre regions of consecutive boxes
-//!   share at least a whole cell;
+//!   share at least a whole cell; it is stretched along the path to the furthest later cell
+//!   (at most 48 on) whose run's hull, grown by the robot radius, one box query calls free
+//!   (galloping, then bisection: the hulls nest, so freedom is monotone), so one box covers
+//!   a longer run of the path and fewer boxes are grown;
 //! - the box grows face by face, each face's offset found by binary search with box queries,
-//!   down to the map's voxel edge;
+//!   down to the map's voxel edge, in two rounds; a face the map stopped in the first round
+//!   is not asked again in the second (the box only widened on the other axes since, so the
+//!   slab beyond it can only be less free);
 //! - boxes inside the box before or after them are dropped; the overlaps of what remains
 //!   still chain;
 //! - then, from the start on, a box is dropped when the centre regions of the boxes before
@@ -93,8 +100,10 @@
 //! # Times
 //!
 //! Segment durations come from a trapezoidal speed profile along the polyline from the start
-//! through the centres of consecutive boxes' overlaps to the goal, with the per-axis-safe
-//! limits. When the QP is infeasible, or its solution fails verification, every duration is
+//! through the centres of consecutive boxes' overlaps to the goal, cruising at 0.9 times the
+//! per-axis-safe speed and speeding up at half the per-axis-safe acceleration (a Bézier curve
+//! cannot follow a trapezoid's corners; with these margins the first QP is feasible in most
+//! plans, which saves the re-solve a stretch costs). When the QP is infeasible, or its solution fails verification, every duration is
 //! stretched by ×1.3 and the QP solved again, up to a number of attempts (default 8). A start
 //! velocity pointing at a near box wall gets a short extra first segment (in a copy of the
 //! first box) to brake in; the goal likewise. Nothing is clamped after solving: each solution

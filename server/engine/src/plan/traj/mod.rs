@@ -27,14 +27,16 @@
 //!   unchanged). For snap, C² joints leave the third derivative free to jump, so the
 //!   objective is flat along some directions; a regulariser of `1e-6` times the (equally
 //!   normalised) jerk energy makes the minimiser unique. Minimum jerk needs none.
-//! * **Times.** A trapezoidal speed profile with the per-axis-safe speed `v_max/√3` and
-//!   acceleration `a_max/√3`, starting at `min(|v0|, v_max/√3)` and ending at the same for
+//! * **Times.** A trapezoidal speed profile with a margin inside the per-axis-safe speed
+//!   and acceleration: `0.9 v_max/√3` and `0.5 a_max/√3` (`times.rs`: `SPEED_MARGIN`,
+//!   `ACCEL_MARGIN`), starting at `min(|v0|, 0.9 v_max/√3)` and ending at the same for
 //!   the goal speed, runs along the polyline start → centre of `boxes[0] ∩ boxes[1]` → … →
 //!   goal; segment `i`'s duration is the time its piece of the polyline takes, at least
 //!   [`MIN_SEGMENT_S`].
 //! * **Repair.** When a QP is infeasible or its solution fails verification, all durations
 //!   are multiplied by [`STRETCH_FACTOR`] and the QP solved again, up to `max_attempts`
-//!   times. Each attempt first solves without clarabel's iterative refinement (about half
+//!   times. The solver stops at a duality gap of `1e-6` (absolute and relative; its
+//!   feasibility tolerances keep their defaults). Each attempt first solves without clarabel's iterative refinement (about half
 //!   its time) and re-solves with it before stretching when the solver stalls or the
 //!   solution fails verification.
 //! * **Start (goal) segment.** A Bézier start fixes its second and third control points:

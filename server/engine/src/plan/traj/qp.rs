@@ -13,6 +13,9 @@ use super::{Layout, TrajectoryError, TrajectoryRequest, TrajectoryStats};
 use crate::plan::bezier;
 use crate::plan::{Segment, Trajectory};
 
+/// The solver's tolerance on the duality gap, absolute and relative (see [`Qp::solve`]).
+const GAP_TOL: f64 = 1e-6;
+
 /// Rows of `A x + s = b`: triplets plus one right-hand side per axis.
 #[derive(Debug, Default)]
 struct Rows {
@@ -216,6 +219,10 @@ impl Qp {
             // Presolve would forbid updating `b`; nothing here is presolvable anyway.
             .presolve_enable(false)
             .iterative_refinement_enable(refine);
+        // The duality gap only bounds how far the cost is from the optimum (1e-6 relative
+        // is far below anything a robot notices; the default 1e-8 costs about 3 more
+        // iterations of 10-12). Feasibility keeps its default: verification depends on it.
+        builder.tol_gap_abs(GAP_TOL).tol_gap_rel(GAP_TOL);
         if let Some(deadline) = req.deadline {
             let left = deadline.saturating_duration_since(Instant::now());
             if left.is_zero() {

@@ -6,6 +6,16 @@ use super::{distance, norm, TrajectoryRequest};
 /// The shortest duration (s) the time allocation gives a segment.
 pub const MIN_SEGMENT_S: f64 = 0.02;
 
+/// The share of the per-axis-safe speed `v_max/√3` the profile cruises at. A Bézier
+/// curve's velocity control points must stay within the bound, so its speed cannot follow
+/// the profile's corners: at the full speed and acceleration the first QP was infeasible in
+/// most forests, and the re-solve after a ×1.3 stretch cost more time and gave a slower
+/// trajectory than these margins do (see `server/benches/README.md`, the planner).
+pub(super) const SPEED_MARGIN: f64 = 0.9;
+/// The share of the per-axis-safe acceleration `a_max/√3` the profile speeds up and
+/// brakes at (the curve's acceleration starts from the start state's and is continuous).
+pub(super) const ACCEL_MARGIN: f64 = 0.5;
+
 /// A trapezoidal speed profile over a path of length `length_m`: accelerate at `a` from `u0`
 /// to the peak speed, cruise, decelerate to `u1`.
 #[derive(Debug, Clone, Copy)]
@@ -86,8 +96,8 @@ pub(super) fn allocate_durations(req: &TrajectoryRequest<'_>) -> Vec<f64> {
         s += distance(w[0], w[1]);
         arc.push(s);
     }
-    let v = req.v_max_mps / 3f64.sqrt();
-    let a = req.a_max_mps2 / 3f64.sqrt();
+    let v = SPEED_MARGIN * req.v_max_mps / 3f64.sqrt();
+    let a = ACCEL_MARGIN * req.a_max_mps2 / 3f64.sqrt();
     let profile = Trapezoid::new(
         s,
         v,
