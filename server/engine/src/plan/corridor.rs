@@ -77,6 +77,11 @@ pub(crate) fn inflate(
 /// Path cells a seed may reach ahead of the first cell it must hold.
 const MAX_RUN: usize = 48;
 
+/// The largest share of the edge limit a stretched seed may take on any axis: the rest is
+/// left to the faces, so that a box can still grow backwards (a start flying at a near
+/// wall needs room behind it to brake in).
+const MAX_SEED_SHARE: f64 = 0.5;
+
 /// The smallest box holding every cell of a (non-empty) run.
 fn run_hull(grid: &CellGrid, run: &[Cell]) -> Aabb {
     let mut lo = run[0];
@@ -91,9 +96,9 @@ fn run_hull(grid: &CellGrid, run: &[Cell]) -> Aabb {
 }
 
 /// The last index `j >= k` (at most [`MAX_RUN`] cells on) such that the hull of
-/// `cells[from..=j]` grown by the robot radius is free and within the edge limit: the seed
-/// of the next box. `j = k` needs no query: `cells[from]` and `cells[k]` are the same or
-/// consecutive path cells, whose block A* certified. The hulls grow with `j`, so freedom
+/// `cells[from..=j]` grown by the robot radius is free and within [`MAX_SEED_SHARE`] of
+/// the edge limit: the seed of the next box. `j = k` needs no query: `cells[from]` and
+/// `cells[k]` are the same or consecutive path cells, whose block A* certified. The hulls grow with `j`, so freedom
 /// is monotone in it: a galloping search (1, 2, 4, ... cells on), then bisection.
 fn longest_run(
     grid: &CellGrid,
@@ -107,7 +112,10 @@ fn longest_run(
     let end = (cells.len() - 1).min(k + MAX_RUN);
     let fits = |j: usize, probe: &mut Probe<'_>| {
         let seed = run_hull(grid, &cells[from..=j]).inflated(r);
-        seed.size().iter().all(|&e| e <= limits.max_box_m) && probe.is_free(&seed)
+        seed.size()
+            .iter()
+            .all(|&e| e <= MAX_SEED_SHARE * limits.max_box_m)
+            && probe.is_free(&seed)
     };
     let mut lo = k;
     let mut hi = None;
@@ -364,7 +372,10 @@ mod tests {
                 let got = longest_run(&grid, &cells, from, k, r, &lim, &mut probe);
                 let fits = |j: usize| {
                     let s = run_hull(&grid, &cells[from..=j]).inflated(r);
-                    s.size().iter().all(|&e| e <= lim.max_box_m) && free(&w.map, &s)
+                    s.size()
+                        .iter()
+                        .all(|&e| e <= MAX_SEED_SHARE * lim.max_box_m)
+                        && free(&w.map, &s)
                 };
                 let end = (cells.len() - 1).min(k + MAX_RUN);
                 let mut want = k;

@@ -63,9 +63,10 @@
 //! - the seed is the block of the previous path cell and the new one, grown by the robot
 //!   radius (free, since A* moved through it), so the centre regions of consecutive boxes
 //!   share at least a whole cell; it is stretched along the path to the furthest later cell
-//!   (at most 48 on) whose run's hull, grown by the robot radius, one box query calls free
-//!   (galloping, then bisection: the hulls nest, so freedom is monotone), so one box covers
-//!   a longer run of the path and fewer boxes are grown;
+//!   (at most 48 on, and at most half the edge limit on any axis) whose run's hull, grown
+//!   by the robot radius, one box query calls free (galloping, then bisection: the hulls
+//!   nest, so freedom is monotone), so one box covers a longer run of the path and fewer
+//!   boxes are grown;
 //! - the box grows face by face, each face's offset found by binary search with box queries,
 //!   down to the map's voxel edge, in two rounds; a face the map stopped in the first round
 //!   is not asked again in the second (the box only widened on the other axes since, so the
