@@ -51,6 +51,7 @@ from .mirror import MapMirror
 from .records import (
     Ack,
     ClearMode,
+    CorridorReuse,
     Leaves,
     MapFormat,
     MapInfo,
@@ -58,12 +59,14 @@ from .records import (
     Occupancy,
     OccupancyGrid,
     Plan,
+    PlanOutput,
     PlanStatus,
     PointStates,
     Pose,
     RayHits,
     RayKind,
     Replication,
+    ReuseOutcome,
     UnknownSpace,
     WindowExport,
 )

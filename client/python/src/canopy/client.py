@@ -21,6 +21,7 @@ from .errors import ArgumentError, BadResponse, NotServing
 from .records import (
     Ack,
     ClearMode,
+    CorridorReuse,
     Leaves,
     MapFormat,
     MapInfo,
@@ -28,12 +29,14 @@ from .records import (
     Occupancy,
     OccupancyGrid,
     Plan,
+    PlanOutput,
     PlanStatus,
     PointStates,
     Pose,
     RayHits,
     RayKind,
     Replication,
+    ReuseOutcome,
     UnknownSpace,
     WindowExport,
     _vector,
@@ -743,13 +746,19 @@ class Client:
         objective: Objective = Objective.MINIMUM_JERK,
         max_box_m: float | None = None,
         sample_interval_s: float | None = None,
+        previous_plan_id: int | None = None,
+        output: PlanOutput = PlanOutput.TRAJECTORY,
     ) -> Plan:
         """A checked trajectory from `start` to `goal` (positions; at rest unless the
         velocities and accelerations say otherwise) for a cube of half edge
         `robot_radius_m`. None: the server's default (bounds: start and goal's box grown;
         cell: two voxels; budget 500,000 cells; degree 5; largest box 6 m; samples every
         0.05 s; deadline: the server's cap, `serve --max-plan-deadline-ms`, 30 s by
-        default). Planning failures are answers (`Plan.status`)."""
+        default). Planning failures are answers (`Plan.status`).
+
+        Replanning: `previous_plan_id` names an earlier answer's `plan_id`; the server
+        reuses what of its corridor is still free from the start on (`Plan.reuse` says
+        what). `output=PlanOutput.CORRIDOR` asks for the path and corridor only."""
         rpc = "Plan"
 
         def state(position, velocity, acceleration, name):
@@ -771,6 +780,16 @@ class Client:
             raise ArgumentError("unknown", f"{unknown!r} is not a canopy.UnknownSpace")
         if not isinstance(objective, Objective):
             raise ArgumentError("objective", f"{objective!r} is not a canopy.Objective")
+        if not isinstance(output, PlanOutput):
+            raise ArgumentError("output", f"{output!r} is not a canopy.PlanOutput")
+        if previous_plan_id is not None and (
+            isinstance(previous_plan_id, bool)
+            or not isinstance(previous_plan_id, (int, np.integer))
+            or not 0 <= int(previous_plan_id) < 2**64
+        ):
+            raise ArgumentError(
+                "previous_plan_id", f"{previous_plan_id!r}: must be a plan_id (an int >= 0)"
+            )
         deadline_ms = 0
         if deadline_s is not None:
             if not deadline_s > 0:
@@ -791,7 +810,10 @@ class Client:
             max_box_m=float(not_zero(max_box_m, "max_box_m")),
             sample_interval_s=float(not_zero(sample_interval_s, "sample_interval_s")),
             min_map_version=self.read_floor,
+            output=int(output),
         )
+        if previous_plan_id is not None:
+            request.previous_plan_id = int(previous_plan_id)
         if bounds is not None:
             b = _array(bounds, 6, "bounds", "[min_x, min_y, min_z, max_x, max_y, max_z]")
             if len(b) != 1:
@@ -840,6 +862,26 @@ def plan_from_proto(r: plan_pb.PlanResponse) -> Plan:
         raise BadResponse("Plan", f"status: unknown PlanStatus value {r.status}") from None
     s = r.samples
     stats = {f.name: v for f, v in r.stats.ListFields()} if r.HasField("stats") else {}
+    reuse = None
+    if r.HasField("reuse"):
+        try:
+            outcome = ReuseOutcome(r.reuse.outcome)
+        except ValueError:
+            raise BadResponse(
+                "Plan", f"reuse.outcome: unknown ReuseOutcome value {r.reuse.outcome}"
+            ) from None
+        reuse = CorridorReuse(
+            outcome=outcome,
+            boxes_reused=r.reuse.boxes_reused,
+            boxes_offered=r.reuse.boxes_offered,
+            queries=r.reuse.queries,
+        )
+    output = None
+    if r.output:
+        try:
+            output = PlanOutput(r.output)
+        except ValueError:
+            raise BadResponse("Plan", f"output: unknown PlanOutput value {r.output}") from None
     return Plan(
         status=status,
         message=r.message,
@@ -854,4 +896,7 @@ def plan_from_proto(r: plan_pb.PlanResponse) -> Plan:
         duration_s=r.duration_s,
         map_version=r.map_version,
         stats=stats,
+        plan_id=r.plan_id if r.HasField("plan_id") else None,
+        reuse=reuse,
+        output=output,
     )

@@ -64,6 +64,52 @@ class Objective(enum.IntEnum):
     MINIMUM_SNAP = 2
 
 
+class PlanOutput(enum.IntEnum):
+    """What `Client.plan` computes (`canopy.v1.PlanOutput`): the checked trajectory, or
+    the path and corridor only, for clients that fit their own trajectory (no QP, no
+    check; the plan's samples and segments are empty)."""
+
+    TRAJECTORY = 1
+    CORRIDOR = 2
+
+
+class ReuseOutcome(enum.IntEnum):
+    """What became of the corridor of the plan named as `previous_plan_id`
+    (`canopy.v1.ReuseOutcome`)."""
+
+    # The server no longer keeps that plan (or never made it): planned from scratch.
+    UNKNOWN_PLAN = 1
+    # The start lies in none of its boxes (shrunk by the robot radius): from scratch.
+    START_OUTSIDE = 2
+    # The box holding the start is no longer free: from scratch.
+    BLOCKED = 3
+    # Its boxes from the start on were free up to one that is not: those were kept and
+    # the rest planned from the last of them.
+    PARTIAL = 4
+    # Its boxes from the start up to the one holding the goal are all free: reused whole,
+    # with no path search.
+    WHOLE = 5
+    # Boxes were kept, but no path went on from the last of them: from scratch.
+    ABANDONED = 6
+
+
+@dataclass(frozen=True)
+class CorridorReuse:
+    """What a replan reused of its previous plan's corridor (`Plan.reuse`):
+    `boxes_reused` boxes (the first ones of the new corridor) of the `boxes_offered` from
+    the one holding the start on, re-checked with `queries` box queries."""
+
+    outcome: ReuseOutcome
+    boxes_reused: int = 0
+    boxes_offered: int = 0
+    queries: int = 0
+
+    @property
+    def reused(self) -> bool:
+        """Whether any of the previous corridor was kept (`PARTIAL` or `WHOLE`)."""
+        return self.outcome in (ReuseOutcome.PARTIAL, ReuseOutcome.WHOLE)
+
+
 class PlanStatus(enum.IntEnum):
     """How a plan ended (`canopy.v1.PlanStatus`); only `SUCCESS` carries a trajectory."""
 
@@ -304,6 +350,10 @@ class Plan:
     `accelerations_mps2` (N, 3). `corridor` and `path_cells` are (M, 6) boxes
     [min_x, min_y, min_z, max_x, max_y, max_z]; `segments` lists each Bézier segment as
     (duration_s, control points (degree + 1, 3)).
+
+    `plan_id` (success only) names this plan for `Client.plan(previous_plan_id=...)` when
+    replanning; `reuse` says what a replan reused of that plan's corridor (None when the
+    request named no previous plan); `output` is what was computed (success only).
     """
 
     status: PlanStatus
@@ -319,6 +369,9 @@ class Plan:
     duration_s: float = 0.0
     map_version: int = 0
     stats: dict = field(default_factory=dict)
+    plan_id: int | None = None
+    reuse: CorridorReuse | None = None
+    output: PlanOutput | None = None
 
     @property
     def succeeded(self) -> bool:
