@@ -6,8 +6,9 @@
 //! map in this process (the server applies exactly the engine's insertion), and every
 //! returned plan is checked against the map at the version it was planned on.
 //!
-//! Prints the replanning latency p50 / p99 and how often the corridor was reused; timings
-//! are not asserted (they belong to `server/benches/plan.rs`).
+//! Prints the replanning latency p50 / p99, how much of it the planner itself took (the
+//! rest is waiting for the lock and a core, and the call), and how often the corridor was
+//! reused; timings are not asserted (they belong to `server/benches/plan.rs`).
 
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
@@ -227,6 +228,7 @@ async fn replanning_at_10_hz_while_the_ouster_recording_streams_in() {
         let mut last: Option<(PlanReply, Instant)> = None;
         let mut plans: Vec<(PlanRequest, PlanReply)> = Vec::new();
         let mut latencies = Vec::new();
+        let (mut planning, mut waiting) = (Vec::new(), Vec::new());
         let mut statuses: BTreeMap<String, usize> = BTreeMap::new();
         let mut next = tokio::time::Instant::now();
         while !ingest.is_finished() {
@@ -238,7 +240,14 @@ async fn replanning_at_10_hz_while_the_ouster_recording_streams_in() {
                 req.previous_plan_id = reply.plan_id;
             }
             let reply = planner.plan(&req).await.unwrap();
-            latencies.push(sent_at.elapsed().as_secs_f64() * 1e3);
+            let latency_ms = sent_at.elapsed().as_secs_f64() * 1e3;
+            latencies.push(latency_ms);
+            // The planner's own time, from the reply; the rest is waiting (for the read
+            // lock behind a frame being applied, for a core, for the blocking pool) and
+            // the call itself.
+            let planning_ms = reply.stats.total_time_s * 1e3;
+            planning.push(planning_ms);
+            waiting.push((latency_ms - planning_ms).max(0.0));
             *statuses.entry(reply.status.to_string()).or_default() += 1;
             if reply.is_success() {
                 assert_eq!(
@@ -296,6 +305,16 @@ async fn replanning_at_10_hz_while_the_ouster_recording_streams_in() {
             .filter(|u| u.outcome == ReuseOutcome::Whole)
             .count();
         latencies.sort_by(f64::total_cmp);
+        planning.sort_by(f64::total_cmp);
+        waiting.sort_by(f64::total_cmp);
+        println!(
+            "where the time went: planning p50 {:.2} ms, p99 {:.2} ms (the server's plan \
+             statistics); the rest (lock, scheduling, the call) p50 {:.2} ms, p99 {:.2} ms",
+            quantile(&planning, 0.5),
+            quantile(&planning, 0.99),
+            quantile(&waiting, 0.5),
+            quantile(&waiting, 0.99),
+        );
         println!(
             "replanning over gRPC at 10 Hz with the Ouster recording streaming in at 10 Hz: \
              {} plans, {} successes ({statuses:?}), latency p50 {:.2} ms, p99 {:.2} ms, \
