@@ -5,9 +5,6 @@
 //! map version throughout; a frame waiting to be applied waits for it (at most the
 //! request's deadline, or its node budget's worth of search). Every plan has a deadline:
 //! at most the configured cap, which is also the deadline of a request that gives none.
-//! A plan counts as an in-flight read from its arrival to its answer, so that frames being
-//! walked meanwhile yield the core to it (`IngestYield::ToQueries`): on a small machine a
-//! replan otherwise waits for the scheduler behind a frame's walk.
 //!
 //! Replanning: every successful plan gets an id (counting up from 1 in this process) and
 //! its corridor is kept, the last [`KEPT_PLANS`] plans' only (older ones are dropped
@@ -119,8 +116,6 @@ impl PlannerService for PlannerServer {
         };
         let server = self.map.clone();
         let corridors = Arc::clone(&self.corridors);
-        // A frame being walked meanwhile yields the core to this plan (see `state`).
-        let in_flight = self.map.queries.count_in_flight();
         let response = blocking(move || {
             let shared = server.lock.read();
             let result = plan::plan(&shared.map, &req);
@@ -140,7 +135,6 @@ impl PlannerService for PlannerServer {
             Ok(response)
         })
         .await;
-        drop(in_flight);
         self.map.metrics.plan.observe(start.elapsed());
         let response = response?;
         // The viewer shows the last few plans (`super::viewer`).

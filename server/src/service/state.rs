@@ -255,15 +255,6 @@ impl QuerySlots {
         })
     }
 
-    /// Counts a read that takes no slot (a plan: one at a time per client, and its own
-    /// deadline) as in flight until the guard is dropped, so that frames' walks yield the
-    /// core to it as they do to batched queries.
-    pub(super) fn count_in_flight(&self) -> InFlightRead<'_> {
-        InFlightRead {
-            _count: InFlight::new(&self.in_flight),
-        }
-    }
-
     /// The pause hook of a frame's walk: see [`yield_to_queries`].
     pub(super) fn yield_to_queries(&self) -> bool {
         yield_to_queries(&self.in_flight)
@@ -282,12 +273,6 @@ impl QuerySlots {
 pub(super) struct QueryTurn<'a> {
     _permit: SemaphorePermit<'a>,
     _in_flight: InFlight<'a>,
-}
-
-/// A read counted in flight without a slot ([`QuerySlots::count_in_flight`]).
-#[derive(Debug)]
-pub(super) struct InFlightRead<'a> {
-    _count: InFlight<'a>,
 }
 
 /// One count in an in-flight counter, taken back when dropped (a cancelled call too).
