@@ -7,15 +7,17 @@
 //! 10 occupied leaf, 11 has children; child i in bits 2(i mod 4) and 2(i mod 4)+1 of byte
 //! i/4).
 
-use std::io::{self, BufRead, BufReader, BufWriter, Read, Write};
+use std::io::{self, BufRead, BufReader, Read, Write};
+use std::ops::ControlFlow;
 
+use super::canon::{CanonNode, CanonVisit, InnerDepths, Totals};
 use super::key::{half_span, Key, OCTOMAP_DEPTH};
-use super::query::{child_offset, NodeRef};
+use super::query::child_offset;
 use super::tree::{Octree, Slot, Summary};
 use super::{OccupancyMap, SensorModel};
 
-const OT_MAGIC: &str = "# Octomap OcTree file";
-const BT_MAGIC: &str = "# Octomap OcTree binary file";
+pub(crate) const OT_MAGIC: &str = "# Octomap OcTree file";
+pub(crate) const BT_MAGIC: &str = "# Octomap OcTree binary file";
 const COMMENT: &str = "# (feel free to add / change comments, but leave the first line as it is!)";
 /// The longest header Canopy reads before calling the file corrupt.
 const MAX_HEADER_BYTES: u64 = 64 * 1024;
@@ -205,19 +207,19 @@ fn format_g6(x: f64) -> String {
     }
 }
 
-fn header_text(magic: &str, size: u64, res: f64) -> String {
+pub(crate) fn header_text(magic: &str, size: u64, res: f64) -> String {
     format!(
         "{magic}\n{COMMENT}\n#\nid OcTree\nsize {size}\nres {}\ndata\n",
         format_g6(res)
     )
 }
 
-fn io_err(source: io::Error) -> FileError {
+pub(crate) fn io_err(source: io::Error) -> FileError {
     FileError::Io { offset: 0, source }
 }
 
 impl OccupancyMap {
-    fn check_writable(&self) -> Result<(), FileError> {
+    pub(crate) fn check_writable(&self) -> Result<(), FileError> {
         if self.store.depth != OCTOMAP_DEPTH {
             return Err(FileError::TooDeep {
                 depth: self.store.depth,
@@ -228,55 +230,48 @@ impl OccupancyMap {
 
     /// Writes the map as an OctoMap `.ot` file (lossless).
     ///
-    /// The header's node count comes before the body, so the tree is walked twice: once to
-    /// count, once to write through a 64 KiB buffer. The body is never held whole.
+    /// The header's node count comes before the body: a first walk of the canonical tree
+    /// counts the nodes, taking each brick whole from its one-pass derivation
+    /// ([`super::canon`]); the second streams the body in 256 KiB chunks. The body is never
+    /// held whole.
     ///
     /// Errors: a map grown past 16 levels ([`FileError::TooDeep`]), or the writer's.
     pub fn write_ot(&self, mut w: impl Write) -> Result<(), FileError> {
         self.check_writable()?;
-        let root = (self.store.root != Slot::Empty).then_some(NodeRef::Slot(self.store.root));
-        let mut count = 0u64;
-        if let Some(root) = root {
-            write_ot_node(&self.store, root, &mut io::sink(), &mut count).map_err(io_err)?;
-        }
-        w.write_all(header_text(OT_MAGIC, count, self.resolution_m()).as_bytes())
+        let mut totals = Totals::new(&self.model);
+        let _ = self.store.walk_canonical(&mut totals);
+        w.write_all(header_text(OT_MAGIC, totals.nodes, self.resolution_m()).as_bytes())
             .map_err(io_err)?;
-        let mut out = BufWriter::with_capacity(WRITE_BUFFER_BYTES, &mut w);
-        if let Some(root) = root {
-            write_ot_node(&self.store, root, &mut out, &mut 0).map_err(io_err)?;
-        }
-        out.flush().map_err(io_err)?;
-        drop(out);
+        let mut body = OtBody {
+            out: Chunks::new(&mut w),
+        };
+        let _ = self.store.walk_canonical(&mut body);
+        body.out.finish().map_err(io_err)?;
         w.flush().map_err(io_err)
     }
 
     /// Writes the map as an OctoMap `.bt` file: every leaf reduced to free or occupied,
     /// then pruned the way OctoMap's `writeBinary` prunes (see `ml_cutoff` in this file).
-    /// Like [`Self::write_ot`], it counts the nodes in a first walk and streams the body in
-    /// a second.
+    ///
+    /// One walk finds the cutoff (bricks taken whole), a second writes the body into memory
+    /// while counting its nodes, then the header and the body go out. The body is two bytes
+    /// per node with children of the pruned tree, a fraction of the map's own memory.
     pub fn write_bt(&self, mut w: impl Write) -> Result<(), FileError> {
         self.check_writable()?;
-        let root = (self.store.root != Slot::Empty).then_some(NodeRef::Slot(self.store.root));
-        let ctx = BtWriter {
-            store: &self.store,
+        let mut body = BtBody {
             model: &self.model,
-            cutoff: root.map_or(0, |_| ml_cutoff(&self.store, &self.model)),
+            cutoff: ml_cutoff(&self.store, &self.model),
+            out: Vec::new(),
+            count: 0,
         };
         // The root is not written as a node of its own, but counts as one.
-        let mut count = 0u64;
-        if let Some(root) = root {
-            count = 1;
-            ctx.node(root, 0, &mut io::sink(), &mut count)
-                .map_err(io_err)?;
+        if self.store.root != Slot::Empty {
+            body.count = 1;
+            let _ = self.store.walk_canonical(&mut body);
         }
-        w.write_all(header_text(BT_MAGIC, count, self.resolution_m()).as_bytes())
+        w.write_all(header_text(BT_MAGIC, body.count, self.resolution_m()).as_bytes())
             .map_err(io_err)?;
-        let mut out = BufWriter::with_capacity(WRITE_BUFFER_BYTES, &mut w);
-        if let Some(root) = root {
-            ctx.node(root, 0, &mut out, &mut 0).map_err(io_err)?;
-        }
-        out.flush().map_err(io_err)?;
-        drop(out);
+        w.write_all(&body.out).map_err(io_err)?;
         w.flush().map_err(io_err)
     }
 
@@ -359,31 +354,70 @@ fn new_map(header: &Header, model: SensorModel, offset: u64) -> Result<Occupancy
     })
 }
 
-/// The buffer the `.ot` and `.bt` writers stream their bodies through.
-const WRITE_BUFFER_BYTES: usize = 1 << 16;
+/// The chunk the `.ot` writer streams its body in.
+const WRITE_CHUNK_BYTES: usize = 1 << 18;
 
-/// Writes a node and its subtree in pre-order, counting the nodes.
-fn write_ot_node(
-    store: &Octree,
-    node: NodeRef,
-    out: &mut impl Write,
-    count: &mut u64,
-) -> io::Result<()> {
-    *count += 1;
-    let value = store.node_summary(node).max.to_le_bytes();
-    // A leaf has no children: mask 0.
-    let children = store.node_children(node).unwrap_or([None; 8]);
-    let mask = (0..8).fold(0u8, |m, i| m | u8::from(children[i].is_some()) << i);
-    out.write_all(&[value[0], value[1], value[2], value[3], mask])?;
-    for c in children.iter().flatten() {
-        write_ot_node(store, *c, out, count)?;
+/// A writer that gathers small pieces into large chunks (one `write_all` per chunk) and
+/// keeps the first error, so that a walk can stop on it.
+struct Chunks<W: Write> {
+    w: W,
+    buf: Vec<u8>,
+    err: Option<io::Error>,
+}
+
+impl<W: Write> Chunks<W> {
+    fn new(w: W) -> Chunks<W> {
+        Chunks {
+            w,
+            buf: Vec::with_capacity(WRITE_CHUNK_BYTES + 64),
+            err: None,
+        }
     }
-    Ok(())
+
+    #[inline]
+    fn put(&mut self, bytes: &[u8]) -> ControlFlow<()> {
+        self.buf.extend_from_slice(bytes);
+        if self.buf.len() < WRITE_CHUNK_BYTES {
+            return ControlFlow::Continue(());
+        }
+        match self.w.write_all(&self.buf) {
+            Ok(()) => {
+                self.buf.clear();
+                ControlFlow::Continue(())
+            }
+            Err(e) => {
+                self.err = Some(e);
+                ControlFlow::Break(())
+            }
+        }
+    }
+
+    /// Writes what is left; the first error, if any.
+    fn finish(mut self) -> io::Result<()> {
+        if let Some(e) = self.err.take() {
+            return Err(e);
+        }
+        self.w.write_all(&self.buf)
+    }
+}
+
+/// The `.ot` body: every node in pre-order, its log-odds and its child mask.
+struct OtBody<W: Write> {
+    out: Chunks<W>,
+}
+
+impl<W: Write> CanonVisit for OtBody<W> {
+    #[inline]
+    fn node(&mut self, n: &CanonNode<'_>) -> ControlFlow<(), bool> {
+        let v = n.summary.max.to_le_bytes();
+        self.out.put(&[v[0], v[1], v[2], v[3], n.children])?;
+        ControlFlow::Continue(true)
+    }
 }
 
 /// Max-likelihood reduction of a subtree: `Some(occupied)` when all of it is known and on
 /// one side of the threshold.
-fn ml_uniform(s: Summary, model: &SensorModel) -> Option<bool> {
+pub(crate) fn ml_uniform(s: Summary, model: &SensorModel) -> Option<bool> {
     if !s.full {
         None
     } else if s.min >= model.occupancy_threshold {
@@ -403,64 +437,65 @@ fn ml_uniform(s: Summary, model: &SensorModel) -> Option<bool> {
 /// deeper passes ran). So such nodes are pruned only at depths from the returned cutoff down.
 pub(crate) fn ml_cutoff(store: &Octree, model: &SensorModel) -> u32 {
     let d = store.depth;
-    let mut has = vec![false; d as usize + 1];
-    let mut stack = vec![(NodeRef::Slot(store.root), 0u32)];
-    while let Some((node, t)) = stack.pop() {
-        let Some(children) = store.node_children(node) else {
-            continue;
-        };
-        if t >= 1 && !has[t as usize] && ml_uniform(store.node_summary(node), model).is_some() {
-            has[t as usize] = true;
-        }
-        for c in children.iter().flatten() {
-            stack.push((*c, t + 1));
-        }
-    }
+    let mut v = InnerDepths {
+        has: vec![false; d as usize + 1],
+        test: |s: Summary| ml_uniform(s, model).is_some(),
+    };
+    let _ = store.walk_canonical(&mut v);
+    cutoff_from(&v.has, d)
+}
+
+/// The cutoff from which depths hold a non-leaf node that reduces to one side.
+pub(crate) fn cutoff_from(has: &[bool], d: u32) -> u32 {
     for t in (1..d).rev() {
-        if !has[t as usize] {
+        if !has.get(t as usize).copied().unwrap_or(false) {
             return t;
         }
     }
     1
 }
 
-struct BtWriter<'a> {
-    store: &'a Octree,
-    model: &'a SensorModel,
-    cutoff: u32,
+/// How a child shows in its parent's `.bt` bytes: `Some(occupied)` for a leaf of the
+/// max-likelihood tree, `None` for a node with children there.
+#[inline]
+fn bt_leaf(s: Summary, leaf: bool, t: u32, cutoff: u32, model: &SensorModel) -> Option<bool> {
+    if leaf {
+        Some(model.is_occupied(s.max))
+    } else if t >= cutoff {
+        ml_uniform(s, model)
+    } else {
+        None
+    }
 }
 
-impl BtWriter<'_> {
-    /// Writes the child bytes of `node` (which has children in the ML tree), then recurses.
-    fn node(&self, node: NodeRef, t: u32, out: &mut impl Write, count: &mut u64) -> io::Result<()> {
-        let children = self.store.node_children(node).unwrap_or([None; 8]);
+/// The `.bt` body: the nodes with children in the max-likelihood tree, in pre-order, each
+/// as its children's two-bit states.
+struct BtBody<'a> {
+    model: &'a SensorModel,
+    cutoff: u32,
+    out: Vec<u8>,
+    count: u64,
+}
+
+impl CanonVisit for BtBody<'_> {
+    fn node(&mut self, n: &CanonNode<'_>) -> ControlFlow<(), bool> {
+        // The parent wrote this node as a leaf: nothing of its own.
+        if n.t > 0 && bt_leaf(n.summary, n.leaf, n.t, self.cutoff, self.model).is_some() {
+            return ControlFlow::Continue(false);
+        }
         let mut bytes = [0u8; 2];
-        let mut inner = [None; 8];
-        for (i, c) in children.iter().enumerate() {
-            let Some(c) = *c else { continue };
-            *count += 1;
-            let s = self.store.node_summary(c);
-            let grand = self.store.node_children(c);
-            let leaf_state = match grand {
-                None => Some(self.model.is_occupied(s.max)),
-                Some(_) if t + 1 >= self.cutoff => ml_uniform(s, self.model),
-                Some(_) => None,
-            };
-            let bits = match leaf_state {
+        for i in 0..8 {
+            let Some((s, leaf)) = n.kid(i) else { continue };
+            self.count += 1;
+            let bits = match bt_leaf(s, leaf, n.t + 1, self.cutoff, self.model) {
                 Some(false) => 0b01,
                 Some(true) => 0b10,
-                None => {
-                    inner[i] = Some(c);
-                    0b11
-                }
+                None => 0b11,
             };
             bytes[i / 4] |= bits << (2 * (i % 4));
         }
-        out.write_all(&bytes)?;
-        for c in inner.iter().flatten() {
-            self.node(*c, t + 1, out, count)?;
-        }
-        Ok(())
+        self.out.extend_from_slice(&bytes);
+        ControlFlow::Continue(true)
     }
 }
 

@@ -263,6 +263,7 @@
 //! OctoMap's. [`OccupancyMap::depth`] says how deep a map is.
 
 mod bricks;
+mod canon;
 mod changes;
 pub mod clear;
 mod compare;

@@ -8,6 +8,7 @@
 use std::num::NonZeroUsize;
 use std::ops::ControlFlow;
 
+use super::canon::{CanonNode, CanonVisit, Totals};
 use super::insert::Walk;
 use super::key::{half_span, in_tree, Key, MAX_DEPTH};
 use super::tree::{Octree, Slot, Summary};
@@ -628,9 +629,7 @@ impl OccupancyMap {
     ) -> Result<Option<LeafCursor>, MapError> {
         let (lo, hi) = self.box_keys(min, max)?;
         let d = self.store.depth;
-        let h = half_span(d);
         let mut walk = LeafWalk {
-            map: self,
             lo,
             hi,
             max_depth: max_depth.unwrap_or(d).min(d),
@@ -639,63 +638,39 @@ impl OccupancyMap {
             last_max: None,
             f,
         };
-        let root = NodeRef::Slot(self.store.root);
-        Ok(match walk.visit(root, 0, [-h; 3]) {
+        Ok(match self.store.walk_canonical(&mut walk) {
             ControlFlow::Continue(()) => None,
             // Stopped at a leaf past the budget, so at least one leaf was reported.
             ControlFlow::Break(()) => walk.last_max.map(|k| LeafCursor(position(k) + 1)),
         })
     }
 
-    /// Node and leaf counts of the canonical tree, memory and bounds. Walks the whole tree.
+    /// Node and leaf counts of the canonical tree, memory and bounds. Walks the stored tree
+    /// and takes each brick whole from its one-pass derivation ([`super::canon`]).
     pub fn stats(&self) -> MapStats {
-        let mut nodes = 0u64;
-        let mut leaves = 0u64;
-        let mut occupied = 0u64;
-        let mut bmin = [i64::MAX; 3];
-        let mut bmax = [i64::MIN; 3];
-        let d = self.store.depth;
-        let h = half_span(d);
-        let mut stack = vec![(NodeRef::Slot(self.store.root), 0u32, [-h; 3])];
-        while let Some((node, t, lo)) = stack.pop() {
-            if node == NodeRef::Slot(Slot::Empty) {
-                continue;
-            }
-            nodes += 1;
-            let edge = 1i64 << (d - t);
-            match self.store.node_children(node) {
-                None => {
-                    leaves += 1;
-                    let v = self.store.node_summary(node).max;
-                    occupied += u64::from(self.model.is_occupied(v));
-                    for i in 0..3 {
-                        bmin[i] = bmin[i].min(lo[i]);
-                        bmax[i] = bmax[i].max(lo[i] + edge);
-                    }
-                }
-                Some(children) => {
-                    let half = edge / 2;
-                    for (i, c) in children.iter().enumerate() {
-                        if let Some(c) = c {
-                            let off = child_offset(i);
-                            stack.push((*c, t + 1, [0, 1, 2].map(|a| lo[a] + off[a] * half)));
-                        }
-                    }
-                }
-            }
-        }
+        let mut totals = Totals::new(&self.model);
+        let _ = self.store.walk_canonical(&mut totals);
+        self.stats_from(&totals)
+    }
+
+    /// [`MapStats`] from the totals of a walk.
+    pub(crate) fn stats_from(&self, t: &Totals<'_>) -> MapStats {
         let res = self.resolution_m();
         MapStats {
             resolution_m: res,
-            depth: d,
-            nodes,
-            leaves,
-            occupied_leaves: occupied,
+            depth: self.store.depth,
+            nodes: t.nodes,
+            leaves: t.leaves,
+            occupied_leaves: t.occupied,
             memory_bytes: (self.store.memory_bytes() + std::mem::size_of::<Self>()) as u64,
             stored_inner_nodes: self.store.live_nodes() as u64,
             stored_bricks: self.store.live_bricks() as u64,
-            bounds_m: (leaves > 0)
-                .then(|| (bmin.map(|k| k as f64 * res), bmax.map(|k| k as f64 * res))),
+            bounds_m: (t.leaves > 0).then(|| {
+                (
+                    t.bmin.map(|k| k as f64 * res),
+                    t.bmax.map(|k| k as f64 * res),
+                )
+            }),
         }
     }
 }
@@ -708,10 +683,22 @@ impl OccupancyMap {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
 pub struct LeafCursor(u128);
 
+impl LeafCursor {
+    /// The position in the depth-first child order.
+    pub(crate) fn position(self) -> u128 {
+        self.0
+    }
+
+    /// The cursor at a position.
+    pub(crate) fn at_position(p: u128) -> LeafCursor {
+        LeafCursor(p)
+    }
+}
+
 /// Position of a key in the depth-first child order of a [`MAX_DEPTH`]-level tree: the
 /// offset key's bits interleaved, x lowest (as child indices are), most significant level
 /// first.
-fn position(k: Key) -> u128 {
+pub(crate) fn position(k: Key) -> u128 {
     let h = half_span(MAX_DEPTH);
     let spread = |c: i32| -> u128 {
         // In [0, 2^24): the low 21 bits spread by the usual magic masks, then the top 3.
@@ -730,8 +717,7 @@ fn position(k: Key) -> u128 {
 }
 
 /// The state of one [`OccupancyMap::visit_leaves_from`] walk.
-struct LeafWalk<'a, F> {
-    map: &'a OccupancyMap,
+struct LeafWalk<F> {
     /// The box, an inclusive key range.
     lo: [i64; 3],
     hi: [i64; 3],
@@ -746,62 +732,45 @@ struct LeafWalk<'a, F> {
     f: F,
 }
 
-impl<F: FnMut(&LeafInfo)> LeafWalk<'_, F> {
-    /// Reports the leaves of `node` (at depth `t`, lowest key `node_lo`); breaks at the
-    /// first leaf past the budget.
-    fn visit(&mut self, node: NodeRef, t: u32, node_lo: [i64; 3]) -> ControlFlow<()> {
-        let store = &self.map.store;
-        let edge = 1i64 << (store.depth - t);
+impl<F: FnMut(&LeafInfo)> CanonVisit for LeafWalk<F> {
+    /// Reports the node if it is a leaf (or at the cut depth) overlapping the box and not
+    /// before the cursor; enters it otherwise. Breaks at the first leaf past the budget.
+    fn node(&mut self, n: &CanonNode<'_>) -> ControlFlow<(), bool> {
+        let (node_lo, edge) = (n.lo, n.edge);
         let (lo, hi) = (self.lo, self.hi);
         if !(0..3).all(|i| node_lo[i] <= hi[i] && node_lo[i] + edge > lo[i]) {
-            return ControlFlow::Continue(());
+            return ControlFlow::Continue(false);
         }
         let node_max = || node_lo.map(|c| (c + edge - 1) as i32);
         if let Some(p) = self.resume {
             // Positions grow with each coordinate, so the corners bound the node's.
             if position(node_max()) < p {
-                return ControlFlow::Continue(());
+                return ControlFlow::Continue(false);
             }
             if position(node_lo.map(|c| c as i32)) >= p {
                 self.resume = None;
             }
         }
-        let s = store.node_summary(node);
+        let s = n.summary;
         if s.min > s.max {
-            return ControlFlow::Continue(());
+            return ControlFlow::Continue(false);
         }
-        let children = if t < self.max_depth {
-            store.node_children(node)
-        } else {
-            None
-        };
-        match children {
-            None => {
-                if self.left == 0 {
-                    return ControlFlow::Break(());
-                }
-                self.left -= 1;
-                self.last_max = Some(node_max());
-                (self.f)(&LeafInfo {
-                    depth: t,
-                    key_min: node_lo.map(|c| c as i32),
-                    edge_voxels: edge as u64,
-                    logodds: s.max,
-                    is_leaf: true,
-                });
-            }
-            Some(children) => {
-                let half = edge / 2;
-                for (i, c) in children.iter().enumerate() {
-                    if let Some(c) = c {
-                        let off = child_offset(i);
-                        let clo = [0, 1, 2].map(|a| node_lo[a] + off[a] * half);
-                        self.visit(*c, t + 1, clo)?;
-                    }
-                }
-            }
+        if !n.leaf && n.t < self.max_depth {
+            return ControlFlow::Continue(true);
         }
-        ControlFlow::Continue(())
+        if self.left == 0 {
+            return ControlFlow::Break(());
+        }
+        self.left -= 1;
+        self.last_max = Some(node_max());
+        (self.f)(&LeafInfo {
+            depth: n.t,
+            key_min: node_lo.map(|c| c as i32),
+            edge_voxels: edge as u64,
+            logodds: s.max,
+            is_leaf: true,
+        });
+        ControlFlow::Continue(false)
     }
 }
 

@@ -1,0 +1,723 @@
+//! The canonical OctoMap tree ([the tree and pruning](crate::map#the-tree-and-pruning)),
+//! walked in one pass.
+//!
+//! Above brick level the stored tree already is the canonical one: every inner node holds its
+//! summary. Below it, a brick's canonical sub-tree (its 4³ and 2³ sub-cubes and its voxels)
+//! is implicit in the brick's masks and values. The naive way to walk it
+//! ([`Octree::node_children`] and [`Octree::node_summary`]) summarises each sub-cube from its
+//! voxels again at every level it is looked at, and once more per child test: a voxel is read
+//! about a dozen times over a full walk.
+//!
+//! Here a brick is derived once per walk, bottom-up ([`BrickCanon`]): its known voxels are
+//! scattered into Morton order (so that the eight voxels of each 2³ cube, and the eight 2³
+//! cubes of each 4³ cube, are neighbours), the 64 2³ summaries are folded from the voxels and
+//! the eight 4³ ones from those. Every question the canonical tree asks (does a child exist,
+//! is a node a leaf, what is its value, min, max, fullness) is then one array read.
+//!
+//! [`Octree::walk_canonical`] walks the whole canonical tree in OctoMap's depth-first child
+//! order and hands each node to a [`CanonVisit`], which chooses whether to enter it. A
+//! visitor that only needs totals (node counts, the `.bt` cutoff) can take a brick whole
+//! from its derivation ([`CanonVisit::brick`]) instead of node by node. The statistics, the
+//! `.ot` and `.bt` writers and the leaf walk all go through it; the naive versions stay in
+//! [`crate::map::reference`] as the reference the tests compare against.
+
+use std::ops::ControlFlow;
+
+use super::key::half_span;
+use super::model::SensorModel;
+use super::query::child_offset;
+use super::tree::{Brick, Octree, Slot, Summary, BRICK_VOXELS};
+
+/// Morton index inside a brick of each raster index `x | y << 3 | z << 6`: bits `3l`, `3l + 1`,
+/// `3l + 2` hold bit `l` of x, y and z, so bits 0-2 are the child index inside a 2³ cube,
+/// bits 3-5 that of the 2³ cube inside its 4³ cube and bits 6-8 that of the 4³ cube.
+static MORTON: [u16; BRICK_VOXELS] = morton_table();
+
+const fn morton_table() -> [u16; BRICK_VOXELS] {
+    let mut t = [0u16; BRICK_VOXELS];
+    let mut i = 0;
+    while i < BRICK_VOXELS {
+        let (x, y, z) = (i & 7, i >> 3 & 7, i >> 6);
+        let mut m = 0;
+        let mut l = 0;
+        while l < 3 {
+            m |=
+                (x >> l & 1) << (3 * l) | (y >> l & 1) << (3 * l + 1) | (z >> l & 1) << (3 * l + 2);
+            l += 1;
+        }
+        t[i] = m as u16;
+        i += 1;
+    }
+    t
+}
+
+/// Whether a summary is that of a canonical leaf: all known, one value.
+#[inline]
+fn uniform(s: Summary) -> bool {
+    s.full && s.min == s.max
+}
+
+/// Whether a summary covers any known voxel.
+#[inline]
+fn known(s: Summary) -> bool {
+    s.min <= s.max
+}
+
+/// One brick's canonical sub-tree, derived bottom-up in one pass (see the module docs).
+pub(crate) struct BrickCanon {
+    /// Known voxels in Morton order: word `c` is the 4³ cube `c`, its byte `k` the 2³ cube
+    /// `8c + k`.
+    known: [u64; 8],
+    /// Log-odds in Morton order (stale where not known).
+    vals: [f32; BRICK_VOXELS],
+    /// Summaries of the 2³ cubes (Morton index `>> 3`).
+    s2: [Summary; 64],
+    /// Summaries of the 4³ cubes (Morton index `>> 6`).
+    s4: [Summary; 8],
+    /// The brick's own (as it stores it).
+    s8: Summary,
+}
+
+impl BrickCanon {
+    fn new() -> Box<BrickCanon> {
+        Box::new(BrickCanon {
+            known: [0; 8],
+            vals: [0.0; BRICK_VOXELS],
+            s2: [Summary::NONE; 64],
+            s4: [Summary::NONE; 8],
+            s8: Summary::NONE,
+        })
+    }
+
+    /// Derives `brick`'s sub-tree, replacing the previous one.
+    fn fill(&mut self, brick: &Brick) {
+        self.known = [0; 8];
+        let mut j = 0usize;
+        for (z, &word) in brick.known.iter().enumerate() {
+            let mut bits = word;
+            while bits != 0 {
+                let b = bits.trailing_zeros() as usize;
+                bits &= bits - 1;
+                let m = usize::from(MORTON[z << 6 | b]);
+                // A brick holds one value per known voxel; a short one reads as 0.
+                self.vals[m] = brick.values.get(j).copied().unwrap_or(0.0);
+                self.known[m >> 6] |= 1 << (m & 63);
+                j += 1;
+            }
+        }
+        for c in 0..8 {
+            let word = self.known[c];
+            let mut s4 = Summary {
+                full: word == u64::MAX,
+                ..Summary::NONE
+            };
+            for k in 0..8 {
+                let byte = (word >> (8 * k)) as u8;
+                let base = 64 * c + 8 * k;
+                let v: &[f32; 8] = self.vals[base..base + 8].try_into().unwrap_or(&[0.0; 8]);
+                let s = if byte == 0xff {
+                    let (mut min, mut max) = (v[0], v[0]);
+                    for &x in &v[1..] {
+                        min = min.min(x);
+                        max = max.max(x);
+                    }
+                    Summary {
+                        min,
+                        max,
+                        full: true,
+                    }
+                } else {
+                    let mut s = Summary::NONE;
+                    let mut bits = byte;
+                    while bits != 0 {
+                        let b = bits.trailing_zeros() as usize;
+                        bits &= bits - 1;
+                        s.min = s.min.min(v[b]);
+                        s.max = s.max.max(v[b]);
+                    }
+                    s
+                };
+                self.s2[8 * c + k] = s;
+                s4.min = s4.min.min(s.min);
+                s4.max = s4.max.max(s.max);
+            }
+            self.s4[c] = s4;
+        }
+        self.s8 = brick.summary;
+    }
+
+    /// Summary of the node `idx` at `level` below the brick (0: the brick, 1: a 4³ cube,
+    /// 2: a 2³ cube, 3: a voxel; `idx` the Morton index shifted to that level).
+    #[inline]
+    fn summary(&self, level: u8, idx: usize) -> Summary {
+        match level {
+            0 => self.s8,
+            1 => self.s4[idx & 7],
+            2 => self.s2[idx & 63],
+            _ => {
+                let m = idx & (BRICK_VOXELS - 1);
+                if self.known[m >> 6] >> (m & 63) & 1 == 1 {
+                    Summary::leaf(self.vals[m])
+                } else {
+                    Summary::NONE
+                }
+            }
+        }
+    }
+
+    /// Which children of node `idx` at `level` exist (bit `i`: child `i`).
+    #[inline]
+    fn child_mask(&self, level: u8, idx: usize) -> u8 {
+        match level {
+            0 => (0..8).fold(0, |m, c| m | u8::from(self.known[c] != 0) << c),
+            1 => {
+                let w = self.known[idx & 7];
+                (0..8).fold(0, |m, k| m | u8::from((w >> (8 * k)) as u8 != 0) << k)
+            }
+            2 => (self.known[(idx >> 3) & 7] >> (8 * (idx & 7))) as u8,
+            _ => 0,
+        }
+    }
+
+    /// Whether node `idx` at `level` is a leaf of the canonical tree. The brick itself
+    /// never is: a stored brick is not uniform (those are pruned into leaves).
+    #[inline]
+    fn is_leaf(&self, level: u8, idx: usize) -> bool {
+        match level {
+            0 => false,
+            1 | 2 => uniform(self.summary(level, idx)),
+            _ => true,
+        }
+    }
+
+    /// Node, leaf and occupied-leaf counts of the brick's canonical sub-tree (the brick
+    /// included), from the summaries alone.
+    fn counts(&self, model: &SensorModel) -> (u64, u64, u64) {
+        let (mut nodes, mut leaves, mut occupied) = (1u64, 0u64, 0u64);
+        for c in 0..8 {
+            let s = self.s4[c];
+            if !known(s) {
+                continue;
+            }
+            nodes += 1;
+            if uniform(s) {
+                leaves += 1;
+                occupied += u64::from(model.is_occupied(s.max));
+                continue;
+            }
+            for k in 8 * c..8 * c + 8 {
+                let s = self.s2[k];
+                if !known(s) {
+                    continue;
+                }
+                nodes += 1;
+                if uniform(s) {
+                    leaves += 1;
+                    occupied += u64::from(model.is_occupied(s.max));
+                    continue;
+                }
+                let byte = (self.known[c] >> (8 * (k & 7))) as u8;
+                let n = u64::from(byte.count_ones());
+                nodes += n;
+                leaves += n;
+                let v = &self.vals[8 * k..8 * k + 8];
+                occupied += (0..8)
+                    .filter(|&b| byte >> b & 1 == 1 && model.is_occupied(v[b]))
+                    .count() as u64;
+            }
+        }
+        (nodes, leaves, occupied)
+    }
+
+    /// Whether some non-leaf node at each level of the brick (0: the brick, 1: 4³ cubes,
+    /// 2: 2³ cubes) passes `test`.
+    fn inner_levels(&self, test: impl Fn(Summary) -> bool) -> [bool; 3] {
+        let mut has = [test(self.s8), false, false];
+        for c in 0..8 {
+            let s = self.s4[c];
+            if !known(s) || uniform(s) {
+                continue;
+            }
+            has[1] |= test(s);
+            for &s in &self.s2[8 * c..8 * c + 8] {
+                if known(s) && !uniform(s) {
+                    has[2] |= test(s);
+                }
+            }
+        }
+        has
+    }
+
+    /// Walks the brick's sub-tree in pre-order from the brick (at depth `t`, lowest key
+    /// `lo`), as [`Octree::walk_canonical`] does.
+    fn walk<V: CanonVisit>(
+        &self,
+        level: u8,
+        idx: usize,
+        t: u32,
+        lo: [i64; 3],
+        edge: i64,
+        v: &mut V,
+    ) -> ControlFlow<()> {
+        let leaf = self.is_leaf(level, idx);
+        let children = if leaf { 0 } else { self.child_mask(level, idx) };
+        let node = CanonNode {
+            t,
+            lo,
+            edge,
+            summary: self.summary(level, idx),
+            children,
+            leaf,
+            kids: Kids::Canon {
+                canon: self,
+                level: level + 1,
+                first: idx << 3,
+            },
+        };
+        if !v.node(&node)? || children == 0 {
+            return ControlFlow::Continue(());
+        }
+        let half = edge / 2;
+        for i in 0..8 {
+            if children >> i & 1 == 1 {
+                let off = child_offset(i);
+                let clo = [0, 1, 2].map(|a| lo[a] + off[a] * half);
+                self.walk(level + 1, idx << 3 | i, t + 1, clo, half, v)?;
+            }
+        }
+        ControlFlow::Continue(())
+    }
+}
+
+/// Where a node's children are read from.
+#[derive(Clone, Copy)]
+enum Kids<'a> {
+    None,
+    Slots(&'a Octree, &'a [Slot; 8]),
+    Canon {
+        canon: &'a BrickCanon,
+        /// The children's level below the brick, and the first one's index there.
+        level: u8,
+        first: usize,
+    },
+}
+
+/// One node of the canonical tree, as [`Octree::walk_canonical`] hands it over.
+pub(crate) struct CanonNode<'a> {
+    /// Depth (0: the root).
+    pub t: u32,
+    /// Lowest voxel key inside, and edge in voxels.
+    pub lo: [i64; 3],
+    pub edge: i64,
+    /// Min and max log-odds of the known voxels below, and whether all are known. A leaf's
+    /// value, or an inner node's (the max of its children), is `summary.max`.
+    pub summary: Summary,
+    /// The children that exist (bit `i`: child `i`); 0 for a leaf.
+    pub children: u8,
+    /// Whether the node has no children in the canonical tree.
+    pub leaf: bool,
+    kids: Kids<'a>,
+}
+
+impl CanonNode<'_> {
+    /// Summary of child `i` and whether it is a leaf; `None` when it does not exist.
+    #[inline]
+    pub fn kid(&self, i: usize) -> Option<(Summary, bool)> {
+        if self.children >> i & 1 == 0 {
+            return None;
+        }
+        match self.kids {
+            Kids::None => None,
+            Kids::Slots(store, slots) => match slots[i & 7] {
+                Slot::Empty => None,
+                Slot::Leaf(v) => Some((Summary::leaf(v), true)),
+                Slot::Inner(n) => Some((store.nodes[n as usize].summary, false)),
+                Slot::Brick(b) => Some((store.brick(b).summary, false)),
+            },
+            Kids::Canon {
+                canon,
+                level,
+                first,
+            } => {
+                let idx = first | i;
+                Some((canon.summary(level, idx), canon.is_leaf(level, idx)))
+            }
+        }
+    }
+}
+
+/// What a walk of the canonical tree does at each node.
+pub(crate) trait CanonVisit {
+    /// A node, in depth-first child order; `Continue(true)` enters its children,
+    /// `Continue(false)` skips them, `Break` ends the walk.
+    fn node(&mut self, n: &CanonNode<'_>) -> ControlFlow<(), bool>;
+
+    /// A stored brick (at depth `t`, lowest key `lo`), before its nodes: `Some` when the
+    /// visitor took it whole from its derivation, so that none of its nodes is passed to
+    /// [`Self::node`].
+    fn brick(
+        &mut self,
+        _brick: &Brick,
+        _canon: &BrickCanon,
+        _t: u32,
+        _lo: [i64; 3],
+    ) -> Option<ControlFlow<()>> {
+        None
+    }
+}
+
+impl Octree {
+    /// Walks the canonical tree from the root (see the module docs).
+    pub(crate) fn walk_canonical<V: CanonVisit>(&self, v: &mut V) -> ControlFlow<()> {
+        let h = half_span(self.depth);
+        let mut canon = BrickCanon::new();
+        self.walk_slot(self.root, 0, [-h; 3], v, &mut canon)
+    }
+
+    fn walk_slot<V: CanonVisit>(
+        &self,
+        slot: Slot,
+        t: u32,
+        lo: [i64; 3],
+        v: &mut V,
+        canon: &mut BrickCanon,
+    ) -> ControlFlow<()> {
+        let edge = 1i64 << (self.depth - t);
+        match slot {
+            Slot::Empty => ControlFlow::Continue(()),
+            Slot::Leaf(x) => {
+                v.node(&CanonNode {
+                    t,
+                    lo,
+                    edge,
+                    summary: Summary::leaf(x),
+                    children: 0,
+                    leaf: true,
+                    kids: Kids::None,
+                })?;
+                ControlFlow::Continue(())
+            }
+            Slot::Inner(n) => {
+                let node = &self.nodes[n as usize];
+                let children = (0..8).fold(0u8, |m, i| {
+                    m | u8::from(node.children[i] != Slot::Empty) << i
+                });
+                let enter = v.node(&CanonNode {
+                    t,
+                    lo,
+                    edge,
+                    summary: node.summary,
+                    children,
+                    leaf: false,
+                    kids: Kids::Slots(self, &node.children),
+                })?;
+                if enter {
+                    let half = edge / 2;
+                    for (i, &c) in node.children.iter().enumerate() {
+                        if c != Slot::Empty {
+                            let off = child_offset(i);
+                            let clo = [0, 1, 2].map(|a| lo[a] + off[a] * half);
+                            self.walk_slot(c, t + 1, clo, v, canon)?;
+                        }
+                    }
+                }
+                ControlFlow::Continue(())
+            }
+            Slot::Brick(b) => {
+                let brick = self.brick(b);
+                canon.fill(brick);
+                if let Some(r) = v.brick(brick, canon, t, lo) {
+                    return r;
+                }
+                canon.walk(0, 0, t, lo, edge, v)
+            }
+        }
+    }
+}
+
+/// Totals of the canonical tree: what [`crate::map::OccupancyMap::stats`] reports, and the
+/// `.ot` header's node count.
+pub(crate) struct Totals<'a> {
+    pub model: &'a SensorModel,
+    pub nodes: u64,
+    pub leaves: u64,
+    pub occupied: u64,
+    /// Bounds of the leaves, in keys (max exclusive).
+    pub bmin: [i64; 3],
+    pub bmax: [i64; 3],
+}
+
+impl<'a> Totals<'a> {
+    pub fn new(model: &'a SensorModel) -> Totals<'a> {
+        Totals {
+            model,
+            nodes: 0,
+            leaves: 0,
+            occupied: 0,
+            bmin: [i64::MAX; 3],
+            bmax: [i64::MIN; 3],
+        }
+    }
+
+    fn extend(&mut self, lo: [i64; 3], hi: [i64; 3]) {
+        for i in 0..3 {
+            self.bmin[i] = self.bmin[i].min(lo[i]);
+            self.bmax[i] = self.bmax[i].max(hi[i]);
+        }
+    }
+}
+
+impl CanonVisit for Totals<'_> {
+    fn node(&mut self, n: &CanonNode<'_>) -> ControlFlow<(), bool> {
+        self.nodes += 1;
+        if n.leaf {
+            self.leaves += 1;
+            self.occupied += u64::from(self.model.is_occupied(n.summary.max));
+            self.extend(n.lo, n.lo.map(|c| c + n.edge));
+        }
+        ControlFlow::Continue(!n.leaf)
+    }
+
+    fn brick(
+        &mut self,
+        brick: &Brick,
+        canon: &BrickCanon,
+        _t: u32,
+        lo: [i64; 3],
+    ) -> Option<ControlFlow<()>> {
+        let (nodes, leaves, occupied) = canon.counts(self.model);
+        self.nodes += nodes;
+        self.leaves += leaves;
+        self.occupied += occupied;
+        // The leaves below a brick cover exactly its known voxels.
+        let any = brick.known.iter().fold(0u64, |a, &w| a | w);
+        if any != 0 {
+            let z0 = brick.known.iter().position(|&w| w != 0).unwrap_or(0) as i64;
+            let z1 = brick.known.iter().rposition(|&w| w != 0).unwrap_or(7) as i64;
+            let (mut ys, mut xs) = (0u8, 0u8);
+            for y in 0..8 {
+                let row = (any >> (8 * y)) as u8;
+                if row != 0 {
+                    ys |= 1 << y;
+                    xs |= row;
+                }
+            }
+            let first = |m: u8| i64::from(m.trailing_zeros());
+            let last = |m: u8| 7 - i64::from(m.leading_zeros());
+            self.extend(
+                [lo[0] + first(xs), lo[1] + first(ys), lo[2] + z0],
+                [lo[0] + last(xs) + 1, lo[1] + last(ys) + 1, lo[2] + z1 + 1],
+            );
+        }
+        Some(ControlFlow::Continue(()))
+    }
+}
+
+/// For the `.bt` cutoff: at which depths some non-leaf node passes a test.
+pub(crate) struct InnerDepths<F> {
+    pub has: Vec<bool>,
+    pub test: F,
+}
+
+impl<F: Fn(Summary) -> bool> CanonVisit for InnerDepths<F> {
+    fn node(&mut self, n: &CanonNode<'_>) -> ControlFlow<(), bool> {
+        if !n.leaf {
+            if let Some(h) = self.has.get_mut(n.t as usize) {
+                *h |= (self.test)(n.summary);
+            }
+        }
+        ControlFlow::Continue(!n.leaf)
+    }
+
+    fn brick(
+        &mut self,
+        _brick: &Brick,
+        canon: &BrickCanon,
+        t: u32,
+        _lo: [i64; 3],
+    ) -> Option<ControlFlow<()>> {
+        let t = t as usize;
+        if self.has.get(t..t + 3).is_some_and(|h| h.iter().all(|&x| x)) {
+            return Some(ControlFlow::Continue(()));
+        }
+        for (l, h) in canon.inner_levels(&self.test).into_iter().enumerate() {
+            if let Some(x) = self.has.get_mut(t + l) {
+                *x |= h;
+            }
+        }
+        Some(ControlFlow::Continue(()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::num::NonZeroUsize;
+
+    use proptest::prelude::*;
+
+    use super::*;
+    use crate::map::clear::tests::{random_map, vlp16_map};
+    use crate::map::reference::naive;
+    use crate::map::{InsertMode, Key, LeafCursor, OccupancyMap, Scan};
+
+    fn files(map: &OccupancyMap) -> [Vec<u8>; 4] {
+        let (mut ot, mut bt, mut naive_ot, mut naive_bt) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        map.write_ot(&mut ot).unwrap();
+        map.write_bt(&mut bt).unwrap();
+        naive::write_ot(map, &mut naive_ot).unwrap();
+        naive::write_bt(map, &mut naive_bt).unwrap();
+        [ot, bt, naive_ot, naive_bt]
+    }
+
+    /// Every leaf (or node at the cut depth) of the box, in parts of `budget` leaves.
+    fn leaves(
+        map: &OccupancyMap,
+        min: [f64; 3],
+        max: [f64; 3],
+        max_depth: Option<u32>,
+        budget: usize,
+        fast: bool,
+    ) -> Vec<(u32, Key, u64, u32)> {
+        let mut out = Vec::new();
+        let mut at: Option<LeafCursor> = None;
+        let budget = NonZeroUsize::new(budget).unwrap_or(NonZeroUsize::MIN);
+        loop {
+            let f = |l: &crate::map::LeafInfo| {
+                out.push((l.depth, l.key_min, l.edge_voxels, l.logodds.to_bits()))
+            };
+            let next = if fast {
+                map.visit_leaves_from(min, max, max_depth, at, budget, f)
+            } else {
+                naive::visit_leaves_from(map, min, max, max_depth, at, budget, f)
+            }
+            .unwrap();
+            match next {
+                Some(c) => at = Some(c),
+                None => return out,
+            }
+        }
+    }
+
+    /// The one-pass derivation against the naive walk: statistics, the `.bt` cutoff, both
+    /// files byte for byte, and leaf walks (whole, in a box, cut at depths, in parts).
+    fn check(map: &OccupancyMap, what: &str) {
+        assert_eq!(map.stats(), naive::stats(map), "{what}: stats");
+        assert_eq!(
+            crate::map::io::ml_cutoff(&map.store, &map.model),
+            naive::ml_cutoff(map),
+            "{what}: .bt cutoff"
+        );
+        let [ot, bt, naive_ot, naive_bt] = files(map);
+        assert!(ot == naive_ot, "{what}: .ot differs");
+        assert!(bt == naive_bt, "{what}: .bt differs");
+        let reach = half_span(map.depth()) as f64 * map.resolution_m();
+        let boxes = [
+            ([-reach; 3], [reach; 3]),
+            ([-0.75, -1.05, -0.33], [1.23, 0.71, 0.9]),
+            ([0.35, -2.0, 0.1], [0.35, 3.0, 0.1]),
+        ];
+        for (min, max) in boxes {
+            for max_depth in [None, Some(16), Some(15), Some(13), Some(11), Some(3)] {
+                let want = leaves(map, min, max, max_depth, usize::MAX, false);
+                let got = leaves(map, min, max, max_depth, usize::MAX, true);
+                assert!(
+                    got == want,
+                    "{what}: leaves of {min:?}..{max:?} to {max_depth:?}"
+                );
+            }
+        }
+        let want = leaves(map, [-reach; 3], [reach; 3], None, 997, false);
+        assert!(
+            leaves(map, [-reach; 3], [reach; 3], None, 997, true) == want,
+            "{what}: leaves in parts"
+        );
+    }
+
+    /// A map of single voxels with values from a small set, so that 2³ and 4³ cubes come
+    /// out uniform, mixed, full and partly known.
+    fn voxel_map(seed: u64, values: u64, density: u64) -> OccupancyMap {
+        let mut s = seed | 1;
+        let mut next = move |n: u64| {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (s >> 33) % n.max(1)
+        };
+        let mut map = OccupancyMap::new(0.1).unwrap();
+        let model = *map.model();
+        let set = [model.clamp_min, model.clamp_max, 0.0, -0.4, 0.85];
+        for z in -8..8 {
+            for y in -8..8 {
+                for x in -8..8 {
+                    if next(100) < density {
+                        let v = set[next(values.clamp(1, 5)) as usize];
+                        map.fill_keys([x, y, z], [x, y, z], v).unwrap();
+                    }
+                }
+            }
+        }
+        map
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 64, ..ProptestConfig::default() })]
+
+        /// Random maps (filled blocks of every size, then scans) and random voxel scenes
+        /// (dense or sparse, one to five values) walk the same one pass as naively.
+        #[test]
+        fn one_pass_matches_the_naive_walk(
+            seed in any::<u64>(),
+            values in 1u64..6,
+            density in prop::sample::select(vec![3u64, 40, 90, 100]),
+        ) {
+            check(&random_map(seed), &format!("random map {seed}"));
+            check(&voxel_map(seed, values, density), &format!("voxels {seed} {values} {density}"));
+        }
+    }
+
+    #[test]
+    fn empty_and_single_leaf_maps_match_the_naive_walk() {
+        let mut map = OccupancyMap::new(0.1).unwrap();
+        check(&map, "empty");
+        map.fill_keys([0; 3], [63; 3], map.model().clamp_max)
+            .unwrap();
+        check(&map, "one block");
+        map.fill_keys([5, 9, 60], [5, 9, 60], 0.5).unwrap();
+        check(&map, "one block and a voxel");
+    }
+
+    /// The shared recordings, every frame at 0.1 m.
+    #[test]
+    fn recordings_match_the_naive_walk() {
+        check(&vlp16_map(), "velodyne_vlp16");
+        for name in ["octomap_scan", "ouster_os1_128"] {
+            let graph = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("../../../shared/data")
+                .join(name)
+                .join("scans.graph");
+            let mut map = OccupancyMap::new(0.1).unwrap();
+            for frame in canopy_client::recording::open(&graph).unwrap() {
+                let frame = frame.unwrap();
+                let scan = Scan::world(frame.points_world(), frame.origin_world());
+                map.insert_scan(&scan, InsertMode::fastest()).unwrap();
+            }
+            check(&map, name);
+        }
+    }
+
+    #[test]
+    fn morton_table_is_a_permutation_with_the_child_order() {
+        let mut seen = [false; BRICK_VOXELS];
+        for i in 0..BRICK_VOXELS {
+            let m = usize::from(MORTON[i]);
+            assert!(!seen[m]);
+            seen[m] = true;
+            let (x, y, z) = (i & 7, i >> 3 & 7, i >> 6);
+            for l in 0..3 {
+                let child = (m >> (3 * l)) & 7;
+                assert_eq!(child, (x >> l & 1) | (y >> l & 1) << 1 | (z >> l & 1) << 2);
+            }
+        }
+    }
+}
