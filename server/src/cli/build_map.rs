@@ -65,6 +65,7 @@ pub(crate) fn run(args: Args) -> Result<()> {
             bail!("--max-range: max_range must be > 0, got {r}");
         }
     }
+    let t_read = Instant::now();
     let frames = recording::open_with(input, &bag)
         .with_context(|| format!("--input {}", input.display()))?;
     let skips = frames.skips();
@@ -87,6 +88,9 @@ pub(crate) fn run(args: Args) -> Result<()> {
         total.rays_truncated += s.rays_truncated;
         total.voxels_updated += s.voxels_updated;
     }
+    // Reading the recording (and turning frames into scans) is what the loop did besides
+    // inserting.
+    let read_s = t_read.elapsed().as_secs_f64() - insert_s;
     println!(
         "inserted {count} frames, {} points in {:.3} s ({:.0} points/s); skipped {} non-finite, {} out of bounds; {} rays cut at max range",
         total.points_used,
@@ -103,7 +107,9 @@ pub(crate) fn run(args: Args) -> Result<()> {
     if count == 0 && !skips.is_empty() {
         bail!("--input {}: no frame could be read", input.display());
     }
+    let t_stats = Instant::now();
     let st = map.stats();
+    let stats_s = t_stats.elapsed().as_secs_f64();
     println!(
         "map: {} nodes ({} leaves, {} occupied), depth {}, {:.1} MB in memory ({} bricks, {} inner nodes stored)",
         st.nodes,
@@ -128,6 +134,7 @@ pub(crate) fn run(args: Args) -> Result<()> {
             hi[2] - lo[2]
         );
     }
+    let t_write = Instant::now();
     let file = File::create(output).with_context(|| format!("creating {}", output.display()))?;
     let w = BufWriter::new(file);
     match format {
@@ -143,6 +150,17 @@ pub(crate) fn run(args: Args) -> Result<()> {
         ),
     }
     .with_context(|| format!("writing {}", output.display()))?;
+    let write_s = t_write.elapsed().as_secs_f64();
     println!("wrote {}", output.display());
+    println!(
+        "phases: read {:.1} ms, insert {:.1} ms, stats {:.1} ms, write {:.1} ms",
+        read_s * 1e3,
+        insert_s * 1e3,
+        stats_s * 1e3,
+        write_s * 1e3
+    );
+    // The process ends here: the OS takes the map back at once, where freeing its bricks
+    // one by one would cost milliseconds.
+    std::mem::forget(map);
     Ok(())
 }

@@ -23,6 +23,7 @@
 
 use std::ops::ControlFlow;
 
+use super::io::bt_leaf;
 use super::key::half_span;
 use super::model::SensorModel;
 use super::query::child_offset;
@@ -65,33 +66,137 @@ fn known(s: Summary) -> bool {
 
 /// One brick's canonical sub-tree, derived bottom-up in one pass (see the module docs).
 pub(crate) struct BrickCanon {
-    /// Known voxels in Morton order: word `c` is the 4³ cube `c`, its byte `k` the 2³ cube
-    /// `8c + k`.
-    known: [u64; 8],
-    /// Log-odds in Morton order (stale where not known).
-    vals: [f32; BRICK_VOXELS],
+    /// Per 2³ cube (Morton index `>> 3`): its known voxels, bit `i` the child `i`.
+    known2: [u8; 64],
+    /// Per 2³ cube: its occupied voxels (the brick's `occ` mask), likewise.
+    occ2: [u8; 64],
     /// Summaries of the 2³ cubes (Morton index `>> 3`).
     s2: [Summary; 64],
     /// Summaries of the 4³ cubes (Morton index `>> 6`).
     s4: [Summary; 8],
     /// The brick's own (as it stores it).
-    s8: Summary,
+    pub(crate) s8: Summary,
+    /// Log-odds in Morton order (stale where not known), filled only for walks that visit
+    /// the voxels ([`Self::fill_values`]).
+    vals: [f32; BRICK_VOXELS],
+    /// Per z-slice, the known voxels' log-odds with +inf (`lo`) and -inf (`hi`) where
+    /// unknown: the scratch of [`Self::fill`].
+    lo: [[f32; 64]; 8],
+    hi: [[f32; 64]; 8],
+}
+
+/// Morton index of a 2³ cube from its coordinates (0 to 3) inside the brick.
+#[inline]
+fn morton2(cx: usize, cy: usize, cz: usize) -> usize {
+    (cx & 1) | (cy & 1) << 1 | (cz & 1) << 2 | (cx >> 1) << 3 | (cy >> 1) << 4 | (cz >> 1) << 5
+}
+
+/// Bit `i` of `b` at bit `2 i`.
+#[inline]
+fn spread8(b: u8) -> u16 {
+    let mut x = u16::from(b);
+    x = (x | x << 4) & 0x0f0f;
+    x = (x | x << 2) & 0x3333;
+    (x | x << 1) & 0x5555
 }
 
 impl BrickCanon {
     fn new() -> Box<BrickCanon> {
         Box::new(BrickCanon {
-            known: [0; 8],
-            vals: [0.0; BRICK_VOXELS],
+            known2: [0; 64],
+            occ2: [0; 64],
             s2: [Summary::NONE; 64],
             s4: [Summary::NONE; 8],
             s8: Summary::NONE,
+            vals: [0.0; BRICK_VOXELS],
+            lo: [[0.0; 64]; 8],
+            hi: [[0.0; 64]; 8],
         })
     }
 
-    /// Derives `brick`'s sub-tree, replacing the previous one.
+    /// Derives `brick`'s sub-tree summaries, replacing the previous ones: each z-slice's
+    /// values laid out densely (a full slice is one copy), then the 2³ cubes folded from
+    /// slice pairs, row pairs and column pairs, the 4³ cubes from those. Masks come from the
+    /// brick's bit masks by shifts; no voxel is visited one by one except in slices that are
+    /// partly known.
     fn fill(&mut self, brick: &Brick) {
-        self.known = [0; 8];
+        let mut j = 0usize;
+        for z in 0..8 {
+            let word = brick.known[z];
+            let n = word.count_ones() as usize;
+            if word == u64::MAX {
+                if let Some(src) = brick.values.get(j..j + 64) {
+                    self.lo[z].copy_from_slice(src);
+                    self.hi[z].copy_from_slice(src);
+                }
+            } else {
+                self.lo[z] = [f32::INFINITY; 64];
+                self.hi[z] = [f32::NEG_INFINITY; 64];
+                let mut bits = word;
+                let mut r = j;
+                while bits != 0 {
+                    let b = bits.trailing_zeros() as usize;
+                    bits &= bits - 1;
+                    // A brick holds one value per known voxel; a short one reads as 0.
+                    let v = brick.values.get(r).copied().unwrap_or(0.0);
+                    self.lo[z][b] = v;
+                    self.hi[z][b] = v;
+                    r += 1;
+                }
+            }
+            j += n;
+        }
+        for cz in 0..4 {
+            let (z0, z1) = (2 * cz, 2 * cz + 1);
+            let mut mn = [0f32; 64];
+            let mut mx = [0f32; 64];
+            for i in 0..64 {
+                mn[i] = self.lo[z0][i].min(self.lo[z1][i]);
+                mx[i] = self.hi[z0][i].max(self.hi[z1][i]);
+            }
+            let (k0, k1) = (brick.known[z0], brick.known[z1]);
+            let (o0, o1) = (brick.occ[z0], brick.occ[z1]);
+            for cy in 0..4 {
+                for cx in 0..4 {
+                    let p = 2 * cx + 16 * cy;
+                    let min = mn[p].min(mn[p + 1]).min(mn[p + 8]).min(mn[p + 9]);
+                    let max = mx[p].max(mx[p + 1]).max(mx[p + 8]).max(mx[p + 9]);
+                    // Child i = x | y << 1 | z << 2: two bits per (y, z) row.
+                    let byte = |w0: u64, w1: u64| -> u8 {
+                        ((w0 >> p & 3)
+                            | (w0 >> (p + 8) & 3) << 2
+                            | (w1 >> p & 3) << 4
+                            | (w1 >> (p + 8) & 3) << 6) as u8
+                    };
+                    let kb = byte(k0, k1);
+                    let k = morton2(cx, cy, cz);
+                    self.known2[k] = kb;
+                    self.occ2[k] = byte(o0, o1) & kb;
+                    self.s2[k] = Summary {
+                        min,
+                        max,
+                        full: kb == 0xff,
+                    };
+                }
+            }
+        }
+        for c in 0..8 {
+            let mut s4 = Summary {
+                full: true,
+                ..Summary::NONE
+            };
+            for s in &self.s2[8 * c..8 * c + 8] {
+                s4.min = s4.min.min(s.min);
+                s4.max = s4.max.max(s.max);
+                s4.full &= s.full;
+            }
+            self.s4[c] = s4;
+        }
+        self.s8 = brick.summary;
+    }
+
+    /// Lays the brick's known values out in Morton order, for walks that visit voxels.
+    pub(crate) fn fill_values(&mut self, brick: &Brick) {
         let mut j = 0usize;
         for (z, &word) in brick.known.iter().enumerate() {
             let mut bits = word;
@@ -99,55 +204,15 @@ impl BrickCanon {
                 let b = bits.trailing_zeros() as usize;
                 bits &= bits - 1;
                 let m = usize::from(MORTON[z << 6 | b]);
-                // A brick holds one value per known voxel; a short one reads as 0.
                 self.vals[m] = brick.values.get(j).copied().unwrap_or(0.0);
-                self.known[m >> 6] |= 1 << (m & 63);
                 j += 1;
             }
         }
-        for c in 0..8 {
-            let word = self.known[c];
-            let mut s4 = Summary {
-                full: word == u64::MAX,
-                ..Summary::NONE
-            };
-            for k in 0..8 {
-                let byte = (word >> (8 * k)) as u8;
-                let base = 64 * c + 8 * k;
-                let v: &[f32; 8] = self.vals[base..base + 8].try_into().unwrap_or(&[0.0; 8]);
-                let s = if byte == 0xff {
-                    let (mut min, mut max) = (v[0], v[0]);
-                    for &x in &v[1..] {
-                        min = min.min(x);
-                        max = max.max(x);
-                    }
-                    Summary {
-                        min,
-                        max,
-                        full: true,
-                    }
-                } else {
-                    let mut s = Summary::NONE;
-                    let mut bits = byte;
-                    while bits != 0 {
-                        let b = bits.trailing_zeros() as usize;
-                        bits &= bits - 1;
-                        s.min = s.min.min(v[b]);
-                        s.max = s.max.max(v[b]);
-                    }
-                    s
-                };
-                self.s2[8 * c + k] = s;
-                s4.min = s4.min.min(s.min);
-                s4.max = s4.max.max(s.max);
-            }
-            self.s4[c] = s4;
-        }
-        self.s8 = brick.summary;
     }
 
     /// Summary of the node `idx` at `level` below the brick (0: the brick, 1: a 4³ cube,
-    /// 2: a 2³ cube, 3: a voxel; `idx` the Morton index shifted to that level).
+    /// 2: a 2³ cube, 3: a voxel; `idx` the Morton index shifted to that level). Voxels
+    /// need [`Self::fill_values`].
     #[inline]
     fn summary(&self, level: u8, idx: usize) -> Summary {
         match level {
@@ -156,7 +221,7 @@ impl BrickCanon {
             2 => self.s2[idx & 63],
             _ => {
                 let m = idx & (BRICK_VOXELS - 1);
-                if self.known[m >> 6] >> (m & 63) & 1 == 1 {
+                if self.known2[m >> 3] >> (m & 7) & 1 == 1 {
                     Summary::leaf(self.vals[m])
                 } else {
                     Summary::NONE
@@ -169,12 +234,12 @@ impl BrickCanon {
     #[inline]
     fn child_mask(&self, level: u8, idx: usize) -> u8 {
         match level {
-            0 => (0..8).fold(0, |m, c| m | u8::from(self.known[c] != 0) << c),
+            0 => (0..8).fold(0, |m, c| m | u8::from(known(self.s4[c])) << c),
             1 => {
-                let w = self.known[idx & 7];
-                (0..8).fold(0, |m, k| m | u8::from((w >> (8 * k)) as u8 != 0) << k)
+                let c = idx & 7;
+                (0..8).fold(0, |m, k| m | u8::from(self.known2[8 * c + k] != 0) << k)
             }
-            2 => (self.known[(idx >> 3) & 7] >> (8 * (idx & 7))) as u8,
+            2 => self.known2[idx & 63],
             _ => 0,
         }
     }
@@ -188,6 +253,95 @@ impl BrickCanon {
             1 | 2 => uniform(self.summary(level, idx)),
             _ => true,
         }
+    }
+
+    /// Appends the brick's `.ot` records (pre-order: log-odds and child mask) to `out`.
+    /// Needs [`Self::fill_values`].
+    pub(crate) fn write_ot(&self, out: &mut Vec<u8>) {
+        let mut put = |v: f32, mask: u8| {
+            let b = v.to_le_bytes();
+            out.extend_from_slice(&[b[0], b[1], b[2], b[3], mask]);
+        };
+        put(self.s8.max, self.child_mask(0, 0));
+        for c in 0..8 {
+            let s = self.s4[c];
+            if !known(s) {
+                continue;
+            }
+            if uniform(s) {
+                put(s.max, 0);
+                continue;
+            }
+            put(s.max, self.child_mask(1, c));
+            for k in 8 * c..8 * c + 8 {
+                let s = self.s2[k];
+                if !known(s) {
+                    continue;
+                }
+                if uniform(s) {
+                    put(s.max, 0);
+                    continue;
+                }
+                let byte = self.known2[k];
+                put(s.max, byte);
+                for i in 0..8 {
+                    if byte >> i & 1 == 1 {
+                        put(self.vals[8 * k + i], 0);
+                    }
+                }
+            }
+        }
+    }
+
+    /// Appends the brick's `.bt` body (the brick at depth `t` has children in the
+    /// max-likelihood tree) to `out` and counts its child entries.
+    pub(crate) fn write_bt(
+        &self,
+        t: u32,
+        cutoff: u32,
+        model: &SensorModel,
+        out: &mut Vec<u8>,
+    ) -> u64 {
+        let state = |s: Summary, depth: u32| -> u16 {
+            if !known(s) {
+                0
+            } else {
+                match bt_leaf(s, uniform(s), depth, cutoff, model) {
+                    Some(false) => 0b01,
+                    Some(true) => 0b10,
+                    None => 0b11,
+                }
+            }
+        };
+        let mut count = 0u64;
+        let mut bits = 0u16;
+        for c in 0..8 {
+            bits |= state(self.s4[c], t + 1) << (2 * c);
+        }
+        count += u64::from(self.child_mask(0, 0).count_ones());
+        out.extend_from_slice(&bits.to_le_bytes());
+        for c in 0..8 {
+            if state(self.s4[c], t + 1) != 0b11 {
+                continue;
+            }
+            let mut bits = 0u16;
+            for k in 0..8 {
+                bits |= state(self.s2[8 * c + k], t + 2) << (2 * k);
+            }
+            count += u64::from(self.child_mask(1, c).count_ones());
+            out.extend_from_slice(&bits.to_le_bytes());
+            for k in 8 * c..8 * c + 8 {
+                if state(self.s2[k], t + 2) != 0b11 {
+                    continue;
+                }
+                // Voxels are leaves: free 01, occupied 10.
+                let (kb, ob) = (self.known2[k], self.occ2[k]);
+                let bits = spread8(kb & !ob) | spread8(ob) << 1;
+                count += u64::from(kb.count_ones());
+                out.extend_from_slice(&bits.to_le_bytes());
+            }
+        }
+        count
     }
 
     /// Node, leaf and occupied-leaf counts of the brick's canonical sub-tree (the brick
@@ -216,14 +370,10 @@ impl BrickCanon {
                     occupied += u64::from(model.is_occupied(s.max));
                     continue;
                 }
-                let byte = (self.known[c] >> (8 * (k & 7))) as u8;
-                let n = u64::from(byte.count_ones());
+                let n = u64::from(self.known2[k].count_ones());
                 nodes += n;
                 leaves += n;
-                let v = &self.vals[8 * k..8 * k + 8];
-                occupied += (0..8)
-                    .filter(|&b| byte >> b & 1 == 1 && model.is_occupied(v[b]))
-                    .count() as u64;
+                occupied += u64::from(self.occ2[k].count_ones());
             }
         }
         (nodes, leaves, occupied)
@@ -358,7 +508,7 @@ pub(crate) trait CanonVisit {
     fn brick(
         &mut self,
         _brick: &Brick,
-        _canon: &BrickCanon,
+        _canon: &mut BrickCanon,
         _t: u32,
         _lo: [i64; 3],
     ) -> Option<ControlFlow<()>> {
@@ -429,6 +579,7 @@ impl Octree {
                 if let Some(r) = v.brick(brick, canon, t, lo) {
                     return r;
                 }
+                canon.fill_values(brick);
                 canon.walk(0, 0, t, lo, edge, v)
             }
         }
@@ -481,7 +632,7 @@ impl CanonVisit for Totals<'_> {
     fn brick(
         &mut self,
         brick: &Brick,
-        canon: &BrickCanon,
+        canon: &mut BrickCanon,
         _t: u32,
         lo: [i64; 3],
     ) -> Option<ControlFlow<()>> {
@@ -532,7 +683,7 @@ impl<F: Fn(Summary) -> bool> CanonVisit for InnerDepths<F> {
     fn brick(
         &mut self,
         _brick: &Brick,
-        canon: &BrickCanon,
+        canon: &mut BrickCanon,
         t: u32,
         _lo: [i64; 3],
     ) -> Option<ControlFlow<()>> {

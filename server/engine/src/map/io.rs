@@ -10,10 +10,10 @@
 use std::io::{self, BufRead, BufReader, Read, Write};
 use std::ops::ControlFlow;
 
-use super::canon::{CanonNode, CanonVisit, InnerDepths, Totals};
+use super::canon::{BrickCanon, CanonNode, CanonVisit, InnerDepths, Totals};
 use super::key::{half_span, Key, OCTOMAP_DEPTH};
 use super::query::child_offset;
-use super::tree::{Octree, Slot, Summary};
+use super::tree::{Brick, Octree, Slot, Summary};
 use super::{OccupancyMap, SensorModel};
 
 pub(crate) const OT_MAGIC: &str = "# Octomap OcTree file";
@@ -413,6 +413,19 @@ impl<W: Write> CanonVisit for OtBody<W> {
         self.out.put(&[v[0], v[1], v[2], v[3], n.children])?;
         ControlFlow::Continue(true)
     }
+
+    /// A brick's records at once, appended with no check per record.
+    fn brick(
+        &mut self,
+        brick: &Brick,
+        canon: &mut BrickCanon,
+        _t: u32,
+        _lo: [i64; 3],
+    ) -> Option<ControlFlow<()>> {
+        canon.fill_values(brick);
+        canon.write_ot(&mut self.out.buf);
+        Some(self.out.put(&[]))
+    }
 }
 
 /// Max-likelihood reduction of a subtree: `Some(occupied)` when all of it is known and on
@@ -458,7 +471,13 @@ pub(crate) fn cutoff_from(has: &[bool], d: u32) -> u32 {
 /// How a child shows in its parent's `.bt` bytes: `Some(occupied)` for a leaf of the
 /// max-likelihood tree, `None` for a node with children there.
 #[inline]
-fn bt_leaf(s: Summary, leaf: bool, t: u32, cutoff: u32, model: &SensorModel) -> Option<bool> {
+pub(crate) fn bt_leaf(
+    s: Summary,
+    leaf: bool,
+    t: u32,
+    cutoff: u32,
+    model: &SensorModel,
+) -> Option<bool> {
     if leaf {
         Some(model.is_occupied(s.max))
     } else if t >= cutoff {
@@ -496,6 +515,21 @@ impl CanonVisit for BtBody<'_> {
         }
         self.out.extend_from_slice(&bytes);
         ControlFlow::Continue(true)
+    }
+
+    /// A brick's body at once, from its summaries and masks.
+    fn brick(
+        &mut self,
+        _brick: &Brick,
+        canon: &mut BrickCanon,
+        t: u32,
+        _lo: [i64; 3],
+    ) -> Option<ControlFlow<()>> {
+        // Written by its parent as a leaf of the max-likelihood tree: nothing of its own.
+        if bt_leaf(canon.s8, false, t, self.cutoff, self.model).is_none() {
+            self.count += canon.write_bt(t, self.cutoff, self.model, &mut self.out);
+        }
+        Some(ControlFlow::Continue(()))
     }
 }
 

@@ -683,6 +683,7 @@ impl OccupancyMap {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
 pub struct LeafCursor(u128);
 
+#[cfg(any(test, feature = "test-support"))]
 impl LeafCursor {
     /// The position in the depth-first child order.
     pub(crate) fn position(self) -> u128 {
