@@ -76,13 +76,9 @@ pub(crate) struct BrickCanon {
     s4: [Summary; 8],
     /// The brick's own (as it stores it).
     pub(crate) s8: Summary,
-    /// Log-odds in Morton order (stale where not known), filled only for walks that visit
-    /// the voxels ([`Self::fill_values`]).
+    /// Log-odds in Morton order (stale where not known), filled only for walks that read
+    /// values ([`Self::make_exact`]).
     vals: [f32; BRICK_VOXELS],
-    /// Per z-slice, the known voxels' log-odds with +inf (`lo`) and -inf (`hi`) where
-    /// unknown: the scratch of [`Self::fill`].
-    lo: [[f32; 64]; 8],
-    hi: [[f32; 64]; 8],
 }
 
 /// Morton index of a 2³ cube from its coordinates (0 to 3) inside the brick.
@@ -109,58 +105,37 @@ impl BrickCanon {
             s4: [Summary::NONE; 8],
             s8: Summary::NONE,
             vals: [0.0; BRICK_VOXELS],
-            lo: [[0.0; 64]; 8],
-            hi: [[0.0; 64]; 8],
         })
     }
 
-    /// Derives `brick`'s sub-tree summaries, replacing the previous ones: each z-slice's
-    /// values laid out densely (a full slice is one copy), then the 2³ cubes folded from
-    /// slice pairs, row pairs and column pairs, the 4³ cubes from those. Masks come from the
-    /// brick's bit masks by shifts; no voxel is visited one by one except in slices that are
-    /// partly known.
+    /// Derives `brick`'s sub-tree, replacing the previous one, for walks that count: the
+    /// masks from the brick's bit masks by shifts, and exact summaries of the full 2³ cubes
+    /// only (each one's eight values are four adjacent pairs, found by rank). A partly known
+    /// cube gets min -inf and max +inf: known, not full, so never a leaf and never one side
+    /// of a threshold, which is all that counting asks of it. [`Self::make_exact`] completes
+    /// them for walks that read values.
     fn fill(&mut self, brick: &Brick) {
-        let mut j = 0usize;
+        let mut base = [0usize; 9];
         for z in 0..8 {
-            let word = brick.known[z];
-            let n = word.count_ones() as usize;
-            if word == u64::MAX {
-                if let Some(src) = brick.values.get(j..j + 64) {
-                    self.lo[z].copy_from_slice(src);
-                    self.hi[z].copy_from_slice(src);
-                }
-            } else {
-                self.lo[z] = [f32::INFINITY; 64];
-                self.hi[z] = [f32::NEG_INFINITY; 64];
-                let mut bits = word;
-                let mut r = j;
-                while bits != 0 {
-                    let b = bits.trailing_zeros() as usize;
-                    bits &= bits - 1;
-                    // A brick holds one value per known voxel; a short one reads as 0.
-                    let v = brick.values.get(r).copied().unwrap_or(0.0);
-                    self.lo[z][b] = v;
-                    self.hi[z][b] = v;
-                    r += 1;
-                }
-            }
-            j += n;
+            base[z + 1] = base[z] + brick.known[z].count_ones() as usize;
         }
+        let rank = |z: usize, bit: u32| -> usize {
+            base[z] + (brick.known[z] & ((1u64 << bit) - 1)).count_ones() as usize
+        };
+        let pair = |r: usize| -> [f32; 2] {
+            match brick.values.get(r..r + 2) {
+                Some(&[a, b]) => [a, b],
+                // A brick holds one value per known voxel; a short one reads as 0.
+                _ => [0.0; 2],
+            }
+        };
         for cz in 0..4 {
             let (z0, z1) = (2 * cz, 2 * cz + 1);
-            let mut mn = [0f32; 64];
-            let mut mx = [0f32; 64];
-            for i in 0..64 {
-                mn[i] = self.lo[z0][i].min(self.lo[z1][i]);
-                mx[i] = self.hi[z0][i].max(self.hi[z1][i]);
-            }
             let (k0, k1) = (brick.known[z0], brick.known[z1]);
             let (o0, o1) = (brick.occ[z0], brick.occ[z1]);
             for cy in 0..4 {
                 for cx in 0..4 {
-                    let p = 2 * cx + 16 * cy;
-                    let min = mn[p].min(mn[p + 1]).min(mn[p + 8]).min(mn[p + 9]);
-                    let max = mx[p].max(mx[p + 1]).max(mx[p + 8]).max(mx[p + 9]);
+                    let p = (2 * cx + 16 * cy) as u32;
                     // Child i = x | y << 1 | z << 2: two bits per (y, z) row.
                     let byte = |w0: u64, w1: u64| -> u8 {
                         ((w0 >> p & 3)
@@ -172,14 +147,41 @@ impl BrickCanon {
                     let k = morton2(cx, cy, cz);
                     self.known2[k] = kb;
                     self.occ2[k] = byte(o0, o1) & kb;
-                    self.s2[k] = Summary {
-                        min,
-                        max,
-                        full: kb == 0xff,
+                    self.s2[k] = match kb {
+                        0 => Summary::NONE,
+                        0xff => {
+                            let v = [
+                                pair(rank(z0, p)),
+                                pair(rank(z0, p + 8)),
+                                pair(rank(z1, p)),
+                                pair(rank(z1, p + 8)),
+                            ];
+                            let (mut min, mut max) = (v[0][0], v[0][0]);
+                            for x in v.iter().flatten() {
+                                min = min.min(*x);
+                                max = max.max(*x);
+                            }
+                            Summary {
+                                min,
+                                max,
+                                full: true,
+                            }
+                        }
+                        _ => Summary {
+                            min: f32::NEG_INFINITY,
+                            max: f32::INFINITY,
+                            full: false,
+                        },
                     };
                 }
             }
         }
+        self.fold_s4();
+        self.s8 = brick.summary;
+    }
+
+    /// The 4³ summaries from the 2³ ones.
+    fn fold_s4(&mut self) {
         for c in 0..8 {
             let mut s4 = Summary {
                 full: true,
@@ -192,11 +194,11 @@ impl BrickCanon {
             }
             self.s4[c] = s4;
         }
-        self.s8 = brick.summary;
     }
 
-    /// Lays the brick's known values out in Morton order, for walks that visit voxels.
-    pub(crate) fn fill_values(&mut self, brick: &Brick) {
+    /// After [`Self::fill`], for walks that read values: lays the brick's values out in
+    /// Morton order and makes every summary exact (the partly known 2³ cubes' too).
+    pub(crate) fn make_exact(&mut self, brick: &Brick) {
         let mut j = 0usize;
         for (z, &word) in brick.known.iter().enumerate() {
             let mut bits = word;
@@ -208,11 +210,28 @@ impl BrickCanon {
                 j += 1;
             }
         }
+        for k in 0..64 {
+            let kb = self.known2[k];
+            if kb == 0 || kb == 0xff {
+                continue;
+            }
+            let mut s = Summary::NONE;
+            let mut bits = kb;
+            while bits != 0 {
+                let b = bits.trailing_zeros() as usize;
+                bits &= bits - 1;
+                let v = self.vals[8 * k + b];
+                s.min = s.min.min(v);
+                s.max = s.max.max(v);
+            }
+            self.s2[k] = s;
+        }
+        self.fold_s4();
     }
 
     /// Summary of the node `idx` at `level` below the brick (0: the brick, 1: a 4³ cube,
     /// 2: a 2³ cube, 3: a voxel; `idx` the Morton index shifted to that level). Voxels
-    /// need [`Self::fill_values`].
+    /// need [`Self::make_exact`].
     #[inline]
     fn summary(&self, level: u8, idx: usize) -> Summary {
         match level {
@@ -256,7 +275,7 @@ impl BrickCanon {
     }
 
     /// Appends the brick's `.ot` records (pre-order: log-odds and child mask) to `out`.
-    /// Needs [`Self::fill_values`].
+    /// Needs [`Self::make_exact`].
     pub(crate) fn write_ot(&self, out: &mut Vec<u8>) {
         let mut put = |v: f32, mask: u8| {
             let b = v.to_le_bytes();
@@ -579,7 +598,7 @@ impl Octree {
                 if let Some(r) = v.brick(brick, canon, t, lo) {
                     return r;
                 }
-                canon.fill_values(brick);
+                canon.make_exact(brick);
                 canon.walk(0, 0, t, lo, edge, v)
             }
         }

@@ -422,7 +422,7 @@ impl<W: Write> CanonVisit for OtBody<W> {
         _t: u32,
         _lo: [i64; 3],
     ) -> Option<ControlFlow<()>> {
-        canon.fill_values(brick);
+        canon.make_exact(brick);
         canon.write_ot(&mut self.out.buf);
         Some(self.out.put(&[]))
     }
