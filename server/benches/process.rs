@@ -88,7 +88,11 @@ fn run_recording(
             .output()
             .expect("run canopy-server build-map");
         runs.canopy_s.push(t.elapsed().as_secs_f64());
-        assert!(o.status.success(), "build-map failed on {}", input.display());
+        assert!(
+            o.status.success(),
+            "build-map failed on {}",
+            input.display()
+        );
         let text = String::from_utf8_lossy(&o.stdout);
         runs.phases_ms
             .push(phases(&text).expect("build-map prints a `phases:` line"));
@@ -157,15 +161,7 @@ fn main() {
             println!("| {name} | (missing {}) | | | | | | | |", input.display());
             continue;
         }
-        let runs = run_recording(
-            &bin,
-            &input,
-            dir.path(),
-            reps,
-            ext,
-            &extra,
-            with_graph2tree,
-        );
+        let runs = run_recording(&bin, &input, dir.path(), reps, ext, &extra, with_graph2tree);
         let canopy = median(&runs.canopy_s) * 1e3;
         let g2t = median(&runs.graph2tree_s) * 1e3;
         let phase = |i: usize| median(&runs.phases_ms.iter().map(|p| p[i]).collect::<Vec<_>>());

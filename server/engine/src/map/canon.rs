@@ -114,7 +114,7 @@ impl BrickCanon {
     /// cube gets min -inf and max +inf: known, not full, so never a leaf and never one side
     /// of a threshold, which is all that counting asks of it. [`Self::make_exact`] completes
     /// them for walks that read values.
-    fn fill(&mut self, brick: &Brick) {
+    pub(crate) fn fill(&mut self, brick: &Brick) {
         let mut base = [0usize; 9];
         for z in 0..8 {
             base[z + 1] = base[z] + brick.known[z].count_ones() as usize;
@@ -178,6 +178,89 @@ impl BrickCanon {
         }
         self.fold_s4();
         self.s8 = brick.summary;
+    }
+
+    /// Only the 2³ cubes' known and occupied masks, from the brick's bit masks: what the
+    /// `.bt` body needs when its cutoff is above the 4³ cubes' depth
+    /// ([`Self::write_bt_masks`]). No value is read.
+    pub(crate) fn fill_masks(&mut self, brick: &Brick) {
+        for cz in 0..4 {
+            let (z0, z1) = (2 * cz, 2 * cz + 1);
+            let (k0, k1) = (brick.known[z0], brick.known[z1]);
+            let (o0, o1) = (brick.occ[z0], brick.occ[z1]);
+            for cy in 0..4 {
+                for cx in 0..4 {
+                    let p = (2 * cx + 16 * cy) as u32;
+                    let byte = |w0: u64, w1: u64| -> u8 {
+                        ((w0 >> p & 3)
+                            | (w0 >> (p + 8) & 3) << 2
+                            | (w1 >> p & 3) << 4
+                            | (w1 >> (p + 8) & 3) << 6) as u8
+                    };
+                    let kb = byte(k0, k1);
+                    let k = morton2(cx, cy, cz);
+                    self.known2[k] = kb;
+                    self.occ2[k] = byte(o0, o1) & kb;
+                }
+            }
+        }
+        self.s8 = brick.summary;
+    }
+
+    /// [`Self::write_bt`] from the masks alone ([`Self::fill_masks`]), valid when the
+    /// cutoff is at most `t + 1` (the 4³ cubes' depth). Then every node below the brick is
+    /// judged by the max-likelihood reduction, and for a cube with all voxels known that
+    /// is whether its occupied mask is empty or full: a uniform cube (a leaf) gives the
+    /// same two bits.
+    pub(crate) fn write_bt_masks(&self, out: &mut Vec<u8>) -> u64 {
+        let state = |known: &[u8], occ: &[u8]| -> u16 {
+            if known.iter().all(|&k| k == 0) {
+                0
+            } else if known.iter().any(|&k| k != 0xff) {
+                0b11
+            } else if occ.iter().all(|&o| o == 0) {
+                0b01
+            } else if occ.iter().all(|&o| o == 0xff) {
+                0b10
+            } else {
+                0b11
+            }
+        };
+        let mut count = 0u64;
+        let mut bits = 0u16;
+        let mut states = [0u16; 8];
+        for c in 0..8 {
+            let r = 8 * c..8 * c + 8;
+            states[c] = state(&self.known2[r.clone()], &self.occ2[r]);
+            bits |= states[c] << (2 * c);
+            count += u64::from(states[c] != 0);
+        }
+        out.extend_from_slice(&bits.to_le_bytes());
+        for c in 0..8 {
+            if states[c] != 0b11 {
+                continue;
+            }
+            let mut bits = 0u16;
+            let mut inner = 0u8;
+            for k in 0..8 {
+                let i = 8 * c + k;
+                let st = state(&self.known2[i..=i], &self.occ2[i..=i]);
+                bits |= st << (2 * k);
+                count += u64::from(st != 0);
+                inner |= u8::from(st == 0b11) << k;
+            }
+            out.extend_from_slice(&bits.to_le_bytes());
+            for k in 0..8 {
+                if inner >> k & 1 == 0 {
+                    continue;
+                }
+                let i = 8 * c + k;
+                let (kb, ob) = (self.known2[i], self.occ2[i]);
+                count += u64::from(kb.count_ones());
+                out.extend_from_slice(&(spread8(kb & !ob) | spread8(ob) << 1).to_le_bytes());
+            }
+        }
+        count
     }
 
     /// The 4³ summaries from the 2³ ones.
@@ -522,8 +605,9 @@ pub(crate) trait CanonVisit {
     fn node(&mut self, n: &CanonNode<'_>) -> ControlFlow<(), bool>;
 
     /// A stored brick (at depth `t`, lowest key `lo`), before its nodes: `Some` when the
-    /// visitor took it whole from its derivation, so that none of its nodes is passed to
-    /// [`Self::node`].
+    /// visitor took it whole, deriving in `canon` what it needs ([`BrickCanon::fill`],
+    /// [`BrickCanon::fill_masks`]), so that none of its nodes is passed to [`Self::node`].
+    /// The brick's memory is not touched before the visitor reads it.
     fn brick(
         &mut self,
         _brick: &Brick,
@@ -594,10 +678,10 @@ impl Octree {
             }
             Slot::Brick(b) => {
                 let brick = self.brick(b);
-                canon.fill(brick);
                 if let Some(r) = v.brick(brick, canon, t, lo) {
                     return r;
                 }
+                canon.fill(brick);
                 canon.make_exact(brick);
                 canon.walk(0, 0, t, lo, edge, v)
             }
@@ -655,6 +739,7 @@ impl CanonVisit for Totals<'_> {
         _t: u32,
         lo: [i64; 3],
     ) -> Option<ControlFlow<()>> {
+        canon.fill(brick);
         let (nodes, leaves, occupied) = canon.counts(self.model);
         self.nodes += nodes;
         self.leaves += leaves;
@@ -701,15 +786,17 @@ impl<F: Fn(Summary) -> bool> CanonVisit for InnerDepths<F> {
 
     fn brick(
         &mut self,
-        _brick: &Brick,
+        brick: &Brick,
         canon: &mut BrickCanon,
         t: u32,
         _lo: [i64; 3],
     ) -> Option<ControlFlow<()>> {
         let t = t as usize;
+        // Once every brick level has one, no brick can change the answer: skipped unread.
         if self.has.get(t..t + 3).is_some_and(|h| h.iter().all(|&x| x)) {
             return Some(ControlFlow::Continue(()));
         }
+        canon.fill(brick);
         for (l, h) in canon.inner_levels(&self.test).into_iter().enumerate() {
             if let Some(x) = self.has.get_mut(t + l) {
                 *x |= h;

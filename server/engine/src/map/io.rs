@@ -422,6 +422,7 @@ impl<W: Write> CanonVisit for OtBody<W> {
         _t: u32,
         _lo: [i64; 3],
     ) -> Option<ControlFlow<()>> {
+        canon.fill(brick);
         canon.make_exact(brick);
         canon.write_ot(&mut self.out.buf);
         Some(self.out.put(&[]))
@@ -520,13 +521,20 @@ impl CanonVisit for BtBody<'_> {
     /// A brick's body at once, from its summaries and masks.
     fn brick(
         &mut self,
-        _brick: &Brick,
+        brick: &Brick,
         canon: &mut BrickCanon,
         t: u32,
         _lo: [i64; 3],
     ) -> Option<ControlFlow<()>> {
         // Written by its parent as a leaf of the max-likelihood tree: nothing of its own.
-        if bt_leaf(canon.s8, false, t, self.cutoff, self.model).is_none() {
+        if bt_leaf(brick.summary, false, t, self.cutoff, self.model).is_some() {
+            return Some(ControlFlow::Continue(()));
+        }
+        if self.cutoff <= t + 1 {
+            canon.fill_masks(brick);
+            self.count += canon.write_bt_masks(&mut self.out);
+        } else {
+            canon.fill(brick);
             self.count += canon.write_bt(t, self.cutoff, self.model, &mut self.out);
         }
         Some(ControlFlow::Continue(()))
