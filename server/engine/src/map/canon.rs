@@ -699,6 +699,8 @@ pub(crate) struct Totals<'a> {
     /// Bounds of the leaves, in keys (max exclusive).
     pub bmin: [i64; 3],
     pub bmax: [i64; 3],
+    /// Bytes of the bricks' value arrays (capacity).
+    pub values_bytes: usize,
 }
 
 impl<'a> Totals<'a> {
@@ -710,6 +712,7 @@ impl<'a> Totals<'a> {
             occupied: 0,
             bmin: [i64::MAX; 3],
             bmax: [i64::MIN; 3],
+            values_bytes: 0,
         }
     }
 
@@ -740,6 +743,7 @@ impl CanonVisit for Totals<'_> {
         lo: [i64; 3],
     ) -> Option<ControlFlow<()>> {
         canon.fill(brick);
+        self.values_bytes += brick.values.capacity() * 4;
         let (nodes, leaves, occupied) = canon.counts(self.model);
         self.nodes += nodes;
         self.leaves += leaves;

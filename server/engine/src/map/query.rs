@@ -653,8 +653,8 @@ impl OccupancyMap {
         self.stats_from(&totals)
     }
 
-    /// [`MapStats`] from the totals of a walk.
-    pub(crate) fn stats_from(&self, t: &Totals<'_>) -> MapStats {
+    /// [`MapStats`] from the totals of a walk of the whole tree.
+    fn stats_from(&self, t: &Totals<'_>) -> MapStats {
         let res = self.resolution_m();
         MapStats {
             resolution_m: res,
@@ -662,7 +662,9 @@ impl OccupancyMap {
             nodes: t.nodes,
             leaves: t.leaves,
             occupied_leaves: t.occupied,
-            memory_bytes: (self.store.memory_bytes() + std::mem::size_of::<Self>()) as u64,
+            memory_bytes: (self.store.memory_bytes_but_values()
+                + t.values_bytes
+                + std::mem::size_of::<Self>()) as u64,
             stored_inner_nodes: self.store.live_nodes() as u64,
             stored_bricks: self.store.live_bricks() as u64,
             bounds_m: (t.leaves > 0).then(|| {

@@ -546,17 +546,23 @@ impl Octree {
 
     /// Bytes held by the store (arena capacities, bricks, index).
     pub fn memory_bytes(&self) -> usize {
-        use std::mem::size_of;
-        self.nodes.capacity() * size_of::<Inner>()
-            + self.free_nodes.capacity() * 4
-            + self.bricks.capacity() * size_of::<Option<Box<Brick>>>()
-            + self.live_bricks * size_of::<Brick>()
+        self.memory_bytes_but_values()
             + self
                 .bricks
                 .iter()
                 .flatten()
                 .map(|b| b.values.capacity() * 4)
                 .sum::<usize>()
+    }
+
+    /// [`Self::memory_bytes`] without the bricks' value arrays (which a walk that reads
+    /// every brick adds up on its way, instead of a second pass over cold bricks).
+    pub fn memory_bytes_but_values(&self) -> usize {
+        use std::mem::size_of;
+        self.nodes.capacity() * size_of::<Inner>()
+            + self.free_nodes.capacity() * 4
+            + self.bricks.capacity() * size_of::<Option<Box<Brick>>>()
+            + self.live_bricks * size_of::<Brick>()
             + self.free_bricks.capacity() * 4
             + self.index.capacity() * (8 + 4 + 1)
             + self.hot.capacity() * size_of::<Hot>()
