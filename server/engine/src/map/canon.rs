@@ -19,7 +19,7 @@
 //! visitor that only needs totals (node counts, the `.bt` cutoff) can take a brick whole
 //! from its derivation ([`CanonVisit::brick`]) instead of node by node. The statistics, the
 //! `.ot` and `.bt` writers and the leaf walk all go through it; the naive versions stay in
-//! [`crate::map::reference`] as the reference the tests compare against.
+//! `map::reference::naive` as the reference the tests compare against.
 
 use std::ops::ControlFlow;
 
@@ -228,16 +228,17 @@ impl BrickCanon {
         };
         let mut count = 0u64;
         let mut bits = 0u16;
-        let mut states = [0u16; 8];
-        for c in 0..8 {
+        let states: [u16; 8] = std::array::from_fn(|c| {
             let r = 8 * c..8 * c + 8;
-            states[c] = state(&self.known2[r.clone()], &self.occ2[r]);
-            bits |= states[c] << (2 * c);
-            count += u64::from(states[c] != 0);
+            state(&self.known2[r.clone()], &self.occ2[r])
+        });
+        for (c, &st) in states.iter().enumerate() {
+            bits |= st << (2 * c);
+            count += u64::from(st != 0);
         }
         out.extend_from_slice(&bits.to_le_bytes());
-        for c in 0..8 {
-            if states[c] != 0b11 {
+        for (c, &st) in states.iter().enumerate() {
+            if st != 0b11 {
                 continue;
             }
             let mut bits = 0u16;
@@ -812,6 +813,8 @@ impl<F: Fn(Summary) -> bool> CanonVisit for InnerDepths<F> {
 
 #[cfg(test)]
 mod tests {
+    #![allow(clippy::unwrap_used)]
+
     use std::num::NonZeroUsize;
 
     use proptest::prelude::*;
@@ -970,8 +973,8 @@ mod tests {
     #[test]
     fn morton_table_is_a_permutation_with_the_child_order() {
         let mut seen = [false; BRICK_VOXELS];
-        for i in 0..BRICK_VOXELS {
-            let m = usize::from(MORTON[i]);
+        for (i, &m) in MORTON.iter().enumerate() {
+            let m = usize::from(m);
             assert!(!seen[m]);
             seen[m] = true;
             let (x, y, z) = (i & 7, i >> 3 & 7, i >> 6);

@@ -232,7 +232,7 @@ impl OccupancyMap {
     ///
     /// The header's node count comes before the body: a first walk of the canonical tree
     /// counts the nodes, taking each brick whole from its one-pass derivation
-    /// ([`super::canon`]); the second streams the body in 256 KiB chunks. The body is never
+    /// (`map::canon`); the second streams the body in 256 KiB chunks. The body is never
     /// held whole.
     ///
     /// Errors: a map grown past 16 levels ([`FileError::TooDeep`]), or the writer's.

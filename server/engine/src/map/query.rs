@@ -646,7 +646,7 @@ impl OccupancyMap {
     }
 
     /// Node and leaf counts of the canonical tree, memory and bounds. Walks the stored tree
-    /// and takes each brick whole from its one-pass derivation ([`super::canon`]).
+    /// and takes each brick whole from its one-pass derivation (`map::canon`).
     pub fn stats(&self) -> MapStats {
         let mut totals = Totals::new(&self.model);
         let _ = self.store.walk_canonical(&mut totals);

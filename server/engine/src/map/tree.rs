@@ -544,7 +544,9 @@ impl Octree {
         self.live_nodes
     }
 
-    /// Bytes held by the store (arena capacities, bricks, index).
+    /// Bytes held by the store (arena capacities, bricks, index). The statistics add the
+    /// value arrays up in their own walk; this whole sum is the reference's.
+    #[cfg(any(test, feature = "test-support"))]
     pub fn memory_bytes(&self) -> usize {
         self.memory_bytes_but_values()
             + self
@@ -555,7 +557,7 @@ impl Octree {
                 .sum::<usize>()
     }
 
-    /// [`Self::memory_bytes`] without the bricks' value arrays (which a walk that reads
+    /// The store's bytes (`memory_bytes`) without the bricks' value arrays (which a walk that reads
     /// every brick adds up on its way, instead of a second pass over cold bricks).
     pub fn memory_bytes_but_values(&self) -> usize {
         use std::mem::size_of;
