@@ -37,6 +37,8 @@ const MIN_NODE_BYTES: u64 = 4 + POSE_BYTES + 4;
 /// Largest number of points reserved up front when the stream length is unknown; the
 /// vector grows as points are really read.
 const MAX_RESERVE_POINTS: usize = 1 << 16;
+/// Points read in one piece (about 112 KiB).
+const POINT_BATCH: u32 = 4096;
 
 const AXES: [&str; 3] = ["x", "y", "z"];
 const QUAT: [&str; 4] = ["w", "x", "y", "z"];
@@ -101,6 +103,8 @@ pub struct GraphReader<R> {
     node_count: u32,
     nodes_read: u32,
     failed: bool,
+    /// The bytes of the batch of points being parsed.
+    buf: Vec<u8>,
 }
 
 impl GraphReader<File> {
@@ -148,6 +152,7 @@ impl<R: Read> GraphReader<R> {
             node_count: 0,
             nodes_read: 0,
             failed: false,
+            buf: Vec::new(),
         };
         let count = r.read_u32(Loc::NodeCount)?;
         r.check_fits(0, Loc::NodeCount, count, MIN_NODE_BYTES, 0)?;
@@ -241,6 +246,88 @@ impl<R: Read> GraphReader<R> {
         Ok(())
     }
 
+    /// Reads the next batch of a node's points (from `*point` on, of `n`) in one piece and
+    /// parses it in place: what reading them field by field would give, errors included
+    /// (a bad tuple size at its point's offset; a stream that ends inside a point as
+    /// truncation of the field it ends in).
+    #[allow(clippy::cast_possible_truncation)]
+    fn read_points(
+        &mut self,
+        node: u32,
+        point: &mut u32,
+        n: u32,
+        points: &mut Vec<[f32; 3]>,
+    ) -> Result<(), RecordingError> {
+        let batch = (n - *point).min(POINT_BATCH);
+        let start = self.src.offset();
+        self.buf.clear();
+        let got = self
+            .src
+            .read_up_to(u64::from(batch) * POINT_BYTES, &mut self.buf)
+            .map_err(|e| RecordingError::io(&self.path, e))?;
+        let whole = got / POINT_BYTES as usize;
+        let f = |b: &[u8], at: usize| -> f32 {
+            let mut a = [0u8; 8];
+            if let Some(s) = b.get(at..at + 8) {
+                a.copy_from_slice(s);
+            }
+            f64::from_le_bytes(a) as f32
+        };
+        let tuple = |b: &[u8]| -> i32 {
+            let mut a = [0u8; 4];
+            if let Some(s) = b.get(..4) {
+                a.copy_from_slice(s);
+            }
+            i32::from_le_bytes(a)
+        };
+        let chunks = self.buf.chunks(POINT_BYTES as usize);
+        for (i, c) in chunks.enumerate() {
+            let p = *point;
+            let at = start + i as u64 * POINT_BYTES;
+            if c.len() >= 4 && tuple(c) != 3 {
+                return Err(RecordingError::BadTupleSize {
+                    path: self.path.clone(),
+                    offset: at,
+                    field: Loc::PointSize { node, point: p }.to_string(),
+                    expected: 3,
+                    found: tuple(c),
+                });
+            }
+            if i >= whole {
+                // The stream ended inside this point.
+                let field = if c.len() < 4 {
+                    Loc::PointSize { node, point: p }
+                } else {
+                    Loc::Coord {
+                        node,
+                        point: p,
+                        axis: (c.len() - 4) / 8,
+                    }
+                };
+                return Err(RecordingError::Truncated {
+                    path: self.path.clone(),
+                    offset: self.src.offset(),
+                    field: field.to_string(),
+                });
+            }
+            points.push([f(c, 4), f(c, 12), f(c, 20)]);
+            *point += 1;
+        }
+        if whole < batch as usize {
+            // The stream ended on a point boundary.
+            return Err(RecordingError::Truncated {
+                path: self.path.clone(),
+                offset: self.src.offset(),
+                field: Loc::PointSize {
+                    node,
+                    point: *point,
+                }
+                .to_string(),
+            });
+        }
+        Ok(())
+    }
+
     fn read_node(&mut self, node: u32) -> Result<Frame, RecordingError> {
         let count_offset = self.src.offset();
         let n = self.read_u32(Loc::PointCount { node })?;
@@ -253,13 +340,9 @@ impl<R: Read> GraphReader<R> {
         )?;
         let reserve = usize::try_from(n).map_or(MAX_RESERVE_POINTS, |n| n.min(MAX_RESERVE_POINTS));
         let mut points = Vec::with_capacity(reserve);
-        for point in 0..n {
-            self.expect_tuple(Loc::PointSize { node, point }, 3)?;
-            let mut p = [0f32; 3];
-            for (axis, c) in p.iter_mut().enumerate() {
-                *c = self.read_f64_as_f32(Loc::Coord { node, point, axis })?;
-            }
-            points.push(p);
+        let mut point = 0u32;
+        while point < n {
+            self.read_points(node, &mut point, n, &mut points)?;
         }
         self.expect_tuple(Loc::TransSize { node }, 3)?;
         let mut t = [0f32; 3];
