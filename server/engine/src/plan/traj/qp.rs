@@ -5,7 +5,7 @@ use std::time::Instant;
 
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{
-    DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT,
+    DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT,
 };
 
 use super::objective::{objective_matrix, order};
@@ -231,34 +231,30 @@ impl Qp {
             builder.time_limit(left.as_secs_f64());
         }
         let settings = builder.build().map_err(|e| solver_error(&e))?;
-        let q = vec![0.0; self.p.n];
-        let cones = [
-            SupportedConeT::ZeroConeT(self.equalities),
-            SupportedConeT::NonnegativeConeT(self.inequalities),
-        ];
-        let mut solver = DefaultSolver::new(&self.p, &q, &self.a, &self.b[0], &cones, settings)
-            .map_err(|e| solver_error(&e))?;
         let mut coords: [Vec<f64>; 3] = Default::default();
-        for (axis, b) in self.b.iter().enumerate() {
-            if axis > 0 {
-                if deadline_passed(req) {
-                    return Err(TrajectoryError::DeadlineExceeded);
-                }
-                solver.update_b(b).map_err(|e| solver_error(&e))?;
-            }
-            solver.solve();
+        // The axes are independent problems with the same matrices: with a second core, y
+        // is solved there by a solver of its own while this thread solves x, then z (the
+        // outcome is read in axis order, as the one-thread sequence gives it).
+        let outcomes = if two_cores() {
+            let (mut first, mut second) = (Vec::new(), Vec::new());
+            std::thread::scope(|scope| {
+                let other = scope.spawn(|| self.solve_axes(req, &settings, &[1]));
+                first = self.solve_axes(req, &settings, &[0, 2]);
+                second = other
+                    .join()
+                    .unwrap_or_else(|_| vec![(1, Err(solver_error(&"the y solve panicked")))]);
+            });
+            first.extend(second);
+            first.sort_by_key(|(axis, _)| *axis);
+            first
+        } else {
+            self.solve_axes(req, &settings, &[0, 1, 2])
+        };
+        for (axis, outcome) in outcomes {
             stats.qp_solves += 1;
-            match solver.solution.status {
-                SolverStatus::Solved | SolverStatus::AlmostSolved => {
-                    coords[axis].clone_from(&solver.solution.x);
-                }
-                SolverStatus::PrimalInfeasible | SolverStatus::AlmostPrimalInfeasible => {
-                    return Ok(Solve::Infeasible);
-                }
-                SolverStatus::MaxTime if deadline_passed(req) => {
-                    return Err(TrajectoryError::DeadlineExceeded);
-                }
-                _ => return Ok(Solve::Failed),
+            match outcome? {
+                AxisOutcome::Solved(x) => coords[axis] = x,
+                AxisOutcome::Stopped(solve) => return Ok(solve),
             }
         }
         let width = self.degree + 1;
@@ -275,6 +271,82 @@ impl Qp {
             .collect();
         Ok(Solve::Solved(Trajectory { segments }))
     }
+
+    /// Solves `axes` in order with one solver (its `b` updated between them), stopping at
+    /// the first axis that is not solved. One outcome per axis solved.
+    fn solve_axes(
+        &self,
+        req: &TrajectoryRequest<'_>,
+        settings: &DefaultSettings<f64>,
+        axes: &[usize],
+    ) -> Vec<(usize, Result<AxisOutcome, TrajectoryError>)> {
+        let solver_error = |e: &dyn std::fmt::Display| TrajectoryError::Solver {
+            reason: e.to_string(),
+        };
+        let q = vec![0.0; self.p.n];
+        let cones = [
+            SupportedConeT::ZeroConeT(self.equalities),
+            SupportedConeT::NonnegativeConeT(self.inequalities),
+        ];
+        let Some(&first) = axes.first() else {
+            return Vec::new();
+        };
+        let mut solver = match DefaultSolver::new(
+            &self.p,
+            &q,
+            &self.a,
+            &self.b[first],
+            &cones,
+            settings.clone(),
+        ) {
+            Ok(s) => s,
+            Err(e) => return vec![(first, Err(solver_error(&e)))],
+        };
+        let mut out = Vec::with_capacity(axes.len());
+        for (i, &axis) in axes.iter().enumerate() {
+            if i > 0 {
+                if deadline_passed(req) {
+                    out.push((axis, Err(TrajectoryError::DeadlineExceeded)));
+                    break;
+                }
+                if let Err(e) = solver.update_b(&self.b[axis]) {
+                    out.push((axis, Err(solver_error(&e))));
+                    break;
+                }
+            }
+            solver.solve();
+            let outcome = match solver.solution.status {
+                SolverStatus::Solved | SolverStatus::AlmostSolved => {
+                    Ok(AxisOutcome::Solved(solver.solution.x.clone()))
+                }
+                SolverStatus::PrimalInfeasible | SolverStatus::AlmostPrimalInfeasible => {
+                    Ok(AxisOutcome::Stopped(Solve::Infeasible))
+                }
+                SolverStatus::MaxTime if deadline_passed(req) => {
+                    Err(TrajectoryError::DeadlineExceeded)
+                }
+                _ => Ok(AxisOutcome::Stopped(Solve::Failed)),
+            };
+            let stop = !matches!(outcome, Ok(AxisOutcome::Solved(_)));
+            out.push((axis, outcome));
+            if stop {
+                break;
+            }
+        }
+        out
+    }
+}
+
+/// One axis's QP: its solution, or what the whole solve then answers.
+enum AxisOutcome {
+    Solved(Vec<f64>),
+    Stopped(Solve),
+}
+
+/// Whether a second core is there to solve an axis on (asked once).
+fn two_cores() -> bool {
+    static TWO: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *TWO.get_or_init(|| std::thread::available_parallelism().is_ok_and(|n| n.get() > 1))
 }
 
 fn deadline_passed(req: &TrajectoryRequest<'_>) -> bool {
