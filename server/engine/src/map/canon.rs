@@ -129,25 +129,14 @@ impl BrickCanon {
                 _ => [0.0; 2],
             }
         };
+        self.fill_masks(brick);
         for cz in 0..4 {
             let (z0, z1) = (2 * cz, 2 * cz + 1);
-            let (k0, k1) = (brick.known[z0], brick.known[z1]);
-            let (o0, o1) = (brick.occ[z0], brick.occ[z1]);
             for cy in 0..4 {
                 for cx in 0..4 {
                     let p = (2 * cx + 16 * cy) as u32;
-                    // Child i = x | y << 1 | z << 2: two bits per (y, z) row.
-                    let byte = |w0: u64, w1: u64| -> u8 {
-                        ((w0 >> p & 3)
-                            | (w0 >> (p + 8) & 3) << 2
-                            | (w1 >> p & 3) << 4
-                            | (w1 >> (p + 8) & 3) << 6) as u8
-                    };
-                    let kb = byte(k0, k1);
                     let k = morton2(cx, cy, cz);
-                    self.known2[k] = kb;
-                    self.occ2[k] = byte(o0, o1) & kb;
-                    self.s2[k] = match kb {
+                    self.s2[k] = match self.known2[k] {
                         0 => Summary::NONE,
                         0xff => {
                             let v = [
@@ -177,7 +166,6 @@ impl BrickCanon {
             }
         }
         self.fold_s4();
-        self.s8 = brick.summary;
     }
 
     /// Only the 2³ cubes' known and occupied masks, from the brick's bit masks: what the

@@ -210,9 +210,6 @@ impl Qp {
         refine: bool,
         stats: &mut TrajectoryStats,
     ) -> Result<Solve, TrajectoryError> {
-        let solver_error = |e: &dyn std::fmt::Display| TrajectoryError::Solver {
-            reason: e.to_string(),
-        };
         let mut builder = DefaultSettingsBuilder::default();
         builder
             .verbose(false)
@@ -280,9 +277,6 @@ impl Qp {
         settings: &DefaultSettings<f64>,
         axes: &[usize],
     ) -> Vec<(usize, Result<AxisOutcome, TrajectoryError>)> {
-        let solver_error = |e: &dyn std::fmt::Display| TrajectoryError::Solver {
-            reason: e.to_string(),
-        };
         let q = vec![0.0; self.p.n];
         let cones = [
             SupportedConeT::ZeroConeT(self.equalities),
@@ -347,6 +341,13 @@ enum AxisOutcome {
 fn two_cores() -> bool {
     static TWO: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     *TWO.get_or_init(|| std::thread::available_parallelism().is_ok_and(|n| n.get() > 1))
+}
+
+/// A failure of clarabel itself (setup, settings, an update), with its message.
+fn solver_error(e: &dyn std::fmt::Display) -> TrajectoryError {
+    TrajectoryError::Solver {
+        reason: e.to_string(),
+    }
 }
 
 fn deadline_passed(req: &TrajectoryRequest<'_>) -> bool {
