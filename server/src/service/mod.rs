@@ -557,7 +557,6 @@ async fn watch_lag(
     }
 }
 
-/// Half the CPU cores, at least one: the default number of batched queries answered at once.
 /// The default of [`ServiceConfig::walk_threads`]: every core, so that a frame that
 /// arrives while no query is in flight is acknowledged sooner (frames of several streams
 /// still walk side by side, and under queries a frame takes one thread).
@@ -565,6 +564,7 @@ pub fn default_walk_threads() -> NonZeroUsize {
     std::thread::available_parallelism().unwrap_or(NonZeroUsize::MIN)
 }
 
+/// Half the CPU cores, at least one: the default number of batched queries answered at once.
 fn half_the_cores() -> NonZeroUsize {
     std::thread::available_parallelism()
         .ok()
