@@ -104,7 +104,7 @@ fn time_insert(scans: &Scans, reps: usize, threads: usize) -> Vec<f64> {
     (0..reps)
         .map(|_| {
             let mut map = OccupancyMap::new(0.1).expect("map");
-            map.set_insert_threads(threads);
+            map.set_threads(threads);
             let s = Instant::now();
             insert_all(&mut map, scans);
             s.elapsed().as_secs_f64()
@@ -133,7 +133,7 @@ fn time_saturate(scans: &Scans, reps: usize, threads: usize) -> (Vec<f64>, Vec<f
     let (mut first, mut sixth) = (Vec::new(), Vec::new());
     for _ in 0..reps {
         let mut map = OccupancyMap::new(0.1).expect("map");
-        map.set_insert_threads(threads);
+        map.set_threads(threads);
         for pass in 0..6 {
             let s = Instant::now();
             insert_all(&mut map, scans);

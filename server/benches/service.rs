@@ -119,7 +119,7 @@ fn bench_ingest(rt: &tokio::runtime::Runtime, frames: &[Frame], reps: usize) -> 
             assert_eq!(summary.points as usize, points);
 
             let mut map = OccupancyMap::new(0.1).expect("map");
-            map.set_insert_threads(server_walk_threads().get());
+            map.set_threads(server_walk_threads().get());
             let scans: Vec<Scan> = frames
                 .iter()
                 .map(|f| {

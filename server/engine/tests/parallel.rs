@@ -148,7 +148,7 @@ fn threaded_updates_equal_the_one_thread_update_on_recordings() {
                     &format!("{name}, {threads} threads, max range {range:?}"),
                 );
                 let mut map = OccupancyMap::new(0.1).unwrap();
-                map.set_insert_threads(threads);
+                map.set_threads(threads);
                 for s in &scans {
                     map.insert_scan(s, InsertMode::Update(walk)).unwrap();
                 }

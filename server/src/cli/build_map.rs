@@ -39,8 +39,9 @@ pub(crate) struct Args {
     /// Cut rays at this range in metres (default: unlimited).
     #[arg(long, allow_negative_numbers = true)]
     max_range: Option<f64>,
-    /// Threads each frame's rays are walked on (default: every core; the map is the same
-    /// for any count).
+    /// Threads each frame's rays are walked on, and the finished map's bricks derived on
+    /// for the statistics and the file (default: every core; the map and the file are the
+    /// same for any count).
     #[arg(long, value_name = "N")]
     threads: Option<usize>,
 }
@@ -70,7 +71,7 @@ pub(crate) fn run(args: Args) -> Result<()> {
         Some(n) => n,
         None => std::thread::available_parallelism().map_or(1, |n| n.get()),
     };
-    map.set_insert_threads(threads);
+    map.set_threads(threads);
     if let Some(r) = max_range {
         if r.is_nan() || r <= 0.0 {
             bail!("--max-range: max_range must be > 0, got {r}");
@@ -118,8 +119,10 @@ pub(crate) fn run(args: Args) -> Result<()> {
     if count == 0 && !skips.is_empty() {
         bail!("--input {}: no frame could be read", input.display());
     }
+    // One walk of the whole tree gives the statistics and what the writers need first.
     let t_stats = Instant::now();
-    let st = map.stats();
+    let survey = map.survey();
+    let st = survey.stats();
     let stats_s = t_stats.elapsed().as_secs_f64();
     println!(
         "map: {} nodes ({} leaves, {} occupied), depth {}, {:.1} MB in memory ({} bricks, {} inner nodes stored)",
@@ -149,8 +152,8 @@ pub(crate) fn run(args: Args) -> Result<()> {
     let file = File::create(output).with_context(|| format!("creating {}", output.display()))?;
     let w = BufWriter::new(file);
     match format {
-        Format::Ot => map.write_ot(w),
-        Format::Bt => map.write_bt(w),
+        Format::Ot => survey.write_ot(w),
+        Format::Bt => survey.write_bt(w),
         // Each frame is one change, as the service numbers its map versions.
         Format::Native => map.write_native(
             w,

@@ -299,7 +299,12 @@ mod tests {
         let all = [-1 << 12; 3];
         let dst = copy(&src, all, [(1 << 12) - 1; 3]);
         assert_eq!(ot(&dst), ot(&src));
-        assert_eq!(dst.stats(), src.stats());
+        // The same tree; only the tables' spare capacity (memory) follows how each grew.
+        let content = |m: &OccupancyMap| crate::map::MapStats {
+            memory_bytes: 0,
+            ..m.stats()
+        };
+        assert_eq!(content(&dst), content(&src));
     }
 
     #[test]

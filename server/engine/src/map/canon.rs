@@ -23,7 +23,7 @@
 
 use std::ops::ControlFlow;
 
-use super::io::bt_leaf;
+use super::io::{bt_leaf, ml_uniform};
 use super::key::half_span;
 use super::model::SensorModel;
 use super::query::child_offset;
@@ -83,7 +83,7 @@ pub(crate) struct BrickCanon {
 
 /// Morton index of a 2³ cube from its coordinates (0 to 3) inside the brick.
 #[inline]
-fn morton2(cx: usize, cy: usize, cz: usize) -> usize {
+const fn morton2(cx: usize, cy: usize, cz: usize) -> usize {
     (cx & 1) | (cy & 1) << 1 | (cz & 1) << 2 | (cx >> 1) << 3 | (cy >> 1) << 4 | (cz >> 1) << 5
 }
 
@@ -94,6 +94,57 @@ fn spread8(b: u8) -> u16 {
     x = (x | x << 4) & 0x0f0f;
     x = (x | x << 2) & 0x3333;
     (x | x << 1) & 0x5555
+}
+
+/// Morton index of each 2³ cube of a brick from its raster index `cx | cy << 2 | cz << 4`.
+static MORTON2: [u8; 64] = morton2_table();
+
+const fn morton2_table() -> [u8; 64] {
+    let mut t = [0u8; 64];
+    let mut r = 0;
+    while r < 64 {
+        let (cx, cy, cz) = (r & 3, r >> 2 & 3, r >> 4);
+        t[r] = morton2(cx, cy, cz) as u8;
+        r += 1;
+    }
+    t
+}
+
+/// Per 2x2 block of an 8x8 layer of voxels (`w`: bit `x | y << 3`), its four bits
+/// gathered into a nibble (bits: `(x, y)`, `(x + 1, y)`, `(x, y + 1)`, `(x + 1, y + 1)`),
+/// nibble `cx | cy << 2` of the result for the block at `(2 cx, 2 cy)`.
+#[inline]
+fn block_nibbles(w: u64) -> u64 {
+    const EVEN_ROWS: u64 = 0x00ff_00ff_00ff_00ff;
+    // Each 16-bit lane holds one pair of rows: bit pairs of the low row to nibble bits 0-1,
+    // those of the high row to nibble bits 2-3.
+    let spread = |b: u64| -> u64 {
+        let t = (b | b << 4) & 0x0f0f_0f0f_0f0f_0f0f;
+        (t | t << 2) & 0x3333_3333_3333_3333
+    };
+    spread(w & EVEN_ROWS) | spread(w >> 8 & EVEN_ROWS) << 2
+}
+
+/// The eight nibbles of `x`'s low half, each in the low half of a byte.
+#[inline]
+fn nibbles_to_bytes(x: u64) -> u64 {
+    let t = x & 0xffff_ffff;
+    let t = (t | t << 16) & 0x0000_ffff_0000_ffff;
+    let t = (t | t << 8) & 0x00ff_00ff_00ff_00ff;
+    (t | t << 4) & 0x0f0f_0f0f_0f0f_0f0f
+}
+
+/// Per 2³ cube of a pair of layers (`w0` below `w1`), raster index `cx | cy << 2`: its
+/// eight bits as a byte, child `i` (x bit 0, y bit 1, z bit 2) in bit `i`.
+#[inline]
+fn cube_bytes(w0: u64, w1: u64) -> [u8; 16] {
+    let (a, b) = (block_nibbles(w0), block_nibbles(w1));
+    let lo = nibbles_to_bytes(a) | nibbles_to_bytes(b) << 4;
+    let hi = nibbles_to_bytes(a >> 32) | nibbles_to_bytes(b >> 32) << 4;
+    let mut out = [0u8; 16];
+    out[..8].copy_from_slice(&lo.to_le_bytes());
+    out[8..].copy_from_slice(&hi.to_le_bytes());
+    out
 }
 
 impl BrickCanon {
@@ -174,33 +225,25 @@ impl BrickCanon {
     pub(crate) fn fill_masks(&mut self, brick: &Brick) {
         for cz in 0..4 {
             let (z0, z1) = (2 * cz, 2 * cz + 1);
-            let (k0, k1) = (brick.known[z0], brick.known[z1]);
-            let (o0, o1) = (brick.occ[z0], brick.occ[z1]);
-            for cy in 0..4 {
-                for cx in 0..4 {
-                    let p = (2 * cx + 16 * cy) as u32;
-                    let byte = |w0: u64, w1: u64| -> u8 {
-                        ((w0 >> p & 3)
-                            | (w0 >> (p + 8) & 3) << 2
-                            | (w1 >> p & 3) << 4
-                            | (w1 >> (p + 8) & 3) << 6) as u8
-                    };
-                    let kb = byte(k0, k1);
-                    let k = morton2(cx, cy, cz);
-                    self.known2[k] = kb;
-                    self.occ2[k] = byte(o0, o1) & kb;
-                }
+            let known = cube_bytes(brick.known[z0], brick.known[z1]);
+            let occ = cube_bytes(brick.occ[z0], brick.occ[z1]);
+            for (r, (&k, &o)) in known.iter().zip(&occ).enumerate() {
+                let m = usize::from(MORTON2[16 * cz + r]);
+                self.known2[m] = k;
+                self.occ2[m] = o & k;
             }
         }
         self.s8 = brick.summary;
     }
 
-    /// [`Self::write_bt`] from the masks alone ([`Self::fill_masks`]), valid when the
-    /// cutoff is at most `t + 1` (the 4³ cubes' depth). Then every node below the brick is
-    /// judged by the max-likelihood reduction, and for a cube with all voxels known that
-    /// is whether its occupied mask is empty or full: a uniform cube (a leaf) gives the
-    /// same two bits.
-    pub(crate) fn write_bt_masks(&self, out: &mut Vec<u8>) -> u64 {
+    /// [`Self::write_bt`] from the masks alone ([`Self::fill_masks`]), for a cutoff of at
+    /// most `t + 2` (every cutoff of a 16-level tree). Below `t + 2` all nodes are judged by
+    /// the max-likelihood reduction, and for a cube with all voxels known that is whether
+    /// its occupied mask is empty or full: a uniform cube (a leaf) gives the same two bits.
+    /// With a cutoff of `t + 2` (`uniform4` given: which 4³ cubes are uniform, as
+    /// [`Survey::uniform4`] holds them) the 4³ cubes are leaves only when uniform, and a
+    /// uniform cube's voxels are all occupied or all free.
+    pub(crate) fn write_bt_masks(&self, uniform4: Option<u8>, out: &mut Vec<u8>) -> u64 {
         let state = |known: &[u8], occ: &[u8]| -> u16 {
             if known.iter().all(|&k| k == 0) {
                 0
@@ -218,7 +261,11 @@ impl BrickCanon {
         let mut bits = 0u16;
         let states: [u16; 8] = std::array::from_fn(|c| {
             let r = 8 * c..8 * c + 8;
-            state(&self.known2[r.clone()], &self.occ2[r])
+            let ml = state(&self.known2[r.clone()], &self.occ2[r]);
+            match uniform4 {
+                Some(u) if ml != 0 && u >> c & 1 == 0 => 0b11,
+                _ => ml,
+            }
         });
         for (c, &st) in states.iter().enumerate() {
             bits |= st << (2 * c);
@@ -599,6 +646,7 @@ pub(crate) trait CanonVisit {
     /// The brick's memory is not touched before the visitor reads it.
     fn brick(
         &mut self,
+        _id: u32,
         _brick: &Brick,
         _canon: &mut BrickCanon,
         _t: u32,
@@ -667,7 +715,7 @@ impl Octree {
             }
             Slot::Brick(b) => {
                 let brick = self.brick(b);
-                if let Some(r) = v.brick(brick, canon, t, lo) {
+                if let Some(r) = v.brick(b, brick, canon, t, lo) {
                     return r;
                 }
                 canon.fill(brick);
@@ -678,9 +726,97 @@ impl Octree {
     }
 }
 
-/// Totals of the canonical tree: what [`crate::map::OccupancyMap::stats`] reports, and the
-/// `.ot` header's node count.
-pub(crate) struct Totals<'a> {
+/// A stored brick that a walk of the tree above brick level put off, to be taken whole
+/// afterwards, maybe on another thread ([`Octree::take_bricks`]): its id, depth and lowest
+/// key, and `at`, the length of the walk's own output when it reached the brick (where the
+/// brick's output goes).
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct PutOff {
+    pub id: u32,
+    pub t: u32,
+    pub lo: [i64; 3],
+    pub at: usize,
+}
+
+/// Bricks a thread of [`Octree::take_bricks`] is started for, at least: about a
+/// millisecond of deriving, against tens of microseconds to start a scoped thread. One in
+/// the unit tests, so that small maps take the threaded path too.
+const MIN_SHARE_BRICKS: usize = if cfg!(test) { 1 } else { 1024 };
+
+/// Bricks a writing walk puts off before it writes them ([`Spliced`]): the window of
+/// output held at once.
+const WINDOW_BRICKS: usize = if cfg!(test) { 5 } else { 8192 };
+
+impl Octree {
+    /// Runs `work` on each brick of `bricks`, in order, on up to `threads` threads: each
+    /// takes one run of consecutive bricks, with a [`BrickCanon`] and a state (made by
+    /// `init`) of its own; this thread takes the first. Returns the states in the runs'
+    /// order, one when the list is too short to share.
+    pub(crate) fn take_bricks<S: Send>(
+        &self,
+        bricks: &[PutOff],
+        threads: usize,
+        init: impl Fn() -> S,
+        work: impl Fn(&mut S, &Brick, &mut BrickCanon, &PutOff) + Sync,
+    ) -> Vec<S> {
+        let threads = threads.min(bricks.len() / MIN_SHARE_BRICKS).max(1);
+        let per = bricks.len().div_ceil(threads).max(1);
+        let run = |part: &[PutOff], state: &mut S| {
+            let mut canon = BrickCanon::new();
+            for p in part {
+                work(state, self.brick(p.id), &mut canon, p);
+            }
+        };
+        let mut states: Vec<S> = (0..threads).map(|_| init()).collect();
+        let mut jobs = bricks.chunks(per).zip(states.iter_mut());
+        let first = jobs.next();
+        if threads == 1 {
+            if let Some((part, state)) = first {
+                run(part, state);
+            }
+            return states;
+        }
+        std::thread::scope(|sc| {
+            for (part, state) in jobs {
+                let run = &run;
+                sc.spawn(move || run(part, state));
+            }
+            if let Some((part, state)) = first {
+                run(part, state);
+            }
+        });
+        states
+    }
+
+    /// One walk of the whole canonical tree ([`Survey`]): the tree above brick level on
+    /// this thread, the bricks on up to `threads`.
+    pub(crate) fn survey<'a>(&self, model: &'a SensorModel, threads: usize) -> Survey<'a> {
+        let mut top = SurveyTop {
+            survey: Survey::new(model, self.depth),
+            bricks: Vec::new(),
+        };
+        let _ = self.walk_canonical(&mut top);
+        let mut survey = top.survey;
+        survey.uniform4 = vec![0; self.bricks.len()];
+        let parts = self.take_bricks(
+            &top.bricks,
+            threads,
+            || Survey::new(model, self.depth),
+            |s, brick, canon, p| s.brick(brick, canon, p),
+        );
+        for part in parts {
+            survey.merge(part);
+        }
+        survey
+    }
+}
+
+/// What one walk of the whole canonical tree learns ([`Octree::survey`]): the totals that
+/// [`crate::map::OccupancyMap::stats`] reports and the `.ot` header counts, and for the
+/// `.bt` cutoff (`cutoff_from` in `map::io`) at which depths some non-leaf node
+/// reduces to one side of the threshold.
+#[derive(Debug)]
+pub(crate) struct Survey<'a> {
     pub model: &'a SensorModel,
     pub nodes: u64,
     pub leaves: u64,
@@ -690,11 +826,19 @@ pub(crate) struct Totals<'a> {
     pub bmax: [i64; 3],
     /// Bytes of the bricks' value arrays (capacity).
     pub values_bytes: usize,
+    /// Per depth: some non-leaf node there is all known and on one side of the threshold.
+    pub ml_depths: Vec<bool>,
+    /// Per brick id: which of its 4³ cubes are uniform (all known, one value; bit `c`:
+    /// cube `c`). With the brick's masks, that is all a `.bt` body at any cutoff needs of
+    /// a brick ([`BrickCanon::write_bt_masks`]), so writing one reads no value.
+    pub uniform4: Vec<u8>,
+    /// While taking bricks: each brick's `uniform4` byte.
+    taken: Vec<(u32, u8)>,
 }
 
-impl<'a> Totals<'a> {
-    pub fn new(model: &'a SensorModel) -> Totals<'a> {
-        Totals {
+impl<'a> Survey<'a> {
+    fn new(model: &'a SensorModel, depth: u32) -> Survey<'a> {
+        Survey {
             model,
             nodes: 0,
             leaves: 0,
@@ -702,6 +846,9 @@ impl<'a> Totals<'a> {
             bmin: [i64::MAX; 3],
             bmax: [i64::MIN; 3],
             values_bytes: 0,
+            ml_depths: vec![false; depth as usize + 1],
+            uniform4: Vec::new(),
+            taken: Vec::new(),
         }
     }
 
@@ -711,35 +858,46 @@ impl<'a> Totals<'a> {
             self.bmax[i] = self.bmax[i].max(hi[i]);
         }
     }
-}
 
-impl CanonVisit for Totals<'_> {
-    fn node(&mut self, n: &CanonNode<'_>) -> ControlFlow<(), bool> {
+    fn ml_depth(&mut self, t: usize, s: Summary) {
+        if let Some(h) = self.ml_depths.get_mut(t) {
+            *h |= ml_uniform(s, self.model).is_some();
+        }
+    }
+
+    /// A node above brick level.
+    fn node(&mut self, n: &CanonNode<'_>) {
         self.nodes += 1;
         if n.leaf {
             self.leaves += 1;
             self.occupied += u64::from(self.model.is_occupied(n.summary.max));
             self.extend(n.lo, n.lo.map(|c| c + n.edge));
+        } else {
+            self.ml_depth(n.t as usize, n.summary);
         }
-        ControlFlow::Continue(!n.leaf)
     }
 
-    fn brick(
-        &mut self,
-        brick: &Brick,
-        canon: &mut BrickCanon,
-        _t: u32,
-        lo: [i64; 3],
-    ) -> Option<ControlFlow<()>> {
+    /// A stored brick, whole.
+    fn brick(&mut self, brick: &Brick, canon: &mut BrickCanon, p: &PutOff) {
         canon.fill(brick);
         self.values_bytes += brick.values.capacity() * 4;
         let (nodes, leaves, occupied) = canon.counts(self.model);
         self.nodes += nodes;
         self.leaves += leaves;
         self.occupied += occupied;
+        let model = self.model;
+        let uniform4 = (0..8).fold(0u8, |m, c| m | u8::from(uniform(canon.s4[c])) << c);
+        self.taken.push((p.id, uniform4));
+        let levels = canon.inner_levels(|s| ml_uniform(s, model).is_some());
+        for (l, has) in levels.into_iter().enumerate() {
+            if let Some(h) = self.ml_depths.get_mut(p.t as usize + l) {
+                *h |= has;
+            }
+        }
         // The leaves below a brick cover exactly its known voxels.
         let any = brick.known.iter().fold(0u64, |a, &w| a | w);
         if any != 0 {
+            let lo = p.lo;
             let z0 = brick.known.iter().position(|&w| w != 0).unwrap_or(0) as i64;
             let z1 = brick.known.iter().rposition(|&w| w != 0).unwrap_or(7) as i64;
             let (mut ys, mut xs) = (0u8, 0u8);
@@ -757,45 +915,126 @@ impl CanonVisit for Totals<'_> {
                 [lo[0] + last(xs) + 1, lo[1] + last(ys) + 1, lo[2] + z1 + 1],
             );
         }
-        Some(ControlFlow::Continue(()))
+    }
+
+    /// Adds another part's survey.
+    fn merge(&mut self, o: Survey<'_>) {
+        self.nodes += o.nodes;
+        self.leaves += o.leaves;
+        self.occupied += o.occupied;
+        self.values_bytes += o.values_bytes;
+        self.extend(o.bmin, o.bmax);
+        for (h, x) in self.ml_depths.iter_mut().zip(o.ml_depths) {
+            *h |= x;
+        }
+        for (id, u) in o.taken {
+            if let Some(x) = self.uniform4.get_mut(id as usize) {
+                *x = u;
+            }
+        }
     }
 }
 
-/// For the `.bt` cutoff: at which depths some non-leaf node passes a test.
-pub(crate) struct InnerDepths<F> {
-    pub has: Vec<bool>,
-    pub test: F,
+/// The walk above brick level of [`Octree::survey`]: nodes surveyed, bricks put off.
+struct SurveyTop<'a> {
+    survey: Survey<'a>,
+    bricks: Vec<PutOff>,
 }
 
-impl<F: Fn(Summary) -> bool> CanonVisit for InnerDepths<F> {
+impl CanonVisit for SurveyTop<'_> {
     fn node(&mut self, n: &CanonNode<'_>) -> ControlFlow<(), bool> {
-        if !n.leaf {
-            if let Some(h) = self.has.get_mut(n.t as usize) {
-                *h |= (self.test)(n.summary);
-            }
-        }
+        self.survey.node(n);
         ControlFlow::Continue(!n.leaf)
     }
 
     fn brick(
         &mut self,
-        brick: &Brick,
-        canon: &mut BrickCanon,
+        id: u32,
+        _brick: &Brick,
+        _canon: &mut BrickCanon,
         t: u32,
-        _lo: [i64; 3],
+        lo: [i64; 3],
     ) -> Option<ControlFlow<()>> {
-        let t = t as usize;
-        // Once every brick level has one, no brick can change the answer: skipped unread.
-        if self.has.get(t..t + 3).is_some_and(|h| h.iter().all(|&x| x)) {
-            return Some(ControlFlow::Continue(()));
+        self.bricks.push(PutOff { id, t, lo, at: 0 });
+        Some(ControlFlow::Continue(()))
+    }
+}
+
+/// The output of a walk that writes the canonical tree in pre-order, its bricks written
+/// apart, maybe on other threads: the walk appends its own nodes' bytes to `top` and puts
+/// each brick off where it reaches it ([`Self::put_off`]). Every [`WINDOW_BRICKS`] bricks,
+/// and at the end ([`Self::flush`]), the bricks put off are written by `write` (on up to
+/// `threads` threads, [`Octree::take_bricks`]) and everything so far goes to `sink` in
+/// pre-order, each brick's bytes where the walk reached it. `write` returns a count that
+/// [`Self::count`] sums.
+pub(crate) struct Spliced<'a, B, K> {
+    store: &'a Octree,
+    threads: usize,
+    write: B,
+    sink: K,
+    pub top: Vec<u8>,
+    bricks: Vec<PutOff>,
+    pub count: u64,
+}
+
+impl<'a, B, K> Spliced<'a, B, K>
+where
+    B: Fn(&Brick, &mut BrickCanon, &PutOff, &mut Vec<u8>) -> u64 + Sync,
+    K: FnMut(&[u8]) -> ControlFlow<()>,
+{
+    pub fn new(store: &'a Octree, threads: usize, write: B, sink: K) -> Self {
+        Spliced {
+            store,
+            threads,
+            write,
+            sink,
+            top: Vec::new(),
+            bricks: Vec::new(),
+            count: 0,
         }
-        canon.fill(brick);
-        for (l, h) in canon.inner_levels(&self.test).into_iter().enumerate() {
-            if let Some(x) = self.has.get_mut(t + l) {
-                *x |= h;
+    }
+
+    /// Puts brick `id` (at depth `t`, lowest key `lo`) off, to be written where `top`
+    /// ends now.
+    pub fn put_off(&mut self, id: u32, t: u32, lo: [i64; 3]) -> ControlFlow<()> {
+        self.bricks.push(PutOff {
+            id,
+            t,
+            lo,
+            at: self.top.len(),
+        });
+        if self.bricks.len() >= WINDOW_BRICKS {
+            self.flush()?;
+        }
+        ControlFlow::Continue(())
+    }
+
+    /// Writes the bricks put off and hands everything so far to the sink, in order.
+    pub fn flush(&mut self) -> ControlFlow<()> {
+        let write = &self.write;
+        let parts = self.store.take_bricks(
+            &self.bricks,
+            self.threads,
+            || (Vec::new(), Vec::new(), 0u64),
+            |(out, ends, count): &mut (Vec<u8>, Vec<usize>, u64), brick, canon, p| {
+                *count += write(brick, canon, p, out);
+                ends.push(out.len());
+            },
+        );
+        let (mut at, mut bricks) = (0, self.bricks.iter());
+        for (out, ends, count) in &parts {
+            self.count += count;
+            let mut start = 0;
+            for (&end, p) in ends.iter().zip(&mut bricks) {
+                (self.sink)(&self.top[at..p.at])?;
+                (self.sink)(&out[start..end])?;
+                (at, start) = (p.at, end);
             }
         }
-        Some(ControlFlow::Continue(()))
+        (self.sink)(&self.top[at..])?;
+        self.top.clear();
+        self.bricks.clear();
+        ControlFlow::Continue(())
     }
 }
 
@@ -852,17 +1091,46 @@ mod tests {
     }
 
     /// The one-pass derivation against the naive walk: statistics, the `.bt` cutoff, both
-    /// files byte for byte, and leaf walks (whole, in a box, cut at depths, in parts).
-    fn check(map: &OccupancyMap, what: &str) {
-        assert_eq!(map.stats(), naive::stats(map), "{what}: stats");
-        assert_eq!(
-            crate::map::io::ml_cutoff(&map.store, &map.model),
-            naive::ml_cutoff(map),
-            "{what}: .bt cutoff"
-        );
-        let [ot, bt, naive_ot, naive_bt] = files(map);
-        assert!(ot == naive_ot, "{what}: .ot differs");
-        assert!(bt == naive_bt, "{what}: .bt differs");
+    /// files byte for byte (on one to three threads, with windows of a few bricks, so that
+    /// bricks are spliced across windows and threads), each brick's `.bt` part from its
+    /// masks against the one from its summaries, and leaf walks (whole, in a box,
+    /// cut at depths, in parts).
+    fn check(map: &mut OccupancyMap, what: &str) {
+        let naive_stats = naive::stats(map);
+        let naive_cutoff = naive::ml_cutoff(map);
+        for threads in 1..=3 {
+            map.set_threads(threads);
+            let what = format!("{what}, {threads} threads");
+            assert_eq!(map.stats(), naive_stats, "{what}: stats");
+            let depths = map.store.survey(&map.model, threads).ml_depths;
+            assert_eq!(
+                crate::map::io::cutoff_from(&depths, map.store.depth),
+                naive_cutoff,
+                "{what}: .bt cutoff"
+            );
+            let [ot, bt, naive_ot, naive_bt] = files(map);
+            assert!(ot == naive_ot, "{what}: .ot differs");
+            assert!(bt == naive_bt, "{what}: .bt differs");
+        }
+        // Each brick's .bt part from its masks (and its uniform 4³ cubes) against the one
+        // from its summaries, for both cutoffs a brick's part depends on.
+        let mut canon = BrickCanon::new();
+        let t = map.store.brick_depth();
+        for brick in map.store.bricks.iter().flatten() {
+            canon.fill(brick);
+            let uniform4 = (0..8).fold(0u8, |m, c| m | u8::from(uniform(canon.s4[c])) << c);
+            for (cutoff, u) in [(t + 1, None), (t + 2, Some(uniform4))] {
+                let (mut masks, mut summaries) = (Vec::new(), Vec::new());
+                let n = canon.write_bt_masks(u, &mut masks);
+                assert_eq!(n, canon.write_bt(t, cutoff, &map.model, &mut summaries));
+                assert!(
+                    masks == summaries,
+                    "{what}: brick {:?}, cutoff {cutoff}",
+                    brick.coord
+                );
+            }
+        }
+        let map = &*map;
         let reach = half_span(map.depth()) as f64 * map.resolution_m();
         let boxes = [
             ([-reach; 3], [reach; 3]),
@@ -923,26 +1191,26 @@ mod tests {
             values in 1u64..6,
             density in prop::sample::select(vec![3u64, 40, 90, 100]),
         ) {
-            check(&random_map(seed), &format!("random map {seed}"));
-            check(&voxel_map(seed, values, density), &format!("voxels {seed} {values} {density}"));
+            check(&mut random_map(seed), &format!("random map {seed}"));
+            check(&mut voxel_map(seed, values, density), &format!("voxels {seed} {values} {density}"));
         }
     }
 
     #[test]
     fn empty_and_single_leaf_maps_match_the_naive_walk() {
         let mut map = OccupancyMap::new(0.1).unwrap();
-        check(&map, "empty");
+        check(&mut map, "empty");
         map.fill_keys([0; 3], [63; 3], map.model().clamp_max)
             .unwrap();
-        check(&map, "one block");
+        check(&mut map, "one block");
         map.fill_keys([5, 9, 60], [5, 9, 60], 0.5).unwrap();
-        check(&map, "one block and a voxel");
+        check(&mut map, "one block and a voxel");
     }
 
     /// The shared recordings, every frame at 0.1 m.
     #[test]
     fn recordings_match_the_naive_walk() {
-        check(&vlp16_map(), "velodyne_vlp16");
+        check(&mut vlp16_map(), "velodyne_vlp16");
         for name in ["octomap_scan", "ouster_os1_128"] {
             let graph = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
                 .join("../../../shared/data")
@@ -954,7 +1222,35 @@ mod tests {
                 let scan = Scan::world(frame.points_world(), frame.origin_world());
                 map.insert_scan(&scan, InsertMode::fastest()).unwrap();
             }
-            check(&map, name);
+            check(&mut map, name);
+        }
+    }
+
+    /// The 2³ cubes' bytes from shifts of whole layers against the voxels' own bits.
+    #[test]
+    fn cube_bytes_hold_each_cubes_voxels() {
+        let mut x = 0x9e37_79b9_7f4a_7c15u64;
+        for _ in 0..200 {
+            let mut next = || {
+                x ^= x << 13;
+                x ^= x >> 7;
+                x ^= x << 17;
+                x
+            };
+            let (w0, w1) = (next(), next() & next());
+            let bytes = cube_bytes(w0, w1);
+            for (r, &byte) in bytes.iter().enumerate() {
+                let (cx, cy) = (r & 3, r >> 2);
+                for i in 0..8 {
+                    let (vx, vy) = (2 * cx + (i & 1), 2 * cy + (i >> 1 & 1));
+                    let w = if i >> 2 == 0 { w0 } else { w1 };
+                    assert_eq!(
+                        byte >> i & 1,
+                        (w >> (vx | vy << 3) & 1) as u8,
+                        "cube {r}, child {i}"
+                    );
+                }
+            }
         }
     }
 

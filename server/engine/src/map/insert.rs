@@ -273,7 +273,7 @@ impl OccupancyMap {
                 Some(w) if w.walk() == walk => w,
                 _ => ScanWalker::new(walk)?,
             };
-            walker.set_threads(self.insert_threads);
+            walker.set_threads(self.threads);
             let inserted = self.insert_by_update(&mut walker, scan);
             self.walker = Some(walker);
             return inserted;
@@ -352,7 +352,7 @@ impl OccupancyMap {
         let mut values = std::mem::take(&mut scratch.values);
         let mut logged = Vec::new();
         let threads = self
-            .insert_threads
+            .threads
             .min(scratch.touched.len() / MIN_APPLY_SHARE)
             .max(1);
         if threads == 1 {
@@ -576,7 +576,7 @@ impl OccupancyMap {
 }
 
 /// Touched bricks a thread of the apply step is started for, at least (with
-/// [`OccupancyMap::set_insert_threads`]): about a millisecond of applying.
+/// [`OccupancyMap::set_threads`]): about a millisecond of applying.
 const MIN_APPLY_SHARE: usize = 4096;
 
 /// One thread's part of the apply step: its touched brick ids (sorted), their results,

@@ -10,11 +10,11 @@
 use std::io::{self, BufRead, BufReader, Read, Write};
 use std::ops::ControlFlow;
 
-use super::canon::{BrickCanon, CanonNode, CanonVisit, InnerDepths, Totals};
+use super::canon::{BrickCanon, CanonNode, CanonVisit, PutOff, Spliced};
 use super::key::{half_span, Key, OCTOMAP_DEPTH};
 use super::query::child_offset;
 use super::tree::{Brick, Octree, Slot, Summary};
-use super::{OccupancyMap, SensorModel};
+use super::{MapSurvey, OccupancyMap, SensorModel};
 
 pub(crate) const OT_MAGIC: &str = "# Octomap OcTree file";
 pub(crate) const BT_MAGIC: &str = "# Octomap OcTree binary file";
@@ -228,51 +228,21 @@ impl OccupancyMap {
         Ok(())
     }
 
-    /// Writes the map as an OctoMap `.ot` file (lossless).
-    ///
-    /// The header's node count comes before the body: a first walk of the canonical tree
-    /// counts the nodes, taking each brick whole from its one-pass derivation
-    /// (`map::canon`); the second streams the body in 256 KiB chunks. The body is never
-    /// held whole.
+    /// Writes the map as an OctoMap `.ot` file (lossless): [`Self::survey`], then
+    /// [`MapSurvey::write_ot`].
     ///
     /// Errors: a map grown past 16 levels ([`FileError::TooDeep`]), or the writer's.
-    pub fn write_ot(&self, mut w: impl Write) -> Result<(), FileError> {
+    pub fn write_ot(&self, w: impl Write) -> Result<(), FileError> {
         self.check_writable()?;
-        let mut totals = Totals::new(&self.model);
-        let _ = self.store.walk_canonical(&mut totals);
-        w.write_all(header_text(OT_MAGIC, totals.nodes, self.resolution_m()).as_bytes())
-            .map_err(io_err)?;
-        let mut body = OtBody {
-            out: Chunks::new(&mut w),
-        };
-        let _ = self.store.walk_canonical(&mut body);
-        body.out.finish().map_err(io_err)?;
-        w.flush().map_err(io_err)
+        self.survey().write_ot(w)
     }
 
     /// Writes the map as an OctoMap `.bt` file: every leaf reduced to free or occupied,
-    /// then pruned the way OctoMap's `writeBinary` prunes (see `ml_cutoff` in this file).
-    ///
-    /// One walk finds the cutoff (bricks taken whole), a second writes the body into memory
-    /// while counting its nodes, then the header and the body go out. The body is two bytes
-    /// per node with children of the pruned tree, a fraction of the map's own memory.
-    pub fn write_bt(&self, mut w: impl Write) -> Result<(), FileError> {
+    /// then pruned the way OctoMap's `writeBinary` prunes (see `cutoff_from` in this file).
+    /// [`Self::survey`], then [`MapSurvey::write_bt`].
+    pub fn write_bt(&self, w: impl Write) -> Result<(), FileError> {
         self.check_writable()?;
-        let mut body = BtBody {
-            model: &self.model,
-            cutoff: ml_cutoff(&self.store, &self.model),
-            out: Vec::new(),
-            count: 0,
-        };
-        // The root is not written as a node of its own, but counts as one.
-        if self.store.root != Slot::Empty {
-            body.count = 1;
-            let _ = self.store.walk_canonical(&mut body);
-        }
-        w.write_all(header_text(BT_MAGIC, body.count, self.resolution_m()).as_bytes())
-            .map_err(io_err)?;
-        w.write_all(&body.out).map_err(io_err)?;
-        w.flush().map_err(io_err)
+        self.survey().write_bt(w)
     }
 
     /// Reads an OctoMap `.ot` file (an `OcTree`) into a map with the default sensor model.
@@ -294,6 +264,87 @@ impl OccupancyMap {
     pub fn read_bt_with_model(r: impl Read, model: SensorModel) -> Result<OccupancyMap, FileError> {
         // The root is not written as a node of its own in .bt: count it here.
         read_file(r, model, BT_MAGIC, ".bt", 1, read_bt_node)
+    }
+}
+
+impl MapSurvey<'_> {
+    /// Writes the map as an OctoMap `.ot` file (lossless, as [`OccupancyMap::write_ot`]).
+    ///
+    /// The header's node count is the survey's. The body is one more walk, in pre-order,
+    /// that streams it in 256 KiB chunks: the nodes above brick level on this thread, each
+    /// window of bricks derived and written on the map's threads
+    /// ([`OccupancyMap::set_threads`]) and spliced in where the walk met them. The body is
+    /// never held whole.
+    ///
+    /// Errors: a map grown past 16 levels ([`FileError::TooDeep`]), or the writer's.
+    pub fn write_ot(&self, mut w: impl Write) -> Result<(), FileError> {
+        let map = self.map;
+        map.check_writable()?;
+        w.write_all(header_text(OT_MAGIC, self.survey.nodes, map.resolution_m()).as_bytes())
+            .map_err(io_err)?;
+        let mut out = Chunks::new(&mut w);
+        let write = |brick: &Brick, canon: &mut BrickCanon, _: &PutOff, out: &mut Vec<u8>| {
+            canon.fill(brick);
+            canon.make_exact(brick);
+            canon.write_ot(out);
+            0
+        };
+        let mut body = OtBody {
+            out: Spliced::new(&map.store, map.threads, write, |b: &[u8]| out.put(b)),
+        };
+        if map.store.walk_canonical(&mut body).is_continue() {
+            let _ = body.out.flush();
+        }
+        out.finish().map_err(io_err)?;
+        w.flush().map_err(io_err)
+    }
+
+    /// Writes the map as an OctoMap `.bt` file (as [`OccupancyMap::write_bt`]).
+    ///
+    /// The cutoff comes from the survey. One walk writes the body into memory while
+    /// counting its nodes (the bricks on the map's threads, as for [`Self::write_ot`]),
+    /// then the header and the body go out. A brick's part of the body comes from its bit
+    /// masks and the survey's note of its uniform 4³ cubes: no value is read. The body is two bytes per
+    /// node with children of the pruned tree, a fraction of the map's own memory.
+    pub fn write_bt(&self, mut w: impl Write) -> Result<(), FileError> {
+        let map = self.map;
+        map.check_writable()?;
+        let (model, cutoff) = (
+            &map.model,
+            cutoff_from(&self.survey.ml_depths, map.store.depth),
+        );
+        let uniform4 = &self.survey.uniform4;
+        let write = |brick: &Brick, canon: &mut BrickCanon, p: &PutOff, out: &mut Vec<u8>| {
+            if cutoff <= p.t + 2 {
+                canon.fill_masks(brick);
+                let u = (cutoff == p.t + 2).then(|| uniform4.get(p.id as usize).copied());
+                canon.write_bt_masks(u.map(|u| u.unwrap_or(0)), out)
+            } else {
+                canon.fill(brick);
+                canon.write_bt(p.t, cutoff, model, out)
+            }
+        };
+        let mut out = Vec::new();
+        let mut body = BtBody {
+            model,
+            cutoff,
+            out: Spliced::new(&map.store, map.threads, write, |b: &[u8]| {
+                out.extend_from_slice(b);
+                ControlFlow::Continue(())
+            }),
+            count: 0,
+        };
+        // The root is not written as a node of its own, but counts as one.
+        if map.store.root != Slot::Empty {
+            body.count = 1;
+            let _ = map.store.walk_canonical(&mut body);
+            let _ = body.out.flush();
+        }
+        let count = body.count + body.out.count;
+        w.write_all(header_text(BT_MAGIC, count, map.resolution_m()).as_bytes())
+            .map_err(io_err)?;
+        w.write_all(&out).map_err(io_err)?;
+        w.flush().map_err(io_err)
     }
 }
 
@@ -402,30 +453,34 @@ impl<W: Write> Chunks<W> {
 }
 
 /// The `.ot` body: every node in pre-order, its log-odds and its child mask.
-struct OtBody<W: Write> {
-    out: Chunks<W>,
+struct OtBody<'a, B, K> {
+    out: Spliced<'a, B, K>,
 }
 
-impl<W: Write> CanonVisit for OtBody<W> {
+impl<B, K> CanonVisit for OtBody<'_, B, K>
+where
+    B: Fn(&Brick, &mut BrickCanon, &PutOff, &mut Vec<u8>) -> u64 + Sync,
+    K: FnMut(&[u8]) -> ControlFlow<()>,
+{
     #[inline]
     fn node(&mut self, n: &CanonNode<'_>) -> ControlFlow<(), bool> {
         let v = n.summary.max.to_le_bytes();
-        self.out.put(&[v[0], v[1], v[2], v[3], n.children])?;
+        self.out
+            .top
+            .extend_from_slice(&[v[0], v[1], v[2], v[3], n.children]);
         ControlFlow::Continue(true)
     }
 
-    /// A brick's records at once, appended with no check per record.
+    /// A brick's records, written with the others of its window.
     fn brick(
         &mut self,
-        brick: &Brick,
-        canon: &mut BrickCanon,
-        _t: u32,
-        _lo: [i64; 3],
+        id: u32,
+        _brick: &Brick,
+        _canon: &mut BrickCanon,
+        t: u32,
+        lo: [i64; 3],
     ) -> Option<ControlFlow<()>> {
-        canon.fill(brick);
-        canon.make_exact(brick);
-        canon.write_ot(&mut self.out.buf);
-        Some(self.out.put(&[]))
+        Some(self.out.put_off(id, t, lo))
     }
 }
 
@@ -443,23 +498,14 @@ pub(crate) fn ml_uniform(s: Summary, model: &SensorModel) -> Option<bool> {
     }
 }
 
-/// The shallowest depth at which OctoMap's `writeBinary` prunes after `toMaxLikelihood`.
+/// The `.bt` cutoff: the shallowest depth at which OctoMap's `writeBinary` prunes after
+/// `toMaxLikelihood`, from the depths that hold a non-leaf node reducing to one side of the
+/// threshold ([`MapSurvey`] finds them).
 ///
 /// OctoMap's `prune()` works from depth 15 up to depth 1, one level per pass, and stops at
 /// the first level where the pass pruned nothing. A pass at depth t prunes exactly the
 /// non-leaf nodes at t whose whole subtree reduces to one side of the threshold (when all
 /// deeper passes ran). So such nodes are pruned only at depths from the returned cutoff down.
-pub(crate) fn ml_cutoff(store: &Octree, model: &SensorModel) -> u32 {
-    let d = store.depth;
-    let mut v = InnerDepths {
-        has: vec![false; d as usize + 1],
-        test: |s: Summary| ml_uniform(s, model).is_some(),
-    };
-    let _ = store.walk_canonical(&mut v);
-    cutoff_from(&v.has, d)
-}
-
-/// The cutoff from which depths hold a non-leaf node that reduces to one side.
 pub(crate) fn cutoff_from(has: &[bool], d: u32) -> u32 {
     for t in (1..d).rev() {
         if !has.get(t as usize).copied().unwrap_or(false) {
@@ -490,14 +536,18 @@ pub(crate) fn bt_leaf(
 
 /// The `.bt` body: the nodes with children in the max-likelihood tree, in pre-order, each
 /// as its children's two-bit states.
-struct BtBody<'a> {
+struct BtBody<'a, B, K> {
     model: &'a SensorModel,
     cutoff: u32,
-    out: Vec<u8>,
+    out: Spliced<'a, B, K>,
     count: u64,
 }
 
-impl CanonVisit for BtBody<'_> {
+impl<B, K> CanonVisit for BtBody<'_, B, K>
+where
+    B: Fn(&Brick, &mut BrickCanon, &PutOff, &mut Vec<u8>) -> u64 + Sync,
+    K: FnMut(&[u8]) -> ControlFlow<()>,
+{
     fn node(&mut self, n: &CanonNode<'_>) -> ControlFlow<(), bool> {
         // The parent wrote this node as a leaf: nothing of its own.
         if n.t > 0 && bt_leaf(n.summary, n.leaf, n.t, self.cutoff, self.model).is_some() {
@@ -514,30 +564,25 @@ impl CanonVisit for BtBody<'_> {
             };
             bytes[i / 4] |= bits << (2 * (i % 4));
         }
-        self.out.extend_from_slice(&bytes);
+        self.out.top.extend_from_slice(&bytes);
         ControlFlow::Continue(true)
     }
 
-    /// A brick's body at once, from its summaries and masks.
+    /// A brick's body (from its summaries and masks), written with the others of its
+    /// window.
     fn brick(
         &mut self,
+        id: u32,
         brick: &Brick,
-        canon: &mut BrickCanon,
+        _canon: &mut BrickCanon,
         t: u32,
-        _lo: [i64; 3],
+        lo: [i64; 3],
     ) -> Option<ControlFlow<()>> {
         // Written by its parent as a leaf of the max-likelihood tree: nothing of its own.
         if bt_leaf(brick.summary, false, t, self.cutoff, self.model).is_some() {
             return Some(ControlFlow::Continue(()));
         }
-        if self.cutoff <= t + 1 {
-            canon.fill_masks(brick);
-            self.count += canon.write_bt_masks(&mut self.out);
-        } else {
-            canon.fill(brick);
-            self.count += canon.write_bt(t, self.cutoff, self.model, &mut self.out);
-        }
-        Some(ControlFlow::Continue(()))
+        Some(self.out.put_off(id, t, lo))
     }
 }
 

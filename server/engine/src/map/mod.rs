@@ -296,7 +296,9 @@ pub use native::{
     NATIVE_VERSION,
 };
 pub use project::{Projection, CELL_FREE, CELL_OCCUPIED, CELL_UNKNOWN, MAX_PROJECTION_CELLS};
-pub use query::{BoxState, LeafCursor, LeafInfo, MapStats, NodeInfo, RayHit, UnknownSpace};
+pub use query::{
+    BoxState, LeafCursor, LeafInfo, MapStats, MapSurvey, NodeInfo, RayHit, UnknownSpace,
+};
 pub use scan::{Scan, ScanPose};
 pub use update::{RayWalk, ScanUpdate, ScanWalker, MIN_SHARE_RAYS, PAUSE_RAYS};
 pub use window::{MapWindow, WINDOW_SHIFT_STEP};
@@ -358,8 +360,9 @@ pub struct OccupancyMap {
     changes: changes::Changes,
     /// The tables of the last [`InsertMode::Update`] insertion, for the next.
     walker: Option<ScanWalker>,
-    /// Threads an [`InsertMode::Update`] insertion may walk a scan's rays on.
-    insert_threads: usize,
+    /// Threads an [`InsertMode::Update`] insertion may walk a scan's rays on, and the
+    /// whole-tree walks may share bricks out on ([`Self::set_threads`]).
+    threads: usize,
 }
 
 impl OccupancyMap {
@@ -378,7 +381,7 @@ impl OccupancyMap {
             scratch: insert::Scratch::default(),
             changes: changes::Changes::default(),
             walker: None,
-            insert_threads: 1,
+            threads: 1,
         })
     }
 
@@ -411,16 +414,19 @@ impl OccupancyMap {
     /// threads (0 counts as 1; see [`ScanWalker::set_threads`]), and every insertion or
     /// applied update of a scan touching many bricks apply them on as many (each thread
     /// rewrites the touched bricks of one range of brick ids; summaries and pruning stay
-    /// on the calling thread): the map is the same, only sooner on several cores. The
-    /// default is 1, so that a library user's threads are its own to give; the other modes
-    /// read the map as they walk, so their walk uses one thread.
-    pub fn set_insert_threads(&mut self, threads: usize) {
-        self.insert_threads = threads.max(1);
+    /// on the calling thread). The walks of the whole tree ([`Self::survey`],
+    /// [`Self::stats`] and the `.ot` and `.bt` writers) share its bricks out on as many,
+    /// each thread deriving one run of them. The map and the files are the same, only
+    /// sooner on several cores. The default is 1, so that a library user's threads are its
+    /// own to give; the other insertion modes read the map as they walk, so their walk uses
+    /// one thread.
+    pub fn set_threads(&mut self, threads: usize) {
+        self.threads = threads.max(1);
     }
 
-    /// The threads an [`InsertMode::Update`] insertion may use.
-    pub fn insert_threads(&self) -> usize {
-        self.insert_threads
+    /// The threads set by [`Self::set_threads`].
+    pub fn threads(&self) -> usize {
+        self.threads
     }
 
     /// Forgets everything (keeps resolution and model).

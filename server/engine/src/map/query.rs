@@ -8,7 +8,7 @@
 use std::num::NonZeroUsize;
 use std::ops::ControlFlow;
 
-use super::canon::{CanonNode, CanonVisit, Totals};
+use super::canon::{CanonNode, CanonVisit, Survey};
 use super::insert::Walk;
 use super::key::{half_span, in_tree, Key, MAX_DEPTH};
 use super::tree::{Octree, Slot, Summary};
@@ -645,28 +645,49 @@ impl OccupancyMap {
         })
     }
 
-    /// Node and leaf counts of the canonical tree, memory and bounds. Walks the stored tree
-    /// and takes each brick whole from its one-pass derivation (`map::canon`).
+    /// Node and leaf counts of the canonical tree, memory and bounds: [`Self::survey`]'s.
     pub fn stats(&self) -> MapStats {
-        let mut totals = Totals::new(&self.model);
-        let _ = self.store.walk_canonical(&mut totals);
-        self.stats_from(&totals)
+        self.survey().stats()
     }
 
-    /// [`MapStats`] from the totals of a walk of the whole tree.
-    fn stats_from(&self, t: &Totals<'_>) -> MapStats {
-        let res = self.resolution_m();
+    /// Walks the whole canonical tree once, for [`MapSurvey::stats`] and for writing the
+    /// map as an OctoMap file without another walk to count ([`MapSurvey::write_ot`],
+    /// [`MapSurvey::write_bt`]). The tree above brick level is walked on this thread, each
+    /// brick taken whole from its one-pass derivation (`map::canon`), the bricks shared
+    /// out on the map's threads ([`Self::set_threads`]).
+    pub fn survey(&self) -> MapSurvey<'_> {
+        MapSurvey {
+            map: self,
+            survey: self.store.survey(&self.model, self.threads),
+        }
+    }
+}
+
+/// A map's canonical tree walked once ([`OccupancyMap::survey`]): its statistics, and what
+/// writing it as a file needs to know first (the `.ot` node count, the `.bt` cutoff). It
+/// holds the map borrowed, so the map cannot change before it is written.
+#[derive(Debug)]
+pub struct MapSurvey<'a> {
+    pub(crate) map: &'a OccupancyMap,
+    pub(crate) survey: Survey<'a>,
+}
+
+impl MapSurvey<'_> {
+    /// The map's statistics, as [`OccupancyMap::stats`] gives them.
+    pub fn stats(&self) -> MapStats {
+        let (map, t) = (self.map, &self.survey);
+        let res = map.resolution_m();
         MapStats {
             resolution_m: res,
-            depth: self.store.depth,
+            depth: map.store.depth,
             nodes: t.nodes,
             leaves: t.leaves,
             occupied_leaves: t.occupied,
-            memory_bytes: (self.store.memory_bytes_but_values()
+            memory_bytes: (map.store.memory_bytes_but_values()
                 + t.values_bytes
-                + std::mem::size_of::<Self>()) as u64,
-            stored_inner_nodes: self.store.live_nodes() as u64,
-            stored_bricks: self.store.live_bricks() as u64,
+                + std::mem::size_of::<OccupancyMap>()) as u64,
+            stored_inner_nodes: map.store.live_nodes() as u64,
+            stored_bricks: map.store.live_bricks() as u64,
             bounds_m: (t.leaves > 0).then(|| {
                 (
                     t.bmin.map(|k| k as f64 * res),

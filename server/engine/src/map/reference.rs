@@ -417,7 +417,7 @@ pub mod naive {
         Ok(())
     }
 
-    /// The `.bt` cutoff (`ml_cutoff` in the engine's io), node by node.
+    /// The `.bt` cutoff (`cutoff_from` in the engine's io), node by node.
     pub fn ml_cutoff(map: &OccupancyMap) -> u32 {
         let (store, model) = (&map.store, &map.model);
         let d = store.depth;

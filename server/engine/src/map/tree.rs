@@ -640,6 +640,18 @@ impl Octree {
         self.free_nodes.push(n);
     }
 
+    /// Room for `n` more bricks in the brick tables and the index, so that an update that
+    /// creates many grows each of them once instead of doubling them step by step (and
+    /// copying them each time).
+    pub fn reserve_bricks(&mut self, n: usize) {
+        let n = n.saturating_sub(self.free_bricks.len());
+        self.bricks.reserve(n);
+        self.hot.reserve(n);
+        self.marks.reserve(n);
+        self.nbr.reserve(n);
+        self.index.reserve(n);
+    }
+
     pub(super) fn alloc_brick(&mut self, brick: Brick) -> u32 {
         self.live_bricks += 1;
         let coord = brick.coord;

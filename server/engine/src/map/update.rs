@@ -767,6 +767,10 @@ impl OccupancyMap {
         }
         let mut scratch = std::mem::take(&mut self.scratch);
         let bricks = &update.bricks;
+        // At most this many bricks are new (all of them, into an empty map).
+        let live = self.store.live_bricks();
+        self.store
+            .reserve_bricks(bricks.coords.len().saturating_sub(live));
         // With bricks set aside: the others, and those of the set-aside ones changed since
         // the check. Without (or when the log cannot say what changed): all.
         let mut changed = Vec::new();
