@@ -608,6 +608,16 @@ pub(crate) struct CanonNode<'a> {
 }
 
 impl CanonNode<'_> {
+    /// Whether child `i` is a stored inner node or brick: a node with children in the
+    /// canonical tree (uniform ones are pruned into leaves), known without reading it.
+    #[inline]
+    pub fn kid_is_stored(&self, i: usize) -> bool {
+        match self.kids {
+            Kids::Slots(_, slots) => matches!(slots[i & 7], Slot::Inner(_) | Slot::Brick(_)),
+            Kids::None | Kids::Canon { .. } => false,
+        }
+    }
+
     /// Summary of child `i` and whether it is a leaf; `None` when it does not exist.
     #[inline]
     pub fn kid(&self, i: usize) -> Option<(Summary, bool)> {

@@ -554,7 +554,15 @@ where
             return ControlFlow::Continue(false);
         }
         let mut bytes = [0u8; 2];
+        // Above the cutoff a stored child has children here too: its summary (in a brick
+        // all over the heap) is not read.
+        let above = n.t + 1 < self.cutoff;
         for i in 0..8 {
+            if above && n.kid_is_stored(i) {
+                self.count += 1;
+                bytes[i / 4] |= 0b11 << (2 * (i % 4));
+                continue;
+            }
             let Some((s, leaf)) = n.kid(i) else { continue };
             self.count += 1;
             let bits = match bt_leaf(s, leaf, n.t + 1, self.cutoff, self.model) {
@@ -579,7 +587,8 @@ where
         lo: [i64; 3],
     ) -> Option<ControlFlow<()>> {
         // Written by its parent as a leaf of the max-likelihood tree: nothing of its own.
-        if bt_leaf(brick.summary, false, t, self.cutoff, self.model).is_some() {
+        // (Above the cutoff it has children, and its summary is not read.)
+        if t >= self.cutoff && bt_leaf(brick.summary, false, t, self.cutoff, self.model).is_some() {
             return Some(ControlFlow::Continue(()));
         }
         Some(self.out.put_off(id, t, lo))
