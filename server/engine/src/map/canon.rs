@@ -20,6 +20,25 @@
 //! from its derivation ([`CanonVisit::brick`]) instead of node by node. The statistics, the
 //! `.ot` and `.bt` writers and the leaf walk all go through it; the naive versions stay in
 //! `map::reference::naive` as the reference the tests compare against.
+//!
+//! # One survey, bricks on every thread
+//!
+//! The statistics, the `.ot` header's node count and the `.bt` cutoff all come from one
+//! walk, [`Octree::survey`] (public as [`crate::map::OccupancyMap::survey`], which hands the
+//! writers what they need first, so that writing a file after the statistics walks the
+//! tree once more, not twice). A survey also notes, per brick, which of its 4³ cubes are
+//! uniform: with that and the brick's bit masks, a brick's part of the `.bt` body at any
+//! cutoff is shifts and masks ([`BrickCanon::write_bt_masks`]), and no value is read again.
+//!
+//! Every brick is derived on its own, from its own memory, so the bricks are shared out
+//! ([`Octree::take_bricks`]): the walk above brick level runs on the calling thread and
+//! puts each brick off ([`PutOff`]); the list is cut into runs of consecutive bricks, one
+//! per thread (the map's [`crate::map::OccupancyMap::set_threads`]), each with a
+//! [`BrickCanon`] of its own. Totals add up and the cutoff's depths are or-ed, in any
+//! order. A file body must come out in pre-order, so the writers ([`Spliced`]) note where
+//! the walk met each brick in its own output, write the bricks of each window apart, and
+//! splice them back in at those places: the bytes are those of the one-thread walk. A run
+//! shorter than [`MIN_SHARE_BRICKS`] is not worth a thread, so small maps stay on one.
 
 use std::ops::ControlFlow;
 
