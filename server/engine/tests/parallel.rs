@@ -14,6 +14,9 @@ use canopy_engine::map::{
 };
 use proptest::prelude::*;
 
+mod common;
+use common::scene::{point, scene};
+
 /// Every walk this CPU runs; those it lacks are reported as skipped.
 fn walks(test: &str) -> Vec<RayWalk> {
     RayWalk::ALL
@@ -240,33 +243,6 @@ fn small_scans_get_one_thread() {
     assert_eq!(walker.threads_for(MIN_SHARE_RAYS * 2), 2);
     assert_eq!(walker.threads_for(MIN_SHARE_RAYS * 100), 8);
     assert_eq!(ScanWalker::best().with_threads(0).threads(), 1);
-}
-
-/// A random scene, as the server's engine tests draw them.
-#[derive(Debug, Clone)]
-struct Scene {
-    resolution: f64,
-    origin: [f32; 3],
-    points: Vec<[f32; 3]>,
-    max_range: Option<f64>,
-    passes: usize,
-}
-
-fn point(extent: f32) -> impl Strategy<Value = [f32; 3]> {
-    let c = -extent..extent;
-    [c.clone(), c.clone(), c]
-}
-
-prop_compose! {
-    fn scene()(
-        resolution in prop_oneof![Just(0.1), Just(0.25), Just(0.05), Just(0.2)],
-        origin in point(1.0),
-        points in prop::collection::vec(point(3.0), 1..120),
-        max_range in prop_oneof![Just(None), (0.5f64..4.0).prop_map(Some)],
-        passes in 1usize..7,
-    ) -> Scene {
-        Scene { resolution, origin, points, max_range, passes }
-    }
 }
 
 proptest! {

@@ -13,6 +13,11 @@ use canopy_server::map::{
 };
 use proptest::prelude::*;
 
+// The scenes the engine crate's own proptests draw.
+#[path = "../../engine/tests/common/scene.rs"]
+mod scene;
+use scene::{point, scene, Scene};
+
 /// Inserts world-frame points seen from `origin` in `mode`.
 fn insert_with(
     map: &mut OccupancyMap,
@@ -123,32 +128,6 @@ fn assert_same(map: &OccupancyMap, reference: &ReferenceMap, context: &str) {
         (0, 0),
         "{context}: {differing} voxels differ, {extra} known only to the engine"
     );
-}
-
-#[derive(Debug, Clone)]
-struct Scene {
-    resolution: f64,
-    origin: [f32; 3],
-    points: Vec<[f32; 3]>,
-    max_range: Option<f64>,
-    passes: usize,
-}
-
-fn point(extent: f32) -> impl Strategy<Value = [f32; 3]> {
-    let c = -extent..extent;
-    [c.clone(), c.clone(), c]
-}
-
-prop_compose! {
-    fn scene()(
-        resolution in prop_oneof![Just(0.1), Just(0.25), Just(0.05), Just(0.2)],
-        origin in point(1.0),
-        points in prop::collection::vec(point(3.0), 1..120),
-        max_range in prop_oneof![Just(None), (0.5f64..4.0).prop_map(Some)],
-        passes in 1usize..7,
-    ) -> Scene {
-        Scene { resolution, origin, points, max_range, passes }
-    }
 }
 
 /// A scene whose rays fill a small volume densely, so that after a few passes most of it

@@ -42,7 +42,9 @@
 
 use std::ops::ControlFlow;
 
-use super::io::{bt_leaf, ml_uniform};
+#[cfg(test)]
+use super::io::bt_leaf;
+use super::io::ml_uniform;
 use super::key::half_span;
 use super::model::SensorModel;
 use super::query::child_offset;
@@ -255,8 +257,10 @@ impl BrickCanon {
         self.s8 = brick.summary;
     }
 
-    /// [`Self::write_bt`] from the masks alone ([`Self::fill_masks`]), for a cutoff of at
-    /// most `t + 2` (every cutoff of a 16-level tree). Below `t + 2` all nodes are judged by
+    /// Appends the brick's `.bt` body (the brick at depth `t` has children in the
+    /// max-likelihood tree) to `out` and counts its child entries, from the masks alone
+    /// ([`Self::fill_masks`]), for a cutoff of at most `t + 2` (every cutoff: it is at most
+    /// the tree's depth - 1). Below `t + 2` all nodes are judged by
     /// the max-likelihood reduction, and for a cube with all voxels known that is whether
     /// its occupied mask is empty or full: a uniform cube (a leaf) gives the same two bits.
     /// With a cutoff of `t + 2` (`uniform4` given: which 4³ cubes are uniform, as
@@ -451,7 +455,9 @@ impl BrickCanon {
     }
 
     /// Appends the brick's `.bt` body (the brick at depth `t` has children in the
-    /// max-likelihood tree) to `out` and counts its child entries.
+    /// max-likelihood tree) to `out` and counts its child entries, from its summaries: the
+    /// reference the tests hold [`Self::write_bt_masks`] to.
+    #[cfg(test)]
     pub(crate) fn write_bt(
         &self,
         t: u32,
@@ -1127,6 +1133,27 @@ mod tests {
     fn check(map: &mut OccupancyMap, what: &str) {
         let naive_stats = naive::stats(map);
         let naive_cutoff = naive::ml_cutoff(map);
+        // The bricks are shared out as asked: one run per thread, each brick taken once.
+        let bricks: Vec<PutOff> = (0..map.store.bricks.len() as u32)
+            .filter(|&id| map.store.bricks[id as usize].is_some())
+            .map(|id| PutOff {
+                id,
+                t: 0,
+                lo: [0; 3],
+                at: 0,
+            })
+            .collect();
+        for threads in 1..=3 {
+            let runs = map
+                .store
+                .take_bricks(&bricks, threads, || 0usize, |n, _, _, _| *n += 1);
+            assert_eq!(runs.len(), threads.min(bricks.len()).max(1), "{what}: runs");
+            assert_eq!(
+                runs.iter().sum::<usize>(),
+                bricks.len(),
+                "{what}: bricks taken"
+            );
+        }
         for threads in 1..=3 {
             map.set_threads(threads);
             let what = format!("{what}, {threads} threads");

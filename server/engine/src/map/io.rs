@@ -314,15 +314,12 @@ impl MapSurvey<'_> {
             cutoff_from(&self.survey.ml_depths, map.store.depth),
         );
         let uniform4 = &self.survey.uniform4;
+        // The cutoff is at most depth - 1, two below the bricks' depth: from the masks and
+        // the uniform 4³ cubes alone.
         let write = |brick: &Brick, canon: &mut BrickCanon, p: &PutOff, out: &mut Vec<u8>| {
-            if cutoff <= p.t + 2 {
-                canon.fill_masks(brick);
-                let u = (cutoff == p.t + 2).then(|| uniform4.get(p.id as usize).copied());
-                canon.write_bt_masks(u.map(|u| u.unwrap_or(0)), out)
-            } else {
-                canon.fill(brick);
-                canon.write_bt(p.t, cutoff, model, out)
-            }
+            canon.fill_masks(brick);
+            let u = (cutoff > p.t + 1).then(|| uniform4.get(p.id as usize).copied().unwrap_or(0));
+            canon.write_bt_masks(u, out)
         };
         let mut out = Vec::new();
         let mut body = BtBody {
