@@ -66,7 +66,7 @@ pub mod render;
 
 pub use map_client::{
     error_chain, Ack, BearerToken, BezierSegment, ClientError, ConnectOptions, IngestOptions,
-    IngestSummary, KinematicState, Leaf, LeafFilter, LeafStates, MapClient, MapFormat, MapInfo,
-    Objective, Occupancy, PlanReply, PlanRequest, PlanStatistics, PlanStatus, Ray, RayResult,
-    TrajectorySample, UnknownSpace, Versioned, VoxelState,
+    IngestSession, IngestSummary, KinematicState, Leaf, LeafFilter, LeafStates, MapClient,
+    MapFormat, MapInfo, Objective, Occupancy, PlanReply, PlanRequest, PlanStatistics, PlanStatus,
+    Ray, RayResult, TrajectorySample, UnknownSpace, Versioned, VoxelState,
 };

@@ -367,7 +367,8 @@ pub fn pose_from_proto(pose: &pb::Pose) -> Result<Pose, ConvertError> {
 /// A recording frame as a `Frame` message: `sequence` is `frame.seq`, the points are packed
 /// ([`pack_points`]) in the sensor frame, the pose is `sensor_to_world`, `timestamp_s` is 0
 /// (recordings carry no capture time; [`MapClient::ingest`](super::MapClient::ingest)
-/// stamps the send time) and `max_range_m` is absent when `None` (the server's default).
+/// stamps the send time), `max_range_m` is absent when `None` (the server's default), and
+/// there is no idempotency key ([`MapClient::ingest`](super::MapClient::ingest) sets one).
 #[must_use]
 pub fn frame_to_proto(frame: &Frame, sensor_id: &str, max_range_m: Option<f64>) -> pb::Frame {
     pb::Frame {
@@ -377,6 +378,7 @@ pub fn frame_to_proto(frame: &Frame, sensor_id: &str, max_range_m: Option<f64>) 
         frame: Some(pb::frame::Frame::SensorToWorld(pose_to_proto(&frame.pose))),
         points_xyz_f32: pack_points(&frame.points_sensor),
         max_range_m,
+        idempotency_key: None,
     }
 }
 

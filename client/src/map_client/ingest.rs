@@ -24,6 +24,45 @@ pub const DEFAULT_WINDOW: usize = 4;
 /// Sensor id sent by default.
 pub const DEFAULT_SENSOR_ID: &str = "canopy";
 
+/// An ingest session's id: 16 random bytes that name, with each frame's number in the
+/// session, the frame's idempotency key (SPEC §8.4). A frame sent again with the same key
+/// (after a lost acknowledgement, or to another replica after a failover) is applied once.
+#[derive(Clone, Copy, PartialEq, Eq, Hash)]
+pub struct IngestSession(pub [u8; 16]);
+
+impl IngestSession {
+    /// A new random session id (from the operating system's random source).
+    ///
+    /// # Panics
+    /// If the operating system has no random source to read.
+    #[must_use]
+    pub fn random() -> IngestSession {
+        let mut id = [0u8; 16];
+        #[allow(clippy::expect_used)] // no random source: nothing sensible to fall back to
+        getrandom::getrandom(&mut id).expect("the operating system's random source");
+        IngestSession(id)
+    }
+
+    /// The key of the session's frame `n` (0-based), as sent.
+    #[must_use]
+    pub fn key(&self, n: u64) -> pb::IdempotencyKey {
+        pb::IdempotencyKey {
+            session_id: self.0.to_vec(),
+            sequence: n,
+        }
+    }
+}
+
+impl std::fmt::Debug for IngestSession {
+    /// The id in hex, as the server's logs print it.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        for b in self.0 {
+            write!(f, "{b:02x}")?;
+        }
+        Ok(())
+    }
+}
+
 /// How [`MapClient::ingest`] sends frames.
 #[derive(Debug, Clone, PartialEq)]
 pub struct IngestOptions {
@@ -40,6 +79,11 @@ pub struct IngestOptions {
     /// [`DEFAULT_WINDOW`]); at least 1. A window of 1 sends each frame after the previous
     /// one's acknowledgement.
     pub window: usize,
+    /// The ingest session the frames' idempotency keys name: frame `n` of the call
+    /// (0-based) gets key (session, n). `None` (the default): a new random session per
+    /// call. Give the same session to a second call only to send the same frames again
+    /// (a retry of a whole call): the server applies each frame once.
+    pub session: Option<IngestSession>,
 }
 
 impl Default for IngestOptions {
@@ -49,6 +93,7 @@ impl Default for IngestOptions {
             sensor_id: DEFAULT_SENSOR_ID.to_owned(),
             max_range_m: None,
             window: DEFAULT_WINDOW,
+            session: None,
         }
     }
 }
@@ -84,6 +129,9 @@ impl IngestOptions {
 /// One frame's acknowledgement, as [`MapClient::ingest`] reports it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Ack {
+    /// The frame was a retry of one applied before (its idempotency key was seen): it was
+    /// not applied again, and `map_version` is the first apply's.
+    pub duplicate: bool,
     /// The sensor id echoed by the server.
     pub sensor_id: String,
     /// The frame's sequence number.
@@ -193,8 +241,11 @@ impl MapClient {
     /// With several servers ([`MapClient::connect_any`]), a call failure that fails over
     /// (`Unavailable`, a broken connection: see the module docs) starts a new `IngestScans`
     /// call on the next server, which first gets the frames not yet acknowledged, in order,
-    /// then the rest; the server deduplicates frames by sensor id and sequence, so a frame
-    /// that was applied but whose acknowledgement was lost is applied once. Only an
+    /// then the rest. Every frame carries its idempotency key (the call's
+    /// [`IngestSession`] and the frame's number in the call), kept across failover, and the
+    /// server deduplicates on it, so a frame that was applied but whose acknowledgement was
+    /// lost is applied once; frames of different calls are never taken for one another,
+    /// whatever their sensor ids and sequences. Only an
     /// acknowledgement from a server makes a frame acknowledged. Each server is tried at most
     /// once between two acknowledgements; when none is left, the last failure is returned.
     /// An acknowledgement's latency counts from the frame's first send.
@@ -226,11 +277,14 @@ impl MapClient {
         let frames = frames.into_iter();
         let sensor_id = options.sensor_id.clone();
         let max_range_m = options.max_range_m;
+        let session = options.session.unwrap_or_else(IngestSession::random);
         tokio::task::spawn_blocking(move || {
-            for item in frames {
+            for (n, item) in (0u64..).zip(frames) {
                 let packed = item.map(|f| {
                     let points = f.points_sensor.len() as u64;
-                    (frame_to_proto(&f, &sensor_id, max_range_m), points)
+                    let mut msg = frame_to_proto(&f, &sensor_id, max_range_m);
+                    msg.idempotency_key = Some(session.key(n));
+                    (msg, points)
                 });
                 let failed = packed.is_err();
                 if read_tx.blocking_send(packed).is_err() || failed {
@@ -398,6 +452,7 @@ fn match_ack(in_flight: &mut VecDeque<InFlight>, msg: pb::FrameAck) -> Result<Ac
         ));
     }
     Ok(Ack {
+        duplicate: msg.duplicate,
         sensor_id: msg.sensor_id,
         sequence: msg.sequence,
         points_sent: frame.points,

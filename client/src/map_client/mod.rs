@@ -82,7 +82,8 @@ pub use convert::{
 pub use edits::{ClearTo, OccupancyGrid, GRID_FREE, GRID_OCCUPIED, GRID_UNKNOWN};
 pub use error::{error_chain, ClientError, Result};
 pub use ingest::{
-    quantile_sorted, Ack, IngestOptions, IngestSummary, DEFAULT_SENSOR_ID, DEFAULT_WINDOW,
+    quantile_sorted, Ack, IngestOptions, IngestSession, IngestSummary, DEFAULT_SENSOR_ID,
+    DEFAULT_WINDOW,
 };
 pub use plan::{
     BezierSegment, BoxM, CorridorReuse, KinematicState, Objective, PlanOutput, PlanReply,

@@ -179,6 +179,7 @@ impl MapService for Mock {
                     points_used: points.saturating_sub(1),
                     points_skipped: points.min(1),
                     apply_time_s: 0.001,
+                    duplicate: false,
                     map_version: version,
                 };
                 if ack_tx.send(Ok(ack)).await.is_err() {
@@ -1039,7 +1040,36 @@ async fn ingest_resends_the_unacknowledged_frames_to_the_next_server() {
         for msg in second.frames.lock().unwrap().iter() {
             assert_eq!(frame_from_proto(msg).unwrap(), sent[msg.sequence as usize]);
         }
+        // Every frame carries its idempotency key, the same on both replicas: one session
+        // for the call, numbered by the frame's place in it.
+        let keys: Vec<_> = first
+            .frames
+            .lock()
+            .unwrap()
+            .iter()
+            .chain(second.frames.lock().unwrap().iter())
+            .map(|f| (f.sequence, f.idempotency_key.clone().expect("a key")))
+            .collect();
+        let session = &keys[0].1.session_id;
+        assert_eq!(session.len(), 16);
+        for (sequence, key) in &keys {
+            assert_eq!((&key.session_id, key.sequence), (session, *sequence));
+        }
     }
+    // Each call is a session of its own.
+    let state = Arc::new(State::default());
+    let client = MapClient::connect(&serve(state.clone()).await)
+        .await
+        .unwrap();
+    for _ in 0..2 {
+        client
+            .ingest(ok_frames(frames(1, 3)), &IngestOptions::default(), |_| {})
+            .await
+            .unwrap();
+    }
+    let frames = state.frames.lock().unwrap();
+    let session = |i: usize| frames[i].idempotency_key.clone().unwrap().session_id;
+    assert_ne!(session(0), session(1), "two calls shared a session");
 }
 
 /// Ingests 20 frames through `client`, which must be refused: the error and the sequences

@@ -87,6 +87,8 @@ async fn ingest(
         sensor_id: args.sensor_id.clone(),
         max_range_m: args.max_range,
         window: usize::try_from(args.window).context("--window is too large")?,
+        // One new ingest session per run: its frames' idempotency keys are this run's own.
+        session: None,
     };
     let mut progress = Progress::new(total);
     let result = client
@@ -307,6 +309,7 @@ mod tests {
     #[test]
     fn summary_prints_quantiles() {
         let ack = |ms: u64| Ack {
+            duplicate: false,
             sensor_id: "s".into(),
             sequence: ms,
             points_sent: 10,
