@@ -20,6 +20,7 @@ use tracing::Instrument;
 use super::convert;
 use super::map_service::MapServer;
 use super::replication::Published;
+use super::retries::{Claim, FirstApply};
 use super::state::{blocking, Shared};
 use super::status;
 use super::IngestYield;
@@ -41,8 +42,8 @@ enum Staged {
     /// Applied here (and, with a log, appended): acknowledged once synced.
     Applied(Applied),
     /// Published to the replicated log: acknowledged once JetStream has acked it and this
-    /// replica has applied it.
-    Published(Published),
+    /// replica has applied it. Boxed: it holds the publish in flight.
+    Published(Box<Published>),
 }
 
 impl MapServer {
@@ -72,7 +73,7 @@ impl MapServer {
             while let Some(item) = applied_rx.recv().await {
                 let result = match item {
                     Ok(Staged::Applied((ack, None))) => Ok(ack),
-                    Ok(Staged::Published(p)) => syncer.acknowledge(p).await,
+                    Ok(Staged::Published(p)) => syncer.acknowledge(*p).await,
                     Ok(Staged::Applied((ack, ticket))) => {
                         let s = syncer.clone();
                         let seq = ack.sequence;
@@ -122,7 +123,10 @@ impl MapServer {
                     None => blocking(move || s.apply_frame(frame))
                         .await
                         .map(Staged::Applied),
-                    Some(_) => s.publish_frame(frame).await.map(Staged::Published),
+                    Some(_) => s
+                        .publish_frame(frame)
+                        .await
+                        .map(|p| Staged::Published(Box::new(p))),
                 };
                 let failed = match &result {
                     Ok(Staged::Applied((ack, _))) => {
@@ -163,7 +167,10 @@ impl MapServer {
 
     /// Validates one frame, applies it and appends its record to the log (under the same
     /// write-lock hold, so the log order is the apply order). The acknowledgement may be
-    /// sent only after [`MapServer::sync`] of the returned ticket. Blocking.
+    /// sent only after [`MapServer::sync_ticket`] of the returned ticket. A frame whose
+    /// idempotency key was applied within the duplicate window is not applied again: its
+    /// acknowledgement is the first apply's, after the same ticket ([`super::retries`]).
+    /// Blocking.
     fn apply_frame(&self, frame: pb::Frame) -> Result<Applied, Status> {
         let limits = &self.limits;
         let record = convert::frame_record(
@@ -171,27 +178,67 @@ impl MapServer {
             limits.max_points_per_frame,
             limits.default_max_range_m,
         )?;
+        let claim = match record.key {
+            Some(key) => match self.retries.claim(key) {
+                Claim::First(pending) => Some(pending),
+                Claim::Retry(first) => {
+                    // A first copy whose record failed to append is in the map, not in the
+                    // log: a repair snapshot must hold it before the retry is acknowledged.
+                    if let Some(store) = self.store.as_ref().filter(|s| s.logs_frames()) {
+                        if store.broken().is_some() {
+                            heal(store, &self.lock.write())?;
+                        }
+                    }
+                    self.metrics.frames_deduplicated.fetch_add(1, Relaxed);
+                    tracing::info!(key = %key, version = first.map_version, "a retried frame: acknowledged as its first apply");
+                    let ack = pb::FrameAck {
+                        sensor_id: record.sensor_id,
+                        sequence: record.sequence,
+                        points_used: first.points_used,
+                        points_skipped: first.points_skipped,
+                        apply_time_s: first.apply_time_s,
+                        map_version: first.map_version,
+                        duplicate: true,
+                    };
+                    return Ok((ack, first.ticket));
+                }
+            },
+            None => None,
+        };
         // The record is encoded before taking the lock; under it, it only gets the map
         // version and its checksum.
         let logged = self.store.as_ref().filter(|s| s.logs_frames());
         let encoded = logged.map(|_| record.encode());
         let (stats, apply_time, (version, ticket)) =
-            self.apply_record(&record, None, |shared, _, _| {
+            self.apply_record(&record, None, |shared, stats, apply_time| {
                 shared.version += 1;
                 shared.frames_ingested += 1;
                 let version = shared.version;
-                let ticket = match (logged, encoded) {
+                let appended = match (logged, encoded) {
                     (Some(store), Some(bytes)) => {
                         let start = Instant::now();
                         let appended = store
                             .append(bytes, version)
                             .map_err(|e| status::durability(&e));
                         self.metrics.wal_append.observe(start.elapsed());
-                        appended?
+                        appended
                     }
-                    _ => None,
+                    _ => Ok(None),
                 };
-                Ok((version, ticket))
+                // Under the same hold: a retry that comes once the frame is visible finds
+                // it applied. The frame is in the map even when its append failed (the
+                // repair snapshot keeps it), so a retry must not apply it again.
+                if let Some(pending) = claim {
+                    pending.applied(FirstApply {
+                        map_version: version,
+                        points_used: stats.points_used as u64,
+                        points_skipped: (stats.points_nonfinite + stats.points_out_of_bounds)
+                            as u64,
+                        apply_time_s: apply_time.as_secs_f64(),
+                        ticket: appended.as_ref().ok().copied().flatten(),
+                    });
+                }
+                Ok((version, appended?))
             })?;
         let ack = pb::FrameAck {
             sensor_id: record.sensor_id,
@@ -200,6 +247,7 @@ impl MapServer {
             points_skipped: (stats.points_nonfinite + stats.points_out_of_bounds) as u64,
             apply_time_s: apply_time.as_secs_f64(),
             map_version: version,
+            duplicate: false,
         };
         if let Some(snapshots) = &self.snapshots {
             snapshots.if_due(version);

@@ -21,6 +21,7 @@ use super::convert::{self, Format, Item};
 use super::ingest::Walkers;
 use super::metrics::{Histogram, Metrics};
 use super::replication::Replication;
+use super::retries::Retries;
 use super::snapshots::Snapshots;
 use super::state::{blocking, MapLock, QuerySlots, Shared};
 use super::status;
@@ -75,6 +76,9 @@ pub(crate) struct MapServer {
     pub(super) streams: StreamSlots,
     /// The replicated log, when this server is a replica ([`super::replication`]).
     pub(super) replication: Option<Arc<Replication>>,
+    /// Frames' idempotency keys applied recently, without a replicated log (a replica's
+    /// are JetStream's: [`super::retries`]).
+    pub(super) retries: Arc<Retries>,
 }
 
 impl MapServer {
@@ -111,6 +115,7 @@ impl MapServer {
             walkers: Arc::new(Walkers::new(limits.ray_walk)),
             streams: StreamSlots::new(limits.max_streams),
             replication,
+            retries: Arc::new(Retries::new()),
         }
     }
 

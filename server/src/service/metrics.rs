@@ -79,6 +79,10 @@ impl Histogram {
 #[derive(Debug, Default)]
 pub(crate) struct Metrics {
     pub(crate) frames_ingested: AtomicU64,
+    /// Frames acknowledged as retries of a frame applied before (same idempotency key).
+    pub(crate) frames_deduplicated: AtomicU64,
+    /// Publishes to the replicated log tried again (a leader election, a node lost).
+    pub(crate) log_publish_retries: AtomicU64,
     pub(crate) points_ingested: AtomicU64,
     pub(crate) points_skipped: AtomicU64,
     /// Bricks in the updates of applied frames, and those of them set aside beforehand as
@@ -152,6 +156,18 @@ impl Metrics {
             "canopy_frames_ingested_total",
             "Frames applied to the map.",
             &self.frames_ingested,
+        );
+        counter(
+            &mut out,
+            "canopy_frames_deduplicated_total",
+            "Frames acknowledged as retries of a frame applied before (same idempotency key), not applied again.",
+            &self.frames_deduplicated,
+        );
+        counter(
+            &mut out,
+            "canopy_log_publish_retries_total",
+            "Publishes to the replicated log tried again after a JetStream error (a leader election, a node lost).",
+            &self.log_publish_retries,
         );
         counter(
             &mut out,

@@ -26,6 +26,7 @@ mod metrics;
 mod planner;
 mod ready;
 mod replication;
+mod retries;
 mod snapshots;
 mod state;
 mod status;
@@ -393,6 +394,7 @@ pub async fn serve(
             Some(map) => Ok(map),
             None => OccupancyMap::with_model(resolution_m, model),
         };
+        let mut recovered_keys = Vec::new();
         let (map, frames, version, store, replica) = match (store, replication) {
             (Some(_), Some(_)) => {
                 return Err(ServeError::Replication(LogError::Config(
@@ -406,7 +408,9 @@ pub async fn serve(
                 tracing::info!(urls = ?config.urls, map = %config.map, "opening the replicated log; health NOT_SERVING until caught up");
                 let log = Log::open(&config).await?;
                 let (map, frames, version) = replication::bootstrap(&log, initial).await?;
-                let last = log.last_sequence().await?;
+                let last =
+                    crate::replica::patiently("read the stream's state", || log.last_sequence())
+                        .await?;
                 let r = replication::Replication::new(log, config, last);
                 (map, frames, version, None, Some((Arc::new(r), last)))
             }
@@ -425,6 +429,7 @@ pub async fn serve(
                     existed = r.existed,
                     "data directory opened"
                 );
+                recovered_keys = r.keys;
                 (
                     r.map,
                     r.frames,
@@ -458,6 +463,7 @@ pub async fn serve(
         map_server
             .walkers
             .set_threads(walk_threads.unwrap_or_else(default_walk_threads).get());
+        map_server.retries.recovered(recovered_keys);
         let _ = hub_slot.set(map_server.lock.changes());
         if let Some((r, last)) = replica {
             tokio::spawn(replication::follow(map_server.clone(), Arc::clone(&r)));

@@ -37,7 +37,7 @@ use crate::map::{
     NATIVE_EXTENSION, NATIVE_HEADER_BYTES,
 };
 use record::SEGMENT_HEADER_BYTES;
-pub use record::{ClearRecord, FrameRecord, Record, RecordError};
+pub use record::{ClearRecord, FrameKey, FrameRecord, Record, RecordError};
 
 /// What is written to the data directory.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -176,6 +176,10 @@ pub struct Recovered {
     pub version: u64,
     /// Records replayed from the log.
     pub replayed: u64,
+    /// The idempotency keys of the frames replayed from the log, with the map version each
+    /// frame gave: retries of these are duplicates (the service's duplicate window starts
+    /// again for them at recovery). Keys of frames older than the snapshot are not kept.
+    pub keys: Vec<(FrameKey, u64)>,
     /// Whether the directory held a map (else `map` is the initial one).
     pub existed: bool,
 }
@@ -355,10 +359,11 @@ impl Store {
             None => (initial().map_err(StoreError::InitialMap)?, 0, 0),
         };
         let mut replayed = 0u64;
+        let mut keys = Vec::new();
         let mut tail: Option<(u64, PathBuf, u64)> = None;
         for (i, (start, path)) in segments.iter().enumerate() {
             let last = i + 1 == segments.len();
-            let r = replay_segment(path, last, &mut map, &mut version, &mut frames)?;
+            let r = replay_segment(path, last, &mut map, &mut version, &mut frames, &mut keys)?;
             if r.start != *start {
                 return Err(StoreError::BadName {
                     path: path.clone(),
@@ -422,6 +427,7 @@ impl Store {
                 version,
                 replayed,
                 existed,
+                keys,
             },
         ))
     }
@@ -767,6 +773,7 @@ fn replay_segment(
     map: &mut OccupancyMap,
     version: &mut u64,
     frames: &mut u64,
+    keys: &mut Vec<(FrameKey, u64)>,
 ) -> Result<Replayed, StoreError> {
     let bytes = fs::read(path).map_err(io_err(path))?;
     let scan = scan_segment(path, &bytes, last)?;
@@ -805,6 +812,9 @@ fn replay_segment(
                 map.apply_update(&update).map_err(replay)?;
                 walker.recycle(update);
                 *frames += 1;
+                if let Some(key) = frame.key {
+                    keys.push((key, d.map_version));
+                }
             }
             Record::Clear(c) => {
                 map.clear_box(c.min_m, c.max_m, c.mode).map_err(replay)?;

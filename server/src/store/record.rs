@@ -38,9 +38,19 @@
 //!         36  [f64; 3] its max corner
 //! ```
 //!
-//! Each record is written in the oldest format that holds it: frames in format 1, so a log
-//! without clears stays readable by builds that know only format 1, and one with a clear is
-//! refused by them as a newer format ([`newer_format`]), never taken for a torn tail.
+//! Payload format 3 adds a frame's idempotency key ([`FrameKey`], SPEC §8.4). A frame in
+//! format 3 is laid out as in format 1, with byte 3 set to 1 and the key after the pose:
+//!
+//! ```text
+//! payload  3  u8       1: an idempotency key follows the pose
+//!          .  [u8; 16] the key's ingest session
+//!          .  u64      the key's sequence within the session
+//! ```
+//!
+//! Each record is written in the oldest format that holds it: frames without a key in
+//! format 1, so a log without clears or keys stays readable by builds that know only format
+//! 1, and one with a clear or a key is refused by them as a newer format
+//! ([`newer_format`]), never taken for a torn tail.
 //!
 //! A record holds exactly what the service applied (the effective max range included), so
 //! replaying it gives a bit-identical map.
@@ -53,10 +63,14 @@ pub const SEGMENT_MAGIC: &[u8; 8] = b"CNPYWAL1";
 pub const SEGMENT_HEADER_BYTES: usize = 16;
 /// Bytes before a record's payload (length, CRC).
 pub const RECORD_HEADER_BYTES: usize = 8;
-/// The newest payload format this build reads (and writes, for clears).
-pub const PAYLOAD_VERSION: u8 = 2;
-/// The payload format frames are written in.
+/// The newest payload format this build reads (and writes, for frames with a key).
+pub const PAYLOAD_VERSION: u8 = 3;
+/// The payload format frames without a key are written in.
 pub const FRAME_PAYLOAD_VERSION: u8 = 1;
+/// The payload format of frames with an idempotency key.
+pub const KEYED_FRAME_PAYLOAD_VERSION: u8 = 3;
+/// Bytes of an idempotency key in a record.
+const KEY_BYTES: usize = 24;
 /// Offset of the map version inside a record (record header + payload offset 4).
 const VERSION_AT: usize = RECORD_HEADER_BYTES + 4;
 /// Payload bytes before the pose.
@@ -171,11 +185,35 @@ impl ClearRecord {
     }
 }
 
+/// A frame's idempotency key (SPEC §8.4): the client's ingest session and the frame's
+/// number in it. Two frames with the same key are one frame sent twice.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct FrameKey {
+    /// Random bytes the client made for its ingest session.
+    pub session: [u8; 16],
+    /// The frame's number within the session.
+    pub sequence: u64,
+}
+
+impl std::fmt::Display for FrameKey {
+    /// `<32 hex digits of the session>-<sequence>`.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        for b in self.session {
+            write!(f, "{b:02x}")?;
+        }
+        write!(f, "-{}", self.sequence)
+    }
+}
+
 /// One accepted frame, as logged: enough to apply it again exactly.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FrameRecord {
+    /// A label: never a key.
     pub sensor_id: String,
+    /// A label, echoed in the acknowledgement.
     pub sequence: u64,
+    /// The frame's idempotency key, when its client gave one.
+    pub key: Option<FrameKey>,
     /// The scan as applied: its max range is the effective one (the server's default
     /// filled in).
     pub scan: Scan,
@@ -186,15 +224,20 @@ impl FrameRecord {
     /// expensive part, done before taking any lock. [`seal`] fills both in.
     pub fn encode(&self) -> Vec<u8> {
         let pose_len = pose_bytes(self.pose_kind());
+        let key_len = if self.key.is_some() { KEY_BYTES } else { 0 };
         let scan = &self.scan;
-        let n = FIXED_BYTES + pose_len + self.sensor_id.len() + 12 * scan.points.len();
+        let n = FIXED_BYTES + pose_len + key_len + self.sensor_id.len() + 12 * scan.points.len();
         let mut b = Vec::with_capacity(RECORD_HEADER_BYTES + n);
         b.extend_from_slice(&(n as u32).to_le_bytes());
         b.extend_from_slice(&0u32.to_le_bytes());
-        b.push(FRAME_PAYLOAD_VERSION);
+        b.push(if self.key.is_some() {
+            KEYED_FRAME_PAYLOAD_VERSION
+        } else {
+            FRAME_PAYLOAD_VERSION
+        });
         b.push(self.pose_kind());
         b.push(u8::from(scan.max_range_m.is_some()));
-        b.push(0);
+        b.push(u8::from(self.key.is_some()));
         b.extend_from_slice(&0u64.to_le_bytes());
         b.extend_from_slice(&self.sequence.to_le_bytes());
         b.extend_from_slice(&scan.max_range_m.unwrap_or(0.0).to_le_bytes());
@@ -213,6 +256,10 @@ impl FrameRecord {
         };
         for v in pose {
             b.extend_from_slice(&v.to_le_bytes());
+        }
+        if let Some(key) = &self.key {
+            b.extend_from_slice(&key.session);
+            b.extend_from_slice(&key.sequence.to_le_bytes());
         }
         b.extend_from_slice(self.sensor_id.as_bytes());
         for p in &scan.points {
@@ -319,7 +366,7 @@ pub fn decode(bytes: &[u8]) -> Result<Decoded, RecordError> {
     }
     let map_version = u64_at(payload, 4);
     let len = RECORD_HEADER_BYTES + n;
-    let Some((kind, has_range, s, m)) = p else {
+    let Some((kind, has_range, has_key, s, m)) = p else {
         return Ok(Decoded {
             record: Record::Clear(ClearRecord::decode(payload)?),
             map_version,
@@ -338,7 +385,16 @@ pub fn decode(bytes: &[u8]) -> Result<Decoded, RecordError> {
             rotation_wxyz: [f(3), f(4), f(5), f(6)],
         }
     };
-    let id_at = pose_at + pose_bytes(kind);
+    let key_at = pose_at + pose_bytes(kind);
+    let key = has_key.then(|| {
+        let mut session = [0u8; 16];
+        session.copy_from_slice(&payload[key_at..key_at + 16]);
+        FrameKey {
+            session,
+            sequence: u64_at(payload, key_at + 16),
+        }
+    });
+    let id_at = key_at + if has_key { KEY_BYTES } else { 0 };
     let sensor_id = std::str::from_utf8(&payload[id_at..id_at + s])
         .map_err(RecordError::SensorId)?
         .to_owned();
@@ -358,6 +414,7 @@ pub fn decode(bytes: &[u8]) -> Result<Decoded, RecordError> {
         record: Record::Frame(FrameRecord {
             sensor_id,
             sequence: u64_at(payload, 12),
+            key,
             scan: Scan {
                 points,
                 pose,
@@ -379,9 +436,9 @@ pub fn newer_format(bytes: &[u8]) -> Option<u8> {
     (version > PAYLOAD_VERSION && u32_at(bytes, 4) == crc32fast::hash(payload)).then_some(version)
 }
 
-/// A frame payload's kind, max-range flag, sensor id length and point count, if its fixed
-/// fields are consistent with its length; `None` for a clear of the right length.
-type Shape = Option<(u8, bool, usize, usize)>;
+/// A frame payload's kind, max-range flag, key flag, sensor id length and point count, if
+/// its fixed fields are consistent with its length; `None` for a clear of the right length.
+type Shape = Option<(u8, bool, bool, usize, usize)>;
 
 fn shape(payload: &[u8]) -> Result<Shape, RecordError> {
     if payload.len() < FIXED_BYTES {
@@ -404,19 +461,22 @@ fn shape(payload: &[u8]) -> Result<Shape, RecordError> {
     if kind != KIND_WORLD && kind != KIND_SENSOR {
         return Err(RecordError::UnknownPoseKind(kind));
     }
-    if payload[2] > 1 || payload[3] != 0 {
+    // Only format 3 has keys, and a frame is in format 3 only with one.
+    let has_key = version == KEYED_FRAME_PAYLOAD_VERSION;
+    if payload[2] > 1 || payload[3] != u8::from(has_key) {
         return Err(RecordError::BadFlags);
     }
     let s = u32_at(payload, 28) as usize;
     let m = u32_at(payload, 32) as usize;
-    let described = (FIXED_BYTES + pose_bytes(kind) + s) as u64 + 12 * m as u64;
+    let key_len = if has_key { KEY_BYTES } else { 0 };
+    let described = (FIXED_BYTES + pose_bytes(kind) + key_len + s) as u64 + 12 * m as u64;
     if described != payload.len() as u64 {
         return Err(RecordError::LengthMismatch {
             actual: payload.len(),
             described,
         });
     }
-    Ok(Some((kind, payload[2] == 1, s, m)))
+    Ok(Some((kind, payload[2] == 1, has_key, s, m)))
 }
 
 /// Whether any valid record starts in `bytes` at an offset after 0 (used to tell a torn
@@ -443,8 +503,36 @@ pub(crate) mod tests {
         FrameRecord {
             sensor_id: format!("lidar-{i}"),
             sequence: 100 + i,
+            // Every other sample has a key (payload format 3).
+            key: (i % 4 >= 2).then(|| FrameKey {
+                session: [i as u8 ^ 0xa5; 16],
+                sequence: 7 * i,
+            }),
             scan: scan.with_max_range_m((i.is_multiple_of(3)).then_some(12.5)),
         }
+    }
+
+    /// A frame with a key is written in format 3 with its key, one without in format 1;
+    /// a format-3 frame whose key flag is off, or a format-1 frame with it on, is refused.
+    #[test]
+    fn keys_are_kept_in_format_3_only() {
+        for i in 0..8 {
+            let f = sample(i);
+            let mut b = f.encode();
+            seal(&mut b, i);
+            let want = if f.key.is_some() { 3 } else { 1 };
+            assert_eq!(b[RECORD_HEADER_BYTES], want, "sample {i}");
+            assert_eq!(decode(&b).unwrap().record, Record::Frame(f.clone()));
+            let mut flipped = b.clone();
+            flipped[RECORD_HEADER_BYTES + 3] ^= 1;
+            seal(&mut flipped, i);
+            assert_eq!(decode(&flipped), Err(RecordError::BadFlags), "sample {i}");
+        }
+        let key = FrameKey {
+            session: [0xab; 16],
+            sequence: 42,
+        };
+        assert_eq!(key.to_string(), format!("{}-42", "ab".repeat(16)));
     }
 
     #[test]
@@ -515,6 +603,7 @@ pub(crate) mod tests {
             assert_eq!(newer_format(&b), None);
         }
         let f = sample(1);
+        assert!(f.key.is_none());
         let mut b = f.encode();
         assert_eq!(b[RECORD_HEADER_BYTES], FRAME_PAYLOAD_VERSION);
         b[RECORD_HEADER_BYTES] = 2;

@@ -30,6 +30,10 @@ fn frame(i: u64) -> FrameRecord {
     FrameRecord {
         sensor_id: "test".into(),
         sequence: i,
+        key: (i % 2 == 1).then_some(super::FrameKey {
+            session: [3; 16],
+            sequence: i,
+        }),
         scan: scan.with_max_range_m((i.is_multiple_of(3)).then_some(2.5)),
     }
 }

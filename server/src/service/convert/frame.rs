@@ -6,7 +6,7 @@ use tonic::Status;
 
 use super::{finite, invalid, quaternion, vec3_f32};
 use crate::map::{Scan, ScanPose};
-use crate::store::FrameRecord;
+use crate::store::{FrameKey, FrameRecord};
 
 /// Why a frame was rejected, before it is turned into a status.
 #[derive(Debug)]
@@ -45,8 +45,10 @@ pub(crate) fn frame_record(
         frame,
         points_xyz_f32,
         max_range_m,
+        idempotency_key,
     } = f;
     finite(timestamp_s, "frame.timestamp_s")?;
+    let key = idempotency_key.map(frame_key).transpose()?;
     let frame = match frame {
         Some(pb::frame::Frame::SensorToWorld(pb::Pose {
             translation_m,
@@ -82,12 +84,28 @@ pub(crate) fn frame_record(
     Ok(FrameRecord {
         sensor_id,
         sequence,
+        key,
         scan: Scan {
             points,
             pose: frame,
             max_range_m: max_range_m.or(default_max_range_m),
         },
     })
+}
+
+/// Validates `frame.idempotency_key`: a session of exactly 16 bytes.
+fn frame_key(k: pb::IdempotencyKey) -> Result<FrameKey, Status> {
+    let pb::IdempotencyKey {
+        session_id,
+        sequence,
+    } = k;
+    let session: [u8; 16] = session_id.as_slice().try_into().map_err(|_| {
+        invalid(
+            "frame.idempotency_key.session_id",
+            format_args!("must be 16 bytes, got {}", session_id.len()),
+        )
+    })?;
+    Ok(FrameKey { session, sequence })
 }
 
 /// Unpacks `frame.points_xyz_f32`.
@@ -170,6 +188,31 @@ mod tests {
             "accepted"
         );
     }
+
+    #[test]
+    fn a_key_needs_a_16_byte_session() {
+        let keyed = |session_id: Vec<u8>| pb::Frame {
+            idempotency_key: Some(pb::IdempotencyKey {
+                session_id,
+                sequence: 9,
+            }),
+            ..frame(vec![0; 12])
+        };
+        assert_eq!(
+            message(frame_record(keyed(vec![1; 15]), 2, None)),
+            "frame.idempotency_key.session_id: must be 16 bytes, got 15"
+        );
+        let record = frame_record(keyed(vec![7; 16]), 2, None).expect("a valid frame");
+        assert_eq!(
+            record.key,
+            Some(FrameKey {
+                session: [7; 16],
+                sequence: 9
+            })
+        );
+        let keyless = frame_record(frame(vec![0; 12]), 2, None).expect("a valid frame");
+        assert_eq!(keyless.key, None);
+    }
 }
 
 /// Property tests: a frame is refused with a status naming a field, or its values satisfy
@@ -215,6 +258,7 @@ mod properties {
                 frame,
                 points_xyz_f32,
                 max_range_m,
+                idempotency_key: None,
             })
     }
 
