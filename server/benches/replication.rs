@@ -93,7 +93,7 @@ fn pass(ok: bool) -> &'static str {
 /// A replica's configuration on `nats` (stream replicated on every node).
 fn replica_config(nats: &Nats, map: &str, snapshot_every: u64) -> ReplicaConfig {
     ReplicaConfig {
-        stream_replicas: nats.nodes.len(),
+        stream_replicas: Some(nats.nodes.len()),
         snapshot_every,
         ..ReplicaConfig::new(nats.urls(), map)
     }
@@ -337,7 +337,7 @@ fn bench_lag(rt: &tokio::runtime::Runtime, options: LoadOptions) -> LagResult {
 
 struct BootstrapResult {
     snapshot_sequence: u64,
-    snapshot_bytes: usize,
+    snapshot_bytes: u64,
     leaves: u64,
     waited_for_snapshot: Duration,
     times: Vec<f64>,
@@ -391,7 +391,7 @@ fn bench_bootstrap(rt: &tokio::runtime::Runtime, reps: usize) -> BootstrapResult
             .await
             .expect("read the snapshot")
             .expect("a snapshot");
-        (snapshot.sequence, snapshot.bytes.len(), info.leaves, waited)
+        (snapshot.sequence, snapshot.bytes, info.leaves, waited)
     });
     let mut times = Vec::new();
     for _ in 0..reps {

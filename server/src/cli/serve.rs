@@ -133,13 +133,21 @@ pub(crate) struct Args {
         requires = "nats"
     )]
     map: String,
-    /// JetStream replicas of the map's stream and buckets (3 on a 3-node cluster).
-    #[arg(long, value_name = "N", default_value_t = 1, requires = "nats")]
-    nats_replicas: usize,
-    /// Refuse a frame with Unavailable when JetStream has not acknowledged it (and this
-    /// replica applied it) within this time.
-    #[arg(long, value_name = "MS", default_value_t = 5000, requires = "nats")]
-    nats_ack_timeout_ms: u64,
+    /// JetStream replicas of the map's stream and buckets when they are made (default: one
+    /// per server of the NATS cluster, up to 3; the choice is logged at start).
+    #[arg(long, value_name = "N", requires = "nats")]
+    nats_replicas: Option<usize>,
+    /// How long a write to the log is tried, through NATS leader elections and lost nodes,
+    /// before the frame (or clear, reset, import) is refused with Unavailable; also how
+    /// long this replica may take to apply it.
+    #[arg(
+        long,
+        value_name = "MS",
+        default_value_t = 30_000,
+        requires = "nats",
+        alias = "nats-ack-timeout-ms"
+    )]
+    nats_write_timeout_ms: u64,
 }
 
 /// `--ray-walk`.
@@ -202,7 +210,7 @@ fn config(args: Args) -> Result<(SocketAddr, ServiceConfig, Duration)> {
         nats,
         map,
         nats_replicas,
-        nats_ack_timeout_ms,
+        nats_write_timeout_ms,
     } = args;
     let model = SensorModel::from_probabilities(
         prob_hit,
@@ -245,7 +253,7 @@ fn config(args: Args) -> Result<(SocketAddr, ServiceConfig, Duration)> {
         urls: nats,
         map,
         stream_replicas: nats_replicas,
-        ack_timeout: Duration::from_millis(nats_ack_timeout_ms),
+        write_timeout: Duration::from_millis(nats_write_timeout_ms),
         snapshot_every: snapshot_every_frames.max(1),
     });
     if let Some(r) = &replication {

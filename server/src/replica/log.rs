@@ -5,6 +5,8 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
+use tokio::time::Instant;
+
 use async_nats::jetstream::{self, consumer, context::Context, kv, object_store, stream};
 use bytes::Bytes;
 use futures_util::StreamExt as _;
@@ -24,10 +26,18 @@ const FORMAT: &str = "Canopy-Record-Format";
 const BLOB: &str = "Canopy-Blob";
 const LEASE_KEY: &str = "snapshots";
 const SNAPSHOT_PREFIX: &str = "snapshot-";
-/// How long [`Log::open`] retries.
-pub const OPEN_PATIENCE: Duration = Duration::from_secs(30);
 /// Room left in a NATS message for the headers.
 const HEADER_ROOM: usize = 4096;
+/// How long one JetStream request, or one wait for a publish ack, lasts before it is tried
+/// again (within the write timeout, for writes).
+const ATTEMPT_TIMEOUT: Duration = Duration::from_secs(4);
+/// How often the client pings the NATS server it is connected to: a server that stopped
+/// answering (SIGSTOP, a cut link) is left for another after two pings unanswered.
+const PING_INTERVAL: Duration = Duration::from_secs(2);
+/// How much older than the oldest message kept a blob must be, beyond the write timeout,
+/// before it is deleted as unreferenced: room for clocks of NATS nodes that differ and for
+/// a publish delayed in the network.
+const BLOB_SLACK: Duration = Duration::from_secs(120);
 
 /// Errors of the replicated log. Each names what it was doing.
 #[non_exhaustive]
@@ -59,6 +69,79 @@ fn nats(what: &'static str) -> impl FnOnce(&dyn std::fmt::Display) -> LogError {
     move |e| LogError::Nats {
         what,
         reason: e.to_string(),
+    }
+}
+
+/// Waits between tries of a JetStream call: from 50 ms, doubling, up to 2 s.
+#[derive(Debug)]
+struct Backoff(Duration);
+
+impl Backoff {
+    fn new() -> Backoff {
+        Backoff(Duration::from_millis(50))
+    }
+
+    /// The next wait.
+    fn next(&mut self) -> Duration {
+        let wait = self.0;
+        self.0 = (self.0 * 2).min(Duration::from_secs(2));
+        wait
+    }
+}
+
+/// Calls `call` until it succeeds, for as long as it takes: a JetStream error (no quorum,
+/// a leader being elected, a node lost) is logged and the call tried again with backoff.
+/// Other errors are returned. For the calls a replica cannot go on without (bootstrap,
+/// following), which wait for NATS rather than give up.
+pub(crate) async fn patiently<T, F, Fut>(what: &str, mut call: F) -> Result<T, LogError>
+where
+    F: FnMut() -> Fut,
+    Fut: std::future::Future<Output = Result<T, LogError>>,
+{
+    let mut backoff = Backoff::new();
+    let mut tries = 0u32;
+    loop {
+        match call().await {
+            Ok(v) => return Ok(v),
+            Err(e @ LogError::Nats { .. }) => {
+                tries += 1;
+                // Every try at first, then every tenth.
+                if tries <= 3 || tries.is_multiple_of(10) {
+                    tracing::warn!(error = %e, tries, "{what}: NATS JetStream not ready; retrying");
+                }
+                tokio::time::sleep(backoff.next()).await;
+            }
+            Err(e) => return Err(e),
+        }
+    }
+}
+
+/// Calls `call` until it succeeds or `deadline` passes: a JetStream error is tried again
+/// with backoff; the last error is returned once no try is left before the deadline.
+async fn until<T, F, Fut>(
+    deadline: Instant,
+    mut call: F,
+    retries: &AtomicU64,
+) -> Result<T, LogError>
+where
+    F: FnMut() -> Fut,
+    Fut: std::future::Future<Output = Result<T, LogError>>,
+{
+    let mut backoff = Backoff::new();
+    loop {
+        match call().await {
+            Ok(v) => return Ok(v),
+            Err(e @ LogError::Nats { .. }) => {
+                let wait = backoff.next();
+                if Instant::now() + wait >= deadline {
+                    return Err(e);
+                }
+                retries.fetch_add(1, Ordering::Relaxed);
+                tracing::debug!(error = %e, "JetStream write failed; retrying");
+                tokio::time::sleep(wait).await;
+            }
+            Err(e) => return Err(e),
+        }
     }
 }
 
@@ -96,11 +179,33 @@ pub enum Entry {
     },
 }
 
-/// A snapshot in the bucket: the map after the message of `sequence`.
-#[derive(Debug, Clone, PartialEq)]
+/// A snapshot in the bucket, being read: the map after the message of `sequence`.
+#[derive(Debug)]
 pub struct Snapshot {
     pub sequence: u64,
-    pub bytes: Vec<u8>,
+    /// The file's size.
+    pub bytes: u64,
+    /// The native map file, read from the object store as it is consumed.
+    pub reader: SnapshotReader,
+}
+
+/// A snapshot's bytes as they arrive from the object store ([`tokio::io::AsyncRead`]).
+pub struct SnapshotReader(object_store::Object);
+
+impl std::fmt::Debug for SnapshotReader {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("SnapshotReader")
+    }
+}
+
+impl tokio::io::AsyncRead for SnapshotReader {
+    fn poll_read(
+        mut self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+        buf: &mut tokio::io::ReadBuf<'_>,
+    ) -> std::task::Poll<std::io::Result<()>> {
+        std::pin::Pin::new(&mut self.0).poll_read(cx, buf)
+    }
 }
 
 /// A message of the log, decoded.
@@ -123,55 +228,96 @@ pub struct Log {
     blobs: Opaque<object_store::ObjectStore>,
     snapshots: Opaque<object_store::ObjectStore>,
     lease: kv::Store,
-    /// This replica's name in blob names and the lease: random per process.
+    /// This replica's name in blob names, keyless frames' message ids and the lease:
+    /// unique per process.
     id: String,
     blob_counter: Arc<AtomicU64>,
     /// Largest payload sent inline in a message.
     max_inline: usize,
+    /// How long a write (a publish and its ack, a blob) is tried before it is refused.
+    write_timeout: Duration,
+    /// Publishes and blob writes tried again so far.
+    retries: Arc<AtomicU64>,
+    /// The stream's replicas, as JetStream holds it.
+    replicas: usize,
 }
 
 impl Log {
-    /// Connects to NATS and makes (or finds) the map's stream and buckets, retrying for up
-    /// to [`OPEN_PATIENCE`] while NATS starts or its JetStream cluster elects a leader.
+    /// Connects to NATS and makes (or finds) the map's stream and buckets. While NATS
+    /// starts, or its JetStream cluster has no quorum or elects a leader, it waits and tries
+    /// again, for as long as it takes (logging each try): it never gives up on a timeout.
+    /// Errors: a configuration NATS refuses for good.
     pub async fn open(config: &ReplicaConfig) -> Result<Log, LogError> {
         config.validate()?;
-        let deadline = tokio::time::Instant::now() + OPEN_PATIENCE;
-        loop {
-            match Log::try_open(config).await {
-                Ok(log) => return Ok(log),
-                Err(e @ LogError::Nats { .. }) if tokio::time::Instant::now() < deadline => {
-                    tracing::info!(error = %e, "NATS JetStream not ready yet; retrying");
-                    tokio::time::sleep(Duration::from_millis(500)).await;
-                }
-                Err(e) => return Err(e),
-            }
-        }
+        patiently("open the map's log", || Log::try_open(config)).await
     }
 
     async fn try_open(config: &ReplicaConfig) -> Result<Log, LogError> {
         let client = async_nats::ConnectOptions::new()
             .connection_timeout(Duration::from_secs(5))
+            .ping_interval(PING_INTERVAL)
             .name(format!("canopy-server {}", config.map))
             .connect(config.urls.as_slice())
             .await
             .map_err(|e| nats("connect")(&e))?;
-        let max_inline = client.server_info().max_payload.saturating_sub(HEADER_ROOM);
+        let info = client.server_info();
+        let max_inline = info.max_payload.saturating_sub(HEADER_ROOM);
+        let replicas = match config.stream_replicas {
+            Some(n) => n,
+            None => {
+                // The cluster's servers: those this one knows of (itself included; a
+                // node just started may not know them all yet) or those given, whichever
+                // are more; up to 3.
+                let mut known: std::collections::BTreeSet<String> =
+                    info.connect_urls.iter().cloned().collect();
+                known.insert(format!("{}:{}", info.host, info.port));
+                let given: std::collections::BTreeSet<&str> = config
+                    .urls
+                    .iter()
+                    .map(|u| u.rsplit("://").next().unwrap_or(u).trim_end_matches('/'))
+                    .collect();
+                let n = known.len().max(given.len()).clamp(1, 3);
+                tracing::info!(
+                    servers = known.len(),
+                    replicas = n,
+                    "--nats-replicas not given: the stream and buckets get one replica per \
+                     NATS server of the cluster, up to 3"
+                );
+                n
+            }
+        };
         let js = jetstream::ContextBuilder::new()
-            .timeout(config.ack_timeout)
+            .timeout(ATTEMPT_TIMEOUT.min(config.write_timeout))
             .build(client);
         let stream_name = config.stream_name();
         let subject = format!("canopy.{}.log", config.map);
-        let replicas = config.stream_replicas;
-        js.get_or_create_stream(stream::Config {
-            name: stream_name.clone(),
-            subjects: vec![subject.clone()],
-            num_replicas: replicas,
-            duplicate_window: DUPLICATE_WINDOW,
-            storage: stream::StorageType::File,
-            ..Default::default()
-        })
-        .await
-        .map_err(|e| nats("create the stream")(&e))?;
+        let mut log_stream = js
+            .get_or_create_stream(stream::Config {
+                name: stream_name.clone(),
+                subjects: vec![subject.clone()],
+                num_replicas: replicas,
+                duplicate_window: DUPLICATE_WINDOW,
+                storage: stream::StorageType::File,
+                ..Default::default()
+            })
+            .await
+            .map_err(|e| nats("create the stream")(&e))?;
+        let held = log_stream
+            .info()
+            .await
+            .map_err(|e| nats("stream info")(&e))?
+            .config
+            .num_replicas;
+        if held != replicas {
+            tracing::warn!(
+                stream = %stream_name,
+                held,
+                asked = replicas,
+                "the stream exists with another replica count, kept as it is"
+            );
+        } else {
+            tracing::info!(stream = %stream_name, replicas, "the map's log");
+        }
         let bucket = |kind: &str| format!("canopy-{}-{kind}", config.map);
         let blobs = object_bucket(&js, bucket("blobs"), replicas).await?;
         let snapshots = object_bucket(&js, bucket("snapshots"), replicas).await?;
@@ -207,7 +353,21 @@ impl Log {
             id: replica_id(),
             blob_counter: Arc::default(),
             max_inline,
+            write_timeout: config.write_timeout,
+            retries: Arc::default(),
+            replicas: held,
         })
+    }
+
+    /// The stream's replica count, as JetStream holds it.
+    pub fn replicas(&self) -> usize {
+        self.replicas
+    }
+
+    /// Publishes and blob writes tried again since the log was opened (each try after the
+    /// first of one write counts once).
+    pub fn write_retries(&self) -> u64 {
+        self.retries.load(Ordering::Relaxed)
     }
 
     /// The stream's name.
@@ -231,18 +391,15 @@ impl Log {
         Ok(stream.cached_info().state.clone())
     }
 
-    /// Publishes a frame; its message id makes a retry within [`DUPLICATE_WINDOW`] a
-    /// duplicate. Returns once JetStream has sent the message on (the ack may still fail:
-    /// see [`PendingAck::wait`]).
+    /// Publishes a frame. Its message id is its idempotency key (`frame-<key>`), so a
+    /// retry within [`DUPLICATE_WINDOW`], from this replica or another, is a duplicate; a
+    /// frame without a key gets an id no other message has (`frame-<replica>-<n>`).
+    /// Returns once the message is sent (the ack may still fail: see [`PendingAck::wait`]).
     pub async fn publish_frame(&self, frame: &FrameRecord) -> Result<PendingAck, LogError> {
         let mut bytes = frame.encode();
         record::seal(&mut bytes, 0);
-        let id = format!(
-            "frame-{}-{}",
-            hex(frame.sensor_id.as_bytes()),
-            frame.sequence
-        );
-        self.publish("frame", Bytes::from(bytes), id).await
+        self.publish("frame", Bytes::from(bytes), frame_message_id(frame, self))
+            .await
     }
 
     /// Publishes a box cleared (header kind `clear-box`, the write-ahead log's record as
@@ -271,33 +428,51 @@ impl Log {
         self.publish(format.record(), Bytes::from(bytes), id).await
     }
 
+    /// Sends one change: its blob first when it is too large for a message, then the
+    /// message. Each is tried again with backoff on JetStream's errors (no quorum, a leader
+    /// being elected, a node lost) until the write timeout, always with the same message id
+    /// and blob name, so that a retry is stored once.
     async fn publish(
         &self,
         kind: &'static str,
         payload: Bytes,
         id: String,
     ) -> Result<PendingAck, LogError> {
+        let deadline = Instant::now() + self.write_timeout;
         let mut message = jetstream::message::PublishMessage::build()
             .message_id(&id)
             .header(RECORD, kind)
             .header(FORMAT, RECORD_FORMAT.to_string().as_str());
         if payload.len() > self.max_inline {
-            // The blob is complete (on a quorum) before the message naming it exists.
+            // The blob is complete (on a quorum) before the message naming it exists. A
+            // blob whose message is never stored is deleted by the sweep
+            // ([`Log::sweep_blobs`]), never here: a publish that timed out may still have
+            // been stored.
             let name = format!("{id}-{}", self.unique());
-            self.blobs
-                .put(name.as_str(), &mut payload.as_ref())
-                .await
-                .map_err(|e| nats("store a large record")(&e))?;
+            until(
+                deadline,
+                || async {
+                    self.blobs
+                        .put(name.as_str(), &mut payload.as_ref())
+                        .await
+                        .map(|_| ())
+                        .map_err(|e| nats("store a large record")(&e))
+                },
+                &self.retries,
+            )
+            .await?;
             message = message.header(BLOB, name.as_str());
         } else {
             message = message.payload(payload);
         }
-        let ack = self
-            .js
-            .send_publish(self.subject.clone(), message)
-            .await
-            .map_err(|e| nats("publish")(&e))?;
-        Ok(PendingAck(ack))
+        let mut pending = PendingAck {
+            log: self.clone(),
+            message,
+            deadline,
+            sent: None,
+        };
+        pending.send().await?;
+        Ok(pending)
     }
 
     /// Follows the stream from `from` on, in order.
@@ -331,12 +506,57 @@ impl Log {
         read_object(&self.blobs, name, "read a large record").await
     }
 
-    /// Deletes a blob whose message was purged.
-    pub async fn delete_blob(&self, name: &str) -> Result<(), LogError> {
-        self.blobs
-            .delete(name)
+    /// Deletes the blobs no message still in the stream can name: those written longer
+    /// before the first message kept (`first_kept`) than the write timeout (a message is
+    /// published within it after its blob is written) and [`BLOB_SLACK`]. That covers the
+    /// blobs of purged messages and of publishes never stored (given up at the timeout, or
+    /// a retry stored as a duplicate of another replica's copy). Times are the NATS
+    /// servers'. Returns how many were deleted.
+    pub async fn sweep_blobs(&self, first_kept: u64) -> Result<usize, LogError> {
+        let stream = self
+            .js
+            .get_stream(&self.stream_name)
             .await
-            .map_err(|e| nats("delete a large record")(&e))
+            .map_err(|e| nats("sweep blobs")(&e))?;
+        let kept_since = match stream.get_raw_message(first_kept).await {
+            Ok(m) => m.time,
+            // Nothing after the snapshot yet: wait for a later sweep.
+            Err(_) => return Ok(0),
+        };
+        let cutoff = kept_since - (self.write_timeout + BLOB_SLACK);
+        let mut list = self
+            .blobs
+            .list()
+            .await
+            .map_err(|e| nats("sweep blobs")(&e))?;
+        let mut old = Vec::new();
+        while let Some(info) = list.next().await {
+            let info = info.map_err(|e| nats("sweep blobs")(&e))?;
+            if !info.deleted && info.modified.is_some_and(|m| m < cutoff) {
+                old.push(info.name);
+            }
+        }
+        for name in &old {
+            self.blobs
+                .delete(name)
+                .await
+                .map_err(|e| nats("delete a large record")(&e))?;
+        }
+        Ok(old.len())
+    }
+
+    /// Blobs in the bucket now (not deleted).
+    pub async fn blob_count(&self) -> Result<usize, LogError> {
+        let mut list = self
+            .blobs
+            .list()
+            .await
+            .map_err(|e| nats("list blobs")(&e))?;
+        let mut n = 0;
+        while let Some(info) = list.next().await {
+            n += usize::from(!info.map_err(|e| nats("list blobs")(&e))?.deleted);
+        }
+        Ok(n)
     }
 
     /// The sequences of the snapshots in the bucket, oldest first.
@@ -364,14 +584,22 @@ impl Log {
         Ok(sequences)
     }
 
-    /// The newest snapshot, if any.
+    /// The newest snapshot, if any, open for reading: its bytes come from the object store
+    /// as they are read, so that a map is loaded without holding its whole file.
     pub async fn newest_snapshot(&self) -> Result<Option<Snapshot>, LogError> {
         let Some(&sequence) = self.snapshot_sequences().await?.last() else {
             return Ok(None);
         };
-        let bytes =
-            read_object(&self.snapshots, &snapshot_name(sequence), "read a snapshot").await?;
-        Ok(Some(Snapshot { sequence, bytes }))
+        let object = self
+            .snapshots
+            .get(snapshot_name(sequence))
+            .await
+            .map_err(|e| nats("read a snapshot")(&e))?;
+        Ok(Some(Snapshot {
+            sequence,
+            bytes: object.info().size as u64,
+            reader: SnapshotReader(object),
+        }))
     }
 
     /// Stores the snapshot at `sequence`, then keeps only the newest `keep` and purges the
@@ -442,14 +670,90 @@ impl Log {
 
 /// A publish on its way: wait for JetStream's ack.
 #[derive(Debug)]
-pub struct PendingAck(jetstream::context::PublishAckFuture);
+pub struct PendingAck {
+    log: Log,
+    message: jetstream::message::PublishMessage,
+    deadline: Instant,
+    /// The ack of the last send, until it is awaited.
+    sent: Option<Opaque<jetstream::context::PublishAckFuture>>,
+}
+
+/// A change stored in the stream.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Stored {
+    /// Its stream sequence; for a duplicate, the first copy's.
+    pub sequence: u64,
+    /// The stream held a message with the same id (a retry): this one was not stored again.
+    pub duplicate: bool,
+}
 
 impl PendingAck {
+    /// Sends the message (again), until it is sent or the deadline passes.
+    async fn send(&mut self) -> Result<(), LogError> {
+        let log = &self.log;
+        let message = &self.message;
+        let ack = until(
+            self.deadline,
+            || async {
+                log.js
+                    .send_publish(log.subject.clone(), message.clone())
+                    .await
+                    .map_err(|e| nats("publish")(&e))
+            },
+            &log.retries,
+        )
+        .await?;
+        self.sent = Some(Opaque(ack));
+        Ok(())
+    }
+
     /// The message's stream sequence (for a duplicate, the first copy's), once stored on a
-    /// quorum. Errors: no ack within the context's timeout, or a refusal.
-    pub async fn wait(self) -> Result<u64, LogError> {
-        let ack = self.0.await.map_err(|e| nats("publish ack")(&e))?;
-        Ok(ack.sequence)
+    /// quorum. A missing or failed ack (a leader election, a node lost) sends the message
+    /// again, with the same id, until the write timeout. Errors: the timeout passed (the
+    /// message may or may not be stored), or JetStream refused it for good.
+    pub async fn wait(mut self) -> Result<Stored, LogError> {
+        let mut backoff = Backoff::new();
+        loop {
+            let ack = match self.sent.take() {
+                Some(ack) => ack.0.await,
+                None => {
+                    self.send().await?;
+                    continue;
+                }
+            };
+            let e = match ack {
+                Ok(ack) => {
+                    return Ok(Stored {
+                        sequence: ack.sequence,
+                        duplicate: ack.duplicate,
+                    })
+                }
+                Err(e) => e,
+            };
+            let permanent = matches!(
+                e.kind(),
+                jetstream::context::PublishErrorKind::MaxPayloadExceeded
+                    | jetstream::context::PublishErrorKind::WrongLastMessageId
+                    | jetstream::context::PublishErrorKind::WrongLastSequence
+            );
+            let wait = backoff.next();
+            if permanent || Instant::now() + wait >= self.deadline {
+                return Err(LogError::Nats {
+                    what: "publish ack",
+                    reason: if permanent {
+                        e.to_string()
+                    } else {
+                        format!(
+                            "{e} (tried for {:.1} s, the write timeout)",
+                            self.log.write_timeout.as_secs_f64()
+                        )
+                    },
+                });
+            }
+            self.log.retries.fetch_add(1, Ordering::Relaxed);
+            tracing::debug!(error = %e, "publish not acknowledged; sending it again");
+            tokio::time::sleep(wait).await;
+        }
     }
 }
 
@@ -600,16 +904,31 @@ fn snapshot_name(sequence: u64) -> String {
     format!("{SNAPSHOT_PREFIX}{sequence:020}")
 }
 
-fn hex(bytes: &[u8]) -> String {
-    bytes.iter().map(|b| format!("{b:02x}")).collect()
+/// A frame's message id: `frame-<idempotency key>`, or for a frame without one
+/// `frame-<replica>-<n>`, which no other message has.
+fn frame_message_id(frame: &FrameRecord, log: &Log) -> String {
+    match &frame.key {
+        Some(key) => format!("frame-{key}"),
+        None => format!("frame-{}", log.unique()),
+    }
 }
 
 /// A name for this process among the replicas: its start time and process id.
+/// 64 random bits, after the start time and process id (which alone could meet on two
+/// machines), in hex.
 fn replica_id() -> String {
     let nanos = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_nanos());
-    format!("{:x}{:x}", nanos, std::process::id())
+    let mut random = [0u8; 8];
+    // Without a random source, the time and process id still tell replicas apart.
+    let _ = getrandom::getrandom(&mut random);
+    format!(
+        "{:x}{:x}{:016x}",
+        nanos,
+        std::process::id(),
+        u64::from_le_bytes(random)
+    )
 }
 
 #[cfg(test)]
@@ -617,8 +936,8 @@ mod tests {
     use super::*;
 
     #[test]
-    fn frame_ids_are_the_sensor_and_sequence_and_safe_in_a_header() {
-        assert_eq!(hex("lidar/0".as_bytes()), "6c696461722f30");
+    fn snapshot_names_sort_by_sequence() {
         assert_eq!(snapshot_name(42), "snapshot-00000000000000000042");
+        assert!(snapshot_name(9) < snapshot_name(10));
     }
 }

@@ -5,8 +5,12 @@
 //!
 //! A frame is acknowledged once JetStream has acked its publish (it is on a quorum) and
 //! this replica has applied that sequence; the acknowledgement's `map_version` is the
-//! sequence. No ack within `--nats-ack-timeout-ms`, or NATS unreachable: `Unavailable`,
-//! never an acknowledgement. A message that cannot be applied (a file that no longer
+//! sequence. A retry of a frame already in the stream (its idempotency key is the message
+//! id) is acknowledged with the first copy's sequence, marked `duplicate`. Publishes ride
+//! through a leader election or a lost node: they are tried again, with the same message
+//! id, until `--nats-write-timeout-ms` (30 s by default); only then, or when the replica
+//! has not applied the record by then, is the frame refused with `Unavailable`, never
+//! acknowledged. A message that cannot be applied (a file that no longer
 //! parses, a frame the engine refuses) leaves the map as it was on every replica alike,
 //! and its sequence still becomes the map version, so replicas stay equal.
 
@@ -25,8 +29,8 @@ use super::state::blocking;
 use super::status;
 use crate::map::{InsertStats, NativeMeta, OccupancyMap};
 use crate::replica::{
-    Delivered, Entry, ImportFormat, Log, LogError, PendingAck, ReplicaConfig, KEEP_SNAPSHOTS,
-    LEASE_TTL,
+    patiently, Delivered, Entry, ImportFormat, Log, LogError, PendingAck, ReplicaConfig,
+    KEEP_SNAPSHOTS, LEASE_TTL,
 };
 use crate::store::{ClearRecord, FrameRecord};
 
@@ -55,8 +59,6 @@ pub(crate) struct Replication {
     last_known: AtomicU64,
     /// Whether this replica holds the snapshot lease.
     lease_held: AtomicBool,
-    /// Blobs of applied messages, by sequence: deleted once the stream is purged past them.
-    blobs: Mutex<Vec<(u64, String)>>,
     /// Frames this replica published, walked while JetStream stores them.
     walks: Walks,
 }
@@ -136,7 +138,6 @@ impl Replication {
             counts: Mutex::default(),
             last_known: AtomicU64::new(last_known),
             lease_held: AtomicBool::new(false),
-            blobs: Mutex::default(),
             walks: Walks::default(),
         }
     }
@@ -191,36 +192,54 @@ fn unavailable(what: &str, e: &LogError) -> Status {
 
 /// Loads the newest snapshot of the map's log (none: `initial`), for [`follow`] to
 /// continue from. Returns the map, its frame count and version (the snapshot's sequence).
+/// The snapshot is streamed from the object store into the map reader, never held whole.
+/// While JetStream cannot answer (no quorum, an election), it waits and tries again.
 pub(crate) async fn bootstrap(
     log: &Log,
     initial: impl FnOnce() -> Result<OccupancyMap, crate::map::MapError>,
 ) -> Result<(OccupancyMap, u64, u64), super::ServeError> {
-    match log.newest_snapshot().await? {
-        Some(snapshot) => {
-            let start = Instant::now();
-            let sequence = snapshot.sequence;
-            let (map, meta) = tokio::task::spawn_blocking(move || {
-                OccupancyMap::read_native(snapshot.bytes.as_slice())
-            })
-            .await
-            .map_err(super::ServeError::Worker)?
-            .map_err(|e| {
-                super::ServeError::Replication(LogError::BadMessage {
-                    stream: log.stream_name().to_owned(),
+    let loaded = patiently("load the newest snapshot", || async {
+        let Some(snapshot) = log.newest_snapshot().await? else {
+            return Ok(None);
+        };
+        let start = Instant::now();
+        let sequence = snapshot.sequence;
+        let reader = tokio_util::io::SyncIoBridge::new(snapshot.reader);
+        let read = tokio::task::spawn_blocking(move || {
+            OccupancyMap::read_native(std::io::BufReader::with_capacity(1 << 20, reader))
+        })
+        .await
+        .map_err(|e| LogError::Nats {
+            what: "read a snapshot",
+            reason: e.to_string(),
+        })?;
+        match read {
+            Ok((map, meta)) => {
+                tracing::info!(
                     sequence,
-                    reason: format!("snapshot: {e}"),
-                })
-            })?;
-            tracing::info!(
+                    frames = meta.frames,
+                    load_s = start.elapsed().as_secs_f64(),
+                    "loaded the newest snapshot of the log"
+                );
+                Ok(Some((map, meta.frames, sequence)))
+            }
+            // The object store's stream broke off mid-file: read it again.
+            Err(e @ crate::map::FileError::Io { .. }) => Err(LogError::Nats {
+                what: "read a snapshot",
+                reason: e.to_string(),
+            }),
+            Err(e) => Err(LogError::BadMessage {
+                stream: log.stream_name().to_owned(),
                 sequence,
-                frames = meta.frames,
-                load_s = start.elapsed().as_secs_f64(),
-                "loaded the newest snapshot of the log"
-            );
-            Ok((map, meta.frames, sequence))
+                reason: format!("snapshot: {e}"),
+            }),
         }
+    })
+    .await?;
+    match loaded {
+        Some(loaded) => Ok(loaded),
         None => {
-            let state = log.stream_state().await?;
+            let state = patiently("read the stream's state", || log.stream_state()).await?;
             if state.first_sequence > 1 {
                 return Err(super::ServeError::Replication(LogError::Gap {
                     stream: log.stream_name().to_owned(),
@@ -289,11 +308,20 @@ impl MapServer {
     /// Waits for a published frame's ack and for this replica to apply it (second stage).
     pub(super) async fn acknowledge(&self, p: Published) -> Result<pb::FrameAck, Status> {
         let r = self.replication()?;
-        let version = p
-            .ack
-            .wait()
-            .await
-            .map_err(|e| unavailable("frame not acknowledged by JetStream", &e))?;
+        let stored = p.ack.wait().await;
+        self.metrics
+            .log_publish_retries
+            .store(r.log.write_retries(), Relaxed);
+        let stored = stored.map_err(|e| unavailable("frame not acknowledged by JetStream", &e))?;
+        let version = stored.sequence;
+        if stored.duplicate {
+            self.metrics.frames_deduplicated.fetch_add(1, Relaxed);
+            tracing::info!(
+                version,
+                sequence = p.sequence,
+                "a retried frame: already in the log, acknowledged as its first copy"
+            );
+        }
         self.reach_applied(version).await?;
         let counts = r.counts(version);
         Ok(pb::FrameAck {
@@ -303,12 +331,13 @@ impl MapServer {
             points_skipped: counts.points_skipped,
             apply_time_s: counts.apply_time_s,
             map_version: version,
+            duplicate: stored.duplicate,
         })
     }
 
-    /// Waits until this replica has applied `version` (at most the ack timeout).
+    /// Waits until this replica has applied `version` (at most the write timeout).
     async fn reach_applied(&self, version: u64) -> Result<(), Status> {
-        let wait = self.replication()?.config.ack_timeout;
+        let wait = self.replication()?.config.write_timeout;
         self.lock.reach(version, wait).await.map_err(|e| {
             Status::unavailable(format!(
                 "stored in the log at sequence {version}, but not yet applied here: {}",
@@ -356,7 +385,8 @@ impl MapServer {
         let map_version = ack
             .wait()
             .await
-            .map_err(|e| unavailable("clear not acknowledged by JetStream", &e))?;
+            .map_err(|e| unavailable("clear not acknowledged by JetStream", &e))?
+            .sequence;
         self.reach_applied(map_version).await?;
         Ok(pb::ClearBoxResponse {
             map_version,
@@ -381,7 +411,8 @@ impl MapServer {
         let version = ack
             .wait()
             .await
-            .map_err(|e| unavailable("change not acknowledged by JetStream", &e))?;
+            .map_err(|e| unavailable("change not acknowledged by JetStream", &e))?
+            .sequence;
         self.reach_applied(version).await?;
         self.info().await
     }
@@ -389,9 +420,6 @@ impl MapServer {
     /// Applies one message of the log at its sequence. Blocking.
     fn apply_logged(&self, r: &Replication, d: Delivered) {
         let sequence = d.sequence;
-        if let Some(blob) = d.blob {
-            lock(&r.blobs).push((sequence, blob));
-        }
         let applied = match d.entry {
             Entry::Frame(record) => {
                 let walked = r.walks.take(&record);
@@ -582,16 +610,10 @@ pub(crate) async fn snapshots(server: MapServer, r: Arc<Replication>) {
                     first_kept,
                     "snapshot stored; log purged below it"
                 );
-                let purged: Vec<String> = {
-                    let mut blobs = lock(&r.blobs);
-                    let (gone, kept) = blobs.drain(..).partition(|(seq, _)| *seq < first_kept);
-                    *blobs = kept;
-                    gone.into_iter().map(|(_, name)| name).collect()
-                };
-                for name in purged {
-                    if let Err(e) = r.log.delete_blob(&name).await {
-                        tracing::warn!(error = %e, "blob of a purged message not deleted");
-                    }
+                match r.log.sweep_blobs(first_kept).await {
+                    Ok(0) => {}
+                    Ok(n) => tracing::info!(deleted = n, "blobs no kept message names deleted"),
+                    Err(e) => tracing::warn!(error = %e, "blobs not swept"),
                 }
             }
             Err(e) => tracing::warn!(error = %e, "snapshot not stored"),
