@@ -189,6 +189,7 @@ fn messages(dir: &Path) {
             points_skipped: 3,
             apply_time_s: 0.01,
             map_version: 9,
+            duplicate: false,
         }
         .encode(b)
         .unwrap()

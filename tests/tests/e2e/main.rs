@@ -6,6 +6,7 @@
 mod bags;
 mod changes;
 mod cli;
+mod cluster_faults;
 mod crash;
 mod faults;
 mod limits;
@@ -18,6 +19,7 @@ mod replan;
 mod replication;
 mod security;
 mod service;
+mod sessions;
 mod streams;
 mod viewer;
 mod window;

@@ -133,6 +133,7 @@ pub(crate) fn world_frame(
         frame: Some(pb::frame::Frame::OriginWorldM(v3f(origin))),
         points_xyz_f32: pack(points),
         max_range_m: None,
+        idempotency_key: None,
     }
 }
 
@@ -148,6 +149,7 @@ fn sensor_frame(sensor: &str, sequence: u64, pose: &Pose, points: &[[f32; 3]]) -
         })),
         points_xyz_f32: pack(points),
         max_range_m: None,
+        idempotency_key: None,
     }
 }
 
