@@ -1,7 +1,7 @@
 //! Canopy's client library: [`MapClient`], a typed async client for the `canopy.v1` mapping
 //! and planning services, the [`recording`] readers that feed it, [`render`]ed pictures
 //! of maps and plans, and [`nav_map`] files (ROS `map_server`'s PGM and YAML) of 2-D grids.
-//! It links no map engine, unless the opt-in feature `mirror` adds [`mirror::MapMirror`], a
+//! It links no map engine, unless the opt-in feature `mirror` adds `mirror::MapMirror`, a
 //! local copy of a box of the map kept current by the server.
 //!
 //! ```no_run

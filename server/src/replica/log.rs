@@ -508,10 +508,10 @@ impl Log {
 
     /// Deletes the blobs no message still in the stream can name: those written longer
     /// before the first message kept (`first_kept`) than the write timeout (a message is
-    /// published within it after its blob is written) and [`BLOB_SLACK`]. That covers the
-    /// blobs of purged messages and of publishes never stored (given up at the timeout, or
-    /// a retry stored as a duplicate of another replica's copy). Times are the NATS
-    /// servers'. Returns how many were deleted.
+    /// published within it after its blob is written) and a slack of two minutes. That
+    /// covers the blobs of purged messages and of publishes never stored (given up at the
+    /// timeout, or a retry stored as a duplicate of another replica's copy). Times are the
+    /// NATS servers'. Returns how many were deleted.
     pub async fn sweep_blobs(&self, first_kept: u64) -> Result<usize, LogError> {
         let stream = self
             .js
