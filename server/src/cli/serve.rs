@@ -148,6 +148,16 @@ pub(crate) struct Args {
         alias = "nats-ack-timeout-ms"
     )]
     nats_write_timeout_ms: u64,
+    /// How much older than the oldest message kept, beyond the write timeout, a large
+    /// record's blob must be before it is swept (clock skew and network delays); for tests.
+    #[arg(
+        long,
+        value_name = "MS",
+        default_value_t = 120_000,
+        requires = "nats",
+        hide = true
+    )]
+    nats_blob_slack_ms: u64,
 }
 
 /// `--ray-walk`.
@@ -211,6 +221,7 @@ fn config(args: Args) -> Result<(SocketAddr, ServiceConfig, Duration)> {
         map,
         nats_replicas,
         nats_write_timeout_ms,
+        nats_blob_slack_ms,
     } = args;
     let model = SensorModel::from_probabilities(
         prob_hit,
@@ -254,6 +265,7 @@ fn config(args: Args) -> Result<(SocketAddr, ServiceConfig, Duration)> {
         map,
         stream_replicas: nats_replicas,
         write_timeout: Duration::from_millis(nats_write_timeout_ms),
+        blob_slack: Duration::from_millis(nats_blob_slack_ms),
         snapshot_every: snapshot_every_frames.max(1),
     });
     if let Some(r) = &replication {

@@ -34,10 +34,6 @@ const ATTEMPT_TIMEOUT: Duration = Duration::from_secs(4);
 /// How often the client pings the NATS server it is connected to: a server that stopped
 /// answering (SIGSTOP, a cut link) is left for another after two pings unanswered.
 const PING_INTERVAL: Duration = Duration::from_secs(2);
-/// How much older than the oldest message kept a blob must be, beyond the write timeout,
-/// before it is deleted as unreferenced: room for clocks of NATS nodes that differ and for
-/// a publish delayed in the network.
-const BLOB_SLACK: Duration = Duration::from_secs(120);
 
 /// Errors of the replicated log. Each names what it was doing.
 #[non_exhaustive]
@@ -236,6 +232,8 @@ pub struct Log {
     max_inline: usize,
     /// How long a write (a publish and its ack, a blob) is tried before it is refused.
     write_timeout: Duration,
+    /// [`ReplicaConfig::blob_slack`].
+    blob_slack: Duration,
     /// Publishes and blob writes tried again so far.
     retries: Arc<AtomicU64>,
     /// The stream's replicas, as JetStream holds it.
@@ -354,6 +352,7 @@ impl Log {
             blob_counter: Arc::default(),
             max_inline,
             write_timeout: config.write_timeout,
+            blob_slack: config.blob_slack,
             retries: Arc::default(),
             replicas: held,
         })
@@ -508,7 +507,7 @@ impl Log {
 
     /// Deletes the blobs no message still in the stream can name: those written longer
     /// before the first message kept (`first_kept`) than the write timeout (a message is
-    /// published within it after its blob is written) and a slack of two minutes. That
+    /// published within it after its blob is written) and the blob slack. That
     /// covers the blobs of purged messages and of publishes never stored (given up at the
     /// timeout, or a retry stored as a duplicate of another replica's copy). Times are the
     /// NATS servers'. Returns how many were deleted.
@@ -523,7 +522,7 @@ impl Log {
             // Nothing after the snapshot yet: wait for a later sweep.
             Err(_) => return Ok(0),
         };
-        let cutoff = kept_since - (self.write_timeout + BLOB_SLACK);
+        let cutoff = kept_since - (self.write_timeout + self.blob_slack);
         let mut list = self
             .blobs
             .list()

@@ -79,6 +79,8 @@ pub const LEASE_TTL: Duration = Duration::from_secs(10);
 pub const KEEP_SNAPSHOTS: usize = 2;
 /// How long a write is tried by default ([`ReplicaConfig::write_timeout`]).
 pub const DEFAULT_WRITE_TIMEOUT: Duration = Duration::from_secs(30);
+/// [`ReplicaConfig::blob_slack`] by default.
+pub const DEFAULT_BLOB_SLACK: Duration = Duration::from_secs(120);
 
 /// Where a replica's map log is, and how it is kept.
 #[derive(Debug, Clone, PartialEq)]
@@ -95,6 +97,10 @@ pub struct ReplicaConfig {
     /// with backoff through a leader election or a node lost, and then the replica applying
     /// it) before it is refused with `Unavailable`.
     pub write_timeout: Duration,
+    /// How much older than the oldest message kept, beyond the write timeout, a blob must
+    /// be before it is swept as named by no message: room for NATS nodes' clocks that
+    /// differ and for a publish delayed in the network (default [`DEFAULT_BLOB_SLACK`]).
+    pub blob_slack: Duration,
     /// The lease holder writes a snapshot after this many messages since its last.
     pub snapshot_every: u64,
 }
@@ -108,6 +114,7 @@ impl ReplicaConfig {
             map: map.into(),
             stream_replicas: None,
             write_timeout: DEFAULT_WRITE_TIMEOUT,
+            blob_slack: DEFAULT_BLOB_SLACK,
             snapshot_every: 1000,
         }
     }

@@ -499,3 +499,77 @@ async fn the_stream_gets_a_copy_on_every_node_by_default() {
     })
     .await;
 }
+
+/// Frames over 1 MB go through the blob bucket. Once snapshots let the stream be purged
+/// below them, their blobs are swept, so the bucket stays bounded; every message left in
+/// the stream still reads, and a fresh replica bootstraps to the writer's map.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn blobs_of_purged_records_are_swept() {
+    bounded(async {
+        let nats = Nats::start_with(NatsBinary::Current, 1);
+        let flags = [
+            "--snapshot-every-frames",
+            "3",
+            "--nats-write-timeout-ms",
+            "1000",
+            "--nats-blob-slack-ms",
+            "0",
+        ];
+        let writer = replica(&nats, "blobs", &flags);
+        let client = connect(&writer.url).await;
+        let scan = canopy_client::recording::open(
+            &canopy_tests::data_dir().join("octomap_scan/scans.graph"),
+        )
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap();
+        let rounds = 4;
+        for round in 0..rounds {
+            let frames: Vec<Result<Frame, RecordingError>> = (0..3)
+                .map(|i| {
+                    Ok(Frame {
+                        seq: round * 3 + i,
+                        ..scan.clone()
+                    })
+                })
+                .collect();
+            client
+                .ingest(frames, &IngestOptions::default(), |_| {})
+                .await
+                .unwrap();
+            // The lease holder looks every few seconds: a snapshot between rounds.
+            tokio::time::sleep(Duration::from_secs(4)).await;
+        }
+        let config = canopy_server::replica::ReplicaConfig::new(nats.urls(), "blobs");
+        let log = canopy_server::replica::Log::open(&config).await.unwrap();
+        let deadline = Instant::now() + Duration::from_secs(30);
+        let (blobs, state) = loop {
+            let blobs = log.blob_count().await.unwrap();
+            let state = log.stream_state().await.unwrap();
+            if blobs as u64 <= state.messages || Instant::now() > deadline {
+                break (blobs, state);
+            }
+            tokio::time::sleep(Duration::from_millis(500)).await;
+        };
+        let sent = rounds * 3;
+        assert!(
+            state.first_sequence > 1 && (blobs as u64) <= state.messages && (blobs as u64) < sent,
+            "{blobs} blobs for {} messages left of {sent} (first {})",
+            state.messages,
+            state.first_sequence
+        );
+        // Every message left reads, its blob included.
+        let mut follower = log.follow(state.first_sequence).await.unwrap();
+        for _ in 0..state.messages {
+            follower.next().await.unwrap().unwrap();
+        }
+        let fresh = replica(&nats, "blobs", &flags);
+        let want = ot_at(&writer.url, sent).await;
+        assert!(
+            ot_at(&fresh.url, sent).await == want,
+            "the fresh replica differs"
+        );
+    })
+    .await;
+}
