@@ -228,6 +228,10 @@ pub struct MapInfo {
     /// The replica's place in the map's log, from a server fed by a JetStream log (`serve
     /// --nats`); `None` from a server with its own local log.
     pub replication: Option<Replication>,
+    /// The map version `bounds_world_m`, `nodes`, `leaves`, `occupied_leaves` and
+    /// `memory_bytes` were counted at: `map_version` from [`MapClient::info`], perhaps
+    /// earlier from [`MapClient::info_counted`].
+    pub statistics_map_version: u64,
 }
 
 impl TryFrom<pb::MapInfo> for MapInfo {
@@ -245,6 +249,7 @@ impl TryFrom<pb::MapInfo> for MapInfo {
             frames_ingested,
             map_version,
             replication,
+            statistics_map_version,
         } = info;
         Ok(MapInfo {
             resolution_m,
@@ -257,6 +262,7 @@ impl TryFrom<pb::MapInfo> for MapInfo {
             frames_ingested,
             map_version,
             replication: replication.map(Replication::from),
+            statistics_map_version,
         })
     }
 }
@@ -778,14 +784,32 @@ impl MapClient {
             .map_err(|e| bad(RPC, &e))
     }
 
-    /// The map's resolution, bounds, sizes, frames ingested and version.
+    /// The map's resolution, bounds, sizes, frames ingested and version, the sizes counted
+    /// at the version answered: when the server's background count is behind the map, it
+    /// walks the whole tree for this call ([`MapClient::info_counted`] never does).
     ///
     /// # Errors
     /// [`ClientError::Rpc`]; [`ClientError::BadResponse`] for bounds without a corner.
     pub async fn info(&self) -> Result<MapInfo> {
+        self.get_info(true).await
+    }
+
+    /// As [`MapClient::info`], in constant time on the server whatever the map's size: the
+    /// bounds and sizes are those of the server's last background count, about a second
+    /// behind a changing map ([`MapInfo::statistics_map_version`] says at which version).
+    /// For monitoring.
+    ///
+    /// # Errors
+    /// As [`MapClient::info`].
+    pub async fn info_counted(&self) -> Result<MapInfo> {
+        self.get_info(false).await
+    }
+
+    async fn get_info(&self, exact_statistics: bool) -> Result<MapInfo> {
         const RPC: &str = "GetMapInfo";
         let request = pb::GetMapInfoRequest {
             min_map_version: self.read_floor(),
+            exact_statistics,
         };
         let response = self
             .failover(RPC, |server| {

@@ -106,6 +106,7 @@ fn info(version: u64) -> pb::MapInfo {
         frames_ingested: 7,
         map_version: version,
         replication: None,
+        statistics_map_version: version,
     }
 }
 

@@ -168,12 +168,18 @@ impl MapServer {
 
 impl MapServer {
     /// The map's description now (with the replica's place in the log, for a replica).
-    pub(super) async fn info(&self) -> Result<pb::MapInfo, Status> {
+    /// Its statistics are those last counted ([`super::state::count_statistics`]): constant
+    /// time. With `exact`, they are counted now if they are behind the map (a walk of the
+    /// tree).
+    pub(super) async fn info(&self, exact: bool) -> Result<pb::MapInfo, Status> {
         let server = self.clone();
         blocking(move || {
             let shared = server.lock.read();
-            let stats = shared.stats(&server.metrics);
-            let mut info = convert::map_info(&stats, shared.frames_ingested, shared.version);
+            let (at, stats) = match exact {
+                true => (shared.version, shared.stats(&server.metrics)),
+                false => shared.counted(),
+            };
+            let mut info = convert::map_info(&stats, at, shared.frames_ingested, shared.version);
             info.replication = server.replication.as_ref().map(|r| r.info(shared.version));
             Ok(info)
         })
@@ -291,8 +297,11 @@ impl MapService for MapServer {
         &self,
         request: Request<pb::GetMapInfoRequest>,
     ) -> Result<Response<pb::MapInfo>, Status> {
-        let pb::GetMapInfoRequest { min_map_version: _ } = self.lock.at_version(request).await?;
-        self.info().await.map(Response::new)
+        let pb::GetMapInfoRequest {
+            min_map_version: _,
+            exact_statistics,
+        } = self.lock.at_version(request).await?;
+        self.info(exact_statistics).await.map(Response::new)
     }
 
     type StreamLeavesStream = BoxStream<pb::LeafBatch>;

@@ -464,6 +464,7 @@ pub async fn serve(
             .walkers
             .set_threads(walk_threads.unwrap_or_else(default_walk_threads).get());
         map_server.retries.recovered(recovered_keys);
+        tokio::spawn(state::count_statistics(map_server.lock.clone()));
         let _ = hub_slot.set(map_server.lock.changes());
         if let Some((r, last)) = replica {
             tokio::spawn(replication::follow(map_server.clone(), Arc::clone(&r)));

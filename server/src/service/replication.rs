@@ -414,7 +414,7 @@ impl MapServer {
             .map_err(|e| unavailable("change not acknowledged by JetStream", &e))?
             .sequence;
         self.reach_applied(version).await?;
-        self.info().await
+        self.info(false).await
     }
 
     /// Applies one message of the log at its sequence. Blocking.

@@ -116,7 +116,7 @@ impl MapServer {
         self.metrics
             .map_version
             .fetch_max(version, std::sync::atomic::Ordering::Relaxed);
-        Ok(convert::map_info(&stats, 0, version))
+        Ok(convert::map_info(&stats, version, 0, version))
     }
 }
 

@@ -32,38 +32,47 @@ pub(super) struct Shared {
     /// Incremented by every change (an applied frame, a box cleared, an import, a reset);
     /// never goes back.
     pub(super) version: u64,
-    /// The map's statistics at a version: `stats()` walks the whole tree, so repeated
-    /// `GetMapInfo` calls on an unchanged map reuse them.
-    stats_cache: Mutex<Option<(u64, MapStats)>>,
+    /// The map's statistics and the version they were counted at: counting walks the
+    /// whole tree, so `GetMapInfo` answers from these ([`count_statistics`] keeps them
+    /// about a second behind a changing map).
+    stats_cache: Mutex<(u64, MapStats)>,
 }
 
 impl Shared {
     /// `frames` and `version`: where the map's numbering continues (e.g. after recovery).
+    /// Counts the map's statistics (a walk of the tree, once, before the map is served).
     pub(super) fn new(map: OccupancyMap, frames: u64, version: u64) -> Self {
+        let stats = map.stats();
         Self {
             map,
             frames_ingested: frames,
             version,
-            stats_cache: Mutex::new(None),
+            stats_cache: Mutex::new((version, stats)),
         }
     }
 
-    /// The map's statistics: cached for the current version, else computed (a walk of the
-    /// whole tree), cached and published in `metrics`.
+    /// The map's statistics at the current version: those last counted if they are of
+    /// it, else counted now (a walk of the whole tree), kept and published in `metrics`.
     pub(super) fn stats(&self, metrics: &Metrics) -> MapStats {
         let mut cache = self
             .stats_cache
             .lock()
             .unwrap_or_else(PoisonError::into_inner);
-        match *cache {
-            Some((version, stats)) if version == self.version => stats,
-            _ => {
-                let stats = self.map.stats();
-                *cache = Some((self.version, stats));
-                metrics.set_stats(&stats);
-                stats
-            }
+        if cache.0 != self.version {
+            let stats = self.map.stats();
+            *cache = (self.version, stats);
+            metrics.set_stats(&stats);
         }
+        cache.1
+    }
+
+    /// The statistics last counted and the version they were counted at, in constant
+    /// time.
+    pub(super) fn counted(&self) -> (u64, MapStats) {
+        *self
+            .stats_cache
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
     }
 
     /// Serves `map`, whose statistics are `stats`, from now on, at `version` (later than
@@ -75,7 +84,38 @@ impl Shared {
         *self
             .stats_cache
             .get_mut()
-            .unwrap_or_else(PoisonError::into_inner) = Some((version, stats));
+            .unwrap_or_else(PoisonError::into_inner) = (version, stats);
+    }
+}
+
+/// The least time between two background counts of the map's statistics.
+const STATS_INTERVAL: Duration = Duration::from_secs(1);
+
+/// Keeps the map's statistics counted for `GetMapInfo` while the map changes: after a
+/// change, waits [`STATS_INTERVAL`] or ten times the last count's walk, whichever is
+/// longer (so counting takes at most a tenth of a core, and lets writers in between),
+/// then counts them under the read lock. Runs as long as the runtime.
+pub(super) async fn count_statistics(lock: MapLock) {
+    let mut version = lock.version.subscribe();
+    let mut last = Duration::ZERO;
+    loop {
+        if version.changed().await.is_err() {
+            return;
+        }
+        tokio::time::sleep(STATS_INTERVAL.max(last * 10)).await;
+        // Changes from here on call for the next count.
+        version.borrow_and_update();
+        let l = lock.clone();
+        let counted = tokio::task::spawn_blocking(move || {
+            let start = Instant::now();
+            l.read_unrecorded().stats(&l.metrics);
+            start.elapsed()
+        })
+        .await;
+        match counted {
+            Ok(took) => last = took,
+            Err(_) => return,
+        }
     }
 }
 

@@ -152,7 +152,7 @@ impl Viewer {
                 "map_version": map.lock.version(),
                 "plans_made": map.metrics.plans.made(),
             }))),
-            "/api/info" => map.info().await.map(|i| json_response(&info_json(&i))),
+            "/api/info" => map.info(false).await.map(|i| json_response(&info_json(&i))),
             "/api/voxels" => match voxels_query(uri.query().unwrap_or("")) {
                 Ok((state, max)) => voxels(map, state, max).await.map(|body| {
                     let mut r = Response::new(Full::new(Bytes::from(body)));

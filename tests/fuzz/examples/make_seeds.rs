@@ -206,6 +206,7 @@ fn messages(dir: &Path) {
             frames_ingested: 3,
             map_version: 4,
             replication: None,
+            statistics_map_version: 4,
         }
         .encode(b)
         .unwrap()

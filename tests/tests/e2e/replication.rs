@@ -461,7 +461,10 @@ async fn wait_for_holder(rs: &[Process], within: Duration) -> usize {
             connect(&r.url).await; // serving: caught up with the log
             let mut raw = MapServiceClient::connect(r.url.clone()).await.unwrap();
             let info = raw
-                .get_map_info(pb::GetMapInfoRequest { min_map_version: 0 })
+                .get_map_info(pb::GetMapInfoRequest {
+                    min_map_version: 0,
+                    exact_statistics: true,
+                })
                 .await
                 .unwrap()
                 .into_inner();

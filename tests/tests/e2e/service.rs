@@ -309,7 +309,10 @@ pub(crate) fn bt(map: &OccupancyMap) -> Vec<u8> {
 
 async fn info(client: &mut MapServiceClient<Channel>) -> pb::MapInfo {
     client
-        .get_map_info(pb::GetMapInfoRequest { min_map_version: 0 })
+        .get_map_info(pb::GetMapInfoRequest {
+            min_map_version: 0,
+            exact_statistics: true,
+        })
         .await
         .unwrap()
         .into_inner()

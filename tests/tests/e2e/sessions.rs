@@ -245,3 +245,45 @@ async fn a_retried_session_is_applied_once_and_acked_at_its_first_version_embedd
 async fn a_retried_session_is_applied_once_and_acked_at_its_first_version_on_a_nats_cluster() {
     bounded(a_retried_session(Mode::Nats(NatsBinary::Current, 3))).await;
 }
+
+/// `GetMapInfo` answers from the statistics counted in the background (constant time):
+/// right after a frame is applied they are still those of an earlier version, and they
+/// catch up within seconds to exactly what an exact count gives.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn map_info_answers_from_the_background_count_which_catches_up() {
+    bounded(async {
+        let dir = tempfile::tempdir().unwrap();
+        let server = Process::start(dir.path(), &[]);
+        let client = connect(&server.url).await;
+        let all = parts();
+        let mut stale = 0;
+        for j in 0..3 {
+            send(&client, &IngestOptions::default(), &[j]).await;
+            let counted = client.info_counted().await.unwrap();
+            assert!(counted.statistics_map_version <= counted.map_version);
+            stale += u32::from(counted.statistics_map_version < counted.map_version);
+        }
+        assert!(stale > 0, "every answer walked the map");
+        let exact = client.info().await.unwrap();
+        assert_eq!(exact.statistics_map_version, exact.map_version);
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(20);
+        let caught_up = loop {
+            let counted = client.info_counted().await.unwrap();
+            if counted.statistics_map_version == exact.map_version {
+                break counted;
+            }
+            assert!(std::time::Instant::now() < deadline, "{counted:?}");
+            tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+        };
+        assert_eq!(caught_up, exact);
+        // The engine's own count of the same frames.
+        let engine = canopy_server::map::OccupancyMap::read_ot(engine_ot_of(&all, 0..3).as_slice())
+            .unwrap()
+            .stats();
+        assert_eq!(
+            (exact.leaves, exact.occupied_leaves),
+            (engine.leaves, engine.occupied_leaves)
+        );
+    })
+    .await;
+}

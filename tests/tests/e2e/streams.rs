@@ -178,7 +178,10 @@ async fn measure(map: OccupancyMap, frames: Vec<pb::Frame>) {
     .await;
     let mut control = server.client().await;
     let info = control
-        .get_map_info(pb::GetMapInfoRequest { min_map_version: 0 })
+        .get_map_info(pb::GetMapInfoRequest {
+            min_map_version: 0,
+            exact_statistics: true,
+        })
         .await
         .unwrap()
         .into_inner();

@@ -93,12 +93,27 @@ async fn ingest_authed(
     }
 }
 
+/// `GetMapInfo` once the background count of its statistics has caught up with the map
+/// (the viewer's `/api/info` answers from the same count).
 async fn map_info(client: &mut MapServiceClient<Authed>) -> pb::MapInfo {
-    client
-        .get_map_info(pb::GetMapInfoRequest { min_map_version: 0 })
-        .await
-        .unwrap()
-        .into_inner()
+    let deadline = std::time::Instant::now() + Duration::from_secs(20);
+    loop {
+        let info = client
+            .get_map_info(pb::GetMapInfoRequest::default())
+            .await
+            .unwrap()
+            .into_inner();
+        if info.statistics_map_version == info.map_version {
+            return info;
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "statistics stuck at version {} of {}",
+            info.statistics_map_version,
+            info.map_version
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
 }
 
 /// One plain HTTP/1.1 GET; the status code, headers and body.

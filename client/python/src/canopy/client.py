@@ -159,6 +159,7 @@ def _map_info(rpc: str, m: pb.MapInfo) -> MapInfo:
         frames_ingested=m.frames_ingested,
         map_version=m.map_version,
         replication=replication,
+        statistics_map_version=m.statistics_map_version,
     )
 
 
@@ -412,6 +413,11 @@ class Client:
         done = threading.Event()
         in_flight: collections.deque[int] = collections.deque()
         failure: list[BaseException] = []
+        # One ingest session per call (SPEC 8.4): frame n's idempotency key is (session, n),
+        # so the server never takes two frames of different calls for one, whatever their
+        # sensor ids and sequences.
+        session = os.urandom(16)
+        sent = itertools.count()
 
         def requests():
             # Runs in gRPC's sending thread: whatever fails here (the frame source, a frame's
@@ -425,8 +431,9 @@ class Client:
                     return
                 try:
                     f = next(source)
-                    if isinstance(f, pb.Frame):  # built by hand: sent as it is
-                        msg = f
+                    if isinstance(f, pb.Frame):  # built by hand: sent as it is (a copy)
+                        msg = pb.Frame()
+                        msg.CopyFrom(f)
                     elif isinstance(f, Frame):
                         msg = self._frame_msg(f)
                     else:
@@ -436,6 +443,9 @@ class Client:
                 except BaseException as e:  # noqa: BLE001 - handed to the caller's thread
                     failure.append(e)
                     return
+                if not msg.HasField("idempotency_key"):
+                    msg.idempotency_key.session_id = session
+                    msg.idempotency_key.sequence = next(sent)
                 in_flight.append(msg.sequence)
                 yield msg
 
@@ -462,6 +472,7 @@ class Client:
                     msg.points_skipped,
                     msg.apply_time_s,
                     msg.map_version,
+                    msg.duplicate,
                 )
         except grpc.RpcError as e:
             raise errors.from_grpc(rpc, e) from None
@@ -550,12 +561,14 @@ class Client:
                 dist[i] = x.distance_m
         return RayHits(kind, centre, dist, resp.map_version)
 
-    def info(self) -> MapInfo:
-        """The map's resolution, bounds, sizes, frames ingested and version."""
+    def info(self, *, exact: bool = True) -> MapInfo:
+        """The map's resolution, bounds, sizes, frames ingested and version. The sizes are
+        counted at the version answered (a walk of the tree on the server when its
+        background count is behind); with `exact=False`, in constant time, from the
+        server's last background count (`statistics_map_version`), for monitoring."""
         rpc = "GetMapInfo"
-        r = self._call(
-            rpc, self._map.GetMapInfo, pb.GetMapInfoRequest(min_map_version=self.read_floor)
-        )
+        request = pb.GetMapInfoRequest(min_map_version=self.read_floor, exact_statistics=exact)
+        r = self._call(rpc, self._map.GetMapInfo, request)
         return _map_info(rpc, r)
 
     def leaves(

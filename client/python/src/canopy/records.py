@@ -242,6 +242,9 @@ class Ack:
     points_skipped: int
     apply_time_s: float
     map_version: int
+    #: A retry of a frame applied before (its idempotency key was seen): not applied again,
+    #: and `map_version` is the first apply's.
+    duplicate: bool = False
 
 
 @dataclass(frozen=True)
@@ -270,6 +273,9 @@ class MapInfo:
     frames_ingested: int
     map_version: int
     replication: Replication | None
+    #: The version the bounds and sizes were counted at (`Client.info(exact=False)` may
+    #: give an earlier one than `map_version`).
+    statistics_map_version: int = 0
 
 
 @dataclass(frozen=True)

@@ -197,6 +197,7 @@ mod tests {
             frames_ingested: 3,
             map_version: 17,
             replication: None,
+            statistics_map_version: 17,
         };
         let mut text = Vec::new();
         print_info(&mut text, "http://a:1", &info).expect("prints");

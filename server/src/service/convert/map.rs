@@ -106,7 +106,13 @@ pub(crate) fn reset_resolution(r: pb::ResetMapRequest) -> Result<Option<f64>, St
     }
 }
 
-pub(crate) fn map_info(s: &MapStats, frames_ingested: u64, map_version: u64) -> pb::MapInfo {
+/// `s` was counted at map version `statistics_map_version`.
+pub(crate) fn map_info(
+    s: &MapStats,
+    statistics_map_version: u64,
+    frames_ingested: u64,
+    map_version: u64,
+) -> pb::MapInfo {
     pb::MapInfo {
         resolution_m: s.resolution_m,
         tree_depth: s.depth,
@@ -121,6 +127,7 @@ pub(crate) fn map_info(s: &MapStats, frames_ingested: u64, map_version: u64) -> 
         frames_ingested,
         map_version,
         replication: None,
+        statistics_map_version,
     }
 }
 

@@ -77,7 +77,7 @@ class Box(_message.Message):
     def __init__(self, min_m: _Optional[_Union[Vec3, _Mapping]] = ..., max_m: _Optional[_Union[Vec3, _Mapping]] = ...) -> None: ...
 
 class Frame(_message.Message):
-    __slots__ = ("sensor_id", "sequence", "timestamp_s", "sensor_to_world", "origin_world_m", "points_xyz_f32", "max_range_m")
+    __slots__ = ("sensor_id", "sequence", "timestamp_s", "sensor_to_world", "origin_world_m", "points_xyz_f32", "max_range_m", "idempotency_key")
     SENSOR_ID_FIELD_NUMBER: _ClassVar[int]
     SEQUENCE_FIELD_NUMBER: _ClassVar[int]
     TIMESTAMP_S_FIELD_NUMBER: _ClassVar[int]
@@ -85,6 +85,7 @@ class Frame(_message.Message):
     ORIGIN_WORLD_M_FIELD_NUMBER: _ClassVar[int]
     POINTS_XYZ_F32_FIELD_NUMBER: _ClassVar[int]
     MAX_RANGE_M_FIELD_NUMBER: _ClassVar[int]
+    IDEMPOTENCY_KEY_FIELD_NUMBER: _ClassVar[int]
     sensor_id: str
     sequence: int
     timestamp_s: float
@@ -92,23 +93,34 @@ class Frame(_message.Message):
     origin_world_m: Vec3
     points_xyz_f32: bytes
     max_range_m: float
-    def __init__(self, sensor_id: _Optional[str] = ..., sequence: _Optional[int] = ..., timestamp_s: _Optional[float] = ..., sensor_to_world: _Optional[_Union[Pose, _Mapping]] = ..., origin_world_m: _Optional[_Union[Vec3, _Mapping]] = ..., points_xyz_f32: _Optional[bytes] = ..., max_range_m: _Optional[float] = ...) -> None: ...
+    idempotency_key: IdempotencyKey
+    def __init__(self, sensor_id: _Optional[str] = ..., sequence: _Optional[int] = ..., timestamp_s: _Optional[float] = ..., sensor_to_world: _Optional[_Union[Pose, _Mapping]] = ..., origin_world_m: _Optional[_Union[Vec3, _Mapping]] = ..., points_xyz_f32: _Optional[bytes] = ..., max_range_m: _Optional[float] = ..., idempotency_key: _Optional[_Union[IdempotencyKey, _Mapping]] = ...) -> None: ...
+
+class IdempotencyKey(_message.Message):
+    __slots__ = ("session_id", "sequence")
+    SESSION_ID_FIELD_NUMBER: _ClassVar[int]
+    SEQUENCE_FIELD_NUMBER: _ClassVar[int]
+    session_id: bytes
+    sequence: int
+    def __init__(self, session_id: _Optional[bytes] = ..., sequence: _Optional[int] = ...) -> None: ...
 
 class FrameAck(_message.Message):
-    __slots__ = ("sensor_id", "sequence", "points_used", "points_skipped", "apply_time_s", "map_version")
+    __slots__ = ("sensor_id", "sequence", "points_used", "points_skipped", "apply_time_s", "map_version", "duplicate")
     SENSOR_ID_FIELD_NUMBER: _ClassVar[int]
     SEQUENCE_FIELD_NUMBER: _ClassVar[int]
     POINTS_USED_FIELD_NUMBER: _ClassVar[int]
     POINTS_SKIPPED_FIELD_NUMBER: _ClassVar[int]
     APPLY_TIME_S_FIELD_NUMBER: _ClassVar[int]
     MAP_VERSION_FIELD_NUMBER: _ClassVar[int]
+    DUPLICATE_FIELD_NUMBER: _ClassVar[int]
     sensor_id: str
     sequence: int
     points_used: int
     points_skipped: int
     apply_time_s: float
     map_version: int
-    def __init__(self, sensor_id: _Optional[str] = ..., sequence: _Optional[int] = ..., points_used: _Optional[int] = ..., points_skipped: _Optional[int] = ..., apply_time_s: _Optional[float] = ..., map_version: _Optional[int] = ...) -> None: ...
+    duplicate: bool
+    def __init__(self, sensor_id: _Optional[str] = ..., sequence: _Optional[int] = ..., points_used: _Optional[int] = ..., points_skipped: _Optional[int] = ..., apply_time_s: _Optional[float] = ..., map_version: _Optional[int] = ..., duplicate: _Optional[bool] = ...) -> None: ...
 
 class QueryBoxesRequest(_message.Message):
     __slots__ = ("boxes", "min_map_version")
@@ -199,13 +211,15 @@ class CastRaysResponse(_message.Message):
     def __init__(self, results: _Optional[_Iterable[_Union[RayResult, _Mapping]]] = ..., map_version: _Optional[int] = ...) -> None: ...
 
 class GetMapInfoRequest(_message.Message):
-    __slots__ = ("min_map_version",)
+    __slots__ = ("min_map_version", "exact_statistics")
     MIN_MAP_VERSION_FIELD_NUMBER: _ClassVar[int]
+    EXACT_STATISTICS_FIELD_NUMBER: _ClassVar[int]
     min_map_version: int
-    def __init__(self, min_map_version: _Optional[int] = ...) -> None: ...
+    exact_statistics: bool
+    def __init__(self, min_map_version: _Optional[int] = ..., exact_statistics: _Optional[bool] = ...) -> None: ...
 
 class MapInfo(_message.Message):
-    __slots__ = ("resolution_m", "tree_depth", "bounds_world", "nodes", "leaves", "occupied_leaves", "memory_bytes", "frames_ingested", "map_version", "replication")
+    __slots__ = ("resolution_m", "tree_depth", "bounds_world", "nodes", "leaves", "occupied_leaves", "memory_bytes", "frames_ingested", "map_version", "replication", "statistics_map_version")
     RESOLUTION_M_FIELD_NUMBER: _ClassVar[int]
     TREE_DEPTH_FIELD_NUMBER: _ClassVar[int]
     BOUNDS_WORLD_FIELD_NUMBER: _ClassVar[int]
@@ -216,6 +230,7 @@ class MapInfo(_message.Message):
     FRAMES_INGESTED_FIELD_NUMBER: _ClassVar[int]
     MAP_VERSION_FIELD_NUMBER: _ClassVar[int]
     REPLICATION_FIELD_NUMBER: _ClassVar[int]
+    STATISTICS_MAP_VERSION_FIELD_NUMBER: _ClassVar[int]
     resolution_m: float
     tree_depth: int
     bounds_world: Box
@@ -226,7 +241,8 @@ class MapInfo(_message.Message):
     frames_ingested: int
     map_version: int
     replication: Replication
-    def __init__(self, resolution_m: _Optional[float] = ..., tree_depth: _Optional[int] = ..., bounds_world: _Optional[_Union[Box, _Mapping]] = ..., nodes: _Optional[int] = ..., leaves: _Optional[int] = ..., occupied_leaves: _Optional[int] = ..., memory_bytes: _Optional[int] = ..., frames_ingested: _Optional[int] = ..., map_version: _Optional[int] = ..., replication: _Optional[_Union[Replication, _Mapping]] = ...) -> None: ...
+    statistics_map_version: int
+    def __init__(self, resolution_m: _Optional[float] = ..., tree_depth: _Optional[int] = ..., bounds_world: _Optional[_Union[Box, _Mapping]] = ..., nodes: _Optional[int] = ..., leaves: _Optional[int] = ..., occupied_leaves: _Optional[int] = ..., memory_bytes: _Optional[int] = ..., frames_ingested: _Optional[int] = ..., map_version: _Optional[int] = ..., replication: _Optional[_Union[Replication, _Mapping]] = ..., statistics_map_version: _Optional[int] = ...) -> None: ...
 
 class Replication(_message.Message):
     __slots__ = ("map", "stream", "log_last_sequence", "lag", "snapshot_lease")
