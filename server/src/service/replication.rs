@@ -111,7 +111,7 @@ impl Walks {
     /// The walk of a frame equal to `record`, waiting for it while it runs; `None`: no
     /// such walk.
     fn take(&self, record: &FrameRecord) -> Option<Walked> {
-        let key = |r: &FrameRecord| (r.sensor_id.clone(), r.sequence);
+        let key = |r: &FrameRecord| (r.key, r.sensor_id.clone(), r.sequence);
         let mut slots = lock(&self.slots);
         let deadline = Instant::now() + WALK_WAIT;
         loop {
@@ -126,6 +126,21 @@ impl Walks {
                 .wait_timeout(slots, left)
                 .unwrap_or_else(PoisonError::into_inner)
                 .0;
+        }
+    }
+}
+
+/// A frame's walk slot, marked failed when dropped while armed ([`Walks::finish`]).
+struct PendingWalk {
+    r: Arc<Replication>,
+    record: Arc<FrameRecord>,
+    armed: bool,
+}
+
+impl Drop for PendingWalk {
+    fn drop(&mut self) {
+        if self.armed {
+            self.r.walks.finish(&self.record, None);
         }
     }
 }
@@ -282,14 +297,21 @@ impl MapServer {
         .await?;
         let record = Arc::new(record);
         r.walks.start(Arc::clone(&record));
-        let ack = match r.log.publish_frame(&record).await {
-            Ok(ack) => ack,
-            Err(e) => {
-                r.walks.finish(&record, None);
-                return Err(unavailable("frame not logged", &e));
-            }
+        // Until the walk is under way, a failure or a dropped call (the client gone while
+        // the publish is retried) marks it failed, so that the follower never waits for it.
+        let mut pending = PendingWalk {
+            r: Arc::clone(&r),
+            record: Arc::clone(&record),
+            armed: true,
         };
-        // Walked while JetStream stores the frame and sends it back.
+        let ack = r
+            .log
+            .publish_frame(&record)
+            .await
+            .map_err(|e| unavailable("frame not logged", &e))?;
+        // Walked while JetStream stores the frame and sends it back (to the end, even if
+        // this call is dropped meanwhile).
+        pending.armed = false;
         let (s, r2, walked) = (self.clone(), Arc::clone(&r), Arc::clone(&record));
         blocking(move || {
             let w = s.walk(&walked).ok();
@@ -508,10 +530,26 @@ pub(crate) async fn follow(server: MapServer, r: Arc<Replication>) {
             let item = match tokio::time::timeout(QUIET, follower.next()).await {
                 Ok(Some(item)) => item,
                 Ok(None) => break,
-                Err(_) => match r.log.last_sequence().await {
-                    Ok(last) if last > server.lock.version() => {
-                        r.saw_last(last);
-                        tracing::info!(last, "the log's consumer went quiet; following again");
+                Err(_) => match r.log.stream_state().await {
+                    // Purged past this map while it was away: nothing after it is left to
+                    // deliver, so go on from the newest snapshot.
+                    Ok(state) if state.first_sequence > server.lock.version() + 1 => {
+                        r.saw_last(state.last_sequence);
+                        tracing::warn!(
+                            first = state.first_sequence,
+                            version = server.lock.version(),
+                            "the log was purged past this replica's map; loading the newest \
+                             snapshot to go on"
+                        );
+                        catch_up_from_snapshot(&server, &r).await;
+                        break;
+                    }
+                    Ok(state) if state.last_sequence > server.lock.version() => {
+                        r.saw_last(state.last_sequence);
+                        tracing::info!(
+                            last = state.last_sequence,
+                            "the log's consumer went quiet; following again"
+                        );
                         break;
                     }
                     _ => continue,
@@ -534,6 +572,17 @@ pub(crate) async fn follow(server: MapServer, r: Arc<Replication>) {
                     tracing::warn!(error = %e, "following the log broke off; following again");
                     break;
                 }
+                Err(e @ LogError::Gap { .. }) => {
+                    // Purged past this map while it was away (paused, cut off): start again
+                    // from the newest snapshot, which is past the purge.
+                    tracing::warn!(
+                        error = %e,
+                        "the log was purged past this replica's map; loading the newest \
+                         snapshot to go on"
+                    );
+                    catch_up_from_snapshot(&server, &r).await;
+                    break;
+                }
                 Err(e) => {
                     tracing::error!(error = %e, "the log cannot be followed further");
                     return;
@@ -541,6 +590,36 @@ pub(crate) async fn follow(server: MapServer, r: Arc<Replication>) {
             }
         }
         tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+}
+
+/// Replaces the map with the newest snapshot, if it is newer than the map (after a gap in
+/// the stream: the messages after the map were purged).
+async fn catch_up_from_snapshot(server: &MapServer, r: &Arc<Replication>) {
+    let model = server.limits.model;
+    // Without a snapshot the stream must start at 1 (no gap): the map is not replaced.
+    match bootstrap(&r.log, || OccupancyMap::with_model(0.1, model)).await {
+        Ok((map, frames, version)) if version > server.lock.version() => {
+            let s = server.clone();
+            let replaced = blocking(move || {
+                s.replace_at(map, version);
+                s.lock.write().frames_ingested = frames;
+                Ok(())
+            })
+            .await;
+            match replaced {
+                Ok(()) => tracing::info!(version, "the map is the snapshot's; following on"),
+                Err(e) => tracing::error!(error = %e.message(), "the snapshot was not loaded"),
+            }
+        }
+        Ok((_, _, version)) => {
+            tracing::error!(version, "no snapshot past the gap yet; trying again");
+            tokio::time::sleep(Duration::from_secs(1)).await;
+        }
+        Err(e) => {
+            tracing::error!(error = %e, "loading the newest snapshot failed; trying again");
+            tokio::time::sleep(Duration::from_secs(1)).await;
+        }
     }
 }
 
