@@ -22,7 +22,7 @@ x-image: &image
 # One NATS node of the cluster: JetStream on, stored in its volume, routes to the others.
 # Port 4222 clients, 6222 routes, 8222 monitoring (health).
 x-nats: &nats
-  image: nats:2.9-alpine
+  image: nats:2.15.1-alpine
   profiles: [cluster]
   restart: unless-stopped
   healthcheck:

@@ -91,7 +91,7 @@ spec:
       containers:
         - name: nats
           # The tests run Debian's nats-server 2.9 (tests/tests/e2e); pin the same series.
-          image: nats:2.9-alpine
+          image: nats:2.15.1-alpine
           imagePullPolicy: IfNotPresent
           command: ["nats-server"]
           args:

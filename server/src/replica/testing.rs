@@ -261,7 +261,11 @@ impl Nats {
     /// # Panics
     /// When no free port is to be had.
     pub fn builder(n: usize) -> NatsBuilder {
-        let ports: Vec<(u16, u16)> = (0..n).map(|_| (free_port(), free_port())).collect();
+        // Held until the nodes start, so that nothing bound meanwhile (a test's proxies)
+        // is given one of these ports.
+        let reserved: Vec<TcpListener> = (0..2 * n).map(|_| reserve_port()).collect();
+        let port = |i: usize| reserved[i].local_addr().expect("a bound port").port();
+        let ports: Vec<(u16, u16)> = (0..n).map(|i| (port(2 * i), port(2 * i + 1))).collect();
         let routes = (0..n)
             .map(|i| {
                 (0..n)
@@ -275,6 +279,7 @@ impl Nats {
             ports,
             routes,
             routed: false,
+            reserved,
         }
     }
 
@@ -285,7 +290,7 @@ impl Nats {
 }
 
 /// A NATS cluster before it starts ([`Nats::builder`]).
-#[derive(Debug, Clone)]
+#[derive(Debug)]
 pub struct NatsBuilder {
     binary: NatsBinary,
     /// Each node's (client port, cluster port).
@@ -293,6 +298,8 @@ pub struct NatsBuilder {
     /// For each node, the port it reaches each other node's cluster port on.
     routes: Vec<Vec<(usize, u16)>>,
     routed: bool,
+    /// The ports chosen, held until the nodes start.
+    reserved: Vec<TcpListener>,
 }
 
 impl NatsBuilder {
@@ -351,6 +358,7 @@ impl NatsBuilder {
                 hide_addresses: self.routed,
             })
             .collect();
+        drop(self.reserved);
         for node in &mut nodes {
             node.start();
         }
@@ -358,9 +366,6 @@ impl NatsBuilder {
     }
 }
 
-fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .map(|a| a.port())
-        .expect("a free port")
+fn reserve_port() -> TcpListener {
+    TcpListener::bind("127.0.0.1:0").expect("a free port")
 }

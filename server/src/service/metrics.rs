@@ -5,8 +5,9 @@
 //! Counters and histograms are lock-free atomics updated on the request paths. Latency
 //! histograms keep fixed buckets (seconds), a sum (nanoseconds, exposed as seconds) and a
 //! count. The map gauges (`canopy_map_nodes`, `canopy_map_memory_bytes`) are set whenever the
-//! service computes the map's statistics anyway (start, `GetMapInfo`, import, reset), so a
-//! scrape never walks the tree; they may lag frames applied since. `canopy_map_version` is
+//! service counts the map's statistics anyway (the background count about a second after
+//! changes, an exact `GetMapInfo`, import, reset), so a scrape never walks the tree; they
+//! may lag frames applied since. `canopy_map_version` is
 //! set after every change.
 
 use std::convert::Infallible;

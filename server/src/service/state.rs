@@ -9,6 +9,11 @@
 //! Batched queries (QueryBoxes, QueryPoints, CastRays) also take a turn ([`QuerySlots`])
 //! before the read lock: more CPU-bound reads at once only slow each other and the frames
 //! being walked.
+//!
+//! The map's statistics (nodes, leaves, bounds, memory) take a walk of the whole tree to
+//! count. `GetMapInfo` answers from the last count, in constant time; [`count_statistics`]
+//! counts again about a second after the map changes (never more than a tenth of one
+//! core's time), and an exact request counts at once.
 
 use std::num::NonZeroUsize;
 use std::sync::atomic::{AtomicUsize, Ordering};

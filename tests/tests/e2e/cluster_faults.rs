@@ -28,7 +28,7 @@
 //!
 //! `CANOPY_FAULT_SEED` replays a run (the seed is printed first, and in every failure),
 //! `CANOPY_FAULT_SECONDS` sets its length (default 25), and `CANOPY_FAULT_KINDS=leader`
-//! makes every fault a kill of the stream's leader, for the bench's unavailability figures
+//! makes every fault a kill of the stream's leader (kept down 10 s), for the bench's unavailability figures
 //! (`server/benches/README.md`); `none` runs the same load without faults.
 
 use std::collections::HashMap;
@@ -167,11 +167,11 @@ impl Cluster {
         self.nats.urls()
     }
 
-    /// The stream leader's node, if one can be asked within 2 s.
+    /// The stream leader's node, if a running node can tell within 2 s.
     async fn leader(&self) -> Option<usize> {
         let ask = async {
-            // Between faults every node runs: ask the first.
-            let client = async_nats::connect(self.nats.nodes[0].url()).await.ok()?;
+            let running = self.nats.nodes.iter().find(|n| n.pid().is_some())?;
+            let client = async_nats::connect(running.url()).await.ok()?;
             let js = async_nats::jetstream::new(client);
             let mut stream = js.get_stream(format!("CANOPY_{MAP}")).await.ok()?;
             let info = stream.info().await.ok()?;
@@ -275,6 +275,8 @@ fn millis(rng: &mut SplitMix64, lo: u64, hi: u64) -> Duration {
 #[derive(Debug, Default)]
 struct FaultLog {
     faults: Vec<(Fault, f64, f64)>,
+    /// For each kill of the stream's leader, seconds until the stream info named another.
+    elections: Vec<f64>,
 }
 
 async fn nemesis(
@@ -319,14 +321,26 @@ async fn nemesis(
             _ => Fault::IsolateReplica(below(&mut rng, REPLICAS as u64) as usize),
         };
         let from = start.elapsed().as_secs_f64();
+        let injected = Instant::now();
         c.inject(fault);
-        drop(c);
         let lasts = if settings.kinds == Kinds::Leader {
-            millis(&mut rng, 500, 1000)
+            // Down long enough for the other two to elect a leader without it.
+            Duration::from_secs(10)
         } else {
             millis(&mut rng, 1000, 4000)
         };
-        tokio::time::sleep(lasts).await;
+        if let Fault::KillNode { node, leader: true } = fault {
+            // How long NATS itself takes to elect another leader, as its stream info says.
+            while injected.elapsed() < lasts {
+                if c.leader().await.is_some_and(|n| n != node) {
+                    log.elections.push(injected.elapsed().as_secs_f64());
+                    break;
+                }
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+        }
+        drop(c);
+        tokio::time::sleep(lasts.saturating_sub(injected.elapsed())).await;
         cluster.lock().await.heal(fault);
         let to = start.elapsed().as_secs_f64();
         println!("nemesis: {fault:?} from {from:.1} s to {to:.1} s");
@@ -520,15 +534,16 @@ fn quantile(sorted: &[f64], q: f64) -> f64 {
     sorted[((sorted.len() - 1) as f64 * q).round() as usize]
 }
 
-/// The time from each kill of the stream's leader to the first acknowledgement after it.
+/// The time from each kill of the stream's leader to the first acknowledgement of a frame
+/// sent after it (frames in flight at the kill may have been stored before it).
 fn unavailability(log: &FaultLog, acks: &[(f64, Duration)]) -> Vec<f64> {
     log.faults
         .iter()
         .filter(|(f, _, _)| matches!(f, Fault::KillNode { leader: true, .. }))
         .filter_map(|&(_, from, _)| {
             acks.iter()
+                .filter(|&&(at, latency)| at - latency.as_secs_f64() > from)
                 .map(|&(at, _)| at)
-                .filter(|&at| at > from)
                 .reduce(f64::min)
                 .map(|at| at - from)
         })
@@ -625,10 +640,13 @@ async fn run(settings: Settings) {
     latencies.sort_by(f64::total_cmp);
     let mut down = unavailability(&faults, &h.acks);
     down.sort_by(f64::total_cmp);
+    let mut elections = faults.elections.clone();
+    elections.sort_by(f64::total_cmp);
     println!(
         "seed {seed}: {} faults in {faulted_s:.1} s; {} acks, {:.1} frames/s; ack latency \
          p50 {:.3} s, p99 {:.3} s, max {:.3} s; leader kills {}: first ack after p50 {:.2} s, \
-         worst {:.2} s",
+         worst {:.2} s; a new leader named after p50 {:.2} s, worst {:.2} s ({} seen); \
+         writes refused {}, unknown {}",
         faults.faults.len(),
         h.acks.len(),
         h.acks.len() as f64 / faulted_s,
@@ -638,12 +656,34 @@ async fn run(settings: Settings) {
         down.len(),
         quantile(&down, 0.5),
         down.last().copied().unwrap_or(f64::NAN),
+        quantile(&elections, 0.5),
+        elections.last().copied().unwrap_or(f64::NAN),
+        elections.len(),
+        verdict.refused,
+        verdict.unknown,
     );
     assert!(verdict.is_valid(), "seed {seed}: {verdict}");
     assert!(verdict.acked > 0, "seed {seed}: nothing was acknowledged");
     let c = cluster.lock().await;
     for r in 0..REPLICAS {
         let url = c.front_url(r);
+        let client = MapClient::connect(&url).await.unwrap();
+        let deadline = Instant::now() + Duration::from_secs(60);
+        loop {
+            match client.info_counted().await {
+                Ok(info) if info.map_version >= last => break,
+                _ if Instant::now() > deadline => {
+                    let out = c.replicas[r].output();
+                    let tail: Vec<&str> = out.lines().rev().take(60).collect();
+                    panic!(
+                        "seed {seed}: replica {r} did not reach version {last} in 60 s; the \
+                         end of its log:\n{}",
+                        tail.into_iter().rev().collect::<Vec<_>>().join("\n")
+                    );
+                }
+                _ => tokio::time::sleep(Duration::from_millis(100)).await,
+            }
+        }
         assert!(
             ot_at(&url, last).await == want,
             "seed {seed}: replica {r} differs from the engine fed the stream"

@@ -74,6 +74,27 @@ fn engine_ot(order: &BTreeMap<u64, u64>) -> Vec<u8> {
     engine_ot_of(&parts(), order.values().copied())
 }
 
+/// Waits (60 s) until replica `p` has applied `version`; else panics with its log's end.
+pub(crate) async fn reached_or_dump(p: &Process, version: u64) {
+    let client = connect(&p.url).await;
+    let deadline = Instant::now() + Duration::from_secs(60);
+    loop {
+        match client.info_counted().await {
+            Ok(info) if info.map_version >= version => return,
+            _ if Instant::now() > deadline => {
+                let out = p.output();
+                let tail: Vec<&str> = out.lines().rev().take(40).collect();
+                panic!(
+                    "{} did not reach version {version}; the end of its log:\n{}",
+                    p.url,
+                    tail.into_iter().rev().collect::<Vec<_>>().join("\n")
+                );
+            }
+            _ => tokio::time::sleep(Duration::from_millis(100)).await,
+        }
+    }
+}
+
 /// Waits until the replica at `url` has applied `version`, then exports its map as `.ot`.
 pub(crate) async fn ot_at(url: &str, version: u64) -> Vec<u8> {
     let client = connect(url).await;
@@ -379,7 +400,7 @@ async fn ingest_survives_one_nats_node_and_is_refused_without_a_quorum() {
         nats.nodes[0].kill();
         order.extend(until_accepted(&client, 2).await);
         nats.nodes[1].kill();
-        let refused = try_ingest(&client, 3).await;
+        let refused = try_ingest(&client, 3, IngestSession::random()).await;
         let e = refused.expect_err("a frame was acknowledged without a quorum");
         assert!(
             format!("{e}").contains("Unavailable") || format!("{e:?}").contains("Unavailable"),
@@ -402,13 +423,16 @@ async fn ingest_survives_one_nats_node_and_is_refused_without_a_quorum() {
     .await;
 }
 
+/// Sends frame `j` as the first frame of ingest session `session`.
 async fn try_ingest(
     client: &MapClient,
     j: u64,
+    session: IngestSession,
 ) -> Result<Vec<(u64, u64)>, canopy_client::ClientError> {
     let all = parts();
     let options = IngestOptions {
         sensor_id: "q".into(),
+        session: Some(session),
         ..IngestOptions::default()
     };
     let mut acked = Vec::new();
@@ -420,11 +444,13 @@ async fn try_ingest(
     Ok(acked)
 }
 
-/// Retries frame `j` until acknowledged (at most 60 s).
+/// Retries frame `j` until acknowledged (at most 60 s), in one session, so that a try
+/// refused after JetStream stored it is not stored again.
 async fn until_accepted(client: &MapClient, j: u64) -> Vec<(u64, u64)> {
     let deadline = Instant::now() + Duration::from_secs(60);
+    let session = IngestSession::random();
     loop {
-        match try_ingest(client, j).await {
+        match try_ingest(client, j, session).await {
             Ok(acked) => return acked,
             Err(e) if Instant::now() < deadline => {
                 let _ = e;
@@ -572,6 +598,47 @@ async fn blobs_of_purged_records_are_swept() {
         assert!(
             ot_at(&fresh.url, sent).await == want,
             "the fresh replica differs"
+        );
+    })
+    .await;
+}
+
+/// A replica paused (SIGSTOP) while the other snapshots and purges the stream past its map
+/// finds a gap when it resumes: it loads the newest snapshot and goes on from there, to the
+/// engine's map of every frame.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_replica_left_behind_a_purge_goes_on_from_the_newest_snapshot() {
+    bounded(async {
+        let nats = Nats::start_with(NatsBinary::Current, 1);
+        let snap = ["--snapshot-every-frames", "3"];
+        let writer = replica(&nats, "gap", &snap);
+        let behind = replica(&nats, "gap", &snap);
+        let client = connect(&writer.url).await;
+        let mut order = BTreeMap::new();
+        order.extend(ingest(&client, "g", (0..3).collect()).await);
+        ot_at(&behind.url, 3).await;
+        canopy_tests::signal(behind.child.id(), "STOP");
+        let config = canopy_server::replica::ReplicaConfig::new(nats.urls(), "gap");
+        let log = canopy_server::replica::Log::open(&config).await.unwrap();
+        let deadline = Instant::now() + Duration::from_secs(90);
+        let mut j = 3;
+        while log.stream_state().await.unwrap().first_sequence <= 4 {
+            assert!(Instant::now() < deadline, "the stream was never purged");
+            order.extend(ingest(&client, "g", (j..j + 3).collect()).await);
+            j += 3;
+            tokio::time::sleep(Duration::from_secs(2)).await;
+        }
+        canopy_tests::signal(behind.child.id(), "CONT");
+        let last = *order.keys().last().unwrap();
+        reached_or_dump(&behind, last).await;
+        assert!(
+            ot_at(&behind.url, last).await == engine_ot(&order),
+            "the replica left behind differs"
+        );
+        let out = behind.output();
+        assert!(
+            out.contains("loading the newest snapshot to go on"),
+            "no gap was met:\n{out}"
         );
     })
     .await;
