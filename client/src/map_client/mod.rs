@@ -365,13 +365,27 @@ impl Server {
 /// Whether a call that failed with `status` goes to the next server: `Unavailable`, or a
 /// status the transport made from a broken connection (it carries the cause as its source;
 /// a server's own statuses come without one), unless it is a deadline or a cancellation.
+/// An `Unknown` status that names an HTTP/2 or connection failure is a broken connection
+/// too, wherever it was made: a server passes on the error of a request stream whose
+/// connection broke (seen with replicas killed behind a proxy), and no server refuses a
+/// frame with it.
 fn fails_over(status: &tonic::Status) -> bool {
     use std::error::Error as _;
     match status.code() {
         tonic::Code::Unavailable => true,
         tonic::Code::Cancelled | tonic::Code::DeadlineExceeded => false,
+        tonic::Code::Unknown if names_a_broken_connection(status.message()) => true,
         _ => status.source().is_some(),
     }
+}
+
+/// `message` is how hyper, h2 or the operating system names a broken connection.
+fn names_a_broken_connection(message: &str) -> bool {
+    message.starts_with("h2 protocol error")
+        || message.starts_with("transport error")
+        || ["broken pipe", "connection reset", "connection closed"]
+            .iter()
+            .any(|m| message.to_ascii_lowercase().contains(m))
 }
 
 impl MapClient {
@@ -1215,4 +1229,30 @@ fn endpoint(url: &str, options: &ConnectOptions) -> Result<(Endpoint, String)> {
         }
     }
     Ok((endpoint, url))
+}
+
+#[cfg(test)]
+mod fails_over_tests {
+    use super::fails_over;
+    use tonic::{Code, Status};
+
+    #[test]
+    fn broken_connections_fail_over_and_refusals_do_not() {
+        let broken = "h2 protocol error: error reading a body from connection: stream closed \
+                      because of a broken pipe";
+        assert!(fails_over(&Status::new(Code::Unknown, broken)));
+        assert!(fails_over(&Status::new(
+            Code::Unavailable,
+            "frame not logged"
+        )));
+        assert!(!fails_over(&Status::new(
+            Code::Unknown,
+            "frame.points: NaN at 3"
+        )));
+        assert!(!fails_over(&Status::new(Code::InvalidArgument, broken)));
+        assert!(!fails_over(&Status::new(
+            Code::DeadlineExceeded,
+            "deadline"
+        )));
+    }
 }

@@ -30,7 +30,7 @@ const SNAPSHOT_PREFIX: &str = "snapshot-";
 const HEADER_ROOM: usize = 4096;
 /// How long one JetStream request, or one wait for a publish ack, lasts before it is tried
 /// again (within the write timeout, for writes).
-const ATTEMPT_TIMEOUT: Duration = Duration::from_secs(4);
+const ATTEMPT_TIMEOUT: Duration = Duration::from_secs(2);
 /// How often the client pings the NATS server it is connected to: a server that stopped
 /// answering (SIGSTOP, a cut link) is left for another after two pings unanswered.
 const PING_INTERVAL: Duration = Duration::from_secs(2);
@@ -68,7 +68,7 @@ fn nats(what: &'static str) -> impl FnOnce(&dyn std::fmt::Display) -> LogError {
     }
 }
 
-/// Waits between tries of a JetStream call: from 50 ms, doubling, up to 2 s.
+/// Waits between tries of a JetStream call: from 50 ms, doubling, up to 500 ms (a new leader is used within that of its election).
 #[derive(Debug)]
 struct Backoff(Duration);
 
@@ -80,7 +80,7 @@ impl Backoff {
     /// The next wait.
     fn next(&mut self) -> Duration {
         let wait = self.0;
-        self.0 = (self.0 * 2).min(Duration::from_secs(2));
+        self.0 = (self.0 * 2).min(Duration::from_millis(500));
         wait
     }
 }

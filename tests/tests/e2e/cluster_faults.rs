@@ -411,12 +411,21 @@ async fn writer(
             for seq in seqs {
                 let (outcome, done) = match (acked.get(&seq), &result) {
                     (Some(&(version, at)), _) => (Outcome::Acked { version }, at),
-                    (None, Err(e)) if e.status().is_some() => (
-                        Outcome::Refused {
-                            status: e.to_string(),
-                        },
-                        completed,
-                    ),
+                    // A broken connection (an `Unknown` status naming HTTP/2) is no
+                    // refusal: the frame's fate is unknown.
+                    (None, Err(e))
+                        if e.status().is_some_and(|s| {
+                            !(s.code() == tonic::Code::Unknown
+                                && s.message().starts_with("h2 protocol error"))
+                        }) =>
+                    {
+                        (
+                            Outcome::Refused {
+                                status: e.to_string(),
+                            },
+                            completed,
+                        )
+                    }
                     (None, Err(e)) => (Outcome::Unknown { why: e.to_string() }, completed),
                     (None, Ok(_)) => (
                         Outcome::Unknown {
