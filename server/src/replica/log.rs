@@ -790,12 +790,22 @@ impl<T> std::fmt::Debug for Opaque<T> {
 impl Follower {
     /// The next message, decoded; `None` when the consumer ended. A message this build
     /// cannot decode is [`LogError::BadMessage`], a purged stretch [`LogError::Gap`].
+    /// A message before the next one expected (delivered again when the consumer was made
+    /// anew after a fault) is skipped: it was applied.
     pub async fn next(&mut self) -> Option<Result<Delivered, LogError>> {
-        let message = match self.messages.next().await? {
-            Ok(m) => m,
-            Err(e) => return Some(Err(nats("follow the stream")(&e))),
-        };
-        Some(self.decode(message).await)
+        loop {
+            let message = match self.messages.next().await? {
+                Ok(m) => m,
+                Err(e) => return Some(Err(nats("follow the stream")(&e))),
+            };
+            if message
+                .info()
+                .is_ok_and(|info| info.stream_sequence < self.next)
+            {
+                continue;
+            }
+            return Some(self.decode(message).await);
+        }
     }
 
     async fn decode(&mut self, message: jetstream::Message) -> Result<Delivered, LogError> {

@@ -26,7 +26,8 @@
 //! records in order. Snapshots are off (one per 100,000 messages), so that the stream
 //! keeps every record for the checker.
 //!
-//! `CANOPY_FAULT_SEED` replays a run (the seed is printed first, and in every failure),
+//! `CANOPY_FAULT_SEED` replays a run (default 1225; `random` for one from the clock; the
+//! seed is printed first, and in every failure),
 //! `CANOPY_FAULT_SECONDS` sets its length (default 25), and `CANOPY_FAULT_KINDS=leader`
 //! makes every fault a kill of the stream's leader (kept down 10 s), for the bench's unavailability figures
 //! (`server/benches/README.md`); `none` runs the same load without faults.
@@ -239,14 +240,17 @@ struct Settings {
 impl Settings {
     fn from_env() -> Settings {
         let var = |name: &str| std::env::var(name).ok().filter(|v| !v.is_empty());
-        let seed = var("CANOPY_FAULT_SEED").map_or_else(
-            || {
-                std::time::SystemTime::now()
-                    .duration_since(std::time::UNIX_EPOCH)
-                    .map_or(1, |d| d.as_nanos() as u64)
-            },
-            |s| s.parse().expect("CANOPY_FAULT_SEED: an integer"),
-        );
+        // CI runs one fixed seed (the faults' order is replayed, their timing is the
+        // machine's); `CANOPY_FAULT_SEED=random` takes one from the clock.
+        let seed = match var("CANOPY_FAULT_SEED").as_deref() {
+            None => 1225,
+            Some("random") => std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(1, |d| d.as_nanos() as u64),
+            Some(s) => s
+                .parse()
+                .expect("CANOPY_FAULT_SEED: an integer or `random`"),
+        };
         let seconds: u64 = var("CANOPY_FAULT_SECONDS")
             .map_or(25, |s| s.parse().expect("CANOPY_FAULT_SECONDS: an integer"));
         let kinds = match var("CANOPY_FAULT_KINDS").as_deref() {
