@@ -51,7 +51,7 @@ use canopy_tests::{
 use pb::map_service_client::MapServiceClient;
 
 use crate::crash::{parts, stream_frame, Process};
-use crate::replication::{a_box, ot_at};
+use crate::replication::{a_box, ot_at, reached_or_dump};
 
 const NODES: usize = 3;
 const REPLICAS: usize = 3;
@@ -680,23 +680,7 @@ async fn run(settings: Settings) {
     let c = cluster.lock().await;
     for r in 0..REPLICAS {
         let url = c.front_url(r);
-        let client = MapClient::connect(&url).await.unwrap();
-        let deadline = Instant::now() + Duration::from_secs(60);
-        loop {
-            match client.info_counted().await {
-                Ok(info) if info.map_version >= last => break,
-                _ if Instant::now() > deadline => {
-                    let out = c.replicas[r].output();
-                    let tail: Vec<&str> = out.lines().rev().take(60).collect();
-                    panic!(
-                        "seed {seed}: replica {r} did not reach version {last} in 60 s; the \
-                         end of its log:\n{}",
-                        tail.into_iter().rev().collect::<Vec<_>>().join("\n")
-                    );
-                }
-                _ => tokio::time::sleep(Duration::from_millis(100)).await,
-            }
-        }
+        reached_or_dump(&c.replicas[r], last).await;
         assert!(
             ot_at(&url, last).await == want,
             "seed {seed}: replica {r} differs from the engine fed the stream"

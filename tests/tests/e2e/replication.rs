@@ -50,7 +50,7 @@ async fn ingest(client: &MapClient, sensor: &str, js: Vec<u64>) -> Vec<(u64, u64
 
 /// Ingests `frames` with `options`; returns each acknowledgement's (map version, stream
 /// frame index, duplicate).
-async fn ingest_with(
+pub(crate) async fn ingest_with(
     client: &MapClient,
     options: &IngestOptions,
     js: Vec<u64>,

@@ -6,13 +6,13 @@
 use std::collections::BTreeMap;
 use std::process::Command;
 
-use canopy_client::recording::{self, write_graph, Frame, RecordingError};
-use canopy_client::{IngestOptions, IngestSession, MapClient};
+use canopy_client::recording::{self, write_graph, Frame};
+use canopy_client::{IngestOptions, IngestSession};
 use canopy_server::replica::testing::{Nats, NatsBinary};
 use canopy_tests::{data_dir, graph2tree, workspace_binary};
 
-use crate::crash::{connect, engine_ot_of, parts, stream_frame, Process};
-use crate::replication::{ot_at, replica};
+use crate::crash::{connect, engine_ot_of, parts, Process};
+use crate::replication::{ingest_with, ot_at, replica};
 use crate::service::bounded;
 
 /// Where the frames go: one embedded server, or three replicas of one map on NATS.
@@ -130,23 +130,6 @@ async fn two_recordings_in_a_row_make_octomaps_map_of_both_on_debian_nats() {
     bounded(two_recordings_in_a_row(Mode::Nats(NatsBinary::Debian, 1))).await;
 }
 
-/// Sends stream frames `js` with `options`; returns each acknowledgement's (map version,
-/// frame index, duplicate).
-async fn send(client: &MapClient, options: &IngestOptions, js: &[u64]) -> Vec<(u64, u64, bool)> {
-    let all = parts();
-    let frames: Vec<Result<Frame, RecordingError>> =
-        js.iter().map(|&j| Ok(stream_frame(&all, j))).collect();
-    let mut acked = Vec::new();
-    let summary = client
-        .ingest(frames, options, |a| {
-            acked.push((a.map_version, a.sequence, a.duplicate))
-        })
-        .await
-        .unwrap();
-    assert_eq!(summary.frames, js.len() as u64);
-    acked
-}
-
 /// Two clients that leave the sensor id alone write at once, with the same frame
 /// sequences, through different servers: every frame of both is applied once, and every
 /// server holds the engine's map of the versions' order.
@@ -157,7 +140,10 @@ async fn two_clients_with_one_sensor_id(mode: Mode) {
     // Both number their frames 0..10 (`Frame::seq`): only the frames' poses differ.
     let js_a: Vec<u64> = (0..10).collect();
     let js_b: Vec<u64> = (0..10).collect();
-    let (acked_a, acked_b) = tokio::join!(send(&a, &options, &js_a), send(&b, &options, &js_b));
+    let (acked_a, acked_b) = tokio::join!(
+        ingest_with(&a, &options, js_a.clone()),
+        ingest_with(&b, &options, js_b.clone())
+    );
     let mut order = BTreeMap::new();
     for (version, j, duplicate) in acked_a.iter().chain(&acked_b) {
         assert!(!duplicate, "frame {j} at {version} was taken for a retry");
@@ -207,17 +193,17 @@ async fn a_retried_session(mode: Mode) {
         ..IngestOptions::default()
     };
     let js: Vec<u64> = (0..6).collect();
-    let first = send(&a, &options, &js).await;
+    let first = ingest_with(&a, &options, js.clone()).await;
     assert!(first.iter().all(|&(_, _, d)| !d), "{first:?}");
     for client in [&a, &b] {
-        let again = send(client, &options, &js).await;
+        let again = ingest_with(client, &options, js.clone()).await;
         let want: Vec<_> = first.iter().map(|&(v, j, _)| (v, j, true)).collect();
         assert_eq!(
             again, want,
             "a retry was not acknowledged at its first version"
         );
     }
-    let fresh = send(&b, &IngestOptions::default(), &js).await;
+    let fresh = ingest_with(&b, &IngestOptions::default(), js.clone()).await;
     assert_eq!(
         fresh.iter().map(|&(v, _, d)| (v, d)).collect::<Vec<_>>(),
         (7..=12).map(|v| (v, false)).collect::<Vec<_>>(),
@@ -258,7 +244,7 @@ async fn map_info_answers_from_the_background_count_which_catches_up() {
         let all = parts();
         let mut stale = 0;
         for j in 0..3 {
-            send(&client, &IngestOptions::default(), &[j]).await;
+            ingest_with(&client, &IngestOptions::default(), vec![j]).await;
             let counted = client.info_counted().await.unwrap();
             assert!(counted.statistics_map_version <= counted.map_version);
             stale += u32::from(counted.statistics_map_version < counted.map_version);
