@@ -18,50 +18,17 @@
 //! # }
 //! ```
 //!
-//! The [`recording`] readers stream recorded LiDAR scans as [`recording::Frame`]s (sensor
-//! pose plus points in the sensor frame) from four layouts:
-//!
-//! - OctoMap scan graphs (`*.graph`), bit-compatible with OctoMap's `ScanGraph::readBinary`;
-//! - KITTI odometry folders (`velodyne/NNNNNN.bin` + `poses.txt`);
-//! - folders of PCD files (`*.pcd` + `poses.txt`; ascii, binary and binary_compressed);
-//! - ROS 2 bags (rosbag2 folders, `.mcap` and `.db3` files: `sensor_msgs/msg/PointCloud2`
-//!   posed through `/tf`), with the `rosbag` feature (on with `cli`, the default).
-//!
-//! [`recording::open`] detects the layout. Frames are read one at a time, every error names
-//! the file and the byte offset or line at fault, and no input makes a reader panic.
-//!
-//! # Example
-//!
-//! Write a one-scan graph to memory and read it back; `recording::open(path)` works the same
-//! on a file or folder.
-//!
-//! ```
-//! use canopy_client::recording::{write_graph, Frame, GraphReader, Pose};
-//!
-//! let scan = Frame {
-//!     seq: 0,
-//!     pose: Pose { translation_m: [1.0, 2.0, 0.5], rotation_wxyz: [1.0, 0.0, 0.0, 0.0] },
-//!     points_sensor: vec![[10.0, 0.0, 0.0], [0.0, -3.5, 1.25]],
-//! };
-//! let mut bytes = Vec::new();
-//! write_graph(&mut bytes, std::slice::from_ref(&scan))?;
-//!
-//! let mut reader = GraphReader::new(bytes.as_slice())?;
-//! assert_eq!(reader.len_hint(), Some(1));
-//! let frame = reader.next().expect("one frame")?;
-//! assert_eq!(frame, scan);
-//! assert_eq!(frame.origin_world(), [1.0, 2.0, 0.5]);
-//! assert_eq!(frame.points_world(), vec![[11.0, 2.0, 0.5], [1.0, -1.5, 1.75]]);
-//! assert!(reader.next().is_none());
-//! # Ok::<(), Box<dyn std::error::Error>>(())
-//! ```
+//! [`recording`] is the crate `canopy-recording` (the readers of OctoMap `.graph` files,
+//! KITTI and PCD folders and ROS 2 bags), re-exported so that a client needs one
+//! dependency; ROS 2 bags come with the feature `rosbag` (on with `cli`, the default).
 
 pub mod load;
 pub mod map_client;
 #[cfg(feature = "mirror")]
 pub mod mirror;
 pub mod nav_map;
-pub mod recording;
+/// The recording readers: the crate `canopy-recording`.
+pub use canopy_recording as recording;
 pub mod render;
 
 pub use map_client::{

@@ -25,9 +25,9 @@ use std::time::{Duration, Instant};
 
 use canopy_client::load::{self, LoadOptions};
 use canopy_client::mirror::MapMirror;
-use canopy_client::recording::{self, Frame, Pose};
 use canopy_client::{IngestOptions, MapClient, MapFormat};
 use canopy_proto::v1 as pb;
+use canopy_recording::{self as recording, Frame, Pose};
 use canopy_server::service::ServiceConfig;
 use prost::Message as _;
 

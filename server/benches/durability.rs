@@ -15,8 +15,8 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use canopy_client::recording::{self, Frame};
 use canopy_client::{IngestOptions, MapClient};
+use canopy_recording::{self as recording, Frame};
 use canopy_server::service::ServiceConfig;
 use canopy_server::store::{Durability, StoreConfig};
 

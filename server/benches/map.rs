@@ -25,7 +25,7 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use canopy_client::recording::{self, Frame};
+use canopy_recording::{self as recording, Frame};
 use canopy_server::map::reference::{self, read_native_naive};
 use canopy_server::map::{
     BoxState, InsertMode, NativeMeta, OccupancyMap, RayWalk, Scan, ScanWalker,

@@ -29,7 +29,7 @@ use std::fmt::Write as _;
 use std::path::Path;
 use std::time::Duration;
 
-use canopy_client::recording::{self, Frame};
+use canopy_recording::{self as recording, Frame};
 use canopy_server::map::{InsertMode, OccupancyMap, Scan};
 use canopy_server::plan::worlds::{forest, forest_is_solvable, free_points};
 use canopy_server::plan::{plan, Aabb, PathSearch, PlanRequest, PlanStats};

@@ -41,8 +41,8 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use canopy_client::load::{self, Latencies, LoadOptions, LoadReport};
-use canopy_client::recording::{self, Frame};
 use canopy_client::{IngestOptions, IngestSummary, MapClient, MapFormat};
+use canopy_recording::{self as recording, Frame};
 use canopy_server::map::{InsertMode, NativeMeta, OccupancyMap, Scan};
 use canopy_server::replica::testing::Nats;
 use canopy_server::replica::{Log, ReplicaConfig};

@@ -28,8 +28,8 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use canopy_client::load::{self, LoadOptions, LoadReport};
-use canopy_client::recording::{self, Frame};
 use canopy_client::{IngestOptions, MapClient};
+use canopy_recording::{self as recording, Frame};
 use canopy_server::map::{InsertMode, OccupancyMap, Scan};
 use canopy_server::service::ServiceConfig;
 

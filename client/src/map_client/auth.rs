@@ -1,130 +1,21 @@
-//! Bearer tokens and TLS for [`MapClient`](super::MapClient): [`BearerToken`] (what a client
-//! sends and a server checks), [`ConnectOptions`] and the [`AttachToken`] interceptor that
-//! puts `authorization: Bearer <token>` on every call.
+//! Tokens and TLS for [`MapClient`](super::MapClient): [`ConnectOptions`] and the
+//! [`AttachToken`] interceptor that puts `authorization: Bearer <token>` on every call. The
+//! token itself, [`BearerToken`], is `canopy_proto::auth`'s (the server checks the same type).
 
 use std::fmt;
-use std::path::{Path, PathBuf};
+use std::time::Duration;
 
 use rustls_pki_types::pem::PemObject as _;
 use rustls_pki_types::CertificateDer;
-use subtle::ConstantTimeEq as _;
 use tonic::metadata::{Ascii, MetadataValue};
 
-/// The metadata key a bearer token travels in (lower case, as HTTP/2 requires).
-pub const AUTHORIZATION: &str = "authorization";
-
-/// A shared secret sent as `authorization: Bearer <token>`. Non-empty and visible ASCII
-/// (`!` to `~`, no spaces), so it is always a valid header value. Its `Debug` never shows
-/// it, and [`BearerToken::matches`] compares in constant time.
-#[derive(Clone)]
-pub struct BearerToken(String);
-
-/// Why a token (or a token file) is unusable. Messages never contain the token.
-#[non_exhaustive]
-#[derive(Debug, thiserror::Error)]
-pub enum TokenError {
-    /// The token is empty (a token file that holds only whitespace, too).
-    #[error("the token is empty")]
-    Empty,
-    /// The token has a character outside visible ASCII (`!` to `~`).
-    #[error("the token has a character that is not visible ASCII ('!' to '~') at byte {index}")]
-    InvalidCharacter {
-        /// Byte offset of the first bad character.
-        index: usize,
-    },
-    /// The token file could not be read.
-    #[error("cannot read token file {}: {error}", path.display())]
-    Read {
-        /// The file.
-        path: PathBuf,
-        /// The I/O error (in the message, so not also a `source`).
-        error: std::io::Error,
-    },
-    /// The token file's content is not a usable token.
-    #[error("token file {}: {reason}", path.display())]
-    File {
-        /// The file.
-        path: PathBuf,
-        /// What is wrong with its content.
-        reason: Box<TokenError>,
-    },
-}
-
-impl BearerToken {
-    /// Checks `token` (non-empty, visible ASCII) and wraps it.
-    ///
-    /// # Errors
-    /// [`TokenError::Empty`] or [`TokenError::InvalidCharacter`].
-    pub fn new(token: impl Into<String>) -> Result<Self, TokenError> {
-        let token = token.into();
-        if token.is_empty() {
-            return Err(TokenError::Empty);
-        }
-        if let Some(index) = token.bytes().position(|b| !b.is_ascii_graphic()) {
-            return Err(TokenError::InvalidCharacter { index });
-        }
-        Ok(BearerToken(token))
-    }
-
-    /// Reads a token from a file, dropping trailing whitespace (the newline an editor or
-    /// `echo` leaves).
-    ///
-    /// # Errors
-    /// [`TokenError::Read`] if the file cannot be read (or is not UTF-8);
-    /// [`TokenError::File`] naming the file if its content is empty or not a valid token.
-    pub fn from_file(path: &Path) -> Result<Self, TokenError> {
-        let text = std::fs::read_to_string(path).map_err(|error| TokenError::Read {
-            path: path.to_owned(),
-            error,
-        })?;
-        BearerToken::new(text.trim_end()).map_err(|reason| TokenError::File {
-            path: path.to_owned(),
-            reason: Box::new(reason),
-        })
-    }
-
-    /// The token itself (to send it by other means; keep it out of logs).
-    #[must_use]
-    pub fn expose(&self) -> &str {
-        &self.0
-    }
-
-    /// Whether `presented` is this token, in time that depends only on the lengths
-    /// ([`subtle::ConstantTimeEq`]: no early exit at the first difference).
-    #[must_use]
-    pub fn matches(&self, presented: &[u8]) -> bool {
-        self.0.as_bytes().ct_eq(presented).into()
-    }
-
-    /// `Bearer <token>` as a metadata value marked sensitive (never printed by tonic).
-    fn header_value(&self) -> MetadataValue<Ascii> {
-        // Visible ASCII is always a valid header value: `new` checked it.
-        let mut value = MetadataValue::try_from(format!("Bearer {}", self.0))
-            .unwrap_or_else(|_| MetadataValue::from_static("Bearer"));
-        value.set_sensitive(true);
-        value
-    }
-}
-
-// Equality in constant time too (options structs holding a token compare with `==`).
-impl PartialEq for BearerToken {
-    fn eq(&self, other: &Self) -> bool {
-        self.matches(other.0.as_bytes())
-    }
-}
-
-impl Eq for BearerToken {}
-
-impl fmt::Debug for BearerToken {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str("BearerToken(<redacted>)")
-    }
-}
+use super::failover::DEFAULT_RETRY_FOR;
+pub use canopy_proto::auth::{BearerToken, TokenError, AUTHORIZATION};
 
 /// How [`MapClient::connect_with`](super::MapClient::connect_with) connects. [`Default`]:
 /// no token, plaintext `http://` (what [`MapClient::connect`](super::MapClient::connect)
-/// does).
-#[derive(Debug, Clone, Default, PartialEq, Eq)]
+/// does), and [`DEFAULT_RETRY_FOR`] with several servers.
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ConnectOptions {
     /// Sent as `authorization: Bearer <token>` on every call; `None`: no header.
     pub token: Option<BearerToken>,
@@ -134,6 +25,22 @@ pub struct ConnectOptions {
     pub ca_cert_pem: Option<Vec<u8>>,
     /// The name the server's certificate must carry; `None`: the URL's host.
     pub domain: Option<String>,
+    /// With several servers ([`MapClient::connect_any`](super::MapClient::connect_any)):
+    /// how long a call goes on trying them round, with pauses, once every server has
+    /// failed over (see the `map_client` module docs); [`Duration::ZERO`]: each server once.
+    /// A client of one server never retries.
+    pub retry_for: Duration,
+}
+
+impl Default for ConnectOptions {
+    fn default() -> Self {
+        ConnectOptions {
+            token: None,
+            ca_cert_pem: None,
+            domain: None,
+            retry_for: DEFAULT_RETRY_FOR,
+        }
+    }
 }
 
 /// A tonic interceptor that adds `authorization: Bearer <token>` to every request (nothing
@@ -191,22 +98,8 @@ mod tests {
     use super::*;
 
     #[test]
-    fn tokens_are_checked_compared_and_never_printed() {
-        assert!(matches!(BearerToken::new(""), Err(TokenError::Empty)));
-        assert!(matches!(
-            BearerToken::new("ab c"),
-            Err(TokenError::InvalidCharacter { index: 2 })
-        ));
-        assert!(matches!(
-            BearerToken::new("é"),
-            Err(TokenError::InvalidCharacter { index: 0 })
-        ));
+    fn options_and_the_interceptor_never_print_the_token() {
         let t = BearerToken::new("s3cr3t").expect("valid");
-        assert!(t.matches(b"s3cr3t"));
-        assert!(!t.matches(b"s3cr3T"));
-        assert!(!t.matches(b"s3cr3"));
-        assert!(!t.matches(b""));
-        assert!(!format!("{t:?}").contains("s3cr3t"));
         let attach = AttachToken::new(Some(&t));
         assert!(!format!("{attach:?}").contains("s3cr3t"));
         let options = ConnectOptions {
@@ -214,31 +107,6 @@ mod tests {
             ..ConnectOptions::default()
         };
         assert!(!format!("{options:?}").contains("s3cr3t"));
-    }
-
-    #[test]
-    fn token_files_are_trimmed_and_empty_ones_refused() {
-        let dir = tempfile::tempdir().expect("temp dir");
-        let path = dir.path().join("token");
-        std::fs::write(&path, "abc\r\n \n").expect("write");
-        assert_eq!(
-            BearerToken::from_file(&path).expect("valid").expose(),
-            "abc"
-        );
-        std::fs::write(&path, " \n").expect("write");
-        let e = BearerToken::from_file(&path).expect_err("empty");
-        assert!(
-            e.to_string().contains("token") && e.to_string().contains("empty"),
-            "{e}"
-        );
-        assert!(e.to_string().contains(&path.display().to_string()), "{e}");
-        let missing = dir.path().join("missing");
-        let e = BearerToken::from_file(&missing).expect_err("missing");
-        assert!(matches!(e, TokenError::Read { .. }));
-        assert!(
-            e.to_string().contains(&missing.display().to_string()),
-            "{e}"
-        );
     }
 
     #[test]

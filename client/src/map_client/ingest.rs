@@ -15,7 +15,8 @@ use tokio_stream::StreamExt as _;
 
 use super::convert::frame_to_proto;
 use super::error::{ClientError, Result};
-use super::{fails_over, MapClient};
+use super::failover::{fails_over, Passes};
+use super::MapClient;
 use crate::recording::{Frame, RecordingError};
 
 /// Frames in flight (sent, not yet acknowledged) by default.
@@ -246,9 +247,11 @@ impl MapClient {
     /// server deduplicates on it, so a frame that was applied but whose acknowledgement was
     /// lost is applied once; frames of different calls are never taken for one another,
     /// whatever their sensor ids and sequences. Only an
-    /// acknowledgement from a server makes a frame acknowledged. Each server is tried at most
-    /// once between two acknowledgements; when none is left, the last failure is returned.
-    /// An acknowledgement's latency counts from the frame's first send.
+    /// acknowledgement from a server makes a frame acknowledged. When every server has
+    /// failed over since the last acknowledgement, the client pauses and goes round them
+    /// again, until [`ConnectOptions::retry_for`](super::ConnectOptions::retry_for) has
+    /// passed since the first of those failures; then the last failure is returned. An
+    /// acknowledgement's latency counts from the frame's first send.
     ///
     /// # Errors
     /// - [`ClientError::InvalidArgument`] for invalid `options` (nothing is sent);
@@ -296,8 +299,10 @@ impl MapClient {
         let servers = self.server_count();
         let keep_copies = servers > 1;
         let mut server = self.server(self.current_index()).0;
-        // Servers still to fail over to before the next acknowledgement.
+        // Servers still to fail over to in this pass; the passes since the last
+        // acknowledgement.
         let mut failovers_left = servers - 1;
+        let mut passes = Passes::new(self.retry_for());
         let mut in_flight: VecDeque<InFlight> = VecDeque::with_capacity(window);
         // The next frame, read and not yet sent.
         let mut next: Option<(pb::Frame, u64)> = None;
@@ -372,6 +377,7 @@ impl MapClient {
                         Some(Ok(msg)) => {
                             let ack = match_ack(&mut in_flight, msg)?;
                             failovers_left = servers - 1;
+                            passes.answered();
                             self.raise_read_floor(ack.map_version);
                             on_ack(&ack);
                             summary.frames += 1;
@@ -385,13 +391,22 @@ impl MapClient {
                     },
                 }
             };
-            if failovers_left > 0 && fails_over(&status) {
-                failovers_left -= 1;
-                server = self.server(server + 1).0;
-                self.set_current(server);
-                continue;
+            if !fails_over(&status) {
+                break Some(status);
             }
-            break Some(status);
+            passes.failed();
+            if failovers_left > 0 {
+                failovers_left -= 1;
+            } else {
+                // Every server failed over in this pass: pause, then another pass.
+                match passes.next_pass() {
+                    Some(pause) => tokio::time::sleep(pause).await,
+                    None => break Some(status),
+                }
+                failovers_left = servers - 1;
+            }
+            server = self.server(server + 1).0;
+            self.set_current(server);
         };
         if let Some(status) = failure {
             return Err(ClientError::rpc(RPC)(status));

@@ -18,10 +18,14 @@
 //! `Unavailable` (connection refused, a server shutting down, a replica that cannot reach
 //! its log), or whose connection breaks under it (a status the transport made, whatever its
 //! code, other than `Cancelled` and `DeadlineExceeded`), is sent again to the next server in
-//! the list, wrapping round, each server at most once per call. The server that answers
-//! becomes the current one, for this client and its clones. When every server fails, the
-//! call returns the last server's error. Writes are safe to resend: a server deduplicates
-//! frames by sensor id and sequence, and a repeated import or reset leaves the same map.
+//! the list, wrapping round. The server that answers becomes the current one, for this
+//! client and its clones. When every server of a pass fails, the client pauses and goes
+//! round again, until [`ConnectOptions::retry_for`] (default [`DEFAULT_RETRY_FOR`]) has
+//! passed since the call's first failure; then the call returns the last server's error
+//! (module `failover`). So a writer rides through replicas that restart or recover one
+//! after another, as long as one comes back within the deadline. Writes are safe to
+//! resend: a server deduplicates frames by their idempotency keys (SPEC §8.4), and a
+//! repeated import or reset leaves the same map.
 //! [`MapClient::ingest`] fails over in mid-stream: it reconnects to the next server and
 //! resends the frames not yet acknowledged (see there). A leaf stream fails over only
 //! before it starts ([`MapClient::stream_leaves_each`]); an export is retried whole. Calls
@@ -53,10 +57,10 @@ mod auth;
 mod convert;
 mod edits;
 mod error;
+mod failover;
 mod ingest;
 mod plan;
 
-use std::future::Future;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
@@ -81,6 +85,7 @@ pub use convert::{
 };
 pub use edits::{ClearTo, OccupancyGrid, GRID_FREE, GRID_OCCUPIED, GRID_UNKNOWN};
 pub use error::{error_chain, ClientError, Result};
+pub use failover::DEFAULT_RETRY_FOR;
 pub use ingest::{
     quantile_sorted, Ack, IngestOptions, IngestSession, IngestSummary, DEFAULT_SENSOR_ID,
     DEFAULT_WINDOW,
@@ -336,6 +341,8 @@ struct Shared {
     current: AtomicUsize,
     /// The highest map version acknowledged for this client's writes (or raised to).
     read_floor: AtomicU64,
+    /// [`ConnectOptions::retry_for`]; zero with one server.
+    retry_for: Duration,
 }
 
 /// One server's generated clients, on one connection.
@@ -360,32 +367,6 @@ impl Server {
             url,
         }
     }
-}
-
-/// Whether a call that failed with `status` goes to the next server: `Unavailable`, or a
-/// status the transport made from a broken connection (it carries the cause as its source;
-/// a server's own statuses come without one), unless it is a deadline or a cancellation.
-/// An `Unknown` status that names an HTTP/2 or connection failure is a broken connection
-/// too, wherever it was made: a server passes on the error of a request stream whose
-/// connection broke (seen with replicas killed behind a proxy), and no server refuses a
-/// frame with it.
-fn fails_over(status: &tonic::Status) -> bool {
-    use std::error::Error as _;
-    match status.code() {
-        tonic::Code::Unavailable => true,
-        tonic::Code::Cancelled | tonic::Code::DeadlineExceeded => false,
-        tonic::Code::Unknown if names_a_broken_connection(status.message()) => true,
-        _ => status.source().is_some(),
-    }
-}
-
-/// `message` is how hyper, h2 or the operating system names a broken connection.
-fn names_a_broken_connection(message: &str) -> bool {
-    message.starts_with("h2 protocol error")
-        || message.starts_with("transport error")
-        || ["broken pipe", "connection reset", "connection closed"]
-            .iter()
-            .any(|m| message.to_ascii_lowercase().contains(m))
 }
 
 impl MapClient {
@@ -468,7 +449,11 @@ impl MapClient {
                 };
                 (ch, url)
             });
-        let client = Self::from_channels(channels, options.token.as_ref())?;
+        let attach = AttachToken::new(options.token.as_ref());
+        let servers = channels
+            .map(|(channel, url)| Server::new(channel, url, &attach))
+            .collect();
+        let client = Self::with_servers(servers, options.retry_for);
         client.shared.current.store(current, Ordering::Relaxed);
         Ok(client)
     }
@@ -488,12 +473,16 @@ impl MapClient {
         token: Option<&BearerToken>,
     ) -> Self {
         let attach = AttachToken::new(token);
-        Self::with_servers(vec![Server::new(channel, url.into(), &attach)])
+        Self::with_servers(
+            vec![Server::new(channel, url.into(), &attach)],
+            Duration::ZERO,
+        )
     }
 
     /// A client of several servers on existing channels (for example lazily connecting
     /// ones), each with its URL for [`MapClient::url`], failing over in the order given; the
-    /// first is current. Attaches `token` (if any) to every call.
+    /// first is current. Attaches `token` (if any) to every call, and retries for
+    /// [`DEFAULT_RETRY_FOR`].
     ///
     /// # Errors
     /// [`ClientError::InvalidArgument`] (field `urls`) when `channels` is empty.
@@ -512,15 +501,21 @@ impl MapClient {
                 reason: "no server given".to_owned(),
             });
         }
-        Ok(Self::with_servers(servers))
+        Ok(Self::with_servers(servers, DEFAULT_RETRY_FOR))
     }
 
-    fn with_servers(servers: Vec<Server>) -> Self {
+    fn with_servers(servers: Vec<Server>, retry_for: Duration) -> Self {
+        let retry_for = if servers.len() > 1 {
+            retry_for
+        } else {
+            Duration::ZERO
+        };
         MapClient {
             shared: Arc::new(Shared {
                 servers,
                 current: AtomicUsize::new(0),
                 read_floor: AtomicU64::new(0),
+                retry_for,
             }),
         }
     }
@@ -569,6 +564,11 @@ impl MapClient {
         self.shared.servers.len()
     }
 
+    /// How long a call goes on trying the servers round (zero with one server).
+    fn retry_for(&self) -> Duration {
+        self.shared.retry_for
+    }
+
     /// The server at `index` (modulo the count), and its index.
     fn server(&self, index: usize) -> (usize, &Server) {
         let index = index % self.shared.servers.len();
@@ -578,35 +578,6 @@ impl MapClient {
     /// Makes the server at `index` current.
     fn set_current(&self, index: usize) {
         self.shared.current.store(index, Ordering::Relaxed);
-    }
-
-    /// Runs `call` on the current server and, while it fails over (see [`fails_over`]), on
-    /// the next ones, each once. The server that answers becomes current.
-    async fn failover<T, F, Fut>(&self, rpc: &'static str, mut call: F) -> Result<T>
-    where
-        F: FnMut(&Server) -> Fut,
-        Fut: Future<Output = std::result::Result<T, tonic::Status>>,
-    {
-        let start = self.current_index();
-        let n = self.server_count();
-        let mut tried = 0;
-        loop {
-            let (index, server) = self.server(start + tried);
-            tried += 1;
-            match call(server).await {
-                Err(status) if fails_over(&status) => {
-                    if tried == n {
-                        return Err(ClientError::rpc(rpc)(status));
-                    }
-                }
-                answer => {
-                    if index != start {
-                        self.set_current(index);
-                    }
-                    return answer.map_err(ClientError::rpc(rpc));
-                }
-            }
-        }
     }
 
     /// The generated tonic client of the current server, for calls with hand-made messages
@@ -1182,6 +1153,7 @@ fn endpoint(url: &str, options: &ConnectOptions) -> Result<(Endpoint, String)> {
         token: _,
         ca_cert_pem,
         domain,
+        retry_for: _,
     } = options;
     let url = if url.contains("://") {
         url.to_owned()
@@ -1229,30 +1201,4 @@ fn endpoint(url: &str, options: &ConnectOptions) -> Result<(Endpoint, String)> {
         }
     }
     Ok((endpoint, url))
-}
-
-#[cfg(test)]
-mod fails_over_tests {
-    use super::fails_over;
-    use tonic::{Code, Status};
-
-    #[test]
-    fn broken_connections_fail_over_and_refusals_do_not() {
-        let broken = "h2 protocol error: error reading a body from connection: stream closed \
-                      because of a broken pipe";
-        assert!(fails_over(&Status::new(Code::Unknown, broken)));
-        assert!(fails_over(&Status::new(
-            Code::Unavailable,
-            "frame not logged"
-        )));
-        assert!(!fails_over(&Status::new(
-            Code::Unknown,
-            "frame.points: NaN at 3"
-        )));
-        assert!(!fails_over(&Status::new(Code::InvalidArgument, broken)));
-        assert!(!fails_over(&Status::new(
-            Code::DeadlineExceeded,
-            "deadline"
-        )));
-    }
 }

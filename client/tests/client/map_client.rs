@@ -41,6 +41,8 @@ struct State {
     imported: Mutex<Option<(i32, Vec<u8>, usize)>>,
     /// Refuse every call with Unavailable (a replica that cannot reach its log).
     unavailable: bool,
+    /// Refuse this many calls with Unavailable, then serve (a replica recovering).
+    unavailable_for_calls: u64,
     /// After acknowledging this many frames, fail the ingest call with Unavailable.
     unavailable_after_acks: Option<u64>,
     /// Calls received, of any RPC.
@@ -52,8 +54,8 @@ struct State {
 impl State {
     /// Counts the call; refuses it when the mock is unavailable.
     fn gate(&self) -> Result<(), Status> {
-        self.calls.fetch_add(1, Ordering::SeqCst);
-        if self.unavailable {
+        let before = self.calls.fetch_add(1, Ordering::SeqCst);
+        if self.unavailable || before < self.unavailable_for_calls {
             return Err(Status::unavailable("replica: the log is unreachable"));
         }
         Ok(())
@@ -893,14 +895,20 @@ async fn a_unary_call_fails_over_from_an_unavailable_server_to_the_next() {
     assert_eq!(up.calls.load(Ordering::SeqCst), 4);
 }
 
+/// Options that try each server once.
+fn one_pass() -> ConnectOptions {
+    ConnectOptions {
+        retry_for: Duration::ZERO,
+        ..ConnectOptions::default()
+    }
+}
+
 #[tokio::test]
-async fn when_every_server_is_unavailable_each_is_asked_once() {
+async fn with_no_time_to_retry_each_unavailable_server_is_asked_once() {
     let a = state(|s| s.unavailable = true);
     let b = state(|s| s.unavailable = true);
     let urls = [serve(a.clone()).await, serve(b.clone()).await];
-    let client = MapClient::connect_any(&urls, &ConnectOptions::default())
-        .await
-        .unwrap();
+    let client = MapClient::connect_any(&urls, &one_pass()).await.unwrap();
     let err = client.info().await.unwrap_err();
     assert_eq!(err.code(), Some(tonic::Code::Unavailable), "{err}");
     assert!(err.to_string().contains("the log is unreachable"), "{err}");
@@ -912,6 +920,77 @@ async fn when_every_server_is_unavailable_each_is_asked_once() {
     assert_eq!(a.calls.load(Ordering::SeqCst), 2);
     assert_eq!(b.calls.load(Ordering::SeqCst), 2);
     assert_eq!(client.read_floor(), 0);
+}
+
+#[tokio::test]
+async fn calls_go_round_the_servers_until_one_comes_back_or_the_retry_time_ends() {
+    // Both recovering: each refuses its first three calls. The default retry time
+    // outlasts them: the calls succeed, after passes with pauses.
+    let a = state(|s| s.unavailable_for_calls = 3);
+    let b = state(|s| s.unavailable_for_calls = 3);
+    let urls = [serve(a.clone()).await, serve(b.clone()).await];
+    let client = MapClient::connect_any(&urls, &ConnectOptions::default())
+        .await
+        .unwrap();
+    let started = Instant::now();
+    assert_eq!(client.info().await.unwrap().map_version, 45);
+    // a, b, (100 ms) a, b, (200 ms) a, b, (400 ms) a answers.
+    assert_eq!(a.calls.load(Ordering::SeqCst), 4);
+    assert_eq!(b.calls.load(Ordering::SeqCst), 3);
+    assert!(started.elapsed() >= Duration::from_millis(700));
+    assert_eq!(client.url(), urls[0]);
+
+    // An ingest too: its frames are acknowledged once a server is back.
+    let a = state(|s| s.unavailable_for_calls = 2);
+    let b = state(|s| s.unavailable_for_calls = 2);
+    let urls = [serve(a.clone()).await, serve(b.clone()).await];
+    let client = MapClient::connect_any(&urls, &ConnectOptions::default())
+        .await
+        .unwrap();
+    let summary = client
+        .ingest(ok_frames(frames(5, 2)), &IngestOptions::default(), |_| {})
+        .await
+        .unwrap();
+    assert_eq!(summary.frames, 5);
+    assert_eq!(a.acked.load(Ordering::SeqCst), 5);
+    assert_eq!(b.acked.load(Ordering::SeqCst), 0);
+
+    // Down for good: the call fails once the retry time has passed, not before, having
+    // gone round more than once.
+    let a = state(|s| s.unavailable = true);
+    let b = state(|s| s.unavailable = true);
+    let urls = [serve(a.clone()).await, serve(b.clone()).await];
+    let options = ConnectOptions {
+        retry_for: Duration::from_millis(500),
+        ..ConnectOptions::default()
+    };
+    let client = MapClient::connect_any(&urls, &options).await.unwrap();
+    for _ in 0..2 {
+        let started = Instant::now();
+        let err = client.query_box(BOX.0, BOX.1).await.unwrap_err();
+        assert_eq!(err.code(), Some(tonic::Code::Unavailable), "{err}");
+        let took = started.elapsed();
+        assert!(
+            took >= Duration::from_millis(500) && took < Duration::from_secs(5),
+            "{took:?}"
+        );
+        let started = Instant::now();
+        let (err, seen) = ingest_until_refused(&client).await;
+        assert_eq!(err.code(), Some(tonic::Code::Unavailable), "{err}");
+        assert!(seen.is_empty());
+        assert!(started.elapsed() >= Duration::from_millis(500));
+    }
+    assert!(a.calls.load(Ordering::SeqCst) >= 8, "{a:?}");
+    assert!(b.calls.load(Ordering::SeqCst) >= 8, "{b:?}");
+
+    // One server: no retry, whatever the options.
+    let only = state(|s| s.unavailable_for_calls = 1);
+    let client = MapClient::connect_with(&serve(only.clone()).await, &ConnectOptions::default())
+        .await
+        .unwrap();
+    let err = client.info().await.unwrap_err();
+    assert_eq!(err.code(), Some(tonic::Code::Unavailable), "{err}");
+    assert_eq!(only.calls.load(Ordering::SeqCst), 1);
 }
 
 #[tokio::test]
@@ -1091,12 +1170,11 @@ async fn ingest_reports_no_frame_acknowledged_that_no_server_acknowledged() {
     let first = state(|s| s.unavailable_after_acks = Some(2));
     let second = state(|s| s.unavailable_after_acks = Some(3));
     let urls = [serve(first.clone()).await, serve(second.clone()).await];
-    let client = MapClient::connect_any(&urls, &ConnectOptions::default())
-        .await
-        .unwrap();
+    let client = MapClient::connect_any(&urls, &one_pass()).await.unwrap();
     let (err, seen) = ingest_until_refused(&client).await;
     // 0-1 on the first, 2-4 on the second; after the second's ack the first is tried
-    // again, and refuses at once (its ack budget is spent), which ends the call.
+    // again, and refuses at once (its ack budget is spent), which ends the pass and, with
+    // no time to retry, the call.
     assert_eq!(err.code(), Some(tonic::Code::Unavailable), "{err}");
     assert_eq!(seen, [0, 1, 2, 3, 4]);
     assert_eq!(client.read_floor(), 3);

@@ -85,7 +85,7 @@ fn recording(name: &str) -> Vec<Scan> {
         .join("../../../shared/data")
         .join(name)
         .join("scans.graph");
-    canopy_client::recording::open(&graph)
+    canopy_recording::open(&graph)
         .unwrap()
         .map(|f| {
             let f = f.unwrap();

@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use canopy_client::recording::{self, BagOptions};
+use canopy_recording::{self as recording, BagOptions};
 use canopy_server::map::{InsertMode, InsertStats, NativeMeta, OccupancyMap, Scan};
 
 use super::{format_of, Format};

@@ -1,7 +1,6 @@
 //! The commands of `canopy-server`, one module each.
 
 mod build_map;
-mod demo;
 mod serve;
 
 use anyhow::{bail, Result};
@@ -21,9 +20,6 @@ pub(crate) struct Cli {
 enum Command {
     /// Build a map offline from a recording, like OctoMap's graph2tree.
     BuildMap(build_map::Args),
-    /// The demo: serve in-process on 127.0.0.1:0, stream a recording into it over gRPC, run
-    /// a few queries with timings, and write map.bt and map.png.
-    Demo(demo::Args),
     /// Serve one shared map over gRPC (canopy.v1.MapService, canopy.v1.PlannerService, health,
     /// reflection).
     Serve(serve::Args),
@@ -34,7 +30,6 @@ impl Cli {
     pub(crate) fn run(self) -> Result<()> {
         match self.command {
             Command::BuildMap(args) => build_map::run(args),
-            Command::Demo(args) => demo::run_command(args),
             Command::Serve(args) => serve::run(args),
         }
     }

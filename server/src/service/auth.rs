@@ -4,7 +4,7 @@
 
 use std::fmt;
 
-use canopy_client::map_client::{BearerToken, AUTHORIZATION};
+use canopy_proto::auth::{BearerToken, AUTHORIZATION};
 use rustls::pki_types::pem::PemObject as _;
 use rustls::pki_types::{CertificateDer, PrivateKeyDer};
 use tonic::{Request, Status};

@@ -39,7 +39,7 @@ use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::Duration;
 
-use canopy_client::error_chain;
+use canopy_proto::error_chain;
 use canopy_proto::v1::map_service_server::MapServiceServer;
 use canopy_proto::v1::planner_service_server::PlannerServiceServer;
 use tonic::server::NamedService;
@@ -50,7 +50,7 @@ use tonic_health::server::HealthReporter;
 use tonic_health::ServingStatus;
 
 pub use auth::{TlsIdentity, TlsIdentityError};
-pub use canopy_client::map_client::BearerToken;
+pub use canopy_proto::auth::BearerToken;
 
 use crate::map::{MapError, OccupancyMap, RayWalk, SensorModel};
 use crate::replica::{Log, LogError, ReplicaConfig};

@@ -7,7 +7,7 @@
 //! at most the configured cap, which is also the deadline of a request that gives none.
 //!
 //! Replanning: every successful plan gets an id (counting up from 1 in this process) and
-//! its corridor is kept, the last [`KEPT_PLANS`] plans' only (older ones are dropped
+//! its corridor is kept, the last [`CORRIDORS_KEPT`] plans' only (older ones are dropped
 //! first). A request naming one as `previous_plan_id` hands its corridor to the engine,
 //! which reuses what is still free at the version it plans on; an id not kept is
 //! `REUSE_OUTCOME_UNKNOWN_PLAN`, and the plan is made from scratch.
@@ -27,9 +27,9 @@ use super::state::blocking;
 use crate::plan;
 
 /// Plans whose corridors are kept for replanning.
-pub(crate) const KEPT_PLANS: usize = 64;
+pub(crate) const CORRIDORS_KEPT: usize = 64;
 
-/// The corridors of the last [`KEPT_PLANS`] plans, by id, oldest first.
+/// The corridors of the last [`CORRIDORS_KEPT`] plans, by id, oldest first.
 #[derive(Debug, Default)]
 struct Corridors {
     next_id: AtomicU64,
@@ -51,7 +51,7 @@ impl Corridors {
         let mut boxes = corridor.to_vec();
         boxes.dedup();
         let mut kept = self.kept.lock().unwrap_or_else(|e| e.into_inner());
-        if kept.len() >= KEPT_PLANS {
+        if kept.len() >= CORRIDORS_KEPT {
             kept.pop_front();
         }
         kept.push_back((id, Arc::new(boxes)));

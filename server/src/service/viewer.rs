@@ -18,7 +18,7 @@
 //!   read-lock hold as `StreamLeaves` does, so that frames are applied between parts.
 //!   At most `max` leaves (default and limit [`MAX_LEAVES`]); the answer says when more
 //!   were left out. Counts against `--max-streams` while it is read.
-//! - `/api/plans`: the last [`PLANS_KEPT`] plans made by `PlannerService.Plan`, newest
+//! - `/api/plans`: the last [`PLANS_SHOWN`] plans made by `PlannerService.Plan`, newest
 //!   first, as JSON: status, message, map version, length, duration, corridor boxes, the
 //!   A* path's cell centres and the sampled trajectory.
 //!
@@ -68,7 +68,7 @@ const SCRIPT: &str = include_str!("../../viewer/dist/viewer.js");
 /// three.js's licence, which its bundled copy needs.
 const THREE_LICENSE: &str = include_str!("../../viewer/dist/three-LICENSE.txt");
 /// Plans kept for `/api/plans`.
-pub(crate) const PLANS_KEPT: usize = 8;
+pub(crate) const PLANS_SHOWN: usize = 8;
 /// Most leaves one `/api/voxels` answer holds (16 bytes each: 64 MiB).
 pub(crate) const MAX_LEAVES: usize = 4 << 20;
 /// Most leaves walked under one read-lock hold (a few milliseconds), as `StreamLeaves`.
@@ -348,7 +348,7 @@ fn info_json(i: &pb::MapInfo) -> Value {
     })
 }
 
-/// The last [`PLANS_KEPT`] plans made, and how many were made; for `/api/plans`.
+/// The last [`PLANS_SHOWN`] plans made, and how many were made; for `/api/plans`.
 #[derive(Debug, Default)]
 pub(crate) struct RecentPlans {
     inner: Mutex<Plans>,
@@ -362,14 +362,14 @@ struct Plans {
 }
 
 impl RecentPlans {
-    /// Keeps `plan` (a copy), dropping the oldest beyond [`PLANS_KEPT`].
+    /// Keeps `plan` (a copy), dropping the oldest beyond [`PLANS_SHOWN`].
     pub(crate) fn record(&self, plan: &pb::PlanResponse) {
         let plan = Arc::new(plan.clone());
         let mut p = self.inner.lock().unwrap_or_else(PoisonError::into_inner);
         p.made += 1;
         let n = p.made;
         p.last.push_back((n, plan));
-        while p.last.len() > PLANS_KEPT {
+        while p.last.len() > PLANS_SHOWN {
             p.last.pop_front();
         }
     }
@@ -465,17 +465,17 @@ mod tests {
     #[test]
     fn plans_keep_the_last_few_newest_first() {
         let plans = RecentPlans::default();
-        for v in 1..=(PLANS_KEPT as u64 + 3) {
+        for v in 1..=(PLANS_SHOWN as u64 + 3) {
             plans.record(&pb::PlanResponse {
                 map_version: v,
                 ..Default::default()
             });
         }
-        assert_eq!(plans.made(), PLANS_KEPT as u64 + 3);
+        assert_eq!(plans.made(), PLANS_SHOWN as u64 + 3);
         let j = plans.to_json();
         let listed = j["plans"].as_array().expect("plans");
-        assert_eq!(listed.len(), PLANS_KEPT);
-        assert_eq!(listed[0]["map_version"], PLANS_KEPT as u64 + 3);
-        assert_eq!(listed[PLANS_KEPT - 1]["number"], 4);
+        assert_eq!(listed.len(), PLANS_SHOWN);
+        assert_eq!(listed[0]["map_version"], PLANS_SHOWN as u64 + 3);
+        assert_eq!(listed[PLANS_SHOWN - 1]["number"], 4);
     }
 }

@@ -14,9 +14,9 @@ use std::fs;
 use std::path::{Path, PathBuf};
 
 use canopy_client::map_client::{box_to_proto, frame_to_proto, vec3_to_proto};
-use canopy_client::recording::pcd::read_pcd;
-use canopy_client::recording::rosbag::decode_point_cloud;
-use canopy_client::recording::{write_graph, Frame, GraphReader, Pose};
+use canopy_recording::pcd::read_pcd;
+use canopy_recording::rosbag::decode_point_cloud;
+use canopy_recording::{write_graph, Frame, GraphReader, Pose};
 use canopy_proto::v1 as pb;
 use canopy_server::map::{InsertMode, OccupancyMap, Scan};
 use prost::Message;

@@ -3,7 +3,7 @@
 //! `GraphReader::open` does for files).
 #![no_main]
 
-use canopy_client::recording::GraphReader;
+use canopy_recording::GraphReader;
 use libfuzzer_sys::fuzz_target;
 
 fuzz_target!(|data: &[u8]| {

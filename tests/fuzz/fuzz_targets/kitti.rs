@@ -3,8 +3,8 @@
 
 use std::path::Path;
 
-use canopy_client::recording::kitti::read_scan;
-use canopy_client::recording::read_poses;
+use canopy_recording::kitti::read_scan;
+use canopy_recording::read_poses;
 use libfuzzer_sys::fuzz_target;
 
 fuzz_target!(|data: &[u8]| {

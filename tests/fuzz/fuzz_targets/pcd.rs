@@ -2,7 +2,7 @@
 //! LZF decompressor on its own (output length from the first two bytes).
 #![no_main]
 
-use canopy_client::recording::{lzf, pcd::read_pcd};
+use canopy_recording::{lzf, pcd::read_pcd};
 use libfuzzer_sys::fuzz_target;
 
 fuzz_target!(|data: &[u8]| {

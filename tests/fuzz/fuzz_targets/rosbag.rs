@@ -10,8 +10,8 @@
 
 use std::path::Path;
 
-use canopy_client::recording::rosbag::decode_point_cloud;
-use canopy_client::recording::{BagOptions, BagReader};
+use canopy_recording::rosbag::decode_point_cloud;
+use canopy_recording::{BagOptions, BagReader};
 use libfuzzer_sys::fuzz_target;
 
 fn iterate(reader: BagReader, len: usize) {

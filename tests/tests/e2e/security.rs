@@ -248,7 +248,7 @@ async fn tls_with_the_ca_and_token_ingests_and_queries() {
         let options = ConnectOptions {
             token: Some(token(TOKEN)),
             ca_cert_pem: Some(pki.ca_pem.clone().into()),
-            domain: None,
+            ..ConnectOptions::default()
         };
         let client = MapClient::connect_with(&url, &options).await.unwrap();
         ingest_and_query(&client).await;
@@ -303,7 +303,7 @@ async fn tls_refuses_clients_without_the_ca_and_plaintext_clients() {
             &ConnectOptions {
                 token: Some(token(TOKEN)),
                 ca_cert_pem: Some(other.ca_pem.into()),
-                domain: None,
+                ..ConnectOptions::default()
             },
         )
         .await

@@ -71,6 +71,11 @@ struct Cli {
     #[arg(long, global = true, value_name = "NAME", requires = "ca_cert")]
     tls_domain: Option<String>,
 
+    /// With several servers: how long a call goes on trying them round, with pauses, once
+    /// every one has failed (a replica restarting or recovering); 0: each server once.
+    #[arg(long, global = true, value_name = "MS", default_value_t = 30_000)]
+    retry_for_ms: u64,
+
     #[command(subcommand)]
     command: Command,
 }
@@ -158,6 +163,7 @@ fn connect_options(cli: &Cli) -> anyhow::Result<ConnectOptions> {
         token,
         ca_cert_pem,
         domain: cli.tls_domain.clone(),
+        retry_for: std::time::Duration::from_millis(cli.retry_for_ms),
     })
 }
 

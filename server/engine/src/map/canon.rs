@@ -1273,7 +1273,7 @@ mod tests {
                 .join(name)
                 .join("scans.graph");
             let mut map = OccupancyMap::new(0.1).unwrap();
-            for frame in canopy_client::recording::open(&graph).unwrap() {
+            for frame in canopy_recording::open(&graph).unwrap() {
                 let frame = frame.unwrap();
                 let scan = Scan::world(frame.points_world(), frame.origin_world());
                 map.insert_scan(&scan, InsertMode::fastest()).unwrap();

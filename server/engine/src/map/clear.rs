@@ -416,7 +416,7 @@ pub(crate) mod tests {
         let graph = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
             .join("../../../shared/data/velodyne_vlp16/scans.graph");
         let mut map = OccupancyMap::new(0.1).unwrap();
-        for frame in canopy_client::recording::open(&graph).unwrap() {
+        for frame in canopy_recording::open(&graph).unwrap() {
             let frame = frame.unwrap();
             let scan = Scan::world(frame.points_world(), frame.origin_world());
             map.insert_scan(&scan, InsertMode::fastest()).unwrap();

@@ -1,6 +1,6 @@
 //! The random scenes the engine's proptests draw: a resolution, a sensor origin, points
-//! around it, a max range and a number of passes. Shared by `server/engine/tests` and the
-//! server's engine tests (`server/tests/engine`, which include this file by path).
+//! around it, a max range and a number of passes. Shared by the engine's test targets
+//! (`parallel` and `engine`, which include this file by path).
 
 use proptest::prelude::*;
 

@@ -4,15 +4,16 @@
 use std::fs;
 use std::path::{Path, PathBuf};
 
-use canopy_client::recording::{
-    self, graph::GraphReader, kitti, pcd, write_graph, Frame, KittiReader, PcdFolderReader, Pose,
+use canopy_recording as recording;
+use canopy_recording::{
+    graph::GraphReader, kitti, pcd, write_graph, Frame, KittiReader, PcdFolderReader, Pose,
     RecordingError, RecordingKind,
 };
 use proptest::prelude::*;
 
 fn data(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../shared/data")
+        .join("../../../shared/data")
         .join(name)
 }
 

@@ -6,12 +6,12 @@
 use std::path::{Path, PathBuf};
 
 use super::*;
-use crate::recording::kitti::read_scan_file;
-use crate::recording::read_poses;
+use crate::kitti::read_scan_file;
+use crate::read_poses;
 
 fn data(rec: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../shared/data")
+        .join("../../../shared/data")
         .join(rec)
 }
 
@@ -21,7 +21,7 @@ fn real_bags_match_their_kitti_folders() {
     for rec in ["velodyne_vlp16", "ouster_os1_128"] {
         let dir = data(rec);
         let poses = read_poses(std::fs::File::open(dir.join("poses.txt")).unwrap(), &dir).unwrap();
-        let scans = crate::recording::folder::list_files(&dir.join("velodyne"), "bin").unwrap();
+        let scans = crate::folder::list_files(&dir.join("velodyne"), "bin").unwrap();
         assert_eq!(scans.len(), poses.len());
         for storage in ["bag_mcap", "bag_sqlite3"] {
             let bag = dir.join("ros2").join(storage);
@@ -278,7 +278,7 @@ fn moving_robot(big_endian_cloud: bool) -> Vec<Msg> {
     ]
 }
 
-fn frames(path: &Path, options: &BagOptions) -> (Vec<Frame>, crate::recording::SkipSummary) {
+fn frames(path: &Path, options: &BagOptions) -> (Vec<Frame>, crate::SkipSummary) {
     let reader = BagReader::open(path, options).unwrap();
     let skips = reader.skips();
     let frames = reader.map(Result::unwrap).collect();

@@ -6,15 +6,15 @@
 
 use std::collections::HashMap;
 
-use canopy_server::map::reference::{ray_keys, ReferenceMap};
-use canopy_server::map::{
+use canopy_engine::map::reference::{ray_keys, ReferenceMap};
+use canopy_engine::map::{
     BoxState, FileError, Grid, InsertMode, InsertStats, Key, MapError, OccupancyMap, RayWalk, Scan,
     ScanUpdate, ScanWalker, UnknownSpace, PAUSE_RAYS,
 };
 use proptest::prelude::*;
 
 // The scenes the engine crate's own proptests draw.
-#[path = "../../engine/tests/common/scene.rs"]
+#[path = "../common/scene.rs"]
 mod scene;
 use scene::{point, scene, Scene};
 
@@ -325,7 +325,7 @@ fn set_aside_updates_match_insertion() {
 fn ray_quirk_of_octomap_is_reproduced() {
     // The exact walk's quirk (map docs, "The exact walk"): (0,0,0) -> (0,2,0) at 0.1 m emits 19
     // keys, not 20.
-    let grid = canopy_server::map::Grid::new(0.1).unwrap();
+    let grid = canopy_engine::map::Grid::new(0.1).unwrap();
     let keys = ray_keys(&grid, [0.0; 3], [0.0, 2.0, 0.0]);
     assert_eq!(keys.len(), 19);
     assert_eq!(keys[0], [0, 0, 0]);
@@ -503,7 +503,7 @@ proptest! {
 #[test]
 fn lane_walk_matches_scalar_walk_on_recordings() {
     let walks = lane_walks("lane_walk_matches_scalar_walk_on_recordings");
-    let data = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data");
+    let data = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data");
     let grid = *OccupancyMap::new(0.1).unwrap().grid();
     for (name, frames) in [
         ("velodyne_vlp16", usize::MAX),
@@ -512,7 +512,7 @@ fn lane_walk_matches_scalar_walk_on_recordings() {
     ] {
         let graph = data.join(name).join("scans.graph");
         let mut bricks = 0;
-        for frame in canopy_client::recording::open(&graph).unwrap().take(frames) {
+        for frame in canopy_recording::open(&graph).unwrap().take(frames) {
             let frame = frame.unwrap();
             let points = frame.points_world();
             for range in [None, Some(7.5)] {
@@ -846,7 +846,7 @@ fn search_cast_and_leaves() {
         )
         .unwrap();
     match hit {
-        canopy_server::map::RayHit::Occupied { centre_m, .. } => {
+        canopy_engine::map::RayHit::Occupied { centre_m, .. } => {
             assert!((centre_m[0] - 1.65).abs() < 0.06, "{centre_m:?}")
         }
         other => panic!("expected a hit, got {other:?}"),
@@ -854,12 +854,12 @@ fn search_cast_and_leaves() {
     assert!(matches!(
         map.cast_ray([0.0; 3], [1.0, 0.0, 0.0], 1.0, UnknownSpace::Traversable)
             .unwrap(),
-        canopy_server::map::RayHit::Clear
+        canopy_engine::map::RayHit::Clear
     ));
     assert!(matches!(
         map.cast_ray([0.0; 3], [0.0, 0.0, 1.0], 10.0, UnknownSpace::Blocked)
             .unwrap(),
-        canopy_server::map::RayHit::Unknown { .. } | canopy_server::map::RayHit::Occupied { .. }
+        canopy_engine::map::RayHit::Unknown { .. } | canopy_engine::map::RayHit::Occupied { .. }
     ));
     assert!(matches!(
         map.cast_ray([0.0; 3], [0.0; 3], 1.0, UnknownSpace::Blocked),
@@ -890,7 +890,6 @@ fn search_cast_and_leaves() {
     assert!(stats.bounds_m.is_some());
 }
 
-mod cli;
 mod edit;
 mod leaves;
 mod native;

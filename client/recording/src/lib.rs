@@ -1,5 +1,6 @@
 //! Readers for recorded LiDAR scans: OctoMap `.graph` files, KITTI odometry folders,
-//! folders of PCD files and (with the `rosbag` feature) ROS 2 bags.
+//! folders of PCD files and (with the `rosbag` feature) ROS 2 bags, for Canopy's server
+//! (`build-map`) and client (`canopy ingest`).
 //!
 //! Every reader streams [`Frame`]s one at a time (a frame's points are read only when the
 //! frame is requested) and reports problems as a [`RecordingError`] that names the file and
@@ -9,6 +10,32 @@
 //! All readers are fused on error: after an iterator yields `Some(Err(_))` it yields `None`.
 //! A reader that leaves out single messages without stopping (ROS 2 bags: a cloud without a
 //! transform, ..) counts them in [`Recording::skips`].
+//!
+//! # Example
+//!
+//! Write a one-scan graph to memory and read it back; `recording::open(path)` works the same
+//! on a file or folder.
+//!
+//! ```
+//! use canopy_recording::{write_graph, Frame, GraphReader, Pose};
+//!
+//! let scan = Frame {
+//!     seq: 0,
+//!     pose: Pose { translation_m: [1.0, 2.0, 0.5], rotation_wxyz: [1.0, 0.0, 0.0, 0.0] },
+//!     points_sensor: vec![[10.0, 0.0, 0.0], [0.0, -3.5, 1.25]],
+//! };
+//! let mut bytes = Vec::new();
+//! write_graph(&mut bytes, std::slice::from_ref(&scan))?;
+//!
+//! let mut reader = GraphReader::new(bytes.as_slice())?;
+//! assert_eq!(reader.len_hint(), Some(1));
+//! let frame = reader.next().expect("one frame")?;
+//! assert_eq!(frame, scan);
+//! assert_eq!(frame.origin_world(), [1.0, 2.0, 0.5]);
+//! assert_eq!(frame.points_world(), vec![[11.0, 2.0, 0.5], [1.0, -1.5, 1.75]]);
+//! assert!(reader.next().is_none());
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
 
 mod folder;
 pub mod graph;

@@ -1,7 +1,7 @@
 //! LZF, the compression of PCD's `binary_compressed` data (liblzf's format, which PCL
 //! embeds): [`decompress`] with the exact output length, rejecting any corrupt stream.
 //!
-//! The tests decode streams written by liblzf itself (`client/tests/fixtures/lzf/`).
+//! The tests decode streams written by liblzf itself (`client/recording/tests/fixtures/lzf/`).
 
 /// An LZF stream cannot expand by more than this factor (a 3-byte back-reference yields at
 /// most 264 bytes).

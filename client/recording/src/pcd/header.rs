@@ -2,8 +2,8 @@
 
 use std::path::Path;
 
-use crate::recording::stream::Counted;
-use crate::recording::RecordingError;
+use crate::stream::Counted;
+use crate::RecordingError;
 
 /// Longest accepted header line, bytes.
 const MAX_HEADER_LINE: usize = 64 * 1024;
@@ -346,7 +346,7 @@ fn finish_header(
 #[cfg(test)]
 #[allow(clippy::unwrap_used)]
 mod tests {
-    use crate::recording::pcd::read_pcd;
+    use crate::pcd::read_pcd;
 
     #[test]
     fn header_errors() {

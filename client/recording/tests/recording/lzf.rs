@@ -1,10 +1,10 @@
 //! LZF and `binary_compressed` PCD against bytes written by real encoders: liblzf's
-//! `lzf_compress` and PCL's PCD writer (`client/tests/fixtures/README.md` says how).
+//! `lzf_compress` and PCL's PCD writer (`client/recording/tests/fixtures/README.md` says how).
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::path::{Path, PathBuf};
 
-use canopy_client::recording::{lzf, pcd};
+use canopy_recording::{lzf, pcd};
 
 fn fixture(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))

@@ -1,8 +1,8 @@
 //! Direct voxel writes (`fill_keys`, `fill_box`) against a hash-map reference, and the tree
 //! they leave behind against the canonical one read back from a file.
 
-use canopy_server::map::reference::ReferenceMap;
-use canopy_server::map::{MapError, OccupancyMap};
+use canopy_engine::map::reference::ReferenceMap;
+use canopy_engine::map::{MapError, OccupancyMap};
 use proptest::prelude::*;
 
 use super::voxels;

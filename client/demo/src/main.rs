@@ -1,6 +1,6 @@
-//! `canopy-server demo`: the whole product in one command.
+//! `canopy-demo`: the whole product in one command (`cargo run --release -p canopy-demo`).
 //!
-//! It starts the service in-process on `127.0.0.1:0`, drives it through the client library
+//! It starts the service in-process (the `canopy-server` library) on `127.0.0.1:0`, drives it through the client library
 //! ([`canopy_client::MapClient`]) over real gRPC, streams a recording (by default the
 //! bundled VLP-16 rotation) as fast as the server acknowledges, runs a few box, point and
 //! ray queries, plans a trajectory through known free space (`PlannerService.Plan`,
@@ -24,10 +24,11 @@ use canopy_client::{
 
 use canopy_server::service::{self, ServiceConfig};
 
-/// The bundled demo recording: one real VLP-16 rotation (an OctoMap `.graph`).
-pub const BUNDLED_RECORDING: &str = concat!(
+/// The bundled demo recording: one real VLP-16 rotation (an OctoMap `.graph`, in
+/// `server/data/`).
+const BUNDLED_RECORDING: &str = concat!(
     env!("CARGO_MANIFEST_DIR"),
-    "/data/velodyne_vlp16/scans.graph"
+    "/../../server/data/velodyne_vlp16/scans.graph"
 );
 
 /// How long the demo waits for the server to stop after the shutdown signal.
@@ -36,9 +37,11 @@ const SHUTDOWN_GRACE: Duration = Duration::from_secs(10);
 /// Rays cast from the sensor, each towards a measured point of the first frame.
 const RAY_TARGETS: usize = 4;
 
-// No doc comment: clap would take it for the subcommand's, which `Command::Demo` gives.
-#[derive(clap::Args, Debug)]
-pub(crate) struct Args {
+/// The demo: serve in-process on 127.0.0.1:0, stream a recording into it over gRPC, run a
+/// few queries with timings, plan a trajectory, and write map.bt, map.png and plan.png.
+#[derive(clap::Parser, Debug)]
+#[command(name = "canopy-demo", version)]
+struct Args {
     /// The recording to stream (default: the bundled VLP-16 rotation).
     #[arg(long, default_value = BUNDLED_RECORDING)]
     input: PathBuf,
@@ -50,8 +53,19 @@ pub(crate) struct Args {
     resolution: f64,
 }
 
-/// `canopy-server demo`: runs the demo, printing its progress to stdout.
-pub(crate) fn run_command(args: Args) -> Result<()> {
+fn main() -> std::process::ExitCode {
+    let args = <Args as clap::Parser>::parse();
+    match run_command(args) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+/// Runs the demo, printing its progress to stdout.
+fn run_command(args: Args) -> Result<()> {
     let Args {
         input,
         out_dir,
@@ -67,13 +81,13 @@ pub(crate) fn run_command(args: Args) -> Result<()> {
 
 /// What the demo reads and where it writes.
 #[derive(Debug, Clone, PartialEq)]
-pub struct DemoOptions {
+struct DemoOptions {
     /// The recording to stream (a `.graph` file, a KITTI folder or a PCD folder).
-    pub input: PathBuf,
+    input: PathBuf,
     /// Folder that receives `map.bt` and `map.png` (created if missing).
-    pub out_dir: PathBuf,
+    out_dir: PathBuf,
     /// Voxel edge of the server's map, metres.
-    pub resolution_m: f64,
+    resolution_m: f64,
 }
 
 impl Default for DemoOptions {
@@ -89,29 +103,29 @@ impl Default for DemoOptions {
 
 /// What the demo produced.
 #[derive(Debug, Clone, PartialEq)]
-pub struct DemoReport {
+struct DemoReport {
     /// Frames streamed and acknowledged.
-    pub frames: u64,
+    frames: u64,
     /// Points sent.
-    pub points: u64,
+    points: u64,
     /// The exported map (`<out_dir>/map.bt`).
-    pub bt_path: PathBuf,
+    bt_path: PathBuf,
     /// Its size, bytes.
-    pub bt_bytes: usize,
+    bt_bytes: usize,
     /// The picture (`<out_dir>/map.png`).
-    pub png_path: PathBuf,
+    png_path: PathBuf,
     /// Its size, bytes.
-    pub png_bytes: usize,
+    png_bytes: usize,
     /// The picture as written to `map.png`.
-    pub map_image: Image,
+    map_image: Image,
     /// The planned trajectory's length, metres (`None`: no plan succeeded).
-    pub plan_length_m: Option<f64>,
+    plan_length_m: Option<f64>,
     /// How the plan drawn treated unknown space (`None`: no plan succeeded).
-    pub plan_unknown_space: Option<UnknownSpace>,
+    plan_unknown_space: Option<UnknownSpace>,
     /// The plan picture (`<out_dir>/plan.png`), when a plan succeeded.
-    pub plan_png_path: Option<PathBuf>,
+    plan_png_path: Option<PathBuf>,
     /// The picture as written to `plan.png`, when a plan succeeded.
-    pub plan_image: Option<Image>,
+    plan_image: Option<Image>,
 }
 
 /// Runs the demo on a fresh two-thread tokio runtime, printing its progress to `out`.
@@ -119,7 +133,7 @@ pub struct DemoReport {
 /// # Errors
 /// An unreadable recording, an unwritable `out_dir`, a server that fails to start, any
 /// failed RPC, or a failed write to `out`.
-pub fn run(options: &DemoOptions, out: &mut impl Write) -> Result<DemoReport> {
+fn run(options: &DemoOptions, out: &mut impl Write) -> Result<DemoReport> {
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -144,7 +158,7 @@ fn add(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
 ///
 /// # Errors
 /// As [`run`].
-pub async fn run_async(options: &DemoOptions, out: &mut impl Write) -> Result<DemoReport> {
+async fn run_async(options: &DemoOptions, out: &mut impl Write) -> Result<DemoReport> {
     let total = Instant::now();
     std::fs::create_dir_all(&options.out_dir)
         .with_context(|| format!("--out-dir {}", options.out_dir.display()))?;

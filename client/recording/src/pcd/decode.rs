@@ -3,9 +3,9 @@
 use std::path::Path;
 
 use super::header::Header;
-use crate::recording::lzf;
-use crate::recording::stream::Counted;
-use crate::recording::RecordingError;
+use crate::lzf;
+use crate::stream::Counted;
+use crate::RecordingError;
 
 /// Longest accepted `DATA ascii` line, bytes.
 const MAX_DATA_LINE: usize = 1024 * 1024;
@@ -294,7 +294,7 @@ pub(super) fn read_compressed<R: std::io::Read>(
 #[cfg(test)]
 #[allow(clippy::unwrap_used)]
 mod tests {
-    use crate::recording::pcd::read_pcd;
+    use crate::pcd::read_pcd;
 
     #[test]
     fn padding_fields_are_in_binary_records_but_not_in_compressed_planes() {

@@ -4,7 +4,7 @@
 
 use std::num::NonZeroUsize;
 
-use canopy_server::map::{Key, LeafCursor, LeafInfo, OccupancyMap};
+use canopy_engine::map::{Key, LeafCursor, LeafInfo, OccupancyMap};
 use proptest::prelude::*;
 
 use super::{insert, point, scene};
@@ -182,10 +182,10 @@ proptest! {
 /// voxel level and cut at depth 12.
 #[test]
 fn parts_match_the_whole_walk_on_a_recording() {
-    let data = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data");
+    let data = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data");
     let graph = data.join("velodyne_vlp16").join("scans.graph");
     let mut map = OccupancyMap::new(0.1).unwrap();
-    for frame in canopy_client::recording::open(&graph).unwrap() {
+    for frame in canopy_recording::open(&graph).unwrap() {
         let frame = frame.unwrap();
         insert(&mut map, &frame.points_world(), frame.origin_world(), None).unwrap();
     }

@@ -2,10 +2,10 @@
 //! checked here independently (control points, dense samples by brute-force voxel lookup,
 //! continuity, limits, end states), and every failure is the right one.
 
-use canopy_server::map::{BoxState, InsertMode, OccupancyMap, Scan};
-use canopy_server::plan::bezier::evaluate;
-use canopy_server::plan::worlds::{forest, forest_is_solvable, walls_with_doors, World};
-use canopy_server::plan::{
+use canopy_engine::map::{BoxState, InsertMode, OccupancyMap, Scan};
+use canopy_engine::plan::bezier::evaluate;
+use canopy_engine::plan::worlds::{forest, forest_is_solvable, walls_with_doors, World};
+use canopy_engine::plan::{
     plan, Aabb, Objective, Plan, PlanError, PlanRequest, State, UnknownSpace,
 };
 
@@ -331,10 +331,10 @@ fn bad_requests_name_the_field() {
 
 #[test]
 fn plans_on_a_map_built_from_a_real_recording() {
-    use canopy_client::recording::{self, Frame};
-    use canopy_server::plan::worlds::free_points;
+    use canopy_engine::plan::worlds::free_points;
+    use canopy_recording::{self as recording, Frame};
     let graph = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../shared/data/ouster_os1_128/scans.graph");
+        .join("../../../shared/data/ouster_os1_128/scans.graph");
     let frames: Vec<Frame> = recording::open(&graph)
         .unwrap()
         .collect::<Result<_, _>>()

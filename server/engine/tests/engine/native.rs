@@ -8,8 +8,8 @@
 use std::path::Path;
 use std::time::Instant;
 
-use canopy_server::map::reference::read_native_naive;
-use canopy_server::map::{
+use canopy_engine::map::reference::read_native_naive;
+use canopy_engine::map::{
     FileError, InsertMode, NativeMeta, OccupancyMap, Scan, SensorModel, NATIVE_EXTENSION,
     NATIVE_MAGIC, NATIVE_VERSION,
 };
@@ -206,12 +206,12 @@ fn grown_maps_round_trip() {
 /// A recording's map at 0.1 m, and its frame count.
 fn recording_map(name: &str) -> (OccupancyMap, u64) {
     let graph = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../shared/data")
+        .join("../../../shared/data")
         .join(name)
         .join("scans.graph");
     let mut map = OccupancyMap::new(0.1).unwrap();
     let mut frames = 0u64;
-    for frame in canopy_client::recording::open(&graph).unwrap() {
+    for frame in canopy_recording::open(&graph).unwrap() {
         let frame = frame.unwrap();
         let scan = Scan::world(frame.points_world(), frame.origin_world());
         map.insert_scan(&scan, InsertMode::fastest()).unwrap();

@@ -1,5 +1,7 @@
 //! `canopy-server build-map`, the real binary, against OctoMap's own `graph2tree` output.
 
+#![allow(clippy::unwrap_used)]
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 

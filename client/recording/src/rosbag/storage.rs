@@ -10,7 +10,7 @@ use std::sync::Arc;
 
 use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
 
-use crate::recording::RecordingError;
+use crate::RecordingError;
 
 /// One topic of a bag.
 #[derive(Debug, Clone, PartialEq, Eq)]

@@ -208,7 +208,7 @@ pub(crate) fn decode_points(cloud: &PointCloud2<'_>) -> Result<CloudPoints, Stri
 #[allow(clippy::unwrap_used, clippy::cast_possible_truncation)]
 mod tests {
     use super::*;
-    use crate::recording::rosbag::msg::{Header, Time};
+    use crate::rosbag::msg::{Header, Time};
 
     /// A datatype code and how the naive writer encodes a value (in f64) of that type.
     fn encode(code: u8, v: f64, big: bool) -> Vec<u8> {

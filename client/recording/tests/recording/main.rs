@@ -1,0 +1,4 @@
+//! canopy-recording's integration tests: the readers on real recordings and fixtures.
+
+mod lzf;
+mod readers;
