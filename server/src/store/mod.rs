@@ -23,7 +23,9 @@
 //! called after releasing it, and one `fsync` covers every record appended before it
 //! (group commit).
 
+mod files;
 pub mod record;
+mod segments;
 
 use std::fs::{self, File, OpenOptions};
 use std::io::{self, Write};
@@ -32,12 +34,11 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
-use crate::map::{
-    set_native_meta, FileError, MapError, NativeMeta, OccupancyMap, ScanWalker, SensorModel,
-    NATIVE_EXTENSION, NATIVE_HEADER_BYTES,
-};
+use crate::map::{FileError, MapError, NativeMeta, OccupancyMap, SensorModel, NATIVE_EXTENSION};
+use files::{list, read_snapshot, snapshot_name, stamp, sync_dir};
 use record::SEGMENT_HEADER_BYTES;
 pub use record::{ClearRecord, FrameKey, FrameRecord, Record, RecordError};
+use segments::{create_segment, replay_segment};
 
 /// What is written to the data directory.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -226,112 +227,6 @@ struct WalState {
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
     m.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
-}
-
-fn snapshot_name(version: u64, frames: u64) -> String {
-    format!("snapshot-{version:020}-{frames:020}.{NATIVE_EXTENSION}")
-}
-
-/// Writes the map version and frame count into the header of a prepared snapshot (whose
-/// version was not known when it was written), and syncs it.
-fn stamp(tmp: &Path, version: u64, frames: u64) -> Result<(), StoreError> {
-    use std::io::{Read, Seek};
-    let mut file = OpenOptions::new()
-        .read(true)
-        .write(true)
-        .open(tmp)
-        .map_err(io_err(tmp))?;
-    let mut header = [0u8; NATIVE_HEADER_BYTES];
-    file.read_exact(&mut header).map_err(io_err(tmp))?;
-    let meta = NativeMeta {
-        map_version: version,
-        frames,
-    };
-    set_native_meta(&mut header, meta).map_err(|source| StoreError::Snapshot {
-        path: tmp.to_owned(),
-        source,
-    })?;
-    file.seek(io::SeekFrom::Start(0))
-        .and_then(|_| file.write_all(&header))
-        .and_then(|()| file.sync_data())
-        .map_err(io_err(tmp))
-}
-
-fn segment_name(start: u64) -> String {
-    format!("wal-{start:020}.log")
-}
-
-/// The (version, frames) of a snapshot file name (native, or `.ot` as older builds wrote
-/// them), `None` if it is not one.
-fn parse_snapshot_name(name: &str) -> Option<(u64, u64)> {
-    let rest = name.strip_prefix("snapshot-")?;
-    let rest = rest
-        .strip_suffix(&format!(".{NATIVE_EXTENSION}"))
-        .or_else(|| rest.strip_suffix(".ot"))?;
-    let (v, f) = rest.split_once('-')?;
-    Some((v.parse().ok()?, f.parse().ok()?))
-}
-
-fn parse_segment_name(name: &str) -> Option<u64> {
-    name.strip_prefix("wal-")?
-        .strip_suffix(".log")?
-        .parse()
-        .ok()
-}
-
-/// A snapshot's map: a native file, with the sensor model the map was built with, or an
-/// `.ot` file of an older build, which holds no model and is read with `model`.
-fn read_snapshot(path: &Path, model: SensorModel) -> Result<OccupancyMap, StoreError> {
-    let file = io::BufReader::new(File::open(path).map_err(io_err(path))?);
-    let snapshot = |source| StoreError::Snapshot {
-        path: path.to_owned(),
-        source,
-    };
-    if path.extension().is_some_and(|e| e == "ot") {
-        return OccupancyMap::read_ot_with_model(file, model).map_err(snapshot);
-    }
-    let (map, _) = OccupancyMap::read_native(file).map_err(snapshot)?;
-    if *map.model() != model {
-        tracing::warn!(
-            path = %path.display(),
-            "the snapshot's sensor model differs from the configured one: serving the map \
-             with the model it was built with (a reset or import takes the configured one)"
-        );
-    }
-    Ok(map)
-}
-
-fn sync_dir(dir: &Path) -> Result<(), StoreError> {
-    File::open(dir)
-        .and_then(|d| d.sync_all())
-        .map_err(io_err(dir))
-}
-
-/// The directory's snapshots (version, frames, path) and segments (start, path), sorted.
-type Listing = (Vec<(u64, u64, PathBuf)>, Vec<(u64, PathBuf)>);
-
-fn list(dir: &Path) -> Result<Listing, StoreError> {
-    let mut snapshots = Vec::new();
-    let mut segments = Vec::new();
-    for entry in fs::read_dir(dir).map_err(io_err(dir))? {
-        let entry = entry.map_err(io_err(dir))?;
-        let path = entry.path();
-        let Some(name) = entry.file_name().to_str().map(str::to_owned) else {
-            continue;
-        };
-        if let Some((v, f)) = parse_snapshot_name(&name) {
-            snapshots.push((v, f, path));
-        } else if let Some(s) = parse_segment_name(&name) {
-            segments.push((s, path));
-        } else if name.ends_with(".tmp") {
-            // An unfinished snapshot: never renamed, so never complete.
-            tracing::info!(path = %path.display(), "removing an unfinished snapshot");
-            fs::remove_file(&path).map_err(io_err(&path))?;
-        }
-    }
-    snapshots.sort();
-    segments.sort();
-    Ok((snapshots, segments))
 }
 
 impl Store {
@@ -735,212 +630,6 @@ impl Store {
         }
         Ok(())
     }
-}
-
-fn create_segment(dir: &Path, start: u64) -> Result<(File, PathBuf), StoreError> {
-    let path = dir.join(segment_name(start));
-    let mut file = OpenOptions::new()
-        .create(true)
-        .truncate(true)
-        .write(true)
-        .open(&path)
-        .map_err(io_err(&path))?;
-    file.write_all(&record::segment_header(start))
-        .and_then(|()| file.sync_all())
-        .map_err(io_err(&path))?;
-    sync_dir(dir)?;
-    let file = OpenOptions::new()
-        .append(true)
-        .open(&path)
-        .map_err(io_err(&path))?;
-    Ok((file, path))
-}
-
-/// What replaying one segment did.
-#[derive(Debug)]
-struct Replayed {
-    start: u64,
-    applied: u64,
-    /// Bytes of the segment that hold valid records (the file is cut to this).
-    valid_len: u64,
-}
-
-/// Replays a segment's records after `version` into `map`. Only the `last` segment may end
-/// in a torn record, which is cut off (the file truncated) and reported.
-fn replay_segment(
-    path: &Path,
-    last: bool,
-    map: &mut OccupancyMap,
-    version: &mut u64,
-    frames: &mut u64,
-    keys: &mut Vec<(FrameKey, u64)>,
-) -> Result<Replayed, StoreError> {
-    let bytes = fs::read(path).map_err(io_err(path))?;
-    let scan = scan_segment(path, &bytes, last)?;
-    if scan.start > *version {
-        return Err(StoreError::Gap {
-            path: path.to_owned(),
-            start: scan.start,
-            reached: *version,
-        });
-    }
-    let mut applied = 0;
-    let mut walker = ScanWalker::best();
-    for (offset, d) in scan.records {
-        if d.map_version <= *version {
-            // Superseded by the snapshot (a segment left by a crash before its deletion).
-            continue;
-        }
-        if d.map_version != *version + 1 {
-            return Err(StoreError::OutOfOrder {
-                path: path.to_owned(),
-                offset,
-                found: d.map_version,
-                expected: *version + 1,
-            });
-        }
-        let replay = |source| StoreError::Replay {
-            path: path.to_owned(),
-            offset,
-            source,
-        };
-        match &d.record {
-            Record::Frame(frame) => {
-                let update = walker
-                    .compute(map.grid(), &frame.scan, &mut || {})
-                    .map_err(replay)?;
-                map.apply_update(&update).map_err(replay)?;
-                walker.recycle(update);
-                *frames += 1;
-                if let Some(key) = frame.key {
-                    keys.push((key, d.map_version));
-                }
-            }
-            Record::Clear(c) => {
-                map.clear_box(c.min_m, c.max_m, c.mode).map_err(replay)?;
-            }
-        }
-        *version += 1;
-        applied += 1;
-    }
-    if let Some((offset, reason)) = scan.torn {
-        tracing::warn!(
-            path = %path.display(),
-            offset,
-            reason = %reason,
-            "torn record at the end of the write-ahead log: cut off, not applied"
-        );
-        let f = OpenOptions::new()
-            .write(true)
-            .open(path)
-            .map_err(io_err(path))?;
-        let cut = if offset < SEGMENT_HEADER_BYTES as u64 {
-            // A torn header: write it again.
-            f.set_len(0)
-                .and_then(|()| (&f).write_all(&record::segment_header(scan.start)))
-                .map_err(io_err(path))?;
-            SEGMENT_HEADER_BYTES as u64
-        } else {
-            f.set_len(offset).map_err(io_err(path))?;
-            offset
-        };
-        f.sync_all().map_err(io_err(path))?;
-        return Ok(Replayed {
-            start: scan.start,
-            applied,
-            valid_len: cut,
-        });
-    }
-    Ok(Replayed {
-        start: scan.start,
-        applied,
-        valid_len: bytes.len() as u64,
-    })
-}
-
-/// A segment's valid records and, if it ends in one, where its torn tail starts and why.
-#[derive(Debug)]
-struct SegmentScan {
-    start: u64,
-    records: Vec<(u64, record::Decoded)>,
-    torn: Option<(u64, RecordError)>,
-}
-
-/// Reads a segment's records. A bad record followed by a valid one is
-/// [`StoreError::Corrupt`]; one followed by nothing valid is a torn tail (an error unless
-/// `last`).
-fn scan_segment(path: &Path, bytes: &[u8], last: bool) -> Result<SegmentScan, StoreError> {
-    let start = match record::parse_segment_header(bytes) {
-        Ok(s) => s,
-        // A crash while the header was written: the name holds the start.
-        Err(reason) if last && bytes.len() < SEGMENT_HEADER_BYTES => {
-            let start = path
-                .file_name()
-                .and_then(|n| n.to_str())
-                .and_then(parse_segment_name)
-                .ok_or_else(|| StoreError::BadHeader {
-                    path: path.to_owned(),
-                    reason: reason.clone(),
-                })?;
-            return Ok(SegmentScan {
-                start,
-                records: Vec::new(),
-                torn: Some((0, reason)),
-            });
-        }
-        Err(reason) => {
-            return Err(StoreError::BadHeader {
-                path: path.to_owned(),
-                reason,
-            })
-        }
-    };
-    let mut records = Vec::new();
-    let mut at = SEGMENT_HEADER_BYTES;
-    while at < bytes.len() {
-        match record::decode(&bytes[at..]) {
-            Ok(d) => {
-                let len = d.len;
-                records.push((at as u64, d));
-                at += len;
-            }
-            Err(reason) => {
-                if let Some(version) = record::newer_format(&bytes[at..]) {
-                    return Err(StoreError::NewerFormat {
-                        path: path.to_owned(),
-                        offset: at as u64,
-                        version,
-                        supported: record::PAYLOAD_VERSION,
-                    });
-                }
-                if let Some(next) = record::valid_record_after(&bytes[at..]) {
-                    return Err(StoreError::Corrupt {
-                        path: path.to_owned(),
-                        offset: at as u64,
-                        next: (at + next) as u64,
-                        reason,
-                    });
-                }
-                if !last {
-                    return Err(StoreError::BadRecordInOlderSegment {
-                        path: path.to_owned(),
-                        offset: at as u64,
-                        reason,
-                    });
-                }
-                return Ok(SegmentScan {
-                    start,
-                    records,
-                    torn: Some((at as u64, reason)),
-                });
-            }
-        }
-    }
-    Ok(SegmentScan {
-        start,
-        records,
-        torn: None,
-    })
 }
 
 #[cfg(test)]

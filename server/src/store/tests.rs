@@ -4,6 +4,7 @@
 
 use std::path::Path;
 
+use super::files::segment_name;
 use super::record::{FrameRecord, SEGMENT_HEADER_BYTES};
 use super::*;
 use crate::map::{Scan, ScanUpdate, ScanWalker};

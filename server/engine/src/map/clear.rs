@@ -24,6 +24,7 @@
 //! one is [`MapError::BoxTooLarge`]. A free box grows the tree to hold it (as a scan does);
 //! an unknown box is cut to the tree, since nothing outside it is known.
 
+use super::edit::ClearMode;
 use super::key::{half_span, Key, MAX_DEPTH};
 use super::tree::{Brick, Octree, Slot, Summary, BRICK_VOXELS, ROOT};
 use super::{MapError, OccupancyMap, SensorModel};
@@ -31,15 +32,6 @@ use super::{MapError, OccupancyMap, SensorModel};
 /// Most voxels one [`OccupancyMap::clear_box`] may select (2^30: e.g. a cube of 102.4 m at
 /// 0.1 m).
 pub const MAX_CLEAR_VOXELS: u64 = 1 << 30;
-
-/// What [`OccupancyMap::clear_box`] makes of the voxels of its box.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub enum ClearMode {
-    /// Known and free, at the clamping minimum log-odds.
-    Free,
-    /// Unknown (deleted).
-    Unknown,
-}
 
 impl OccupancyMap {
     /// Clears the box `[min, max]` (world metres) to `mode`; see the [module docs](self).

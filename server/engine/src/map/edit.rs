@@ -5,6 +5,15 @@ use super::key::{in_tree, Key, MAX_DEPTH};
 use super::tree::{brick_coord, local_index, BRICK_SHIFT};
 use super::{MapError, OccupancyMap};
 
+/// What [`OccupancyMap::clear_box`] makes of the voxels of its box.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum ClearMode {
+    /// Known and free, at the clamping minimum log-odds.
+    Free,
+    /// Unknown (deleted).
+    Unknown,
+}
+
 impl OccupancyMap {
     /// Sets every voxel of the inclusive key range `[lo, hi]` to `logodds`, clamped to the
     /// sensor model's `[clamp_min, clamp_max]`, and re-prunes, so the tree stays the

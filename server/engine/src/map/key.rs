@@ -96,6 +96,12 @@ pub fn in_tree(k: Key, depth: u32) -> bool {
     k.iter().all(|&c| i64::from(c) >= -h && i64::from(c) < h)
 }
 
+/// Child offset of index `i` (x in bit 0, y in bit 1, z in bit 2).
+#[inline]
+pub(crate) fn child_offset(i: usize) -> [i64; 3] {
+    [(i & 1) as i64, (i >> 1 & 1) as i64, (i >> 2 & 1) as i64]
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

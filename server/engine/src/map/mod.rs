@@ -269,12 +269,12 @@ pub mod clear;
 mod compare;
 mod edit;
 mod insert;
-mod io;
 mod key;
 #[cfg(target_arch = "x86_64")]
 mod lanes;
 mod model;
 pub mod native;
+mod octomap_file;
 pub mod project;
 mod query;
 #[cfg(any(test, feature = "test-support"))]
@@ -286,15 +286,16 @@ mod update;
 pub mod window;
 
 pub use bricks::{BrickContent, BrickCoord, BrickError, BrickRegion, ChangeStamp};
-pub use clear::{ClearMode, MAX_CLEAR_VOXELS};
+pub use clear::MAX_CLEAR_VOXELS;
+pub use edit::ClearMode;
 pub use insert::{InsertMode, InsertStats};
-pub use io::FileError;
 pub use key::{Grid, Key, MAX_DEPTH, OCTOMAP_DEPTH};
 pub use model::{logodds, probability, SensorModel};
 pub use native::{
     set_native_meta, NativeMeta, NATIVE_EXTENSION, NATIVE_HEADER_BYTES, NATIVE_MAGIC,
     NATIVE_VERSION,
 };
+pub use octomap_file::FileError;
 pub use project::{Projection, CELL_FREE, CELL_OCCUPIED, CELL_UNKNOWN, MAX_PROJECTION_CELLS};
 pub use query::{
     BoxState, LeafCursor, LeafInfo, MapStats, MapSurvey, NodeInfo, RayHit, UnknownSpace,

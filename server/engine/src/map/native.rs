@@ -58,9 +58,9 @@
 
 use std::io::{self, Read, Write};
 
-use super::io::Counted;
+use super::key::child_offset;
 use super::key::{half_span, Key, MAX_DEPTH, OCTOMAP_DEPTH};
-use super::query::child_offset;
+use super::octomap_file::Counted;
 use super::tree::{extremes, Brick, Hot, Octree, Slot, Summary, BRICK_SHIFT};
 use super::{FileError, OccupancyMap, SensorModel};
 

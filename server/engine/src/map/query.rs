@@ -10,7 +10,7 @@ use std::ops::ControlFlow;
 
 use super::canon::{CanonNode, CanonVisit, Survey};
 use super::insert::Walk;
-use super::key::{half_span, in_tree, Key, MAX_DEPTH};
+use super::key::{child_offset, half_span, in_tree, Key, MAX_DEPTH};
 use super::tree::{Octree, Slot, Summary};
 use super::{MapError, OccupancyMap};
 
@@ -93,12 +93,6 @@ pub(crate) enum NodeRef {
         lo: [u8; 3],
         edge: u8,
     },
-}
-
-/// Child offset of index `i` (x in bit 0, y in bit 1, z in bit 2).
-#[inline]
-pub(crate) fn child_offset(i: usize) -> [i64; 3] {
-    [(i & 1) as i64, (i >> 1 & 1) as i64, (i >> 2 & 1) as i64]
 }
 
 impl Octree {

@@ -10,7 +10,7 @@
 use std::collections::{HashMap, HashSet};
 use std::io::Read;
 
-use super::clear::ClearMode;
+use super::edit::ClearMode;
 use super::key::{half_span, Grid, Key};
 use super::model::SensorModel;
 use super::native::{read_with, BrickRecord, LeafRecord, Place};
@@ -321,9 +321,10 @@ pub mod naive {
     use std::num::NonZeroUsize;
     use std::ops::ControlFlow;
 
-    use crate::map::io::{header_text, io_err, ml_uniform, BT_MAGIC, OT_MAGIC};
+    use crate::map::key::child_offset;
     use crate::map::key::{half_span, Key};
-    use crate::map::query::{child_offset, position, NodeRef};
+    use crate::map::octomap_file::{header_text, io_err, BT_MAGIC, OT_MAGIC};
+    use crate::map::query::{position, NodeRef};
     use crate::map::tree::{Octree, Slot};
     use crate::map::{
         FileError, LeafCursor, LeafInfo, MapError, MapStats, OccupancyMap, SensorModel,
@@ -417,7 +418,7 @@ pub mod naive {
         Ok(())
     }
 
-    /// The `.bt` cutoff (`cutoff_from` in the engine's io), node by node.
+    /// The `.bt` cutoff (`cutoff_from` in the engine's `canon`), node by node.
     pub fn ml_cutoff(map: &OccupancyMap) -> u32 {
         let (store, model) = (&map.store, &map.model);
         let d = store.depth;
@@ -427,7 +428,7 @@ pub mod naive {
             let Some(children) = store.node_children(node) else {
                 continue;
             };
-            if t >= 1 && !has[t as usize] && ml_uniform(store.node_summary(node), model).is_some() {
+            if t >= 1 && !has[t as usize] && store.node_summary(node).ml_uniform(model).is_some() {
                 has[t as usize] = true;
             }
             for c in children.iter().flatten() {
@@ -492,7 +493,7 @@ pub mod naive {
                 let grand = self.store.node_children(c);
                 let leaf_state = match grand {
                     None => Some(self.model.is_occupied(s.max)),
-                    Some(_) if t + 1 >= self.cutoff => ml_uniform(s, self.model),
+                    Some(_) if t + 1 >= self.cutoff => s.ml_uniform(self.model),
                     Some(_) => None,
                 };
                 let bits = match leaf_state {

@@ -26,9 +26,10 @@
 
 use std::io::{self, Write};
 
-use super::io::FileError;
+use super::key::child_offset;
 use super::key::{half_span, Key, OCTOMAP_DEPTH};
-use super::query::{child_offset, NodeRef};
+use super::octomap_file::FileError;
+use super::query::NodeRef;
 use super::tree::{Octree, Slot};
 use super::{MapError, OccupancyMap, SensorModel};
 

@@ -10,10 +10,10 @@
 use std::io::{self, BufRead, BufReader, Read, Write};
 use std::ops::ControlFlow;
 
-use super::canon::{BrickCanon, CanonNode, CanonVisit, PutOff, Spliced};
+use super::canon::{cutoff_from, BrickCanon, CanonNode, CanonVisit, PutOff, Spliced};
+use super::key::child_offset;
 use super::key::{half_span, Key, OCTOMAP_DEPTH};
-use super::query::child_offset;
-use super::tree::{Brick, Octree, Slot, Summary};
+use super::tree::{Brick, Octree, Slot};
 use super::{MapSurvey, OccupancyMap, SensorModel};
 
 pub(crate) const OT_MAGIC: &str = "# Octomap OcTree file";
@@ -238,7 +238,7 @@ impl OccupancyMap {
     }
 
     /// Writes the map as an OctoMap `.bt` file: every leaf reduced to free or occupied,
-    /// then pruned the way OctoMap's `writeBinary` prunes (see `cutoff_from` in this file).
+    /// then pruned the way OctoMap's `writeBinary` prunes (see `canon::cutoff_from`).
     /// [`Self::survey`], then [`MapSurvey::write_bt`].
     pub fn write_bt(&self, w: impl Write) -> Result<(), FileError> {
         self.check_writable()?;
@@ -481,56 +481,6 @@ where
     }
 }
 
-/// Max-likelihood reduction of a subtree: `Some(occupied)` when all of it is known and on
-/// one side of the threshold.
-pub(crate) fn ml_uniform(s: Summary, model: &SensorModel) -> Option<bool> {
-    if !s.full {
-        None
-    } else if s.min >= model.occupancy_threshold {
-        Some(true)
-    } else if s.max < model.occupancy_threshold {
-        Some(false)
-    } else {
-        None
-    }
-}
-
-/// The `.bt` cutoff: the shallowest depth at which OctoMap's `writeBinary` prunes after
-/// `toMaxLikelihood`, from the depths that hold a non-leaf node reducing to one side of the
-/// threshold ([`MapSurvey`] finds them).
-///
-/// OctoMap's `prune()` works from depth 15 up to depth 1, one level per pass, and stops at
-/// the first level where the pass pruned nothing. A pass at depth t prunes exactly the
-/// non-leaf nodes at t whose whole subtree reduces to one side of the threshold (when all
-/// deeper passes ran). So such nodes are pruned only at depths from the returned cutoff down.
-pub(crate) fn cutoff_from(has: &[bool], d: u32) -> u32 {
-    for t in (1..d).rev() {
-        if !has.get(t as usize).copied().unwrap_or(false) {
-            return t;
-        }
-    }
-    1
-}
-
-/// How a child shows in its parent's `.bt` bytes: `Some(occupied)` for a leaf of the
-/// max-likelihood tree, `None` for a node with children there.
-#[inline]
-pub(crate) fn bt_leaf(
-    s: Summary,
-    leaf: bool,
-    t: u32,
-    cutoff: u32,
-    model: &SensorModel,
-) -> Option<bool> {
-    if leaf {
-        Some(model.is_occupied(s.max))
-    } else if t >= cutoff {
-        ml_uniform(s, model)
-    } else {
-        None
-    }
-}
-
 /// The `.bt` body: the nodes with children in the max-likelihood tree, in pre-order, each
 /// as its children's two-bit states.
 struct BtBody<'a, B, K> {
@@ -547,7 +497,11 @@ where
 {
     fn node(&mut self, n: &CanonNode<'_>) -> ControlFlow<(), bool> {
         // The parent wrote this node as a leaf: nothing of its own.
-        if n.t > 0 && bt_leaf(n.summary, n.leaf, n.t, self.cutoff, self.model).is_some() {
+        if n.t > 0
+            && n.summary
+                .bt_leaf(n.leaf, n.t, self.cutoff, self.model)
+                .is_some()
+        {
             return ControlFlow::Continue(false);
         }
         let mut bytes = [0u8; 2];
@@ -562,7 +516,7 @@ where
             }
             let Some((s, leaf)) = n.kid(i) else { continue };
             self.count += 1;
-            let bits = match bt_leaf(s, leaf, n.t + 1, self.cutoff, self.model) {
+            let bits = match s.bt_leaf(leaf, n.t + 1, self.cutoff, self.model) {
                 Some(false) => 0b01,
                 Some(true) => 0b10,
                 None => 0b11,
@@ -585,7 +539,12 @@ where
     ) -> Option<ControlFlow<()>> {
         // Written by its parent as a leaf of the max-likelihood tree: nothing of its own.
         // (Above the cutoff it has children, and its summary is not read.)
-        if t >= self.cutoff && bt_leaf(brick.summary, false, t, self.cutoff, self.model).is_some() {
+        if t >= self.cutoff
+            && brick
+                .summary
+                .bt_leaf(false, t, self.cutoff, self.model)
+                .is_some()
+        {
             return Some(ControlFlow::Continue(()));
         }
         Some(self.out.put_off(id, t, lo))
