@@ -93,6 +93,27 @@ impl BearerToken {
         self.0.as_bytes().ct_eq(presented).into()
     }
 
+    /// Checks the value of a request's `authorization` header (`None`: the request had
+    /// none) against this token: `Bearer <token>`, the scheme in any case (RFC 7235) and one
+    /// space before the token, which is compared in constant time. The one parser of the
+    /// header, for the gRPC interceptor and the viewer's HTTP API.
+    ///
+    /// # Errors
+    /// The [`Refusal`]: no header, not a bearer header, or another token.
+    pub fn check_header(&self, value: Option<&[u8]>) -> Result<(), Refusal> {
+        let value = value.ok_or(Refusal::Missing)?;
+        let presented = value
+            .split_at_checked(7)
+            .filter(|(scheme, _)| scheme.eq_ignore_ascii_case(b"bearer "))
+            .map(|(_, token)| token)
+            .ok_or(Refusal::NotBearer)?;
+        if self.matches(presented) {
+            Ok(())
+        } else {
+            Err(Refusal::WrongToken)
+        }
+    }
+
     /// `Bearer <token>` as a metadata value marked sensitive (never printed by tonic).
     #[must_use]
     pub fn header_value(&self) -> MetadataValue<Ascii> {
@@ -117,6 +138,17 @@ impl fmt::Debug for BearerToken {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.write_str("BearerToken(<redacted>)")
     }
+}
+
+/// Why [`BearerToken::check_header`] refused a request.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Refusal {
+    /// No `authorization` header.
+    Missing,
+    /// An `authorization` header of another scheme than `Bearer`.
+    NotBearer,
+    /// A bearer token other than the server's.
+    WrongToken,
 }
 
 #[cfg(test)]
@@ -164,6 +196,27 @@ mod tests {
         assert!(
             e.to_string().contains(&missing.display().to_string()),
             "{e}"
+        );
+    }
+
+    #[test]
+    fn headers_are_parsed_once_for_every_caller() {
+        let t = BearerToken::new("s3cret").expect("valid");
+        assert_eq!(t.check_header(Some(b"Bearer s3cret")), Ok(()));
+        assert_eq!(t.check_header(Some(b"bEARER s3cret")), Ok(()));
+        assert_eq!(t.check_header(None), Err(Refusal::Missing));
+        assert_eq!(
+            t.check_header(Some(b"Basic s3cret")),
+            Err(Refusal::NotBearer)
+        );
+        assert_eq!(t.check_header(Some(b"Bearer")), Err(Refusal::NotBearer));
+        assert_eq!(
+            t.check_header(Some(b"Bearer s3cre")),
+            Err(Refusal::WrongToken)
+        );
+        assert_eq!(
+            t.check_header(Some(b"Bearer  s3cret")),
+            Err(Refusal::WrongToken)
         );
     }
 }

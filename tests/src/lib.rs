@@ -1,9 +1,21 @@
-//! Shared helpers for Canopy's end-to-end tests: where the real recordings are, and how to
-//! run OctoMap's own tools for parity checks.
+//! Shared helpers for Canopy's end-to-end tests, the one home of test support: where the
+//! real recordings are, how to run OctoMap's own tools for parity checks, server processes
+//! that stop on drop ([`Process`]), frames split from a recording and the engine fed them
+//! ([`parts`], [`stream_frame`], [`engine_ot_of`]), and, for the fault-injection test, TCP
+//! proxies and the history checker.
 
 use std::ffi::OsStr;
 use std::path::{Path, PathBuf};
 use std::process::Command;
+
+mod frames;
+mod process;
+
+pub use frames::{
+    apply_frame, apply_scan, connect, engine_map, engine_ot_of, parts, stream_frame,
+    POINTS_PER_FRAME,
+};
+pub use process::Process;
 
 /// The shared recordings folder (`../shared/data` beside the checkout).
 pub fn data_dir() -> PathBuf {

@@ -4,7 +4,7 @@
 
 use std::fmt;
 
-use canopy_proto::auth::{BearerToken, AUTHORIZATION};
+use canopy_proto::auth::{BearerToken, Refusal, AUTHORIZATION};
 use rustls::pki_types::pem::PemObject as _;
 use rustls::pki_types::{CertificateDer, PrivateKeyDer};
 use tonic::{Request, Status};
@@ -28,25 +28,20 @@ impl tonic::service::Interceptor for CheckToken {
         let Some(token) = &self.token else {
             return Ok(request);
         };
-        let Some(value) = request.metadata().get(AUTHORIZATION) else {
-            tracing::debug!("refused a call without a bearer token");
-            return Err(Status::unauthenticated(
-                "missing bearer token: send `authorization: Bearer <token>`",
-            ));
-        };
-        let presented = value.as_bytes();
-        // RFC 7235: the scheme is case-insensitive; one space separates it from the token.
-        let credentials = presented
-            .split_at_checked(7)
-            .filter(|(scheme, _)| scheme.eq_ignore_ascii_case(b"bearer "))
-            .map(|(_, credentials)| credentials);
-        match credentials {
-            Some(credentials) if token.matches(credentials) => Ok(request),
-            Some(_) => {
+        let value = request.metadata().get(AUTHORIZATION).map(|v| v.as_bytes());
+        match token.check_header(value) {
+            Ok(()) => Ok(request),
+            Err(Refusal::Missing) => {
+                tracing::debug!("refused a call without a bearer token");
+                Err(Status::unauthenticated(
+                    "missing bearer token: send `authorization: Bearer <token>`",
+                ))
+            }
+            Err(Refusal::WrongToken) => {
                 tracing::debug!("refused a call with a wrong bearer token");
                 Err(Status::unauthenticated("invalid bearer token"))
             }
-            None => {
+            Err(Refusal::NotBearer) => {
                 tracing::debug!("refused a call with a non-bearer authorization header");
                 Err(Status::unauthenticated(
                     "invalid authorization header: expected `Bearer <token>`",

@@ -26,7 +26,7 @@ use tonic::Status;
 use super::convert::{self, ExportRequest, Format, LeavesQuery};
 use super::state::{blocking, MapLock};
 use super::status;
-use crate::map::{LeafCursor, LeafInfo, MapWindow, NativeMeta, OccupancyMap};
+use crate::map::{Grid, LeafCursor, LeafInfo, MapWindow, NativeMeta, OccupancyMap, SensorModel};
 
 /// Leaf batches queued per `StreamLeaves` call, besides the one being sent.
 const LEAF_QUEUE: usize = 2;
@@ -37,7 +37,7 @@ pub(super) const EXPORT_CHUNK_BYTES: usize = 1 << 20;
 /// Most leaves one read-lock hold of a `StreamLeaves` call walks, matching the filter or
 /// not (a few milliseconds): a filter that few leaves pass sends shorter batches rather
 /// than hold the lock longer. As many as the largest batch a client may ask for.
-const HOLD_LEAVES: usize = 65_536;
+pub(super) const HOLD_LEAVES: usize = 65_536;
 
 /// The open `StreamLeaves` and `ExportMap` calls: one permit each, at most `max`.
 #[derive(Debug, Clone)]
@@ -74,6 +74,16 @@ enum Progress {
     Done,
 }
 
+/// One part of a leaf walk: the leaves that passed the filter, and the map they were read
+/// from.
+#[derive(Debug)]
+pub(super) struct Leaves {
+    pub(super) leaves: Vec<LeafInfo>,
+    pub(super) grid: Grid,
+    pub(super) model: SensorModel,
+    pub(super) map_version: u64,
+}
+
 /// A `StreamLeaves` call's walk over the map, one batch at a time.
 #[derive(Debug)]
 pub(super) struct LeafWalk {
@@ -89,12 +99,14 @@ impl LeafWalk {
         }
     }
 
-    /// The next batch: under one read-lock hold, leaves are walked until `q.batch` pass the
-    /// filter, the walk ends or [`HOLD_LEAVES`] were walked; they are converted after the
-    /// lock is released. `None` when none passed. Call on the blocking pool.
+    /// The next leaves: under one read-lock hold, leaves are walked until `q.batch` pass the
+    /// filter, the walk ends or [`HOLD_LEAVES`] were walked (so a part may hold none).
+    /// `None` once the walk has ended. Call on the blocking pool. The one leaf walk of the service: `StreamLeaves` converts each
+    /// part to a [`pb::LeafBatch`] ([`LeafWalk::next_batch`]), the viewer's `/api/voxels` to
+    /// its voxel records.
     ///
-    /// Errors (first batch only): `max_depth` beyond the tree's depth; a bad box.
-    fn next_batch(&mut self, lock: &MapLock) -> Result<Option<pb::LeafBatch>, Status> {
+    /// Errors (first part only): `max_depth` beyond the tree's depth; a bad box.
+    pub(super) fn next_leaves(&mut self, lock: &MapLock) -> Result<Option<Leaves>, Status> {
         let q = self.q;
         let mut at = match self.progress {
             Progress::Start => None,
@@ -134,12 +146,25 @@ impl LeafWalk {
         let (grid, map_version) = (*map.grid(), shared.version);
         drop(shared);
         self.progress = at.map_or(Progress::Done, Progress::From);
-        Ok((!kept.is_empty()).then(|| pb::LeafBatch {
-            leaves: kept
-                .iter()
-                .map(|l| convert::leaf(l, &grid, &model))
-                .collect(),
+        Ok(Some(Leaves {
+            leaves: kept,
+            grid,
+            model,
             map_version,
+        }))
+    }
+
+    /// The next [`pb::LeafBatch`] ([`LeafWalk::next_leaves`], converted after the lock is
+    /// released); `None` when no leaf passed.
+    fn next_batch(&mut self, lock: &MapLock) -> Result<Option<pb::LeafBatch>, Status> {
+        let part = self.next_leaves(lock)?.filter(|p| !p.leaves.is_empty());
+        Ok(part.map(|part| pb::LeafBatch {
+            leaves: part
+                .leaves
+                .iter()
+                .map(|l| convert::leaf(l, &part.grid, &part.model))
+                .collect(),
+            map_version: part.map_version,
         }))
     }
 

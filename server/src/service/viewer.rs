@@ -46,7 +46,6 @@
 //! `edge * resolution` metres.
 
 use std::collections::VecDeque;
-use std::num::NonZeroUsize;
 use std::sync::{Arc, Mutex, OnceLock, PoisonError};
 
 use canopy_proto::v1 as pb;
@@ -57,9 +56,12 @@ use hyper::{HeaderMap, Response, StatusCode, Uri};
 use serde_json::{json, Value};
 use tonic::Status;
 
+use super::convert::{LeafStates, LeavesQuery};
 use super::map_service::MapServer;
 use super::state::blocking;
+use super::streams::{LeafWalk, HOLD_LEAVES};
 use super::BearerToken;
+use canopy_proto::auth::Refusal;
 
 /// The page.
 const PAGE: &str = include_str!("../../viewer/src/index.html");
@@ -71,8 +73,6 @@ const THREE_LICENSE: &str = include_str!("../../viewer/dist/three-LICENSE.txt");
 pub(crate) const PLANS_SHOWN: usize = 8;
 /// Most leaves one `/api/voxels` answer holds (16 bytes each: 64 MiB).
 pub(crate) const MAX_LEAVES: usize = 4 << 20;
-/// Most leaves walked under one read-lock hold (a few milliseconds), as `StreamLeaves`.
-const HOLD_LEAVES: usize = 65_536;
 /// Bytes before the first leaf record.
 const HEADER_BYTES: usize = 40;
 /// Half the edge of the box walked, metres: beyond the deepest tree at any resolution.
@@ -200,22 +200,17 @@ fn json_response(v: &Value) -> Response<Full<Bytes>> {
     r
 }
 
-/// `Authorization: Bearer <token>` (the scheme case-insensitive), the token compared in
-/// constant time; the error says what was wrong, never what was sent.
+/// `Authorization: Bearer <token>`, checked by the gRPC service's parser
+/// ([`BearerToken::check_header`]); the error says what was wrong, never what was sent.
 fn check_bearer(token: &BearerToken, headers: &HeaderMap) -> Result<(), &'static str> {
     let value = headers
         .get(hyper::header::AUTHORIZATION)
-        .ok_or("missing bearer token: send `Authorization: Bearer <token>`\n")?;
-    let presented = value
-        .as_bytes()
-        .split_at_checked(7)
-        .filter(|(scheme, _)| scheme.eq_ignore_ascii_case(b"bearer "))
-        .map(|(_, t)| t)
-        .ok_or("invalid authorization header: expected `Bearer <token>`\n")?;
-    match token.matches(presented) {
-        true => Ok(()),
-        false => Err("invalid bearer token\n"),
-    }
+        .map(|v| v.as_bytes());
+    token.check_header(value).map_err(|refusal| match refusal {
+        Refusal::Missing => "missing bearer token: send `Authorization: Bearer <token>`\n",
+        Refusal::NotBearer => "invalid authorization header: expected `Bearer <token>`\n",
+        Refusal::WrongToken => "invalid bearer token\n",
+    })
 }
 
 /// Which leaves `/api/voxels` sends.
@@ -256,51 +251,50 @@ fn voxels_query(query: &str) -> Result<(Wanted, usize), String> {
     Ok((state, max))
 }
 
-/// The leaves in `state`, at most `max`, in the voxel format (module docs).
+/// The leaves in `state`, at most `max`, in the voxel format (module docs), walked by the
+/// service's leaf walk ([`LeafWalk`], as `StreamLeaves` walks them) over the whole map.
 async fn voxels(map: &MapServer, state: Wanted, max: usize) -> Result<Vec<u8>, Status> {
     let permit = map.streams.open("viewer /api/voxels")?;
     let lock = map.lock.clone();
     blocking(move || {
         let _permit = permit;
         let mut out = vec![0u8; HEADER_BYTES];
-        let mut at = None;
+        let mut walk = LeafWalk::new(LeavesQuery {
+            min_m: [-WORLD_M; 3],
+            max_m: [WORLD_M; 3],
+            states: match state {
+                Wanted::Occupied => LeafStates::Occupied,
+                Wanted::Free => LeafStates::Free,
+            },
+            max_depth: None,
+            batch: HOLD_LEAVES,
+        });
         let mut first: Option<(u64, f64)> = None;
-        let mut last_version;
+        let mut last_version = 0;
         let mut count = 0usize;
         let mut left_out = false;
-        let budget = NonZeroUsize::new(HOLD_LEAVES).unwrap_or(NonZeroUsize::MIN);
-        loop {
-            let shared = lock.read();
-            let m = &shared.map;
-            let resolution = m.resolution_m();
-            let (_, res0) = *first.get_or_insert((shared.version, resolution));
+        while let Some(part) = walk.next_leaves(&lock)? {
+            let resolution = part.grid.resolution_m();
+            let (_, res0) = *first.get_or_insert((part.map_version, resolution));
             if res0 != resolution {
                 return Err(Status::unavailable(
                     "the map was replaced by one of another resolution while it was read: retry",
                 ));
             }
-            last_version = shared.version;
-            let model = *m.model();
-            at = m
-                .visit_leaves_from([-WORLD_M; 3], [WORLD_M; 3], None, at, budget, |l| {
-                    let occupied = model.is_occupied(l.logodds);
-                    if occupied != (state == Wanted::Occupied) {
-                        return;
-                    }
-                    if count == max {
-                        left_out = true;
-                        return;
-                    }
-                    count += 1;
-                    for k in l.key_min {
-                        out.extend_from_slice(&k.to_le_bytes());
-                    }
-                    let edge = u32::try_from(l.edge_voxels).unwrap_or(u32::MAX);
-                    out.extend_from_slice(&edge.to_le_bytes());
-                })
-                .map_err(|e| Status::internal(format!("walking the leaves: {e}")))?;
-            drop(shared);
-            if at.is_none() || left_out {
+            last_version = part.map_version;
+            for l in &part.leaves {
+                if count == max {
+                    left_out = true;
+                    break;
+                }
+                count += 1;
+                for k in l.key_min {
+                    out.extend_from_slice(&k.to_le_bytes());
+                }
+                let edge = u32::try_from(l.edge_voxels).unwrap_or(u32::MAX);
+                out.extend_from_slice(&edge.to_le_bytes());
+            }
+            if left_out {
                 break;
             }
         }

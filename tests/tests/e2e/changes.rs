@@ -4,9 +4,7 @@
 //! stalled subscriber is dropped with `ABORTED` without holding ingest back.
 
 use std::collections::BTreeMap;
-use std::io::{BufRead, BufReader};
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -14,13 +12,12 @@ use canopy_client::mirror::MapMirror;
 use canopy_client::recording::{Frame, RecordingError};
 use canopy_client::{IngestOptions, MapClient, MapFormat};
 use canopy_proto::v1 as pb;
-use canopy_server::map::{OccupancyMap, Scan, ScanWalker};
+use canopy_server::map::OccupancyMap;
 use canopy_server::service::ServiceConfig;
-use canopy_tests::workspace_binary;
 use tonic::Code;
 
-use crate::crash::{connect, parts, stream_frame};
 use crate::service::{bounded, ot, v3, Server};
+use canopy_tests::{apply_frame, connect, parts, stream_frame, Process};
 
 /// A box holding everything the stream frames reach.
 const ALL_MIN: [f64; 3] = [-400.0, -400.0, -60.0];
@@ -29,16 +26,6 @@ const WAIT: Duration = Duration::from_secs(60);
 
 fn mirror_ot(mirror: &MapMirror) -> (u64, Vec<u8>) {
     mirror.with_map(|map, version| (version, ot(map)))
-}
-
-/// Applies stream frame `j` to `map` as the service does.
-fn apply(map: &mut OccupancyMap, parts: &[Frame], j: u64) {
-    let f = stream_frame(parts, j);
-    let scan = Scan::sensor(f.points_sensor, f.pose.translation_m, f.pose.rotation_wxyz);
-    let u = ScanWalker::best()
-        .compute(map.grid(), &scan, &mut || {})
-        .unwrap();
-    map.apply_update(&u).unwrap();
 }
 
 /// Ingests stream frame `j` as `sensor`; its acknowledged map version.
@@ -112,7 +99,7 @@ async fn after_every_frame_of_two_writers_the_mirror_is_exact_at_its_version() {
         let mut reference = BTreeMap::new();
         let mut map = OccupancyMap::new(0.1).unwrap();
         for (&v, &j) in &by_version {
-            apply(&mut map, &parts, j);
+            apply_frame(&mut map, &stream_frame(&parts, j));
             reference.insert(v, ot(&map));
         }
         for (v, bytes) in &seen {
@@ -199,45 +186,23 @@ async fn resets_and_imports_reach_the_mirror() {
     .await;
 }
 
-/// `canopy-server serve --listen ADDR --data-dir DIR --durability wal`, once it listens.
-fn serve(listen: &str, dir: &Path) -> (Child, String) {
-    let mut child = Command::new(workspace_binary("canopy-server", "canopy-server"))
-        .args([
-            "serve",
-            "--listen",
-            listen,
-            "--durability",
-            "wal",
-            "--data-dir",
-        ])
-        .arg(dir)
-        .env("RUST_LOG", "info")
-        .env("NO_COLOR", "1")
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("start canopy-server");
-    let stdout = child.stdout.take().unwrap();
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        for line in BufReader::new(stdout).lines() {
-            let Ok(line) = line else { break };
-            if let Some(addr) = line.strip_prefix("listening on ") {
-                let _ = tx.send(addr.trim().to_owned());
-            }
-        }
-    });
-    let addr = rx.recv_timeout(Duration::from_secs(30)).expect("listening");
-    (child, addr)
+/// `canopy-server serve --listen LISTEN --durability wal --data-dir DIR`, once it listens.
+fn serve(listen: &str, dir: &Path) -> Process {
+    let args = ["--durability", "wal", "--data-dir"]
+        .map(String::from)
+        .into_iter()
+        .chain([dir.display().to_string()])
+        .collect::<Vec<_>>();
+    Process::serve_on(listen, &args)
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_mirror_converges_again_after_the_server_restarts() {
     bounded(async {
         let dir = tempfile::tempdir().unwrap();
-        let (mut first, addr) = serve("127.0.0.1:0", dir.path());
-        let url = format!("http://{addr}");
+        let mut first = serve("127.0.0.1:0", dir.path());
+        let url = first.url.clone();
+        let addr = url.trim_start_matches("http://").to_owned();
         let client = connect(&url).await;
         let parts = parts();
         for j in 0..3 {
@@ -248,9 +213,8 @@ async fn a_mirror_converges_again_after_the_server_restarts() {
             seen_last(&mirror),
             client.export(MapFormat::Ot).await.unwrap()
         );
-        let _ = first.kill();
-        let _ = first.wait();
-        let (mut second, _) = serve(&addr, dir.path());
+        first.kill();
+        let second = serve(&addr, dir.path());
         let client = connect(&url).await;
         let mut v = 0;
         for j in 3..5 {
@@ -265,8 +229,7 @@ async fn a_mirror_converges_again_after_the_server_restarts() {
         }
         assert!(mirror.resyncs() >= 1, "it subscribed again");
         assert!(mirror.last_error().is_some());
-        let _ = second.kill();
-        let _ = second.wait();
+        drop(second);
     })
     .await;
 }

@@ -41,7 +41,7 @@ use std::time::{Duration, Instant};
 use canopy_client::recording::{Frame, RecordingError};
 use canopy_client::{ConnectOptions, IngestOptions, MapClient};
 use canopy_proto::v1 as pb;
-use canopy_server::map::{OccupancyMap, ScanWalker};
+use canopy_server::map::OccupancyMap;
 use canopy_server::plan::worlds::SplitMix64;
 use canopy_server::replica::testing::{Nats, NatsBinary};
 use canopy_server::replica::{Entry, Log, ReplicaConfig};
@@ -50,8 +50,8 @@ use canopy_tests::{
 };
 use pb::map_service_client::MapServiceClient;
 
-use crate::crash::{parts, stream_frame, Process};
 use crate::replication::{a_box, ot_at, reached_or_dump};
+use canopy_tests::{apply_scan, parts, stream_frame, Process};
 
 const NODES: usize = 3;
 const REPLICAS: usize = 3;
@@ -522,10 +522,7 @@ async fn read_stream(urls: Vec<String>) -> (Vec<StoredFrame>, Vec<u8>) {
         let Entry::Frame(f) = d.entry else {
             panic!("record {}: not a frame: {:?}", d.sequence, d.entry)
         };
-        let u = ScanWalker::best()
-            .compute(map.grid(), &f.scan, &mut || {})
-            .unwrap();
-        map.apply_update(&u).unwrap();
+        apply_scan(&mut map, &f.scan);
         stored.push(StoredFrame {
             version: d.sequence,
             frame: FrameLabel {

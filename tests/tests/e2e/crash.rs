@@ -7,188 +7,26 @@
 //! this test's executable: `cargo test --workspace` builds it (for the server crate's own
 //! tests) before any test runs.
 
-use std::io::{BufRead, BufReader};
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use canopy_client::recording::{self, Frame, Pose, RecordingError};
 use canopy_client::{IngestOptions, MapClient, MapFormat};
-use canopy_server::map::{OccupancyMap, Scan, ScanWalker};
+use canopy_server::map::OccupancyMap;
 use canopy_server::plan::worlds::SplitMix64;
-use canopy_tests::{data_dir, workspace_binary};
+use canopy_tests::{
+    connect, data_dir, engine_map, engine_ot_of, parts, stream_frame, Process, POINTS_PER_FRAME,
+};
 
 use crate::service::bounded;
 
 /// Kill-and-recover cycles.
 const CYCLES: u64 = 20;
-/// Points per frame: the VLP-16 rotation is cut into parts of about this many.
-const POINTS_PER_FRAME: usize = 2500;
-
-fn server_binary() -> PathBuf {
-    workspace_binary("canopy-server", "canopy-server")
-}
-
-/// A running `canopy-server serve` and everything it printed so far.
-pub(crate) struct Process {
-    pub(crate) child: Child,
-    pub(crate) url: String,
-    output: Arc<Mutex<Vec<String>>>,
-}
-
-impl Process {
-    /// Starts `serve --listen 127.0.0.1:0 --data-dir <dir> --durability wal <extra>` and
-    /// waits for its `listening on ADDR` line.
-    pub(crate) fn start(dir: &Path, extra: &[&str]) -> Process {
-        let mut args = vec!["--data-dir".to_owned(), dir.display().to_string()];
-        args.extend(["--durability", "wal"].map(String::from));
-        args.extend(extra.iter().map(|s| s.to_string()));
-        Process::serve(&args)
-    }
-
-    /// Starts `serve --listen 127.0.0.1:0 <args>` and waits for its `listening on ADDR`
-    /// line.
-    pub(crate) fn serve(args: &[String]) -> Process {
-        let mut child = Command::new(server_binary())
-            .args(["serve", "--listen", "127.0.0.1:0"])
-            .args(args)
-            .env("RUST_LOG", "info")
-            .env("NO_COLOR", "1")
-            .stdin(Stdio::null())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .expect("start canopy-server");
-        let output = Arc::new(Mutex::new(Vec::new()));
-        let (addr_tx, addr_rx) = std::sync::mpsc::channel();
-        let stdout = child.stdout.take().unwrap();
-        let stderr = child.stderr.take().unwrap();
-        for (pipe, tx) in [
-            (
-                Box::new(stdout) as Box<dyn std::io::Read + Send>,
-                Some(addr_tx),
-            ),
-            (Box::new(stderr), None),
-        ] {
-            let output = Arc::clone(&output);
-            std::thread::spawn(move || {
-                for line in BufReader::new(pipe).lines() {
-                    let Ok(line) = line else { break };
-                    if let (Some(tx), Some(addr)) = (&tx, line.strip_prefix("listening on ")) {
-                        let _ = tx.send(addr.trim().to_owned());
-                    }
-                    output.lock().unwrap().push(line);
-                }
-            });
-        }
-        let addr = match addr_rx.recv_timeout(Duration::from_secs(30)) {
-            Ok(addr) => addr,
-            Err(_) => {
-                let _ = child.kill();
-                let status = child.wait();
-                panic!(
-                    "canopy-server printed no `listening on` line ({status:?}); output:\n{}",
-                    output.lock().unwrap().join("\n")
-                );
-            }
-        };
-        Process {
-            child,
-            url: format!("http://{addr}"),
-            output,
-        }
-    }
-
-    /// SIGKILL (`Child::kill`), then reap.
-    pub(crate) fn kill(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-
-    pub(crate) fn output(&self) -> String {
-        self.output.lock().unwrap().join("\n")
-    }
-}
-
-impl Drop for Process {
-    fn drop(&mut self) {
-        self.kill();
-    }
-}
-
-/// The VLP-16 rotation cut into parts of about [`POINTS_PER_FRAME`] points.
-pub(crate) fn parts() -> Vec<Frame> {
-    let path = data_dir().join("velodyne_vlp16/scans.graph");
-    let mut out = Vec::new();
-    for frame in recording::open(&path).unwrap() {
-        let frame = frame.unwrap();
-        for (i, chunk) in frame.points_sensor.chunks(POINTS_PER_FRAME).enumerate() {
-            out.push(Frame {
-                seq: i as u64,
-                pose: frame.pose,
-                points_sensor: chunk.to_vec(),
-            });
-        }
-    }
-    out
-}
-
-/// Frame `j` of a stream: part `j` (cyclically), its pose shifted so that frames differ.
-pub(crate) fn stream_frame(parts: &[Frame], j: u64) -> Frame {
-    let p = &parts[(j as usize) % parts.len()];
-    let [x, y, z] = p.pose.translation_m;
-    let s = j as f32;
-    Frame {
-        seq: j,
-        pose: Pose {
-            translation_m: [x + 0.37 * s, y - 0.21 * s, z + 0.05 * (s % 3.0)],
-            rotation_wxyz: p.pose.rotation_wxyz,
-        },
-        points_sensor: p.points_sensor.clone(),
-    }
-}
-
-/// The engine fed stream frames `js`, in order, the way the service inserts them, as `.ot`
-/// bytes.
-pub(crate) fn engine_ot_of(parts: &[Frame], js: impl IntoIterator<Item = u64>) -> Vec<u8> {
-    let mut map = OccupancyMap::new(0.1).unwrap();
-    for j in js {
-        let f = stream_frame(parts, j);
-        let scan = Scan::sensor(f.points_sensor, f.pose.translation_m, f.pose.rotation_wxyz);
-        let u = ScanWalker::best()
-            .compute(map.grid(), &scan, &mut || {})
-            .unwrap();
-        map.apply_update(&u).unwrap();
-    }
-    let mut ot = Vec::new();
-    map.write_ot(&mut ot).unwrap();
-    ot
-}
-
 /// The engine fed frames `0..k`, as `.ot` bytes.
 fn engine_ot(parts: &[Frame], k: u64) -> Vec<u8> {
     engine_ot_of(parts, 0..k)
-}
-
-/// Connects, retrying while the fresh process starts, and waits until it has recovered its
-/// map (health `SERVING`).
-pub(crate) async fn connect(url: &str) -> MapClient {
-    let deadline = Instant::now() + Duration::from_secs(20);
-    loop {
-        match MapClient::connect(url).await {
-            Ok(c) => {
-                c.wait_until_serving(Duration::from_secs(60)).await.unwrap();
-                return c;
-            }
-            Err(e) if Instant::now() < deadline => {
-                let _ = e;
-                tokio::time::sleep(Duration::from_millis(20)).await;
-            }
-            Err(e) => panic!("connect {url}: {e}"),
-        }
-    }
 }
 
 /// Ingests `frames` and checks that every one was acknowledged.
@@ -484,16 +322,8 @@ fn far_frame(parts: &[Frame], j: u64) -> Frame {
 
 /// The engine fed far frames `0..k` the way the service inserts them.
 fn far_engine(parts: &[Frame], k: u64) -> OccupancyMap {
-    let mut map = OccupancyMap::new(0.1).unwrap();
-    let mut walker = ScanWalker::best();
-    for j in 0..k {
-        let f = far_frame(parts, j);
-        let scan = Scan::sensor(f.points_sensor, f.pose.translation_m, f.pose.rotation_wxyz);
-        let u = walker.compute(map.grid(), &scan, &mut || {}).unwrap();
-        map.apply_update(&u).unwrap();
-        walker.recycle(u);
-    }
-    map
+    let frames: Vec<Frame> = (0..k).map(|j| far_frame(parts, j)).collect();
+    engine_map(&frames)
 }
 
 /// The `.log` bytes and snapshot files in a data directory.

@@ -14,7 +14,9 @@ use canopy_client::recording::{Frame, RecordingError};
 use canopy_client::{ClientError, IngestOptions, MapClient, MapInfo};
 use tonic::Code;
 
-use crate::crash::{connect, engine_ot_of, parts, recovered, stream_frame, Process};
+use canopy_tests::{connect, engine_ot_of, parts, stream_frame, Process};
+
+use crate::crash::recovered;
 use crate::service::bounded;
 
 /// The soft file-size limit, bytes: a segment holds 6 of the ~30 KB records under it, and

@@ -11,13 +11,13 @@ use canopy_client::recording::{self, Frame, RecordingError};
 use canopy_client::{IngestOptions, MapClient, MapFormat, Occupancy};
 use canopy_proto::v1 as pb;
 use canopy_server::map::reference::ReferenceMap;
-use canopy_server::map::{ClearMode, OccupancyMap, Projection, Scan, ScanWalker};
+use canopy_server::map::{ClearMode, OccupancyMap, Projection};
 use canopy_server::service::ServiceConfig;
 use canopy_tests::{data_dir, workspace_binary};
 use tonic::Code;
 
-use crate::crash::{connect, Process};
 use crate::service::{bounded, bt, expect_status, ot, v3, Server};
+use canopy_tests::{connect, engine_map, Process};
 
 /// The VLP-16 recording's frames, as recorded (sensor frame and pose).
 fn vlp16_frames() -> Vec<Frame> {
@@ -26,23 +26,6 @@ fn vlp16_frames() -> Vec<Frame> {
         .unwrap()
         .map(Result::unwrap)
         .collect()
-}
-
-/// The engine fed `frames` in order, the way the service applies them.
-pub(crate) fn engine_map(frames: &[Frame]) -> OccupancyMap {
-    let mut map = OccupancyMap::new(0.1).unwrap();
-    for f in frames {
-        let scan = Scan::sensor(
-            f.points_sensor.clone(),
-            f.pose.translation_m,
-            f.pose.rotation_wxyz,
-        );
-        let u = ScanWalker::best()
-            .compute(map.grid(), &scan, &mut || {})
-            .unwrap();
-        map.apply_update(&u).unwrap();
-    }
-    map
 }
 
 async fn ingest(client: &MapClient, frames: &[Frame]) -> u64 {

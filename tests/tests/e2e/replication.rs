@@ -17,8 +17,8 @@ use canopy_server::replica::testing::{Nats, NatsBinary};
 use pb::map_service_client::MapServiceClient;
 use tonic::Code;
 
-use crate::crash::{connect, engine_ot_of, parts, stream_frame, Process};
 use crate::service::bounded;
+use canopy_tests::{connect, engine_ot_of, parts, stream_frame, Process};
 
 /// A replica of map `map` on `nats`, with `extra` flags.
 pub(crate) fn replica(nats: &Nats, map: &str, extra: &[&str]) -> Process {
@@ -296,7 +296,7 @@ async fn a_box_cleared_on_one_replica_reaches_the_other() {
         assert_eq!(cleared.map_version, last + 1);
         let all = parts();
         let frames: Vec<Frame> = order.values().map(|&j| stream_frame(&all, j)).collect();
-        let mut engine = crate::octomap_services::engine_map(&frames);
+        let mut engine = canopy_tests::engine_map(&frames);
         let before = engine.query_box(min, max).unwrap();
         assert_ne!(
             before,

@@ -11,9 +11,9 @@ use canopy_client::{IngestOptions, IngestSession};
 use canopy_server::replica::testing::{Nats, NatsBinary};
 use canopy_tests::{data_dir, graph2tree, workspace_binary};
 
-use crate::crash::{connect, engine_ot_of, parts, Process};
 use crate::replication::{ingest_with, ot_at, replica};
 use crate::service::bounded;
+use canopy_tests::{connect, engine_ot_of, parts, Process};
 
 /// Where the frames go: one embedded server, or three replicas of one map on NATS.
 enum Mode {

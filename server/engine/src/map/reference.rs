@@ -313,7 +313,7 @@ impl Place for OneByOne {
 }
 
 /// The canonical tree walked the naive way: every node's summary and children recomputed
-/// from the voxels by [`Octree::node_summary`] and [`Octree::node_children`] wherever they
+/// from the voxels by `Octree::node_summary` and `Octree::node_children` wherever they
 /// are asked for. The first versions of the statistics, the `.ot`/`.bt` writers and the leaf
 /// walk, kept as the references of their one-pass versions (`map::canon`).
 pub mod naive {

@@ -26,7 +26,9 @@ pub(crate) use map::{
     export_request, export_window, format, map_info, reset_resolution, ExportRequest, Format,
 };
 pub(crate) use plan::{plan_request, plan_response};
-pub(crate) use query::{leaf, leaves_query, occupancy, point_state, ray, ray_result, LeavesQuery};
+pub(crate) use query::{
+    leaf, leaves_query, occupancy, point_state, ray, ray_result, LeafStates, LeavesQuery,
+};
 
 /// `parent.name`, a field's path: written out only when an error names it, so that a valid
 /// batch of a thousand boxes formats no strings.
