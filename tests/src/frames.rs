@@ -2,7 +2,8 @@
 //! distinct frames made from them, the engine fed a stream as the service feeds it (the
 //! reference every served map is compared with), and a client that waits for its server.
 
-#![allow(clippy::unwrap_used, clippy::missing_panics_doc)] // test support: a failure panics, naming the step
+// Test support: a failure panics, naming the step.
+#![allow(clippy::unwrap_used, clippy::missing_panics_doc)]
 
 use std::time::{Duration, Instant};
 

@@ -1,7 +1,8 @@
 //! `canopy-server serve` as a child process of a test: started on a free port, its output
 //! kept, killed when dropped.
 
-#![allow(clippy::unwrap_used, clippy::missing_panics_doc)] // test support: a failure panics, naming the step
+// Test support: a failure panics, naming the step.
+#![allow(clippy::unwrap_used, clippy::missing_panics_doc)]
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};

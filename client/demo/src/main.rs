@@ -1,14 +1,14 @@
 //! `canopy-demo`: the whole product in one command (`cargo run --release -p canopy-demo`).
 //!
-//! It starts the service in-process (the `canopy-server` library) on `127.0.0.1:0`, drives it through the client library
-//! ([`canopy_client::MapClient`]) over real gRPC, streams a recording (by default the
-//! bundled VLP-16 rotation) as fast as the server acknowledges, runs a few box, point and
-//! ray queries, plans a trajectory through known free space (`PlannerService.Plan`,
-//! between two points that box queries show joined through free space), and writes
-//! `map.bt` (OctoMap's format, from `ExportMap`), `map.png` (a top view drawn from
-//! `StreamLeaves`) and `plan.png` (the corridor and trajectory from above and from the
-//! side), both figures with a title, axes in metres, a legend and a scale bar, printing
-//! what it did with timings. Then it stops the server gracefully.
+//! It starts the service in-process (the `canopy-server` library) on `127.0.0.1:0`, drives
+//! it through the client library ([`canopy_client::MapClient`]) over real gRPC, streams a
+//! recording (by default the bundled VLP-16 rotation) as fast as the server acknowledges,
+//! runs a few box, point and ray queries, plans a trajectory through known free space
+//! (`PlannerService.Plan`, between two points that box queries show joined through free
+//! space), and writes `map.bt` (OctoMap's format, from `ExportMap`), `map.png` (a top view
+//! drawn from `StreamLeaves`) and `plan.png` (the corridor and trajectory from above and
+//! from the side), both figures with a title, axes in metres, a legend and a scale bar,
+//! printing what it did with timings. Then it stops the server gracefully.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};

@@ -14,7 +14,8 @@ pub struct Versioned<T> {
     pub map_version: u64,
 }
 
-/// The state and log-odds of one voxel ([`MapClient::query_points`](super::MapClient::query_points)).
+/// The state and log-odds of one voxel
+/// ([`MapClient::query_points`](super::MapClient::query_points)).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct VoxelState {
     /// Free, occupied or unknown.
@@ -130,8 +131,8 @@ pub struct MapInfo {
     /// The replica's place in the map's log, from a server fed by a JetStream log (`serve
     /// --nats`); `None` from a server with its own local log.
     pub replication: Option<Replication>,
-    /// The map version `bounds_world_m`, `nodes`, `leaves`, `occupied_leaves` and
-    /// `memory_bytes` were counted at: `map_version` from [`MapClient::info`](super::MapClient::info), perhaps
+    /// The map version `bounds_world_m`, `nodes`, `leaves`, `occupied_leaves` and `memory_bytes`
+    /// were counted at: `map_version` from [`MapClient::info`](super::MapClient::info), perhaps
     /// earlier from [`MapClient::info_counted`](super::MapClient::info_counted).
     pub statistics_map_version: u64,
 }
@@ -169,7 +170,8 @@ impl TryFrom<pb::MapInfo> for MapInfo {
     }
 }
 
-/// A window export ([`MapClient::export_window`](super::MapClient::export_window)): the file and how it relates to the map.
+/// A window export ([`MapClient::export_window`](super::MapClient::export_window)): the file and
+/// how it relates to the map.
 #[derive(Debug, Clone, PartialEq)]
 pub struct WindowExport {
     /// The `.bt` or `.ot` file.
@@ -202,7 +204,8 @@ impl Default for LeafFilter {
     }
 }
 
-/// One leaf (a voxel or a pruned or coarsened cube) from [`MapClient::stream_leaves`](super::MapClient::stream_leaves).
+/// One leaf (a voxel or a pruned or coarsened cube) from
+/// [`MapClient::stream_leaves`](super::MapClient::stream_leaves).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Leaf {
     /// Minimum corner, world frame, metres.

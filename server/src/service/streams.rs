@@ -100,10 +100,10 @@ impl LeafWalk {
     }
 
     /// The next leaves: under one read-lock hold, leaves are walked until `q.batch` pass the
-    /// filter, the walk ends or [`HOLD_LEAVES`] were walked (so a part may hold none).
-    /// `None` once the walk has ended. Call on the blocking pool. The one leaf walk of the service: `StreamLeaves` converts each
-    /// part to a [`pb::LeafBatch`] ([`LeafWalk::next_batch`]), the viewer's `/api/voxels` to
-    /// its voxel records.
+    /// filter, the walk ends or [`HOLD_LEAVES`] were walked (so a part may hold none). `None` once
+    /// the walk has ended. Call on the blocking pool. The one leaf walk of the service:
+    /// `StreamLeaves` converts each part to a [`pb::LeafBatch`] ([`LeafWalk::next_batch`]), the
+    /// viewer's `/api/voxels` to its voxel records.
     ///
     /// Errors (first part only): `max_depth` beyond the tree's depth; a bad box.
     pub(super) fn next_leaves(&mut self, lock: &MapLock) -> Result<Option<Leaves>, Status> {

@@ -63,8 +63,8 @@ impl Summary {
     }
 }
 
-/// The summaries of a node's children folded in child order, as [`Octree::refresh_inner`](super::Octree::refresh_inner)
-/// folds them, with how many are full.
+/// The summaries of a node's children folded in child order, as
+/// [`Octree::refresh_inner`](super::Octree::refresh_inner) folds them, with how many are full.
 #[derive(Clone, Copy)]
 pub(super) struct Folded {
     pub(super) summary: Summary,
