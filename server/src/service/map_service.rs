@@ -26,6 +26,7 @@ use super::snapshots::Snapshots;
 use super::state::{blocking, MapLock, QuerySlots, Shared};
 use super::status;
 use super::streams::{self, LeafWalk, StreamSlots};
+use super::viewer::RecentPlans;
 use super::IngestYield;
 use crate::map::{MapError, OccupancyMap, RayWalk, SensorModel};
 use crate::store::Store;
@@ -79,6 +80,8 @@ pub(crate) struct MapServer {
     /// Frames' idempotency keys applied recently, without a replicated log (a replica's
     /// are JetStream's: [`super::retries`]).
     pub(super) retries: Arc<Retries>,
+    /// The last plans made, for the viewer.
+    pub(super) plans: Arc<RecentPlans>,
 }
 
 impl MapServer {
@@ -116,6 +119,7 @@ impl MapServer {
             streams: StreamSlots::new(limits.max_streams),
             replication,
             retries: Arc::new(Retries::new()),
+            plans: Arc::new(RecentPlans::default()),
         }
     }
 

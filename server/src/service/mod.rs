@@ -20,6 +20,7 @@ mod auth;
 mod changes;
 mod convert;
 mod edits;
+mod http;
 mod ingest;
 mod map_service;
 mod metrics;
@@ -311,7 +312,7 @@ pub async fn serve(
         };
         tracing::info!(addr = ?listener.local_addr().ok(), "serving {what} on /metrics");
         let mut stopped = metrics_stopped.clone();
-        tokio::spawn(metrics::serve_http(
+        tokio::spawn(http::serve_http(
             listener,
             Arc::clone(&metrics),
             viewer,

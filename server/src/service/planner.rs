@@ -138,7 +138,7 @@ impl PlannerService for PlannerServer {
         self.map.metrics.plan.observe(start.elapsed());
         let response = response?;
         // The viewer shows the last few plans (`super::viewer`).
-        self.map.metrics.plans.record(&response);
+        self.map.plans.record(&response);
         let status = pb::PlanStatus::try_from(response.status)
             .map_or("PLAN_STATUS_UNSPECIFIED", |s| s.as_str_name());
         let span = tracing::Span::current();

@@ -1,5 +1,5 @@
 //! The web viewer (`serve --http-listen ADDR`): a page that draws the shared map in 3-D,
-//! its script, and the data it draws, served over HTTP/1.1 by [`super::metrics::serve_http`]
+//! its script, and the data it draws, served over HTTP/1.1 by [`super::http::serve_http`]
 //! next to `/metrics`.
 //!
 //! Routes (`GET` and `HEAD`; other methods get 405):
@@ -150,7 +150,7 @@ impl Viewer {
         let answered = match uri.path() {
             "/api/version" => Ok(json_response(&json!({
                 "map_version": map.lock.version(),
-                "plans_made": map.metrics.plans.made(),
+                "plans_made": map.plans.made(),
             }))),
             "/api/info" => map.info(false).await.map(|i| json_response(&info_json(&i))),
             "/api/voxels" => match voxels_query(uri.query().unwrap_or("")) {
@@ -164,7 +164,7 @@ impl Viewer {
                 }),
                 Err(why) => return text(StatusCode::BAD_REQUEST, &why),
             },
-            "/api/plans" => Ok(json_response(&map.metrics.plans.to_json())),
+            "/api/plans" => Ok(json_response(&map.plans.to_json())),
             _ => return text(StatusCode::NOT_FOUND, "not found\n"),
         };
         answered.unwrap_or_else(|s| {
