@@ -26,6 +26,7 @@ mod map_service;
 mod metrics;
 mod planner;
 mod ready;
+mod recent_plans;
 mod replication;
 mod retries;
 mod snapshots;

@@ -18,9 +18,10 @@
 //!   read-lock hold as `StreamLeaves` does, so that frames are applied between parts.
 //!   At most `max` leaves (default and limit [`MAX_LEAVES`]); the answer says when more
 //!   were left out. Counts against `--max-streams` while it is read.
-//! - `/api/plans`: the last [`PLANS_SHOWN`] plans made by `PlannerService.Plan`, newest
-//!   first, as JSON: status, message, map version, length, duration, corridor boxes, the
-//!   A* path's cell centres and the sampled trajectory.
+//! - `/api/plans`: the last [`PLANS_SHOWN`](super::recent_plans::PLANS_SHOWN) plans made
+//!   by `PlannerService.Plan`, newest first, as JSON: status, message, map version,
+//!   length, duration, corridor boxes, the A* path's cell centres and the sampled
+//!   trajectory.
 //!
 //! Auth: with a token (`--auth-token-file`), `/api/*` need `Authorization: Bearer <token>`
 //! and answer 401 without it; the page and its script hold no map data and stay open, as
@@ -45,8 +46,7 @@
 //! A leaf's centre is `(key + edge / 2) * resolution` on each axis, its edge
 //! `edge * resolution` metres.
 
-use std::collections::VecDeque;
-use std::sync::{Arc, Mutex, OnceLock, PoisonError};
+use std::sync::{Arc, OnceLock};
 
 use canopy_proto::v1 as pb;
 use http_body_util::Full;
@@ -58,6 +58,7 @@ use tonic::Status;
 
 use super::convert::{LeafStates, LeavesQuery};
 use super::map_service::MapServer;
+use super::recent_plans::RecentPlans;
 use super::state::blocking;
 use super::streams::{LeafWalk, HOLD_LEAVES};
 use super::BearerToken;
@@ -69,8 +70,7 @@ const PAGE: &str = include_str!("../../viewer/src/index.html");
 const SCRIPT: &str = include_str!("../../viewer/dist/viewer.js");
 /// three.js's licence, which its bundled copy needs.
 const THREE_LICENSE: &str = include_str!("../../viewer/dist/three-LICENSE.txt");
-/// Plans kept for `/api/plans`.
-pub(crate) const PLANS_SHOWN: usize = 8;
+
 /// Most leaves one `/api/voxels` answer holds (16 bytes each: 64 MiB).
 pub(crate) const MAX_LEAVES: usize = 4 << 20;
 /// Bytes before the first leaf record.
@@ -164,7 +164,7 @@ impl Viewer {
                 }),
                 Err(why) => return text(StatusCode::BAD_REQUEST, &why),
             },
-            "/api/plans" => Ok(json_response(&map.plans.to_json())),
+            "/api/plans" => Ok(json_response(&plans_json(&map.plans))),
             _ => return text(StatusCode::NOT_FOUND, "not found\n"),
         };
         answered.unwrap_or_else(|s| {
@@ -342,77 +342,41 @@ fn info_json(i: &pb::MapInfo) -> Value {
     })
 }
 
-/// The last [`PLANS_SHOWN`] plans made, and how many were made; for `/api/plans`.
-#[derive(Debug, Default)]
-pub(crate) struct RecentPlans {
-    inner: Mutex<Plans>,
-}
-
-#[derive(Debug, Default)]
-struct Plans {
-    made: u64,
-    /// Newest last, each with its number (1 for the first plan made).
-    last: VecDeque<(u64, Arc<pb::PlanResponse>)>,
-}
-
-impl RecentPlans {
-    /// Keeps `plan` (a copy), dropping the oldest beyond [`PLANS_SHOWN`].
-    pub(crate) fn record(&self, plan: &pb::PlanResponse) {
-        let plan = Arc::new(plan.clone());
-        let mut p = self.inner.lock().unwrap_or_else(PoisonError::into_inner);
-        p.made += 1;
-        let n = p.made;
-        p.last.push_back((n, plan));
-        while p.last.len() > PLANS_SHOWN {
-            p.last.pop_front();
-        }
-    }
-
-    /// Plans made since start.
-    pub(crate) fn made(&self) -> u64 {
-        self.inner
-            .lock()
-            .unwrap_or_else(PoisonError::into_inner)
-            .made
-    }
-
-    fn to_json(&self) -> Value {
-        let (made, last): (u64, Vec<_>) = {
-            let p = self.inner.lock().unwrap_or_else(PoisonError::into_inner);
-            (p.made, p.last.iter().rev().cloned().collect())
-        };
-        let plans: Vec<Value> = last
-            .iter()
-            .map(|(n, p)| {
-                let status = pb::PlanStatus::try_from(p.status)
-                    .map_or("PLAN_STATUS_UNSPECIFIED", |s| s.as_str_name());
-                let centre = |b: &pb::Box| match (b.min_m, b.max_m) {
-                    (Some(lo), Some(hi)) => json!([
-                        (lo.x + hi.x) / 2.0,
-                        (lo.y + hi.y) / 2.0,
-                        (lo.z + hi.z) / 2.0
-                    ]),
-                    _ => Value::Null,
-                };
-                json!({
-                    "number": n,
-                    "status": status,
-                    "message": p.message,
-                    "map_version": p.map_version,
-                    "length_m": p.length_m,
-                    "duration_s": p.duration_s,
-                    "corridor": p.corridor.iter().map(box_json).collect::<Vec<_>>(),
-                    "path": p.path_cells.iter().map(centre).collect::<Vec<_>>(),
-                    "trajectory": p.samples.iter().map(|s| xyz(s.position_m)).collect::<Vec<_>>(),
-                })
+/// `/api/plans`: the recent plans, newest first, and how many were made.
+fn plans_json(plans: &RecentPlans) -> Value {
+    let (made, last) = plans.newest_first();
+    let plans: Vec<Value> = last
+        .iter()
+        .map(|(n, p)| {
+            let status = pb::PlanStatus::try_from(p.status)
+                .map_or("PLAN_STATUS_UNSPECIFIED", |s| s.as_str_name());
+            let centre = |b: &pb::Box| match (b.min_m, b.max_m) {
+                (Some(lo), Some(hi)) => json!([
+                    (lo.x + hi.x) / 2.0,
+                    (lo.y + hi.y) / 2.0,
+                    (lo.z + hi.z) / 2.0
+                ]),
+                _ => Value::Null,
+            };
+            json!({
+                "number": n,
+                "status": status,
+                "message": p.message,
+                "map_version": p.map_version,
+                "length_m": p.length_m,
+                "duration_s": p.duration_s,
+                "corridor": p.corridor.iter().map(box_json).collect::<Vec<_>>(),
+                "path": p.path_cells.iter().map(centre).collect::<Vec<_>>(),
+                "trajectory": p.samples.iter().map(|s| xyz(s.position_m)).collect::<Vec<_>>(),
             })
-            .collect();
-        json!({ "plans_made": made, "plans": plans })
-    }
+        })
+        .collect();
+    json!({ "plans_made": made, "plans": plans })
 }
 
 #[cfg(test)]
 mod tests {
+    use super::super::recent_plans::PLANS_SHOWN;
     use super::*;
 
     #[test]
@@ -466,7 +430,7 @@ mod tests {
             });
         }
         assert_eq!(plans.made(), PLANS_SHOWN as u64 + 3);
-        let j = plans.to_json();
+        let j = plans_json(&plans);
         let listed = j["plans"].as_array().expect("plans");
         assert_eq!(listed.len(), PLANS_SHOWN);
         assert_eq!(listed[0]["map_version"], PLANS_SHOWN as u64 + 3);
