@@ -1,205 +1,22 @@
 //! The `MapService` handlers: each validates and converts its request ([`super::convert`]),
-//! calls the engine under the map's lock on the blocking pool ([`super::state`]), and
-//! converts the answer back. Frames go through the ingest pipeline ([`super::ingest`]);
-//! imports and resets are made durable by a snapshot ([`super::snapshots`]); boxes cleared
-//! are logged like frames ([`super::edits`]); leaves and exported files are streamed in
-//! bounded memory ([`super::streams`]).
+//! calls one operation of the map ([`MapServer`]) and converts the answer back. Batched
+//! reads are answered under the map's read lock on the blocking pool ([`super::state`]);
+//! frames go through the ingest pipeline ([`super::ingest`]); imports, resets and boxes
+//! cleared go to the map's writer ([`super::writes`]); leaves and exported files are
+//! streamed in bounded memory ([`super::streams`]).
 
-use std::num::NonZeroUsize;
 use std::pin::Pin;
-use std::sync::Arc;
-use std::time::{Duration, Instant};
 
 use canopy_proto::v1 as pb;
 use pb::map_service_server::MapService;
-use tokio::sync::Semaphore;
 use tokio_stream::wrappers::ReceiverStream;
 use tokio_stream::Stream;
 use tonic::{Request, Response, Status, Streaming};
 
-use super::convert::{self, Format, Item};
-use super::ingest::Walkers;
-use super::metrics::{Histogram, Metrics};
-use super::recent_plans::RecentPlans;
-use super::replication::Replication;
-use super::retries::Retries;
-use super::snapshots::Snapshots;
-use super::state::{blocking, MapLock, QuerySlots, Shared};
-use super::status;
-use super::streams::{self, LeafWalk, StreamSlots};
-use super::IngestYield;
-use crate::map::{MapError, OccupancyMap, RayWalk, SensorModel};
-use crate::store::Store;
-
-/// What the handlers need from the configuration.
-#[derive(Debug, Clone, Copy)]
-pub(crate) struct Limits {
-    pub model: SensorModel,
-    pub default_max_range_m: Option<f64>,
-    pub max_points_per_frame: usize,
-    pub max_import_bytes: usize,
-    /// Most boxes, points or rays in one QueryBoxes, QueryPoints or CastRays call.
-    pub max_batch: usize,
-    /// Longest plan deadline; also the deadline of plans that give none.
-    pub max_plan_deadline: Duration,
-    /// QueryBoxes, QueryPoints and CastRays calls answered at once.
-    pub max_concurrent_queries: NonZeroUsize,
-    /// Whether a frame's walk gives its core away at its pause points while a batched
-    /// query is in flight.
-    pub ingest_yield: IngestYield,
-    /// How frames' rays are walked.
-    pub ray_walk: RayWalk,
-    /// StreamLeaves and ExportMap calls open at once; the next is refused.
-    pub max_streams: usize,
-    /// Largest gRPC message encoded (a ProjectMap grid larger is refused).
-    pub max_message_bytes: usize,
-}
-
-/// The service: one shared map (also read by [`super::planner::PlannerServer`]).
-#[derive(Debug, Clone)]
-pub(crate) struct MapServer {
-    pub(super) lock: MapLock,
-    pub(super) limits: Limits,
-    /// The data directory; `None`: nothing is kept.
-    pub(super) store: Option<Arc<Store>>,
-    /// The periodic snapshots (with a store).
-    pub(super) snapshots: Option<Snapshots>,
-    pub(super) metrics: Arc<Metrics>,
-    /// One permit per open ingest stream; none left: the next stream is refused.
-    pub(super) ingest_streams: Arc<Semaphore>,
-    pub(super) max_ingest_streams: usize,
-    /// Turns of the batched queries (by default half the cores): more CPU-bound reads at
-    /// once only slow each other and the frames being walked, so the rest wait, in order.
-    pub(super) queries: QuerySlots,
-    /// The ray walkers of frames, with their tables.
-    pub(super) walkers: Arc<Walkers>,
-    /// One permit per open StreamLeaves or ExportMap call.
-    pub(super) streams: StreamSlots,
-    /// The replicated log, when this server is a replica ([`super::replication`]).
-    pub(super) replication: Option<Arc<Replication>>,
-    /// Frames' idempotency keys applied recently, without a replicated log (a replica's
-    /// are JetStream's: [`super::retries`]).
-    pub(super) retries: Arc<Retries>,
-    /// The last plans made, for the viewer.
-    pub(super) plans: Arc<RecentPlans>,
-}
-
-impl MapServer {
-    /// `shared`: the recovered map, with the frame count and version its numbering
-    /// continues from.
-    pub(crate) fn new(
-        shared: Shared,
-        limits: Limits,
-        store: Option<Arc<Store>>,
-        replication: Option<Arc<Replication>>,
-        metrics: Arc<Metrics>,
-        max_ingest_streams: usize,
-    ) -> Self {
-        metrics.set_stats(&shared.map.stats());
-        let queries = QuerySlots::new(limits.max_concurrent_queries);
-        metrics
-            .map_version
-            .store(shared.version, std::sync::atomic::Ordering::Relaxed);
-        let lock = MapLock::new(shared, Arc::clone(&metrics));
-        let snapshots = store
-            .as_ref()
-            .map(|store| Snapshots::start(store, &lock, &metrics));
-        Self {
-            lock,
-            limits,
-            store,
-            snapshots,
-            metrics,
-            ingest_streams: Arc::new(Semaphore::new(
-                max_ingest_streams.min(Semaphore::MAX_PERMITS),
-            )),
-            max_ingest_streams,
-            queries,
-            walkers: Arc::new(Walkers::new(limits.ray_walk)),
-            streams: StreamSlots::new(limits.max_streams),
-            replication,
-            retries: Arc::new(Retries::new()),
-            plans: Arc::new(RecentPlans::default()),
-        }
-    }
-
-    /// The path every batched query (QueryBoxes, QueryPoints, CastRays) takes: refuses a
-    /// batch over the limit, waits for its turn ([`QuerySlots`]), then on the blocking pool
-    /// validates each item of `field` (`validate`, naming it `field[i]`), answers them all
-    /// under one read-lock hold (`answer`) and builds the response from the answers and the
-    /// map version they saw (`respond`). The call's time goes to `latency`.
-    async fn batched<T, V, A, R>(
-        &self,
-        field: &'static str,
-        items: Vec<T>,
-        latency: &Histogram,
-        validate: fn(T, Item) -> Result<V, Status>,
-        answer: fn(&OccupancyMap, &V) -> Result<A, MapError>,
-        respond: fn(Vec<A>, u64) -> R,
-    ) -> Result<Response<R>, Status>
-    where
-        T: Send + 'static,
-        V: 'static,
-        A: 'static,
-        R: Send + 'static,
-    {
-        let start = Instant::now();
-        check_batch(field, items.len(), self.limits.max_batch)?;
-        let _turn = self.queries.turn().await?;
-        let lock = self.lock.clone();
-        let answered = blocking(move || {
-            let items = items
-                .into_iter()
-                .enumerate()
-                .map(|(i, item)| validate(item, Item(field, i)))
-                .collect::<Result<Vec<_>, _>>()?;
-            let shared = lock.read();
-            let answers = items
-                .iter()
-                .enumerate()
-                .map(|(i, item)| {
-                    answer(&shared.map, item)
-                        .map_err(|e| status::engine(&Item(field, i).to_string(), e))
-                })
-                .collect::<Result<_, Status>>()?;
-            Ok(Response::new(respond(answers, shared.version)))
-        })
-        .await;
-        latency.observe(start.elapsed());
-        answered
-    }
-}
-
-impl MapServer {
-    /// The map's description now (with the replica's place in the log, for a replica).
-    /// Its statistics are those last counted ([`super::state::count_statistics`]): constant
-    /// time. With `exact`, they are counted now if they are behind the map (a walk of the
-    /// tree).
-    pub(super) async fn info(&self, exact: bool) -> Result<pb::MapInfo, Status> {
-        let server = self.clone();
-        blocking(move || {
-            let shared = server.lock.read();
-            let (at, stats) = match exact {
-                true => (shared.version, shared.stats(&server.metrics)),
-                false => shared.counted(),
-            };
-            let mut info = convert::map_info(&stats, at, shared.frames_ingested, shared.version);
-            info.replication = server.replication.as_ref().map(|r| r.info(shared.version));
-            Ok(info)
-        })
-        .await
-    }
-}
-
-/// Refuses a batch over `max` items with `ResourceExhausted` naming the field and limit.
-fn check_batch(field: &str, n: usize, max: usize) -> Result<(), Status> {
-    if n > max {
-        return Err(Status::resource_exhausted(format!(
-            "{field}: {n} items exceed the limit of {max} per call (--max-batch)"
-        )));
-    }
-    Ok(())
-}
+use super::convert::{self, Format};
+use super::server::MapServer;
+use super::state::blocking;
+use super::streams::{self, LeafWalk};
 
 type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
 
@@ -366,22 +183,7 @@ impl MapService for MapServer {
     ) -> Result<Response<pb::MapInfo>, Status> {
         let (format, bytes) =
             receive_file(request.into_inner(), self.limits.max_import_bytes).await?;
-        if self.replication.is_some() {
-            return self.import_logged(format, bytes).await.map(Response::new);
-        }
-        let server = self.clone();
-        let model = self.limits.model;
-        blocking(move || {
-            let map = match format {
-                Format::Bt => OccupancyMap::read_bt_with_model(bytes.as_slice(), model),
-                Format::Ot => OccupancyMap::read_ot_with_model(bytes.as_slice(), model),
-                // A native file holds its own sensor model.
-                Format::Native => OccupancyMap::read_native(bytes.as_slice()).map(|(map, _)| map),
-            }
-            .map_err(|e| status::engine("chunks.data", e))?;
-            server.replace(map).map(Response::new)
-        })
-        .await
+        self.import(format, bytes).await.map(Response::new)
     }
 
     #[tracing::instrument(skip_all, fields(resolution_m = request.get_ref().resolution_m))]
@@ -389,29 +191,8 @@ impl MapService for MapServer {
         &self,
         request: Request<pb::ResetMapRequest>,
     ) -> Result<Response<pb::MapInfo>, Status> {
-        let resolution = convert::reset_resolution(request.into_inner())?;
-        if self.replication.is_some() {
-            let resolution_m = match resolution {
-                Some(r) => r,
-                None => {
-                    let lock = self.lock.clone();
-                    blocking(move || Ok(lock.read().map.resolution_m())).await?
-                }
-            };
-            return self.reset_logged(resolution_m).await.map(Response::new);
-        }
-        let server = self.clone();
-        let model = self.limits.model;
-        blocking(move || {
-            let resolution_m = match resolution {
-                Some(r) => r,
-                None => server.lock.read().map.resolution_m(),
-            };
-            let map = OccupancyMap::with_model(resolution_m, model)
-                .map_err(|e| status::engine("resolution_m", e))?;
-            server.replace(map).map(Response::new)
-        })
-        .await
+        let resolution_m = convert::reset_resolution(request.into_inner())?;
+        self.reset(resolution_m).await.map(Response::new)
     }
 
     /// Checks the box against the map, then applies and logs it ([`super::edits`]), or
@@ -422,13 +203,7 @@ impl MapService for MapServer {
         request: Request<pb::ClearBoxRequest>,
     ) -> Result<Response<pb::ClearBoxResponse>, Status> {
         let record = convert::clear_request(request.into_inner())?;
-        let voxels = self.check_clear(record).await?;
-        let response = if self.replication.is_some() {
-            self.clear_logged(record, voxels).await?
-        } else {
-            self.clear_local(record, voxels).await?
-        };
-        Ok(Response::new(response))
+        self.clear(record).await.map(Response::new)
     }
 
     /// Projects the band under the read lock, after a batched query's turn (it walks the
@@ -492,7 +267,17 @@ async fn receive_file(
 
 #[cfg(test)]
 mod tests {
+    use std::num::NonZeroUsize;
+    use std::sync::Arc;
+    use std::time::Duration;
+
+    use super::super::metrics::Metrics;
+    use super::super::server::Limits;
+    use super::super::state::{MapLock, Shared};
+    use super::super::writer::{Local, Writer};
+    use super::super::IngestYield;
     use super::*;
+    use crate::map::{OccupancyMap, RayWalk, SensorModel};
 
     fn server() -> MapServer {
         let limits = Limits {
@@ -509,14 +294,10 @@ mod tests {
             max_message_bytes: 1 << 20,
         };
         let map = OccupancyMap::new(0.1).expect("a valid resolution");
-        MapServer::new(
-            Shared::new(map, 0, 0),
-            limits,
-            None,
-            None,
-            Arc::default(),
-            4,
-        )
+        let metrics = Arc::<Metrics>::default();
+        let lock = MapLock::new(Shared::new(map, 0, 0), Arc::clone(&metrics));
+        let writer = Writer::Local(Local::new(None, Vec::new(), &lock, &metrics));
+        MapServer::new(lock, writer, limits, metrics, 4)
     }
 
     /// With both query slots taken, a QueryBoxes call waits; it is answered as soon as one

@@ -16,24 +16,33 @@
 //! # Ok(()) }
 //! ```
 
+mod apply;
 mod auth;
+mod change_hub;
 mod changes;
 mod convert;
 mod edits;
 mod http;
 mod ingest;
+mod local;
 mod map_service;
 mod metrics;
 mod planner;
+mod reads;
 mod ready;
 mod recent_plans;
+mod replica;
 mod replication;
 mod retries;
+mod server;
 mod snapshots;
 mod state;
 mod status;
 mod streams;
 mod viewer;
+mod walkers;
+mod writer;
+mod writes;
 
 use std::future::Future;
 use std::num::NonZeroUsize;
@@ -326,7 +335,7 @@ pub async fn serve(
     let check = auth::CheckToken::new(auth_token);
     // Routed from the start, installed once the map is recovered: until then calls get
     // `Unavailable` and health says NOT_SERVING.
-    let map_slot = ready::Deferred::<MapServiceServer<map_service::MapServer>>::new(RECOVERING);
+    let map_slot = ready::Deferred::<MapServiceServer<server::MapServer>>::new(RECOVERING);
     let planner_slot =
         ready::Deferred::<PlannerServiceServer<planner::PlannerServer>>::new(RECOVERING);
     let service = InterceptedService::new(map_slot.clone(), check.clone());
@@ -378,7 +387,7 @@ pub async fn serve(
     let ready = Arc::clone(&metrics);
     let shutdown_health = health_reporter.clone();
     // Change streams never end by themselves: ended at shutdown, so that serving can stop.
-    let hub_slot = Arc::new(std::sync::OnceLock::<Arc<changes::ChangeHub>>::new());
+    let hub_slot = Arc::new(std::sync::OnceLock::<Arc<change_hub::ChangeHub>>::new());
     let hub_at_shutdown = Arc::clone(&hub_slot);
     let shutdown = async move {
         shutdown.await;
@@ -409,11 +418,11 @@ pub async fn serve(
             (None, Some(config)) => {
                 tracing::info!(urls = ?config.urls, map = %config.map, "opening the replicated log; health NOT_SERVING until caught up");
                 let log = Log::open(&config).await?;
-                let (map, frames, version) = replication::bootstrap(&log, initial).await?;
+                let (map, frames, version) = replica::bootstrap(&log, initial).await?;
                 let last =
                     crate::replica::patiently("read the stream's state", || log.last_sequence())
                         .await?;
-                let r = replication::Replication::new(log, config, last);
+                let r = replica::Replication::new(log, config, last);
                 (map, frames, version, None, Some((Arc::new(r), last)))
             }
             (Some(config), None) => {
@@ -441,7 +450,7 @@ pub async fn serve(
                 )
             }
         };
-        let limits = map_service::Limits {
+        let limits = server::Limits {
             model,
             default_max_range_m,
             max_points_per_frame,
@@ -454,18 +463,26 @@ pub async fn serve(
             max_streams,
             max_message_bytes,
         };
-        let map_server = map_service::MapServer::new(
+        let lock = state::MapLock::new(
             state::Shared::new(map, frames, version),
+            Arc::clone(&metrics),
+        );
+        let writer = match &replica {
+            Some((r, _)) => writer::Writer::Replica(Arc::clone(r)),
+            None => {
+                writer::Writer::Local(writer::Local::new(store, recovered_keys, &lock, &metrics))
+            }
+        };
+        let map_server = server::MapServer::new(
+            lock,
+            writer,
             limits,
-            store,
-            replica.as_ref().map(|(r, _)| Arc::clone(r)),
             Arc::clone(&metrics),
             max_ingest_streams,
         );
         map_server
             .walkers
             .set_threads(walk_threads.unwrap_or_else(default_walk_threads).get());
-        map_server.retries.recovered(recovered_keys);
         tokio::spawn(state::count_statistics(map_server.lock.clone()));
         let _ = hub_slot.set(map_server.lock.changes());
         if let Some((r, last)) = replica {
@@ -492,7 +509,7 @@ pub async fn serve(
         set_health(&health_reporter, ServingStatus::Serving, true).await;
         metrics.ready.store(1, Ordering::Relaxed);
         tracing::info!("map ready: health SERVING");
-        if let Some(r) = &map_server.replication {
+        if let Some(r) = map_server.writer.replica() {
             tokio::spawn(watch_lag(
                 map_server.lock.clone(),
                 Arc::clone(r),
@@ -517,7 +534,7 @@ pub async fn serve(
     };
     serving.await?;
     // Every stream has ended: make what was applied durable.
-    tokio::task::spawn_blocking(move || closer.close_store())
+    tokio::task::spawn_blocking(move || closer.writer.close())
         .await
         .map_err(ServeError::Worker)??;
     let _ = metrics_stop.send(());
@@ -533,7 +550,7 @@ pub const FAR_BEHIND: u64 = 1000;
 /// until shutdown.
 async fn watch_lag(
     lock: state::MapLock,
-    r: Arc<replication::Replication>,
+    r: Arc<replica::Replication>,
     health: HealthReporter,
     metrics: Arc<metrics::Metrics>,
 ) {
@@ -589,7 +606,7 @@ const RECOVERING: &str = "the map is being recovered (from the data directory, o
 /// whole (the empty service name). At shutdown the server as a whole stays SERVING: it is
 /// alive and finishing streams.
 async fn set_health(health: &HealthReporter, status: ServingStatus, overall: bool) {
-    let map = <MapServiceServer<map_service::MapServer> as NamedService>::NAME;
+    let map = <MapServiceServer<server::MapServer> as NamedService>::NAME;
     let planner = <PlannerServiceServer<planner::PlannerServer> as NamedService>::NAME;
     for name in [map, planner] {
         health.set_service_status(name, status).await;

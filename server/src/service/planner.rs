@@ -22,7 +22,7 @@ use pb::planner_service_server::PlannerService;
 use tonic::{Request, Response, Status};
 
 use super::convert;
-use super::map_service::MapServer;
+use super::server::MapServer;
 use super::state::blocking;
 use crate::plan;
 

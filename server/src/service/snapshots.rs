@@ -1,19 +1,13 @@
-//! Snapshots of the served map in the data directory: periodic ones, on their own thread;
-//! the last one at shutdown; and the one that makes an imported or reset map durable.
+//! Snapshots of the served map in the data directory: periodic ones, on their own thread,
+//! and the last one at shutdown. The one that makes an imported or reset map durable is
+//! written before the swap ([`super::local`]).
 
 use std::sync::mpsc::{self, SyncSender, TrySendError};
 use std::sync::Arc;
 use std::time::Instant;
 
-use canopy_proto::v1 as pb;
-use tonic::Status;
-
-use super::convert;
-use super::map_service::MapServer;
 use super::metrics::Metrics;
 use super::state::MapLock;
-use super::status;
-use crate::map::OccupancyMap;
 use crate::store::{Store, StoreError};
 
 /// The periodic snapshots of a map kept in a data directory; clones share the thread.
@@ -75,48 +69,6 @@ impl Snapshots {
             .map(|_| ());
         self.metrics.snapshot_write.observe(start.elapsed());
         written
-    }
-}
-
-impl MapServer {
-    /// Makes everything applied durable before the process exits (see
-    /// [`Snapshots::close`]); nothing to do without a data directory. Blocking.
-    pub(crate) fn close_store(&self) -> Result<(), StoreError> {
-        match &self.snapshots {
-            Some(snapshots) => snapshots.close(),
-            None => Ok(()),
-        }
-    }
-
-    /// Replaces the map (import, reset); statistics are computed, and the snapshot that
-    /// makes the replacement durable is written, before taking the lock. On a store error
-    /// the current map is kept. Blocking.
-    pub(super) fn replace(&self, map: OccupancyMap) -> Result<pb::MapInfo, Status> {
-        let stats = map.stats();
-        let tmp = match &self.store {
-            Some(store) => {
-                let start = Instant::now();
-                let tmp = store
-                    .prepare_snapshot(&map)
-                    .map_err(|e| status::durability(&e));
-                self.metrics.snapshot_write.observe(start.elapsed());
-                Some(tmp?)
-            }
-            None => None,
-        };
-        let mut shared = self.lock.write();
-        if let (Some(store), Some(tmp)) = (&self.store, tmp) {
-            store
-                .install_snapshot(tmp, shared.version + 1, 0)
-                .map_err(|e| status::durability(&e))?;
-        }
-        let version = shared.version + 1;
-        shared.replace(map, stats, version);
-        self.metrics.set_stats(&stats);
-        self.metrics
-            .map_version
-            .fetch_max(version, std::sync::atomic::Ordering::Relaxed);
-        Ok(convert::map_info(&stats, version, 0, version))
     }
 }
 

@@ -24,7 +24,7 @@ use canopy_proto::v1 as pb;
 use tokio::sync::{watch, RwLock, RwLockReadGuard, RwLockWriteGuard, Semaphore, SemaphorePermit};
 use tonic::Status;
 
-use super::changes::ChangeHub;
+use super::change_hub::ChangeHub;
 use super::metrics::Metrics;
 use crate::map::{ChangeStamp, MapStats, OccupancyMap};
 
@@ -141,7 +141,10 @@ pub(super) struct MapLock {
 }
 
 impl MapLock {
+    /// The lock of `shared`, whose statistics and version go to `metrics` now.
     pub(super) fn new(shared: Shared, metrics: Arc<Metrics>) -> Self {
+        metrics.set_stats(&shared.map.stats());
+        metrics.map_version.store(shared.version, Ordering::Relaxed);
         let version = Arc::new(watch::Sender::new(shared.version));
         Self {
             shared: Arc::new(RwLock::new(shared)),

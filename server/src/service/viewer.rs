@@ -57,8 +57,8 @@ use serde_json::{json, Value};
 use tonic::Status;
 
 use super::convert::{LeafStates, LeavesQuery};
-use super::map_service::MapServer;
 use super::recent_plans::RecentPlans;
+use super::server::MapServer;
 use super::state::blocking;
 use super::streams::{LeafWalk, HOLD_LEAVES};
 use super::BearerToken;

@@ -6,7 +6,7 @@ use canopy_proto::v1 as pb;
 use tonic::Status;
 
 use super::{invalid, pb_vec3, vec3};
-use crate::map::{MapStats, MapWindow};
+use crate::map::{FileError, MapStats, MapWindow, OccupancyMap, SensorModel};
 
 /// An OctoMap file format.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -17,6 +17,18 @@ pub(crate) enum Format {
     Ot,
     /// `.cmap`: Canopy's native map file.
     Native,
+}
+
+impl Format {
+    /// Reads a whole file of this format: `.bt` and `.ot` with `model`; a native file holds
+    /// its own sensor model.
+    pub(crate) fn read(self, bytes: &[u8], model: SensorModel) -> Result<OccupancyMap, FileError> {
+        match self {
+            Format::Bt => OccupancyMap::read_bt_with_model(bytes, model),
+            Format::Ot => OccupancyMap::read_ot_with_model(bytes, model),
+            Format::Native => OccupancyMap::read_native(bytes).map(|(map, _)| map),
+        }
+    }
 }
 
 /// A `MapFormat` given as prost's raw `i32`: BT, OT or NATIVE; unspecified and unknown
