@@ -136,7 +136,7 @@ mod tests {
     use proptest::prelude::*;
 
     use super::*;
-    use crate::map::clear::tests::{random_map, vlp16_map};
+    use crate::map::reference::fixtures::{random_map, vlp16_map};
     use crate::map::reference::ReferenceMap;
 
     /// The engine's projection of `[min_z, max_z]` against the brute-force reference over

@@ -255,8 +255,8 @@ mod tests {
 
     use super::*;
     use crate::map::reference::ReferenceMap;
+    use crate::map::reference::SplitMix64;
     use crate::map::{InsertMode, Scan, MAX_DEPTH};
-    use crate::plan::worlds::SplitMix64;
 
     /// `rays` rays from `origin` to points up to `radius` metres away.
     fn scan(origin: [f32; 3], radius: f64, rays: usize, seed: u64) -> Scan {

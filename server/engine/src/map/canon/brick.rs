@@ -33,7 +33,7 @@ const fn morton_table() -> [u16; BRICK_VOXELS] {
 
 /// Whether a summary is that of a canonical leaf: all known, one value.
 #[inline]
-pub(super) fn uniform(s: Summary) -> bool {
+pub(crate) fn uniform(s: Summary) -> bool {
     s.full && s.min == s.max
 }
 
@@ -52,7 +52,7 @@ pub(crate) struct BrickCanon {
     /// Summaries of the 2³ cubes (Morton index `>> 3`).
     s2: [Summary; 64],
     /// Summaries of the 4³ cubes (Morton index `>> 6`).
-    pub(super) s4: [Summary; 8],
+    pub(crate) s4: [Summary; 8],
     /// The brick's own (as it stores it).
     pub(crate) s8: Summary,
     /// Log-odds in Morton order (stale where not known), filled only for walks that read
@@ -127,7 +127,7 @@ fn cube_bytes(w0: u64, w1: u64) -> [u8; 16] {
 }
 
 impl BrickCanon {
-    pub(super) fn new() -> Box<BrickCanon> {
+    pub(crate) fn new() -> Box<BrickCanon> {
         Box::new(BrickCanon {
             known2: [0; 64],
             occ2: [0; 64],

@@ -45,6 +45,8 @@ use std::ops::ControlFlow;
 mod brick;
 mod survey;
 
+#[cfg(test)]
+pub(crate) use brick::uniform;
 pub(crate) use brick::BrickCanon;
 pub(crate) use survey::{cutoff_from, PutOff, Spliced, Survey};
 
@@ -209,6 +211,3 @@ impl Octree {
         }
     }
 }
-
-#[cfg(test)]
-mod tests;

@@ -1,4 +1,6 @@
-//! The canonical tree against the naive reference, one thread and many.
+//! The canonical tree (`map::canon`) against the naive walk ([`super::naive`]), one thread
+//! and many. Here rather than beside `canon`: the naive walk reads the tree through the
+//! modules built on `canon`, so a test there would close an import circle.
 
 #![allow(clippy::unwrap_used)]
 
@@ -6,10 +8,10 @@ use std::num::NonZeroUsize;
 
 use proptest::prelude::*;
 
-use super::brick::uniform;
-use super::*;
-use crate::map::clear::tests::{random_map, vlp16_map};
-use crate::map::reference::naive;
+use super::fixtures::{random_map, vlp16_map};
+use super::naive;
+use crate::map::canon::{cutoff_from, uniform, BrickCanon, PutOff};
+use crate::map::key::half_span;
 use crate::map::{InsertMode, Key, LeafCursor, OccupancyMap, Scan};
 
 fn files(map: &OccupancyMap) -> [Vec<u8>; 4] {
