@@ -1,6 +1,7 @@
 //! Shared helpers for Canopy's end-to-end tests, the one home of test support: where the
-//! real recordings are, how to run OctoMap's own tools for parity checks, server processes
-//! that stop on drop ([`Process`]), frames split from a recording and the engine fed them
+//! real recordings are, how to run OctoMap's own tools for parity checks, servers that stop
+//! on drop, in the test's process ([`Server`]) or as child processes ([`Process`]), NATS
+//! clusters that stop on drop ([`Nats`]), frames split from a recording and the engine fed them
 //! ([`parts`], [`stream_frame`], [`engine_ot_of`]), and, for the fault-injection test, TCP
 //! proxies and the history checker.
 
@@ -8,9 +9,12 @@ use std::ffi::OsStr;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+mod embedded;
 mod frames;
 mod process;
 
+pub use canopy_server::replica::testing::{Nats, NatsBinary};
+pub use embedded::{bounded, on_server, Server};
 pub use frames::{
     apply_frame, apply_scan, connect, engine_map, engine_ot_of, parts, stream_frame,
     POINTS_PER_FRAME,

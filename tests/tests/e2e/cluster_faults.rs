@@ -43,11 +43,11 @@ use canopy_client::{ConnectOptions, IngestOptions, MapClient};
 use canopy_proto::v1 as pb;
 use canopy_server::map::OccupancyMap;
 use canopy_server::plan::worlds::SplitMix64;
-use canopy_server::replica::testing::{Nats, NatsBinary};
 use canopy_server::replica::{Entry, Log, ReplicaConfig};
 use canopy_tests::{
     check, signal, FrameLabel, Outcome, Proxy, ProxyMode, Read, StoredFrame, Write,
 };
+use canopy_tests::{Nats, NatsBinary};
 use pb::map_service_client::MapServiceClient;
 
 use crate::replication::{a_box, ot_at, reached_or_dump};

@@ -10,8 +10,8 @@ use canopy_client::map_client::{ClearTo, OccupancyGrid};
 use canopy_client::recording::{self, Frame, RecordingError};
 use canopy_client::{IngestOptions, MapClient, MapFormat, Occupancy};
 use canopy_proto::v1 as pb;
-use canopy_server::map::reference::ReferenceMap;
-use canopy_server::map::{ClearMode, OccupancyMap, Projection};
+use canopy_server::map::reference::{NaiveProjection, ReferenceMap};
+use canopy_server::map::{ClearMode, OccupancyMap};
 use canopy_server::service::ServiceConfig;
 use canopy_tests::{data_dir, workspace_binary};
 use tonic::Code;
@@ -40,7 +40,7 @@ async fn ingest(client: &MapClient, frames: &[Frame]) -> u64 {
 }
 
 /// The brute-force projection of `map`'s band `[min_z, max_z]`, voxel by voxel.
-fn reference_projection(map: &OccupancyMap, min_z: f64, max_z: f64) -> Projection {
+fn reference_projection(map: &OccupancyMap, min_z: f64, max_z: f64) -> NaiveProjection {
     let (lo, hi) = map.box_keys([0.0, 0.0, min_z], [0.0, 0.0, max_z]).unwrap();
     ReferenceMap::from_map(map)
         .unwrap()
@@ -48,7 +48,7 @@ fn reference_projection(map: &OccupancyMap, min_z: f64, max_z: f64) -> Projectio
 }
 
 /// Asserts that a grid (from gRPC or read back from files) is the reference projection.
-fn assert_grid_is(got: &OccupancyGrid, want: &Projection, resolution_m: f64, what: &str) {
+fn assert_grid_is(got: &OccupancyGrid, want: &NaiveProjection, resolution_m: f64, what: &str) {
     assert_eq!(
         (got.width, got.height, got.resolution_m),
         (want.width, want.height, resolution_m),

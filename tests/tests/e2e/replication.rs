@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 use canopy_client::recording::{Frame, RecordingError};
 use canopy_client::{IngestOptions, IngestSession, MapClient, MapFormat};
 use canopy_proto::v1 as pb;
-use canopy_server::replica::testing::{Nats, NatsBinary};
+use canopy_tests::{Nats, NatsBinary};
 use pb::map_service_client::MapServiceClient;
 use tonic::Code;
 

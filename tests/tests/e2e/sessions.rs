@@ -8,8 +8,8 @@ use std::process::Command;
 
 use canopy_client::recording::{self, write_graph, Frame};
 use canopy_client::{IngestOptions, IngestSession};
-use canopy_server::replica::testing::{Nats, NatsBinary};
 use canopy_tests::{data_dir, graph2tree, workspace_binary};
+use canopy_tests::{Nats, NatsBinary};
 
 use crate::replication::{ingest_with, ot_at, replica};
 use crate::service::bounded;

@@ -471,13 +471,15 @@ async fn readers_never_see_a_partly_applied_frame() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn shutdown_finishes_frames_in_flight() {
     bounded(async {
-        let mut server = Server::start(ServiceConfig::default()).await;
+        let server = Server::start(ServiceConfig::default()).await;
         let mut client = server.client().await;
         let frames = recording_frames("velodyne_vlp16", "vlp16", 4);
         let (tx, mut acks) = open_ingest(&mut client, 8).await;
         tx.send(frames[0].clone()).await.unwrap();
         assert!(acks.message().await.unwrap().is_some());
-        let _ = server.stop.take().map(|s| s.send(()));
+        // Stopped while the stream is open; the rest of its frames follow.
+        let stopped = tokio::spawn(server.stop());
+        tokio::time::sleep(std::time::Duration::from_millis(100)).await;
         for f in &frames[1..] {
             tx.send(f.clone()).await.unwrap();
         }
@@ -488,7 +490,7 @@ async fn shutdown_finishes_frames_in_flight() {
             assert_eq!(ack.map_version, n);
         }
         assert_eq!(n as usize, frames.len());
-        server.task.await.unwrap().unwrap();
+        stopped.await.unwrap();
     })
     .await;
 }

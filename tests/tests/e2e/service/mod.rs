@@ -7,92 +7,19 @@ mod import_export;
 mod reflection;
 mod validation;
 
-use std::future::Future;
-use std::net::SocketAddr;
 use std::time::Duration;
 
 use canopy_client::recording::{self, Pose};
 use canopy_proto::v1 as pb;
 use canopy_proto::v1::map_service_client::MapServiceClient;
 use canopy_server::map::{InsertMode, OccupancyMap, Scan};
-use canopy_server::service::{serve, ServeError, ServiceConfig};
 use canopy_tests::data_dir;
-use tokio::sync::{mpsc, oneshot};
-use tokio::task::JoinHandle;
+use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::transport::Channel;
 use tonic::{Code, Response, Status, Streaming};
 
-/// No test may take longer (debug builds included).
-const TEST_LIMIT: Duration = Duration::from_secs(300);
-const MESSAGE_LIMIT: usize = 64 << 20;
-
-pub(crate) async fn bounded<T>(f: impl Future<Output = T>) -> T {
-    tokio::time::timeout(TEST_LIMIT, f)
-        .await
-        .expect("test exceeded its time limit")
-}
-
-/// An in-process server on an ephemeral port.
-pub(crate) struct Server {
-    pub(crate) addr: SocketAddr,
-    stop: Option<oneshot::Sender<()>>,
-    task: JoinHandle<Result<(), ServeError>>,
-}
-
-impl Server {
-    pub(crate) async fn start(config: ServiceConfig) -> Server {
-        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-        let addr = listener.local_addr().unwrap();
-        let (stop, stopped) = oneshot::channel();
-        let task = tokio::spawn(serve(listener, config, async {
-            let _ = stopped.await;
-        }));
-        Server {
-            addr,
-            stop: Some(stop),
-            task,
-        }
-    }
-
-    pub(crate) async fn channel(&self) -> Channel {
-        tonic::transport::Endpoint::from_shared(format!("http://{}", self.addr))
-            .unwrap()
-            .connect()
-            .await
-            .unwrap()
-    }
-
-    pub(crate) async fn client(&self) -> MapServiceClient<Channel> {
-        MapServiceClient::new(self.channel().await)
-            .max_decoding_message_size(MESSAGE_LIMIT)
-            .max_encoding_message_size(MESSAGE_LIMIT)
-    }
-
-    /// Asks the server to stop and waits until it has.
-    pub(crate) async fn stop(mut self) {
-        if let Some(stop) = self.stop.take() {
-            let _ = stop.send(());
-        }
-        self.task.await.unwrap().unwrap();
-    }
-}
-
-/// Runs `test` within the time limit on a fresh in-process server, its configuration the
-/// default changed by `configure`, with a client of it; then stops the server.
-pub(crate) async fn on_server(
-    configure: impl FnOnce(&mut ServiceConfig),
-    test: impl AsyncFnOnce(&Server, MapServiceClient<Channel>),
-) {
-    bounded(async {
-        let mut config = ServiceConfig::default();
-        configure(&mut config);
-        let server = Server::start(config).await;
-        test(&server, server.client().await).await;
-        server.stop().await;
-    })
-    .await;
-}
+pub(crate) use canopy_tests::{bounded, on_server, Server};
 
 fn pack(points: &[[f32; 3]]) -> Vec<u8> {
     points

@@ -41,6 +41,12 @@ impl NaiveProjection {
     pub const UNKNOWN: i8 = -1;
     pub const FREE: i8 = 0;
     pub const OCCUPIED: i8 = 100;
+
+    /// The lower-left corner of cell (0, 0), world metres, at `resolution_m` (voxel key `k`
+    /// spans `[k, k + 1)` voxels from the origin).
+    pub fn origin_m(&self, resolution_m: f64) -> [f64; 2] {
+        self.key_min.map(|k| k as f64 * resolution_m)
+    }
 }
 
 /// A small deterministic generator (SplitMix64), so that generated worlds and samples
