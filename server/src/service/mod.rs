@@ -7,6 +7,25 @@
 //! frame: a frame is applied under the write lock, and every answer carries the
 //! `map_version` it saw. Plans are made under the read lock, alongside other readers.
 //!
+//! # Layers
+//!
+//! Each layer imports only those below it:
+//!
+//! 1. **Leaves:** `metrics`, `status` (engine errors to statuses), `convert` (proto to
+//!    engine and back), `retries` (idempotency keys), `recent_plans`, `walkers` (ray
+//!    walkers kept with their tables), `change_hub` (the change streams' subscribers).
+//! 2. **State:** `state`, the map under its lock, which feeds the change hub on every
+//!    write; `snapshots` (the data directory's snapshot thread) and `replica` (a replica's
+//!    place in the JetStream log) beside it.
+//! 3. **Writer:** `writer`, local log or JetStream: the one type that knows which mode
+//!    runs.
+//! 4. **Core:** `server`, the `MapServer` every operation is a method of.
+//! 5. **Operations:** `apply` (the write-lock step of every change), `local` and
+//!    `replication` (the two writers' paths), `writes` (the one place that picks between
+//!    them), `ingest`, `reads`, `edits`, `changes`, `streams`, and the planner's.
+//! 6. **Handlers:** `map_service` and `planner` (gRPC), `http` and `viewer` (HTTP): each
+//!    converts a request and calls one operation.
+//!
 //! ```no_run
 //! # async fn run() -> Result<(), Box<dyn std::error::Error>> {
 //! use canopy_server::service::{serve, ServiceConfig};

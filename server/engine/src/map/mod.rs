@@ -270,8 +270,6 @@ mod compare;
 mod edit;
 mod insert;
 mod key;
-#[cfg(target_arch = "x86_64")]
-mod lanes;
 mod model;
 pub mod native;
 mod octomap_file;
@@ -282,12 +280,12 @@ mod query;
 pub mod reference;
 mod scan;
 mod tree;
-mod update;
 pub mod window;
 
 pub use bricks::{BrickContent, BrickCoord, BrickError, BrickRegion, ChangeStamp};
 pub use clear::MAX_CLEAR_VOXELS;
 pub use edit::ClearMode;
+pub use insert::update::{RayWalk, ScanUpdate, ScanWalker, MIN_SHARE_RAYS, PAUSE_RAYS};
 pub use insert::{InsertMode, InsertStats};
 pub use key::{Grid, Key, MAX_DEPTH, OCTOMAP_DEPTH};
 pub use model::{logodds, probability, SensorModel};
@@ -301,7 +299,6 @@ pub use query::{
     BoxState, LeafCursor, LeafInfo, MapStats, MapSurvey, NodeInfo, RayHit, UnknownSpace,
 };
 pub use scan::{Scan, ScanPose};
-pub use update::{RayWalk, ScanUpdate, ScanWalker, MIN_SHARE_RAYS, PAUSE_RAYS};
 pub use window::{MapWindow, WINDOW_SHIFT_STEP};
 
 use tree::Octree;

@@ -48,9 +48,9 @@ use std::arch::x86_64::{
     _CMP_LT_OQ,
 };
 
-use super::insert::Walk;
-use super::key::Key;
-use super::tree::brick_coord;
+use super::Walk;
+use crate::map::key::Key;
+use crate::map::tree::brick_coord;
 
 /// Bits per axis of a packed brick offset.
 const FIELD_BITS: u32 = 20;

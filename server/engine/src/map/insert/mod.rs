@@ -11,9 +11,14 @@
 //! exactly as the voxel-by-voxel loop would (same keys, same `tMax` sums), so the rest of the ray
 //! is unchanged.
 
+#[cfg(target_arch = "x86_64")]
+mod lanes;
+pub(super) mod update;
+
 use super::key::{half_span, in_tree, Grid, Key, MAX_DEPTH};
 use super::tree::{brick_coord, local_index, BrickUpdate, Found, Hot, BRICK_VOXELS, NO_BRICK};
-use super::{MapError, OccupancyMap, RayWalk, Scan, ScanWalker};
+use super::{MapError, OccupancyMap, Scan};
+use update::{RayWalk, ScanWalker};
 
 /// How to insert a scan. Every mode gives the same map. The default is early termination,
 /// which every CPU runs; [`InsertMode::fastest`] is the fastest this CPU runs.

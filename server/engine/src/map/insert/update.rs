@@ -49,12 +49,12 @@
 
 use rustc_hash::FxHashMap;
 
-use super::insert::{scan_ends, walk_in_brick, InsertStats, Slices, Walk};
-use super::key::{in_tree, Grid, Key};
 #[cfg(target_arch = "x86_64")]
 use super::lanes;
-use super::tree::{brick_coord, local_index, pack, BrickUpdate, Found, NO_BRICK};
-use super::{MapError, OccupancyMap, Scan};
+use super::{scan_ends, walk_in_brick, InsertStats, Slices, Walk};
+use crate::map::key::{in_tree, Grid, Key};
+use crate::map::tree::{brick_coord, local_index, pack, BrickUpdate, Found, NO_BRICK};
+use crate::map::{MapError, OccupancyMap, Scan};
 
 /// The voxels one scan marks, grouped by brick (see the module docs). Made by
 /// [`ScanWalker::compute`].
