@@ -158,6 +158,11 @@ pub(crate) struct Args {
         hide = true
     )]
     nats_blob_slack_ms: u64,
+    /// Keep every message of the map's stream: snapshots are still written for replicas to
+    /// start from, but the stream is never purged below them (an audit trail, or a replay
+    /// from the start); the stream and its buckets then grow without bound.
+    #[arg(long, requires = "nats")]
+    nats_keep_log: bool,
 }
 
 /// `--ray-walk`.
@@ -222,6 +227,7 @@ fn config(args: Args) -> Result<(SocketAddr, ServiceConfig, Duration)> {
         nats_replicas,
         nats_write_timeout_ms,
         nats_blob_slack_ms,
+        nats_keep_log,
     } = args;
     let model = SensorModel::from_probabilities(
         prob_hit,
@@ -267,6 +273,7 @@ fn config(args: Args) -> Result<(SocketAddr, ServiceConfig, Duration)> {
         write_timeout: Duration::from_millis(nats_write_timeout_ms),
         blob_slack: Duration::from_millis(nats_blob_slack_ms),
         snapshot_every: snapshot_every_frames.max(1),
+        keep_log: nats_keep_log,
     });
     if let Some(r) = &replication {
         r.validate().context("--nats, --map, --nats-replicas")?;

@@ -52,8 +52,8 @@
 //! `canopy-<NAME>-lease` (an entry that expires [`LEASE_TTL`] after its last renewal),
 //! writes snapshots: native map files ([`crate::map::native`]) named
 //! `snapshot-<sequence, 20 digits>` in the object store bucket `canopy-<NAME>-snapshots`.
-//! It keeps the newest [`KEEP_SNAPSHOTS`], purges the stream below the oldest one kept,
-//! and then sweeps the blob bucket: a blob written well before the oldest message kept
+//! It keeps the newest [`KEEP_SNAPSHOTS`], purges the stream below the oldest one kept
+//! (unless `--nats-keep-log`, [`ReplicaConfig::keep_log`]), and then sweeps the blob bucket: a blob written well before the oldest message kept
 //! (by more than the write timeout and a slack) can be named by no message left, whether
 //! its message was purged or never stored, and is deleted ([`Log::sweep_blobs`]), so the
 //! buckets stay bounded. A new or restarted replica streams the newest snapshot from the
@@ -103,6 +103,11 @@ pub struct ReplicaConfig {
     pub blob_slack: Duration,
     /// The lease holder writes a snapshot after this many messages since its last.
     pub snapshot_every: u64,
+    /// Keep every message of the stream: snapshots are still written (replicas bootstrap
+    /// from them), but the stream is never purged below them and no blob is swept, so the
+    /// whole history stays readable from sequence 1 (an audit trail, a replay from the
+    /// start, or a checker's read). The stream and buckets then grow without bound.
+    pub keep_log: bool,
 }
 
 impl ReplicaConfig {
@@ -116,6 +121,7 @@ impl ReplicaConfig {
             write_timeout: DEFAULT_WRITE_TIMEOUT,
             blob_slack: DEFAULT_BLOB_SLACK,
             snapshot_every: 1000,
+            keep_log: false,
         }
     }
 

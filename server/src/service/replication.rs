@@ -33,8 +33,9 @@ use crate::replica::{
 use crate::store::{ClearRecord, FrameRecord};
 
 /// How long the follower waits for a message before asking the stream whether it is
-/// behind.
-const QUIET: Duration = Duration::from_secs(2);
+/// behind. Short: after a stream leader is lost the consumer may go quiet rather than
+/// fail, and writes wait for this replica to apply them; asking costs one request.
+const QUIET: Duration = Duration::from_secs(1);
 
 fn unavailable(what: &str, e: &LogError) -> Status {
     Status::unavailable(format!("{what}: {e}"))
@@ -454,7 +455,12 @@ pub(crate) async fn snapshots(server: MapServer, r: Arc<Replication>) {
                 continue;
             }
         };
-        match r.log.put_snapshot(version, &bytes, KEEP_SNAPSHOTS).await {
+        let purge = !r.config.keep_log;
+        match r
+            .log
+            .put_snapshot(version, &bytes, KEEP_SNAPSHOTS, purge)
+            .await
+        {
             Ok(first_kept) => {
                 last = Some(version);
                 server.metrics.snapshot_write.observe(start.elapsed());
@@ -462,12 +468,16 @@ pub(crate) async fn snapshots(server: MapServer, r: Arc<Replication>) {
                     version,
                     bytes = bytes.len(),
                     first_kept,
-                    "snapshot stored; log purged below it"
+                    purged = purge,
+                    "snapshot stored"
                 );
-                match r.log.sweep_blobs(first_kept).await {
-                    Ok(0) => {}
-                    Ok(n) => tracing::info!(deleted = n, "blobs no kept message names deleted"),
-                    Err(e) => tracing::warn!(error = %e, "blobs not swept"),
+                // With the whole log kept, every blob may still be named.
+                if purge {
+                    match r.log.sweep_blobs(first_kept).await {
+                        Ok(0) => {}
+                        Ok(n) => tracing::info!(deleted = n, "blobs no kept message names deleted"),
+                        Err(e) => tracing::warn!(error = %e, "blobs not swept"),
+                    }
                 }
             }
             Err(e) => tracing::warn!(error = %e, "snapshot not stored"),

@@ -4,8 +4,9 @@
 //! Three `nats-server` nodes of the pinned release (`deploy/nats-server.version`), three
 //! `canopy-server --nats` replicas of one map (the stream on all three nodes), three
 //! writers (writer `w` ingests through replica `w`, with the other two as its failover
-//! list) and a reader that queries a random replica with `min_map_version` set to the
-//! highest version acknowledged so far. Every connection the faults act on goes through a
+//! list) and a reader that queries with `min_map_version` set to the highest version
+//! acknowledged so far: a random replica first, then the others in turn on an error or no
+//! answer in 1 s, as a client with a failover list would. Every connection the faults act on goes through a
 //! [`Proxy`] that the test drives: each route between two nodes (one per direction), each
 //! replica's connection to each node, and each client's connection to a replica (so that a
 //! replica restarted on a new port keeps its address).
@@ -13,7 +14,7 @@
 //! The nemesis does one fault at a time, picked at random (seeded): kill -9 a NATS node
 //! (the stream's leader half the time) and restart it; SIGSTOP a node, then SIGCONT; the
 //! same for a replica; kill -9 a replica and start it again wiped (a replica keeps no state
-//! of its own: it bootstraps from the stream); cut every route of one node (a partition)
+//! of its own: it bootstraps from the newest snapshot and the stream after it); cut every route of one node (a partition)
 //! or delay them; cut one replica off from NATS. Each lasts 1–4 s, with 0.5–2 s of calm
 //! between. One node at a time is faulty, so a quorum of NATS nodes is always up.
 //!
@@ -23,14 +24,16 @@
 //! frame is in it exactly once, at the version acknowledged; no frame (and no idempotency
 //! key) is in it twice; every read with `min_map_version = v` was answered at v or later.
 //! Then every replica's map must be byte-identical (`.ot`) to the engine fed the stream's
-//! records in order. Snapshots are off (one per 100,000 messages), so that the stream
-//! keeps every record for the checker.
+//! records in order. The replicas snapshot every 500 messages, as a fleet's would, with
+//! `--nats-keep-log`, so that the stream is never purged and keeps every record for the
+//! checker.
 //!
 //! `CANOPY_FAULT_SEED` replays a run (default 1225; `random` for one from the clock; the
 //! seed is printed first, and in every failure),
 //! `CANOPY_FAULT_SECONDS` sets its length (default 25), and `CANOPY_FAULT_KINDS=leader`
-//! makes every fault a kill of the stream's leader (kept down 10 s), for the bench's unavailability figures
-//! (`server/benches/README.md`); `none` runs the same load without faults.
+//! makes every fault a kill of the stream's leader (kept down 10 s), for the bench's
+//! unavailability figures (`server/benches/README.md`); `none` runs the same load without
+//! faults.
 
 use std::collections::HashMap;
 use std::net::SocketAddr;
@@ -152,8 +155,12 @@ impl Cluster {
             // cannot be learnt: say it.
             "--nats-replicas",
             "3",
+            // Snapshots, so that a replica restarted wiped starts from the newest one
+            // instead of replaying the whole stream; the stream is kept whole for the
+            // checker.
             "--snapshot-every-frames",
-            "100000",
+            "500",
+            "--nats-keep-log",
         ]
         .map(str::to_owned);
         tokio::task::block_in_place(|| Process::serve(&args))
@@ -469,26 +476,22 @@ async fn reader(
 ) {
     let mut rng = SplitMix64::new(seed ^ 0x5EAD);
     while !stop.load(Ordering::Relaxed) {
-        let replica = below(&mut rng, urls.len() as u64) as usize;
+        let first = below(&mut rng, urls.len() as u64) as usize;
         let min_version = floor.load(Ordering::Relaxed);
         let invoked_s = start.elapsed().as_secs_f64();
-        let url = urls[replica].clone();
-        let call = async move {
-            let mut raw = MapServiceClient::connect(url)
-                .await
-                .map_err(|e| e.to_string())?;
-            let request = pb::QueryBoxesRequest {
-                boxes: vec![a_box()],
-                min_map_version: min_version,
-            };
-            raw.query_boxes(request)
-                .await
-                .map(|r| r.into_inner().map_version)
-                .map_err(|s| s.to_string())
-        };
-        let outcome = tokio::time::timeout(Duration::from_secs(3), call)
-            .await
-            .unwrap_or_else(|_| Err("no answer in 3 s".into()));
+        // A random replica first; on an error or no answer in 1 s, the next, as a client
+        // with a failover list would: at most one try of each.
+        let mut tried = (first, Err(String::new()));
+        for i in 0..urls.len() {
+            let replica = (first + i) % urls.len();
+            let outcome = read_once(urls[replica].clone(), min_version).await;
+            let answered = outcome.is_ok();
+            tried = (replica, outcome);
+            if answered {
+                break;
+            }
+        }
+        let (replica, outcome) = tried;
         history.lock().unwrap().reads.push(Read {
             reader: 0,
             replica,
@@ -499,6 +502,27 @@ async fn reader(
         });
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
+}
+
+/// One QueryBoxes of the test's box with `min_map_version`, on a fresh connection to `url`:
+/// the version answered, or the error (no answer within 1 s is one).
+async fn read_once(url: String, min_version: u64) -> Result<u64, String> {
+    let call = async move {
+        let mut raw = MapServiceClient::connect(url)
+            .await
+            .map_err(|e| e.to_string())?;
+        let request = pb::QueryBoxesRequest {
+            boxes: vec![a_box()],
+            min_map_version: min_version,
+        };
+        raw.query_boxes(request)
+            .await
+            .map(|r| r.into_inner().map_version)
+            .map_err(|s| s.to_string())
+    };
+    tokio::time::timeout(Duration::from_secs(1), call)
+        .await
+        .unwrap_or_else(|_| Err("no answer in 1 s".into()))
 }
 
 /// Every record in the stream, as the checker sees it, and the engine's `.ot` of them fed
@@ -645,6 +669,19 @@ async fn run(settings: Settings) {
     let h = std::mem::take(&mut *history.lock().unwrap());
     let verdict = check(&h.writes, &h.reads, &stored);
     println!("seed {seed}: {verdict}");
+    let mut failed_reads = std::collections::BTreeMap::<String, usize>::new();
+    for r in &h.reads {
+        if let Err(e) = &r.outcome {
+            *failed_reads
+                .entry(e.chars().take(80).collect())
+                .or_default() += 1;
+        }
+    }
+    let mut failed_reads: Vec<_> = failed_reads.into_iter().collect();
+    failed_reads.sort_by_key(|(_, n)| std::cmp::Reverse(*n));
+    for (e, n) in failed_reads.iter().take(5) {
+        println!("seed {seed}: {n} reads failed on every replica, the last with: {e}");
+    }
 
     let mut latencies: Vec<f64> = h.acks.iter().map(|(_, l)| l.as_secs_f64()).collect();
     latencies.sort_by(f64::total_cmp);

@@ -643,3 +643,48 @@ async fn a_replica_left_behind_a_purge_goes_on_from_the_newest_snapshot() {
     })
     .await;
 }
+
+/// With `--nats-keep-log` the lease holder still stores snapshots, and a new replica starts
+/// from the newest one, but the stream is never purged: every message stays readable from
+/// sequence 1.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn with_the_log_kept_snapshots_are_stored_and_nothing_is_purged() {
+    bounded(async {
+        let nats = Nats::start_with(NatsBinary::Current, 1);
+        let flags = ["--snapshot-every-frames", "3", "--nats-keep-log"];
+        let writer = replica(&nats, "kept", &flags);
+        let client = connect(&writer.url).await;
+        let config = canopy_server::replica::ReplicaConfig::new(nats.urls(), "kept");
+        let log = canopy_server::replica::Log::open(&config).await.unwrap();
+        let mut order = BTreeMap::new();
+        let deadline = Instant::now() + Duration::from_secs(90);
+        let mut j = 0;
+        // Until two snapshots are stored: without the flag the stream would be purged
+        // below the older one.
+        while log.snapshot_sequences().await.unwrap().len() < 2 {
+            assert!(Instant::now() < deadline, "no two snapshots were stored");
+            order.extend(ingest(&client, "k", (j..j + 3).collect()).await);
+            j += 3;
+            tokio::time::sleep(Duration::from_secs(2)).await;
+        }
+        let state = log.stream_state().await.unwrap();
+        let last = *order.keys().last().unwrap();
+        assert_eq!(
+            (state.first_sequence, state.messages),
+            (1, last),
+            "the stream was purged"
+        );
+        let fresh = replica(&nats, "kept", &flags);
+        let want = engine_ot(&order);
+        assert!(
+            ot_at(&fresh.url, last).await == want,
+            "the fresh replica differs"
+        );
+        let out = fresh.output();
+        assert!(
+            out.contains("loaded the newest snapshot"),
+            "the fresh replica did not start from a snapshot:\n{out}"
+        );
+    })
+    .await;
+}

@@ -134,13 +134,15 @@ impl Log {
         }))
     }
 
-    /// Stores the snapshot at `sequence`, then keeps only the newest `keep` and purges the
-    /// stream below the oldest kept. Returns the first sequence left in the stream.
+    /// Stores the snapshot at `sequence`, then keeps only the newest `keep` and, with
+    /// `purge`, purges the stream below the oldest kept. Returns the first sequence left in
+    /// the stream (without `purge`, 1: nothing was purged).
     pub async fn put_snapshot(
         &self,
         sequence: u64,
         bytes: &[u8],
         keep: usize,
+        purge: bool,
     ) -> Result<u64, LogError> {
         self.snapshots
             .put(snapshot_name(sequence).as_str(), &mut &bytes[..])
@@ -153,6 +155,9 @@ impl Log {
                 .delete(snapshot_name(old))
                 .await
                 .map_err(|e| nats("delete an old snapshot")(&e))?;
+        }
+        if !purge {
+            return Ok(1);
         }
         let oldest = sequences[cut..].first().copied().unwrap_or(sequence);
         let stream = self

@@ -8,7 +8,8 @@ use tokio::time::Instant;
 
 use super::LogError;
 
-/// Waits between tries of a JetStream call: from 50 ms, doubling, up to 500 ms (a new leader is used within that of its election).
+/// Waits between tries of a JetStream call: from 50 ms, doubling, up to 250 ms (a new
+/// leader is used within that of its election).
 #[derive(Debug)]
 pub(super) struct Backoff(Duration);
 
@@ -20,7 +21,7 @@ impl Backoff {
     /// The next wait.
     pub(super) fn next(&mut self) -> Duration {
         let wait = self.0;
-        self.0 = (self.0 * 2).min(Duration::from_millis(500));
+        self.0 = (self.0 * 2).min(Duration::from_millis(250));
         wait
     }
 }
