@@ -30,13 +30,19 @@ const MAX_PAUSE: Duration = Duration::from_secs(1);
 /// An `Unknown` status that names an HTTP/2 or connection failure is a broken connection
 /// too, wherever it was made: a server passes on the error of a request stream whose
 /// connection broke (seen with replicas killed behind a proxy), and no server refuses a
-/// frame with it.
+/// frame with it. So is a `Cancelled` one that names a closed connection: the transport
+/// reports a stream whose connection closed under it that way (seen with a replica killed
+/// mid-ingest), while a call the caller cancels names no connection.
 pub(super) fn fails_over(status: &tonic::Status) -> bool {
     use std::error::Error as _;
     match status.code() {
         tonic::Code::Unavailable => true,
+        tonic::Code::Unknown | tonic::Code::Cancelled
+            if names_a_broken_connection(status.message()) =>
+        {
+            true
+        }
         tonic::Code::Cancelled | tonic::Code::DeadlineExceeded => false,
-        tonic::Code::Unknown if names_a_broken_connection(status.message()) => true,
         _ => status.source().is_some(),
     }
 }
@@ -149,6 +155,15 @@ mod tests {
             "frame.points: NaN at 3"
         )));
         assert!(!fails_over(&Status::new(Code::InvalidArgument, broken)));
+        // A stream whose connection closed under it, as tonic reports it; and a call the
+        // caller cancelled.
+        let closed = "operation was canceled: transport error: operation was canceled: \
+                      connection closed";
+        assert!(fails_over(&Status::new(Code::Cancelled, closed)));
+        assert!(!fails_over(&Status::new(
+            Code::Cancelled,
+            "the call was dropped"
+        )));
         assert!(!fails_over(&Status::new(
             Code::DeadlineExceeded,
             "deadline"

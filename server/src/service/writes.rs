@@ -70,7 +70,12 @@ impl MapServer {
                         Status::new(e.code(), format!("{} (frame sequence {seq})", e.message()))
                     })
             }
-            (Staged::Published(p), Writer::Replica(r)) => self.acknowledge(r, *p).await,
+            (Staged::Published(p), Writer::Replica(r)) => {
+                let seq = p.sequence;
+                self.acknowledge(r, *p).await.inspect_err(|e| {
+                    tracing::warn!(seq, error = %e.message(), "frame not acknowledged");
+                })
+            }
             (Staged::Applied(_), Writer::Replica(_)) | (Staged::Published(_), Writer::Local(_)) => {
                 Err(Status::internal("a frame staged by another writer"))
             }

@@ -422,12 +422,15 @@ async fn writer(
             for seq in seqs {
                 let (outcome, done) = match (acked.get(&seq), &result) {
                     (Some(&(version, at)), _) => (Outcome::Acked { version }, at),
-                    // A broken connection (an `Unknown` status naming HTTP/2) is no
-                    // refusal: the frame's fate is unknown.
+                    // A broken connection (an `Unknown` status naming HTTP/2, or a
+                    // `Cancelled` one naming a closed connection) is no refusal: the
+                    // frame's fate is unknown.
                     (None, Err(e))
                         if e.status().is_some_and(|s| {
                             !(s.code() == tonic::Code::Unknown
                                 && s.message().starts_with("h2 protocol error"))
+                                && !(s.code() == tonic::Code::Cancelled
+                                    && s.message().contains("connection closed"))
                         }) =>
                     {
                         (
@@ -712,6 +715,11 @@ async fn run(settings: Settings) {
     assert!(verdict.is_valid(), "seed {seed}: {verdict}");
     assert!(verdict.acked > 0, "seed {seed}: nothing was acknowledged");
     let c = cluster.lock().await;
+    for (r, replica) in c.replicas.iter().enumerate() {
+        for (n, what) in warnings(&replica.output()).iter().take(8) {
+            println!("seed {seed}: replica {r} (since its last start) warned {n} times: {what}");
+        }
+    }
     for r in 0..REPLICAS {
         let url = c.front_url(r);
         reached_or_dump(&c.replicas[r], last).await;
@@ -720,4 +728,26 @@ async fn run(settings: Settings) {
             "seed {seed}: replica {r} differs from the engine fed the stream"
         );
     }
+}
+
+/// A process's `WARN` and `ERROR` lines by message (their fields left out), most frequent
+/// first: what a replica met during the run.
+fn warnings(output: &str) -> Vec<(usize, String)> {
+    let mut by_message = std::collections::BTreeMap::<String, usize>::new();
+    for line in output.lines() {
+        let Some(level) = ["WARN", "ERROR"].into_iter().find(|l| line.contains(l)) else {
+            continue;
+        };
+        let after = line.split_once(": ").map_or(line, |(_, m)| m);
+        let message: Vec<&str> = after
+            .split(' ')
+            .take_while(|word| !word.contains('='))
+            .collect();
+        *by_message
+            .entry(format!("{level} {}", message.join(" ")))
+            .or_default() += 1;
+    }
+    let mut out: Vec<(usize, String)> = by_message.into_iter().map(|(m, n)| (n, m)).collect();
+    out.sort_by(|a, b| b.0.cmp(&a.0));
+    out
 }
