@@ -425,21 +425,12 @@ async fn writer(
                     // A broken connection (an `Unknown` status naming HTTP/2, or a
                     // `Cancelled` one naming a closed connection) is no refusal: the
                     // frame's fate is unknown.
-                    (None, Err(e))
-                        if e.status().is_some_and(|s| {
-                            !(s.code() == tonic::Code::Unknown
-                                && s.message().starts_with("h2 protocol error"))
-                                && !(s.code() == tonic::Code::Cancelled
-                                    && s.message().contains("connection closed"))
-                        }) =>
-                    {
-                        (
-                            Outcome::Refused {
-                                status: e.to_string(),
-                            },
-                            completed,
-                        )
-                    }
+                    (None, Err(e)) if e.status().is_some_and(|s| !broke_off(s)) => (
+                        Outcome::Refused {
+                            status: e.to_string(),
+                        },
+                        completed,
+                    ),
                     (None, Err(e)) => (Outcome::Unknown { why: e.to_string() }, completed),
                     (None, Ok(_)) => (
                         Outcome::Unknown {
@@ -748,6 +739,14 @@ fn warnings(output: &str) -> Vec<(usize, String)> {
             .or_default() += 1;
     }
     let mut out: Vec<(usize, String)> = by_message.into_iter().map(|(m, n)| (n, m)).collect();
-    out.sort_by(|a, b| b.0.cmp(&a.0));
+    out.sort_by_key(|(n, _)| std::cmp::Reverse(*n));
     out
+}
+
+/// Whether an ingest call's status says its connection broke (an `Unknown` status naming
+/// HTTP/2, or a `Cancelled` one naming a closed connection), leaving its frames' fate
+/// unknown, rather than a refusal.
+fn broke_off(s: &tonic::Status) -> bool {
+    (s.code() == tonic::Code::Unknown && s.message().starts_with("h2 protocol error"))
+        || (s.code() == tonic::Code::Cancelled && s.message().contains("connection closed"))
 }
