@@ -38,13 +38,26 @@ pub(super) fn fails_over(status: &tonic::Status) -> bool {
     match status.code() {
         tonic::Code::Unavailable => true,
         tonic::Code::Unknown | tonic::Code::Cancelled
-            if names_a_broken_connection(status.message()) =>
+            if names_a_broken_connection(&with_causes(status)) =>
         {
             true
         }
         tonic::Code::Cancelled | tonic::Code::DeadlineExceeded => false,
         _ => status.source().is_some(),
     }
+}
+
+/// The status's message followed by its causes (the transport puts the connection's error
+/// there: `operation was canceled`, then `transport error`, then `connection closed`).
+fn with_causes(status: &tonic::Status) -> String {
+    let mut text = status.message().to_owned();
+    let mut cause = std::error::Error::source(status);
+    while let Some(c) = cause {
+        text.push_str(": ");
+        text.push_str(&c.to_string());
+        cause = c.source();
+    }
+    text
 }
 
 /// `message` is how hyper, h2 or the operating system names a broken connection.
@@ -164,6 +177,11 @@ mod tests {
             Code::Cancelled,
             "the call was dropped"
         )));
+        // The same with the connection's error as the status's cause, as tonic makes it.
+        let io = std::io::Error::new(std::io::ErrorKind::BrokenPipe, "connection closed");
+        let mut caused = Status::new(Code::Cancelled, "operation was canceled");
+        caused.set_source(std::sync::Arc::new(io));
+        assert!(fails_over(&caused));
         assert!(!fails_over(&Status::new(
             Code::DeadlineExceeded,
             "deadline"
