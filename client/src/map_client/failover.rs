@@ -50,14 +50,10 @@ pub(super) fn fails_over(status: &tonic::Status) -> bool {
 /// The status's message followed by its causes (the transport puts the connection's error
 /// there: `operation was canceled`, then `transport error`, then `connection closed`).
 fn with_causes(status: &tonic::Status) -> String {
-    let mut text = status.message().to_owned();
-    let mut cause = std::error::Error::source(status);
-    while let Some(c) = cause {
-        text.push_str(": ");
-        text.push_str(&c.to_string());
-        cause = c.source();
+    match std::error::Error::source(status) {
+        Some(cause) => format!("{}: {}", status.message(), canopy_proto::error_chain(cause)),
+        None => status.message().to_owned(),
     }
-    text
 }
 
 /// `message` is how hyper, h2 or the operating system names a broken connection.

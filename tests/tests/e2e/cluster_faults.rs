@@ -747,12 +747,10 @@ fn warnings(output: &str) -> Vec<(usize, String)> {
 /// HTTP/2, or a `Cancelled` one naming a closed connection), leaving its frames' fate
 /// unknown, rather than a refusal.
 fn broke_off(s: &tonic::Status) -> bool {
-    let mut text = s.message().to_owned();
-    let mut cause = std::error::Error::source(s);
-    while let Some(c) = cause {
-        text.push_str(&format!(": {c}"));
-        cause = c.source();
-    }
+    let text = match std::error::Error::source(s) {
+        Some(cause) => format!("{}: {}", s.message(), canopy_proto::error_chain(cause)),
+        None => s.message().to_owned(),
+    };
     (s.code() == tonic::Code::Unknown && text.starts_with("h2 protocol error"))
         || (s.code() == tonic::Code::Cancelled && text.contains("connection closed"))
 }
