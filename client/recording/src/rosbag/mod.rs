@@ -50,6 +50,7 @@
 //! decode or a transform the tree refuses. A skip never stops the replay.
 
 mod cloud;
+mod live;
 mod msg;
 mod storage;
 mod tf;
@@ -59,6 +60,8 @@ use std::sync::Arc;
 
 use super::{BagOptions, Frame, Pose, RecordingError, SkipReason, Skips};
 pub use cloud::CloudPoints;
+pub use live::{CloudSeed, LiveTf, TF_CACHE};
+pub use msg::{Header, Quaternion, TfMessage, Time, Transform, TransformStamped, Vector3};
 use storage::{McapCursor, McapSource, SqliteFile, StorageFile, Topic};
 use tf::{Iso, Kind, Origin, TfBuffer};
 
@@ -239,16 +242,7 @@ impl TfPass<'_> {
             }
         };
         for (header, child, t) in transforms {
-            let r = t.rotation;
-            let iso = Iso {
-                t: [t.translation.x, t.translation.y, t.translation.z],
-                q: [r.w, r.x, r.y, r.z],
-            };
-            let stamp = header.stamp.as_nanos();
-            if let Err(e) =
-                self.tf
-                    .insert(&header.frame_id, &child, iso, stamp, kind, origin.clone())
-            {
+            if let Err(e) = self.tf.insert_ros(&header, &child, &t, kind, &origin) {
                 self.skips
                     .record(SkipReason::TfRefused, || format!("{origin}: {e}"));
             }
@@ -404,8 +398,7 @@ impl BagReader {
                 }
             }
         }
-        let mut tf = pass.tf;
-        tf.finish();
+        let tf = pass.tf;
 
         // The points topic.
         let clouds: Vec<&Topic> = topics

@@ -6,29 +6,28 @@
 //! `nav_msgs/msg/Odometry`'s covariances and twist are never read.
 
 use byteorder::{BigEndian, LittleEndian};
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 /// `builtin_interfaces/msg/Time`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
-#[cfg_attr(test, derive(serde::Serialize))]
-pub(crate) struct Time {
-    pub(crate) sec: i32,
-    pub(crate) nanosec: u32,
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Time {
+    pub sec: i32,
+    pub nanosec: u32,
 }
 
 impl Time {
     /// Nanoseconds since the epoch (negative seconds are allowed, as ROS allows them).
-    pub(crate) fn as_nanos(self) -> i64 {
+    #[must_use]
+    pub fn as_nanos(self) -> i64 {
         i64::from(self.sec) * 1_000_000_000 + i64::from(self.nanosec)
     }
 }
 
 /// `std_msgs/msg/Header`.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[cfg_attr(test, derive(serde::Serialize))]
-pub(crate) struct Header {
-    pub(crate) stamp: Time,
-    pub(crate) frame_id: String,
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Header {
+    pub stamp: Time,
+    pub frame_id: String,
 }
 
 /// `sensor_msgs/msg/PointField`.
@@ -58,47 +57,42 @@ pub(crate) struct PointCloud2<'a> {
 }
 
 /// `geometry_msgs/msg/Vector3` and `geometry_msgs/msg/Point` (the same layout).
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
-#[cfg_attr(test, derive(serde::Serialize))]
-pub(crate) struct Vector3 {
-    pub(crate) x: f64,
-    pub(crate) y: f64,
-    pub(crate) z: f64,
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Vector3 {
+    pub x: f64,
+    pub y: f64,
+    pub z: f64,
 }
 
 /// `geometry_msgs/msg/Quaternion`: (x, y, z, w), as ROS orders it.
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
-#[cfg_attr(test, derive(serde::Serialize))]
-pub(crate) struct Quaternion {
-    pub(crate) x: f64,
-    pub(crate) y: f64,
-    pub(crate) z: f64,
-    pub(crate) w: f64,
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Quaternion {
+    pub x: f64,
+    pub y: f64,
+    pub z: f64,
+    pub w: f64,
 }
 
 /// `geometry_msgs/msg/Transform` and, with the same layout, `geometry_msgs/msg/Pose`.
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
-#[cfg_attr(test, derive(serde::Serialize))]
-pub(crate) struct Transform {
-    pub(crate) translation: Vector3,
-    pub(crate) rotation: Quaternion,
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Transform {
+    pub translation: Vector3,
+    pub rotation: Quaternion,
 }
 
 /// `geometry_msgs/msg/TransformStamped`: `transform` maps `child_frame_id` coordinates into
 /// `header.frame_id` (the parent).
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[cfg_attr(test, derive(serde::Serialize))]
-pub(crate) struct TransformStamped {
-    pub(crate) header: Header,
-    pub(crate) child_frame_id: String,
-    pub(crate) transform: Transform,
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TransformStamped {
+    pub header: Header,
+    pub child_frame_id: String,
+    pub transform: Transform,
 }
 
 /// `tf2_msgs/msg/TFMessage`.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[cfg_attr(test, derive(serde::Serialize))]
-pub(crate) struct TfMessage {
-    pub(crate) transforms: Vec<TransformStamped>,
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TfMessage {
+    pub transforms: Vec<TransformStamped>,
 }
 
 /// `nav_msgs/msg/Odometry` up to `pose.pose` (the covariance and the twist follow, unread).

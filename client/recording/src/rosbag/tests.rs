@@ -68,7 +68,7 @@ fn stamp(ns: i64) -> msg::Time {
 }
 
 /// A PointCloud2 of f32 x, y, z (point_step 12), in either byte order.
-fn cloud_msg(frame: &str, ns: i64, points: &[[f32; 3]], big: bool) -> Vec<u8> {
+pub(super) fn cloud_msg(frame: &str, ns: i64, points: &[[f32; 3]], big: bool) -> Vec<u8> {
     let mut data = Vec::new();
     for p in points {
         for c in p {

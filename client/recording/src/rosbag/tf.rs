@@ -5,6 +5,8 @@ use std::collections::{BTreeSet, HashMap};
 use std::fmt::Write as _;
 use std::sync::Arc;
 
+use super::msg::{Header, Transform};
+
 /// A rigid transform `p_parent = rotate(q, p_child) + t`, f64; `q` is (w, x, y, z).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) struct Iso {
@@ -126,7 +128,7 @@ struct Sample {
 #[derive(Debug)]
 enum Link {
     Static(Sample),
-    /// Sorted by stamp once the buffer is [`TfBuffer::finish`]ed.
+    /// Sorted by stamp.
     Dynamic(Vec<Sample>),
 }
 
@@ -212,7 +214,13 @@ impl TfBuffer {
                     Ok(())
                 }
                 (Link::Dynamic(v), Kind::Dynamic) => {
-                    v.push(sample);
+                    // Sorted by stamp; of equal stamps the last one inserted wins. Samples
+                    // mostly come in stamp order, so this is mostly a push.
+                    let i = v.partition_point(|s| s.stamp_ns <= stamp_ns);
+                    match i.checked_sub(1).and_then(|j| v.get_mut(j)) {
+                        Some(last) if last.stamp_ns == stamp_ns => *last = sample,
+                        _ => v.insert(i, sample),
+                    }
                     Ok(())
                 }
                 _ => Err(format!(
@@ -222,20 +230,35 @@ impl TfBuffer {
         }
     }
 
-    /// Sorts the dynamic samples by stamp (stable: of equal stamps, the last one read wins).
-    pub(crate) fn finish(&mut self) {
+    /// Adds a ROS transform (`header.frame_id <- child`, at `header.stamp`), as
+    /// [`TfBuffer::insert`].
+    pub(crate) fn insert_ros(
+        &mut self,
+        header: &Header,
+        child: &str,
+        t: &Transform,
+        kind: Kind,
+        origin: &Origin,
+    ) -> Result<(), String> {
+        let r = t.rotation;
+        let iso = Iso {
+            t: [t.translation.x, t.translation.y, t.translation.z],
+            q: [r.w, r.x, r.y, r.z],
+        };
+        let stamp = header.stamp.as_nanos();
+        self.insert(&header.frame_id, child, iso, stamp, kind, origin.clone())
+    }
+
+    /// Drops the dynamic samples older than `cache_ns` before their link's newest one, as
+    /// tf2's buffer forgets what is older than its cache time.
+    pub(crate) fn prune(&mut self, cache_ns: i64) {
         for edge in self.edges.values_mut() {
             if let Link::Dynamic(v) = &mut edge.link {
-                v.sort_by_key(|s| s.stamp_ns);
-                // Keep the last of equal stamps.
-                let mut kept: Vec<Sample> = Vec::with_capacity(v.len());
-                for s in v.drain(..) {
-                    match kept.last_mut() {
-                        Some(last) if last.stamp_ns == s.stamp_ns => *last = s,
-                        _ => kept.push(s),
-                    }
+                if let Some(newest) = v.last().map(|s| s.stamp_ns) {
+                    let keep_from = newest.saturating_sub(cache_ns);
+                    let old = v.partition_point(|s| s.stamp_ns < keep_from);
+                    v.drain(..old);
                 }
-                *v = kept;
             }
         }
     }
@@ -464,7 +487,6 @@ mod tests {
             )
             .unwrap();
         }
-        tf.finish();
         tf
     }
 
@@ -536,7 +558,6 @@ mod tests {
         };
         tf.insert("base_link", "lidar", zero, 0, Kind::Static, origin(8))
             .unwrap();
-        tf.finish();
         let e = tf.lookup("odom", "lidar", 5).unwrap_err();
         assert!(
             e.contains("message 8 on /tf") && e.contains("zero quaternion"),
