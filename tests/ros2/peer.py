@@ -369,8 +369,8 @@ def play(args):
 
 
 def bad(args):
-    """Clouds the node must warn about, count and survive, each with a good transform tree:
-    no float x, a truncated buffer, an unknown frame, a NaN pose."""
+    """Clouds the node must warn about, count and survive: no x field, a truncated buffer,
+    a frame with no transform, a NaN pose; then a good one."""
     dp = participant()
     cloud_w = DataWriter(dp, Topic(dp, dds_topic(args.cloud_topic), PointCloud2), qos=CLOUD_QOS)
     static_w = DataWriter(dp, Topic(dp, dds_topic("/tf_static"), TFMessage), qos=STATIC_QOS)
@@ -394,7 +394,7 @@ def bad(args):
     def cloud(frame, fields, payload, width=4):
         return PointCloud2(Header(stamp(), frame), 1, width, fields, False, 12, 12 * width, payload, True)
 
-    cloud_w.write(cloud("good", [PointField("x", 0, 2, 1)] + xyz[1:], data))  # x is uint8
+    cloud_w.write(cloud("good", [PointField("a", 0, 7, 1)] + xyz[1:], data))  # no x
     cloud_w.write(cloud("good", xyz, data[:30]))  # truncated
     cloud_w.write(cloud("nowhere", xyz, data))  # no transform
     cloud_w.write(cloud("nan", xyz, data))  # NaN pose

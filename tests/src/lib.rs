@@ -3,7 +3,7 @@
 //! on drop, in the test's process ([`Server`]) or as child processes ([`Process`]), NATS
 //! clusters that stop on drop ([`Nats`]), frames split from a recording and the engine fed them
 //! ([`parts`], [`stream_frame`], [`engine_ot_of`]), and, for the fault-injection test, TCP
-//! proxies and the history checker.
+//! proxies and the history checker; the ROS 2 node and its DDS peer in Python ([`ros2`]).
 
 use std::ffi::OsStr;
 use std::path::{Path, PathBuf};
@@ -12,6 +12,7 @@ use std::process::Command;
 mod embedded;
 mod frames;
 mod process;
+pub mod ros2;
 
 pub use canopy_server::replica::testing::{Nats, NatsBinary};
 pub use embedded::{bounded, on_server, Server};

@@ -1,5 +1,5 @@
-//! `canopy-server serve` as a child process of a test: started on a free port, its output
-//! kept, killed when dropped.
+//! `canopy-server serve` (or another binary) as a child process of a test: started on a free
+//! port, its output kept, killed when dropped.
 
 // Test support: a failure panics, naming the step.
 #![allow(clippy::unwrap_used, clippy::missing_panics_doc)]
@@ -54,24 +54,33 @@ impl Process {
     /// Starts `serve --listen <listen> <args>` (e.g. the address of a process it replaces)
     /// and waits for its `listening on ADDR` line.
     pub fn serve_on(listen: &str, args: &[String]) -> Process {
-        let mut child = Command::new(server_binary())
-            .args(["serve", "--listen", listen])
-            .args(args)
+        let mut command = Command::new(server_binary());
+        command.args(["serve", "--listen", listen]).args(args);
+        let (mut process, addr) = Process::spawn(command, "listening on ");
+        process.url = format!("http://{addr}");
+        process
+    }
+
+    /// Starts `command` (with `RUST_LOG=info`, `NO_COLOR=1`, output kept) and waits up to
+    /// 30 s for a line starting with `ready`; returns the process (its `url` empty) and the
+    /// rest of that line.
+    pub fn spawn(mut command: Command, ready: &'static str) -> (Process, String) {
+        let mut child = command
             .env("RUST_LOG", "info")
             .env("NO_COLOR", "1")
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
             .spawn()
-            .expect("start canopy-server");
+            .unwrap_or_else(|e| panic!("start {command:?}: {e}"));
         let output = Arc::new(Mutex::new(Vec::new()));
-        let (addr_tx, addr_rx) = std::sync::mpsc::channel();
+        let (ready_tx, ready_rx) = std::sync::mpsc::channel();
         let stdout = child.stdout.take().unwrap();
         let stderr = child.stderr.take().unwrap();
         for (pipe, tx) in [
             (
                 Box::new(stdout) as Box<dyn std::io::Read + Send>,
-                Some(addr_tx),
+                Some(ready_tx),
             ),
             (Box::new(stderr), None),
         ] {
@@ -79,29 +88,30 @@ impl Process {
             std::thread::spawn(move || {
                 for line in BufReader::new(pipe).lines() {
                     let Ok(line) = line else { break };
-                    if let (Some(tx), Some(addr)) = (&tx, line.strip_prefix("listening on ")) {
-                        let _ = tx.send(addr.trim().to_owned());
+                    if let (Some(tx), Some(rest)) = (&tx, line.strip_prefix(ready)) {
+                        let _ = tx.send(rest.trim().to_owned());
                     }
                     output.lock().unwrap().push(line);
                 }
             });
         }
-        let addr = match addr_rx.recv_timeout(Duration::from_secs(30)) {
-            Ok(addr) => addr,
+        let rest = match ready_rx.recv_timeout(Duration::from_secs(30)) {
+            Ok(rest) => rest,
             Err(_) => {
                 let _ = child.kill();
                 let status = child.wait();
                 panic!(
-                    "canopy-server printed no `listening on` line ({status:?}); output:\n{}",
+                    "{command:?} printed no `{ready}` line ({status:?}); output:\n{}",
                     output.lock().unwrap().join("\n")
                 );
             }
         };
-        Process {
+        let process = Process {
             child,
-            url: format!("http://{addr}"),
+            url: String::new(),
             output,
-        }
+        };
+        (process, rest)
     }
 
     /// SIGKILL (`Child::kill`), then reap.

@@ -45,7 +45,6 @@ pub(crate) struct Intake {
     fixed_frame: String,
     timeout: Duration,
     waiting: VecDeque<Waiting>,
-    next_seq: u64,
     to_server: SyncSender<Outgoing>,
     metrics: Arc<Metrics>,
 }
@@ -67,24 +66,23 @@ impl Intake {
             fixed_frame,
             timeout,
             waiting: VecDeque::new(),
-            next_seq: 0,
             to_server,
             metrics,
         }
     }
 
-    /// A decoded cloud, published at `published`: numbered, then posed now or later.
-    pub(crate) fn cloud(&mut self, cloud: DecodedCloud, published: SystemTime) {
+    /// Decoded cloud `seq` (its number among the clouds received), published at
+    /// `published`: posed now or later.
+    pub(crate) fn cloud(&mut self, seq: u64, cloud: DecodedCloud, published: SystemTime) {
         self.metrics
             .points_nonfinite
             .fetch_add(cloud.points.nonfinite, std::sync::atomic::Ordering::Relaxed);
         self.waiting.push_back(Waiting {
-            seq: self.next_seq,
+            seq,
             cloud,
             published,
             arrived: Instant::now(),
         });
-        self.next_seq += 1;
         self.resolve();
     }
 

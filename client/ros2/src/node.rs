@@ -302,7 +302,7 @@ fn cloud_message(
     intake: &mut Intake,
     item: Result<(Result<DecodedCloud, MessageError>, MessageInfo), impl std::fmt::Debug>,
 ) {
-    metrics.clouds_received.fetch_add(1, Ordering::Relaxed);
+    let n = metrics.clouds_received.fetch_add(1, Ordering::Relaxed);
     match item {
         Ok((Ok(cloud), info)) => {
             let published = info
@@ -311,14 +311,14 @@ fn cloud_message(
                 .map_or_else(SystemTime::now, |ns| {
                     SystemTime::UNIX_EPOCH + Duration::from_nanos(ns)
                 });
-            intake.cloud(cloud, published);
+            intake.cloud(n, cloud, published);
         }
         Ok((Err(e), _)) => {
-            warn!("cloud dropped: {e}");
+            warn!("cloud {n} dropped: {e}");
             metrics.count_drop(Dropped::Layout);
         }
         Err(e) => {
-            warn!("cloud dropped: not a sensor_msgs/PointCloud2: {e:?}");
+            warn!("cloud {n} dropped: not a sensor_msgs/PointCloud2: {e:?}");
             metrics.count_drop(Dropped::Undecodable);
         }
     }
@@ -368,14 +368,14 @@ pub(crate) async fn run(cli: Cli, ros: RosArgs) -> Result<()> {
         bail!("__ns {:?}: a namespace starts with /", names.namespace);
     }
     let metrics = Arc::new(Metrics::default());
-    if let Some(addr) = cli.metrics_listen {
-        let listener = tokio::net::TcpListener::bind(addr)
-            .await
-            .with_context(|| format!("--metrics-listen {addr}"))?;
-        let bound = listener.local_addr().context("the metrics address")?;
-        println!("metrics on {bound}");
-        tokio::spawn(crate::metrics::serve(listener, Arc::clone(&metrics)));
-    }
+    let metrics_listener = match cli.metrics_listen {
+        Some(addr) => Some(
+            tokio::net::TcpListener::bind(addr)
+                .await
+                .with_context(|| format!("--metrics-listen {addr}"))?,
+        ),
+        None => None,
+    };
     let Server { client, embedded } = server(&cli, &params).await?;
 
     let domain = domain_id()?;
@@ -487,6 +487,12 @@ pub(crate) async fn run(cli: Cli, ros: RosArgs) -> Result<()> {
         params.frame_id
     );
 
+    // Printed once every DDS entity exists: scripts and tests wait for it.
+    if let Some(listener) = metrics_listener {
+        let bound = listener.local_addr().context("the metrics address")?;
+        println!("metrics on {bound}");
+        tokio::spawn(crate::metrics::serve(listener, Arc::clone(&metrics)));
+    }
     let node = Arc::new(node);
     let (to_server, from_intake) = std::sync::mpsc::sync_channel::<Outgoing>(QUEUE);
     let mut intake = Intake::new(

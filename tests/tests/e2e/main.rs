@@ -17,6 +17,7 @@ mod planner;
 mod python;
 mod replan;
 mod replication;
+mod ros2;
 mod security;
 mod service;
 mod sessions;

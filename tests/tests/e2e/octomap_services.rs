@@ -74,7 +74,7 @@ fn assert_grid_is(got: &OccupancyGrid, want: &NaiveProjection, resolution_m: f64
 }
 
 /// Runs `canopy --server <url> <args>` off the runtime (the server keeps serving).
-async fn canopy(url: &str, args: &[&str]) -> Output {
+pub(crate) async fn canopy(url: &str, args: &[&str]) -> Output {
     let mut command = Command::new(workspace_binary("canopy", "canopy-client"));
     command.arg("--server").arg(url).args(args);
     tokio::task::spawn_blocking(move || command.output().expect("run canopy"))
@@ -86,7 +86,7 @@ async fn canopy(url: &str, args: &[&str]) -> Output {
 /// loads it as nav2's `map_server` does in trinary mode: occupancy `(255 - v) / 255` above
 /// `occupied_thresh` is occupied, below `free_thresh` free, else unknown; the image's top
 /// row is the grid's last.
-fn read_map_pair(yaml_path: &Path) -> OccupancyGrid {
+pub(crate) fn read_map_pair(yaml_path: &Path) -> OccupancyGrid {
     let text = std::fs::read_to_string(yaml_path).unwrap();
     let docs = yaml_rust2::YamlLoader::load_from_str(&text).unwrap();
     let [doc] = docs.as_slice() else {
