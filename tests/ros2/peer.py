@@ -341,6 +341,7 @@ def play(args):
     start = time.time()
     offset = (time.time_ns() - first) if args.restamp else 0
     sent = 0
+    late = 0.0
     for loop in range(args.loops):
         shift = offset + loop * span
         tf_i = 0
@@ -353,6 +354,8 @@ def play(args):
             pause = due - time.time()
             if pause > 0:
                 time.sleep(pause)
+            else:
+                late = max(late, -pause)
             # The tf up to 0.05 s past the cloud, then the cloud.
             while tf_i < len(tfs) and stamp_ns(tfs[tf_i].transforms[0].header.stamp) <= c_ns + 50_000_000:
                 m = tfs[tf_i]
@@ -364,7 +367,8 @@ def play(args):
                 tf_i += 1
             cloud_w.write(cloud.with_stamp(c_ns + shift))
             sent += 1
-    print(f"published {sent} clouds", flush=True)
+    print(f"published {sent} clouds in {time.time() - start:.2f} s, at most {late * 1e3:.1f} ms late",
+          flush=True)
     time.sleep(args.linger)
 
 

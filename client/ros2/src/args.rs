@@ -34,7 +34,12 @@ pub(crate) struct Cli {
 
     /// Where the in-process server (no --server) takes gRPC calls from other clients (the
     /// `canopy` CLI, planners); it prints `listening on ADDR`.
-    #[arg(long, value_name = "ADDR", default_value = "127.0.0.1:0", conflicts_with = "server")]
+    #[arg(
+        long,
+        value_name = "ADDR",
+        default_value = "127.0.0.1:0",
+        conflicts_with = "server"
+    )]
     pub(crate) listen: SocketAddr,
 
     /// Serve the node's Prometheus metrics at http://ADDR/metrics (it prints `metrics on
@@ -310,8 +315,7 @@ mod tests {
         assert!(e.to_string().contains("NAME:=VALUE"), "{e}");
         let e = RosArgs::parse(&strings(&["--frobnicate"]), "n").unwrap_err();
         assert!(e.to_string().contains("--frobnicate"), "{e}");
-        let e = RosArgs::parse(&strings(&["--params-file", "/nonexistent.yaml"]), "n")
-            .unwrap_err();
+        let e = RosArgs::parse(&strings(&["--params-file", "/nonexistent.yaml"]), "n").unwrap_err();
         assert!(format!("{e:#}").contains("/nonexistent.yaml"), "{e:#}");
     }
 }

@@ -119,7 +119,10 @@ impl Metrics {
         let mut out = String::new();
         let get = |a: &AtomicU64| a.load(Ordering::Relaxed);
         let mut counter = |name: &str, help: &str, value: u64| {
-            let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} counter\n{name} {value}");
+            let _ = writeln!(
+                out,
+                "# HELP {name} {help}\n# TYPE {name} counter\n{name} {value}"
+            );
         };
         counter(
             "canopy_ros2_clouds_received_total",
@@ -177,7 +180,12 @@ impl Metrics {
             "# HELP {name} Point clouds dropped, by reason.\n# TYPE {name} counter"
         );
         for why in Dropped::ALL {
-            let _ = writeln!(out, "{name}{{reason=\"{}\"}} {}", why.label(), self.dropped(why));
+            let _ = writeln!(
+                out,
+                "{name}{{reason=\"{}\"}} {}",
+                why.label(),
+                self.dropped(why)
+            );
         }
         let name = "canopy_ros2_cloud_to_map_seconds";
         let _ = writeln!(
@@ -254,7 +262,10 @@ mod tests {
             m.observe_latency(Duration::from_millis(ms));
         }
         let text = m.render();
-        assert!(text.contains("canopy_ros2_clouds_dropped_total{reason=\"layout\"} 2"), "{text}");
+        assert!(
+            text.contains("canopy_ros2_clouds_dropped_total{reason=\"layout\"} 2"),
+            "{text}"
+        );
         assert!(text.contains("quantile=\"0.5\"} 0.05\n"), "{text}");
         assert!(text.contains("quantile=\"0.99\"} 0.099\n"), "{text}");
         assert!(m.summary().contains("dropped layout 2"));

@@ -21,23 +21,23 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, SystemTime};
 
 use anyhow::{bail, Context as _, Result};
-use canopy_client::recording::rosbag::{CloudSeed, DecodedCloud, MessageError, TfMessage};
 use canopy_client::map_client::ClearTo;
+use canopy_client::recording::rosbag::{CloudSeed, DecodedCloud, MessageError, TfMessage};
 use canopy_client::{BearerToken, ConnectOptions, IngestOptions, MapClient};
 use canopy_server::map::{logodds, SensorModel};
 use canopy_server::service::{self, ServiceConfig};
 use futures_util::StreamExt as _;
 use ros2_client::qos::{Durability, History, WhenFull};
 use ros2_client::{
-    Context, ContextOptions, MessageInfo, MessageTypeName, Name, NodeName, NodeOptions,
-    QosProfile, ServiceMapping, ServiceTypeName,
+    Context, ContextOptions, MessageInfo, MessageTypeName, Name, NodeName, NodeOptions, QosProfile,
+    ServiceMapping, ServiceTypeName,
 };
-use tracing::{info, warn};
+use tracing::{debug, info, warn};
 
 use crate::args::{Cli, RosArgs};
 use crate::intake::{Intake, Outgoing, RETRY};
 use crate::metrics::{Dropped, Metrics};
-use crate::msgs::{BoundingBoxQueryRequest, Empty, MarkerArray, Octomap, OccupancyGrid};
+use crate::msgs::{BoundingBoxQueryRequest, Empty, MarkerArray, OccupancyGrid, Octomap};
 use crate::params::Params;
 use crate::publish::MapTopics;
 
@@ -103,14 +103,16 @@ fn service_mapping() -> ServiceMapping {
     }
 }
 
+/// The in-process server's task and its stop signal.
+type Embedded = (
+    tokio::task::JoinHandle<Result<(), service::ServeError>>,
+    tokio::sync::oneshot::Sender<()>,
+);
+
 /// The server: in-process on `--listen`, or the `--server` replicas.
 struct Server {
     client: MapClient,
-    /// The in-process server's task and its stop signal.
-    embedded: Option<(
-        tokio::task::JoinHandle<Result<(), service::ServeError>>,
-        tokio::sync::oneshot::Sender<()>,
-    )>,
+    embedded: Option<Embedded>,
 }
 
 async fn server(cli: &Cli, params: &Params) -> Result<Server> {
@@ -209,9 +211,22 @@ async fn ingest(
         .take(FRAMES_PER_CALL);
         let on_ack = |ack: &canopy_client::Ack| {
             metrics.clouds_ingested.fetch_add(1, Ordering::Relaxed);
-            let at = published.lock().ok().and_then(|mut p| p.remove(&ack.sequence));
+            let at = published
+                .lock()
+                .ok()
+                .and_then(|mut p| p.remove(&ack.sequence));
             if let Some(at) = at {
-                metrics.observe_latency(SystemTime::now().duration_since(at).unwrap_or_default());
+                let latency = SystemTime::now().duration_since(at).unwrap_or_default();
+                metrics.observe_latency(latency);
+                debug!(
+                    "cloud {} acknowledged: map version {}, {} ms after its publication, {} ms \
+                     after its send, applied in {:.1} ms",
+                    ack.sequence,
+                    ack.map_version,
+                    latency.as_millis(),
+                    ack.latency.as_millis(),
+                    ack.apply_time_s * 1e3
+                );
             }
         };
         match client.ingest(call, &options, on_ack).await {
@@ -305,12 +320,24 @@ fn cloud_message(
     let n = metrics.clouds_received.fetch_add(1, Ordering::Relaxed);
     match item {
         Ok((Ok(cloud), info)) => {
+            // RustDDS gives no source timestamp for Cyclone's samples: then the cloud's stamp.
             let published = info
                 .source_timestamp()
-                .and_then(|t| u64::try_from(t.to_nanos()).ok())
+                .map(|t| t.to_nanos())
+                .or(Some(cloud.stamp_ns))
+                .and_then(|ns| u64::try_from(ns).ok())
                 .map_or_else(SystemTime::now, |ns| {
                     SystemTime::UNIX_EPOCH + Duration::from_nanos(ns)
                 });
+            debug!(
+                "cloud {n} received {} ms after its publication (source timestamp {:?}), {} points",
+                SystemTime::now()
+                    .duration_since(published)
+                    .unwrap_or_default()
+                    .as_millis(),
+                info.source_timestamp().map(|t| t.to_nanos()),
+                cloud.points.points_sensor.len()
+            );
             intake.cloud(n, cloud, published);
         }
         Ok((Err(e), _)) => {
@@ -515,12 +542,7 @@ pub(crate) async fn run(cli: Cli, ros: RosArgs) -> Result<()> {
         params.clone(),
         Arc::clone(&metrics),
     ));
-    let services_task = tokio::spawn(services(
-        clear,
-        reset,
-        client.clone(),
-        Arc::clone(&metrics),
-    ));
+    let services_task = tokio::spawn(services(clear, reset, client.clone(), Arc::clone(&metrics)));
 
     let mut cloud_stream = std::pin::pin!(clouds.async_stream_seed(CloudSeed));
     let mut tf_stream = std::pin::pin!(tf.async_stream());
@@ -589,7 +611,10 @@ mod tests {
         names.namespace = "/robot1".to_owned();
         names.remaps.clear();
         assert_eq!(names.resolve("cloud_in"), "/robot1/cloud_in");
-        assert_eq!(names.resolve("~/clear_bbx"), "/robot1/octomap_server/clear_bbx");
+        assert_eq!(
+            names.resolve("~/clear_bbx"),
+            "/robot1/octomap_server/clear_bbx"
+        );
         assert_eq!(names.resolve("/tf"), "/tf");
         assert_eq!(names.full_node_name(), "/robot1/octomap_server");
     }

@@ -188,7 +188,9 @@ impl Params {
                     None => bail!("parameter max_markers: {v:?} is not a count"),
                 },
                 n if IGNORED.contains(&n) || n.starts_with("color") => {
-                    warn(format!("parameter {n} is octomap_server's and changes nothing here"));
+                    warn(format!(
+                        "parameter {n} is octomap_server's and changes nothing here"
+                    ));
                 }
                 n => warn(format!("parameter {n} is unknown and changes nothing")),
             }

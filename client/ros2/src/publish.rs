@@ -31,8 +31,8 @@ use tracing::warn;
 
 use crate::metrics::Metrics;
 use crate::msgs::{
-    ColorRgba, CompressedImage, MapMetaData, Marker, MarkerArray, MeshFile, Octomap,
-    OccupancyGrid, Pose, RosDuration, ADD, CUBE_LIST, DELETE,
+    ColorRgba, CompressedImage, MapMetaData, Marker, MarkerArray, MeshFile, OccupancyGrid, Octomap,
+    Pose, RosDuration, ADD, CUBE_LIST, DELETE,
 };
 use crate::params::Params;
 
@@ -342,7 +342,10 @@ mod tests {
     fn the_file_header_is_cut_off() {
         let file = b"# Octomap OcTree binary file\n# comment\nid OcTree\nsize 3\nres 0.1\ndata\n\x01\n\x02";
         let (id, res, data) = tree_data(file).unwrap();
-        assert_eq!((id.as_str(), res, data), ("OcTree", 0.1, &b"\x01\n\x02"[..]));
+        assert_eq!(
+            (id.as_str(), res, data),
+            ("OcTree", 0.1, &b"\x01\n\x02"[..])
+        );
         assert!(tree_data(b"id OcTree\nres 0.1\n").is_err());
         assert!(tree_data(b"id OcTree\ndata\n").is_err());
     }

@@ -36,7 +36,10 @@ fn text(o: &std::process::Output) -> String {
 /// Plays a bag's clouds on `/points` in `domain`, and asserts that it ran.
 fn play(domain: u16, rec: &str) {
     let bag = bag(rec);
-    let out = peer(domain, &["play", bag.to_str().unwrap(), "--cloud-topic", "/points"]);
+    let out = peer(
+        domain,
+        &["play", bag.to_str().unwrap(), "--cloud-topic", "/points"],
+    );
     assert!(out.status.success(), "peer.py play: {}", text(&out));
 }
 
@@ -74,8 +77,7 @@ fn read(dir: &Path, name: &str) -> Option<Vec<u8>> {
 }
 
 fn grid_from(dir: &Path) -> Option<OccupancyGrid> {
-    let meta: serde_json::Value =
-        serde_json::from_slice(&read(dir, "projected_map.json")?).ok()?;
+    let meta: serde_json::Value = serde_json::from_slice(&read(dir, "projected_map.json")?).ok()?;
     let cells = read(dir, "projected_map.bin")?;
     Some(OccupancyGrid {
         width: meta["width"].as_u64()? as usize,
@@ -125,7 +127,10 @@ async fn a_bag_played_over_dds_maps_as_graph2tree_and_the_map_topics_match_the_s
         ],
     );
     let out = dir.path().join("topics");
-    let _listener = peer_spawn(DOMAIN, &["listen", out.to_str().unwrap(), "--seconds", "120"]);
+    let _listener = peer_spawn(
+        DOMAIN,
+        &["listen", out.to_str().unwrap(), "--seconds", "120"],
+    );
     play(DOMAIN, "ouster_os1_128");
     let client = MapClient::connect(&server.url).await.unwrap();
     wait_for_frames(&client, 3).await;
@@ -154,7 +159,15 @@ async fn a_bag_played_over_dds_maps_as_graph2tree_and_the_map_topics_match_the_s
     let yaml = dir.path().join("floor.yaml");
     let run = canopy(
         &server.url,
-        &["project", "--min-z", "-100", "--max-z", "100", "--out", yaml.to_str().unwrap()],
+        &[
+            "project",
+            "--min-z",
+            "-100",
+            "--max-z",
+            "100",
+            "--out",
+            yaml.to_str().unwrap(),
+        ],
     )
     .await;
     assert!(run.status.success(), "{}", text(&run));
@@ -225,10 +238,25 @@ async fn clear_bbx_and_reset_from_python_change_the_map() {
     // A box around the sensor, 4 m wide: known, partly occupied, before the clear.
     let (lo, hi) = ([-2.0, -2.0, -1.0], [2.0, 2.0, 1.0]);
     let before = client.query_box(lo, hi).await.unwrap();
-    assert_ne!(before, Occupancy::Free, "the box should hold something first");
+    assert_ne!(
+        before,
+        Occupancy::Free,
+        "the box should hold something first"
+    );
     let call = peer(
         DOMAIN,
-        &["call", "clear_bbx", "-2", "-2", "-1", "2", "2", "1", "--node", "/mapper"],
+        &[
+            "call",
+            "clear_bbx",
+            "-2",
+            "-2",
+            "-1",
+            "2",
+            "2",
+            "1",
+            "--node",
+            "/mapper",
+        ],
     );
     assert!(call.status.success(), "clear_bbx: {}", text(&call));
     assert!(text(&call).contains("reply"));
@@ -255,7 +283,9 @@ async fn bad_clouds_and_transforms_are_warned_counted_and_the_node_keeps_mapping
     assert!(out.status.success(), "peer.py bad: {}", text(&out));
     wait_for_frames(&client, 1).await;
     let dropped = |reason: &str| {
-        node.counter(&format!("canopy_ros2_clouds_dropped_total{{reason=\"{reason}\"}}"))
+        node.counter(&format!(
+            "canopy_ros2_clouds_dropped_total{{reason=\"{reason}\"}}"
+        ))
     };
     wait_for(20, "every bad cloud counted", || async {
         dropped("no_transform") == 1
@@ -334,6 +364,11 @@ async fn two_nodes_feed_one_server_and_both_robots_are_in_the_map() {
             .iter()
             .filter(|s| s.state == Occupancy::Unknown)
             .count();
-        assert_eq!(unknown, 0, "{rec}: {unknown} of {} points unknown", points.len());
+        assert_eq!(
+            unknown,
+            0,
+            "{rec}: {unknown} of {} points unknown",
+            points.len()
+        );
     }
 }
