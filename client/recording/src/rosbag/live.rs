@@ -102,11 +102,17 @@ impl LiveTf {
 
     /// The pose of frame `source` in frame `target` at `stamp_ns` (nanoseconds since the
     /// epoch), as the bag reader poses a cloud: f64 along the tree, rounded to f32 at the end.
+    /// A stamp of 0 means the latest time known to every link between the two, as in tf2.
     ///
     /// # Errors
     /// Why there is none (yet): a frame not in the tree, frames in different trees, a stamp
     /// outside a dynamic link's samples, a non-finite or zero quaternion, a tf loop.
     pub fn pose(&self, target: &str, source: &str, stamp_ns: i64) -> Result<Pose, String> {
+        // tf2's time 0: the latest time every link between the frames knows.
+        let stamp_ns = match stamp_ns {
+            0 => self.tf.latest_common(target, source).unwrap_or(0),
+            s => s,
+        };
         self.tf
             .lookup(target, source, stamp_ns)
             .map(|iso| pose_f32(&iso))
@@ -169,6 +175,9 @@ mod tests {
         tf.absorb(&message(link("odom", "base", 4_000_000_000, 4.0)), false, 3);
         let e = tf.pose("odom", "lidar", 1_500_000_000).unwrap_err();
         assert!(e.contains("outside"), "{e}");
+        // Time 0: the newest sample, 4 s.
+        let p = tf.pose("odom", "lidar", 0).unwrap();
+        assert!((p.translation_m[0] - 4.5).abs() < 1e-6, "{p:?}");
         // The static link still holds, at any stamp.
         assert!(tf.pose("base", "lidar", 0).is_ok());
         assert!(tf.pose("base", "lidar", i64::MAX).is_ok());

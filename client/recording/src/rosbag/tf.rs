@@ -365,6 +365,27 @@ impl TfBuffer {
         Ok(acc)
     }
 
+    /// tf2's "latest common time" of the links between `target` and `source`: the oldest of
+    /// the newest samples of the dynamic links on their two chains up to the root; `None`
+    /// when a frame is not in the tree, or the chains hold no dynamic link (any time will
+    /// do then: `Some(0)` is not needed).
+    pub(crate) fn latest_common(&self, target: &str, source: &str) -> Option<i64> {
+        let mut oldest: Option<i64> = None;
+        for frame in [target, source] {
+            for child in self.chain(frame).ok()? {
+                if let Some(Edge {
+                    link: Link::Dynamic(v),
+                    ..
+                }) = self.edges.get(child)
+                {
+                    let newest = v.last()?.stamp_ns;
+                    oldest = Some(oldest.map_or(newest, |o| o.min(newest)));
+                }
+            }
+        }
+        oldest
+    }
+
     /// `T_target_source` at `stamp_ns`: maps `source` coordinates into `target`, through
     /// their nearest common ancestor (only the links below it are looked up).
     ///
