@@ -2,7 +2,8 @@
 //! frame at its stamp, then goes to the server as a posed frame.
 //!
 //! tf2's rules, as [`LiveTf`] keeps them: interpolation between the samples around the
-//! stamp, no extrapolation, `/tf_static` links at all times, a 10 s cache. A cloud whose
+//! stamp, no extrapolation, `/tf_static` links at all times, a 10 s cache, and a stamp of 0
+//! meaning the latest time every link knows. A cloud whose
 //! lookup fails is retried as tf arrives and every 10 ms, in arrival order, and dropped
 //! with a warning naming the lookup's last error once it has waited `tf_timeout`; a
 //! transform that can never be a pose (a NaN or zero quaternion, a tf loop) drops it at

@@ -48,6 +48,11 @@
 //! disagree with its data length, or whose transform cannot be found (a missing link, a
 //! stamp outside the dynamic tf, a NaN quaternion, a tf loop); a tf message that does not
 //! decode or a transform the tree refuses. A skip never stops the replay.
+//!
+//! # Live topics
+//! The same decoding and tf rules serve a live ROS 2 node (`canopy-ros2`): [`CloudSeed`]
+//! decodes a cloud from a DDS sample, and [`LiveTf`] is the tf tree fed message by message,
+//! with tf2's cache time and its time 0. The message types are public for it.
 
 mod cloud;
 mod live;

@@ -1,5 +1,5 @@
-//! The ROS 2 messages a bag recording needs, as serde types decoded from CDR by
-//! `cdr-encoding`.
+//! The ROS 2 messages a bag recording (and a live node) needs, as serde types decoded from
+//! CDR by `cdr-encoding` (or by a DDS library's deserializer).
 //!
 //! Each struct lists the message's fields in definition order (Humble), up to the last one
 //! this reader uses: CDR is not self-describing, and the decoder stops after that field, so
