@@ -374,7 +374,8 @@ def play(args):
 
 def bad(args):
     """Clouds the node must warn about, count and survive: no x field, a truncated buffer,
-    a frame with no transform, a NaN pose; then a good one."""
+    a frame with no transform, a NaN pose, five points (run the node with max_points 4);
+    then a good one."""
     dp = participant()
     cloud_w = DataWriter(dp, Topic(dp, dds_topic(args.cloud_topic), PointCloud2), qos=CLOUD_QOS)
     static_w = DataWriter(dp, Topic(dp, dds_topic("/tf_static"), TFMessage), qos=STATIC_QOS)
@@ -402,8 +403,9 @@ def bad(args):
     cloud_w.write(cloud("good", xyz, data[:30]))  # truncated
     cloud_w.write(cloud("nowhere", xyz, data))  # no transform
     cloud_w.write(cloud("nan", xyz, data))  # NaN pose
+    cloud_w.write(cloud("good", xyz, data + data[:12], width=5))  # over the node's max_points, 4
     cloud_w.write(cloud("good", xyz, data))  # a good one
-    print("published 5 clouds", flush=True)
+    print("published 6 clouds", flush=True)
     time.sleep(args.linger)
 
 

@@ -103,12 +103,18 @@ impl RosNode {
     /// Starts `canopy-ros2 --metrics-listen 127.0.0.1:0 <args>` in ROS domain `domain`
     /// (rmw_cyclonedds's service mapping) and waits until its DDS entities exist.
     pub fn start(domain: u16, args: &[&str]) -> RosNode {
+        RosNode::start_with_rmw(domain, "rmw_cyclonedds_cpp", args)
+    }
+
+    /// [`RosNode::start`] with `RMW_IMPLEMENTATION=rmw` (`rmw_fastrtps_cpp`: the "enhanced"
+    /// service mapping).
+    pub fn start_with_rmw(domain: u16, rmw: &str, args: &[&str]) -> RosNode {
         let mut command = Command::new(workspace_binary("canopy-ros2", "canopy-ros2"));
         command
             .args(["--metrics-listen", "127.0.0.1:0"])
             .args(args)
             .env("ROS_DOMAIN_ID", domain.to_string())
-            .env("RMW_IMPLEMENTATION", "rmw_cyclonedds_cpp");
+            .env("RMW_IMPLEMENTATION", rmw);
         let (mut process, metrics) = Process::spawn(command, "metrics on ");
         if let Some(addr) = process
             .output()

@@ -45,6 +45,7 @@ pub(crate) struct Intake {
     pub(crate) tf: LiveTf,
     fixed_frame: String,
     timeout: Duration,
+    max_points: usize,
     waiting: VecDeque<Waiting>,
     to_server: SyncSender<Outgoing>,
     metrics: Arc<Metrics>,
@@ -59,6 +60,7 @@ impl Intake {
     pub(crate) fn new(
         fixed_frame: String,
         timeout: Duration,
+        max_points: usize,
         to_server: SyncSender<Outgoing>,
         metrics: Arc<Metrics>,
     ) -> Intake {
@@ -66,6 +68,7 @@ impl Intake {
             tf: LiveTf::default(),
             fixed_frame,
             timeout,
+            max_points,
             waiting: VecDeque::new(),
             to_server,
             metrics,
@@ -75,6 +78,15 @@ impl Intake {
     /// Decoded cloud `seq` (its number among the clouds received), published at
     /// `published`: posed now or later.
     pub(crate) fn cloud(&mut self, seq: u64, cloud: DecodedCloud, published: SystemTime) {
+        let points = cloud.points.points_sensor.len();
+        if points > self.max_points {
+            warn!(
+                "cloud {seq} dropped: {points} points, over max_points {}",
+                self.max_points
+            );
+            self.metrics.count_drop(Dropped::TooBig);
+            return;
+        }
         self.metrics
             .points_nonfinite
             .fetch_add(cloud.points.nonfinite, std::sync::atomic::Ordering::Relaxed);

@@ -21,6 +21,8 @@ pub(crate) enum Dropped {
     Undecodable,
     /// Its fields and steps disagree with its data (no float x, y, z; a truncated buffer).
     Layout,
+    /// More points than `max_points`.
+    TooBig,
     /// No transform into the fixed frame within the timeout.
     NoTransform,
     /// A transform that cannot be a pose (a NaN or zero quaternion, a NaN translation, a tf
@@ -33,9 +35,10 @@ pub(crate) enum Dropped {
 }
 
 impl Dropped {
-    const ALL: [Dropped; 6] = [
+    const ALL: [Dropped; 7] = [
         Dropped::Undecodable,
         Dropped::Layout,
+        Dropped::TooBig,
         Dropped::NoTransform,
         Dropped::BadTransform,
         Dropped::QueueFull,
@@ -46,6 +49,7 @@ impl Dropped {
         match self {
             Dropped::Undecodable => "undecodable",
             Dropped::Layout => "layout",
+            Dropped::TooBig => "too_big",
             Dropped::NoTransform => "no_transform",
             Dropped::BadTransform => "bad_transform",
             Dropped::QueueFull => "queue_full",

@@ -138,6 +138,7 @@ async fn server(cli: &Cli, params: &Params) -> Result<Server> {
                 ..SensorModel::default()
             },
             auth_token: token.clone(),
+            max_points_per_frame: params.max_points,
             ..ServiceConfig::default()
         };
         let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
@@ -525,6 +526,7 @@ pub(crate) async fn run(cli: Cli, ros: RosArgs) -> Result<()> {
     let mut intake = Intake::new(
         params.frame_id.clone(),
         params.tf_timeout,
+        params.max_points,
         to_server,
         Arc::clone(&metrics),
     );

@@ -12,6 +12,7 @@
 //! | `tf_timeout` | 0.5 | how long a cloud waits for its transform, seconds, before it is dropped |
 //! | `cloud_in_reliable` | false | subscribe to `cloud_in` reliably (matches reliable publishers only) instead of best effort (matches every publisher, as sensor-data QoS does) |
 //! | `max_markers` | 1000000 | the most cells `occupied_cells_vis_array` carries |
+//! | `max_points` | 1000000 | clouds with more points are dropped with a warning (the server's default frame limit: a frame over a server's limit would fail its whole ingest call) |
 //!
 //! octomap_server's other parameters (`base_frame_id`, `filter_ground`, `pointcloud_min_z`,
 //! `color.*`, ..) are accepted with a warning that they change nothing; an unknown name
@@ -67,6 +68,7 @@ pub(crate) struct Params {
     pub(crate) tf_timeout: Duration,
     pub(crate) cloud_in_reliable: bool,
     pub(crate) max_markers: usize,
+    pub(crate) max_points: usize,
 }
 
 impl Default for Params {
@@ -87,6 +89,7 @@ impl Default for Params {
             tf_timeout: Duration::from_millis(500),
             cloud_in_reliable: false,
             max_markers: 1_000_000,
+            max_points: 1_000_000,
         }
     }
 }
@@ -183,10 +186,16 @@ impl Params {
                     Some(b) => p.cloud_in_reliable = b,
                     None => bail!("parameter cloud_in_reliable: {v:?} is not true or false"),
                 },
-                "max_markers" => match v.as_i64().and_then(|n| usize::try_from(n).ok()) {
-                    Some(n) => p.max_markers = n,
-                    None => bail!("parameter max_markers: {v:?} is not a count"),
-                },
+                "max_markers" | "max_points" => {
+                    let Some(n) = v.as_i64().and_then(|n| usize::try_from(n).ok()) else {
+                        bail!("parameter {name}: {v:?} is not a count");
+                    };
+                    if name == "max_points" {
+                        p.max_points = n;
+                    } else {
+                        p.max_markers = n;
+                    }
+                }
                 n if IGNORED.contains(&n) || n.starts_with("color") => {
                     warn(format!(
                         "parameter {n} is octomap_server's and changes nothing here"
@@ -260,6 +269,7 @@ mod tests {
             ("sensor_model.hit", Yaml::Real("1.5".into()), "probability"),
             ("occupancy_max_z", Yaml::Real("-200".into()), "inverted"),
             ("frame_id", Yaml::Integer(3), "frame"),
+            ("max_points", Yaml::Integer(-1), "not a count"),
         ] {
             let e = Params::from_values(&values(&[(name, v)]), |_| {}).unwrap_err();
             assert!(e.to_string().contains(says), "{name}: {e}");

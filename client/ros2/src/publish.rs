@@ -304,7 +304,8 @@ pub(crate) async fn run(
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     loop {
         tick.tick().await;
-        let version = match client.info().await {
+        // Constant time on the server (the map version is exact; the sizes may lag).
+        let version = match client.info_counted().await {
             Ok(info) => info.map_version,
             Err(e) => {
                 warn!("map topics: GetMapInfo failed: {e}");

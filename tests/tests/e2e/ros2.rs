@@ -175,7 +175,7 @@ async fn a_bag_played_over_dds_maps_as_graph2tree_and_the_map_topics_match_the_s
     assert!(same_grid(&from_files, &grid_from(&out).unwrap()));
 
     // The markers: every occupied leaf once, by depth.
-    let info = client.info_counted().await.unwrap();
+    let info = client.info().await.unwrap();
     let markers: serde_json::Value =
         serde_json::from_slice(&read(&out, "occupied_cells_vis_array.json").unwrap()).unwrap();
     let points: u64 = markers["markers"]
@@ -264,7 +264,7 @@ async fn clear_bbx_and_reset_from_python_change_the_map() {
 
     let call = peer(DOMAIN, &["call", "reset", "--node", "/mapper"]);
     assert!(call.status.success(), "reset: {}", text(&call));
-    let info = client.info_counted().await.unwrap();
+    let info = client.info().await.unwrap();
     assert_eq!(info.leaves, 0, "{info:?}");
     assert_eq!(client.query_box(lo, hi).await.unwrap(), Occupancy::Unknown);
     assert_eq!(node.counter("canopy_ros2_service_calls_total"), 2);
@@ -272,12 +272,15 @@ async fn clear_bbx_and_reset_from_python_change_the_map() {
 }
 
 /// Bad clouds from Python: no x field, a data buffer shorter than its rows, a frame with no
-/// transform, a NaN pose. Each is a warning naming the problem and a counted drop; the good
-/// cloud after them is mapped.
+/// transform, a NaN pose, more points than `max_points`. Each is a warning naming the
+/// problem and a counted drop; the good cloud after them is mapped.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bad_clouds_and_transforms_are_warned_counted_and_the_node_keeps_mapping() {
     const DOMAIN: u16 = 63;
-    let mut node = RosNode::start(DOMAIN, &["--ros-args", "-p", "tf_timeout:=0.5"]);
+    let mut node = RosNode::start(
+        DOMAIN,
+        &["--ros-args", "-p", "tf_timeout:=0.5", "-p", "max_points:=4"],
+    );
     let client = MapClient::connect(&node.process.url).await.unwrap();
     let out = peer(DOMAIN, &["bad", "--linger", "2"]);
     assert!(out.status.success(), "peer.py bad: {}", text(&out));
@@ -291,8 +294,9 @@ async fn bad_clouds_and_transforms_are_warned_counted_and_the_node_keeps_mapping
         dropped("no_transform") == 1
     })
     .await;
-    assert_eq!(node.counter("canopy_ros2_clouds_received_total"), 5);
+    assert_eq!(node.counter("canopy_ros2_clouds_received_total"), 6);
     assert_eq!(dropped("layout"), 2);
+    assert_eq!(dropped("too_big"), 1);
     assert_eq!(dropped("bad_transform"), 1);
     assert_eq!(node.counter("canopy_ros2_clouds_ingested_total"), 1);
     let summary = node.stop();
@@ -302,6 +306,7 @@ async fn bad_clouds_and_transforms_are_warned_counted_and_the_node_keeps_mapping
         "cloud 1 dropped: height 1 x row_step 48 = 48 bytes, but data holds 30 bytes",
         "cloud 2 dropped: no transform \"nowhere\"",
         "cloud 3 dropped: its transform \"nan\"",
+        "cloud 4 dropped: 5 points, over max_points 4",
         "non-finite",
     ] {
         assert!(output.contains(says), "no warning says {says:?}:\n{output}");
@@ -371,4 +376,67 @@ async fn two_nodes_feed_one_server_and_both_robots_are_in_the_map() {
             points.len()
         );
     }
+}
+
+/// An empty request or reply on the wire (IDL's placeholder byte).
+#[derive(Debug, Clone, Default, serde::Serialize, serde::Deserialize)]
+struct Empty {
+    structure_needs_at_least_one_member: u8,
+}
+impl ros2_client::Message for Empty {}
+
+/// The "enhanced" request/reply mapping (Fast DDS's, ROS 2's default RMW, which the node
+/// uses unless `RMW_IMPLEMENTATION` names Cyclone DDS), called by a `ros2-client` client of
+/// that mapping: `~/reset` empties the map. (The same DDS implementation on both sides:
+/// Cyclone DDS's Python binding cannot speak this mapping.)
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn reset_over_the_enhanced_service_mapping_empties_the_map() {
+    use ros2_client::qos::{History, WhenFull};
+    use ros2_client::{
+        Context, ContextOptions, Name, NodeName, NodeOptions, QosProfile, ServiceMapping,
+        ServiceTypeName,
+    };
+    const DOMAIN: u16 = 66;
+    let node = RosNode::start_with_rmw(DOMAIN, "rmw_fastrtps_cpp", &["--ros-args"]);
+    let client = MapClient::connect(&node.process.url).await.unwrap();
+    let frames = recording::open(&data_dir().join("velodyne_vlp16").join("scans.graph")).unwrap();
+    let summary = client
+        .ingest(frames, &canopy_client::IngestOptions::default(), |_| {})
+        .await
+        .unwrap();
+    let info = client.info().await.unwrap();
+    assert!(
+        summary.frames == 1 && info.leaves > 0,
+        "{summary:?} {info:?}"
+    );
+
+    let context = Context::with_options(ContextOptions::new().domain_id(DOMAIN)).unwrap();
+    let mut caller = context
+        .new_node(NodeName::new("/", "caller").unwrap(), NodeOptions::new())
+        .unwrap();
+    tokio::spawn(caller.spinner().unwrap().spin());
+    let qos = QosProfile::publisher_default()
+        .reliability_reliable(WhenFull::DEFAULT)
+        .history(History::KeepLast { depth: 10 });
+    let reset = caller
+        .create_client::<Empty, Empty>(
+            ServiceMapping::Enhanced,
+            &Name::new("/octomap_server", "reset").unwrap(),
+            &ServiceTypeName::new("std_srvs", "Empty"),
+            qos.clone(),
+            qos,
+        )
+        .unwrap();
+    tokio::time::timeout(Duration::from_secs(30), reset.wait_for_service(&caller))
+        .await
+        .expect("the node's reset service within 30 s");
+    tokio::time::timeout(
+        Duration::from_secs(30),
+        reset.async_call_service(Empty::default()),
+    )
+    .await
+    .expect("a reply within 30 s")
+    .unwrap();
+    assert_eq!(client.info().await.unwrap().leaves, 0);
+    assert_eq!(node.counter("canopy_ros2_service_calls_total"), 1);
 }
