@@ -162,3 +162,16 @@ impl RosNode {
             .to_owned()
     }
 }
+
+/// The number after `key` in a node's summary line (`clouds received 80, ingested 78, ..`).
+pub fn summary_count(summary: &str, key: &str) -> u64 {
+    let at = summary
+        .find(key)
+        .unwrap_or_else(|| panic!("no {key:?} in the summary: {summary}"));
+    summary[at + key.len()..]
+        .chars()
+        .take_while(char::is_ascii_digit)
+        .collect::<String>()
+        .parse()
+        .unwrap_or_else(|_| panic!("no number after {key:?} in the summary: {summary}"))
+}

@@ -12,11 +12,12 @@
 //!   ingest session of its own (new random id, frames numbered from 0 in it) of at most
 //!   [`FRAMES_PER_CALL`] frames; the frame's `seq` is the cloud's number at this node, its
 //!   sensor id the node's full name. A call the server fails loses the clouds it had not
-//!   acknowledged (counted, `not_acknowledged`); the next cloud starts a new call.
+//!   acknowledged (counted, `not_acknowledged`, each once); the next cloud starts a new
+//!   call, so the node maps on when the server is back.
 
 use std::collections::HashMap;
 use std::sync::atomic::Ordering;
-use std::sync::mpsc::Receiver;
+use std::sync::mpsc::{Receiver, RecvTimeoutError};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, SystemTime};
 
@@ -194,20 +195,44 @@ async fn ingest(
     metrics: Arc<Metrics>,
 ) {
     let frames = Arc::new(Mutex::new(frames));
-    let published: Arc<Mutex<HashMap<u64, SystemTime>>> = Arc::default();
+    // The clouds handed to the current call and not yet acknowledged, with the call's
+    // number: a call's reader thread may outlive a failed call by one cloud, which it must
+    // not hand to a call that is gone (under the same lock, so each such cloud is counted
+    // once, here or by the failure).
+    let published: Arc<Mutex<(u64, HashMap<u64, SystemTime>)>> = Arc::default();
     let options = IngestOptions {
         sensor_id,
         max_range_m: params.max_range_m,
         ..IngestOptions::default()
     };
-    loop {
-        let (rx, sent) = (Arc::clone(&frames), Arc::clone(&published));
-        let call = std::iter::from_fn(move || {
-            let out = rx.lock().ok()?.recv().ok()?;
-            if let Ok(mut sent) = sent.lock() {
-                sent.insert(out.frame.seq, out.published);
+    for call_number in 0u64.. {
+        if let Ok(mut p) = published.lock() {
+            p.0 = call_number;
+        }
+        let (rx, sent, m) = (
+            Arc::clone(&frames),
+            Arc::clone(&published),
+            Arc::clone(&metrics),
+        );
+        let call = std::iter::from_fn(move || loop {
+            let out = match rx.lock().ok()?.recv_timeout(Duration::from_millis(100)) {
+                Ok(out) => out,
+                Err(RecvTimeoutError::Timeout) => {
+                    if sent.lock().ok()?.0 != call_number {
+                        return None;
+                    }
+                    continue;
+                }
+                Err(RecvTimeoutError::Disconnected) => return None,
+            };
+            let mut sent = sent.lock().ok()?;
+            if sent.0 != call_number {
+                warn!("cloud {} dropped: its ingest call failed", out.frame.seq);
+                m.count_drop(Dropped::NotAcknowledged);
+                return None;
             }
-            Some(Ok(out.frame))
+            sent.1.insert(out.frame.seq, out.published);
+            return Some(Ok(out.frame));
         })
         .take(FRAMES_PER_CALL);
         let on_ack = |ack: &canopy_client::Ack| {
@@ -215,7 +240,7 @@ async fn ingest(
             let at = published
                 .lock()
                 .ok()
-                .and_then(|mut p| p.remove(&ack.sequence));
+                .and_then(|mut p| p.1.remove(&ack.sequence));
             if let Some(at) = at {
                 let latency = SystemTime::now().duration_since(at).unwrap_or_default();
                 metrics.observe_latency(latency);
@@ -234,7 +259,13 @@ async fn ingest(
             Ok(summary) if (summary.frames as usize) < FRAMES_PER_CALL => return,
             Ok(_) => {}
             Err(e) => {
-                let lost = published.lock().map(|mut p| p.drain().count()).unwrap_or(0);
+                let lost = published
+                    .lock()
+                    .map(|mut p| {
+                        p.0 = call_number + 1;
+                        p.1.drain().count()
+                    })
+                    .unwrap_or(0);
                 warn!("ingest failed, {lost} clouds not acknowledged: {e}");
                 for _ in 0..lost {
                     metrics.count_drop(Dropped::NotAcknowledged);

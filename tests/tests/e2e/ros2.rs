@@ -11,7 +11,7 @@ use canopy_client::map_client::OccupancyGrid;
 use canopy_client::recording;
 use canopy_client::{LeafFilter, MapClient, MapFormat, Occupancy};
 use canopy_server::map::OccupancyMap;
-use canopy_tests::ros2::{peer, peer_spawn, RosNode};
+use canopy_tests::ros2::{peer, peer_spawn, summary_count, RosNode};
 use canopy_tests::{data_dir, graph2tree, Process};
 
 use crate::octomap_services::{canopy, read_map_pair};
@@ -439,4 +439,82 @@ async fn reset_over_the_enhanced_service_mapping_empties_the_map() {
     .unwrap();
     assert_eq!(client.info().await.unwrap().leaves, 0);
     assert_eq!(node.counter("canopy_ros2_service_calls_total"), 1);
+}
+
+/// The server killed under a node and started again at its address while a robot publishes
+/// at 10 Hz: the clouds of the failed ingest calls are counted (`not_acknowledged`), every
+/// cloud received is either acknowledged or counted as dropped, and the node maps on into
+/// the new server.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_server_restart_under_the_node_costs_only_unacknowledged_clouds() {
+    const DOMAIN: u16 = 67;
+    let mut server = Process::serve(&["--resolution".to_owned(), "0.1".to_owned()]);
+    let addr = server.url.trim_start_matches("http://").to_owned();
+    let mut node = RosNode::start(
+        DOMAIN,
+        &[
+            "--server",
+            &server.url,
+            "--ros-args",
+            "-p",
+            "frame_id:=odom",
+            "-r",
+            "cloud_in:=/points",
+            "-p",
+            "cloud_in_reliable:=true",
+            "-p",
+            "tf_timeout:=5.0",
+        ],
+    );
+    let bag = bag("velodyne_vlp16");
+    let mut player = peer_spawn(
+        DOMAIN,
+        &[
+            "play",
+            bag.to_str().unwrap(),
+            "--cloud-topic",
+            "/points",
+            "--rate",
+            "10",
+            "--loops",
+            "80",
+            "--restamp",
+        ],
+    );
+    wait_for(60, "10 clouds acknowledged", || async {
+        node.counter("canopy_ros2_clouds_ingested_total") >= 10
+    })
+    .await;
+    server.kill();
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let server = Process::serve_on(&addr, &["--resolution".to_owned(), "0.1".to_owned()]);
+    assert!(player.0.wait().unwrap().success(), "peer.py play failed");
+    let client = MapClient::connect(&server.url).await.unwrap();
+    wait_for_frames(&client, 1).await;
+
+    let summary = node.stop();
+    println!("{summary}");
+    let count = |key: &str| summary_count(&summary, key);
+    let dropped: u64 = [
+        "undecodable",
+        "layout",
+        "too_big",
+        "no_transform",
+        "bad_transform",
+        "queue_full",
+        "not_acknowledged",
+    ]
+    .iter()
+    .map(|r| count(&format!("dropped {r} ")))
+    .sum();
+    assert_eq!(count("clouds received "), 80, "{summary}");
+    assert!(
+        count("dropped not_acknowledged ") > 0,
+        "the kill cost no cloud? {summary}"
+    );
+    assert_eq!(
+        count("clouds received "),
+        count("ingested ") + dropped,
+        "{summary}"
+    );
 }
