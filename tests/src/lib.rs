@@ -72,7 +72,8 @@ pub fn octomap_tool(tool: &str, args: &[&OsStr]) -> String {
 
 /// A workspace binary built beside the running test executable (`target/<profile>/<name>`).
 /// Cargo gives a test only its own crate's binaries; `cargo test --workspace` builds the
-/// others (for their crates' own tests) before any test runs.
+/// others before any test runs, but only those of crates with integration tests of their
+/// own (which is why `client/ros2` has `tests/cli.rs`).
 ///
 /// Panics, saying how to build it, when it is missing.
 pub fn workspace_binary(name: &str, package: &str) -> PathBuf {
