@@ -43,6 +43,26 @@ fn play(domain: u16, rec: &str) {
     assert!(out.status.success(), "peer.py play: {}", text(&out));
 }
 
+/// A node in `domain` feeding the server at `url`: clouds on `/points` (reliable), posed in
+/// `odom`, waiting up to 5 s for tf (the tests share two cores), with `extra` ROS arguments.
+fn remote_node(domain: u16, url: &str, extra: &[&str]) -> RosNode {
+    let mut args = vec![
+        "--server",
+        url,
+        "--ros-args",
+        "-p",
+        "frame_id:=odom",
+        "-r",
+        "cloud_in:=/points",
+        "-p",
+        "cloud_in_reliable:=true",
+        "-p",
+        "tf_timeout:=5.0",
+    ];
+    args.extend_from_slice(extra);
+    RosNode::start(domain, &args)
+}
+
 /// Polls `done` every 100 ms for up to `secs` seconds.
 async fn wait_for<F: std::future::Future<Output = bool>>(
     secs: u64,
@@ -108,24 +128,7 @@ async fn a_bag_played_over_dds_maps_as_graph2tree_and_the_map_topics_match_the_s
     const DOMAIN: u16 = 61;
     let dir = tempfile::tempdir().unwrap();
     let server = Process::serve(&["--resolution".to_owned(), "0.1".to_owned()]);
-    let mut node = RosNode::start(
-        DOMAIN,
-        &[
-            "--server",
-            &server.url,
-            "--ros-args",
-            "-p",
-            "frame_id:=odom",
-            "-r",
-            "cloud_in:=/points",
-            "-p",
-            "cloud_in_reliable:=true",
-            "-p",
-            "tf_timeout:=5.0",
-            "-p",
-            "publish_rate:=4.0",
-        ],
-    );
+    let mut node = remote_node(DOMAIN, &server.url, &["-p", "publish_rate:=4.0"]);
     let out = dir.path().join("topics");
     let _listener = peer_spawn(
         DOMAIN,
@@ -321,26 +324,9 @@ async fn two_nodes_feed_one_server_and_both_robots_are_in_the_map() {
     const DOMAINS: [u16; 2] = [64, 65];
     const RECS: [&str; 2] = ["velodyne_vlp16", "ouster_os1_128"];
     let server = Process::serve(&["--resolution".to_owned(), "0.1".to_owned()]);
-    let args = |name: &'static str| {
-        [
-            "--server",
-            server.url.as_str(),
-            "--ros-args",
-            "-r",
-            name,
-            "-p",
-            "frame_id:=odom",
-            "-r",
-            "cloud_in:=/points",
-            "-p",
-            "cloud_in_reliable:=true",
-            "-p",
-            "tf_timeout:=5.0",
-        ]
-    };
     let nodes = [
-        RosNode::start(DOMAINS[0], &args("__node:=robot1")),
-        RosNode::start(DOMAINS[1], &args("__node:=robot2")),
+        remote_node(DOMAINS[0], &server.url, &["-r", "__node:=robot1"]),
+        remote_node(DOMAINS[1], &server.url, &["-r", "__node:=robot2"]),
     ];
     let players: Vec<_> = DOMAINS
         .iter()
@@ -450,22 +436,7 @@ async fn a_server_restart_under_the_node_costs_only_unacknowledged_clouds() {
     const DOMAIN: u16 = 67;
     let mut server = Process::serve(&["--resolution".to_owned(), "0.1".to_owned()]);
     let addr = server.url.trim_start_matches("http://").to_owned();
-    let mut node = RosNode::start(
-        DOMAIN,
-        &[
-            "--server",
-            &server.url,
-            "--ros-args",
-            "-p",
-            "frame_id:=odom",
-            "-r",
-            "cloud_in:=/points",
-            "-p",
-            "cloud_in_reliable:=true",
-            "-p",
-            "tf_timeout:=5.0",
-        ],
-    );
+    let mut node = remote_node(DOMAIN, &server.url, &[]);
     let bag = bag("velodyne_vlp16");
     let mut player = peer_spawn(
         DOMAIN,
