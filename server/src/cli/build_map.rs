@@ -121,7 +121,10 @@ pub(crate) fn run(args: Args) -> Result<()> {
     }
     // One walk of the whole tree gives the statistics and what the writers need first.
     let t_stats = Instant::now();
-    let survey = map.survey();
+    let survey = match format {
+        Format::Ot => map.survey_for_ot(),
+        _ => map.survey(),
+    };
     let st = survey.stats();
     let stats_s = t_stats.elapsed().as_secs_f64();
     println!(

@@ -10,7 +10,7 @@
 use std::io::{self, BufRead, BufReader, Read, Write};
 use std::ops::ControlFlow;
 
-use super::canon::{cutoff_from, BrickCanon, CanonNode, CanonVisit, PutOff, Spliced};
+use super::canon::{cutoff_from, BrickCanon, CanonNode, CanonVisit, KeptOt, PutOff, Spliced};
 use super::key::child_offset;
 use super::key::{half_span, Key, OCTOMAP_DEPTH};
 use super::tree::{Brick, Octree, Slot};
@@ -274,7 +274,8 @@ impl MapSurvey<'_> {
     /// that streams it in 256 KiB chunks: the nodes above brick level on this thread, each
     /// window of bricks derived and written on the map's threads
     /// ([`OccupancyMap::set_threads`]) and spliced in where the walk met them. The body is
-    /// never held whole.
+    /// never held whole, unless the survey kept the bricks' records
+    /// ([`OccupancyMap::survey_for_ot`]): then the walk copies them out, deriving nothing.
     ///
     /// Errors: a map grown past 16 levels ([`FileError::TooDeep`]), or the writer's.
     pub fn write_ot(&self, mut w: impl Write) -> Result<(), FileError> {
@@ -283,9 +284,19 @@ impl MapSurvey<'_> {
         w.write_all(header_text(OT_MAGIC, self.survey.nodes, map.resolution_m()).as_bytes())
             .map_err(io_err)?;
         let mut out = Chunks::new(&mut w);
+        if let Some(kept) = &self.survey.ot {
+            let mut body = KeptOtBody {
+                out: &mut out,
+                kept,
+                part: 0,
+                next: 0,
+            };
+            let _ = map.store.walk_canonical(&mut body);
+            out.finish().map_err(io_err)?;
+            return w.flush().map_err(io_err);
+        }
         let write = |brick: &Brick, canon: &mut BrickCanon, _: &PutOff, out: &mut Vec<u8>| {
-            canon.fill(brick);
-            canon.make_exact(brick);
+            canon.fill_exact(brick);
             canon.write_ot(out);
             0
         };
@@ -478,6 +489,55 @@ where
         lo: [i64; 3],
     ) -> Option<ControlFlow<()>> {
         Some(self.out.put_off(id, t, lo))
+    }
+}
+
+/// The `.ot` body from the records a survey kept of each brick ([`Survey::ot`]): the nodes
+/// above brick level as [`OtBody`] writes them, each brick's records copied out where the
+/// walk meets it. A brick the survey did not keep (never, since the map is borrowed and the
+/// walk the same) is derived by the walk itself.
+struct KeptOtBody<'a, W: Write> {
+    out: &'a mut Chunks<W>,
+    kept: &'a [KeptOt],
+    /// The run of bricks, and the brick in it, that the walk meets next.
+    part: usize,
+    next: usize,
+}
+
+impl<W: Write> CanonVisit for KeptOtBody<'_, W> {
+    #[inline]
+    fn node(&mut self, n: &CanonNode<'_>) -> ControlFlow<(), bool> {
+        let v = n.summary.max.to_le_bytes();
+        self.out.put(&[v[0], v[1], v[2], v[3], n.children])?;
+        ControlFlow::Continue(true)
+    }
+
+    fn brick(
+        &mut self,
+        id: u32,
+        _brick: &Brick,
+        _canon: &mut BrickCanon,
+        _t: u32,
+        _lo: [i64; 3],
+    ) -> Option<ControlFlow<()>> {
+        while self
+            .kept
+            .get(self.part)
+            .is_some_and(|k| self.next >= k.ends.len())
+        {
+            (self.part, self.next) = (self.part + 1, 0);
+        }
+        let k = self.kept.get(self.part)?;
+        let (kid, end) = *k.ends.get(self.next)?;
+        if kid != id {
+            return None;
+        }
+        let start = match self.next {
+            0 => 0,
+            i => k.ends.get(i - 1).map_or(0, |e| e.1),
+        };
+        self.next += 1;
+        Some(self.out.put(&k.bytes[start..end]))
     }
 }
 

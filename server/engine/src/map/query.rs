@@ -652,7 +652,19 @@ impl OccupancyMap {
     pub fn survey(&self) -> MapSurvey<'_> {
         MapSurvey {
             map: self,
-            survey: self.store.survey(&self.model, self.threads),
+            survey: self.store.survey(&self.model, self.threads, false),
+        }
+    }
+
+    /// [`Self::survey`] for a caller that writes one `.ot` file next: the same walk also
+    /// derives each brick's `.ot` records and keeps them (about the body's size in
+    /// memory), so that [`MapSurvey::write_ot`] only copies them out instead of deriving
+    /// every brick again. `build-map` writing `.ot` takes this; a server's export, which
+    /// must not hold a body whole, takes [`Self::survey`].
+    pub fn survey_for_ot(&self) -> MapSurvey<'_> {
+        MapSurvey {
+            map: self,
+            survey: self.store.survey(&self.model, self.threads, true),
         }
     }
 }

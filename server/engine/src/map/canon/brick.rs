@@ -56,7 +56,7 @@ pub(crate) struct BrickCanon {
     /// The brick's own (as it stores it).
     pub(crate) s8: Summary,
     /// Log-odds in Morton order (stale where not known), filled only for walks that read
-    /// values ([`Self::make_exact`]).
+    /// values ([`Self::fill_exact`]).
     vals: [f32; BRICK_VOXELS],
 }
 
@@ -142,8 +142,8 @@ impl BrickCanon {
     /// masks from the brick's bit masks by shifts, and exact summaries of the full 2³ cubes
     /// only (each one's eight values are four adjacent pairs, found by rank). A partly known
     /// cube gets min -inf and max +inf: known, not full, so never a leaf and never one side
-    /// of a threshold, which is all that counting asks of it. [`Self::make_exact`] completes
-    /// them for walks that read values.
+    /// of a threshold, which is all that counting asks of it. [`Self::fill_exact`] makes
+    /// them exact for walks that read values.
     pub(crate) fn fill(&mut self, brick: &Brick) {
         let mut base = [0usize; 9];
         for z in 0..8 {
@@ -296,42 +296,52 @@ impl BrickCanon {
         }
     }
 
-    /// After [`Self::fill`], for walks that read values: lays the brick's values out in
-    /// Morton order and makes every summary exact (the partly known 2³ cubes' too).
-    pub(crate) fn make_exact(&mut self, brick: &Brick) {
-        let mut j = 0usize;
+    /// Derives `brick`'s sub-tree for walks that read values, in one pass over its voxels:
+    /// the masks as [`Self::fill`] does, the values in Morton order and every summary
+    /// exact, with each value read once.
+    pub(crate) fn fill_exact(&mut self, brick: &Brick) {
+        self.fill_masks(brick);
+        let mut values = brick.values.iter();
         for (z, &word) in brick.known.iter().enumerate() {
             let mut bits = word;
             while bits != 0 {
                 let b = bits.trailing_zeros() as usize;
                 bits &= bits - 1;
-                let m = usize::from(MORTON[z << 6 | b]);
-                self.vals[m] = brick.values.get(j).copied().unwrap_or(0.0);
-                j += 1;
+                // A brick holds one value per known voxel; a short one reads as 0.
+                self.vals[usize::from(MORTON[z << 6 | b])] = values.next().copied().unwrap_or(0.0);
             }
         }
-        for k in 0..64 {
+        for (k, (s2, v)) in self
+            .s2
+            .iter_mut()
+            .zip(self.vals.chunks_exact(8))
+            .enumerate()
+        {
             let kb = self.known2[k];
-            if kb == 0 || kb == 0xff {
+            if kb == 0 {
+                *s2 = Summary::NONE;
                 continue;
             }
-            let mut s = Summary::NONE;
-            let mut bits = kb;
-            while bits != 0 {
-                let b = bits.trailing_zeros() as usize;
-                bits &= bits - 1;
-                let v = self.vals[8 * k + b];
-                s.min = s.min.min(v);
-                s.max = s.max.max(v);
+            // Branch-free over the eight children: the unknown ones (stale values) count
+            // as the folds' identities.
+            let (mut min, mut max) = (f32::INFINITY, f32::NEG_INFINITY);
+            for (i, &x) in v.iter().enumerate() {
+                let on = kb >> i & 1 == 1;
+                min = min.min(if on { x } else { f32::INFINITY });
+                max = max.max(if on { x } else { f32::NEG_INFINITY });
             }
-            self.s2[k] = s;
+            *s2 = Summary {
+                min,
+                max,
+                full: kb == 0xff,
+            };
         }
         self.fold_s4();
     }
 
     /// Summary of the node `idx` at `level` below the brick (0: the brick, 1: a 4³ cube,
     /// 2: a 2³ cube, 3: a voxel; `idx` the Morton index shifted to that level). Voxels
-    /// need [`Self::make_exact`].
+    /// need [`Self::fill_exact`].
     #[inline]
     pub(super) fn summary(&self, level: u8, idx: usize) -> Summary {
         match level {
@@ -375,8 +385,11 @@ impl BrickCanon {
     }
 
     /// Appends the brick's `.ot` records (pre-order: log-odds and child mask) to `out`.
-    /// Needs [`Self::make_exact`].
+    /// Needs [`Self::fill_exact`].
     pub(crate) fn write_ot(&self, out: &mut Vec<u8>) {
+        // At most 1 + 8 + 64 + 512 records of five bytes: reserved once, so that each
+        // record is a plain store.
+        out.reserve(5 * (1 + 8 + 64 + BRICK_VOXELS));
         let mut put = |v: f32, mask: u8| {
             let b = v.to_le_bytes();
             out.extend_from_slice(&[b[0], b[1], b[2], b[3], mask]);
@@ -403,10 +416,11 @@ impl BrickCanon {
                 }
                 let byte = self.known2[k];
                 put(s.max, byte);
-                for i in 0..8 {
-                    if byte >> i & 1 == 1 {
-                        put(self.vals[8 * k + i], 0);
-                    }
+                let mut bits = byte;
+                while bits != 0 {
+                    let i = bits.trailing_zeros() as usize;
+                    bits &= bits - 1;
+                    put(self.vals[8 * k + i], 0);
                 }
             }
         }

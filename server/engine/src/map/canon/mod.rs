@@ -48,7 +48,7 @@ mod survey;
 #[cfg(test)]
 pub(crate) use brick::uniform;
 pub(crate) use brick::BrickCanon;
-pub(crate) use survey::{cutoff_from, PutOff, Spliced, Survey};
+pub(crate) use survey::{cutoff_from, KeptOt, PutOff, Spliced, Survey};
 
 use super::key::{child_offset, half_span};
 use super::tree::{Brick, Octree, Slot, Summary};
@@ -204,8 +204,7 @@ impl Octree {
                 if let Some(r) = v.brick(b, brick, canon, t, lo) {
                     return r;
                 }
-                canon.fill(brick);
-                canon.make_exact(brick);
+                canon.fill_exact(brick);
                 canon.walk(0, 0, t, lo, edge, v)
             }
         }

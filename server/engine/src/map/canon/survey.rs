@@ -39,7 +39,7 @@ impl Octree {
         &self,
         bricks: &[PutOff],
         threads: usize,
-        init: impl Fn() -> S,
+        mut init: impl FnMut() -> S,
         work: impl Fn(&mut S, &Brick, &mut BrickCanon, &PutOff) + Sync,
     ) -> Vec<S> {
         let threads = threads.min(bricks.len() / MIN_SHARE_BRICKS).max(1);
@@ -73,9 +73,17 @@ impl Octree {
 
     /// One walk of the whole canonical tree ([`Survey`]): the tree above brick level on
     /// this thread, the bricks on up to `threads`.
-    pub(crate) fn survey<'a>(&self, model: &'a SensorModel, threads: usize) -> Survey<'a> {
+    ///
+    /// With `keep_ot`, each brick's `.ot` records are kept too ([`Survey::ot`]), derived in
+    /// the same pass.
+    pub(crate) fn survey<'a>(
+        &self,
+        model: &'a SensorModel,
+        threads: usize,
+        keep_ot: bool,
+    ) -> Survey<'a> {
         let mut top = SurveyTop {
-            survey: Survey::new(model, self.depth),
+            survey: Survey::new(model, self.depth, keep_ot),
             bricks: Vec::new(),
         };
         let _ = self.walk_canonical(&mut top);
@@ -84,7 +92,7 @@ impl Octree {
         let parts = self.take_bricks(
             &top.bricks,
             threads,
-            || Survey::new(model, self.depth),
+            || Survey::new(model, self.depth, keep_ot),
             |s, brick, canon, p| s.brick(brick, canon, p),
         );
         for part in parts {
@@ -117,10 +125,21 @@ pub(crate) struct Survey<'a> {
     pub uniform4: Vec<u8>,
     /// While taking bricks: each brick's `uniform4` byte.
     taken: Vec<(u32, u8)>,
+    /// Kept `.ot` records of every brick, when asked for: per run of bricks (in the walk's
+    /// order), the records and each brick's id and end in them.
+    pub ot: Option<Vec<KeptOt>>,
+}
+
+/// The `.ot` records of a run of bricks that a survey kept ([`Survey::ot`]).
+#[derive(Debug, Default)]
+pub(crate) struct KeptOt {
+    pub bytes: Vec<u8>,
+    /// Per brick, in order: its id and where its records end in `bytes`.
+    pub ends: Vec<(u32, usize)>,
 }
 
 impl<'a> Survey<'a> {
-    fn new(model: &'a SensorModel, depth: u32) -> Survey<'a> {
+    fn new(model: &'a SensorModel, depth: u32, keep_ot: bool) -> Survey<'a> {
         Survey {
             model,
             nodes: 0,
@@ -132,6 +151,7 @@ impl<'a> Survey<'a> {
             ml_depths: vec![false; depth as usize + 1],
             uniform4: Vec::new(),
             taken: Vec::new(),
+            ot: keep_ot.then(|| vec![KeptOt::default()]),
         }
     }
 
@@ -162,7 +182,15 @@ impl<'a> Survey<'a> {
 
     /// A stored brick, whole.
     fn brick(&mut self, brick: &Brick, canon: &mut BrickCanon, p: &PutOff) {
-        canon.fill(brick);
+        // Exact summaries give the same counts as `fill`'s (a partly known cube is never
+        // a leaf and never on one side of the threshold either way).
+        if let Some(kept) = self.ot.as_mut().and_then(|parts| parts.last_mut()) {
+            canon.fill_exact(brick);
+            canon.write_ot(&mut kept.bytes);
+            kept.ends.push((p.id, kept.bytes.len()));
+        } else {
+            canon.fill(brick);
+        }
         self.values_bytes += brick.values.capacity() * 4;
         let (nodes, leaves, occupied) = canon.counts(self.model);
         self.nodes += nodes;
@@ -215,6 +243,9 @@ impl<'a> Survey<'a> {
                 *x = u;
             }
         }
+        if let (Some(mine), Some(theirs)) = (self.ot.as_mut(), o.ot) {
+            mine.extend(theirs.into_iter().filter(|k| !k.ends.is_empty()));
+        }
     }
 }
 
@@ -258,6 +289,9 @@ pub(crate) struct Spliced<'a, B, K> {
     pub top: Vec<u8>,
     bricks: Vec<PutOff>,
     pub count: u64,
+    /// The threads' output buffers of the last window, emptied, for the next: a fresh one
+    /// per window would fault its pages in again.
+    pool: Vec<(Vec<u8>, Vec<usize>)>,
 }
 
 impl<'a, B, K> Spliced<'a, B, K>
@@ -274,6 +308,7 @@ where
             top: Vec::new(),
             bricks: Vec::new(),
             count: 0,
+            pool: Vec::new(),
         }
     }
 
@@ -295,25 +330,42 @@ where
     /// Writes the bricks put off and hands everything so far to the sink, in order.
     pub fn flush(&mut self) -> ControlFlow<()> {
         let write = &self.write;
-        let parts = self.store.take_bricks(
+        let pool = &mut self.pool;
+        let mut parts = self.store.take_bricks(
             &self.bricks,
             self.threads,
-            || (Vec::new(), Vec::new(), 0u64),
+            || {
+                let (out, ends) = pool.pop().unwrap_or_default();
+                (out, ends, 0u64)
+            },
             |(out, ends, count): &mut (Vec<u8>, Vec<usize>, u64), brick, canon, p| {
                 *count += write(brick, canon, p, out);
                 ends.push(out.len());
             },
         );
         let (mut at, mut bricks) = (0, self.bricks.iter());
-        for (out, ends, count) in &parts {
+        let mut sunk = ControlFlow::Continue(());
+        'parts: for (out, ends, count) in &parts {
             self.count += count;
             let mut start = 0;
             for (&end, p) in ends.iter().zip(&mut bricks) {
-                (self.sink)(&self.top[at..p.at])?;
-                (self.sink)(&out[start..end])?;
+                sunk = (self.sink)(&self.top[at..p.at]);
+                if sunk.is_break() {
+                    break 'parts;
+                }
+                sunk = (self.sink)(&out[start..end]);
+                if sunk.is_break() {
+                    break 'parts;
+                }
                 (at, start) = (p.at, end);
             }
         }
+        for (mut out, mut ends, _) in parts.drain(..) {
+            out.clear();
+            ends.clear();
+            self.pool.push((out, ends));
+        }
+        sunk?;
         (self.sink)(&self.top[at..])?;
         self.top.clear();
         self.bricks.clear();

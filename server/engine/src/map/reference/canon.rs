@@ -18,6 +18,17 @@ fn files(map: &OccupancyMap) -> [Vec<u8>; 4] {
     let (mut ot, mut bt, mut naive_ot, mut naive_bt) =
         (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     map.write_ot(&mut ot).unwrap();
+    // The survey that keeps the bricks' records writes the same file, and its statistics
+    // are the plain survey's.
+    let kept = map.survey_for_ot();
+    assert_eq!(
+        kept.stats(),
+        map.survey().stats(),
+        "stats of the survey for .ot"
+    );
+    let mut again = Vec::new();
+    kept.write_ot(&mut again).unwrap();
+    assert!(again == ot, ".ot from the kept records differs");
     map.write_bt(&mut bt).unwrap();
     naive::write_ot(map, &mut naive_ot).unwrap();
     naive::write_bt(map, &mut naive_bt).unwrap();
@@ -86,7 +97,7 @@ fn check(map: &mut OccupancyMap, what: &str) {
         map.set_threads(threads);
         let what = format!("{what}, {threads} threads");
         assert_eq!(map.stats(), naive_stats, "{what}: stats");
-        let depths = map.store.survey(&map.model, threads).ml_depths;
+        let depths = map.store.survey(&map.model, threads, false).ml_depths;
         assert_eq!(
             cutoff_from(&depths, map.store.depth),
             naive_cutoff,
