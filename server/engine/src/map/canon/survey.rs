@@ -89,8 +89,17 @@ impl Octree {
         let _ = self.walk_canonical(&mut top);
         let mut survey = top.survey;
         survey.uniform4 = vec![0; self.bricks.len()];
+        // Counted in id order, not the walk's: the bricks and their values were allocated
+        // about in that order, so memory is read about in address order, which the
+        // hardware prefetches, instead of all over the heap (the VLP-16 rotation's survey:
+        // 11.7 -> 9.6 ms, medians of 9 alternated runs). Kept `.ot` records stay in the
+        // walk's order, so that the write copies them out in one sweep.
+        let mut bricks = top.bricks;
+        if !keep_ot {
+            bricks.sort_unstable_by_key(|p| p.id);
+        }
         let parts = self.take_bricks(
-            &top.bricks,
+            &bricks,
             threads,
             || Survey::new(model, self.depth, keep_ot),
             |s, brick, canon, p| s.brick(brick, canon, p),
