@@ -2,8 +2,8 @@
 //! recording.
 //!
 //! `cargo bench -p canopy-server --bench plan` (about a minute on 2 cores). Options after
-//! `--`: `--worlds N` (forests, default 100), `--pairs N` (start/goal pairs on the real
-//! map, default 40), `--repeat K` (plan each K times and keep the median run, default 1),
+//! `--`: `--worlds N` (forests, default 100), `--dense N` (dense forests, default 100),
+//! `--pairs N` (start/goal pairs on the real map, default 40), `--repeat K` (plan each K times and keep the median run, default 1),
 //! `--verbose` (each plan's statistics on stderr).
 //!
 //! 1. **Random forests.** Worlds of 120 cylinders and 40 blocks in 40 m × 40 m × 5 m at
@@ -11,6 +11,7 @@
 //!    apart. Seeds are taken in order, keeping those a naive breadth-first search over robot
 //!    positions calls solvable, until N are kept. Each is planned with the defaults (robot
 //!    half edge 0.3 m, v_max 2 m/s, a_max 2 m/s², 0.2 m cells, degree 5, minimum jerk).
+//!    Then dense forests, the same with 165 cylinders and 55 blocks (220 obstacles).
 //! 2. **The real map.** The Ouster OS1-128 recording (`../shared/data/ouster_os1_128`, 3
 //!    scans) built at 0.1 m; seeded pairs of positions 10–30 m apart within 2 m of the
 //!    sensor's height, each with 0.4 m of known free space around it on every axis (the
@@ -60,7 +61,8 @@ struct Tally {
 }
 
 impl Tally {
-    fn run(&mut self, map: &OccupancyMap, req: &PlanRequest) {
+    /// Plans `req` on `map`; `what` names the plan in the failure list.
+    fn run(&mut self, map: &OccupancyMap, req: &PlanRequest, what: &str) {
         self.attempts += 1;
         // Repeated runs (`--repeat K`) are identical but for time: keep the median one.
         let mut runs: Vec<_> = (0..arg("--repeat", 1).max(1))
@@ -87,7 +89,7 @@ impl Tally {
                 self.straight
                     .push((0..3).map(|i| (s[i] - g[i]).powi(2)).sum::<f64>().sqrt());
             }
-            Err(f) => self.failures.push(f.error.to_string()),
+            Err(f) => self.failures.push(format!("{what}: {}", f.error)),
         }
     }
 
@@ -99,7 +101,7 @@ impl Tally {
             self.attempts,
             100.0 * ok as f64 / self.attempts.max(1) as f64
         );
-        let _ = writeln!(out, "| figure | median | p95 |\n|---|---:|---:|");
+        let _ = writeln!(out, "| figure | median | p95 | max |\n|---|---:|---:|---:|");
         let col =
             |f: &dyn Fn(&PlanStats) -> f64| -> Vec<f64> { self.stats.iter().map(f).collect() };
         let rows: Vec<(&str, Vec<f64>)> = vec![
@@ -122,7 +124,13 @@ impl Tally {
             ("trajectory duration, s", self.durations.clone()),
         ];
         for (name, v) in rows {
-            let _ = writeln!(out, "| {name} | {:.2} | {:.2} |", median(&v), p95(&v));
+            let max = v.iter().copied().fold(f64::NAN, f64::max);
+            let _ = writeln!(
+                out,
+                "| {name} | {:.2} | {:.2} | {max:.2} |",
+                median(&v),
+                p95(&v)
+            );
         }
         let mean_cost = |q: &dyn Fn(&PlanStats) -> (u64, Duration)| {
             let (n, t) = self
@@ -133,10 +141,12 @@ impl Tally {
             t.as_secs_f64() * 1e9 / n.max(1) as f64
         };
         let count = |k: PathSearch| self.stats.iter().filter(|s| s.path_search == k).count();
+        // Plans whose two-voxel search found no way, found on one-voxel cells.
+        let voxel = self.stats.iter().filter(|s| s.path_cell_m < 0.15).count();
         let _ = writeln!(
             out,
             "\npaths found by: the coarse grid {}, a fine tube {}, the whole fine grid {}, \
-             one grid (cell size given) {}",
+             one grid (cell size given) {}; {voxel} of them on one-voxel cells",
             count(PathSearch::Coarse),
             count(PathSearch::Tube),
             count(PathSearch::Whole),
@@ -330,30 +340,45 @@ fn arg(name: &str, default: usize) -> usize {
         .unwrap_or(default)
 }
 
-fn main() {
-    let worlds = arg("--worlds", 100);
-    let pairs = arg("--pairs", 40);
-    let mut out = String::new();
-    let _ = writeln!(out, "## Planner benchmark\n\nmachine: {}", machine());
-
-    // 1. Forests.
-    let mut forests = Tally::default();
+/// The first `worlds` solvable forests of `cylinders` cylinders and `blocks` blocks
+/// (seeds in order, the unsolvable ones skipped), each planned with the defaults.
+fn forests(worlds: usize, cylinders: usize, blocks: usize, title: &str, out: &mut String) {
+    let mut tally = Tally::default();
     let mut seed = 0u64;
     let mut skipped = 0;
-    while forests.attempts < worlds {
-        let w = forest(seed, 0.1, 120, 40).expect("world");
+    while tally.attempts < worlds && seed < 100 * worlds as u64 + 100 {
+        let w = forest(seed, 0.1, cylinders, blocks).expect("world");
         seed += 1;
         let req = PlanRequest::new(w.start_m, w.goal_m);
         if !forest_is_solvable(&w, req.robot_radius_m, 0.1) {
             skipped += 1;
             continue;
         }
-        forests.run(&w.map, &req);
+        tally.run(&w.map, &req, &format!("seed {}", seed - 1));
     }
-    forests.table(
+    tally.table(
         &format!(
-            "Random forests: {worlds} solvable worlds (seeds 0..{seed}, {skipped} unsolvable skipped)"
+            "{title}: {} solvable worlds (seeds 0..{seed}, {skipped} unsolvable skipped)",
+            tally.attempts
         ),
+        out,
+    );
+}
+
+fn main() {
+    let worlds = arg("--worlds", 100);
+    let pairs = arg("--pairs", 40);
+    let dense = arg("--dense", 100);
+    let mut out = String::new();
+    let _ = writeln!(out, "## Planner benchmark\n\nmachine: {}", machine());
+
+    // 1. Forests, then dense ones.
+    forests(worlds, 120, 40, "Random forests", &mut out);
+    forests(
+        dense,
+        165,
+        55,
+        "Dense forests (165 cylinders, 55 blocks)",
         &mut out,
     );
 
@@ -387,7 +412,11 @@ fn main() {
         if !(10.0..=30.0).contains(&d) {
             continue;
         }
-        real.run(&map, &PlanRequest::new(s, g));
+        real.run(
+            &map,
+            &PlanRequest::new(s, g),
+            &format!("pair {}", real.attempts),
+        );
     }
     real.table(
         &format!(

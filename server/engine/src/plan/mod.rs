@@ -50,6 +50,13 @@
 //!   in a tube around the coarse path where that path is not itself safe (a door narrower
 //!   than a coarse cell and the robot): see `path.rs` for the steps, the repairs and why a
 //!   coarse `NoPath` is exact.
+//! - A two-voxel grid misses gaps the robot fits through only off its lattice, or only
+//!   without the half cell of margin such a cell adds on each side. So with the default
+//!   cell, a search that ends in `NoPath` is run again, hierarchically as well, on
+//!   one-voxel cells; only when that one ends in `NoPath` too is it the answer. (In the
+//!   bench's dense forests, 220 obstacles in 40 × 40 × 5 m, 5 of 100 solvable worlds had no
+//!   way on two-voxel cells; every one had on one-voxel cells.) A given `cell_size_m` is
+//!   searched alone.
 //! - The search is bounded: a region (by default the box around start and goal grown by
 //!   half their distance, at least 5 m, on every side), a node budget (default 500,000
 //!   cells expanded) and an optional deadline. Running out of them is `NoPath`,

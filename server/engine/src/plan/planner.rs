@@ -395,8 +395,46 @@ fn end_cells(
 
 /// The path and corridor phases from `from` to the goal: the corridor boxes and the path
 /// cells. Adds to `stats`.
+///
+/// With the default cell size (two voxels), a search that exhausts its grids without a
+/// path is run again on one-voxel cells (a coarse grid of three voxels first, as before):
+/// a gap that the robot fits through only off the two-voxel lattice, or only without the
+/// half cell of margin that a two-voxel cell adds around the robot, is found there. Only
+/// when that search is exhausted too is the answer `NoPath`. The node budget and the
+/// deadline cover both searches.
 #[allow(clippy::too_many_arguments)]
 fn route(
+    map: &OccupancyMap,
+    req: &PlanRequest,
+    from: [f64; 3],
+    cell_m: f64,
+    bounds: Aabb,
+    deadline: Option<Instant>,
+    probe: &mut Probe<'_>,
+    stats: &mut PlanStats,
+) -> Result<(Vec<Aabb>, Vec<Aabb>), PlanError> {
+    let first = route_on(map, req, from, cell_m, bounds, deadline, probe, stats);
+    let voxel_m = map.resolution_m();
+    match first {
+        Err(PlanError::NoPath { .. }) if req.cell_size_m.is_none() && voxel_m < cell_m => {
+            match route_on(map, req, from, voxel_m, bounds, deadline, probe, stats) {
+                Ok(found) => Ok(found),
+                Err(
+                    e @ (PlanError::BudgetExhausted { .. } | PlanError::DeadlineExceeded { .. }),
+                ) => Err(e),
+                // The first search's answer, over the cells both expanded.
+                Err(_) => Err(PlanError::NoPath {
+                    expanded: stats.cells_expanded,
+                }),
+            }
+        }
+        other => other,
+    }
+}
+
+/// [`route`] on one grid of fine cells of edge `cell_m`.
+#[allow(clippy::too_many_arguments)]
+fn route_on(
     map: &OccupancyMap,
     req: &PlanRequest,
     from: [f64; 3],

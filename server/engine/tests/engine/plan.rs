@@ -195,6 +195,39 @@ fn forests_are_solved_whenever_solvable() {
     assert!(solvable >= 4, "only {solvable} of 6 forests solved");
 }
 
+/// Dense forests (220 obstacles) where the two-voxel grid has no way through but the
+/// robot fits (seeds the bench found): planned on one-voxel cells, each plan valid.
+#[test]
+fn dense_forests_whose_gaps_only_one_voxel_cells_pass_are_solved() {
+    for seed in [15, 95] {
+        let w = forest(seed, RES, 165, 55).unwrap();
+        let req = request(&w);
+        assert!(
+            forest_is_solvable(&w, req.robot_radius_m, 0.1),
+            "dense forest {seed}"
+        );
+        // Two-voxel cells alone find no way.
+        let two = PlanRequest {
+            cell_size_m: Some(2.0 * RES),
+            ..req.clone()
+        };
+        let f = plan(&w.map, &two).expect_err("two-voxel cells pass");
+        assert!(
+            matches!(f.error, PlanError::NoPath { .. }),
+            "dense forest {seed}, two-voxel cells: {}",
+            f.error
+        );
+        let p = plan(&w.map, &req)
+            .unwrap_or_else(|f| panic!("dense forest {seed} is solvable but: {}", f.error));
+        assert!(
+            (p.stats.path_cell_m - RES).abs() < 1e-9,
+            "dense forest {seed}: found on {} m cells",
+            p.stats.path_cell_m
+        );
+        assert_valid(&w.map, &req, &p, &format!("dense forest {seed}"));
+    }
+}
+
 #[test]
 fn degrees_objectives_and_moving_ends() {
     let w = forest(42, RES, 80, 20).unwrap();
