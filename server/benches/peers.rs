@@ -72,7 +72,7 @@ fn shared_dir() -> PathBuf {
 }
 
 /// Where the binary, the venv and the repeated folders go (under `target/`).
-fn work_dir() -> PathBuf {
+pub fn work_dir() -> PathBuf {
     option_env!("CARGO_TARGET_TMPDIR")
         .map(PathBuf::from)
         .unwrap_or_else(std::env::temp_dir)

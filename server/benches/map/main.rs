@@ -2,7 +2,7 @@
 //!
 //! `cargo bench -p canopy-server --bench map` runs everything (a few minutes on 2 cores).
 //! Options after `--`: `--quick` (fewer repetitions), `--no-octomap`, `--no-peers`, `--only
-//! insert|saturate|cores|query|memory|walk|files`; `CANOPY_BENCH_RECORDING=name` limits the
+//! insert|saturate|revisit|cores|query|memory|walk|files`; `CANOPY_BENCH_RECORDING=name` limits the
 //! recordings.
 //!
 //! OctoMap's figures come from `octomap_bench.cpp` in `benches/`, compiled against
@@ -24,6 +24,7 @@ mod octomap;
 #[path = "../peers.rs"]
 mod peers;
 mod query;
+mod revisit;
 mod walk;
 
 use common::median;
@@ -36,7 +37,8 @@ use canopy_server::map::{InsertMode, OccupancyMap, Scan};
 
 use files::files_bench;
 use query::query_bench;
-use walk::{walk_bench, walk_floors};
+use revisit::{load_revisit, time_revisit, CUT_M};
+use walk::{voxel_steps, walk_bench, walk_floors};
 
 struct Args {
     quick: bool,
@@ -206,12 +208,12 @@ fn main() {
     };
     out(format!("Machine: {}.\n", machine_note()));
     let mut octo_memory: Vec<(&str, u64, u64)> = Vec::new();
-    let peers = if args.peers && (want("insert") || want("saturate")) {
+    let peers = if args.peers && (want("insert") || want("saturate") || want("revisit")) {
         peers::Peers::prepare()
     } else {
         peers::Peers::off()
     };
-    let floors = if want("insert") || want("saturate") {
+    let floors = if want("insert") || want("saturate") || want("revisit") {
         walk_floors(&all, reps)
     } else {
         Vec::new()
@@ -442,6 +444,54 @@ fn main() {
         }
         out(String::new());
         peer_notes(&mut out);
+    }
+
+    if want("revisit") {
+        match load_revisit() {
+            Err(e) => eprintln!("revisit section skipped: {e}"),
+            Ok(r) => {
+                let n = cores();
+                out(format!(
+                    "### Scans of space already seen: the Ouster recording within {CUT_M} m, {} frames of a walking sensor into one map (Canopy on all {n} cores)\n",
+                    r.scans.frames.len()
+                ));
+                out(format!(
+                    "{} points in all; each frame one of the recording's scans in turn, its points beyond {CUT_M} m dropped, at its pose moved by the frame's small steps (`benches/map/revisit.rs`). Each engine inserts every frame into one map from empty, taking turns repetition by repetition; the peers' figures are their harnesses' insertion time of the same frames (a KITTI folder). OctoMap sits this one out (minutes a run).\n",
+                    r.scans.points
+                ));
+                let times = time_revisit(&r, &peers, reps.min(5), n);
+                let floor = best_ns.map(|b| voxel_steps(&r.scans) as f64 * b.ns_per_step * 1e-9);
+                out(
+                    "| engine | whole replay | per frame | / Canopy | walk floor | / floor |"
+                        .into(),
+                );
+                out("|---|---|---|---|---|---|".into());
+                let ours = med(&times[0]);
+                let names = [
+                    "Canopy".to_owned(),
+                    "Canopy, early termination, 1 thread".to_owned(),
+                ]
+                .into_iter()
+                .chain(peers::ALL.map(|p| p.name()));
+                for (name, t) in names.zip(&times) {
+                    let Some(m) = med(t) else {
+                        out(format!("| {name} | - | - | - | - | - |"));
+                        continue;
+                    };
+                    let ratio =
+                        |b: Option<f64>| b.map_or("-".to_owned(), |b| format!("{:.2}x", m / b));
+                    out(format!(
+                        "| {name} | {} | {} | {} | {} | {} |",
+                        ms(m),
+                        ms(m / r.scans.frames.len() as f64),
+                        ratio(ours),
+                        floor.map_or("-".to_owned(), ms),
+                        ratio(floor)
+                    ));
+                }
+                out(String::new());
+            }
+        }
     }
 
     if want("cores") {

@@ -82,7 +82,7 @@ pub(crate) struct Floor {
 /// The voxel steps of the recording's rays: each ray's exact walk steps from voxel to voxel,
 /// from the origin's to the end's. `reference::ray_keys` (the naive walk) lists the
 /// origin's voxel and each one stepped into before the end's: as many keys as steps.
-fn voxel_steps(scans: &Scans) -> u64 {
+pub(crate) fn voxel_steps(scans: &Scans) -> u64 {
     let grid = *OccupancyMap::new(0.1).expect("map").grid();
     scans
         .frames
