@@ -468,7 +468,8 @@ fn main() {
                 out("|---|---|---|---|---|---|".into());
                 let ours = med(&times[0]);
                 let names = [
-                    "Canopy".to_owned(),
+                    format!("Canopy ({:?} walk)", canopy_server::map::RayWalk::best()),
+                    "Canopy, AVX2 lanes (Lanes4)".to_owned(),
                     "Canopy, early termination, 1 thread".to_owned(),
                 ]
                 .into_iter()

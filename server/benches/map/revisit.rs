@@ -14,7 +14,7 @@ use std::fs;
 use std::path::PathBuf;
 use std::time::Instant;
 
-use canopy_server::map::{InsertMode, OccupancyMap, Scan};
+use canopy_server::map::{InsertMode, OccupancyMap, RayWalk, Scan};
 
 use super::peers::{work_dir, Peers, ALL};
 use super::{data_dir, Scans};
@@ -143,19 +143,24 @@ fn time_canopy(scans: &Scans, threads: usize, mode: InsertMode) -> f64 {
 }
 
 /// Canopy's and each peer's times for the whole replay, taking turns repetition by
-/// repetition: Canopy's fastest mode first, then its early-terminating walk (one thread: it
-/// walks rays one by one), then the peers' in [`ALL`]'s order.
+/// repetition: Canopy's fastest mode first, then its AVX2 lane walk (where the fastest is
+/// the AVX-512 one), then its early-terminating walk (one thread: it walks rays one by
+/// one), then the peers' in [`ALL`]'s order.
 pub(crate) fn time_revisit(
     r: &Revisit,
     peers: &Peers,
     reps: usize,
     threads: usize,
 ) -> Vec<Vec<f64>> {
-    let mut times = vec![Vec::new(); 2 + ALL.len()];
+    let mut times = vec![Vec::new(); 3 + ALL.len()];
     for _ in 0..reps {
         times[0].push(time_canopy(&r.scans, threads, InsertMode::fastest()));
-        times[1].push(time_canopy(&r.scans, 1, InsertMode::EarlyTermination));
-        peers.each(&mut times[2..], |p| peers.insert(p, &r.kitti));
+        if RayWalk::Lanes4.available() && RayWalk::best() != RayWalk::Lanes4 {
+            let avx2 = InsertMode::Update(RayWalk::Lanes4);
+            times[1].push(time_canopy(&r.scans, threads, avx2));
+        }
+        times[2].push(time_canopy(&r.scans, 1, InsertMode::EarlyTermination));
+        peers.each(&mut times[3..], |p| peers.insert(p, &r.kitti));
     }
     times
 }
