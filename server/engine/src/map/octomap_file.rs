@@ -10,7 +10,9 @@
 use std::io::{self, BufRead, BufReader, Read, Write};
 use std::ops::ControlFlow;
 
-use super::canon::{cutoff_from, BrickCanon, CanonNode, CanonVisit, KeptOt, PutOff, Spliced};
+use super::canon::{
+    cutoff_from, ot_record, BrickCanon, CanonNode, CanonVisit, KeptOt, PutOff, Spliced,
+};
 use super::key::child_offset;
 use super::key::{half_span, Key, OCTOMAP_DEPTH};
 use super::tree::{Brick, Octree, Slot};
@@ -472,10 +474,9 @@ where
 {
     #[inline]
     fn node(&mut self, n: &CanonNode<'_>) -> ControlFlow<(), bool> {
-        let v = n.summary.max.to_le_bytes();
         self.out
             .top
-            .extend_from_slice(&[v[0], v[1], v[2], v[3], n.children]);
+            .extend_from_slice(&ot_record(n.summary.max, n.children));
         ControlFlow::Continue(true)
     }
 
@@ -507,8 +508,7 @@ struct KeptOtBody<'a, W: Write> {
 impl<W: Write> CanonVisit for KeptOtBody<'_, W> {
     #[inline]
     fn node(&mut self, n: &CanonNode<'_>) -> ControlFlow<(), bool> {
-        let v = n.summary.max.to_le_bytes();
-        self.out.put(&[v[0], v[1], v[2], v[3], n.children])?;
+        self.out.put(&ot_record(n.summary.max, n.children))?;
         ControlFlow::Continue(true)
     }
 

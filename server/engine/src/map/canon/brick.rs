@@ -31,6 +31,13 @@ const fn morton_table() -> [u16; BRICK_VOXELS] {
     t
 }
 
+/// One `.ot` record: a node's log-odds (f32, little-endian) and its child mask.
+#[inline]
+pub(crate) fn ot_record(v: f32, mask: u8) -> [u8; 5] {
+    let b = v.to_le_bytes();
+    [b[0], b[1], b[2], b[3], mask]
+}
+
 /// Whether a summary is that of a canonical leaf: all known, one value.
 #[inline]
 pub(crate) fn uniform(s: Summary) -> bool {
@@ -390,10 +397,7 @@ impl BrickCanon {
         // At most 1 + 8 + 64 + 512 records of five bytes: reserved once, so that each
         // record is a plain store.
         out.reserve(5 * (1 + 8 + 64 + BRICK_VOXELS));
-        let mut put = |v: f32, mask: u8| {
-            let b = v.to_le_bytes();
-            out.extend_from_slice(&[b[0], b[1], b[2], b[3], mask]);
-        };
+        let mut put = |v: f32, mask: u8| out.extend_from_slice(&ot_record(v, mask));
         put(self.s8.max, self.child_mask(0, 0));
         for c in 0..8 {
             let s = self.s4[c];

@@ -47,7 +47,7 @@ mod survey;
 
 #[cfg(test)]
 pub(crate) use brick::uniform;
-pub(crate) use brick::BrickCanon;
+pub(crate) use brick::{ot_record, BrickCanon};
 pub(crate) use survey::{cutoff_from, KeptOt, PutOff, Spliced, Survey};
 
 use super::key::{child_offset, half_span};
